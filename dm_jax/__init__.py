@@ -1,0 +1,1 @@
+"""dualmind-jax: the DualMind Enc-Dec Control Transformer in JAX/Flax (pure model code)."""

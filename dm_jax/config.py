@@ -1,0 +1,147 @@
+"""Model presets `paper`, `small` and `tiny` as frozen dataclasses (spec 1).
+
+A config is plain data: hashable, so it can be a static argument of a jitted function,
+and serialisable to JSON, so a checkpoint records exactly what it was trained with.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any, Literal
+
+Tokenization = Literal["multi", "single", "state_only"]
+PromptMode = Literal["xattn", "prefix", "none"]
+
+
+@dataclasses.dataclass(frozen=True)
+class EncoderConfig:
+    """ViT image encoder (spec 1.1). `paper` is ViT-B/16 on 224x224."""
+
+    image_size: int = 224
+    patch_size: int = 16
+    width: int = 768
+    depth: int = 12
+    heads: int = 12
+    mlp_ratio: int = 4
+    layernorm_eps: float = 1e-6
+
+    @property
+    def grid(self) -> int:
+        return self.image_size // self.patch_size
+
+    @property
+    def num_patches(self) -> int:
+        return self.grid * self.grid
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """The Enc-Dec Control Transformer (spec 1.2-1.5)."""
+
+    encoder: EncoderConfig = EncoderConfig()
+    # "multi": TokenLearner -> `image_tokens` tokens per frame (the paper);
+    # "single": the `/single` ablation (mean-pool -> LN -> Linear -> one token);
+    # "state_only": no image tokens at all (state + action per step; not in the paper).
+    tokenization: Tokenization = "multi"
+    image_tokens: int = 8
+    tokenlearner_groups: int = 4
+    d_model: int = 512
+    layers: int = 8
+    heads: int = 8
+    mlp_ratio: int = 4
+    dropout: float = 0.1
+    context: int = 6
+    max_timestep: int = 1000
+    state_dim: int = 44
+    action_dims: int = 5
+    action_bins: int = 256
+    # Width of the prompt feature vectors fed to the prompt projection (spec 3).
+    prompt_dim: int = 768
+
+    def __post_init__(self):
+        if self.tokenization not in ("multi", "single", "state_only"):
+            raise ValueError(
+                f"tokenization must be one of multi, single, state_only; got {self.tokenization!r}")
+        if self.d_model % self.heads:
+            raise ValueError(f"d_model={self.d_model} is not divisible by heads={self.heads}")
+        if self.encoder.width % self.encoder.heads:
+            raise ValueError(
+                f"encoder.width={self.encoder.width} is not divisible by encoder.heads={self.encoder.heads}")
+        if self.encoder.image_size % self.encoder.patch_size:
+            raise ValueError("encoder.image_size must be a multiple of encoder.patch_size")
+        if self.encoder.width % self.tokenlearner_groups:
+            raise ValueError("encoder.width must be divisible by tokenlearner_groups")
+
+    @property
+    def uses_images(self) -> bool:
+        return self.tokenization != "state_only"
+
+    @property
+    def num_image_tokens(self) -> int:
+        return {"multi": self.image_tokens, "single": 1, "state_only": 0}[self.tokenization]
+
+    @property
+    def obs_tokens(self) -> int:
+        """Observation tokens per step: image tokens + one state token."""
+        return self.num_image_tokens + 1
+
+    @property
+    def tokens_per_step(self) -> int:
+        """Observation tokens + one action token (10 for the paper, 3 for /single)."""
+        return self.obs_tokens + 1
+
+    @property
+    def seq_len(self) -> int:
+        return self.context * self.tokens_per_step
+
+    def replace(self, **changes: Any) -> "ModelConfig":
+        if "encoder" in changes and isinstance(changes["encoder"], dict):
+            changes["encoder"] = dataclasses.replace(self.encoder, **changes["encoder"])
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        d = dict(d)
+        enc = EncoderConfig(**d.pop("encoder"))
+        return cls(encoder=enc, **d)
+
+
+PRESETS: dict[str, ModelConfig] = {
+    # ViT-B/16 + TokenLearner(8) + CT 8x8 heads, D=512 (paper A.1).
+    "paper": ModelConfig(),
+    # A ViT-S/16-like encoder and a 4-layer CT: a single GPU trains it in hours.
+    "small": ModelConfig(
+        encoder=EncoderConfig(image_size=224, patch_size=16, width=384, depth=6, heads=6),
+        d_model=256, layers=4, heads=4, prompt_dim=384),
+    # Small enough for CPU tests and the quick-start demo: 64x64 frames, 8x8 patches.
+    "tiny": ModelConfig(
+        encoder=EncoderConfig(image_size=64, patch_size=8, width=64, depth=2, heads=2),
+        image_tokens=4, d_model=64, layers=2, heads=2, prompt_dim=64),
+}
+
+
+def get_config(name: str, **overrides: Any) -> ModelConfig:
+    """Returns preset `name`, with field overrides (e.g. tokenization="single")."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(sorted(PRESETS))}")
+    cfg = PRESETS[name]
+    return cfg.replace(**overrides) if overrides else cfg
+
+
+def diff_configs(expected: ModelConfig, found: ModelConfig) -> list[str]:
+    """Names of the fields (dotted for the encoder) where two configs differ."""
+    a, b = expected.to_dict(), found.to_dict()
+    out = []
+    for k in a:
+        if k == "encoder":
+            out += [f"encoder.{ek}: {a[k][ek]!r} != {b[k].get(ek)!r}" for ek in a[k] if a[k][ek] != b[k].get(ek)]
+        elif a[k] != b.get(k):
+            out.append(f"{k}: {a[k]!r} != {b.get(k)!r}")
+    return out

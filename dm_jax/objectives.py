@@ -1,0 +1,245 @@
+"""Phase I and Phase II objectives and the training variants of spec 4.
+
+One pure loss function, `loss_fn(params, batch, rng, ...)`, whose terms are chosen by an
+`Objective` (a variant in a phase). Terms:
+  forward   - forward dynamics: MSE to the EMA target encoder's next-step obs embeddings
+  inverse   - inverse dynamics: CE of a_t from o_t (causal pass) and o_{t+1} (inverse pass)
+  hindsight - random masked hindsight control: CE at masked action tokens, bidirectional pass
+  bc        - prompt-conditioned behaviour cloning: CE at every step's state token
+The loss is the mean of the chosen terms. Which parameters train is also part of the
+Objective (`trainable_labels`), applied by the optimiser through an optax mask.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from dm_jax import tokenize
+from dm_jax.config import ModelConfig
+from dm_jax.model import OBS_ENCODER_KEYS, XATTN_PREFIX, DualMind
+
+SELF_SUPERVISED = ("forward", "inverse", "hindsight")
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    variant: str
+    phase: int
+    losses: tuple[str, ...]
+    prompt_mode: str  # "none" | "xattn" | "prefix"
+    # "used": every parameter the losses touch trains; "phase2": the spec-3 freeze set
+    # (cross-attention, prompt projection, BC head); "phase2+blocks": that plus the causal
+    # blocks (what the paper's 51.1M Phase II count corresponds to).
+    trainable: str = "used"
+    # The head that acts at inference: BC, or hindsight (a masked last action) for
+    # SMART-only, which never trains a BC head.
+    policy_head: str = "bc"
+
+    @property
+    def needs_target(self) -> bool:
+        return "forward" in self.losses
+
+    @property
+    def uses_prompt(self) -> bool:
+        return self.prompt_mode != "none"
+
+
+VARIANT_PHASES: dict[str, dict[int, Objective]] = {
+    "dualmind": {
+        1: Objective("dualmind", 1, SELF_SUPERVISED, "none"),
+        2: Objective("dualmind", 2, ("bc",), "xattn", trainable="phase2"),
+    },
+    "il_only": {2: Objective("il_only", 2, ("bc",), "xattn")},
+    "smart_only": {2: Objective("smart_only", 2, SELF_SUPERVISED, "xattn", policy_head="hindsight")},
+    "jointly": {2: Objective("jointly", 2, SELF_SUPERVISED + ("bc",), "xattn")},
+    "gato_ct": {2: Objective("gato_ct", 2, ("bc",), "prefix")},
+    # Few-shot IL from random init on held-out tasks: IL-only's objective, no Phase I init.
+    "scratch": {2: Objective("scratch", 2, ("bc",), "xattn")},
+}
+VARIANTS = tuple(VARIANT_PHASES)
+
+
+def get_objective(variant: str, phase: int, *, train_blocks: bool = False) -> Objective:
+    if variant not in VARIANT_PHASES:
+        raise ValueError(f"unknown variant {variant!r}; valid variants: {', '.join(VARIANTS)}")
+    phases = VARIANT_PHASES[variant]
+    if phase not in phases:
+        have = ", ".join(f"phase {p}" for p in phases)
+        raise ValueError(f"variant {variant!r} has no phase {phase} (it has {have}); single-phase "
+                         f"prompt-conditioned variants run in train.phase2")
+    obj = phases[phase]
+    if train_blocks:
+        if obj.trainable != "phase2":
+            raise ValueError("--train-blocks only applies to DualMind's Phase II")
+        obj = dataclasses.replace(obj, trainable="phase2+blocks")
+    return obj
+
+
+# ------------------------------------------------------------------ trainable sets
+def _used_top_keys(cfg: ModelConfig, obj: Objective) -> set[str]:
+    keys = {"action_embed", "timestep_embed", "state_proj"}
+    if cfg.uses_images:
+        keys |= {"image_encoder", "image_tokenizer"}
+    heads = {"forward": "forward_head", "inverse": "inverse_head", "hindsight": "hindsight_head", "bc": "bc_head"}
+    keys |= {heads[l] for l in obj.losses}
+    if "hindsight" in obj.losses:
+        keys.add("mask_embed")
+    if obj.uses_prompt:
+        keys.add("prompt_proj")
+    return keys
+
+
+def trainable_labels(params, cfg: ModelConfig, obj: Objective):
+    """A pytree like `params` of "train" / "freeze" labels (for optax.multi_transform)."""
+
+    def label(path) -> str:
+        top = path[0].key
+        sub = path[1].key if len(path) > 1 and hasattr(path[1], "key") else ""
+        is_xattn = top == "trunk" and sub.startswith(XATTN_PREFIX)
+        is_block = top == "trunk" and not is_xattn
+        if obj.trainable in ("phase2", "phase2+blocks"):
+            train = is_xattn or top in ("prompt_proj", "bc_head") or (obj.trainable == "phase2+blocks" and is_block)
+        else:
+            if top == "trunk":
+                train = is_block or (is_xattn and obj.prompt_mode == "xattn")
+            else:
+                train = top in _used_top_keys(cfg, obj)
+        return "train" if train else "freeze"
+
+    return jax.tree_util.tree_map_with_path(lambda p, _: label(p), params)
+
+
+# ------------------------------------------------------------------ curriculum + masks
+def hindsight_curriculum(epoch: int, epochs: int, context: int) -> tuple[int, int]:
+    """(k_actions, k_obs) for epoch e of E (spec 2)."""
+    k = max(1, (context * (epoch + 1)) // max(epochs, 1))
+    return min(k, context), min(context // 2, k)
+
+
+def draw_hindsight_masks(rng, step_mask, k_act, k_obs):
+    """Per sample: k_act random real steps get their action masked; the first k_obs of those
+    drawn steps also get their observation masked (obs masking aimed at the drawn step)."""
+    u = jax.random.uniform(rng, step_mask.shape) + jnp.where(step_mask, 0.0, 2.0)  # padding last
+    rank = jnp.argsort(jnp.argsort(u, axis=-1), axis=-1)
+    act = (rank < k_act) & step_mask
+    obs = (rank < jnp.minimum(k_obs, k_act)) & step_mask
+    return act, obs
+
+
+# ------------------------------------------------------------------ losses
+def action_ce(logits, target_tokens, weight):
+    """Mean over the 5 dims, then a weighted mean over steps. logits [...,5,256]."""
+    ce = optax.softmax_cross_entropy_with_integer_labels(logits, target_tokens).mean(-1)
+    acc = (jnp.argmax(logits, -1) == target_tokens).all(-1).astype(jnp.float32)
+    w = weight.astype(jnp.float32)
+    denom = jnp.maximum(w.sum(), 1.0)
+    return (ce * w).sum() / denom, (acc * w).sum() / denom
+
+
+def prompt_inputs(model: DualMind, params, batch):
+    """The prompt sequence [B, P, prompt_dim] and its mask for a batch.
+
+    Text prompts arrive as features (looked up on the host from a frozen text encoder's
+    table); image prompts (goal images) are encoded here by the model's own image encoder,
+    as frozen features (stop-gradient). A batch may hold both (domain mixing): the two
+    sequences are concatenated, each masked where the sample has none.
+    """
+    feats, masks = [], []
+    if "prompt_features" in batch:
+        feats.append(batch["prompt_features"].astype(jnp.float32))
+        masks.append(batch["prompt_mask"].astype(bool))
+    if "prompt_image" in batch and model.cfg.uses_images:
+        img = model.apply({"params": params}, batch["prompt_image"], method=DualMind.image_features)
+        img = jax.lax.stop_gradient(img.astype(jnp.float32))
+        has = batch.get("prompt_image_mask", jnp.ones(img.shape[0], bool))
+        feats.append(img)
+        masks.append(jnp.broadcast_to(has[:, None], img.shape[:2]))
+    if not feats:
+        raise ValueError("this objective is prompt-conditioned but the batch has no prompt "
+                         "(prompt_features/prompt_mask or prompt_image)")
+    feats = jnp.concatenate(feats, axis=1)
+    mask = jnp.concatenate(masks, axis=1)
+    # A sample with no valid prompt token would give an empty softmax: keep token 0 as a key.
+    mask = mask.at[:, 0].set(mask[:, 0] | ~mask.any(-1))
+    return model.apply({"params": params}, feats, method=DualMind.project_prompt), mask
+
+
+def loss_fn(params, batch, rng, *, model: DualMind, obj: Objective, target_obs=None,
+            k_act=1, k_obs=1, train: bool = True):
+    """Returns (loss, metrics). `batch`: frames/image [B,T,S,S,3] uint8 (absent for
+    state-only), state [B,T,44], action [B,T,5], timestep [B,T], step_mask [B,T], and the
+    prompt inputs of `prompt_inputs`. `target_obs`: the EMA observation encoders."""
+    cfg = model.cfg
+    apply = lambda method, *a, rngs=None, **kw: model.apply({"params": params}, *a, method=method, rngs=rngs, **kw)
+    frames = batch.get("image")
+    state, action, timestep = batch["state"], batch["action"], batch["timestep"]
+    step_mask = batch["step_mask"].astype(bool)
+    rng_drop, rng_mask = jax.random.split(rng)
+    rngs = {"dropout": rng_drop} if train else None
+    det = not train
+
+    obs = apply(DualMind.encode_obs, frames, state)
+    act = apply(DualMind.embed_actions, action)
+    act_tokens = tokenize.encode_action(action)
+    prompt, prompt_mask = (prompt_inputs(model, params, batch) if obj.uses_prompt else (None, None))
+    trunk = lambda tokens, kind, drop_rng: model.apply(
+        {"params": params}, tokens, kind, step_mask, prompt, prompt_mask, obj.prompt_mode, det,
+        method=DualMind.run_trunk, rngs={"dropout": drop_rng} if train else None)
+    drop_rngs = jax.random.split(rng_drop, 3)
+
+    terms, metrics = {}, {}
+    pair_valid = step_mask[:, :-1] & step_mask[:, 1:]
+    need_causal = any(l in obj.losses for l in ("forward", "inverse", "bc"))
+    if need_causal:
+        h = trunk(apply(DualMind.sequence, obs, act, timestep), "main", drop_rngs[0])
+    if "bc" in obj.losses:
+        terms["bc"], metrics["bc_acc"] = action_ce(apply(DualMind.bc_logits, h), act_tokens, step_mask)
+    if "forward" in obj.losses:
+        if target_obs is None:
+            raise ValueError("the forward-dynamics loss needs the EMA target encoder (target_obs)")
+        tgt = model.apply({"params": {**params, **target_obs}}, frames, state, method=DualMind.encode_obs)
+        tgt = jax.lax.stop_gradient(tgt.astype(jnp.float32))[:, 1:]
+        pred = apply(DualMind.forward_prediction, h)[:, :-1]
+        mse = ((pred - tgt) ** 2).mean((-1, -2))
+        terms["forward"] = (mse * pair_valid).sum() / jnp.maximum(pair_valid.sum(), 1)
+    if "inverse" in obj.losses:
+        h_inv = trunk(apply(DualMind.sequence, obs, act, timestep), "inverse", drop_rngs[1])
+        logits = apply(DualMind.inverse_logits, h, h_inv)
+        terms["inverse"], metrics["inverse_acc"] = action_ce(logits, act_tokens[:, :-1], pair_valid)
+    if "hindsight" in obj.losses:
+        act_m, obs_m = draw_hindsight_masks(rng_mask, step_mask, k_act, k_obs)
+        mask_vec = params["mask_embed"].astype(obs.dtype)
+        obs_h = jnp.where(obs_m[..., None, None], mask_vec, obs)
+        act_h = jnp.where(act_m[..., None], mask_vec, act)
+        h_bi = trunk(apply(DualMind.sequence, obs_h, act_h, timestep), "bidirectional", drop_rngs[2])
+        logits = apply(DualMind.hindsight_logits, h_bi)
+        terms["hindsight"], metrics["hindsight_acc"] = action_ce(logits, act_tokens, act_m)
+
+    loss = sum(terms.values()) / len(terms)
+    metrics.update({f"loss_{k}": v for k, v in terms.items()})
+    metrics["loss"] = loss
+    return loss, metrics
+
+
+def make_loss(model: DualMind, obj: Objective) -> Callable:
+    """Binds the static parts: (params, batch, rng, target_obs, k_act, k_obs) -> (loss, metrics)."""
+
+    def fn(params, batch, rng, target_obs=None, k_act=1, k_obs=1, train=True):
+        return loss_fn(params, batch, rng, model=model, obj=obj, target_obs=target_obs,
+                       k_act=k_act, k_obs=k_obs, train=train)
+
+    return fn
+
+
+def obs_encoder_params(params):
+    """The subtree the EMA target tracks."""
+    return {k: params[k] for k in OBS_ENCODER_KEYS if k in params}
+
+
+def ema_update(target, online, tau: float):
+    return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, obs_encoder_params(online))

@@ -1,0 +1,124 @@
+"""The acting policy: a rolling 6-step context -> one action per env, jitted and batched.
+
+The context caches each step's observation embeddings (the encoders are fixed while acting,
+so re-encoding old frames would only repeat work), the actions taken and the timesteps.
+Each `act` call pushes the new observation, runs the trunk with the last action slot
+empty (the block-causal mask keeps the state token from seeing it anyway), decodes the
+BC head at the last state token, and writes the chosen action back into the context.
+Inference uses the same layer order as training (cross-attention before every block) and
+dropout off (spec 3).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from dm_jax import tokenize
+from dm_jax.image_ops import resize_jnp
+from dm_jax.model import DualMind
+from dm_jax.objectives import Objective, prompt_inputs
+
+DOMAINS = ("metaworld", "maze")
+
+
+@flax.struct.dataclass
+class Context:
+    obs_emb: jax.Array  # [N, T, obs_tokens, D]
+    action: jax.Array  # [N, T, 5]
+    timestep: jax.Array  # [N, T] int32
+    step_mask: jax.Array  # [N, T] bool
+
+
+@flax.struct.dataclass
+class Prompt:
+    tokens: jax.Array  # [N, P, D] (projected)
+    mask: jax.Array  # [N, P] bool
+
+
+def init_context(model: DualMind, n: int, dtype=jnp.float32) -> Context:
+    c = model.cfg
+    return Context(
+        obs_emb=jnp.zeros((n, c.context, c.obs_tokens, c.d_model), dtype),
+        action=jnp.zeros((n, c.context, c.action_dims), jnp.float32),
+        timestep=jnp.zeros((n, c.context), jnp.int32),
+        step_mask=jnp.zeros((n, c.context), bool),
+    )
+
+
+def reset_context(ctx: Context, done) -> Context:
+    """Clears the context of the envs where `done` [N] is True (a new episode starts)."""
+    keep = ~done
+    return jax.tree_util.tree_map(
+        lambda x: jnp.where(keep.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.zeros_like(x)), ctx)
+
+
+def make_prompt(model: DualMind, params, prompt_batch) -> Prompt:
+    """Projects the prompt once per episode (features and/or goal images, as in training)."""
+    prompt_batch = dict(prompt_batch)
+    if "prompt_image" in prompt_batch and model.cfg.uses_images:
+        prompt_batch["prompt_image"] = resize_jnp(prompt_batch["prompt_image"], model.cfg.encoder.image_size)
+    tokens, mask = prompt_inputs(model, params, prompt_batch)
+    return Prompt(tokens, mask)
+
+
+def _push(ctx: Context, obs_emb, timestep) -> Context:
+    shift = lambda x, new: jnp.concatenate([x[:, 1:], new[:, None].astype(x.dtype)], axis=1)
+    return Context(
+        obs_emb=shift(ctx.obs_emb, obs_emb),
+        action=shift(ctx.action, jnp.zeros_like(ctx.action[:, 0])),
+        timestep=shift(ctx.timestep, timestep),
+        step_mask=shift(ctx.step_mask, jnp.ones_like(ctx.step_mask[:, 0])),
+    )
+
+
+def act(params, ctx: Context, obs, prompt: Prompt | None, rng, *, model: DualMind, obj: Objective,
+        domain: str = "metaworld", greedy: bool = True):
+    """One step for N envs.
+
+    obs: dict(image uint8 [N,H,W,3] (any size; resized to the model's), state [N, <=44],
+    timestep int [N]). Returns (env_action, action_vector [N,5], new context): env_action is
+    Meta-World's 4-d continuous action or ImageNav's discrete action (int32).
+    """
+    if domain not in DOMAINS:
+        raise ValueError(f"unknown domain {domain!r}; valid: {', '.join(DOMAINS)}")
+    cfg = model.cfg
+    apply = lambda method, *a, **kw: model.apply({"params": params}, *a, method=method, **kw)
+    frames = None
+    if cfg.uses_images:
+        frames = resize_jnp(obs["image"], cfg.encoder.image_size)[:, None]
+    state = tokenize.pad_state(jnp.asarray(obs["state"], jnp.float32))[:, None]
+    new_emb = apply(DualMind.encode_obs, frames, state)[:, 0]
+    ctx = _push(ctx, new_emb, jnp.asarray(obs["timestep"], jnp.int32))
+
+    act_emb = apply(DualMind.embed_actions, ctx.action)
+    p_tokens, p_mask = (prompt.tokens, prompt.mask) if prompt is not None else (None, None)
+    if obj.policy_head == "hindsight":
+        # SMART-only: the last action is a masked token, read by the hindsight head.
+        act_emb = act_emb.at[:, -1].set(params["mask_embed"].astype(act_emb.dtype))
+        tokens = apply(DualMind.sequence, ctx.obs_emb, act_emb, ctx.timestep)
+        h = apply(DualMind.run_trunk, tokens, "bidirectional", ctx.step_mask, p_tokens, p_mask, obj.prompt_mode)
+        logits = apply(DualMind.hindsight_logits, h)[:, -1]
+    else:
+        tokens = apply(DualMind.sequence, ctx.obs_emb, act_emb, ctx.timestep)
+        h = apply(DualMind.run_trunk, tokens, "main", ctx.step_mask, p_tokens, p_mask, obj.prompt_mode)
+        logits = apply(DualMind.bc_logits, h)[:, -1]  # [N, 5, 256]
+
+    if domain == "maze":
+        logits4 = tokenize.habitat_logits(logits)
+        env_action = (jnp.argmax(logits4, -1) if greedy else jax.random.categorical(rng, logits4)).astype(jnp.int32)
+        vec = tokenize.habitat_action(env_action)
+    else:
+        toks = jnp.argmax(logits, -1) if greedy else jax.random.categorical(rng, logits)
+        vec = tokenize.decode_action(toks).at[..., 0].set(0.0)
+        env_action = tokenize.metaworld_from_action(vec)
+    ctx = ctx.replace(action=ctx.action.at[:, -1].set(vec))
+    return env_action, vec, ctx
+
+
+def make_act(model: DualMind, obj: Objective, domain: str = "metaworld", greedy: bool = True):
+    """`act` with its static arguments bound, jitted: (params, ctx, obs, prompt, rng) -> ..."""
+    return jax.jit(functools.partial(act, model=model, obj=obj, domain=domain, greedy=greedy))

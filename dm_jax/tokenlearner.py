@@ -1,0 +1,55 @@
+"""From ViT tokens to the Control Transformer's image tokens (spec 1.2).
+
+`TokenLearner` is V1.1: 196 patch tokens -> 8 learned spatial soft-pools -> Linear to D.
+`SingleTokenPool` is the `/single` ablation: mean-pool -> LayerNorm -> Linear -> one token.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+class TokenLearner(nn.Module):
+    """[N, P+1, C] ViT tokens (global token last) -> [N, num_tokens, D]."""
+
+    num_tokens: int
+    d_model: int
+    groups: int = 4
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, tokens):
+        n, p1, c = tokens.shape
+        grid = int(round((p1 - 1) ** 0.5))
+        if grid * grid != p1 - 1:
+            raise ValueError(f"TokenLearner expects a square patch grid plus one global token, got {p1} tokens")
+        fmap = tokens[:, :-1].reshape(n, grid, grid, c)  # drop the global token
+        # Attention maps: LN -> 1x1 grouped conv C->C -> 1x1 conv C->num_tokens; softmax over positions.
+        a = nn.LayerNorm(1e-6, dtype=self.dtype, name="norm")(fmap)
+        a = nn.Conv(c, (1, 1), feature_group_count=self.groups, use_bias=False, dtype=self.dtype,
+                    name="attn_conv1")(a)
+        a = nn.Conv(self.num_tokens, (1, 1), use_bias=False, dtype=self.dtype, name="attn_conv2")(a)
+        a = a.reshape(n, grid * grid, self.num_tokens).transpose(0, 2, 1)
+        a = jax.nn.softmax(a.astype(jnp.float32), axis=-1).astype(self.dtype)
+        # Features: the un-normalised map through its own 1x1 grouped conv.
+        f = nn.Conv(c, (1, 1), feature_group_count=self.groups, use_bias=False, dtype=self.dtype,
+                    name="feat_conv")(fmap).reshape(n, grid * grid, c)
+        pooled = jnp.einsum("nkp,npc->nkc", a, f)
+        return nn.Dense(self.d_model, dtype=self.dtype, name="proj")(pooled)
+
+
+class SingleTokenPool(nn.Module):
+    """[N, P+1, C] -> [N, 1, D]: the single-state-token ablation."""
+
+    d_model: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, tokens):
+        x = jnp.mean(tokens, axis=1, keepdims=True)
+        x = nn.LayerNorm(1e-6, dtype=self.dtype, name="norm")(x)
+        return nn.Dense(self.d_model, dtype=self.dtype, name="proj")(x)

@@ -1,0 +1,106 @@
+"""Control Transformer (spec 1.5): pre-LN causal blocks with a cross-attention layer before
+each block (Phase II "XAttn"), and a final LayerNorm."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+NEG_INF = -1e9
+
+
+class MultiHeadAttention(nn.Module):
+    """q from `x`, k/v from `kv`; q/k/v/out projections with bias; softmax / sqrt(d_head).
+
+    `mask` is boolean and broadcastable to [B, heads, Lq, Lk]. Written out rather than
+    `jax.nn.dot_product_attention` because the spec puts dropout on the attention weights.
+    """
+
+    d_model: int
+    heads: int
+    dropout: float = 0.0
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, kv, mask=None, *, deterministic: bool = True):
+        hd = self.d_model // self.heads
+        dense = lambda name: nn.DenseGeneral((self.heads, hd), dtype=self.dtype, name=name)
+        q, k, v = dense("query")(x), dense("key")(kv), dense("value")(kv)
+        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32) / jnp.sqrt(hd).astype(jnp.float32)
+        if mask is not None:
+            logits = jnp.where(mask, logits, NEG_INF)
+        weights = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
+        if self.dropout > 0.0 and not deterministic:
+            weights = nn.Dropout(self.dropout)(weights, deterministic=False)
+        out = jnp.einsum("bhqk,bkhd->bqhd", weights, v)
+        return nn.DenseGeneral(self.d_model, axis=(-2, -1), dtype=self.dtype, name="out")(out)
+
+
+class FeedForward(nn.Module):
+    d_model: int
+    mlp_ratio: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        h = nn.Dense(self.mlp_ratio * self.d_model, dtype=self.dtype, name="fc1")(x)
+        return nn.Dense(self.d_model, dtype=self.dtype, name="fc2")(nn.gelu(h, approximate=False))
+
+
+class CausalBlock(nn.Module):
+    d_model: int
+    heads: int
+    mlp_ratio: int
+    dropout: float
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, mask, *, deterministic: bool = True):
+        drop = lambda h: nn.Dropout(self.dropout)(h, deterministic=deterministic) if self.dropout else h
+        h = nn.LayerNorm(dtype=self.dtype, name="ln1")(x)
+        x = x + drop(MultiHeadAttention(self.d_model, self.heads, self.dropout, self.dtype, name="attn")(
+            h, h, mask, deterministic=deterministic))
+        h = nn.LayerNorm(dtype=self.dtype, name="ln2")(x)
+        return x + drop(FeedForward(self.d_model, self.mlp_ratio, self.dtype, name="mlp")(h))
+
+
+class CrossAttention(nn.Module):
+    """x = x + Attn(LN(x) -> q, prompt -> k, v); x = x + FF(LN(x)). No dropout (spec 1.5)."""
+
+    d_model: int
+    heads: int
+    mlp_ratio: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, prompt, prompt_mask):
+        mask = prompt_mask[:, None, None, :]  # [B, 1, 1, P]: every query sees the valid prompt
+        x = x + MultiHeadAttention(self.d_model, self.heads, 0.0, self.dtype, name="attn")(
+            nn.LayerNorm(dtype=self.dtype, name="ln1")(x), prompt, mask)
+        return x + FeedForward(self.d_model, self.mlp_ratio, self.dtype, name="mlp")(
+            nn.LayerNorm(dtype=self.dtype, name="ln2")(x))
+
+
+class ControlTransformer(nn.Module):
+    """[B, L, D] tokens -> [B, L, D]. With `prompt` given, cross-attention layer i runs
+    before causal block i, in training and at inference alike (spec 3's fix)."""
+
+    d_model: int
+    layers: int
+    heads: int
+    mlp_ratio: int
+    dropout: float
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, mask, prompt=None, prompt_mask=None, *, deterministic: bool = True):
+        for i in range(self.layers):
+            if prompt is not None:
+                x = CrossAttention(self.d_model, self.heads, self.mlp_ratio, self.dtype, name=f"xattn_{i}")(
+                    x, prompt, prompt_mask)
+            x = CausalBlock(self.d_model, self.heads, self.mlp_ratio, self.dropout, self.dtype,
+                            name=f"block_{i}")(x, mask, deterministic=deterministic)
+        return nn.LayerNorm(dtype=self.dtype, name="ln_f")(x)

@@ -1,0 +1,103 @@
+"""ViT image encoder (spec 1.1): the MultiMAE-B RGB encoder layout.
+
+Patch embedding (a strided conv, as MultiMAE's RGB input adapter) plus a fixed 2-D sin-cos
+position embedding, one learned global token appended AFTER the patches, pre-LayerNorm
+blocks with qkv bias, and no final LayerNorm. Parameter names mirror timm/MultiMAE
+(`qkv`, `proj`, `fc1`, `fc2`, `norm1`, `norm2`) so weight conversion is a rename.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dm_jax.config import EncoderConfig
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
+
+
+def sincos_2d(grid: int, width: int) -> np.ndarray:
+    """MAE's fixed 2-D sin-cos position embedding, [grid*grid, width].
+
+    Half the channels encode the row, half the column; each half is [sin, cos] over
+    width/4 frequencies with temperature 10000.
+    """
+    if width % 4:
+        raise ValueError(f"sin-cos position embedding needs width divisible by 4, got {width}")
+    omega = 1.0 / 10000 ** (np.arange(width // 4, dtype=np.float64) / (width / 4.0))
+    ys, xs = np.meshgrid(np.arange(grid, dtype=np.float64), np.arange(grid, dtype=np.float64), indexing="ij")
+
+    def encode(pos):
+        out = pos.reshape(-1)[:, None] * omega[None]
+        return np.concatenate([np.sin(out), np.cos(out)], axis=1)
+
+    # MAE order: the first half from the w (column) coordinate, the second from h.
+    return np.concatenate([encode(xs), encode(ys)], axis=1).astype(np.float32)
+
+
+def normalize_frames(frames: jax.Array) -> jax.Array:
+    """uint8 RGB [..., H, W, 3] -> float32 ImageNet-normalised."""
+    x = frames.astype(jnp.float32) / 255.0
+    return (x - IMAGENET_MEAN) / IMAGENET_STD
+
+
+class ViTAttention(nn.Module):
+    width: int
+    heads: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        b, n, _ = x.shape
+        hd = self.width // self.heads
+        qkv = nn.Dense(3 * self.width, dtype=self.dtype, name="qkv")(x)
+        q, k, v = jnp.split(qkv.reshape(b, n, 3, self.heads, hd), 3, axis=2)
+        out = jax.nn.dot_product_attention(q[:, :, 0], k[:, :, 0], v[:, :, 0])
+        return nn.Dense(self.width, dtype=self.dtype, name="proj")(out.reshape(b, n, self.width))
+
+
+class ViTBlock(nn.Module):
+    width: int
+    heads: int
+    mlp_ratio: int
+    eps: float
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        x = x + ViTAttention(self.width, self.heads, self.dtype, name="attn")(
+            nn.LayerNorm(self.eps, dtype=self.dtype, name="norm1")(x))
+        h = nn.LayerNorm(self.eps, dtype=self.dtype, name="norm2")(x)
+        h = nn.Dense(self.mlp_ratio * self.width, dtype=self.dtype, name="fc1")(h)
+        h = nn.gelu(h, approximate=False)
+        return x + nn.Dense(self.width, dtype=self.dtype, name="fc2")(h)
+
+
+class ViTEncoder(nn.Module):
+    """uint8 frames [N, S, S, 3] -> tokens [N, num_patches + 1, width] (global token last)."""
+
+    cfg: EncoderConfig
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, frames):
+        cfg = self.cfg
+        if frames.shape[-3:] != (cfg.image_size, cfg.image_size, 3):
+            raise ValueError(
+                f"encoder expects frames [..., {cfg.image_size}, {cfg.image_size}, 3], got {frames.shape}")
+        x = normalize_frames(frames).astype(self.dtype)
+        p = cfg.patch_size
+        x = nn.Conv(cfg.width, (p, p), strides=(p, p), padding="VALID", dtype=self.dtype, name="patch_embed")(x)
+        n = x.shape[0]
+        x = x.reshape(n, cfg.num_patches, cfg.width)
+        x = x + jnp.asarray(sincos_2d(cfg.grid, cfg.width), self.dtype)[None]
+        global_token = self.param("global_token", nn.initializers.truncated_normal(0.02), (1, 1, cfg.width))
+        x = jnp.concatenate([x, jnp.broadcast_to(global_token.astype(self.dtype), (n, 1, cfg.width))], axis=1)
+        for i in range(cfg.depth):
+            x = ViTBlock(cfg.width, cfg.heads, cfg.mlp_ratio, cfg.layernorm_eps, self.dtype, name=f"blocks_{i}")(x)
+        return x

@@ -1,0 +1,195 @@
+"""Model shapes, leakage (what a prediction may not depend on), padding and policy parity."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dm_jax import objectives as O
+from dm_jax import policy as policy_lib
+from dm_jax import tokenize
+from dm_jax.config import get_config
+from dm_jax.image_ops import resize_jnp, resize_np
+from dm_jax.model import DualMind, init_params, param_count
+
+CFG = get_config("tiny")
+T, S = CFG.context, CFG.encoder.image_size
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model = DualMind(CFG)
+    params = init_params(CFG, jax.random.PRNGKey(0))
+    return model, params
+
+
+def make_batch(seed=0, b=2):
+    r = np.random.default_rng(seed)
+    return dict(
+        image=jnp.asarray(r.integers(0, 256, (b, T, S, S, 3)), jnp.uint8),
+        state=jnp.asarray(r.normal(size=(b, T, 44)), jnp.float32),
+        action=jnp.asarray(r.uniform(-1, 1, (b, T, 5)), jnp.float32),
+        timestep=jnp.broadcast_to(jnp.arange(T), (b, T)),
+        step_mask=jnp.ones((b, T), bool),
+        prompt_image=jnp.asarray(r.integers(0, 256, (b, S, S, 3)), jnp.uint8),
+    )
+
+
+def passes(model, params, batch, prompt_mode="none"):
+    """Causal, inverse-pass and BC outputs, dropout off."""
+    ap = lambda m, *a: model.apply({"params": params}, *a, method=m)
+    obs = ap(DualMind.encode_obs, batch["image"], batch["state"])
+    tokens = ap(DualMind.sequence, obs, ap(DualMind.embed_actions, batch["action"]), batch["timestep"])
+    prompt = pmask = None
+    if prompt_mode != "none":
+        prompt, pmask = O.prompt_inputs(model, params, batch)
+    h = ap(DualMind.run_trunk, tokens, "main", batch["step_mask"], prompt, pmask, prompt_mode)
+    h_inv = ap(DualMind.run_trunk, tokens, "inverse", batch["step_mask"], prompt, pmask, prompt_mode)
+    return dict(bc=ap(DualMind.bc_logits, h), inv=ap(DualMind.inverse_logits, h, h_inv),
+                fwd=ap(DualMind.forward_prediction, h))
+
+
+@pytest.mark.parametrize("tok,n_obs", [("multi", CFG.image_tokens + 1), ("single", 2), ("state_only", 1)])
+def test_obs_token_shapes(tok, n_obs):
+    cfg = get_config("tiny", tokenization=tok)
+    model = DualMind(cfg)
+    params = init_params(cfg, jax.random.PRNGKey(0))
+    b = make_batch()
+    obs = model.apply({"params": params}, b["image"], b["state"], method=DualMind.encode_obs)
+    assert obs.shape == (2, T, n_obs, cfg.d_model)
+    if tok == "state_only":
+        assert "image_encoder" not in params
+
+
+def test_vit_tokens_and_paper_sizes(setup):
+    model, params = setup
+    feats = model.apply({"params": params}, make_batch()["image"][:, 0], method=DualMind.image_features)
+    assert feats.shape == (2, CFG.encoder.num_patches + 1, CFG.encoder.width)
+    paper = jax.eval_shape(lambda: init_params(get_config("paper"), jax.random.PRNGKey(0)))
+    # ViT-B/16 with a global token and no learned position embedding or head.
+    assert 85.5e6 < param_count(paper["image_encoder"]) < 85.8e6
+    # One causal block and one cross-attention layer of D=512: 12 D^2 + biases/LN each.
+    assert 3.14e6 < param_count(paper["trunk"]["block_0"]) < 3.16e6
+    assert param_count(paper["trunk"]["xattn_0"]) == param_count(paper["trunk"]["block_0"])
+
+
+def test_bc_and_inverse_do_not_see_the_predicted_action(setup):
+    model, params = setup
+    b = make_batch()
+    base = passes(model, params, b, "xattn")
+    t = 3
+    b2 = dict(b, action=b["action"].at[:, t].set(-b["action"][:, t]))
+    assert not np.array_equal(tokenize.encode_action(b["action"][:, t]), tokenize.encode_action(b2["action"][:, t]))
+    out = passes(model, params, b2, "xattn")
+    # BC at steps <= t and inverse dynamics of a_t (pair t, t+1) are unchanged...
+    np.testing.assert_allclose(out["bc"][:, : t + 1], base["bc"][:, : t + 1], atol=1e-5)
+    np.testing.assert_allclose(out["inv"][:, t], base["inv"][:, t], atol=1e-5)
+    # ...while later predictions do depend on a_t (the test can fail).
+    assert np.abs(out["bc"][:, t + 1] - base["bc"][:, t + 1]).max() > 1e-4
+
+
+def test_hindsight_prediction_does_not_see_the_masked_action(setup):
+    model, params = setup
+    b = make_batch()
+    ap = lambda m, *a: model.apply({"params": params}, *a, method=m)
+
+    def hindsight(action, act_m, obs_m):
+        obs = ap(DualMind.encode_obs, b["image"], b["state"])
+        act = ap(DualMind.embed_actions, action)
+        mv = params["mask_embed"]
+        obs = jnp.where(obs_m[..., None, None], mv, obs)
+        act = jnp.where(act_m[..., None], mv, act)
+        h = ap(DualMind.run_trunk, ap(DualMind.sequence, obs, act, b["timestep"]), "bidirectional", b["step_mask"])
+        return ap(DualMind.hindsight_logits, h)
+
+    act_m, obs_m = O.draw_hindsight_masks(jax.random.PRNGKey(3), b["step_mask"], 2, 1)
+    assert (act_m.sum(-1) == 2).all() and (obs_m.sum(-1) == 1).all() and not (obs_m & ~act_m).any()
+    flipped = jnp.where(act_m[..., None], -b["action"], b["action"])
+    np.testing.assert_allclose(hindsight(flipped, act_m, obs_m), hindsight(b["action"], act_m, obs_m), atol=1e-5)
+    # An unmasked action does influence the predictions (bidirectional pass).
+    other = jnp.where(act_m[..., None], b["action"], -b["action"])
+    assert np.abs(hindsight(other, act_m, obs_m) - hindsight(b["action"], act_m, obs_m)).max() > 1e-4
+
+
+def test_left_padding_is_invisible(setup):
+    model, params = setup
+    b = make_batch()
+    b["step_mask"] = jnp.array([[False, False] + [True] * (T - 2)] * 2)
+    base = passes(model, params, b, "xattn")
+    r = np.random.default_rng(9)
+    b2 = dict(b, image=b["image"].at[:, :2].set(jnp.asarray(r.integers(0, 256, (2, 2, S, S, 3)), jnp.uint8)),
+              action=b["action"].at[:, :2].set(0.3))
+    out = passes(model, params, b2, "xattn")
+    np.testing.assert_allclose(out["bc"][:, 2:], base["bc"][:, 2:], atol=1e-5)
+
+
+def test_prompt_changes_prediction_and_prefix_mode(setup):
+    model, params = setup
+    b = make_batch()
+    for mode in ("xattn", "prefix"):
+        a = passes(model, params, b, mode)["bc"]
+        c = passes(model, params, dict(b, prompt_image=255 - b["prompt_image"]), mode)["bc"]
+        assert np.abs(a - c).max() > 1e-4, mode
+    with pytest.raises(ValueError, match="prompt_dim"):
+        model.apply({"params": params}, jnp.zeros((1, 2, CFG.prompt_dim + 1)), method=DualMind.project_prompt)
+
+
+def test_policy_matches_the_training_forward_pass(setup):
+    """Acting step by step with the rolling context gives the BC argmax of a full window."""
+    model, params = setup
+    obj = O.get_objective("il_only", 2)
+    b = make_batch(seed=4, b=3)
+    full = passes(model, params, b, "xattn")["bc"]  # [3, T, 5, 256]
+    act = policy_lib.make_act(model, obj, "metaworld", greedy=True)
+    ctx = policy_lib.init_context(model, 3)
+    prompt = policy_lib.make_prompt(model, params, {"prompt_image": b["prompt_image"]})
+    taken = []
+    for t in range(T):
+        # Feed the actions of the window (decoded bin centres encode to the same tokens).
+        obs = dict(image=b["image"][:, t], state=b["state"][:, t], timestep=b["timestep"][:, t])
+        env_a, vec, ctx = act(params, ctx, obs, prompt, jax.random.PRNGKey(t))
+        taken.append(vec)
+        ctx = ctx.replace(action=ctx.action.at[:, -1].set(b["action"][:, t]))
+    greedy = tokenize.decode_action(jnp.argmax(full[:, -1], -1)).at[..., 0].set(0.0)
+    np.testing.assert_allclose(taken[-1], greedy, atol=1e-6)
+    assert env_a.shape == (3, 4)
+
+
+def test_policy_maze_and_hindsight_heads(setup):
+    model, params = setup
+    for variant in ("il_only", "smart_only"):
+        obj = O.get_objective(variant, 2)
+        act = policy_lib.make_act(model, obj, "maze", greedy=False)
+        ctx = policy_lib.init_context(model, 4)
+        prompt = policy_lib.make_prompt(model, params, {"prompt_image": jnp.zeros((4, 224, 224, 3), jnp.uint8)[:, :S, :S]})
+        obs = dict(image=jnp.zeros((4, 224, 224, 3), jnp.uint8), state=jnp.zeros((4, 44)), timestep=jnp.zeros(4, jnp.int32))
+        a, vec, ctx = act(params, ctx, obs, prompt, jax.random.PRNGKey(0))
+        assert a.dtype == jnp.int32 and a.shape == (4,) and ((a >= 0) & (a < 4)).all()
+        assert np.allclose(vec[:, 0], a / 5.0)
+        assert bool(ctx.step_mask[:, -1].all()) and not bool(ctx.step_mask[:, 0].any())
+    ctx = policy_lib.reset_context(ctx, jnp.array([True, False, True, False]))
+    assert ctx.step_mask[:, -1].tolist() == [False, True, False, True]
+
+
+def test_resize_numpy_and_jax_agree():
+    r = np.random.default_rng(0)
+    img = r.integers(0, 256, (2, 224, 224, 3)).astype(np.uint8)
+    a, b = resize_np(img, 64), np.asarray(resize_jnp(jnp.asarray(img), 64))
+    assert a.shape == (2, 64, 64, 3) and np.abs(a.astype(int) - b.astype(int)).max() <= 1
+    flat = np.full((1, 224, 224, 3), 77, np.uint8)
+    assert (resize_np(flat, 64) == 77).all() and (resize_np(flat[:, :100, :100], 224) == 77).all()
+    assert resize_np(img, 64, box=(10.0, 20.0, 180.0, 190.0)).shape == (2, 64, 64, 3)
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="valid presets"):
+        get_config("huge")
+    with pytest.raises(ValueError, match="tokenization"):
+        get_config("tiny", tokenization="pixels")
+    with pytest.raises(ValueError, match="valid variants"):
+        O.get_objective("gato", 2)
+    with pytest.raises(ValueError, match="no phase 1"):
+        O.get_objective("il_only", 1)
+    assert dataclasses.replace(CFG) == CFG and hash(CFG) == hash(get_config("tiny"))

@@ -1,0 +1,90 @@
+"""Orbax checkpoints: parameters, optimiser/EMA state and a JSON record of the run.
+
+Layout: `<workdir>/checkpoints/<step>/{params, train, meta}`. `params` alone is enough to act
+(evaluators and Phase II initialisation read only it); `train` holds what `--resume` needs
+(optimiser state, EMA target encoder, PRNG key); `meta` is JSON: the model config, the
+objective, the loader's iterator state at that step, and the prompt tables. Orbax writes each
+step into a temporary directory and renames it when complete, so a killed run never
+leaves a half checkpoint that reads as whole.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import orbax.checkpoint as ocp
+
+from dm_jax.config import ModelConfig, diff_configs
+from dm_jax.model import init_params
+
+
+class CheckpointError(ValueError):
+    pass
+
+
+def manager(workdir: str, max_to_keep: int = 3) -> ocp.CheckpointManager:
+    return ocp.CheckpointManager(
+        os.path.abspath(os.path.join(workdir, "checkpoints")),
+        item_names=("params", "train", "meta"),
+        options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
+                                             enable_async_checkpointing=False),
+    )
+
+
+def save(mgr: ocp.CheckpointManager, step: int, params, train_state: dict, meta: dict) -> None:
+    mgr.save(step, args=ocp.args.Composite(
+        params=ocp.args.StandardSave(params),
+        train=ocp.args.StandardSave(train_state),
+        meta=ocp.args.JsonSave(meta),
+    ), force=True)
+    mgr.wait_until_finished()
+
+
+def _resolve(path: str) -> tuple[str, int]:
+    """A workdir, its checkpoints/ folder or one step folder -> (checkpoints dir, step)."""
+    path = os.path.abspath(path)
+    if not os.path.exists(path):
+        raise CheckpointError(f"checkpoint path {path} does not exist")
+    for cand in (os.path.join(path, "checkpoints"), path):
+        if os.path.isdir(cand) and any(n.isdigit() for n in os.listdir(cand)):
+            steps = sorted(int(n) for n in os.listdir(cand) if n.isdigit())
+            return cand, steps[-1]
+    base = os.path.basename(path)
+    if base.isdigit():
+        return os.path.dirname(path), int(base)
+    raise CheckpointError(f"no checkpoint found under {path} (expected <workdir>/checkpoints/<step>/)")
+
+
+def read_meta(path: str) -> tuple[dict, str, int]:
+    ckpt_dir, step = _resolve(path)
+    mgr = ocp.CheckpointManager(ckpt_dir, item_names=("params", "train", "meta"))
+    try:
+        meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    except Exception as e:  # orbax raises many kinds here; the user needs the path
+        raise CheckpointError(f"cannot read checkpoint metadata at {ckpt_dir}/{step}: {e}") from e
+    return meta, ckpt_dir, step
+
+
+def check_config(expected: ModelConfig, meta: dict, *, ignore: tuple[str, ...] = (), path: str = "") -> None:
+    found = ModelConfig.from_dict(meta["model_config"])
+    diffs = [d for d in diff_configs(expected, found) if d.split(":")[0] not in ignore]
+    if diffs:
+        raise CheckpointError(f"checkpoint {path} does not match the requested model config; "
+                              f"differing fields (requested != checkpoint): {'; '.join(diffs)}")
+
+
+def load_params(path: str, expected: ModelConfig | None = None) -> tuple[ModelConfig, Any, dict]:
+    """Params of the latest (or given) step. Checks the config against `expected` if given."""
+    meta, ckpt_dir, step = read_meta(path)
+    cfg = ModelConfig.from_dict(meta["model_config"])
+    if expected is not None:
+        check_config(expected, meta, path=f"{ckpt_dir}/{step}")
+    abstract = jax.eval_shape(lambda: init_params(cfg, jax.random.PRNGKey(0)))
+    mgr = ocp.CheckpointManager(ckpt_dir, item_names=("params", "train", "meta"))
+    try:
+        params = mgr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))["params"]
+    except Exception as e:
+        raise CheckpointError(f"cannot restore parameters from {ckpt_dir}/{step}: {e}") from e
+    return cfg, params, meta

@@ -1,0 +1,334 @@
+"""The training loop shared by `train.phase1` and `train.phase2`.
+
+The pure part is `make_update_fn`: (state, batch, k_act, k_obs) -> (state, metrics), jitted
+with the state donated and replicated and the batch sharded over the "data" axis of a
+`jax.sharding.Mesh` of all devices (big_vision style). Everything with side effects -- the
+data iterator, checkpoints, TensorBoard, the progress bar -- lives in `run`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from dm_jax.config import ModelConfig, get_config
+from dm_jax.model import DualMind, XATTN_PREFIX, init_params, param_count
+from dm_jax.objectives import (Objective, ema_update, get_objective, hindsight_curriculum, make_loss,
+                               obs_encoder_params, trainable_labels)
+from dm_jax.prompts import TextPromptTable
+from train import checkpoint as ckpt_lib
+
+
+class NonFiniteLoss(RuntimeError):
+    pass
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    workdir: str
+    data: tuple[str, ...]
+    phase: int = 1
+    variant: str = "dualmind"
+    preset: str = "tiny"
+    model_overrides: dict = dataclasses.field(default_factory=dict)
+    data_weights: tuple[float, ...] | None = None
+    steps: int | None = None
+    epochs: float | None = None
+    batch_size: int = 16
+    lr: float = 5e-5
+    weight_decay: float = 0.1
+    b1: float = 0.9
+    b2: float = 0.95
+    warmup_steps: int = 0
+    schedule: str = "constant"  # constant | cosine
+    clip_norm: float | None = None
+    bf16: bool = False
+    seed: int = 0
+    ckpt_every: int = 500
+    log_every: int = 10
+    num_workers: int = 0
+    augment: bool = True
+    ema_tau: float = 0.005
+    init_from: str | None = None
+    train_blocks: bool = False
+    text_encoder: str = "hashed-words"
+    resume: bool = False
+    progress: bool = True
+    # Stop after this many steps of THIS invocation (tests use it to emulate a killed run).
+    stop_after: int | None = None
+
+
+@flax.struct.dataclass
+class TrainState:
+    step: jax.Array
+    params: Any
+    opt_state: Any
+    target_obs: Any  # EMA copy of the observation encoders (None without forward dynamics)
+    rng: jax.Array
+
+
+# ------------------------------------------------------------------ optimiser
+def make_schedule(tcfg: TrainConfig, total_steps: int) -> optax.Schedule:
+    """Linear warmup, then constant (the release) or cosine decay to zero."""
+    if tcfg.schedule == "cosine":
+        return optax.warmup_cosine_decay_schedule(0.0, tcfg.lr, max(tcfg.warmup_steps, 1), max(total_steps, 2))
+    if tcfg.schedule != "constant":
+        raise ValueError(f"unknown schedule {tcfg.schedule!r}; valid: constant, cosine")
+    if not tcfg.warmup_steps:
+        return optax.constant_schedule(tcfg.lr)
+    return optax.join_schedules([optax.linear_schedule(0.0, tcfg.lr, tcfg.warmup_steps),
+                                 optax.constant_schedule(tcfg.lr)], [tcfg.warmup_steps])
+
+
+def make_optimizer(tcfg: TrainConfig, labels, total_steps: int) -> optax.GradientTransformation:
+    """AdamW (decay on matrices only) on the "train" labels; frozen leaves get zero updates."""
+    lr = make_schedule(tcfg, total_steps)
+    decay_mask = lambda params: jax.tree_util.tree_map(lambda x: x.ndim >= 2, params)
+    adamw = optax.adamw(lr, b1=tcfg.b1, b2=tcfg.b2, weight_decay=tcfg.weight_decay, mask=decay_mask)
+    if tcfg.clip_norm:
+        adamw = optax.chain(optax.clip_by_global_norm(tcfg.clip_norm), adamw)
+    return optax.multi_transform({"train": adamw, "freeze": optax.set_to_zero()}, labels)
+
+
+# ------------------------------------------------------------------ the pure update
+def make_update_fn(model: DualMind, obj: Objective, tx, labels, ema_tau: float):
+    loss = make_loss(model, obj)
+    is_train = jax.tree_util.tree_map(lambda l: l == "train", labels)
+
+    def update(state: TrainState, batch, k_act, k_obs):
+        rng = jax.random.fold_in(state.rng, state.step)
+        (value, metrics), grads = jax.value_and_grad(loss, has_aux=True)(
+            state.params, batch, rng, state.target_obs, k_act, k_obs)
+        trained = jax.tree_util.tree_map(lambda g, t: g if t else jnp.zeros((), g.dtype), grads, is_train)
+        grad_norm = optax.global_norm(trained)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        target = ema_update(state.target_obs, params, ema_tau) if obj.needs_target else state.target_obs
+        finite = jnp.isfinite(value) & jnp.isfinite(grad_norm)
+        # A non-finite step leaves the state as it was; the host stops the run at the next log.
+        keep = lambda new, old: jax.tree_util.tree_map(lambda n, o: jnp.where(finite, n, o), new, old)
+        new = TrainState(state.step + 1, keep(params, state.params), keep(opt_state, state.opt_state),
+                         keep(target, state.target_obs), state.rng)
+        metrics = dict(metrics, grad_norm=grad_norm, finite=finite)
+        return new, metrics
+
+    return update
+
+
+# ------------------------------------------------------------------ mesh + batches
+def make_mesh() -> Mesh:
+    return Mesh(np.asarray(jax.devices()), ("data",))
+
+
+def shard_batch(mesh: Mesh, batch: dict) -> dict:
+    """Host-local numpy batch -> global arrays sharded on their leading (batch) axis."""
+    sharding = NamedSharding(mesh, P("data"))
+    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in batch.items()}
+
+
+MODEL_KEYS = ("image", "state", "action", "timestep", "step_mask", "prompt_image", "prompt_image_mask",
+              "prompt_features", "prompt_mask")
+
+
+def prepare_batch(batch: dict, obj: Objective, cfg: ModelConfig, text_table: TextPromptTable | None) -> dict:
+    """Loader batch -> the arrays the loss reads (text prompts looked up on the host)."""
+    out = {k: batch[k] for k in MODEL_KEYS if k in batch}
+    if not cfg.uses_images:
+        out.pop("image", None)
+        out.pop("prompt_image", None)
+    if not obj.uses_prompt:
+        for k in ("prompt_image", "prompt_image_mask", "prompt_features", "prompt_mask"):
+            out.pop(k, None)
+        return out
+    if "prompt_image" in out and "prompt_image_mask" not in out:
+        out["prompt_image_mask"] = np.asarray(batch["domain"]) == 1  # goal images: the maze domain
+    if text_table is not None and "prompt_id" in batch and len(text_table.texts):
+        out["prompt_features"], out["prompt_mask"] = text_table.lookup(batch["prompt_id"])
+    return out
+
+
+# ------------------------------------------------------------------ state init
+def merge_phase1(fresh, phase1):
+    """Phase II init (spec 3): encoders, causal blocks and Phase I heads from the Phase I
+    checkpoint; cross-attention, prompt projection and BC head fresh."""
+    out = dict(fresh)
+    for key, value in phase1.items():
+        if key in ("prompt_proj", "bc_head"):
+            continue
+        if key == "trunk":
+            blocks = {k: v for k, v in value.items() if not k.startswith(XATTN_PREFIX)}
+            out["trunk"] = {**fresh["trunk"], **blocks}
+        else:
+            out[key] = value
+    return out
+
+
+def describe_params(params, labels) -> dict:
+    leaves = jax.tree_util.tree_leaves(params)
+    lab = jax.tree_util.tree_leaves(labels)
+    trainable = int(sum(np.prod(x.shape) for x, l in zip(leaves, lab) if l == "train"))
+    total = param_count(params)
+    return {"total": total, "trainable": trainable, "frozen": total - trainable}
+
+
+# ------------------------------------------------------------------ the run
+def run(tcfg: TrainConfig, loader_factory=None) -> dict:
+    """Trains per `tcfg`; returns a summary (losses by step, final checkpoint step).
+
+    `loader_factory(seed) -> loader` overrides the dataset loader (benchmarks/tests).
+    """
+    from dm_jax.data import EpisodeDataset, make_loader  # the data stack is a host-side edge
+
+    if os.environ.get("JAX_COORDINATOR_ADDRESS"):
+        jax.distributed.initialize()
+    obj = get_objective(tcfg.variant, tcfg.phase, train_blocks=tcfg.train_blocks)
+    cfg = get_config(tcfg.preset, **tcfg.model_overrides)
+    model = DualMind(cfg, jnp.bfloat16 if tcfg.bf16 else jnp.float32)
+    mesh = make_mesh()
+    if tcfg.batch_size % mesh.size:
+        raise ValueError(f"batch size {tcfg.batch_size} is not divisible by the {mesh.size} devices")
+
+    # Data.
+    if loader_factory is None:
+        if not tcfg.data:
+            raise ValueError("no dataset given (--data PATH [PATH ...])")
+        weights = tcfg.data_weights or (1.0,) * len(tcfg.data)
+        if len(weights) != len(tcfg.data):
+            raise ValueError(f"{len(tcfg.data)} datasets but {len(weights)} mixing weights")
+        sources = [(EpisodeDataset(p), w) for p, w in zip(tcfg.data, weights)]
+        loader = make_loader(sources, context=cfg.context, image_size=cfg.encoder.image_size if cfg.uses_images else 0,
+                             batch_size=tcfg.batch_size // jax.process_count(), seed=tcfg.seed + jax.process_index(),
+                             num_workers=tcfg.num_workers, augment=tcfg.augment)
+    else:
+        loader = loader_factory(tcfg.seed)
+    steps_per_epoch = max(1, int(loader.steps_per_epoch))
+    if tcfg.steps is None and tcfg.epochs is None:
+        raise ValueError("give the run length as steps or epochs")
+    total_steps = int(tcfg.steps if tcfg.steps is not None else math.ceil(tcfg.epochs * steps_per_epoch))
+    curriculum_epochs = max(1, math.ceil(total_steps / steps_per_epoch))
+    text_table = TextPromptTable(getattr(loader, "prompt_texts", []), cfg.prompt_dim, tcfg.text_encoder) \
+        if obj.uses_prompt else None
+
+    # State: fresh, from Phase I, or resumed.
+    rng = jax.random.PRNGKey(tcfg.seed)
+    params = init_params(cfg, jax.random.fold_in(rng, 1))
+    init_meta = None
+    if tcfg.init_from:
+        p1_cfg, p1_params, init_meta = ckpt_lib.load_params(tcfg.init_from)
+        ckpt_lib.check_config(cfg, init_meta, ignore=("prompt_dim", "dropout"), path=tcfg.init_from)
+        params = merge_phase1(params, p1_params)
+    labels = trainable_labels(params, cfg, obj)
+    tx = make_optimizer(tcfg, labels, total_steps)
+    schedule = make_schedule(tcfg, total_steps)
+    target = obs_encoder_params(params) if obj.needs_target else None
+    state = TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), target, jax.random.fold_in(rng, 2))
+
+    mgr = ckpt_lib.manager(tcfg.workdir)
+    start_step = 0
+    if tcfg.resume and mgr.latest_step() is not None:
+        step = mgr.latest_step()
+        meta = mgr.restore(step, args=ckpt_lib.ocp.args.Composite(meta=ckpt_lib.ocp.args.JsonRestore()))["meta"]
+        ckpt_lib.check_config(cfg, meta, path=f"{tcfg.workdir}/checkpoints/{step}")
+        if meta["objective"] != dataclasses.asdict(obj):
+            raise ckpt_lib.CheckpointError(f"--resume: the checkpoint in {tcfg.workdir} was trained with "
+                                           f"{meta['objective']}, this run asks for {dataclasses.asdict(obj)}")
+        abstract_train = jax.eval_shape(lambda: {"opt_state": state.opt_state, "target_obs": state.target_obs,
+                                                 "rng": state.rng, "step": state.step})
+        restored = mgr.restore(step, args=ckpt_lib.ocp.args.Composite(
+            params=ckpt_lib.ocp.args.StandardRestore(jax.eval_shape(lambda: state.params)),
+            train=ckpt_lib.ocp.args.StandardRestore(abstract_train)))
+        tr = restored["train"]
+        state = TrainState(tr["step"], restored["params"], tr["opt_state"], tr["target_obs"], tr["rng"])
+        loader.set_state(meta["loader_state"])
+        start_step = int(step)
+
+    repl = NamedSharding(mesh, P())
+    state = jax.device_put(state, repl)
+    update = jax.jit(make_update_fn(model, obj, tx, labels, tcfg.ema_tau),
+                     out_shardings=(repl, repl), donate_argnums=0)
+
+    counts = describe_params(params, labels)
+    run_meta = {
+        "model_config": cfg.to_dict(), "preset": tcfg.preset, "objective": dataclasses.asdict(obj),
+        "train_config": {k: v for k, v in dataclasses.asdict(tcfg).items() if k not in ("progress", "stop_after")},
+        "prompt_texts": list(getattr(loader, "prompt_texts", [])), "tasks": list(getattr(loader, "tasks", [])),
+        "text_encoder": tcfg.text_encoder, "param_counts": counts,
+    }
+    os.makedirs(tcfg.workdir, exist_ok=True)
+    writer = _summary_writer(tcfg.workdir)
+    bar = _progress(tcfg, start_step, total_steps)
+
+    def save(step_now: int, st: TrainState):
+        train_part = {"opt_state": st.opt_state, "target_obs": st.target_obs, "rng": st.rng, "step": st.step}
+        ckpt_lib.save(mgr, step_now, st.params, train_part, dict(run_meta, step=step_now, loader_state=loader.get_state()))
+
+    history: list[dict] = []
+    pending: list[tuple[int, dict]] = []
+    last_good = mgr.latest_step()
+    it = iter(loader)
+    t0, steps_done = time.perf_counter(), 0
+    end_step = total_steps if tcfg.stop_after is None else min(total_steps, start_step + tcfg.stop_after)
+    for step in range(start_step, end_step):
+        epoch = step // steps_per_epoch
+        k_act, k_obs = hindsight_curriculum(epoch, curriculum_epochs, cfg.context)
+        batch = shard_batch(mesh, prepare_batch(next(it), obj, cfg, text_table))
+        state, metrics = update(state, batch, jnp.int32(k_act), jnp.int32(k_obs))
+        pending.append((step + 1, metrics))
+        steps_done += 1
+        at_ckpt = (step + 1) % tcfg.ckpt_every == 0 or step + 1 == total_steps
+        if (step + 1) % tcfg.log_every == 0 or at_ckpt or step + 1 == end_step:
+            for s, m in jax.device_get(pending):
+                m = {k: float(v) for k, v in m.items()}
+                if not m.pop("finite"):
+                    raise NonFiniteLoss(
+                        f"loss became non-finite at step {s} (loss={m['loss']}); the run stopped and the "
+                        f"last good checkpoint is {'step ' + str(last_good) if last_good else 'none'} "
+                        f"in {os.path.abspath(tcfg.workdir)}/checkpoints")
+                m.update(step=s, epoch=(s - 1) // steps_per_epoch, lr=float(schedule(s - 1)))
+                history.append(m)
+                for k, v in m.items():
+                    if k != "step":
+                        writer.add_scalar(f"train/{k}", v, s)
+            pending.clear()
+            rate = steps_done / (time.perf_counter() - t0)
+            writer.add_scalar("train/steps_per_s", rate, step + 1)
+            bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", steps_s=f"{rate:.2f}")
+        bar.update(1)
+        if at_ckpt:
+            save(step + 1, state)
+            last_good = step + 1
+    bar.close()
+    writer.close()
+    with open(os.path.join(tcfg.workdir, "history.jsonl"), "a") as f:
+        for h in history:
+            f.write(json.dumps(h) + "\n")
+    return {"history": history, "last_checkpoint": last_good, "param_counts": counts,
+            "total_steps": total_steps, "steps_per_epoch": steps_per_epoch}
+
+
+def _summary_writer(workdir: str):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:  # the GPU image has no tensorboardX; scalars still go to history.jsonl
+        class _Null:
+            def add_scalar(self, *a, **k): ...
+            def close(self): ...
+        return _Null()
+    return SummaryWriter(os.path.join(workdir, "tb"))
+
+
+def _progress(tcfg: TrainConfig, start: int, total: int):
+    from tqdm import tqdm
+    return tqdm(total=total, initial=start, disable=not tcfg.progress, desc=f"phase {tcfg.phase} {tcfg.variant}",
+                dynamic_ncols=True)
