@@ -4,8 +4,9 @@ The data loader (numpy, in Grain workers) and the jitted policy (JAX, inside a r
 must preprocess frames the same way, or the model sees a different image at evaluation
 than in training. A separable resize is `out = Ry @ img @ Rx^T` per channel, with weights
 that depend only on the sizes: area averaging when shrinking (what cv2.INTER_AREA does),
-bilinear with half-pixel centres when growing (cv2.INTER_LINEAR). Both sides call
-`resize_weights` and apply it with their own einsum.
+bilinear with half-pixel centres when growing (cv2.INTER_LINEAR). The loader uses OpenCV
+(6x faster on the host), the policy `resize_jnp`; tests/dm_jax/test_model.py checks that
+the two agree to within one intensity level.
 """
 
 from __future__ import annotations

@@ -241,5 +241,10 @@ def obs_encoder_params(params):
     return {k: params[k] for k in OBS_ENCODER_KEYS if k in params}
 
 
+def init_target(params):
+    """A fresh EMA target: a copy (not an alias) of the observation encoders."""
+    return jax.tree_util.tree_map(jnp.array, obs_encoder_params(params))
+
+
 def ema_update(target, online, tau: float):
     return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, obs_encoder_params(online))

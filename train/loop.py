@@ -25,7 +25,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from dm_jax.config import ModelConfig, get_config
 from dm_jax.model import DualMind, XATTN_PREFIX, init_params, param_count
 from dm_jax.objectives import (Objective, ema_update, get_objective, hindsight_curriculum, make_loss,
-                               obs_encoder_params, trainable_labels)
+                               init_target, trainable_labels)
 from dm_jax.prompts import TextPromptTable
 from train import checkpoint as ckpt_lib
 
@@ -111,7 +111,7 @@ def make_update_fn(model: DualMind, obj: Objective, tx, labels, ema_tau: float):
         (value, metrics), grads = jax.value_and_grad(loss, has_aux=True)(
             state.params, batch, rng, state.target_obs, k_act, k_obs)
         trained = jax.tree_util.tree_map(lambda g, t: g if t else jnp.zeros((), g.dtype), grads, is_train)
-        grad_norm = optax.global_norm(trained)
+        grad_norm = optax.tree_utils.tree_l2_norm(trained)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         target = ema_update(state.target_obs, params, ema_tau) if obj.needs_target else state.target_obs
@@ -231,7 +231,7 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
     labels = trainable_labels(params, cfg, obj)
     tx = make_optimizer(tcfg, labels, total_steps)
     schedule = make_schedule(tcfg, total_steps)
-    target = obs_encoder_params(params) if obj.needs_target else None
+    target = init_target(params) if obj.needs_target else None
     state = TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), target, jax.random.fold_in(rng, 2))
 
     mgr = ckpt_lib.manager(tcfg.workdir)
@@ -240,7 +240,7 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         step = mgr.latest_step()
         meta = mgr.restore(step, args=ckpt_lib.ocp.args.Composite(meta=ckpt_lib.ocp.args.JsonRestore()))["meta"]
         ckpt_lib.check_config(cfg, meta, path=f"{tcfg.workdir}/checkpoints/{step}")
-        if meta["objective"] != dataclasses.asdict(obj):
+        if meta["objective"] != json.loads(json.dumps(dataclasses.asdict(obj))):
             raise ckpt_lib.CheckpointError(f"--resume: the checkpoint in {tcfg.workdir} was trained with "
                                            f"{meta['objective']}, this run asks for {dataclasses.asdict(obj)}")
         abstract_train = jax.eval_shape(lambda: {"opt_state": state.opt_state, "target_obs": state.target_obs,

@@ -178,6 +178,12 @@ def test_resize_numpy_and_jax_agree():
     img = r.integers(0, 256, (2, 224, 224, 3)).astype(np.uint8)
     a, b = resize_np(img, 64), np.asarray(resize_jnp(jnp.asarray(img), 64))
     assert a.shape == (2, 64, 64, 3) and np.abs(a.astype(int) - b.astype(int)).max() <= 1
+    # The loader's OpenCV resize is the same map (train/eval preprocessing parity).
+    from dm_jax.data.loader import resize_frames
+    for size in (64, 112, 160):
+        c = resize_frames(img, size)
+        d = np.asarray(resize_jnp(jnp.asarray(img), size))
+        assert np.abs(c.astype(int) - d.astype(int)).max() <= 1, size
     flat = np.full((1, 224, 224, 3), 77, np.uint8)
     assert (resize_np(flat, 64) == 77).all() and (resize_np(flat[:, :100, :100], 224) == 77).all()
     assert resize_np(img, 64, box=(10.0, 20.0, 180.0, 190.0)).shape == (2, 64, 64, 3)

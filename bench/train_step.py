@@ -1,0 +1,152 @@
+"""Phase I / Phase II train-step speed, MFU and memory for a preset (a benchmark, not a test).
+
+    python bench/train_step.py --preset tiny --batch 4 8                   # CPU
+    python bench/train_step.py --preset paper --bf16 --batch 16 128 --out bench.json   # GPU
+
+Each row: a jitted, state-donating update of the real loss on a synthetic batch already on
+the device (so the loader is not measured), data-parallel over the first `--devices`
+devices. FLOPs per step come from XLA's cost analysis of the compiled update (forward +
+backward + optimiser); MFU = FLOPs / step time / the card's dense bf16 peak. Peak host RSS and
+the device's peak bytes in use are reported beside every speed figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P  # noqa: E402
+
+from dm_jax.config import get_config  # noqa: E402
+from dm_jax.model import DualMind, init_params  # noqa: E402
+from dm_jax.objectives import get_objective, init_target, trainable_labels  # noqa: E402
+from train.loop import TrainConfig, TrainState, describe_params, make_optimizer, make_update_fn  # noqa: E402
+
+# Dense bf16 peak FLOP/s by device kind (the SXM parts' datasheet figures).
+PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
+PROMPT_LEN = 16
+
+
+def peak_flops(device) -> float | None:
+    kind = device.device_kind
+    for name, peak in PEAK_BF16.items():
+        if name in kind:
+            return peak
+    return None
+
+
+def synthetic_batch(cfg, batch: int, phase: int, rng: np.random.Generator) -> dict:
+    t, s = cfg.context, cfg.encoder.image_size
+    out = dict(
+        state=rng.normal(size=(batch, t, 44)).astype(np.float32),
+        action=rng.uniform(-1, 1, (batch, t, 5)).astype(np.float32),
+        timestep=np.broadcast_to(np.arange(t, dtype=np.int32), (batch, t)).copy(),
+        step_mask=np.ones((batch, t), bool),
+    )
+    if cfg.uses_images:
+        out["image"] = rng.integers(0, 256, (batch, t, s, s, 3), dtype=np.uint8)
+    if phase == 2:  # a text-prompt batch (Meta-World): 16 frozen feature vectors per sample
+        out["prompt_features"] = rng.normal(size=(batch, PROMPT_LEN, cfg.prompt_dim)).astype(np.float32)
+        out["prompt_mask"] = np.ones((batch, PROMPT_LEN), bool)
+    return out
+
+
+def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devices: list, tokenization: str):
+    cfg = get_config(preset, tokenization=tokenization)
+    obj = get_objective("dualmind", phase)
+    model = DualMind(cfg, jnp.bfloat16 if bf16 else jnp.float32)
+    mesh = Mesh(np.asarray(devices), ("data",))
+    repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+    params = init_params(cfg, jax.random.PRNGKey(0))
+    labels = trainable_labels(params, cfg, obj)
+    tcfg = TrainConfig(workdir="", data=(), phase=phase, lr=5e-5 if phase == 1 else 1e-4)
+    tx = make_optimizer(tcfg, labels, steps + 10)
+    target = init_target(params) if obj.needs_target else None
+    state = jax.device_put(TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), target,
+                                      jax.random.PRNGKey(1)), repl)
+    host_batch = synthetic_batch(cfg, batch, phase, np.random.default_rng(0))
+    dev_batch = {k: jax.device_put(v, data) for k, v in host_batch.items()}
+    update = jax.jit(make_update_fn(model, obj, tx, labels, 0.005), out_shardings=(repl, repl), donate_argnums=0)
+    k_act, k_obs = jnp.int32(2), jnp.int32(1)
+
+    t0 = time.perf_counter()
+    compiled = update.lower(state, dev_batch, k_act, k_obs).compile()
+    compile_s = time.perf_counter() - t0
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+
+    state, m = compiled(state, dev_batch, k_act, k_obs)  # warm-up
+    jax.block_until_ready(m["loss"])
+    losses = []
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        state, m = compiled(state, dev_batch, k_act, k_obs)
+        losses.append(m["loss"])
+    jax.block_until_ready(state.params)
+    dt = (time.perf_counter() - t0) / steps
+
+    stats = devices[0].memory_stats() or {}
+    peak = peak_flops(devices[0])
+    # XLA reports the FLOPs of the whole SPMD program per device for sharded programs.
+    total_flops = flops * (len(devices) if len(devices) > 1 else 1)
+    counts = describe_params(params, labels)
+    return {
+        "preset": preset, "phase": phase, "tokenization": tokenization, "batch": batch, "bf16": bf16,
+        "devices": len(devices), "device_kind": devices[0].device_kind,
+        "step_ms": dt * 1e3, "samples_per_s": batch / dt, "compile_s": compile_s,
+        "flops_per_step": total_flops, "tflops_per_s": total_flops / dt / 1e12,
+        "mfu": (total_flops / dt / (peak * len(devices))) if peak else None,
+        "final_loss": float(losses[-1]),
+        "peak_host_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "device_peak_mb": stats.get("peak_bytes_in_use", 0) / 2**20 if stats else None,
+        "device_in_use_mb": stats.get("bytes_in_use", 0) / 2**20 if stats else None,
+        "trainable_params": counts["trainable"], "total_params": counts["total"],
+    }
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--phase", choices=["1", "2", "both"], default="both")
+    ap.add_argument("--batch", type=int, nargs="+", default=[4])
+    ap.add_argument("--bf16", action="store_true")
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--devices", type=int, nargs="+", default=None,
+                    help="device counts to run on (default: all local devices)")
+    ap.add_argument("--tokenization", default="multi")
+    ap.add_argument("--out", default=None, help="write the rows as JSON here")
+    args = ap.parse_args(argv)
+    phases = [1, 2] if args.phase == "both" else [int(args.phase)]
+    counts = args.devices or [jax.local_device_count()]
+    rows = []
+    print(f"{'preset':7} {'ph':>2} {'dev':>3} {'batch':>5} {'step ms':>9} {'samples/s':>10} {'TFLOP/s':>8} "
+          f"{'MFU':>6} {'host MB':>8} {'dev MB':>8} {'loss':>7}", flush=True)
+    for n in counts:
+        for phase in phases:
+            for b in args.batch:
+                r = bench_one(args.preset, phase, b * n if len(counts) > 1 else b, args.bf16, args.steps,
+                              jax.local_devices()[:n], args.tokenization)
+                rows.append(r)
+                mfu = f"{100 * r['mfu']:.1f}%" if r["mfu"] is not None else "-"
+                dev = f"{r['device_peak_mb']:.0f}" if r["device_peak_mb"] else "-"
+                print(f"{r['preset']:7} {phase:>2} {n:>3} {r['batch']:>5} {r['step_ms']:9.2f} "
+                      f"{r['samples_per_s']:10.1f} {r['tflops_per_s']:8.2f} {mfu:>6} "
+                      f"{r['peak_host_rss_mb']:8.0f} {dev:>8} {r['final_loss']:7.3f}", flush=True)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"rows": rows, "jax": jax.__version__, "backend": jax.default_backend()}, f, indent=1)
+    return rows
+
+
+if __name__ == "__main__":
+    main()

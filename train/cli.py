@@ -1,0 +1,85 @@
+"""Argument parsing shared by `python -m train.phase1` and `python -m train.phase2`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from dm_jax.config import PRESETS
+from dm_jax.objectives import VARIANT_PHASES
+from dm_jax.prompts import TEXT_ENCODERS
+from dm_jax.data import DatasetError
+from train.checkpoint import CheckpointError
+from train.loop import NonFiniteLoss, TrainConfig, run
+
+PHASE_DEFAULTS = {1: dict(lr=5e-5, batch_size=16), 2: dict(lr=1e-4, batch_size=128)}
+
+
+def build_parser(phase: int) -> argparse.ArgumentParser:
+    variants = [v for v, phases in VARIANT_PHASES.items() if phase in phases]
+    d = PHASE_DEFAULTS[phase]
+    what = ("Phase I: self-supervised forward dynamics, inverse dynamics and random masked hindsight "
+            "control (spec 2)" if phase == 1 else
+            "Phase II: prompt-conditioned imitation (spec 3), and the single-phase baselines")
+    ap = argparse.ArgumentParser(prog=f"python -m train.phase{phase}", description=what)
+    ap.add_argument("--workdir", required=True, help="checkpoints, TensorBoard logs and history.jsonl go here")
+    ap.add_argument("--data", nargs="+", required=True, help="episode dataset directories")
+    ap.add_argument("--data-weights", type=float, nargs="+", default=None, help="mixing weight per dataset")
+    ap.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
+    ap.add_argument("--tokenization", choices=["multi", "single", "state_only"], default=None,
+                    help="multi (TokenLearner, the paper), single (the /single ablation), state_only")
+    ap.add_argument("--context", type=int, default=None, help="context length in steps (default: the preset's 6)")
+    ap.add_argument("--variant", choices=variants, default="dualmind")
+    length = ap.add_mutually_exclusive_group(required=True)
+    length.add_argument("--steps", type=int)
+    length.add_argument("--epochs", type=float)
+    ap.add_argument("--batch-size", type=int, default=d["batch_size"])
+    ap.add_argument("--lr", type=float, default=d["lr"])
+    ap.add_argument("--weight-decay", type=float, default=0.1)
+    ap.add_argument("--warmup-steps", type=int, default=0)
+    ap.add_argument("--schedule", choices=["constant", "cosine"], default="constant")
+    ap.add_argument("--clip-norm", type=float, default=None)
+    ap.add_argument("--bf16", action="store_true", help="bfloat16 compute (parameters stay float32)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ckpt-every", type=int, default=500)
+    ap.add_argument("--log-every", type=int, default=10)
+    ap.add_argument("--num-workers", type=int, default=0, help="Grain worker processes")
+    ap.add_argument("--no-augment", action="store_true")
+    ap.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --workdir")
+    ap.add_argument("--no-progress", action="store_true")
+    if phase == 1:
+        ap.add_argument("--ema-tau", type=float, default=0.005)
+    else:
+        ap.add_argument("--init-from", default=None,
+                        help="Phase I checkpoint (workdir or step folder); required for --variant dualmind")
+        ap.add_argument("--train-blocks", action="store_true",
+                        help="also train the causal blocks in Phase II (what the paper's 51.1M counts)")
+        ap.add_argument("--text-encoder", choices=TEXT_ENCODERS, default="hashed-words")
+    return ap
+
+
+def main(phase: int, argv=None) -> dict:
+    args = build_parser(phase).parse_args(argv)
+    overrides = {k: v for k, v in (("tokenization", args.tokenization), ("context", args.context)) if v is not None}
+    if phase == 2 and args.variant == "dualmind" and not args.init_from:
+        sys.exit("error: --variant dualmind in Phase II needs --init-from <Phase I workdir>")
+    tcfg = TrainConfig(
+        workdir=args.workdir, data=tuple(args.data), phase=phase, variant=args.variant, preset=args.preset,
+        model_overrides=overrides, data_weights=tuple(args.data_weights) if args.data_weights else None,
+        steps=args.steps, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+        weight_decay=args.weight_decay, warmup_steps=args.warmup_steps, schedule=args.schedule,
+        clip_norm=args.clip_norm, bf16=args.bf16, seed=args.seed, ckpt_every=args.ckpt_every,
+        log_every=args.log_every, num_workers=args.num_workers, augment=not args.no_augment,
+        resume=args.resume, progress=not args.no_progress,
+        ema_tau=getattr(args, "ema_tau", 0.005), init_from=getattr(args, "init_from", None),
+        train_blocks=getattr(args, "train_blocks", False), text_encoder=getattr(args, "text_encoder", "hashed-words"),
+    )
+    try:
+        summary = run(tcfg)
+    except (NonFiniteLoss, DatasetError, CheckpointError) as e:
+        sys.exit(f"error: {e}")
+    last = summary["history"][-1] if summary["history"] else {}
+    print(json.dumps({"final": {k: round(v, 5) for k, v in last.items()},
+                      "checkpoint_step": summary["last_checkpoint"], "params": summary["param_counts"]}))
+    return summary

@@ -1,0 +1,6 @@
+"""`python -m train.phase1 --help`: see train/cli.py."""
+
+from train.cli import main
+
+if __name__ == "__main__":
+    main(1)
