@@ -142,9 +142,9 @@ def main(argv=None):
                 print(f"{r['preset']:7} {phase:>2} {n:>3} {r['batch']:>5} {r['step_ms']:9.2f} "
                       f"{r['samples_per_s']:10.1f} {r['tflops_per_s']:8.2f} {mfu:>6} "
                       f"{r['peak_host_rss_mb']:8.0f} {dev:>8} {r['final_loss']:7.3f}", flush=True)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump({"rows": rows, "jax": jax.__version__, "backend": jax.default_backend()}, f, indent=1)
+                if args.out:  # after every row: a run cut short still leaves its numbers
+                    with open(args.out, "w") as f:
+                        json.dump({"rows": rows, "jax": jax.__version__, "backend": jax.default_backend()}, f, indent=1)
     return rows
 
 
