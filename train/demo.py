@@ -1,10 +1,13 @@
-"""The quick-start job: a built-in dataset, Phase I, then Phase II, with the `tiny` preset.
+"""The quick-start job: maze expert data, Phase I, Phase II and eval.habitat, `tiny` preset.
 
-    python -m train.demo [--workdir runs/demo] [--steps 150]
+    python -m train.demo [--workdir runs/demo] [--episodes 24] [--steps1 200] [--steps2 400]
 
-It writes a small synthetic dataset (dm_jax/data/synthetic.py: a dot that the expert steers
-to a goal shown in the prompt image), trains DualMind's Phase I on it, initialises Phase II
-from that checkpoint, and prints how each loss fell. Nothing is downloaded.
+1. collects expert (shortest-path follower) episodes in the four evaluation scenes of the
+   ImageNav maze (envs/maze), 224x224 RGB with the goal image as the prompt;
+2. trains DualMind's Phase I (self-supervised) on them, then Phase II (goal-image prompted
+   imitation through cross-attention) from that checkpoint;
+3. evaluates the model with eval.habitat next to the expert and a random policy, and prints
+   the SR/SPL table. Nothing is downloaded; every stage resumes from what it wrote.
 """
 
 from __future__ import annotations
@@ -13,42 +16,42 @@ import argparse
 import os
 import time
 
-from dm_jax.data import EpisodeDataset, write_synthetic_dataset
+from envs.maze.collect import collect, preset_scenes
 from train.loop import TrainConfig, run
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--workdir", default="runs/demo")
-    ap.add_argument("--episodes", type=int, default=64)
-    ap.add_argument("--steps", type=int, default=150, help="gradient steps per phase")
+    ap.add_argument("--episodes", type=int, default=24, help="expert episodes per scene")
+    ap.add_argument("--steps1", type=int, default=200, help="Phase I gradient steps")
+    ap.add_argument("--steps2", type=int, default=400, help="Phase II gradient steps")
     ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--eval-episodes", type=int, default=5, help="per scene and difficulty")
     args = ap.parse_args(argv)
-
     t0 = time.perf_counter()
+
     data = os.path.join(args.workdir, "data")
-    if not os.path.exists(os.path.join(data, "dataset.json")):
-        write_synthetic_dataset(data, args.episodes, seed=0, frame_size=64, max_len=20)
-    ds = EpisodeDataset(data)
-    print(f"dataset: {len(ds)} episodes, {int(ds.lengths.sum())} steps at {data}")
-    common = dict(data=(data,), preset="tiny", steps=args.steps, batch_size=args.batch_size, lr=1e-3,
-                  ckpt_every=args.steps, log_every=10)
-    s1 = run(TrainConfig(workdir=os.path.join(args.workdir, "phase1"), phase=1, **common))
-    s2 = run(TrainConfig(workdir=os.path.join(args.workdir, "phase2"), phase=2,
-                         init_from=os.path.join(args.workdir, "phase1"), **common))
+    summary = collect(data, preset_scenes("tiny"), args.episodes, seed=0, batch=48)
+    print(f"[demo] data: {summary['frames_written']} new frames at {data} ({time.perf_counter() - t0:.0f} s)")
 
-    def row(name, hist, key):
-        first, last = hist[0][key], hist[-1][key]
-        print(f"  {name:28} {first:8.4f} -> {last:8.4f}")
+    common = dict(data=(data,), preset="tiny", batch_size=args.batch_size, lr=1e-3, log_every=20)
+    p1, p2 = os.path.join(args.workdir, "phase1"), os.path.join(args.workdir, "phase2")
+    s1 = run(TrainConfig(workdir=p1, phase=1, steps=args.steps1, ckpt_every=args.steps1, resume=True, **common))
+    s2 = run(TrainConfig(workdir=p2, phase=2, steps=args.steps2, ckpt_every=args.steps2, resume=True,
+                         init_from=p1, **common))
+    for name, s in (("Phase I", s1), ("Phase II", s2)):
+        if s["history"]:
+            h = s["history"]
+            print(f"[demo] {name}: loss {h[0]['loss']:.3f} -> {h[-1]['loss']:.3f} over {h[-1]['step']} steps")
+    print(f"[demo] training done ({time.perf_counter() - t0:.0f} s); evaluating")
 
-    print("\nloss (first logged -> last):")
-    for key in ("loss_forward", "loss_inverse", "loss_hindsight", "loss"):
-        row(f"phase I {key}", s1["history"], key)
-    row("phase II loss_bc", s2["history"], "loss_bc")
-    row("phase II bc_acc", s2["history"], "bc_acc")
-    print(f"\ntrainable parameters: phase I {s1['param_counts']['trainable']:,}, "
-          f"phase II {s2['param_counts']['trainable']:,}; checkpoints under {args.workdir}; "
-          f"{time.perf_counter() - t0:.0f} s")
+    from eval.habitat import main as eval_main
+
+    eval_main(["--checkpoint", p2, "--episodes", str(args.eval_episodes), "--seeds", "1",
+               "--json", os.path.join(args.workdir, "eval.json"),
+               "--markdown", os.path.join(args.workdir, "eval.md")])
+    print(f"[demo] total {time.perf_counter() - t0:.0f} s; results in {args.workdir}/eval.md")
 
 
 if __name__ == "__main__":

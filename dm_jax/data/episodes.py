@@ -246,9 +246,15 @@ class _reading:
         return False
 
 
+# numpy parses .npy headers with ast.literal_eval, which CPython 3.11 cannot run in two
+# threads at once ("AST constructor recursion depth mismatch"); the loader reads with
+# several threads, so header parsing is serialised (the arrays themselves are tiny).
+_NPY_LOCK = threading.Lock()
+
+
 def _npy_header(zf: zipfile.ZipFile, name: str):
     """(shape, dtype) of a .npy member, reading only its header."""
-    with zf.open(name) as f:
+    with _NPY_LOCK, zf.open(name) as f:
         version = np.lib.format.read_magic(f)
         if version == (1, 0):
             shape, _, dtype = np.lib.format.read_array_header_1_0(f)
@@ -258,7 +264,9 @@ def _npy_header(zf: zipfile.ZipFile, name: str):
 
 
 def _read_npy(zf: zipfile.ZipFile, name: str) -> np.ndarray:
-    return np.lib.format.read_array(io.BytesIO(zf.read(name)), allow_pickle=False)
+    raw = zf.read(name)
+    with _NPY_LOCK:
+        return np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
 
 
 def _expected_shapes(meta: dict) -> dict[str, tuple[tuple, np.dtype]]:

@@ -1,0 +1,202 @@
+"""Expert data for the maze: batched shortest-path-follower episodes into the episode format.
+
+    python -m envs.maze.collect --preset tiny --out data/maze-tiny
+    python -m envs.maze.collect --preset habitat50k --out data/habitat50k [--batch 256]
+
+Each stored step pairs the observation o_t with the expert's action a_t taken from it
+(spec 5); the 44-d state vector is zero (the maze has none); the prompt is the goal image.
+Episodes are drawn in waves of `--batch` envs that step in lock step (jitted chunks of
+`--chunk` steps) until every one has stopped; finished episodes are then written
+atomically (dm_jax.data.DatasetWriter). Episode k of scene s always comes from the same
+key, so an interrupted collection resumes where the dataset's per-scene counts stop and
+produces the same episodes as an uninterrupted one. Failed expert episodes are counted
+and not written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dm_jax.data import DatasetWriter, Episode
+from dm_jax.tokenize import habitat_action
+
+from .env import MazeEnv
+from .episodes import DIFFICULTIES
+from .expert import expert_action
+from .metrics import episode_metrics, success
+from .splits import scene_names
+
+# Spec 5 / paper A.3. The evaluation scenes are in-distribution (the paper collects data
+# in every scene it evaluates on), so the training presets include them.
+PRESETS = {
+    "tiny": dict(scenes=("eval",), episodes=24),
+    "habitat50k": dict(scenes=("train", "eval"), episodes=54),
+    "habitat10k": dict(scenes=("train[:6]", "eval"), episodes=1000),
+    "ood10": dict(scenes=("heldout",), episodes=10),
+    "ood100": dict(scenes=("heldout",), episodes=100),
+    "ood1000": dict(scenes=("heldout",), episodes=1000),
+}
+
+
+def preset_scenes(preset: str) -> tuple[str, ...]:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
+    names: list[str] = []
+    for spec in PRESETS[preset]["scenes"]:
+        split, _, sl = spec.partition("[")
+        part = scene_names(split)
+        if sl:
+            part = part[: int(sl.strip(":]"))]
+        names += part
+    return tuple(names)
+
+
+def episode_key(seed: int, scene: str, k: int) -> jax.Array:
+    """The key of episode k of a scene: independent of batching and of what ran before."""
+    import zlib
+
+    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), zlib.crc32(scene.encode())), k)
+
+
+@functools.partial(jax.jit, static_argnames=("chunk",))
+def _run_chunk(env: MazeEnv, state, chunk: int):
+    """`chunk` expert steps for a batch; per step: o_t, a_t, r_t, success_t, real_t."""
+
+    def body(s, _):
+        a = jax.vmap(lambda x: expert_action(env, x))(s)
+        new = jax.vmap(env.step)(s, a)
+        euclid = jnp.linalg.norm(new.pos - new.goal_pos, axis=-1)
+        ok = success(new.called_stop, euclid, env.config.success_distance) & ~s.done
+        return new, (s.obs, a, new.reward, ok, ~s.done)
+
+    return jax.lax.scan(body, state, None, length=chunk)
+
+
+@jax.jit
+def _reset(env: MazeEnv, keys, scenes, difficulty):
+    state = jax.vmap(env.reset)(keys, scenes, difficulty)
+    return state, jax.vmap(env.goal_image)(state)
+
+
+def collect_wave(env: MazeEnv, keys, scenes, difficulty, chunk: int = 50):
+    """Runs one batch of expert episodes to the end; returns host-side per-episode dicts."""
+    state, goal = _reset(env, keys, scenes, jnp.full(scenes.shape, difficulty, jnp.int32))
+    valid = np.asarray(state.valid)
+    parts = []
+    while True:
+        state, rec = _run_chunk(env, state, chunk)
+        parts.append(jax.device_get(rec))
+        if bool(state.done.all()) or sum(len(p[0]) for p in parts) >= env.max_steps:
+            break
+    obs, act, rew, ok, real = (np.concatenate([p[i] for p in parts]) for i in range(5))
+    metrics = jax.device_get(episode_metrics(state, env.config.success_distance))
+    goal = np.asarray(goal)
+    out = []
+    for i in range(len(scenes)):
+        n = int(real[:, i].sum())
+        out.append(dict(frames=obs[:n, i], action=act[:n, i], reward=rew[:n, i], success=ok[:n, i],
+                        goal=goal[i], valid=bool(valid[i]),
+                        metrics={k: float(v[i]) for k, v in metrics.items()}))
+    return out
+
+
+def collect(out: str, scenes: tuple[str, ...], episodes: int, *, seed: int = 0, batch: int = 64,
+            difficulty: str = "any", chunk: int = 50, progress: bool = True) -> dict:
+    """Collects `episodes` successful expert episodes per scene (resuming) into `out`."""
+    from tqdm import tqdm
+
+    diff = DIFFICULTIES.index(difficulty) if difficulty in DIFFICULTIES else None
+    if diff is None:
+        raise ValueError(f"unknown difficulty {difficulty!r}; valid: {', '.join(DIFFICULTIES)}")
+    writer = DatasetWriter(out)
+    have = writer.count_by_task()
+    # Work items: (scene, k) for the episodes not yet written; failures draw k beyond range.
+    next_k = {s: have.get(s, 0) for s in scenes}
+    need = {s: max(0, episodes - have.get(s, 0)) for s in scenes}
+    summary = {s: dict(episodes=have.get(s, 0), failed=0, steps=0, returns=[]) for s in scenes}
+    bar = tqdm(total=sum(need.values()), disable=not progress, desc="maze expert episodes")
+    t0, frames = time.perf_counter(), 0
+    env_cache: dict[tuple[str, ...], MazeEnv] = {}
+    while any(need.values()):
+        items = []
+        for s in scenes:
+            while need[s] - sum(1 for x in items if x[0] == s) > 0 and len(items) < batch:
+                items.append((s, next_k[s]))
+                next_k[s] += 1
+            if len(items) >= batch:
+                break
+        names = tuple(dict.fromkeys(s for s, _ in items))
+        if names not in env_cache:
+            env_cache.clear()
+            env_cache[names] = MazeEnv.from_names(names)
+        env = env_cache[names]
+        keys = jnp.stack([episode_key(seed, s, k) for s, k in items])
+        scene_ids = jnp.asarray([names.index(s) for s, _ in items], jnp.int32)
+        for (s, k), ep in zip(items, collect_wave(env, keys, scene_ids, diff, chunk)):
+            if not (ep["valid"] and ep["metrics"]["success"] > 0):
+                summary[s]["failed"] += 1
+                continue
+            if need[s] == 0:
+                continue
+            n = len(ep["action"])
+            writer.append(Episode(
+                task=s, domain="maze", frames=ep["frames"], state=np.zeros((n, 44), np.float32),
+                action=habitat_action(ep["action"].astype(np.int64)), reward=ep["reward"],
+                success=ep["success"], timestep=np.arange(n, dtype=np.int32), prompt_image=ep["goal"],
+                seed=k, extra=dict(difficulty=difficulty, **{m: ep["metrics"][m] for m in
+                                                             ("geodesic", "spl", "path_length")})))
+            need[s] -= 1
+            summary[s]["episodes"] += 1
+            summary[s]["steps"] += n
+            summary[s]["returns"].append(float(ep["reward"].sum()))
+            frames += n
+            bar.update(1)
+    bar.close()
+    dt = time.perf_counter() - t0
+    for s, v in summary.items():
+        attempts = v["episodes"] - have.get(s, 0) + v["failed"]
+        v["expert_sr"] = (v["episodes"] - have.get(s, 0)) / attempts if attempts else None
+        v["mean_return"] = float(np.mean(v.pop("returns"))) if v["returns"] else None
+    return {"scenes": summary, "seconds": dt, "frames_written": frames,
+            "frames_per_s": frames / dt if dt > 0 else None}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="tiny", help=f"one of {', '.join(PRESETS)}")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--episodes", type=int, default=None, help="per scene (default: the preset's)")
+    ap.add_argument("--scenes", nargs="+", default=None, help="scene names (default: the preset's)")
+    ap.add_argument("--difficulty", default="any", choices=DIFFICULTIES)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        scenes = tuple(args.scenes) if args.scenes else preset_scenes(args.preset)
+        if args.scenes:
+            MazeEnv.from_names(scenes)  # unknown names: a clear error before any work
+        episodes = args.episodes or PRESETS[args.preset]["episodes"]
+        res = collect(args.out, scenes, episodes, seed=args.seed, batch=args.batch,
+                      difficulty=args.difficulty, progress=not args.no_progress)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    print(f"{'scene':24} {'episodes':>8} {'steps':>7} {'failed':>6} {'expert SR':>9} {'mean return':>11}")
+    for s, v in res["scenes"].items():
+        sr = f"{v['expert_sr']:.3f}" if v["expert_sr"] is not None else "-"
+        ret = f"{v['mean_return']:.2f}" if v["mean_return"] is not None else "-"
+        print(f"{s:24} {v['episodes']:>8} {v['steps']:>7} {v['failed']:>6} {sr:>9} {ret:>11}")
+    print(json.dumps({k: v for k, v in res.items() if k != "scenes"}))
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,40 @@
+"""ImageNav episode metrics (spec 6, Anderson et al. 2018), pure jnp, batch-agnostic.
+
+success: STOP was called within `success_distance` (1.0 m) of the goal, measured in a
+         straight line, as Habitat's ImageNav success does;
+SPL:     success * l / max(p, l), with l the geodesic start-goal distance and p the length
+         of the path actually walked;
+distance_to_goal: the geodesic distance left when the episode ended.
+Episodes end at STOP or after config.max_steps actions; one that ran out of steps has
+not succeeded, wherever it stands.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def success(called_stop: jax.Array, euclidean_to_goal: jax.Array,
+            success_distance: float = 1.0) -> jax.Array:
+    return called_stop & (euclidean_to_goal <= success_distance)
+
+
+def spl(succeeded: jax.Array, geodesic: jax.Array, path_length: jax.Array) -> jax.Array:
+    l = jnp.asarray(geodesic, jnp.float32)
+    p = jnp.asarray(path_length, jnp.float32)
+    return jnp.where(succeeded, l / jnp.maximum(jnp.maximum(p, l), 1e-6), 0.0)
+
+
+def episode_metrics(state, success_distance: float = 1.0) -> dict[str, jax.Array]:
+    """Metrics of (a batch of) maze states; meaningful once `state.done`."""
+    euclid = jnp.linalg.norm(state.pos - state.goal_pos, axis=-1)
+    s = success(state.called_stop, euclid, success_distance)
+    return {
+        "success": s,
+        "spl": spl(s, state.geodesic, state.path_length),
+        "distance_to_goal": state.distance_to_goal,
+        "path_length": state.path_length,
+        "geodesic": state.geodesic,
+        "steps": state.steps,
+    }

@@ -1,0 +1,115 @@
+"""ImageNav evaluation on the maze stand-in: SR and SPL by scene and difficulty (paper Table 6).
+
+    python -m eval.habitat --checkpoint runs/p2 [--scenes Convoy Beach ...] [--episodes 100]
+        [--seeds 3] [--sample] [--reference expert random] [--json out.json] [--markdown out.md]
+
+For each seed, scene and difficulty (easy 1.5-3 m, medium 3-5 m, hard 5-10 m geodesic),
+`--episodes` episodes are drawn (a pure function of seed, scene, difficulty and index) and
+run batched and jitted to STOP or 1000 steps. The table shows the mean +- std over seeds of
+each seed's SR and SPL. The expert (shortest-path follower) and a uniformly random policy
+run on the same episodes as reference rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import zlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dm_jax.model import DualMind
+from envs.maze import DIFFICULTIES, MazeEnv, NUM_ACTIONS, episode_metrics, expert_action
+from envs.maze.splits import EVAL_SCENES
+from eval import report
+from eval.rollout import expert_policy, model_policy, objective_from_meta, random_policy, run_episodes
+
+EVAL_DIFFICULTIES = ("easy", "medium", "hard")
+GROUP = ("policy", "scene", "difficulty")
+METRICS = ("success", "spl", "distance_to_goal")
+
+
+def episode_keys(seed: int, scene: str, difficulty: int, n: int) -> jax.Array:
+    base = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(10_000 + seed), zlib.crc32(scene.encode())),
+                              difficulty)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
+
+
+def evaluate(env: MazeEnv, policies, *, episodes: int, seeds: int, difficulties=EVAL_DIFFICULTIES,
+             batch: int = 512) -> list[dict]:
+    """Per-episode records for every policy on the same episodes."""
+    jobs = [(seed, s, d) for seed in range(seeds) for s in range(len(env.names))
+            for d in (DIFFICULTIES.index(x) for x in difficulties)]
+    keys = jnp.concatenate([episode_keys(seed, env.names[s], d, episodes) for seed, s, d in jobs])
+    scenes = jnp.repeat(jnp.asarray([s for _, s, _ in jobs], jnp.int32), episodes)
+    diffs = jnp.repeat(jnp.asarray([d for _, _, d in jobs], jnp.int32), episodes)
+    seeds_of = np.repeat([seed for seed, _, _ in jobs], episodes)
+    reset = jax.jit(jax.vmap(env.reset))
+    records = []
+    for pol in policies:
+        rollout = jax.jit(lambda st, key, pol=pol: episode_metrics(run_episodes(env, pol, st, key),
+                                                                    env.config.success_distance))
+        for lo in range(0, len(keys), batch):
+            sl = slice(lo, lo + batch)
+            states = reset(keys[sl], scenes[sl], diffs[sl])
+            m = jax.device_get(rollout(states, jax.random.PRNGKey(lo)))
+            for i in range(len(m["success"])):
+                j = lo + i
+                records.append(dict(policy=pol.name, scene=env.names[int(scenes[j])],
+                                    difficulty=DIFFICULTIES[int(diffs[j])], seed=int(seeds_of[j]),
+                                    **{k: float(m[k][i]) for k in METRICS}))
+    return records
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", default=None, help="Phase II workdir or step folder (omit: references only)")
+    ap.add_argument("--scenes", nargs="+", default=list(EVAL_SCENES))
+    ap.add_argument("--difficulties", nargs="+", default=list(EVAL_DIFFICULTIES), choices=EVAL_DIFFICULTIES)
+    ap.add_argument("--episodes", type=int, default=100, help="per scene, difficulty and seed")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--sample", action="store_true", help="sample from the 4-way softmax (default: greedy)")
+    ap.add_argument("--reference", nargs="*", default=["expert", "random"], choices=["expert", "random"])
+    ap.add_argument("--batch", type=int, default=512, help="episodes per jitted rollout")
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--markdown", default=None)
+    args = ap.parse_args(argv)
+
+    from train.checkpoint import CheckpointError, load_params
+
+    try:
+        env = MazeEnv.from_names(args.scenes)
+        policies = []
+        meta = None
+        if args.checkpoint:
+            cfg, params, meta = load_params(args.checkpoint)
+            obj = objective_from_meta(meta)
+            policies.append(model_policy(DualMind(cfg), params, obj, env, domain="maze", greedy=not args.sample))
+    except (ValueError, CheckpointError) as e:
+        sys.exit(f"error: {e}")
+    if "expert" in args.reference:
+        policies.append(expert_policy(env, expert_action))
+    if "random" in args.reference:
+        policies.append(random_policy(NUM_ACTIONS))
+    if not policies:
+        sys.exit("error: nothing to evaluate: give --checkpoint and/or --reference")
+
+    t0 = time.perf_counter()
+    records = evaluate(env, policies, episodes=args.episodes, seeds=args.seeds,
+                       difficulties=args.difficulties, batch=args.batch)
+    dt = time.perf_counter() - t0
+    rows = report.aggregate(records, GROUP, METRICS)
+    title = f"ImageNav (maze): {args.episodes} episodes x {args.seeds} seeds per scene and difficulty"
+    print(report.markdown(rows, GROUP, METRICS, title))
+    print(f"{len(records)} episodes in {dt:.1f} s")
+    report.write(rows, json_path=args.json, markdown_path=args.markdown, group_keys=GROUP, metrics=METRICS,
+                 extra={"seconds": dt, "checkpoint": args.checkpoint,
+                        "greedy": not args.sample, "step": meta.get("step") if meta else None}, title=title)
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,87 @@
+"""Batched, jitted evaluation episodes (PureJaxRL style: the whole rollout is one program).
+
+A policy is a pair (init(states, rng) -> carry, step(carry, states, rng) -> (actions, carry)),
+pure functions over a batch of env states. `run_episodes` loops env steps in a
+`lax.while_loop` until every episode is done (the env leaves done states unchanged), so
+one call evaluates a whole batch of episodes with no Python in the loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from dm_jax import policy as policy_lib
+from dm_jax.model import DualMind
+from dm_jax.objectives import Objective
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    name: str
+    init: Callable[[Any, jax.Array], Any]
+    step: Callable[[Any, Any, jax.Array], tuple[jax.Array, Any]]
+
+
+def run_episodes(env, policy: Policy, states, rng):
+    """Runs a batch of reset states to the end; returns the final states."""
+
+    def cond(c):
+        return ~jnp.all(c[0].done) & (c[2] < env.max_steps)
+
+    def body(c):
+        s, carry, t, key = c
+        key, sub = jax.random.split(key)
+        actions, carry = policy.step(carry, s, sub)
+        return jax.vmap(env.step)(s, actions), carry, t + 1, key
+
+    carry = policy.init(states, jax.random.fold_in(rng, 1))
+    final, *_ = jax.lax.while_loop(cond, body, (states, carry, jnp.int32(0), rng))
+    return final
+
+
+def model_policy(model: DualMind, params, obj: Objective, env, *, domain: str = "maze", greedy: bool = True) -> Policy:
+    """The trained model acting through dm_jax.policy.act, goal images as prompts."""
+    act = functools.partial(policy_lib.act, model=model, obj=obj, domain=domain, greedy=greedy)
+
+    def init(states, rng):
+        ctx = policy_lib.init_context(model, states.done.shape[0])
+        prompt = None
+        if obj.uses_prompt:
+            goal = jax.vmap(env.goal_image)(states)
+            prompt = policy_lib.make_prompt(model, params, {"prompt_image": goal})
+        return ctx, prompt
+
+    def step(carry, states, rng):
+        ctx, prompt = carry
+        obs = dict(image=states.obs, state=states.proprio, timestep=states.steps)
+        a, _, ctx = act(params, ctx, obs, prompt, rng)
+        return a, (ctx, prompt)
+
+    return Policy("model", init, step)
+
+
+def expert_policy(env, expert_fn) -> Policy:
+    return Policy("expert", lambda s, r: (), lambda c, s, r: (jax.vmap(lambda x: expert_fn(env, x))(s), c))
+
+
+def random_policy(num_actions: int) -> Policy:
+    def step(c, s, r):
+        return jax.random.randint(r, s.done.shape, 0, num_actions, jnp.int32), c
+
+    return Policy("random", lambda s, r: (), step)
+
+
+def objective_from_meta(meta: dict) -> Objective:
+    d = dict(meta["objective"])
+    d["losses"] = tuple(d["losses"])
+    return Objective(**d)
+
+
+def describe(meta: dict) -> str:
+    return json.dumps({k: meta.get(k) for k in ("preset", "step")} | {"variant": meta["objective"]["variant"]})

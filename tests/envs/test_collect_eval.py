@@ -1,0 +1,87 @@
+"""Maze expert collection into the dataset format, and the batched ImageNav evaluation."""
+
+import jax
+import numpy as np
+import pytest
+
+from dm_jax import tokenize
+from dm_jax.config import get_config
+from dm_jax.data import EpisodeDataset
+from dm_jax.model import DualMind, init_params
+from dm_jax.objectives import get_objective
+from envs.maze import MazeConfig, MazeEnv, NUM_ACTIONS, expert_action
+from envs.maze.collect import collect, preset_scenes
+from eval import report
+from eval.habitat import evaluate
+from eval.rollout import expert_policy, model_policy, random_policy
+
+SCENES = ("Convoy", "Beach")
+
+
+def test_collect_writes_resumes_and_is_deterministic(tmp_path):
+    out = tmp_path / "maze"
+    s = collect(str(out), SCENES, 2, seed=0, batch=8, progress=False)
+    assert all(v["episodes"] == 2 for v in s["scenes"].values())
+    ds = EpisodeDataset(out)
+    assert len(ds) == 4 and ds.domain == "maze" and ds.frame_size == (224, 224)
+    ep = ds.episode(0)
+    assert ep.frames.shape == (len(ep.action), 224, 224, 3) and not ep.state.any()
+    discrete = np.rint(ep.action[:, 0] * 5).astype(int)
+    assert np.allclose(tokenize.habitat_action(discrete), ep.action)
+    assert discrete[-1] == 0 and (discrete[:-1] != 0).all()  # one STOP, at the end
+    assert ep.success[-1] and not ep.success[:-1].any()
+    assert ep.prompt_image.shape == (224, 224, 3)
+    # Resume: one more episode per scene; the first two stay as they were.
+    collect(str(out), SCENES, 3, seed=0, batch=8, progress=False)
+    ds = EpisodeDataset(out)
+    assert len(ds) == 6
+    np.testing.assert_array_equal(ds.episode(0).action, ep.action)
+    # The same episodes as an uninterrupted collection of 3 per scene.
+    fresh = tmp_path / "fresh"
+    collect(str(fresh), SCENES, 3, seed=0, batch=8, progress=False)
+    a = sorted((m["task"], m["seed"], len(EpisodeDataset(out).episode(i).action))
+               for i, m in enumerate(EpisodeDataset(out).meta(i) for i in range(6)))
+    b = sorted((m["task"], m["seed"], len(EpisodeDataset(fresh).episode(i).action))
+               for i, m in enumerate(EpisodeDataset(fresh).meta(i) for i in range(6)))
+    assert a == b
+
+
+def test_collect_presets_and_errors():
+    assert preset_scenes("tiny") == ("Convoy", "Beach", "Cooperstown", "Eagerville")
+    assert len(preset_scenes("habitat50k")) == 72 + 61 + 800 + 4
+    assert len(preset_scenes("ood100")) == 5
+    with pytest.raises(ValueError, match="valid"):
+        preset_scenes("habitat1m")
+
+
+def test_evaluate_expert_beats_random_on_the_same_episodes():
+    env = MazeEnv.from_names(SCENES)
+    recs = evaluate(env, [expert_policy(env, expert_action), random_policy(NUM_ACTIONS)],
+                    episodes=3, seeds=2, difficulties=("easy", "hard"))
+    assert len(recs) == 2 * 2 * 2 * 3 * 2
+    exp = [r for r in recs if r["policy"] == "expert"]
+    rnd = [r for r in recs if r["policy"] == "random"]
+    assert np.mean([r["success"] for r in exp]) >= 0.9
+    assert np.mean([r["spl"] for r in exp]) > np.mean([r["spl"] for r in rnd])
+    # Same episodes for both: the same (scene, difficulty, seed) multiset.
+    key = lambda r: (r["scene"], r["difficulty"], r["seed"])
+    assert sorted(map(key, exp)) == sorted(map(key, rnd))
+
+
+def test_model_policy_runs_in_the_maze():
+    cfg = get_config("tiny", layers=1, encoder={"depth": 1})
+    model, params = DualMind(cfg), init_params(cfg, jax.random.PRNGKey(0))
+    env = MazeEnv.from_names(SCENES, MazeConfig(max_steps=8))
+    pol = model_policy(model, params, get_objective("il_only", 2), env)
+    recs = evaluate(env, [pol], episodes=2, seeds=1, difficulties=("easy",))
+    assert len(recs) == 4 and all(0.0 <= r["spl"] <= 1.0 for r in recs)
+
+
+def test_report_mean_and_std_over_seeds():
+    recs = [dict(policy="p", scene="A", difficulty="easy", seed=s, success=v, spl=v / 2)
+            for s, vals in ((0, (1, 1, 0, 0)), (1, (1, 1, 1, 1))) for v in vals]
+    rows = report.aggregate(recs, ("policy", "scene", "difficulty"), ("success", "spl"))
+    assert rows[0]["success"] == pytest.approx(0.75) and rows[0]["success_std"] == pytest.approx(0.25)
+    assert rows[0]["spl"] == pytest.approx(0.375) and rows[-1]["scene"] == "overall"
+    md = report.markdown(rows, ("policy", "scene", "difficulty"), ("success", "spl"))
+    assert "0.750 ± 0.250" in md
