@@ -101,6 +101,10 @@ def make_optimizer(tcfg: TrainConfig, labels, total_steps: int) -> optax.Gradien
     return optax.multi_transform({"train": adamw, "freeze": optax.set_to_zero()}, labels)
 
 
+# optax >= 0.2.5 calls it tree_norm; older releases (as on some GPU images) tree_l2_norm.
+_tree_norm = getattr(optax.tree_utils, "tree_norm", None) or optax.tree_utils.tree_l2_norm
+
+
 # ------------------------------------------------------------------ the pure update
 def make_update_fn(model: DualMind, obj: Objective, tx, labels, ema_tau: float):
     loss = make_loss(model, obj)
@@ -111,7 +115,7 @@ def make_update_fn(model: DualMind, obj: Objective, tx, labels, ema_tau: float):
         (value, metrics), grads = jax.value_and_grad(loss, has_aux=True)(
             state.params, batch, rng, state.target_obs, k_act, k_obs)
         trained = jax.tree_util.tree_map(lambda g, t: g if t else jnp.zeros((), g.dtype), grads, is_train)
-        grad_norm = optax.tree_utils.tree_l2_norm(trained)
+        grad_norm = _tree_norm(trained)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         target = ema_update(state.target_obs, params, ema_tau) if obj.needs_target else state.target_obs

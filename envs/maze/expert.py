@@ -51,3 +51,41 @@ def rollout(env, state, policy=None):
     policy = policy or (lambda s: expert_action(env, s))
     step = jax.vmap(lambda s: env.step(s, policy(s)))
     return lax.while_loop(lambda s: ~jnp.all(s.done), step, state)
+
+
+def evaluate(env, episodes_per_cell: int, seed: int = 0, chunk: int = 600) -> dict:
+    """The expert's SR and SPL per difficulty, over every scene of `env` x easy/medium/hard
+    with `episodes_per_cell` episodes each (the paper's protocol is 100 per scene and
+    difficulty). Runs in chunks of `chunk` episodes to bound memory."""
+    import numpy as np
+
+    from .episodes import DIFFICULTIES
+    from .metrics import episode_metrics
+
+    n_scenes = len(env.names)
+    cells = [(s, d) for s in range(n_scenes) for d in range(3)]
+    scene = np.repeat([c[0] for c in cells], episodes_per_cell).astype(np.int32)
+    diff = np.repeat([c[1] for c in cells], episodes_per_cell).astype(np.int32)
+    keys = jax.random.split(jax.random.key(seed), len(scene))
+    run = jax.jit(lambda k, s, d: episode_metrics(rollout(env, jax.vmap(env.reset)(k, s, d))))
+    parts = []
+    for i in range(0, len(scene), chunk):
+        parts.append(jax.tree.map(np.asarray, run(keys[i:i + chunk], scene[i:i + chunk], diff[i:i + chunk])))
+    m = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    out = {}
+    for d in range(3):
+        sel = diff == d
+        out[DIFFICULTIES[d]] = {
+            "episodes": int(sel.sum()),
+            "success_rate": float(m["success"][sel].mean()),
+            "spl": float(m["spl"][sel].mean()),
+            "mean_steps": float(m["steps"][sel].mean()),
+            "mean_geodesic_m": float(m["geodesic"][sel].mean()),
+            "mean_path_m": float(m["path_length"][sel].mean()),
+            # Walked length per metre of geodesic distance actually covered (1 = the
+            # shortest path); SPL cannot show this, as the early stop makes p < l.
+            "path_ratio": float(np.mean(m["path_length"][sel] /
+                                        np.maximum(m["geodesic"][sel] - m["distance_to_goal"][sel], 1e-6))),
+        }
+    return out
+

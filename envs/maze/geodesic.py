@@ -7,7 +7,9 @@ free component (so every free fine cell can reach every other one).
 The distance field is per GOAL, so it is computed at reset, in JAX: Bellman relaxation
 d(p) = min_k d(p + o_k) + c_k to a fixed point, over a 16-neighbour stencil: the 8
 king moves plus the 8 knight moves (cost sqrt(5)). Knight moves bring the worst-case
-overestimate of the Euclidean distance in open space from 8.2% (8 neighbours) to 2.7%.
+overestimate of the Euclidean distance in open space from 8.2% (8 neighbours) to 2.7%;
+a path that hugs a wall corner in a 1 m corridor comes out up to ~6% long (the lattice
+cannot follow the radius-wide arc around the corner; tests/envs/test_maze.py pins one).
 Two things make it fast and exact:
 - integer costs (1000 units per fine cell): in float32 the loop never settles, as each
   new path order shaves an ulp off some sum;
