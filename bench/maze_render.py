@@ -157,7 +157,7 @@ def main() -> None:
     print(f"device: {device.device_kind} ({device.platform}); XLA_FLAGS={os.environ.get('XLA_FLAGS')!r}; "
           f"LD_PRELOAD={os.environ.get('LD_PRELOAD', '')!r}; load average {load_before[0]:.2f}")
     print(f"reset: {r} envs in {reset_s:.3f} s = {reset_s / r * 1e3:.2f} ms/env (compile {reset_compile_s:.1f} s)")
-    header = f"{'batch':>7} {'step frames/s':>14} {'render frames/s':>16} {'ms/step':>9} {'peak RSS GB':>12} {'device GB':>10}"
+    header = f"{'batch':>7} {'step frames/s':>14} {'render frames/s':>16} {'ms/step':>9} {'peak RSS GB':>12} {'device peak GB':>15}"
     print(header)
     for b in sizes:
         row = {"batch": b}
@@ -202,7 +202,8 @@ def main() -> None:
             continue
         rows.append(row)
         dev = row["device_memory"]
-        dev_gb = f"{dev['bytes_in_use'] / 2**30:10.2f}" if dev and "bytes_in_use" in dev else f"{'-':>10}"
+        dev_gb = (f"{dev['peak_bytes_in_use'] / 2**30:15.2f}" if dev and "peak_bytes_in_use" in dev
+                  else f"{'-':>15}")
         print(f"{b:>7} {row['step_fps']:>14.0f} {row['render_fps']:>16.0f} {row['ms_per_step']:>9.2f} "
               f"{row['peak_rss_bytes'] / 2**30:>12.2f} {dev_gb}", flush=True)
 

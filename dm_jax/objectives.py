@@ -102,6 +102,8 @@ def trainable_labels(params, cfg: ModelConfig, obj: Objective):
         sub = path[1].key if len(path) > 1 and hasattr(path[1], "key") else ""
         is_xattn = top == "trunk" and sub.startswith(XATTN_PREFIX)
         is_block = top == "trunk" and not is_xattn
+        if top == "image_encoder" and sub == "pos_embed":
+            return "freeze"  # spec 1.1: a fixed position embedding
         if obj.trainable in ("phase2", "phase2+blocks"):
             train = is_xattn or top in ("prompt_proj", "bc_head") or (obj.trainable == "phase2+blocks" and is_block)
         else:

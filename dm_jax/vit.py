@@ -1,7 +1,7 @@
 """ViT image encoder (spec 1.1): the MultiMAE-B RGB encoder layout.
 
-Patch embedding (a strided conv, as MultiMAE's RGB input adapter) plus a fixed 2-D sin-cos
-position embedding, one learned global token appended AFTER the patches, pre-LayerNorm
+Patch embedding (a strided conv, as MultiMAE's RGB input adapter) plus a fixed (frozen)
+2-D sin-cos position embedding, one learned global token appended AFTER the patches, pre-LayerNorm
 blocks with qkv bias, and no final LayerNorm. Parameter names mirror timm/MultiMAE
 (`qkv`, `proj`, `fc1`, `fc2`, `norm1`, `norm2`) so weight conversion is a rename.
 """
@@ -95,7 +95,11 @@ class ViTEncoder(nn.Module):
         x = nn.Conv(cfg.width, (p, p), strides=(p, p), padding="VALID", dtype=self.dtype, name="patch_embed")(x)
         n = x.shape[0]
         x = x.reshape(n, cfg.num_patches, cfg.width)
-        x = x + jnp.asarray(sincos_2d(cfg.grid, cfg.width), self.dtype)[None]
+        # A parameter only so that converted checkpoints can bring their own (MultiMAE's
+        # buffer, timm's learned table); initialised to the fixed sin-cos code and always
+        # frozen (objectives.trainable_labels), as spec 1.1's fixed embedding.
+        pos = self.param("pos_embed", lambda *_: jnp.asarray(sincos_2d(cfg.grid, cfg.width))[None])
+        x = x + pos.astype(self.dtype)
         global_token = self.param("global_token", nn.initializers.truncated_normal(0.02), (1, 1, cfg.width))
         x = jnp.concatenate([x, jnp.broadcast_to(global_token.astype(self.dtype), (n, 1, cfg.width))], axis=1)
         for i in range(cfg.depth):

@@ -9,6 +9,7 @@ import sys
 from dm_jax.config import PRESETS
 from dm_jax.objectives import VARIANT_PHASES
 from dm_jax.prompts import TEXT_ENCODERS
+from dm_jax.weights import WeightError
 from dm_jax.data import DatasetError
 from train.checkpoint import CheckpointError
 from train.loop import NonFiniteLoss, TrainConfig, run
@@ -50,6 +51,8 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
     ap.add_argument("--no-progress", action="store_true")
     if phase == 1:
         ap.add_argument("--ema-tau", type=float, default=0.005)
+        ap.add_argument("--init-encoder", default=None,
+                        help="MultiMAE-B or timm ViT checkpoint (.pth/.pt/.npz/.safetensors) for the image encoder")
     else:
         ap.add_argument("--init-from", default=None,
                         help="Phase I checkpoint (workdir or step folder); required for --variant dualmind")
@@ -73,11 +76,12 @@ def main(phase: int, argv=None) -> dict:
         log_every=args.log_every, num_workers=args.num_workers, augment=not args.no_augment,
         resume=args.resume, progress=not args.no_progress,
         ema_tau=getattr(args, "ema_tau", 0.005), init_from=getattr(args, "init_from", None),
+        init_encoder=getattr(args, "init_encoder", None),
         train_blocks=getattr(args, "train_blocks", False), text_encoder=getattr(args, "text_encoder", "hashed-words"),
     )
     try:
         summary = run(tcfg)
-    except (NonFiniteLoss, DatasetError, CheckpointError) as e:
+    except (NonFiniteLoss, DatasetError, CheckpointError, WeightError) as e:
         sys.exit(f"error: {e}")
     last = summary["history"][-1] if summary["history"] else {}
     print(json.dumps({"final": {k: round(v, 5) for k, v in last.items()},

@@ -27,6 +27,7 @@ from dm_jax.model import DualMind, XATTN_PREFIX, init_params, param_count
 from dm_jax.objectives import (Objective, ema_update, get_objective, hindsight_curriculum, make_loss,
                                init_target, trainable_labels)
 from dm_jax.prompts import TextPromptTable
+from dm_jax.weights import load_encoder_into
 from train import checkpoint as ckpt_lib
 
 
@@ -61,6 +62,7 @@ class TrainConfig:
     augment: bool = True
     ema_tau: float = 0.005
     init_from: str | None = None
+    init_encoder: str | None = None  # MultiMAE / timm ViT weights for the image encoder
     train_blocks: bool = False
     text_encoder: str = "hashed-words"
     resume: bool = False
@@ -228,6 +230,10 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
     rng = jax.random.PRNGKey(tcfg.seed)
     params = init_params(cfg, jax.random.fold_in(rng, 1))
     init_meta = None
+    if tcfg.init_encoder:
+        if not cfg.uses_images:
+            raise ValueError("--init-encoder needs a model with image tokens (tokenization multi or single)")
+        params = load_encoder_into(params, tcfg.init_encoder, cfg.encoder)
     if tcfg.init_from:
         p1_cfg, p1_params, init_meta = ckpt_lib.load_params(tcfg.init_from)
         ckpt_lib.check_config(cfg, init_meta, ignore=("prompt_dim", "dropout"), path=tcfg.init_from)

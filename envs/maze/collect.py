@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dm_jax.data import DatasetWriter, Episode
+from dm_jax.data import DatasetWriter, Episode, EpisodeDataset
 from dm_jax.tokenize import habitat_action
 
 from .env import MazeEnv
@@ -44,6 +44,9 @@ PRESETS = {
     "ood100": dict(scenes=("heldout",), episodes=100),
     "ood1000": dict(scenes=("heldout",), episodes=1000),
 }
+
+
+SCENE_GROUP = 16
 
 
 def preset_scenes(preset: str) -> tuple[str, ...]:
@@ -118,47 +121,56 @@ def collect(out: str, scenes: tuple[str, ...], episodes: int, *, seed: int = 0, 
         raise ValueError(f"unknown difficulty {difficulty!r}; valid: {', '.join(DIFFICULTIES)}")
     writer = DatasetWriter(out)
     have = writer.count_by_task()
-    # Work items: (scene, k) for the episodes not yet written; failures draw k beyond range.
-    next_k = {s: have.get(s, 0) for s in scenes}
+    # Episode k of scene s is drawn from episode_key(seed, s, k); a failed expert episode
+    # is skipped and the next k taken, so resuming continues at the dataset's count.
+    next_k = {s: 0 for s in scenes}
+    if sum(have.values()):
+        ds = EpisodeDataset(out)
+        for i in range(len(ds)):
+            m = ds.meta(i)
+            if m["task"] in next_k:
+                next_k[m["task"]] = max(next_k[m["task"]], int(m["seed"]) + 1)
     need = {s: max(0, episodes - have.get(s, 0)) for s in scenes}
     summary = {s: dict(episodes=have.get(s, 0), failed=0, steps=0, returns=[]) for s in scenes}
     bar = tqdm(total=sum(need.values()), disable=not progress, desc="maze expert episodes")
     t0, frames = time.perf_counter(), 0
-    env_cache: dict[tuple[str, ...], MazeEnv] = {}
-    while any(need.values()):
-        items = []
-        for s in scenes:
-            while need[s] - sum(1 for x in items if x[0] == s) > 0 and len(items) < batch:
-                items.append((s, next_k[s]))
-                next_k[s] += 1
-            if len(items) >= batch:
-                break
-        names = tuple(dict.fromkeys(s for s, _ in items))
-        if names not in env_cache:
-            env_cache.clear()
-            env_cache[names] = MazeEnv.from_names(names)
-        env = env_cache[names]
-        keys = jnp.stack([episode_key(seed, s, k) for s, k in items])
-        scene_ids = jnp.asarray([names.index(s) for s, _ in items], jnp.int32)
-        for (s, k), ep in zip(items, collect_wave(env, keys, scene_ids, diff, chunk)):
-            if not (ep["valid"] and ep["metrics"]["success"] > 0):
-                summary[s]["failed"] += 1
-                continue
-            if need[s] == 0:
-                continue
-            n = len(ep["action"])
-            writer.append(Episode(
-                task=s, domain="maze", frames=ep["frames"], state=np.zeros((n, 44), np.float32),
-                action=habitat_action(ep["action"].astype(np.int64)), reward=ep["reward"],
-                success=ep["success"], timestep=np.arange(n, dtype=np.int32), prompt_image=ep["goal"],
-                seed=k, extra=dict(difficulty=difficulty, **{m: ep["metrics"][m] for m in
-                                                             ("geodesic", "spl", "path_length")})))
-            need[s] -= 1
-            summary[s]["episodes"] += 1
-            summary[s]["steps"] += n
-            summary[s]["returns"].append(float(ep["reward"].sum()))
-            frames += n
-            bar.update(1)
+    # Scenes go in groups of a fixed size (the last one padded with repeats), so every
+    # group's stacked scene table has the same shapes and the jitted rollout compiles once.
+    size = min(len(scenes), SCENE_GROUP)
+    for g in range(0, len(scenes), size):
+        group = scenes[g:g + size]
+        if not any(need[s] for s in group):
+            continue
+        padded = tuple(group) + tuple(group[: size - len(group)]) * (size // max(len(group), 1) + 1)
+        env = MazeEnv.from_names(padded[:size])
+        while any(need[s] for s in group):
+            items = []
+            while len(items) < batch and any(need[s] > sum(1 for x in items if x[0] == s) for s in group):
+                for s in group:
+                    if need[s] > sum(1 for x in items if x[0] == s) and len(items) < batch:
+                        items.append((s, next_k[s]))
+                        next_k[s] += 1
+            keys = jnp.stack([episode_key(seed, s, k) for s, k in items])
+            scene_ids = jnp.asarray([group.index(s) for s, _ in items], jnp.int32)
+            for (s, k), ep in zip(items, collect_wave(env, keys, scene_ids, diff, chunk)):
+                if not (ep["valid"] and ep["metrics"]["success"] > 0):
+                    summary[s]["failed"] += 1
+                    continue
+                if need[s] == 0:
+                    continue
+                n = len(ep["action"])
+                writer.append(Episode(
+                    task=s, domain="maze", frames=ep["frames"], state=np.zeros((n, 44), np.float32),
+                    action=habitat_action(ep["action"].astype(np.int64)), reward=ep["reward"],
+                    success=ep["success"], timestep=np.arange(n, dtype=np.int32), prompt_image=ep["goal"],
+                    seed=k, extra=dict(difficulty=difficulty, **{m: ep["metrics"][m] for m in
+                                                                 ("geodesic", "spl", "path_length")})))
+                need[s] -= 1
+                summary[s]["episodes"] += 1
+                summary[s]["steps"] += n
+                summary[s]["returns"].append(float(ep["reward"].sum()))
+                frames += n
+                bar.update(1)
     bar.close()
     dt = time.perf_counter() - t0
     for s, v in summary.items():

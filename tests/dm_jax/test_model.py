@@ -199,3 +199,21 @@ def test_config_errors():
     with pytest.raises(ValueError, match="no phase 1"):
         O.get_objective("il_only", 1)
     assert dataclasses.replace(CFG) == CFG and hash(CFG) == hash(get_config("tiny"))
+
+
+def test_hindsight_curriculum_matches_spec():
+    # C = 6, E = 10: k_actions = max(1, floor(6 (e+1) / 10)), k_obs = min(3, that).
+    got = [O.hindsight_curriculum(e, 10, 6) for e in range(10)]
+    assert got == [(1, 1), (1, 1), (1, 1), (2, 2), (3, 3), (3, 3), (4, 3), (4, 3), (5, 3), (6, 3)]
+    assert O.hindsight_curriculum(0, 1, 6) == (6, 3)
+
+
+def test_ema_target_is_a_copy_and_moves_by_tau(setup):
+    _, params = setup
+    target = O.init_target(params)
+    assert set(target) == {"image_encoder", "image_tokenizer", "state_proj"}
+    online = jax.tree_util.tree_map(lambda x: x + 1.0, params)
+    new = O.ema_update(target, online, 0.005)
+    k_old = target["state_proj"]["kernel"]
+    np.testing.assert_allclose(new["state_proj"]["kernel"], k_old + 0.005, rtol=1e-6, atol=1e-6)
+    assert new["state_proj"]["kernel"] is not online["state_proj"]["kernel"]

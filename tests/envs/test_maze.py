@@ -288,6 +288,36 @@ def _around_corner(s, g, c, r):
     return math.sqrt(ds ** 2 - r ** 2) + math.sqrt(dg ** 2 - r ** 2) + r * arc
 
 
+def _dijkstra(free, goal_yx):
+    """Reference: plain Dijkstra on the same 16-neighbour lattice (metres)."""
+    import heapq
+    n = free.shape[0]
+    moves = []
+    for dy in (-2, -1, 0, 1, 2):
+        for dx in (-2, -1, 0, 1, 2):
+            if (dy, dx) == (0, 0) or abs(dy) + abs(dx) == 4 or (abs(dy) == 2 and dx == 0) or (abs(dx) == 2 and dy == 0):
+                continue
+            if abs(dy) == 2 or abs(dx) == 2:  # knight: crosses the two cells beside it
+                sy, sx = (dy // 2, 0) if abs(dy) == 2 else (0, dx // 2)
+                side = [(sy, sx), (dy - sy, dx - sx)]
+            else:  # king: a diagonal needs both orthogonal cells
+                side = [(dy, 0), (0, dx)] if dy and dx else []
+            moves.append((dy, dx, math.hypot(dy, dx) * CFG.fine_size, side))
+    dist = np.full((n, n), np.inf)
+    dist[goal_yx] = 0.0
+    heap = [(0.0, goal_yx)]
+    while heap:
+        d, (y, x) = heapq.heappop(heap)
+        if d > dist[y, x]:
+            continue
+        for dy, dx, c, side in moves:
+            yy, xx = y + dy, x + dx
+            if free[yy, xx] and all(free[y + a, x + b] for a, b in side) and d + c < dist[yy, xx]:
+                dist[yy, xx] = d + c
+                heapq.heappush(heap, (d + c, (yy, xx)))
+    return dist
+
+
 def test_geodesic_distance_on_hand_built_mazes():
     at = lambda f, xy: f[int(xy[1] / CFG.fine_size), int(xy[0] / CFG.fine_size)]
     corridor = hand_scene(CORRIDOR)
@@ -305,6 +335,9 @@ def test_geodesic_distance_on_hand_built_mazes():
     exact = _around_corner((1.55, 1.55), (3.55, 3.55), (3.0, 2.0), R)
     assert exact == pytest.approx(3.350, abs=1e-3)
     assert exact - 0.01 <= at(f, (1.55, 1.55)) <= 1.06 * exact
+    reference = _dijkstra(ell.free, (35, 35))
+    assert np.array_equal(np.isfinite(reference), ell.free)
+    assert np.abs(np.where(ell.free, f - reference, 0.0)).max() < 2e-4
 
     # Open room: at most the 16-neighbour stencil's 2.7% above the straight line.
     room = hand_scene(ROOM)
