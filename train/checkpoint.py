@@ -86,5 +86,7 @@ def load_params(path: str, expected: ModelConfig | None = None) -> tuple[ModelCo
     try:
         params = mgr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))["params"]
     except Exception as e:
-        raise CheckpointError(f"cannot restore parameters from {ckpt_dir}/{step}: {e}") from e
+        msg = str(e)
+        raise CheckpointError(f"cannot restore parameters from {ckpt_dir}/{step} (written by an incompatible "
+                              f"version or config?): {msg[:400]}{' …' if len(msg) > 400 else ''}") from e
     return cfg, params, meta

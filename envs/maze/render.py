@@ -12,7 +12,7 @@ What keeps it fast on a CPU (docs/measurements.md, re-measured in bench/maze_ren
   otherwise XLA fuses it into the pixel loop and recomputes it for every pixel;
 - texels are uint32 0x00BBGGRR, shaded with one integer multiply for all channels;
 - the uint32 frame is fenced again before it is bitcast to bytes, because fusing the
-  gather into the byte conversion evaluates it once per channel (2-3x slower).
+  gather into the byte conversion made the render about 2x slower in a probe.
 Camera: pinhole at config.camera_height, horizontal FOV config.hfov_degrees, square image
 (so the vertical FOV is the same). Yaw 0 looks along +x, and yaw grows counter-clockwise
 (towards +y), so TURN_LEFT adds to it.
