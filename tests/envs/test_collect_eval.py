@@ -85,3 +85,24 @@ def test_report_mean_and_std_over_seeds():
     assert rows[0]["spl"] == pytest.approx(0.375) and rows[-1]["scene"] == "overall"
     md = report.markdown(rows, ("policy", "scene", "difficulty"), ("success", "spl"))
     assert "0.750 ± 0.250" in md
+
+
+def test_cli_outputs_and_errors(tmp_path, capsys):
+    import json
+    import subprocess
+    import sys
+
+    from eval.habitat import main as eval_main
+
+    rows = eval_main(["--scenes", "Convoy", "--episodes", "2", "--seeds", "2", "--difficulties", "easy",
+                      "--json", str(tmp_path / "r.json"), "--markdown", str(tmp_path / "r.md")])
+    assert [r["policy"] for r in rows] == ["expert", "expert", "random", "random"]
+    data = json.load(open(tmp_path / "r.json"))
+    assert data["rows"][0]["episodes"] == 4 and data["greedy"] is True
+    assert "| expert | Convoy | easy |" in open(tmp_path / "r.md").read()
+    for cmd in (["-m", "eval.habitat", "--scenes", "Atlantis", "--episodes", "1"],
+                ["-m", "envs.maze.collect", "--out", str(tmp_path / "x"), "--scenes", "Atlantis"],
+                ["-m", "eval.habitat", "--checkpoint", str(tmp_path / "none")]):
+        res = subprocess.run([sys.executable, *cmd], capture_output=True, text=True)
+        assert res.returncode != 0 and "Traceback" not in res.stderr, res.stderr[-2000:]
+        assert "Atlantis" in res.stderr or "does not exist" in res.stderr
