@@ -182,7 +182,6 @@ def loss_fn(params, batch, rng, *, model: DualMind, obj: Objective, target_obs=N
     state, action, timestep = batch["state"], batch["action"], batch["timestep"]
     step_mask = batch["step_mask"].astype(bool)
     rng_drop, rng_mask = jax.random.split(rng)
-    rngs = {"dropout": rng_drop} if train else None
     det = not train
 
     obs = apply(DualMind.encode_obs, frames, state)

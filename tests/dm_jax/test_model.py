@@ -217,3 +217,17 @@ def test_ema_target_is_a_copy_and_moves_by_tau(setup):
     k_old = target["state_proj"]["kernel"]
     np.testing.assert_allclose(new["state_proj"]["kernel"], k_old + 0.005, rtol=1e-6, atol=1e-6)
     assert new["state_proj"]["kernel"] is not online["state_proj"]["kernel"]
+
+
+def test_param_report_phase_counts():
+    from dm_jax.param_report import param_report
+
+    rep = param_report("paper")
+    c, ph = rep["components"], rep["phases"]
+    assert ph["phase2"]["trainable"] == c["trunk.cross_attention"] + c["prompt_proj"] + c["bc_head"]
+    assert ph["phase2+blocks"]["trainable"] == ph["phase2"]["trainable"] + c["trunk.causal_blocks"]
+    # Phase I trains everything but cross-attention, the prompt projection, the BC head and
+    # the fixed position table.
+    pos = 196 * 768
+    assert ph["phase1"]["trainable"] == rep["total"] - ph["phase2"]["trainable"] - pos
+    assert 150e6 < ph["phase1"]["trainable"] < 151e6 and 51e6 < ph["phase2+blocks"]["trainable"] < 52e6
