@@ -285,44 +285,48 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
 
     history: list[dict] = []
     pending: list[tuple[int, dict]] = []
+    # Appended as steps are logged, so a killed run keeps the history it had.
+    history_file = open(os.path.join(tcfg.workdir, "history.jsonl"), "a")
     last_good = mgr.latest_step()
     it = iter(loader)
     t0, steps_done = time.perf_counter(), 0
     end_step = total_steps if tcfg.stop_after is None else min(total_steps, start_step + tcfg.stop_after)
-    for step in range(start_step, end_step):
-        epoch = step // steps_per_epoch
-        k_act, k_obs = hindsight_curriculum(epoch, curriculum_epochs, cfg.context)
-        batch = shard_batch(mesh, prepare_batch(next(it), obj, cfg, text_table))
-        state, metrics = update(state, batch, jnp.int32(k_act), jnp.int32(k_obs))
-        pending.append((step + 1, metrics))
-        steps_done += 1
-        at_ckpt = (step + 1) % tcfg.ckpt_every == 0 or step + 1 == total_steps
-        if (step + 1) % tcfg.log_every == 0 or at_ckpt or step + 1 == end_step:
-            for s, m in jax.device_get(pending):
-                m = {k: float(v) for k, v in m.items()}
-                if not m.pop("finite"):
-                    raise NonFiniteLoss(
-                        f"loss became non-finite at step {s} (loss={m['loss']}); the run stopped and the "
-                        f"last good checkpoint is {'step ' + str(last_good) if last_good else 'none'} "
-                        f"in {os.path.abspath(tcfg.workdir)}/checkpoints")
-                m.update(step=s, epoch=(s - 1) // steps_per_epoch, lr=float(schedule(s - 1)))
-                history.append(m)
-                for k, v in m.items():
-                    if k != "step":
-                        writer.add_scalar(f"train/{k}", v, s)
-            pending.clear()
-            rate = steps_done / (time.perf_counter() - t0)
-            writer.add_scalar("train/steps_per_s", rate, step + 1)
-            bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", steps_s=f"{rate:.2f}")
-        bar.update(1)
-        if at_ckpt:
-            save(step + 1, state)
-            last_good = step + 1
-    bar.close()
-    writer.close()
-    with open(os.path.join(tcfg.workdir, "history.jsonl"), "a") as f:
-        for h in history:
-            f.write(json.dumps(h) + "\n")
+    try:
+        for step in range(start_step, end_step):
+            epoch = step // steps_per_epoch
+            k_act, k_obs = hindsight_curriculum(epoch, curriculum_epochs, cfg.context)
+            batch = shard_batch(mesh, prepare_batch(next(it), obj, cfg, text_table))
+            state, metrics = update(state, batch, jnp.int32(k_act), jnp.int32(k_obs))
+            pending.append((step + 1, metrics))
+            steps_done += 1
+            at_ckpt = (step + 1) % tcfg.ckpt_every == 0 or step + 1 == total_steps
+            if (step + 1) % tcfg.log_every == 0 or at_ckpt or step + 1 == end_step:
+                for s, m in jax.device_get(pending):
+                    m = {k: float(v) for k, v in m.items()}
+                    if not m.pop("finite"):
+                        raise NonFiniteLoss(
+                            f"loss became non-finite at step {s} (loss={m['loss']}); the run stopped and the "
+                            f"last good checkpoint is {'step ' + str(last_good) if last_good else 'none'} "
+                            f"in {os.path.abspath(tcfg.workdir)}/checkpoints")
+                    m.update(step=s, epoch=(s - 1) // steps_per_epoch, lr=float(schedule(s - 1)))
+                    history.append(m)
+                    history_file.write(json.dumps(m) + "\n")
+                    for k, v in m.items():
+                        if k != "step":
+                            writer.add_scalar(f"train/{k}", v, s)
+                pending.clear()
+                history_file.flush()
+                rate = steps_done / (time.perf_counter() - t0)
+                writer.add_scalar("train/steps_per_s", rate, step + 1)
+                bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", steps_s=f"{rate:.2f}")
+            bar.update(1)
+            if at_ckpt:
+                save(step + 1, state)
+                last_good = step + 1
+    finally:
+        bar.close()
+        writer.close()
+        history_file.close()
     return {"history": history, "last_checkpoint": last_good, "param_counts": counts,
             "total_steps": total_steps, "steps_per_epoch": steps_per_epoch}
 

@@ -175,3 +175,33 @@ def test_cli_help_and_bad_args(tmp_path, dataset):
     res = subprocess.run([sys.executable, "-m", "train.phase1", "--workdir", str(tmp_path / "y"), "--data",
                           str(tmp_path / "missing"), "--steps", "1"], env=env, capture_output=True, text=True, cwd=REPO)
     assert res.returncode != 0 and "missing" in res.stderr and "Traceback" not in res.stderr[-400:]
+
+
+@pytest.mark.slow
+def test_sigkilled_cli_run_resumes_to_the_same_losses(tmp_path, dataset):
+    """A real kill (SIGKILL) mid-run, then `--resume`: the same losses as an unbroken run."""
+    import signal
+    import time
+
+    env = dict(os.environ, PYTHONPATH=REPO)
+    args = ["--data", dataset, "--steps", "40", "--batch-size", "4", "--ckpt-every", "4", "--log-every", "1",
+            "--lr", "1e-3", "--no-progress", "--no-augment"]
+    cmd = lambda wd, *extra: [sys.executable, "-m", "train.phase1", "--workdir", str(wd), *args, *extra]
+    full = subprocess.run(cmd(tmp_path / "full"), env=env, capture_output=True, text=True, cwd=REPO, timeout=600)
+    assert full.returncode == 0, full.stderr[-2000:]
+    proc = subprocess.Popen(cmd(tmp_path / "killed"), env=env, cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    ckpts = tmp_path / "killed" / "checkpoints"
+    deadline = time.time() + 300
+    while time.time() < deadline and not (ckpts.exists() and any(p.name == "8" for p in ckpts.iterdir())):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert (ckpts / "8").exists() and not (ckpts / "40").exists()
+    res = subprocess.run(cmd(tmp_path / "killed", "--resume"), env=env, capture_output=True, text=True, cwd=REPO,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    read = lambda wd: {h["step"]: h["loss"] for h in map(json.loads, open(wd / "history.jsonl"))}
+    a, b = read(tmp_path / "full"), read(tmp_path / "killed")
+    assert max(b) == 40
+    np.testing.assert_allclose([b[s] for s in range(30, 41)], [a[s] for s in range(30, 41)], rtol=1e-5, atol=1e-6)
