@@ -327,6 +327,8 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         bar.close()
         writer.close()
         history_file.close()
+        if hasattr(loader, "close"):  # stops Grain's worker processes
+            loader.close()
     return {"history": history, "last_checkpoint": last_good, "param_counts": counts,
             "total_steps": total_steps, "steps_per_epoch": steps_per_epoch}
 
