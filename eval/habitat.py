@@ -2,6 +2,7 @@
 
     python -m eval.habitat --checkpoint runs/p2 [--scenes Convoy Beach ...] [--episodes 100]
         [--seeds 3] [--sample] [--reference expert random] [--json out.json] [--markdown out.md]
+        [--video episodes.gif --video-episodes 2]
 
 For each seed, scene and difficulty (easy 1.5-3 m, medium 3-5 m, hard 5-10 m geodesic),
 `--episodes` episodes are drawn (a pure function of seed, scene, difficulty and index) and
@@ -25,7 +26,8 @@ from dm_jax.model import DualMind
 from envs.maze import DIFFICULTIES, MazeEnv, NUM_ACTIONS, episode_metrics, expert_action
 from envs.maze.splits import EVAL_SCENES
 from eval import report
-from eval.rollout import expert_policy, model_policy, objective_from_meta, random_policy, run_episodes
+from eval.rollout import (expert_policy, model_policy, objective_from_meta, random_policy, record_episodes,
+                          run_episodes, write_gif)
 
 EVAL_DIFFICULTIES = ("easy", "medium", "hard")
 GROUP = ("policy", "scene", "difficulty")
@@ -64,6 +66,18 @@ def evaluate(env: MazeEnv, policies, *, episodes: int, seeds: int, difficulties=
     return records
 
 
+def write_video(env: MazeEnv, policy, path: str, n: int, difficulty: str) -> None:
+    """The first `n` episodes of seed 0 (scenes in turn) at `difficulty`, as one GIF."""
+    scenes = jnp.arange(n, dtype=jnp.int32) % len(env.names)
+    d = DIFFICULTIES.index(difficulty)
+    keys = jnp.stack([episode_keys(0, env.names[int(s)], d, n)[i] for i, s in enumerate(scenes)])
+    states = jax.jit(jax.vmap(env.reset))(keys, scenes, jnp.full((n,), d, jnp.int32))
+    goals = np.asarray(jax.jit(jax.vmap(env.goal_image))(states))
+    frames, lengths = record_episodes(env, policy, states, jax.random.PRNGKey(0))
+    write_gif(path, frames, goals, lengths)
+    print(f"video of {n} {policy.name} episodes ({int(lengths.max())} steps) -> {path}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", default=None, help="Phase II workdir or step folder (omit: references only)")
@@ -74,6 +88,8 @@ def main(argv=None):
     ap.add_argument("--sample", action="store_true", help="sample from the 4-way softmax (default: greedy)")
     ap.add_argument("--reference", nargs="*", default=["expert", "random"], choices=["expert", "random"])
     ap.add_argument("--batch", type=int, default=512, help="episodes per jitted rollout")
+    ap.add_argument("--video", default=None, help="write a GIF of the first policy's first episodes here")
+    ap.add_argument("--video-episodes", type=int, default=2)
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None)
     args = ap.parse_args(argv)
@@ -101,6 +117,8 @@ def main(argv=None):
     records = evaluate(env, policies, episodes=args.episodes, seeds=args.seeds,
                        difficulties=args.difficulties, batch=args.batch)
     dt = time.perf_counter() - t0
+    if args.video:
+        write_video(env, policies[0], args.video, args.video_episodes, args.difficulties[0])
     rows = report.aggregate(records, GROUP, METRICS)
     title = f"ImageNav (maze): {args.episodes} episodes x {args.seeds} seeds per scene and difficulty"
     print(report.markdown(rows, GROUP, METRICS, title))

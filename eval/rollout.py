@@ -85,3 +85,41 @@ def objective_from_meta(meta: dict) -> Objective:
 
 def describe(meta: dict) -> str:
     return json.dumps({k: meta.get(k) for k in ("preset", "step")} | {"variant": meta["objective"]["variant"]})
+
+
+def record_episodes(env, policy: Policy, states, rng, max_steps: int | None = None):
+    """Frames of a (small) batch of episodes, for a video: uint8 [T, N, H, W, 3] and the
+    number of real steps of each episode. Steps one jitted transition at a time until every
+    episode is done, so only the frames that exist are kept."""
+    import numpy as np
+
+    @jax.jit
+    def step(s, carry, key):
+        actions, carry = policy.step(carry, s, key)
+        return jax.vmap(env.step)(s, actions), carry
+
+    carry = policy.init(states, jax.random.fold_in(rng, 1))
+    frames, lengths = [np.asarray(states.obs)], np.zeros(states.done.shape[0], int)
+    for t in range(max_steps or env.max_steps):
+        if bool(states.done.all()):
+            break
+        lengths += ~np.asarray(states.done)
+        states, carry = step(states, carry, jax.random.fold_in(rng, 100 + t))
+        frames.append(np.asarray(states.obs))
+    return np.stack(frames), lengths
+
+
+def write_gif(path: str, frames, goals, lengths, fps: int = 8) -> None:
+    """One GIF: each row an episode, [observation | goal image]; finished episodes hold
+    their last frame."""
+    import numpy as np
+    from PIL import Image
+
+    rows = []
+    for i in range(frames.shape[1]):
+        ep = frames[: lengths[i] + 1, i]
+        ep = np.concatenate([ep, np.repeat(ep[-1:], frames.shape[0] - len(ep), 0)])
+        rows.append(np.concatenate([ep, np.broadcast_to(goals[i], ep.shape)], axis=2))
+    video = np.concatenate(rows, axis=1)  # [T, N*H, 2W, 3]
+    images = [Image.fromarray(f) for f in video]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)

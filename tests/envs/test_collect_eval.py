@@ -95,7 +95,12 @@ def test_cli_outputs_and_errors(tmp_path, capsys):
     from eval.habitat import main as eval_main
 
     rows = eval_main(["--scenes", "Convoy", "--episodes", "2", "--seeds", "2", "--difficulties", "easy",
-                      "--json", str(tmp_path / "r.json"), "--markdown", str(tmp_path / "r.md")])
+                      "--json", str(tmp_path / "r.json"), "--markdown", str(tmp_path / "r.md"),
+                      "--video", str(tmp_path / "v.gif"), "--video-episodes", "2"])
+    from PIL import Image
+
+    gif = Image.open(tmp_path / "v.gif")
+    assert gif.size == (2 * 224, 2 * 224) and gif.n_frames > 3  # [obs | goal] per episode row
     assert [r["policy"] for r in rows] == ["expert", "expert", "random", "random"]
     data = json.load(open(tmp_path / "r.json"))
     assert data["rows"][0]["episodes"] == 4 and data["greedy"] is True
