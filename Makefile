@@ -2,7 +2,9 @@
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false
+# XLA:CPU runs MJX-style programs ~8x faster with fusion emitters off (measurements.md);
+# a CUDA jaxlib aborts on this CPU-only flag, so it is set only where no NVIDIA GPU is.
+export XLA_FLAGS ?= $(if $(shell command -v nvidia-smi 2>/dev/null),,--xla_cpu_use_fusion_emitters=false)
 
 $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
