@@ -195,9 +195,10 @@ def loss_fn(params, batch, rng, *, model: DualMind, obj: Objective, target_obs=N
 
     terms, metrics = {}, {}
     pair_valid = step_mask[:, :-1] & step_mask[:, 1:]
+    tokens = apply(DualMind.sequence, obs, act, timestep)  # shared by the causal and inverse passes
     need_causal = any(l in obj.losses for l in ("forward", "inverse", "bc"))
     if need_causal:
-        h = trunk(apply(DualMind.sequence, obs, act, timestep), "main", drop_rngs[0])
+        h = trunk(tokens, "main", drop_rngs[0])
     if "bc" in obj.losses:
         terms["bc"], metrics["bc_acc"] = action_ce(apply(DualMind.bc_logits, h), act_tokens, step_mask)
     if "forward" in obj.losses:
@@ -209,7 +210,7 @@ def loss_fn(params, batch, rng, *, model: DualMind, obj: Objective, target_obs=N
         mse = ((pred - tgt) ** 2).mean((-1, -2))
         terms["forward"] = (mse * pair_valid).sum() / jnp.maximum(pair_valid.sum(), 1)
     if "inverse" in obj.losses:
-        h_inv = trunk(apply(DualMind.sequence, obs, act, timestep), "inverse", drop_rngs[1])
+        h_inv = trunk(tokens, "inverse", drop_rngs[1])
         logits = apply(DualMind.inverse_logits, h, h_inv)
         terms["inverse"], metrics["inverse_acc"] = action_ce(logits, act_tokens[:, :-1], pair_valid)
     if "hindsight" in obj.losses:

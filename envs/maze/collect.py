@@ -144,12 +144,14 @@ def collect(out: str, scenes: tuple[str, ...], episodes: int, *, seed: int = 0, 
         padded = tuple(group) + tuple(group[: size - len(group)]) * (size // max(len(group), 1) + 1)
         env = MazeEnv.from_names(padded[:size])
         while any(need[s] for s in group):
-            items = []
-            while len(items) < batch and any(need[s] > sum(1 for x in items if x[0] == s) for s in group):
+            # Round-robin over the group's scenes, up to `batch` episodes still needed.
+            items, queued = [], dict.fromkeys(group, 0)
+            while len(items) < batch and any(need[s] > queued[s] for s in group):
                 for s in group:
-                    if need[s] > sum(1 for x in items if x[0] == s) and len(items) < batch:
+                    if need[s] > queued[s] and len(items) < batch:
                         items.append((s, next_k[s]))
                         next_k[s] += 1
+                        queued[s] += 1
             keys = jnp.stack([episode_key(seed, s, k) for s, k in items])
             scene_ids = jnp.asarray([group.index(s) for s, _ in items], jnp.int32)
             for (s, k), ep in zip(items, collect_wave(env, keys, scene_ids, diff, chunk)):
