@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 from typing import Any, Callable
 
 import jax
@@ -82,9 +81,6 @@ def objective_from_meta(meta: dict) -> Objective:
     d["losses"] = tuple(d["losses"])
     return Objective(**d)
 
-
-def describe(meta: dict) -> str:
-    return json.dumps({k: meta.get(k) for k in ("preset", "step")} | {"variant": meta["objective"]["variant"]})
 
 
 def record_episodes(env, policy: Policy, states, rng, max_steps: int | None = None):
