@@ -1,0 +1,88 @@
+"""The backend-independent half of a Meta-World env: its State and the pure functions that
+turn a physics snapshot into observation, reward and success.
+
+Both backends (native.py: MuJoCo C on CPU threads; mjx_backend.py: MJX on the accelerator)
+produce a `Phys` snapshot after each env step and call `initial_state` / `transition`
+below, jitted and vmapped over envs, so observations, rewards and success are the same
+functions of the same physics on both.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dm_jax.tokenize import pad_state
+
+from .sim import Phys, View
+from .task import MAX_PATH_LENGTH, Task
+
+INFO_KEYS = ("success", "near_object", "grasp_success", "grasp_reward", "in_place_reward",
+             "obj_to_target", "unscaled_reward")
+
+
+@struct.dataclass
+class MetaWorldState:
+    """One Meta-World episode (vmap adds a batch axis to every field).
+
+    obs:        float32 [39], the observation after the last step (clipped as upstream).
+    proprio:    float32 [44], obs zero-padded (the model's state vector, spec 1.3).
+    reward:     float32 [], reward of the last step.
+    done:       bool [], episode over (horizon, or first success when stop_on_success).
+    steps:      int32 [], actions taken.
+    success:    bool [], the last step's info["success"]; ever_success: at any step so far.
+    prev:       float32 [18], the current frame of the last obs (the next obs's stacked frame).
+    consts:     dict of arrays fixed at reset (target_pos, obj_init_pos, init_tcp, ...).
+    info:       dict of float32 [], the last step's info (INFO_KEYS).
+    """
+
+    obs: jax.Array
+    proprio: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    steps: jax.Array
+    success: jax.Array
+    ever_success: jax.Array
+    prev: jax.Array
+    consts: dict
+    info: dict
+
+
+def _zero_info():
+    return {k: jnp.zeros((), jnp.float32) for k in INFO_KEYS}
+
+
+def initial_state(task: Task, phys: Phys, consts: dict, *, goal_observable: bool) -> MetaWorldState:
+    """The state right after reset: both stacked frames are the current one (as
+    SawyerXYZEnv.reset does), not clipped."""
+    v = View(phys, task.index)
+    consts = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), consts)
+    curr = task.curr_obs(v)
+    obs = task.full_obs(curr, curr, task.goal(v, consts), goal_observable, clip=False)
+    return MetaWorldState(obs=obs, proprio=pad_state(obs), reward=jnp.zeros((), jnp.float32),
+                          done=jnp.zeros((), bool), steps=jnp.zeros((), jnp.int32),
+                          success=jnp.zeros((), bool), ever_success=jnp.zeros((), bool),
+                          prev=curr, consts=consts, info=_zero_info())
+
+
+def transition(task: Task, phys: Phys, state: MetaWorldState, action, *, goal_observable: bool,
+               stop_on_success: bool, max_steps: int = MAX_PATH_LENGTH) -> MetaWorldState:
+    """Observation, reward and success after one env step (SawyerXYZEnv.step), given the
+    physics after it. A state that was already done is returned unchanged."""
+    v = View(phys, task.index)
+    curr = task.curr_obs(v)
+    obs = task.full_obs(curr, state.prev, task.goal(v, state.consts), goal_observable, clip=True)
+    action = jnp.asarray(action, jnp.float32)
+    reward, info = task.evaluate(v, state.consts, obs, action)
+    info = {k: jnp.asarray(info.get(k, 0.0), jnp.float32) for k in INFO_KEYS}
+    success = info["success"] > 0
+    steps = state.steps + 1
+    ever = state.ever_success | success
+    done = steps >= max_steps
+    if stop_on_success:
+        done = done | ever
+    new = MetaWorldState(obs=obs, proprio=pad_state(obs), reward=jnp.asarray(reward, jnp.float32),
+                         done=done, steps=steps, success=success, ever_success=ever, prev=curr,
+                         consts=state.consts, info=info)
+    return jax.tree.map(lambda old, nw: jnp.where(state.done, old, nw), state, new)

@@ -1,0 +1,145 @@
+"""The native backend: a batch of one task's envs stepped by the MuJoCo C library on CPU
+threads, with observation, reward and success from the same pure functions as MJX.
+
+    env = NativeEnv("pick-place-v3", num_envs=64)
+    state = env.reset(rand_vecs)                 # float [64, R] task variations
+    state = env.step(state, actions)             # float [64, 4]
+
+The physics state lives in the env's MjData objects (one MjModel copy per env, since a
+reset edits body and site positions); `MetaWorldState` carries everything else, so the
+evaluators and the collector treat this backend and MJX alike. A done env is not
+stepped. Threads split the batch: MuJoCo releases the GIL inside mj_step/mj_forward.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import jax
+import mujoco
+import numpy as np
+
+from . import tasks as task_lib
+from .env import MetaWorldState, initial_state, transition
+from .sim import FRAME_SKIP, MOCAP_QUAT, Index, NativeSim, Phys, load_model, phys_native, touch_forces_native
+from .task import ACTION_DIM, ACTION_SCALE, MAX_PATH_LENGTH
+
+
+class NativeEnv:
+    backend = "native"
+
+    def __init__(self, task_name: str, num_envs: int, *, goal_observable: bool = True,
+                 stop_on_success: bool = True, threads: int | None = None,
+                 max_steps: int = MAX_PATH_LENGTH):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.task = task_lib.make(task_name)
+        self.name = self.task.name
+        base = load_model(self.task.xml_path)
+        self.task.index = Index.from_model(base, self.task.touch_geoms)
+        self.base_model = base
+        self.models = [copy.copy(base) for _ in range(num_envs)]
+        self.datas = [mujoco.MjData(m) for m in self.models]
+        self.num_envs = num_envs
+        self.goal_observable, self.stop_on_success, self.max_steps = goal_observable, stop_on_success, max_steps
+        self.mocap_low, self.mocap_high = self.task.mocap_bounds
+        self.threads = max(1, min(threads or os.cpu_count() or 1, num_envs))
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self._chunks = np.array_split(np.arange(num_envs), self.threads)
+        self._buf = self._alloc(base)
+        task = self.task
+        self._init = jax.jit(jax.vmap(functools.partial(initial_state, task, goal_observable=goal_observable)))
+        self._transition = jax.jit(jax.vmap(functools.partial(
+            transition, task, goal_observable=goal_observable, stop_on_success=stop_on_success,
+            max_steps=max_steps)))
+
+    # --- batch buffers of the physics snapshot ---------------------------------------------
+    def _alloc(self, m) -> dict[str, np.ndarray]:
+        n = self.num_envs
+        shapes = dict(qpos=(m.nq,), qvel=(m.nv,), xpos=(m.nbody, 3), xquat=(m.nbody, 4),
+                      xmat=(m.nbody, 9), site_xpos=(m.nsite, 3), site_xmat=(m.nsite, 9),
+                      geom_xpos=(m.ngeom, 3), geom_xmat=(m.ngeom, 9), mocap_pos=(m.nmocap, 3),
+                      touch=(2, len(self.task.touch_geoms)))
+        return {k: np.zeros((n, *s)) for k, s in shapes.items()}
+
+    def _gather(self, i: int):
+        d, b = self.datas[i], self._buf
+        b["qpos"][i] = d.qpos
+        b["qvel"][i] = d.qvel
+        b["xpos"][i] = d.xpos
+        b["xquat"][i] = d.xquat
+        b["xmat"][i] = d.xmat
+        b["site_xpos"][i] = d.site_xpos
+        b["site_xmat"][i] = d.site_xmat
+        b["geom_xpos"][i] = d.geom_xpos
+        b["geom_xmat"][i] = d.geom_xmat
+        b["mocap_pos"][i] = d.mocap_pos
+        if self.task.touch_geoms:
+            b["touch"][i] = touch_forces_native(self.models[i], d, self.task.index)
+
+    def _phys(self) -> Phys:
+        return Phys(**{k: v.copy() for k, v in self._buf.items()})
+
+    def _map(self, fn):
+        if self._pool is None:
+            for i in range(self.num_envs):
+                fn(i)
+            return
+        def run(chunk):
+            for i in chunk:
+                fn(i)
+        list(self._pool.map(run, self._chunks))
+
+    # --- the env API ---------------------------------------------------------------------
+    def reset(self, rand_vecs) -> MetaWorldState:
+        rand_vecs = np.asarray(rand_vecs, np.float64)
+        expect = (self.num_envs, len(self.task.reset_low))
+        if rand_vecs.shape != expect:
+            raise ValueError(f"{self.name}: rand_vecs must have shape {expect}, got {rand_vecs.shape}")
+        consts = [None] * self.num_envs
+
+        def one(i):
+            m, d = self.models[i], self.datas[i]
+            m.body_pos[:] = self.base_model.body_pos
+            m.site_pos[:] = self.base_model.site_pos
+            mujoco.mj_resetData(m, d)
+            _, consts[i] = self.task.reset(NativeSim(m, d, self.task.index), rand_vecs[i])
+            self._gather(i)
+
+        self._map(one)
+        stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x, np.float64) for x in xs]), *consts)
+        return self._init(self._phys(), stacked)
+
+    def step(self, state: MetaWorldState, actions) -> MetaWorldState:
+        actions = np.asarray(actions, np.float32)
+        if actions.shape != (self.num_envs, ACTION_DIM):
+            raise ValueError(f"{self.name}: actions must have shape {(self.num_envs, ACTION_DIM)}, "
+                             f"got {actions.shape}")
+        done = np.asarray(state.done)
+        low, high = self.mocap_low, self.mocap_high
+
+        def one(i):
+            if done[i]:
+                return
+            m, d, a = self.models[i], self.datas[i], actions[i]
+            # SawyerXYZEnv.set_xyz_action (float32 delta, as upstream computes it)
+            delta = np.clip(a[:3], -1, 1) * ACTION_SCALE
+            pos = d.mocap_pos + delta[None]
+            pos[0] = np.clip(pos[0], low, high)
+            d.mocap_pos[:] = pos
+            d.mocap_quat[:] = MOCAP_QUAT
+            d.ctrl[:] = (a[3], -a[3])
+            mujoco.mj_step(m, d, nstep=FRAME_SKIP)
+            mujoco.mj_forward(m, d)
+            self._gather(i)
+
+        self._map(one)
+        return self._transition(self._phys(), state, actions)
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
