@@ -74,7 +74,8 @@ def transition(task: Task, phys: Phys, state: MetaWorldState, action, *, goal_ob
     curr = task.curr_obs(v)
     obs = task.full_obs(curr, state.prev, task.goal(v, state.consts), goal_observable, clip=True)
     action = jnp.asarray(action, jnp.float32)
-    reward, info = task.evaluate(v, state.consts, obs, action)
+    consts = task.step_consts(v, state.consts, obs, state.steps == 0)
+    reward, info = task.evaluate(v, consts, obs, action)
     info = {k: jnp.asarray(info.get(k, 0.0), jnp.float32) for k in INFO_KEYS}
     success = info["success"] > 0
     steps = state.steps + 1
@@ -84,5 +85,5 @@ def transition(task: Task, phys: Phys, state: MetaWorldState, action, *, goal_ob
         done = done | ever
     new = MetaWorldState(obs=obs, proprio=pad_state(obs), reward=jnp.asarray(reward, jnp.float32),
                          done=done, steps=steps, success=success, ever_success=ever, prev=curr,
-                         consts=state.consts, info=info)
+                         consts=consts, info=info)
     return jax.tree.map(lambda old, nw: jnp.where(state.done, old, nw), state, new)

@@ -7,7 +7,9 @@ tests, expert success rates and the speed baseline.
 
 Task variations for evaluation: seed k of a task is the k-th `rand_vec` that
 `metaworld.MT50(seed=EVAL_BENCHMARK_SEED)` pre-draws for it (`eval_rand_vecs`). Building
-the benchmark runs 2,500 resets (~40 s), so the table is cached under ~/.cache.
+the benchmark runs 2,500 resets (~30-60 s), so the seed-0 table ships with the package
+(mt50_seed0_rand_vecs.npz, 100 KB; a slow test rebuilds it and compares) and other seeds
+are cached under ~/.cache/dualmind_jax.
 """
 
 from __future__ import annotations
@@ -66,8 +68,25 @@ def _cache_path(seed: int) -> str:
     return os.path.join(root, f"metaworld_mt50_seed{seed}_rand_vecs.npz")
 
 
+SHIPPED_TABLE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "mt50_seed0_rand_vecs.npz")
+
+
+def build_rand_vecs(seed: int) -> dict[str, np.ndarray]:
+    """Runs metaworld.MT50(seed) and returns its variations per task (slow)."""
+    import metaworld
+
+    bench = metaworld.MT50(seed=seed)
+    table: dict[str, list] = {}
+    for task in bench.train_tasks:
+        table.setdefault(task.env_name, []).append(pickle.loads(task.data)["rand_vec"])
+    return {k: np.stack(v) for k, v in table.items()}
+
+
 def eval_rand_vecs(seed: int = EVAL_BENCHMARK_SEED) -> dict[str, np.ndarray]:
     """task name -> float64 [50, R]: MT50(seed)'s task variations, in its order."""
+    if seed == EVAL_BENCHMARK_SEED and os.path.exists(SHIPPED_TABLE):
+        with np.load(SHIPPED_TABLE) as z:
+            return {k: z[k] for k in z.files}
     path = _cache_path(seed)
     if os.path.exists(path):
         try:
@@ -75,13 +94,7 @@ def eval_rand_vecs(seed: int = EVAL_BENCHMARK_SEED) -> dict[str, np.ndarray]:
                 return {k: z[k] for k in z.files}
         except (OSError, ValueError, KeyError):
             pass  # a damaged cache is rebuilt below
-    import metaworld
-
-    bench = metaworld.MT50(seed=seed)
-    table: dict[str, list] = {}
-    for task in bench.train_tasks:
-        table.setdefault(task.env_name, []).append(pickle.loads(task.data)["rand_vec"])
-    out = {k: np.stack(v) for k, v in table.items()}
+    out = build_rand_vecs(seed)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp.npz")
     os.close(fd)

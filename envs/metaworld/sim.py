@@ -260,3 +260,10 @@ class NativeSim:
     @property
     def qvel(self):
         return self.data.qvel.copy()
+
+    def write_qpos(self, qpos):
+        """data.qpos = qpos WITHOUT mj_forward (Meta-World's raw `data.joint(j).qpos = v`,
+        e.g. the window resets): the data's positions stay those of the old qpos until the
+        next step or forward."""
+        self.data.qpos[:] = np.asarray(qpos, np.float64)
+        return self

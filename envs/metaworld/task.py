@@ -86,6 +86,11 @@ class Task:
     def goal(self, v: View, c: dict):
         return c["target_pos"]
 
+    def step_consts(self, v: View, c: dict, obs, first_step):
+        """consts for this step's evaluate, kept afterwards: a hook for values upstream fixes
+        lazily at the first step (bin-picking's `_target_to_obj_init`). Default: unchanged."""
+        return c
+
     # --- shared -------------------------------------------------------------------------
     @property
     def xml_path(self) -> str:

@@ -1,0 +1,213 @@
+"""Meta-World expert data: batched scripted-policy episodes into the episode format.
+
+    python -m envs.metaworld.collect --preset tiny --out data/mw-tiny
+    python -m envs.metaworld.collect --preset ML45 --out data/ml45 [--obs state] [--batch 64]
+
+Per task, episodes are drawn in waves of `--batch` envs (one task's native batch) that step
+in lock step until every one has stopped. Each stored step pairs the observation o_t (the
+39-d vector zero-padded to 44, and the 224x224 corner2 frame) with the expert action a_t
+taken from it (spec 5); episodes end at the first success. Failed expert episodes are not
+written but counted, and every episode's return goes into the per-task summary (the expert
+score's reference, spec 6).
+
+Episode k of a task always uses the same variation (variations.episode_key), so an
+interrupted collection resumes from its progress file and writes the same episodes as an
+uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+
+from dm_jax.data import DatasetWriter, Episode, EpisodeDataset
+from dm_jax.tokenize import metaworld_action
+
+from . import registry
+from . import tasks as task_lib
+from .native import NativeEnv
+from .variations import sample_variations
+
+PRESETS = {
+    "tiny": dict(tasks=("reach-v3", "push-v3"), episodes=4),
+    "ML45": dict(tasks=("ML45",), episodes=1000),
+    "ML10": dict(tasks=("ML10",), episodes=1000),
+    "ood10": dict(tasks=("ML45-test",), episodes=10),
+    "ood100": dict(tasks=("ML45-test",), episodes=100),
+    "ood1000": dict(tasks=("ML45-test",), episodes=1000),
+}
+PROGRESS_FILE = "collect_progress.json"
+
+
+def _write_json_atomic(path: str, obj) -> None:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_progress(out: str) -> dict:
+    """Per task: next episode index, successes, failures, returns, steps (resumable)."""
+    path = os.path.join(out, PROGRESS_FILE)
+    if not os.path.exists(path):
+        return {}
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: unreadable progress file ({e}); delete it to recount from the dataset") from e
+
+
+def run_wave(env: NativeEnv, expert, rand_vecs, renderer=None):
+    """One batch of expert episodes to the end. Returns per env: lists of per-step
+    state/action/reward/success (and frames), plus the final success flag and return."""
+    state = env.reset(rand_vecs)
+    n = env.num_envs
+    steps = [dict(state=[], action=[], reward=[], success=[], frames=[]) for _ in range(n)]
+    while not bool(np.all(state.done)):
+        live = ~np.asarray(state.done)
+        obs = np.asarray(state.obs)
+        actions = np.clip(np.asarray(expert(obs)), -1.0, 1.0).astype(np.float32)
+        frames = renderer.render(env) if renderer is not None else None
+        new = env.step(state, actions)
+        reward, success = np.asarray(new.reward), np.asarray(new.success)
+        for i in np.flatnonzero(live):
+            s = steps[i]
+            s["state"].append(obs[i])
+            s["action"].append(actions[i])
+            s["reward"].append(reward[i])
+            s["success"].append(success[i])
+            if frames is not None:
+                s["frames"].append(frames[i])
+        state = new
+    return steps, np.asarray(state.ever_success)
+
+
+def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, obs: str,
+                 progress: dict, writer: DatasetWriter, threads: int | None, written: set,
+                 bar=None) -> dict:
+    """Episodes [next, episodes) of one task. `written`: the (task, k) already in the
+    dataset, which a wave interrupted before its progress update would otherwise repeat."""
+    task_progress = progress.setdefault(name, dict(next=0, successes=0, failures=0, returns=[],
+                                                   steps=0, seconds=0.0))
+    if task_progress["next"] == 0:  # no progress file: continue after what the dataset holds
+        task_progress["next"] = max([k + 1 for t, k in written if t == name], default=0)
+    if task_progress["next"] >= episodes:
+        return task_progress
+    t0 = time.time()
+    renderer = None
+    text = registry.DESCRIPTIONS[name]
+    while task_progress["next"] < episodes:
+        ks = list(range(task_progress["next"], min(episodes, task_progress["next"] + batch)))
+        env = NativeEnv(name, len(ks), threads=threads)
+        if obs == "image":
+            from .render import Renderer
+            renderer = Renderer(env)
+        expert = jax.jit(jax.vmap(env.task.expert))
+        rvs = sample_variations(env.task, seed, ks)
+        steps, ok = run_wave(env, expert, rvs, renderer)
+        for k, rv, s, good in zip(ks, rvs, steps, ok):
+            ret = float(np.sum(s["reward"]))
+            task_progress["returns"].append(ret)
+            task_progress["steps"] += len(s["action"])
+            if not good:
+                task_progress["failures"] += 1
+                continue
+            task_progress["successes"] += 1
+            if (name, k) in written:
+                continue
+            written.add((name, k))
+            writer.append(Episode(
+                task=name, domain="metaworld", state=np.stack(s["state"]),
+                action=metaworld_action(np.stack(s["action"])), reward=np.asarray(s["reward"]),
+                success=np.asarray(s["success"]),
+                frames=np.stack(s["frames"]) if s["frames"] else None,
+                prompt_text=text, seed=k, return_=ret, extra=dict(rand_vec=rv.tolist())))
+        if renderer is not None:
+            renderer.close()
+        env.close()
+        task_progress["next"] = ks[-1] + 1
+        task_progress["seconds"] += time.time() - t0
+        if bar is not None:
+            bar.update(len(ks))
+        t0 = time.time()
+        _write_json_atomic(os.path.join(out, PROGRESS_FILE), progress)
+    return task_progress
+
+
+def summary(progress: dict) -> list[dict]:
+    rows = []
+    for name, p in progress.items():
+        n = p["successes"] + p["failures"]
+        rows.append(dict(task=name, episodes=n, written=p["successes"], steps=p["steps"],
+                         expert_sr=p["successes"] / max(n, 1),
+                         mean_return=float(np.mean(p["returns"])) if p["returns"] else 0.0,
+                         seconds=round(p["seconds"], 2)))
+    return rows
+
+
+def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, obs: str = "image",
+            threads: int | None = None, log=print, progress_bar: bool = True) -> list[dict]:
+    names = registry.resolve(tasks)
+    for n in names:
+        task_lib.make(n)  # unported or unknown tasks fail before any work
+    if obs not in ("image", "state"):
+        raise ValueError(f"obs must be 'image' or 'state', got {obs!r}")
+    from tqdm import tqdm
+
+    os.makedirs(out, exist_ok=True)
+    progress = load_progress(out)
+    with DatasetWriter(out) as writer:
+        written = set()
+        if writer.num_episodes:
+            ds = EpisodeDataset(out)
+            written = {(t, int(k)) for t, k in zip(ds.column("task"), ds.column("seed"))}
+        todo = sum(max(0, episodes - progress.get(n, {}).get("next", 0)) for n in names)
+        with tqdm(total=todo, desc="Meta-World expert episodes", disable=not progress_bar) as bar:
+            for i, name in enumerate(names):
+                p = collect_task(name, out, episodes, seed=seed, batch=batch, obs=obs, progress=progress,
+                                 writer=writer, threads=threads, written=written, bar=bar)
+                n = p["successes"] + p["failures"]
+                log(f"[{i + 1}/{len(names)}] {name}: {n} episodes, {p['successes']} successful, "
+                    f"expert SR {p['successes'] / max(n, 1):.3f}, {p['steps']} steps")
+    rows = summary(progress)
+    _write_json_atomic(os.path.join(out, "collect_summary.json"), rows)
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m envs.metaworld.collect", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
+    ap.add_argument("--tasks", nargs="+", default=None, help="task or set names (overrides the preset's)")
+    ap.add_argument("--episodes", type=int, default=None, help="episodes per task (overrides the preset's)")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--obs", choices=("image", "state"), default="image", help="state: no rendering")
+    ap.add_argument("--batch", type=int, default=32, help="envs stepped together")
+    ap.add_argument("--threads", type=int, default=None, help="physics threads (default: all cores)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    preset = PRESETS[args.preset]
+    try:
+        rows = collect(args.tasks or preset["tasks"], args.out, args.episodes or preset["episodes"],
+                       seed=args.seed, batch=args.batch, obs=args.obs, threads=args.threads)
+    except (ValueError, RuntimeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"{'task':32s} {'episodes':>8s} {'written':>8s} {'steps':>8s} {'expert SR':>9s} {'return':>8s}")
+    for r in rows:
+        print(f"{r['task']:32s} {r['episodes']:8d} {r['written']:8d} {r['steps']:8d} {r['expert_sr']:9.3f} "
+              f"{r['mean_return']:8.1f}")
+    print(f"dataset: {args.out} ({len(EpisodeDataset(args.out))} episodes)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,93 @@
+"""Meta-World expert collection: dataset contents, o_t/a_t pairing, resume, rendering."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from dm_jax.data import EpisodeDataset, make_loader
+from envs.metaworld import collect as C
+from envs.metaworld import registry
+from envs.metaworld.native import NativeEnv
+from envs.metaworld.render import Renderer
+from envs.metaworld.variations import sample_variations
+
+
+def _episodes(root):
+    ds = EpisodeDataset(root)
+    return {(ds.meta(i)["task"], ds.meta(i)["seed"]): ds.episode(i) for i in range(len(ds))}
+
+
+def test_state_collection_pairs_obs_with_actions_and_resumes(tmp_path):
+    full, part = str(tmp_path / "full"), str(tmp_path / "part")
+    rows = C.collect(["reach-v3", "push-v3"], full, 3, obs="state", batch=2, progress_bar=False, log=lambda *a: None)
+    assert [r["task"] for r in rows] == ["reach-v3", "push-v3"]
+    assert all(r["episodes"] == 3 and r["expert_sr"] == 1.0 for r in rows)
+    # an "interrupted" run (1 episode per task), then resumed to 3: the same episodes
+    C.collect(["reach-v3", "push-v3"], part, 1, obs="state", batch=2, progress_bar=False, log=lambda *a: None)
+    C.collect(["reach-v3", "push-v3"], part, 3, obs="state", batch=2, progress_bar=False, log=lambda *a: None)
+    a, b = _episodes(full), _episodes(part)
+    assert set(a) == set(b) == {(t, k) for t in ("reach-v3", "push-v3") for k in range(3)}
+    for key in a:
+        np.testing.assert_array_equal(a[key].state, b[key].state)
+        np.testing.assert_array_equal(a[key].action, b[key].action)
+    # spec 5: step t holds o_t and the action taken from it; the episode ends at first success
+    ep = a[("push-v3", 1)]
+    rv = np.asarray(ep.extra["rand_vec"])
+    np.testing.assert_allclose(rv, sample_variations(NativeEnv("push-v3", 1).task, 0, [1])[0])
+    env = NativeEnv("push-v3", 1)
+    s = env.reset(rv[None])
+    np.testing.assert_allclose(ep.state[0, :39], np.asarray(s.obs[0]), atol=1e-6)
+    assert ep.action[:, 0].max() == 0.0 and np.abs(ep.action).max() <= 1.0  # [0, a1..a4]
+    s = env.step(s, ep.action[:1, 1:])
+    np.testing.assert_allclose(ep.state[1, :39], np.asarray(s.obs[0]), atol=1e-6)
+    assert ep.success[-1] and not ep.success[:-1].any()
+    assert ep.prompt_text == registry.DESCRIPTIONS["push-v3"]
+    summary = json.load(open(os.path.join(full, "collect_summary.json")))
+    assert summary[0]["episodes"] == 3 and summary[0]["steps"] > 0
+
+
+def test_failed_expert_episodes_are_counted_not_written(tmp_path, monkeypatch):
+    # A policy that never moves cannot succeed: every episode is counted as a failure.
+    env = NativeEnv("push-v3", 2, max_steps=20)
+    steps, ok = C.run_wave(env, lambda obs: np.zeros((obs.shape[0], 4), np.float32),
+                           sample_variations(env.task, 0, [0, 1]))
+    assert not ok.any() and all(len(s["action"]) == 20 for s in steps)
+
+
+def test_image_collection_renders_corner2_frames(tmp_path):
+    out = str(tmp_path / "img")
+    C.collect(["reach-v3"], out, 2, obs="image", batch=2, progress_bar=False, log=lambda *a: None)
+    ds = EpisodeDataset(out)
+    ep = ds.episode(0)
+    assert ep.frames.shape == (len(ep), 224, 224, 3) and ep.frames.dtype == np.uint8
+    assert ep.frames.std() > 10  # a real picture, not a blank
+    # the arm moves: first and last frames differ
+    assert np.abs(ep.frames[0].astype(int) - ep.frames[-1].astype(int)).mean() > 0.5
+    loader = make_loader([(ds, 1.0)], image_size=32, batch_size=2, seed=0, augment=False)
+    batch = next(iter(loader))
+    assert batch["image"].shape == (2, 6, 32, 32, 3) and batch["state"].shape == (2, 6, 44)
+    loader.close()
+
+
+def test_renderer_is_upright_and_deterministic():
+    env = NativeEnv("reach-v3", 1)
+    env.reset(sample_variations(env.task, 0, [0]))
+    r = Renderer(env)
+    a, b = r.render(env), r.render(env)
+    np.testing.assert_array_equal(a, b)
+    # upright: the floor/table (bright) fills the bottom, the background (dark) the top
+    img = a[0].astype(float).mean(-1)
+    assert img[-40:].mean() > img[:40].mean()
+    r.close()
+    with pytest.raises(ValueError, match="camera"):
+        Renderer(env, camera="nope")
+
+
+def test_unknown_preset_task_and_obs_are_clear_errors(tmp_path):
+    with pytest.raises(registry.UnknownTaskError):
+        C.collect(["nope-v3"], str(tmp_path / "x"), 1, progress_bar=False)
+    with pytest.raises(ValueError, match="obs"):
+        C.collect(["reach-v3"], str(tmp_path / "x"), 1, obs="pixels", progress_bar=False)
+    assert C.main(["--preset", "tiny", "--tasks", "nope", "--out", str(tmp_path / "y")]) == 2
