@@ -28,6 +28,25 @@ from .sim import FRAME_SKIP, MOCAP_QUAT, Index, NativeSim, Phys, load_model, phy
 from .task import ACTION_DIM, ACTION_SCALE, MAX_PATH_LENGTH
 
 
+@functools.lru_cache(maxsize=None)
+def _loaded(task_name: str):
+    """The task object and its model, shared by every env of the task (so the jitted
+    functions below, which close over the task, compile once per task and batch size)."""
+    task = task_lib.make(task_name)
+    base = load_model(task.xml_path)
+    task.index = Index.from_model(base, task.touch_geoms)
+    return task, base
+
+
+@functools.lru_cache(maxsize=None)
+def _jitted(task_name: str, goal_observable: bool, stop_on_success: bool, max_steps: int):
+    task, _ = _loaded(task_name)
+    init = jax.jit(jax.vmap(functools.partial(initial_state, task, goal_observable=goal_observable)))
+    step = jax.jit(jax.vmap(functools.partial(transition, task, goal_observable=goal_observable,
+                                              stop_on_success=stop_on_success, max_steps=max_steps)))
+    return init, step
+
+
 class NativeEnv:
     backend = "native"
 
@@ -36,10 +55,9 @@ class NativeEnv:
                  max_steps: int = MAX_PATH_LENGTH):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        self.task = task_lib.make(task_name)
-        self.name = self.task.name
-        base = load_model(self.task.xml_path)
-        self.task.index = Index.from_model(base, self.task.touch_geoms)
+        name = task_lib.make(task_name).name  # unknown / unported names: a clear error
+        self.task, base = _loaded(name)
+        self.name = name
         self.base_model = base
         self.models = [copy.copy(base) for _ in range(num_envs)]
         self.datas = [mujoco.MjData(m) for m in self.models]
@@ -50,11 +68,7 @@ class NativeEnv:
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         self._chunks = np.array_split(np.arange(num_envs), self.threads)
         self._buf = self._alloc(base)
-        task = self.task
-        self._init = jax.jit(jax.vmap(functools.partial(initial_state, task, goal_observable=goal_observable)))
-        self._transition = jax.jit(jax.vmap(functools.partial(
-            transition, task, goal_observable=goal_observable, stop_on_success=stop_on_success,
-            max_steps=max_steps)))
+        self._init, self._transition = _jitted(name, goal_observable, stop_on_success, max_steps)
 
     # --- batch buffers of the physics snapshot ---------------------------------------------
     def _alloc(self, m) -> dict[str, np.ndarray]:

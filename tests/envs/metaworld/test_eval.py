@@ -1,0 +1,47 @@
+"""eval.metaworld: the expert score, reference policies, the CLI and its errors."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from eval import metaworld as E
+
+
+def test_expert_return_is_the_best_window_mean():
+    r = [1.0, 5.0, 3.0, 9.0, 0.0]
+    assert E.expert_return(r, 2) == pytest.approx(6.0)      # (3 + 9) / 2
+    assert E.expert_return(r, 3) == pytest.approx(17 / 3)   # (5 + 3 + 9) / 3
+    assert E.expert_return(r, 100) == pytest.approx(3.6)    # fewer than W: the mean of all
+    assert E.expert_return(r, 1) == 9.0
+    with pytest.raises(ValueError):
+        E.expert_return([], 5)
+    assert E.expert_score(50.0, 100.0) == 0.5 and math.isnan(E.expert_score(1.0, 0.0))
+
+
+def test_reference_policies_batched_over_seeds():
+    rows = E.evaluate(["reach-v3"], [E.expert_policy(), E.random_policy()], range(3), log=lambda *a: None)
+    by = {r["policy"]: r for r in rows}
+    assert by["expert"]["sr"] == 1.0 and by["expert"]["expert_score"] == pytest.approx(1.0)
+    assert by["random"]["sr"] == 0.0
+    lengths = by["expert"]["per_seed"]["length"]
+    assert all(0 < n < 500 for n in lengths)          # stopped at the first success
+    assert by["random"]["per_seed"]["length"] == [500] * 3
+    # seeds are upstream's variations: the same seed gives the same episode
+    again = E.evaluate(["reach-v3"], [E.expert_policy()], [2], log=lambda *a: None)
+    assert again[0]["per_seed"]["ret"][0] == pytest.approx(by["expert"]["per_seed"]["ret"][2], rel=1e-6)
+
+
+def test_cli_writes_tables_and_rejects_bad_input(tmp_path, capsys):
+    js, md = tmp_path / "r.json", tmp_path / "r.md"
+    assert E.main(["--reference", "expert", "--tasks", "push", "--seeds", "2", "--json", str(js),
+                   "--markdown", str(md)]) == 0
+    out = json.loads(js.read_text())
+    assert out["rows"][0]["task"] == "push-v3" and out["means"]["expert"]["sr"] == 1.0
+    assert "| push-v3 |" in md.read_text()
+    assert E.main(["--reference", "expert", "--tasks", "psh"]) == 2
+    assert "unknown Meta-World task" in capsys.readouterr().err
+    assert E.main(["--reference", "expert", "--tasks", "push", "--seeds", "51"]) == 2
+    assert E.main(["--tasks", "push"]) == 2  # nothing to evaluate
+    assert E.main(["--reference", "expert", "--tasks", "push", "--expert-data", str(tmp_path)]) == 2
