@@ -8,6 +8,7 @@ blocks with qkv bias, and no final LayerNorm. Parameter names mirror timm/MultiM
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import flax.linen as nn
@@ -46,6 +47,16 @@ def normalize_frames(frames: jax.Array) -> jax.Array:
     return (x - IMAGENET_MEAN) / IMAGENET_STD
 
 
+def attention_implementation():
+    """jax.nn.dot_product_attention's backend for the encoder: DM_JAX_ATTENTION=cudnn asks
+    for cuDNN's fused (flash) attention on NVIDIA GPUs (bf16 only); unset, XLA chooses.
+    Read at trace time, so a benchmark can compare both in one process."""
+    impl = os.environ.get("DM_JAX_ATTENTION") or None
+    if impl not in (None, "xla", "cudnn"):
+        raise ValueError(f"DM_JAX_ATTENTION must be xla or cudnn, got {impl!r}")
+    return impl
+
+
 class ViTAttention(nn.Module):
     width: int
     heads: int
@@ -57,7 +68,8 @@ class ViTAttention(nn.Module):
         hd = self.width // self.heads
         qkv = nn.Dense(3 * self.width, dtype=self.dtype, name="qkv")(x)
         q, k, v = jnp.split(qkv.reshape(b, n, 3, self.heads, hd), 3, axis=2)
-        out = jax.nn.dot_product_attention(q[:, :, 0], k[:, :, 0], v[:, :, 0])
+        out = jax.nn.dot_product_attention(q[:, :, 0], k[:, :, 0], v[:, :, 0],
+                                           implementation=attention_implementation())
         return nn.Dense(self.width, dtype=self.dtype, name="proj")(out.reshape(b, n, self.width))
 
 
@@ -78,6 +90,28 @@ class ViTBlock(nn.Module):
         return x + nn.Dense(self.width, dtype=self.dtype, name="fc2")(h)
 
 
+class PatchEmbed(nn.Module):
+    """The stride-p p x p convolution of ViT's patch embedding, computed as one matmul over
+    flattened patches (the same parameters as nn.Conv: kernel [p, p, 3, width], bias): XLA
+    runs a 3-channel strided convolution far below matmul speed on GPUs.
+    [N, S, S, 3] -> [N, (S/p)^2, width]."""
+
+    width: int
+    patch: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        p = self.patch
+        n, s, _, c = x.shape
+        g = s // p
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (p, p, c, self.width))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.width,))
+        patches = x.reshape(n, g, p, g, p, c).transpose(0, 1, 3, 2, 4, 5).reshape(n, g * g, p * p * c)
+        out = patches @ kernel.reshape(p * p * c, self.width).astype(self.dtype)
+        return out + bias.astype(self.dtype)
+
+
 class ViTEncoder(nn.Module):
     """uint8 frames [N, S, S, 3] -> tokens [N, num_patches + 1, width] (global token last)."""
 
@@ -91,10 +125,8 @@ class ViTEncoder(nn.Module):
             raise ValueError(
                 f"encoder expects frames [..., {cfg.image_size}, {cfg.image_size}, 3], got {frames.shape}")
         x = normalize_frames(frames).astype(self.dtype)
-        p = cfg.patch_size
-        x = nn.Conv(cfg.width, (p, p), strides=(p, p), padding="VALID", dtype=self.dtype, name="patch_embed")(x)
+        x = PatchEmbed(cfg.width, cfg.patch_size, self.dtype, name="patch_embed")(x)
         n = x.shape[0]
-        x = x.reshape(n, cfg.num_patches, cfg.width)
         # A parameter only so that converted checkpoints can bring their own (MultiMAE's
         # buffer, timm's learned table); initialised to the fixed sin-cos code and always
         # frozen (objectives.trainable_labels), as spec 1.1's fixed embedding.
