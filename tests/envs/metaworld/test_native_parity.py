@@ -29,3 +29,18 @@ def test_native_matches_metaworld(name, variations):
     for k, d in r["info"].items():
         assert d < 1e-3, (k, r)
     assert r["expert_action"] < 1e-4, r
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,seeds", [("peg-insert-side-v3", [8, 9]), ("soccer-v3", [0, 1]), ("box-close-v3", [2, 3])])
+def test_expert_outcomes_match_metaworld(name, seeds):
+    """Whole episodes (to the first success or 500 steps): our jnp expert in our env
+    succeeds exactly where metaworld's policy in metaworld's env does (these seeds include
+    one upstream failure each)."""
+    from bench.metaworld_expert import ours_success, upstream_success
+    from envs.metaworld.variations import eval_variations
+
+    ours, _ = ours_success(name, seeds, "native")
+    up, _ = upstream_success(name, eval_variations(name, seeds))
+    assert ours == up
+    assert not all(up)  # the case is meaningful: a failure is reproduced too
