@@ -48,61 +48,84 @@ def expert_score(agent_return: float, reference: float) -> float:
 
 @dataclasses.dataclass(frozen=True)
 class HostPolicy:
-    """A batched policy driven from the host loop: init(task_name, n) -> carry;
-    act(carry, state, frames, rng) -> (actions float32 [n, 4], carry)."""
+    """A batched policy driven from the host loop over envs of several tasks at once.
+
+    init(task_of_env: list[str]) -> carry;
+    act(carry, obs: dict(obs [N,39], proprio [N,44], steps [N]), frames [N,H,W,3] or None,
+        rng) -> (actions float32 [N, 4], carry).
+    """
 
     name: str
-    init: Callable[[str, int], Any]
-    act: Callable[[Any, Any, Any, jax.Array], tuple[np.ndarray, Any]]
+    init: Callable[[list], Any]
+    act: Callable[[Any, dict, Any, jax.Array], tuple[np.ndarray, Any]]
     needs_frames: bool = False
 
 
+def _task_slices(task_of_env):
+    """[(task, slice)] of consecutive runs of the same task."""
+    out, start = [], 0
+    for i in range(1, len(task_of_env) + 1):
+        if i == len(task_of_env) or task_of_env[i] != task_of_env[start]:
+            out.append((task_of_env[start], slice(start, i)))
+            start = i
+    return out
+
+
 def expert_policy() -> HostPolicy:
-    def init(name, n):
+    """The scripted experts (each task's jnp expert on its own envs' observations)."""
+    def init(task_of_env):
         from envs.metaworld import tasks
 
-        return jax.jit(jax.vmap(tasks.make(name).expert))
+        return [(sl, jax.jit(jax.vmap(tasks.make(name).expert))) for name, sl in _task_slices(task_of_env)]
 
-    def act(fn, state, frames, rng):
-        return np.clip(np.asarray(fn(state.obs)), -1, 1).astype(np.float32), fn
+    def act(parts, obs, frames, rng):
+        out = np.zeros((obs["obs"].shape[0], 4), np.float32)
+        for sl, fn in parts:
+            out[sl] = np.asarray(fn(obs["obs"][sl]))
+        return np.clip(out, -1, 1), parts
 
     return HostPolicy("expert", init, act)
 
 
 def random_policy() -> HostPolicy:
-    def act(carry, state, frames, rng):
-        return np.asarray(jax.random.uniform(rng, (state.obs.shape[0], 4), minval=-1.0, maxval=1.0)), carry
+    def act(carry, obs, frames, rng):
+        return np.asarray(jax.random.uniform(rng, (obs["obs"].shape[0], 4), minval=-1.0, maxval=1.0)), carry
 
-    return HostPolicy("random", lambda name, n: None, act)
+    return HostPolicy("random", lambda task_of_env: None, act)
 
 
 def model_policy(model, params, obj, text_prompt: Callable[[str], tuple[np.ndarray, np.ndarray]] | None,
                  *, greedy: bool = True) -> HostPolicy:
-    """The trained model through dm_jax.policy.act; `text_prompt(task)` -> (features [L, d],
-    mask [L]) of the task's description (the checkpoint's frozen text encoder)."""
+    """The trained model through dm_jax.policy.act, one batch over every env of every task;
+    `text_prompt(task)` -> (features [L, d], mask [L]) of the task's description (the
+    checkpoint's frozen text encoder)."""
     from dm_jax import policy as policy_lib
 
     act_fn = policy_lib.make_act(model, obj, domain="metaworld", greedy=greedy)
     uses_images = model.cfg.uses_images
 
-    def init(name, n):
+    def init(task_of_env):
         from envs.metaworld.registry import DESCRIPTIONS
 
+        n = len(task_of_env)
         ctx = policy_lib.init_context(model, n)
         prompt = None
         if obj.uses_prompt:
-            feats, mask = text_prompt(DESCRIPTIONS[name])
-            batch = {"prompt_features": jnp.broadcast_to(feats, (n,) + feats.shape),
-                     "prompt_mask": jnp.broadcast_to(mask, (n,) + mask.shape)}
-            prompt = policy_lib.make_prompt(model, params, batch)
+            per_task = {t: text_prompt(DESCRIPTIONS[t]) for t in dict.fromkeys(task_of_env)}
+            length = max(f.shape[0] for f, _ in per_task.values())
+            pad = lambda x: np.pad(np.asarray(x), [(0, length - x.shape[0])] + [(0, 0)] * (x.ndim - 1))
+            feats = np.stack([pad(per_task[t][0]) for t in task_of_env])
+            mask = np.stack([pad(per_task[t][1]) for t in task_of_env])
+            prompt = policy_lib.make_prompt(model, params, {"prompt_features": jnp.asarray(feats),
+                                                            "prompt_mask": jnp.asarray(mask)})
         return ctx, prompt
 
-    def act(carry, state, frames, rng):
+    def act(carry, obs, frames, rng):
         ctx, prompt = carry
-        obs = dict(state=state.proprio, timestep=state.steps)
+        inputs = dict(state=obs["proprio"], timestep=obs["steps"])
         if uses_images:
-            obs["image"] = frames
-        a, _, ctx = act_fn(params, ctx, obs, prompt, rng)
+            inputs["image"] = frames
+        a, _, ctx = act_fn(params, ctx, inputs, prompt, rng)
         return np.asarray(a, np.float32), (ctx, prompt)
 
     return HostPolicy("model", init, act, needs_frames=uses_images)
@@ -120,39 +143,54 @@ def make_env(name: str, n: int, backend: str):
     raise ValueError(f"unknown backend {backend!r}; valid: native, mjx")
 
 
-def run_task(name: str, policy: HostPolicy, seeds, *, backend: str = "native", rng=None,
-             video: bool = False) -> dict:
-    """One episode per seed, batched. Returns per-seed success/return/length (and frames)."""
+def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=None,
+              video: bool = False) -> dict[str, dict]:
+    """One episode per (task, seed), every task's seeds in one env batch and all of them
+    stepped together, so the policy runs once per step over every env. Returns per task
+    the per-seed success / return / length (and, with video, frames [T, n, H, W, 3])."""
     from envs.metaworld.variations import eval_variations
 
-    seeds = list(seeds)
-    env = make_env(name, len(seeds), backend)
-    renderer = None
+    names, seeds = list(names), list(seeds)
+    envs = [make_env(name, len(seeds), backend) for name in names]
+    renderers = None
     if policy.needs_frames or video:
         from envs.metaworld.render import Renderer
 
-        renderer = Renderer(env)
+        renderers = [Renderer(env) for env in envs]
     rng = jax.random.PRNGKey(0) if rng is None else rng
-    state = env.reset(eval_variations(name, seeds))
-    carry = policy.init(name, len(seeds))
-    returns = np.zeros(len(seeds))
+    states = [env.reset(eval_variations(name, seeds)) for name, env in zip(names, envs)]
+    task_of_env = [name for name in names for _ in seeds]
+    carry = policy.init(task_of_env)
+    n = len(seeds)
+    returns = np.zeros((len(names), n))
     recorded = []
     t = 0
-    while not bool(np.all(state.done)):
-        frames = renderer.render(env) if renderer is not None else None
+    while not all(bool(np.all(s.done)) for s in states):
+        obs = {k: np.concatenate([np.asarray(getattr(s, k)) for s in states]) for k in ("obs", "proprio", "steps")}
+        frames = np.concatenate([r.render(e) for r, e in zip(renderers, envs)]) if renderers else None
         if video:
             recorded.append(frames)
-        actions, carry = policy.act(carry, state, frames, jax.random.fold_in(rng, t))
-        new = env.step(state, actions)
-        returns += np.where(np.asarray(state.done), 0.0, np.asarray(new.reward))
-        state, t = new, t + 1
-    if renderer is not None:
-        renderer.close()
-    out = dict(success=np.asarray(state.ever_success).astype(float), ret=returns,
-               length=np.asarray(state.steps))
-    if video:
-        out["frames"] = np.stack(recorded), np.asarray(state.steps)
+        actions, carry = policy.act(carry, obs, frames, jax.random.fold_in(rng, t))
+        for i, (env, s) in enumerate(zip(envs, states)):
+            if bool(np.all(s.done)):
+                continue
+            new = env.step(s, actions[i * n:(i + 1) * n])
+            returns[i] += np.where(np.asarray(s.done), 0.0, np.asarray(new.reward))
+            states[i] = new
+        t += 1
+    for r in renderers or ():
+        r.close()
+    out = {}
+    for i, (name, s) in enumerate(zip(names, states)):
+        out[name] = dict(success=np.asarray(s.ever_success).astype(float), ret=returns[i],
+                         length=np.asarray(s.steps))
+        if video:
+            out[name]["frames"] = np.stack([f[i * n:(i + 1) * n] for f in recorded])
     return out
+
+
+def run_task(name: str, policy: HostPolicy, seeds, **kw) -> dict:
+    return run_tasks([name], policy, seeds, **kw)[name]
 
 
 def expert_returns_from_data(path: str) -> dict[str, list[float]]:
@@ -167,28 +205,32 @@ def expert_returns_from_data(path: str) -> dict[str, list[float]]:
 
 
 def evaluate(tasks, policies: list[HostPolicy], seeds, *, backend="native", window=DEFAULT_WINDOW,
-             expert_data: dict | None = None, log=print) -> list[dict]:
-    """Rows (task, policy, sr, return, expert_score, episodes) for every task and policy."""
+             expert_data: dict | None = None, tasks_per_batch: int | None = None, log=print) -> list[dict]:
+    """Rows (task, policy, sr, ret, expert_score, ...) for every task and policy. Tasks run
+    `tasks_per_batch` at a time (default: all at once)."""
+    tasks, seeds = list(tasks), list(seeds)
+    k = tasks_per_batch or len(tasks)
+    results: dict[str, dict] = {p.name: {} for p in policies}
+    need_expert = "expert" not in results and not (expert_data and all(expert_data.get(t) for t in tasks))
+    runs = list(policies) + ([expert_policy()] if need_expert else [])
+    for p in runs:
+        results.setdefault(p.name, {})
+        for i in range(0, len(tasks), k):
+            results[p.name].update(run_tasks(tasks[i:i + k], p, seeds, backend=backend))
+        log(f"{p.name}: mean SR {np.mean([results[p.name][t]['success'].mean() for t in tasks]):.3f}")
     rows = []
-    fresh_expert = {}
     for name in tasks:
-        results = {}
-        for p in policies:
-            results[p.name] = run_task(name, p, seeds, backend=backend)
-        if expert_data is not None and name in expert_data and expert_data[name]:
+        if expert_data and expert_data.get(name):
             ref = expert_return(expert_data[name], window)
         else:
-            if "expert" not in results:
-                results["expert"] = fresh_expert[name] = run_task(name, expert_policy(), seeds, backend=backend)
-            ref = expert_return(results["expert"]["ret"], window)
+            ref = expert_return(results["expert"][name]["ret"], window)
         for p in policies:
-            r = results[p.name]
+            r = results[p.name][name]
             rows.append(dict(task=name, policy=p.name, sr=float(r["success"].mean()),
                              ret=float(r["ret"].mean()), expert_score=expert_score(float(r["ret"].mean()), ref),
                              expert_return=ref, episodes=len(seeds),
                              per_seed=dict(success=r["success"].tolist(), ret=r["ret"].tolist(),
                                            length=r["length"].tolist())))
-        log(" ".join(f"{name} {p.name}: SR {rows[-len(policies) + i]['sr']:.2f}" for i, p in enumerate(policies)))
     return rows
 
 
@@ -236,6 +278,8 @@ def main(argv=None) -> int:
     ap.add_argument("--expert-data", default=None, metavar="DIR",
                     help="a collected dataset whose expert returns define the expert score")
     ap.add_argument("--sample", action="store_true", help="sample actions instead of greedy decoding")
+    ap.add_argument("--tasks-per-batch", type=int, default=None,
+                    help="tasks stepped together (default: all; fewer bounds memory)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None)
     ap.add_argument("--video", default=None, help="write a GIF of the first policy's episodes of the first task")
@@ -267,7 +311,7 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     rows = evaluate(names, policies, range(args.seeds), backend=args.backend, window=args.window,
-                    expert_data=expert_data)
+                    expert_data=expert_data, tasks_per_batch=args.tasks_per_batch)
     dt = time.perf_counter() - t0
     title = (f"Meta-World: {len(names)} tasks x {args.seeds} seeds, {args.backend} backend, "
              f"expert window W={args.window}")
@@ -323,7 +367,7 @@ def _write_video(path: str, name: str, policy: HostPolicy, n: int, backend: str)
     from PIL import Image
 
     r = run_task(name, policy, range(n), backend=backend, video=True)
-    frames, lengths = r["frames"]  # [T, n, H, W, 3]
+    frames = r["frames"]  # [T, n, H, W, 3]
     row = np.concatenate([frames[:, i] for i in range(frames.shape[1])], axis=2)
     images = [Image.fromarray(f) for f in row]
     images[0].save(path, save_all=True, append_images=images[1:], duration=50, loop=0)

@@ -5,8 +5,8 @@ threads, with observation, reward and success from the same pure functions as MJ
     state = env.reset(rand_vecs)                 # float [64, R] task variations
     state = env.step(state, actions)             # float [64, 4]
 
-The physics state lives in the env's MjData objects (one MjModel copy per env, since a
-reset edits body and site positions); `MetaWorldState` carries everything else, so the
+The physics state lives in the env's MjData objects (one MjModel per thread; the body and
+site positions a reset edits are kept per env); `MetaWorldState` carries everything else, so the
 evaluators and the collector treat this backend and MJX alike. A done env is not
 stepped. Threads split the batch: MuJoCo releases the GIL inside mj_step/mj_forward.
 """
@@ -59,14 +59,22 @@ class NativeEnv:
         self.task, base = _loaded(name)
         self.name = name
         self.base_model = base
-        self.models = [copy.copy(base) for _ in range(num_envs)]
-        self.datas = [mujoco.MjData(m) for m in self.models]
         self.num_envs = num_envs
         self.goal_observable, self.stop_on_success, self.max_steps = goal_observable, stop_on_success, max_steps
         self.mocap_low, self.mocap_high = self.task.mocap_bounds
         self.threads = max(1, min(threads or os.cpu_count() or 1, num_envs))
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         self._chunks = np.array_split(np.arange(num_envs), self.threads)
+        # One MjModel per thread (a model is ~20 MB with its meshes), not per env: the only
+        # fields a reset edits are body_pos and site_pos, kept per env and written into the
+        # thread's model before each env's physics.
+        self._thread_models = [copy.copy(base) for _ in range(self.threads)]
+        self._model_of = np.zeros(num_envs, int)
+        for t, chunk in enumerate(self._chunks):
+            self._model_of[chunk] = t
+        self._body_pos = np.repeat(base.body_pos[None], num_envs, 0)
+        self._site_pos = np.repeat(base.site_pos[None], num_envs, 0)
+        self.datas = [mujoco.MjData(base) for _ in range(num_envs)]
         self._buf = self._alloc(base)
         self._init, self._transition = _jitted(name, goal_observable, stop_on_success, max_steps)
 
@@ -92,7 +100,14 @@ class NativeEnv:
         b["geom_xmat"][i] = d.geom_xmat
         b["mocap_pos"][i] = d.mocap_pos
         if self.task.touch_geoms:
-            b["touch"][i] = touch_forces_native(self.models[i], d, self.task.index)
+            b["touch"][i] = touch_forces_native(None, d, self.task.index)
+
+    def model(self, i: int) -> mujoco.MjModel:
+        """Env i's model: its thread's MjModel with env i's body and site positions."""
+        m = self._thread_models[self._model_of[i]]
+        m.body_pos[:] = self._body_pos[i]
+        m.site_pos[:] = self._site_pos[i]
+        return m
 
     def _phys(self) -> Phys:
         return Phys(**{k: v.copy() for k, v in self._buf.items()})
@@ -116,11 +131,13 @@ class NativeEnv:
         consts = [None] * self.num_envs
 
         def one(i):
-            m, d = self.models[i], self.datas[i]
-            m.body_pos[:] = self.base_model.body_pos
-            m.site_pos[:] = self.base_model.site_pos
+            self._body_pos[i] = self.base_model.body_pos
+            self._site_pos[i] = self.base_model.site_pos
+            m, d = self.model(i), self.datas[i]
             mujoco.mj_resetData(m, d)
             _, consts[i] = self.task.reset(NativeSim(m, d, self.task.index), rand_vecs[i])
+            self._body_pos[i] = m.body_pos
+            self._site_pos[i] = m.site_pos
             self._gather(i)
 
         self._map(one)
@@ -138,7 +155,7 @@ class NativeEnv:
         def one(i):
             if done[i]:
                 return
-            m, d, a = self.models[i], self.datas[i], actions[i]
+            m, d, a = self.model(i), self.datas[i], actions[i]
             # SawyerXYZEnv.set_xyz_action (float32 delta, as upstream computes it)
             delta = np.clip(a[:3], -1, 1) * ACTION_SCALE
             pos = d.mocap_pos + delta[None]

@@ -44,3 +44,25 @@ def test_expert_outcomes_match_metaworld(name, seeds):
     up, _ = upstream_success(name, eval_variations(name, seeds))
     assert ours == up
     assert not all(up)  # the case is meaningful: a failure is reproduced too
+
+
+@pytest.mark.parametrize("name", ["button-press-v3", "door-open-v3"])  # resets that move fixtures
+def test_threads_and_batching_do_not_change_episodes(name, variations):
+    """A batch stepped on 2 threads (models shared per thread, per-env body/site positions
+    swapped in) gives the same episodes as each env alone: identical physics and obs (the
+    reward may differ in the last float32 bit: XLA vectorises batch 4 and batch 1 apart)."""
+    import jax
+
+    rvs = variations[name][:4]
+    batch = NativeEnv(name, 4, threads=2, stop_on_success=False)
+    expert = jax.jit(jax.vmap(batch.task.expert))
+    s = batch.reset(rvs)
+    singles = [NativeEnv(name, 1, threads=1, stop_on_success=False) for _ in range(4)]
+    ss = [e.reset(rv[None]) for e, rv in zip(singles, rvs)]
+    for _ in range(30):
+        a = np.asarray(expert(s.obs))
+        s = batch.step(s, a)
+        ss = [e.step(x, a[i:i + 1]) for i, (e, x) in enumerate(zip(singles, ss))]
+    for i in range(4):
+        np.testing.assert_array_equal(np.asarray(s.obs[i]), np.asarray(ss[i].obs[0]))
+        assert float(s.reward[i]) == pytest.approx(float(ss[i].reward[0]), rel=1e-6)
