@@ -29,6 +29,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P  # noqa: E402
 from dm_jax.config import get_config  # noqa: E402
 from dm_jax.model import DualMind, init_params  # noqa: E402
 from dm_jax.objectives import get_objective, init_target, trainable_labels  # noqa: E402
+from bench.flops import count_flops  # noqa: E402
 from train.loop import TrainConfig, TrainState, describe_params, make_optimizer, make_update_fn  # noqa: E402
 
 # Dense bf16 peak FLOP/s by device kind (the SXM parts' datasheet figures).
@@ -54,8 +55,8 @@ def synthetic_batch(cfg, batch: int, phase: int, rng: np.random.Generator) -> di
     )
     if cfg.uses_images:
         out["image"] = rng.integers(0, 256, (batch, t, s, s, 3), dtype=np.uint8)
-    if phase == 2:  # a text-prompt batch (Meta-World): 16 frozen feature vectors per sample
-        out["prompt_features"] = rng.normal(size=(batch, PROMPT_LEN, cfg.prompt_dim)).astype(np.float32)
+    if phase == 2:  # a text-prompt batch (Meta-World): 16 frozen text-encoder feature vectors per sample
+        out["prompt_features"] = rng.normal(size=(batch, PROMPT_LEN, cfg.text_prompt_dim)).astype(np.float32)
         out["prompt_mask"] = np.ones((batch, PROMPT_LEN), bool)
     return out
 
@@ -83,7 +84,10 @@ def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devic
     compile_s = time.perf_counter() - t0
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    xla_flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    # Model FLOPs from the traced program (global batch): XLA's GPU cost analysis leaves out
+    # the cuBLAS/cuDNN calls (bench/flops.py).
+    flops = count_flops(update, state, dev_batch, k_act, k_obs)
 
     state, m = compiled(state, dev_batch, k_act, k_obs)  # warm-up
     jax.block_until_ready(m["loss"])
@@ -97,14 +101,15 @@ def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devic
 
     stats = devices[0].memory_stats() or {}
     peak = peak_flops(devices[0])
-    # XLA reports the FLOPs of the whole SPMD program per device for sharded programs.
-    total_flops = flops * (len(devices) if len(devices) > 1 else 1)
+    total_flops = flops
     counts = describe_params(params, labels)
     return {
         "preset": preset, "phase": phase, "tokenization": tokenization, "batch": batch, "bf16": bf16,
         "devices": len(devices), "device_kind": devices[0].device_kind,
+        "attention": os.environ.get("DM_JAX_ATTENTION", "auto"),
         "step_ms": dt * 1e3, "samples_per_s": batch / dt, "compile_s": compile_s,
-        "flops_per_step": total_flops, "tflops_per_s": total_flops / dt / 1e12,
+        "flops_per_step": total_flops, "xla_cost_analysis_flops": xla_flops,
+        "tflops_per_s": total_flops / dt / 1e12,
         "mfu": (total_flops / dt / (peak * len(devices))) if peak else None,
         "final_loss": float(losses[-1]),
         "peak_host_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -125,7 +130,11 @@ def main(argv=None):
                     help="device counts to run on (default: all local devices)")
     ap.add_argument("--tokenization", default="multi")
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
+    ap.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
+                    help="the encoder's attention backend (DM_JAX_ATTENTION; cudnn: fused attention, NVIDIA only)")
     args = ap.parse_args(argv)
+    if args.attention != "auto":
+        os.environ["DM_JAX_ATTENTION"] = args.attention
     phases = [1, 2] if args.phase == "both" else [int(args.phase)]
     counts = args.devices or [jax.local_device_count()]
     rows = []

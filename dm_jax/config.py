@@ -56,8 +56,12 @@ class ModelConfig:
     state_dim: int = 44
     action_dims: int = 5
     action_bins: int = 256
-    # Width of the prompt feature vectors fed to the prompt projection (spec 3).
-    prompt_dim: int = 768
+    # Widths of the frozen prompt features (spec 3): text features go through `prompt_proj`
+    # (all-MiniLM-L6-v2 384, CLIP text 512, hashed-words any), goal-image features through
+    # `goal_proj` (CLIP image patches 768, or the model's own image encoder: encoder.width).
+    # Training sets both from the chosen prompt encoder (dm_jax/prompts).
+    text_prompt_dim: int = 384
+    image_prompt_dim: int = 768
 
     def __post_init__(self):
         if self.tokenization not in ("multi", "single", "state_only"):
@@ -72,6 +76,8 @@ class ModelConfig:
             raise ValueError("encoder.image_size must be a multiple of encoder.patch_size")
         if self.encoder.width % self.tokenlearner_groups:
             raise ValueError("encoder.width must be divisible by tokenlearner_groups")
+        if self.text_prompt_dim < 1 or self.image_prompt_dim < 1:
+            raise ValueError("text_prompt_dim and image_prompt_dim must be positive")
 
     @property
     def uses_images(self) -> bool:
@@ -110,6 +116,10 @@ class ModelConfig:
     def from_dict(cls, d: dict) -> "ModelConfig":
         d = dict(d)
         enc = EncoderConfig(**d.pop("encoder"))
+        if "prompt_dim" in d:  # checkpoints written before text/image prompt widths were split
+            legacy = d.pop("prompt_dim")
+            d.setdefault("text_prompt_dim", legacy)
+            d.setdefault("image_prompt_dim", legacy)
         return cls(encoder=enc, **d)
 
 
@@ -119,11 +129,11 @@ PRESETS: dict[str, ModelConfig] = {
     # A ViT-S/16-like encoder and a 4-layer CT: a single GPU trains it in hours.
     "small": ModelConfig(
         encoder=EncoderConfig(image_size=224, patch_size=16, width=384, depth=6, heads=6),
-        d_model=256, layers=4, heads=4, prompt_dim=384),
+        d_model=256, layers=4, heads=4, text_prompt_dim=384, image_prompt_dim=384),
     # Small enough for CPU tests and the quick-start demo: 64x64 frames, 8x8 patches.
     "tiny": ModelConfig(
         encoder=EncoderConfig(image_size=64, patch_size=8, width=64, depth=2, heads=2),
-        image_tokens=4, d_model=64, layers=2, heads=2, prompt_dim=64),
+        image_tokens=4, d_model=64, layers=2, heads=2, text_prompt_dim=384, image_prompt_dim=64),
 }
 
 

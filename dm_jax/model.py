@@ -31,7 +31,7 @@ from dm_jax.vit import ViTEncoder
 # The observation encoders: trained in Phase I, EMA-tracked for the forward-dynamics target.
 OBS_ENCODER_KEYS = ("image_encoder", "image_tokenizer", "state_proj")
 # Phase II adds these; they are not used by the Phase I objectives.
-PROMPT_KEYS = ("prompt_proj",)
+PROMPT_KEYS = ("prompt_proj", "goal_proj")
 XATTN_PREFIX = "xattn_"
 HEAD_KEYS = ("bc_head", "inverse_head", "hindsight_head", "forward_head")
 
@@ -68,7 +68,8 @@ class DualMind(nn.Module):
         self.timestep_embed = nn.Embed(c.max_timestep, c.d_model, embedding_init=nn.initializers.zeros,
                                        dtype=self.dtype)
         self.mask_embed = self.param("mask_embed", nn.initializers.normal(0.02), (c.d_model,))
-        self.prompt_proj = nn.Dense(c.d_model, dtype=self.dtype)
+        self.prompt_proj = nn.Dense(c.d_model, dtype=self.dtype)  # text features (text_prompt_dim)
+        self.goal_proj = nn.Dense(c.d_model, dtype=self.dtype)  # goal-image features (image_prompt_dim)
         self.trunk = ControlTransformer(c.d_model, c.layers, c.heads, c.mlp_ratio, c.dropout, self.dtype)
         logits = c.action_dims * c.action_bins
         self.bc_head = nn.Dense(logits, dtype=self.dtype)
@@ -99,11 +100,18 @@ class DualMind(nn.Module):
         return self.action_embed(tokenize.encode_action(action))
 
     def project_prompt(self, features):
-        """Prompt feature sequence [B, P, prompt_dim] -> [B, P, D]."""
-        if features.shape[-1] != self.cfg.prompt_dim:
-            raise ValueError(f"prompt features have width {features.shape[-1]}, the model's prompt_dim is "
-                             f"{self.cfg.prompt_dim}")
+        """Text prompt feature sequence [B, P, text_prompt_dim] -> [B, P, D]."""
+        if features.shape[-1] != self.cfg.text_prompt_dim:
+            raise ValueError(f"text prompt features have width {features.shape[-1]}, the model's text_prompt_dim is "
+                             f"{self.cfg.text_prompt_dim} (was the model trained with another prompt encoder?)")
         return self.prompt_proj(features.astype(self.dtype))
+
+    def project_goal(self, features):
+        """Goal-image feature sequence [B, P, image_prompt_dim] -> [B, P, D]."""
+        if features.shape[-1] != self.cfg.image_prompt_dim:
+            raise ValueError(f"goal-image features have width {features.shape[-1]}, the model's image_prompt_dim "
+                             f"is {self.cfg.image_prompt_dim} (CLIP image features vs the model's own encoder?)")
+        return self.goal_proj(features.astype(self.dtype))
 
     # ---------------------------------------------------------------- sequence + trunk
     def sequence(self, obs_emb, act_emb, timestep):
@@ -180,6 +188,7 @@ class DualMind(nn.Module):
             self.image_features(frames[:, 0])
         tokens = self.sequence(obs, self.embed_actions(action), timestep)
         prompt = self.project_prompt(prompt_features)
+        self.project_goal(jnp.zeros(prompt_features.shape[:2] + (self.cfg.image_prompt_dim,), self.dtype))
         h = self.run_trunk(tokens, "main", step_mask, prompt, prompt_mask, "xattn")
         _ = self.inverse_logits(h, h), self.hindsight_logits(h), self.forward_prediction(h)
         return self.bc_logits(h)
@@ -195,7 +204,7 @@ def dummy_inputs(cfg: ModelConfig, batch: int = 1, prompt_len: int = 1):
         action=jnp.zeros((batch, t, cfg.action_dims), jnp.float32),
         timestep=jnp.zeros((batch, t), jnp.int32),
         step_mask=jnp.ones((batch, t), bool),
-        prompt_features=jnp.zeros((batch, prompt_len, cfg.prompt_dim), jnp.float32),
+        prompt_features=jnp.zeros((batch, prompt_len, cfg.text_prompt_dim), jnp.float32),
         prompt_mask=jnp.ones((batch, prompt_len), bool),
     )
 

@@ -33,7 +33,7 @@ class Objective:
     losses: tuple[str, ...]
     prompt_mode: str  # "none" | "xattn" | "prefix"
     # "used": every parameter the losses touch trains; "phase2": the spec-3 freeze set
-    # (cross-attention, prompt projection, BC head); "phase2+blocks": that plus the causal
+    # (cross-attention, the text and goal-image prompt projections, BC head); "phase2+blocks": that plus the causal
     # blocks (what the paper's 51.1M Phase II count corresponds to).
     trainable: str = "used"
     # The head that acts at inference: BC, or hindsight (a masked last action) for
@@ -90,7 +90,7 @@ def _used_top_keys(cfg: ModelConfig, obj: Objective) -> set[str]:
     if "hindsight" in obj.losses:
         keys.add("mask_embed")
     if obj.uses_prompt:
-        keys.add("prompt_proj")
+        keys |= {"prompt_proj", "goal_proj"}
     return keys
 
 
@@ -105,7 +105,7 @@ def trainable_labels(params, cfg: ModelConfig, obj: Objective):
         if top == "image_encoder" and sub == "pos_embed":
             return "freeze"  # spec 1.1: a fixed position embedding
         if obj.trainable in ("phase2", "phase2+blocks"):
-            train = is_xattn or top in ("prompt_proj", "bc_head") or (obj.trainable == "phase2+blocks" and is_block)
+            train = is_xattn or top in ("prompt_proj", "goal_proj", "bc_head") or (obj.trainable == "phase2+blocks" and is_block)
         else:
             if top == "trunk":
                 train = is_block or (is_xattn and obj.prompt_mode == "xattn")
@@ -144,31 +144,46 @@ def action_ce(logits, target_tokens, weight):
 
 
 def prompt_inputs(model: DualMind, params, batch):
-    """The prompt sequence [B, P, prompt_dim] and its mask for a batch.
+    """The projected prompt sequence [B, P, D] and its mask for a batch.
 
-    Text prompts arrive as features (looked up on the host from a frozen text encoder's
-    table); image prompts (goal images) are encoded here by the model's own image encoder,
-    as frozen features (stop-gradient). A batch may hold both (domain mixing): the two
-    sequences are concatenated, each masked where the sample has none.
+    Text prompts arrive as frozen features (`prompt_features` [B, L, text_prompt_dim] with
+    `prompt_mask` [B, L], looked up on the host from the cached text encoder) and go through
+    `prompt_proj`. Goal images go through `goal_proj`, either as host-computed CLIP features
+    (`prompt_image_features` [B, P, image_prompt_dim]) or, without CLIP, as uint8
+    `prompt_image` [B, S, S, 3] encoded here by the model's own image encoder as frozen
+    features (stop-gradient); `prompt_image_mask` [B] marks the samples that have one. A
+    batch may hold both (domain mixing): the projected sequences are concatenated, each
+    masked where the sample has none.
     """
-    feats, masks = [], []
+    cfg = model.cfg
+    apply = lambda method, *a: model.apply({"params": params}, *a, method=method)
+    toks, masks = [], []
     if "prompt_features" in batch:
-        feats.append(batch["prompt_features"].astype(jnp.float32))
+        toks.append(apply(DualMind.project_prompt, batch["prompt_features"].astype(jnp.float32)))
         masks.append(batch["prompt_mask"].astype(bool))
-    if "prompt_image" in batch and model.cfg.uses_images:
-        img = model.apply({"params": params}, batch["prompt_image"], method=DualMind.image_features)
+    img = None
+    if "prompt_image_features" in batch:
+        img = jax.lax.stop_gradient(batch["prompt_image_features"].astype(jnp.float32))
+    elif "prompt_image" in batch and cfg.uses_images:
+        if cfg.image_prompt_dim != cfg.encoder.width:
+            raise ValueError(
+                f"goal images would be encoded by the model's own image encoder (width {cfg.encoder.width}), but "
+                f"the model's image_prompt_dim is {cfg.image_prompt_dim}: it was built for CLIP goal-image "
+                f"features; pass prompt_image_features (--clip-weights) instead of prompt_image")
+        img = apply(DualMind.image_features, batch["prompt_image"])
         img = jax.lax.stop_gradient(img.astype(jnp.float32))
+    if img is not None:
         has = batch.get("prompt_image_mask", jnp.ones(img.shape[0], bool))
-        feats.append(img)
-        masks.append(jnp.broadcast_to(has[:, None], img.shape[:2]))
-    if not feats:
+        toks.append(apply(DualMind.project_goal, img))
+        masks.append(jnp.broadcast_to(has.astype(bool)[:, None], img.shape[:2]))
+    if not toks:
         raise ValueError("this objective is prompt-conditioned but the batch has no prompt "
-                         "(prompt_features/prompt_mask or prompt_image)")
-    feats = jnp.concatenate(feats, axis=1)
+                         "(prompt_features/prompt_mask, prompt_image_features or prompt_image)")
+    tokens = jnp.concatenate(toks, axis=1)
     mask = jnp.concatenate(masks, axis=1)
     # A sample with no valid prompt token would give an empty softmax: keep token 0 as a key.
     mask = mask.at[:, 0].set(mask[:, 0] | ~mask.any(-1))
-    return model.apply({"params": params}, feats, method=DualMind.project_prompt), mask
+    return tokens, mask
 
 
 def loss_fn(params, batch, rng, *, model: DualMind, obj: Objective, target_obs=None,

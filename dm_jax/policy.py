@@ -57,7 +57,9 @@ def reset_context(ctx: Context, done) -> Context:
 
 
 def make_prompt(model: DualMind, params, prompt_batch) -> Prompt:
-    """Projects the prompt once per episode (features and/or goal images, as in training)."""
+    """Projects the prompt once per episode, as in training: text features (prompt_features +
+    prompt_mask), goal-image features (prompt_image_features, e.g. CLIP) and/or raw goal
+    images (prompt_image, encoded by the model's own frozen image encoder)."""
     prompt_batch = dict(prompt_batch)
     if "prompt_image" in prompt_batch and model.cfg.uses_images:
         prompt_batch["prompt_image"] = resize_jnp(prompt_batch["prompt_image"], model.cfg.encoder.image_size)

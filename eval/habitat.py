@@ -2,13 +2,17 @@
 
     python -m eval.habitat --checkpoint runs/p2 [--scenes Convoy Beach ...] [--episodes 100]
         [--seeds 3] [--sample] [--reference expert random] [--json out.json] [--markdown out.md]
-        [--video episodes.gif --video-episodes 2]
+        [--video episodes.gif --video-episodes 2] [--clip-weights PATH]
 
 For each seed, scene and difficulty (easy 1.5-3 m, medium 3-5 m, hard 5-10 m geodesic),
 `--episodes` episodes are drawn (a pure function of seed, scene, difficulty and index) and
 run batched and jitted to STOP or 1000 steps. The table shows the mean +- std over seeds of
 each seed's SR and SPL. The expert (shortest-path follower) and a uniformly random policy
 run on the same episodes as reference rows.
+
+Goal images are encoded as the checkpoint records (its `prompt_encoder` metadata): by CLIP's
+image tower when it was trained with --clip-weights (pass the same file again if it moved;
+its SHA-256 must match), else by the model's own frozen image encoder (with a warning).
 """
 
 from __future__ import annotations
@@ -92,8 +96,12 @@ def main(argv=None):
     ap.add_argument("--video-episodes", type=int, default=2)
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None)
+    from train.cli import add_prompt_args
+
+    add_prompt_args(ap, defaults=False)
     args = ap.parse_args(argv)
 
+    from dm_jax.prompts import PromptEncoderError, encoder_for_checkpoint
     from train.checkpoint import CheckpointError, load_params
 
     try:
@@ -103,8 +111,16 @@ def main(argv=None):
         if args.checkpoint:
             cfg, params, meta = load_params(args.checkpoint)
             obj = objective_from_meta(meta)
-            policies.append(model_policy(DualMind(cfg), params, obj, env, domain="maze", greedy=not args.sample))
-    except (ValueError, CheckpointError) as e:
+            goal_encoder = None
+            if obj.uses_prompt:
+                enc = encoder_for_checkpoint(meta, prompt_encoder=args.prompt_encoder, clip_weights=args.clip_weights,
+                                             cache_dir=args.prompt_cache, parts=("image",),
+                                             where=f"checkpoint {args.checkpoint}")
+                enc.note_goal_images()
+                goal_encoder = enc.image_graph_fn()
+            policies.append(model_policy(DualMind(cfg), params, obj, env, domain="maze", greedy=not args.sample,
+                                         goal_encoder=goal_encoder))
+    except (ValueError, CheckpointError, PromptEncoderError) as e:
         sys.exit(f"error: {e}")
     if "expert" in args.reference:
         policies.append(expert_policy(env, expert_action))

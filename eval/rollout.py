@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from dm_jax import policy as policy_lib
+from dm_jax.image_ops import resize_jnp
 from dm_jax.model import DualMind
 from dm_jax.objectives import Objective
 
@@ -44,8 +45,14 @@ def run_episodes(env, policy: Policy, states, rng):
     return final
 
 
-def model_policy(model: DualMind, params, obj: Objective, env, *, domain: str = "maze", greedy: bool = True) -> Policy:
-    """The trained model acting through dm_jax.policy.act, goal images as prompts."""
+def model_policy(model: DualMind, params, obj: Objective, env, *, domain: str = "maze", greedy: bool = True,
+                 goal_encoder: Callable | None = None) -> Policy:
+    """The trained model acting through dm_jax.policy.act, goal images as prompts.
+
+    `goal_encoder` (e.g. `PromptEncoder.image_graph_fn()`, CLIP): a pure function uint8
+    goal images -> (features, mask), run in the rollout on the goal image resized to the
+    model's frame size (what the training loader gave the encoder); None: the model's own
+    frozen image encoder encodes the goal image."""
     act = functools.partial(policy_lib.act, model=model, obj=obj, domain=domain, greedy=greedy)
 
     def init(states, rng):
@@ -53,7 +60,11 @@ def model_policy(model: DualMind, params, obj: Objective, env, *, domain: str = 
         prompt = None
         if obj.uses_prompt:
             goal = jax.vmap(env.goal_image)(states)
-            prompt = policy_lib.make_prompt(model, params, {"prompt_image": goal})
+            if goal_encoder is not None:
+                feats, _ = goal_encoder(resize_jnp(goal, model.cfg.encoder.image_size))
+                prompt = policy_lib.make_prompt(model, params, {"prompt_image_features": feats})
+            else:
+                prompt = policy_lib.make_prompt(model, params, {"prompt_image": goal})
         return ctx, prompt
 
     def step(carry, states, rng):

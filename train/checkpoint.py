@@ -3,7 +3,8 @@
 Layout: `<workdir>/checkpoints/<step>/{params, train, meta}`. `params` alone is enough to act
 (evaluators and Phase II initialisation read only it); `train` holds what `--resume` needs
 (optimiser state, EMA target encoder, PRNG key); `meta` is JSON: the model config, the
-objective, the loader's iterator state at that step, and the prompt tables. Orbax writes each
+objective, the loader's iterator state at that step, the prompt texts and the prompt
+encoder's record (names, weight/vocabulary SHA-256; checked on resume and by evaluators). Orbax writes each
 step into a temporary directory and renames it when complete, so a killed run never
 leaves a half checkpoint that reads as whole.
 """
@@ -73,6 +74,17 @@ def check_config(expected: ModelConfig, meta: dict, *, ignore: tuple[str, ...] =
     if diffs:
         raise CheckpointError(f"checkpoint {path} does not match the requested model config; "
                               f"differing fields (requested != checkpoint): {'; '.join(diffs)}")
+
+
+def check_prompt_encoder(expected: dict, meta: dict, *, path: str = "") -> None:
+    """The checkpoint's prompt-encoder record must equal `expected` (weights/vocabulary
+    hashes, settings); a mismatch names every differing field."""
+    from dm_jax.prompts import PromptEncoderError, check_identity
+
+    try:
+        check_identity(expected, meta.get("prompt_encoder"), where=f"checkpoint {path}")
+    except PromptEncoderError as e:
+        raise CheckpointError(str(e)) from None
 
 
 def load_params(path: str, expected: ModelConfig | None = None) -> tuple[ModelConfig, Any, dict]:

@@ -26,7 +26,7 @@ from dm_jax.config import ModelConfig, get_config
 from dm_jax.model import DualMind, XATTN_PREFIX, init_params, param_count
 from dm_jax.objectives import (Objective, ema_update, get_objective, hindsight_curriculum, make_loss,
                                init_target, trainable_labels)
-from dm_jax.prompts import TextPromptTable
+from dm_jax.prompts import DEFAULT_TEXT_ENCODER, PromptEncoder, TextPromptTable, build_prompt_encoder
 from dm_jax.weights import load_encoder_into
 from train import checkpoint as ckpt_lib
 
@@ -64,7 +64,15 @@ class TrainConfig:
     init_from: str | None = None
     init_encoder: str | None = None  # MultiMAE / timm ViT weights for the image encoder
     train_blocks: bool = False
-    text_encoder: str = "hashed-words"
+    # Frozen prompt encoder (dm_jax/prompts, docs/prompts.md): text encoder minilm | clip |
+    # hashed-words; CLIP weights (a file the user has) also encode goal images, else the
+    # model's own Phase I encoder does. Features are cached under `prompt_cache` (default
+    # <first dataset>/prompt_cache).
+    prompt_encoder: str = DEFAULT_TEXT_ENCODER
+    clip_weights: str | None = None
+    clip_act: str = "quick_gelu"
+    prompt_pooled: bool = False
+    prompt_cache: str | None = None
     resume: bool = False
     progress: bool = True
     # Stop after this many steps of THIS invocation (tests use it to emulate a killed run).
@@ -144,24 +152,40 @@ def shard_batch(mesh: Mesh, batch: dict) -> dict:
 
 
 MODEL_KEYS = ("image", "state", "action", "timestep", "step_mask", "prompt_image", "prompt_image_mask",
-              "prompt_features", "prompt_mask")
+              "prompt_image_features", "prompt_features", "prompt_mask")
 
 
-def prepare_batch(batch: dict, obj: Objective, cfg: ModelConfig, text_table: TextPromptTable | None) -> dict:
-    """Loader batch -> the arrays the loss reads (text prompts looked up on the host)."""
+def prepare_batch(batch: dict, obj: Objective, cfg: ModelConfig, text_table: TextPromptTable | None,
+                  encoder: PromptEncoder | None = None) -> dict:
+    """Loader batch -> the arrays the loss reads: text prompts looked up on the host; goal
+    images replaced by their cached CLIP features when `encoder` has CLIP weights (else left
+    for the model's own frozen encoder, announced once by a warning)."""
     out = {k: batch[k] for k in MODEL_KEYS if k in batch}
     if not cfg.uses_images:
         out.pop("image", None)
         out.pop("prompt_image", None)
     if not obj.uses_prompt:
-        for k in ("prompt_image", "prompt_image_mask", "prompt_features", "prompt_mask"):
+        for k in ("prompt_image", "prompt_image_mask", "prompt_image_features", "prompt_features", "prompt_mask"):
             out.pop(k, None)
         return out
     if "prompt_image" in out and "prompt_image_mask" not in out:
         out["prompt_image_mask"] = np.asarray(batch["domain"]) == 1  # goal images: the maze domain
+    if encoder is not None and "prompt_image" in out:
+        if encoder.image is not None:  # every batch, so the batch structure (and the jitted step) stays fixed
+            out["prompt_image_features"], _ = encoder.encode_images(out.pop("prompt_image"))
+        elif np.asarray(out["prompt_image_mask"]).any():
+            encoder.note_goal_images()
     if text_table is not None and "prompt_id" in batch and len(text_table.texts):
         out["prompt_features"], out["prompt_mask"] = text_table.lookup(batch["prompt_id"])
     return out
+
+
+def make_prompt_encoder(tcfg: TrainConfig, cfg: ModelConfig) -> tuple[PromptEncoder, ModelConfig]:
+    """The run's frozen prompt encoder, and `cfg` with its prompt widths set from it."""
+    cache = tcfg.prompt_cache or (os.path.join(tcfg.data[0], "prompt_cache") if tcfg.data else None)
+    enc = build_prompt_encoder(tcfg.prompt_encoder, tcfg.clip_weights, clip_act=tcfg.clip_act,
+                               pooled=tcfg.prompt_pooled, hashed_dim=cfg.text_prompt_dim, cache_dir=cache)
+    return enc, cfg.replace(text_prompt_dim=enc.text_dim, image_prompt_dim=enc.image_dim or cfg.encoder.width)
 
 
 # ------------------------------------------------------------------ state init
@@ -170,7 +194,7 @@ def merge_phase1(fresh, phase1):
     checkpoint; cross-attention, prompt projection and BC head fresh."""
     out = dict(fresh)
     for key, value in phase1.items():
-        if key in ("prompt_proj", "bc_head"):
+        if key in ("prompt_proj", "goal_proj", "bc_head"):
             continue
         if key == "trunk":
             blocks = {k: v for k, v in value.items() if not k.startswith(XATTN_PREFIX)}
@@ -200,6 +224,11 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         jax.distributed.initialize()
     obj = get_objective(tcfg.variant, tcfg.phase, train_blocks=tcfg.train_blocks)
     cfg = get_config(tcfg.preset, **tcfg.model_overrides)
+    encoder = None
+    if obj.uses_prompt:
+        encoder, cfg = make_prompt_encoder(tcfg, cfg)  # PromptEncoderError names what is missing
+    elif tcfg.clip_weights:
+        raise ValueError("--clip-weights only applies to prompt-conditioned (Phase II) objectives")
     model = DualMind(cfg, jnp.bfloat16 if tcfg.bf16 else jnp.float32)
     mesh = make_mesh()
     if tcfg.batch_size % mesh.size:
@@ -223,8 +252,7 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         raise ValueError("give the run length as steps or epochs")
     total_steps = int(tcfg.steps if tcfg.steps is not None else math.ceil(tcfg.epochs * steps_per_epoch))
     curriculum_epochs = max(1, math.ceil(total_steps / steps_per_epoch))
-    text_table = TextPromptTable(getattr(loader, "prompt_texts", []), cfg.prompt_dim, tcfg.text_encoder) \
-        if obj.uses_prompt else None
+    text_table = TextPromptTable(getattr(loader, "prompt_texts", []), encoder) if obj.uses_prompt else None
 
     # State: fresh, from Phase I, or resumed.
     rng = jax.random.PRNGKey(tcfg.seed)
@@ -236,7 +264,7 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         params = load_encoder_into(params, tcfg.init_encoder, cfg.encoder)
     if tcfg.init_from:
         p1_cfg, p1_params, init_meta = ckpt_lib.load_params(tcfg.init_from)
-        ckpt_lib.check_config(cfg, init_meta, ignore=("prompt_dim", "dropout"), path=tcfg.init_from)
+        ckpt_lib.check_config(cfg, init_meta, ignore=("text_prompt_dim", "image_prompt_dim", "dropout"), path=tcfg.init_from)
         params = merge_phase1(params, p1_params)
     labels = trainable_labels(params, cfg, obj)
     tx = make_optimizer(tcfg, labels, total_steps)
@@ -249,6 +277,8 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
     if tcfg.resume and mgr.latest_step() is not None:
         step = mgr.latest_step()
         meta = mgr.restore(step, args=ckpt_lib.ocp.args.Composite(meta=ckpt_lib.ocp.args.JsonRestore()))["meta"]
+        if encoder is not None:
+            ckpt_lib.check_prompt_encoder(encoder.identity, meta, path=f"{tcfg.workdir}/checkpoints/{step}")
         ckpt_lib.check_config(cfg, meta, path=f"{tcfg.workdir}/checkpoints/{step}")
         if meta["objective"] != json.loads(json.dumps(dataclasses.asdict(obj))):
             raise ckpt_lib.CheckpointError(f"--resume: the checkpoint in {tcfg.workdir} was trained with "
@@ -273,7 +303,7 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         "model_config": cfg.to_dict(), "preset": tcfg.preset, "objective": dataclasses.asdict(obj),
         "train_config": {k: v for k, v in dataclasses.asdict(tcfg).items() if k not in ("progress", "stop_after")},
         "prompt_texts": list(getattr(loader, "prompt_texts", [])), "tasks": list(getattr(loader, "tasks", [])),
-        "text_encoder": tcfg.text_encoder, "param_counts": counts,
+        "prompt_encoder": encoder.identity if encoder is not None else None, "param_counts": counts,
     }
     os.makedirs(tcfg.workdir, exist_ok=True)
     writer = _summary_writer(tcfg.workdir)
@@ -295,7 +325,7 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         for step in range(start_step, end_step):
             epoch = step // steps_per_epoch
             k_act, k_obs = hindsight_curriculum(epoch, curriculum_epochs, cfg.context)
-            batch = shard_batch(mesh, prepare_batch(next(it), obj, cfg, text_table))
+            batch = shard_batch(mesh, prepare_batch(next(it), obj, cfg, text_table, encoder))
             state, metrics = update(state, batch, jnp.int32(k_act), jnp.int32(k_obs))
             pending.append((step + 1, metrics))
             steps_done += 1

@@ -132,8 +132,10 @@ def test_prompt_changes_prediction_and_prefix_mode(setup):
         a = passes(model, params, b, mode)["bc"]
         c = passes(model, params, dict(b, prompt_image=255 - b["prompt_image"]), mode)["bc"]
         assert np.abs(a - c).max() > 1e-4, mode
-    with pytest.raises(ValueError, match="prompt_dim"):
-        model.apply({"params": params}, jnp.zeros((1, 2, CFG.prompt_dim + 1)), method=DualMind.project_prompt)
+    with pytest.raises(ValueError, match="text_prompt_dim"):
+        model.apply({"params": params}, jnp.zeros((1, 2, CFG.text_prompt_dim + 1)), method=DualMind.project_prompt)
+    with pytest.raises(ValueError, match="image_prompt_dim"):
+        model.apply({"params": params}, jnp.zeros((1, 2, CFG.image_prompt_dim + 1)), method=DualMind.project_goal)
 
 
 def test_policy_matches_the_training_forward_pass(setup):
@@ -224,7 +226,8 @@ def test_param_report_phase_counts():
 
     rep = param_report("paper")
     c, ph = rep["components"], rep["phases"]
-    assert ph["phase2"]["trainable"] == c["trunk.cross_attention"] + c["prompt_proj"] + c["bc_head"]
+    assert ph["phase2"]["trainable"] == (c["trunk.cross_attention"] + c["prompt_proj"] + c["goal_proj"]
+                                         + c["bc_head"])
     assert ph["phase2+blocks"]["trainable"] == ph["phase2"]["trainable"] + c["trunk.causal_blocks"]
     # Phase I trains everything but cross-attention, the prompt projection, the BC head and
     # the fixed position table.
