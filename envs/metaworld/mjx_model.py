@@ -295,7 +295,9 @@ def adapt_for_mjx(model_or_xml_path, task=None, options: MjxOptions = MjxOptions
     if task is not None:
         for name in ("leftpad_geom", "rightpad_geom", *getattr(task, "touch_geoms", ())):
             g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
-            if g < 0 or not colliding(m, g):
+            # a geom that never collides as shipped (coffee's visual 'mug') never "touches"
+            # upstream either; only a collision the adaptation removed would be a bug
+            if g < 0 or (colliding(m0, g) and not colliding(m, g)):
                 raise RuntimeError(f"{task.name}: touch geom {name!r} does not collide after adaptation")
     return m
 
