@@ -228,3 +228,24 @@ class MjxEnv:
 
     def close(self):
         pass
+
+
+def expert_rollout_fn(env: MjxEnv, steps: int = MAX_PATH_LENGTH):
+    """A pure function rand_vecs [B, R] -> (final MjxState, trajectory) running the task's
+    scripted expert for `steps` env steps in one `lax.scan` (PureJaxRL style: the whole
+    episode is one program). trajectory: obs [T, B, 39], reward [T, B], success [T, B],
+    done [T, B] (after each step). Jit it, or lower/compile it ahead of time."""
+    expert = jax.vmap(env.task.expert)
+
+    def run(rand_vecs):
+        state = jax.vmap(env.reset_one)(rand_vecs)
+
+        def body(s, _):
+            a = jnp.clip(expert(s.obs), -1.0, 1.0)
+            s = jax.vmap(env.step_one)(s, a)
+            return s, (s.obs, s.reward, s.success, s.done)
+
+        final, (obs, reward, success, done) = jax.lax.scan(body, state, None, length=steps)
+        return final, dict(obs=obs, reward=reward, success=success, done=done)
+
+    return run

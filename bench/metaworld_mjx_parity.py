@@ -1,0 +1,126 @@
+"""MJX backend vs native backend vs metaworld, task by task (a benchmark, not a test):
+scripted-expert episodes on the evaluation variations, whole episodes jitted on MJX.
+
+    python bench/metaworld_mjx_parity.py --tasks MT50 --seeds 10 --compile-threads 16 --out p.json   # GPU
+    XLA_FLAGS=--xla_cpu_use_fusion_emitters=false python bench/metaworld_mjx_parity.py --tasks reach --seeds 2 --steps 30
+
+Per task: expert success on MJX, native and in metaworld itself (the last from
+docs/data/metaworld_expert_native_cpu.json when it covers the seeds, else not run), the
+number of seeds with the same outcome on MJX and native, and the MJX-native difference
+of observations and rewards over the first --compare-steps steps of the episodes (the
+same expert in closed loop on each backend: identical until contact, then the adapted
+geometry and float32 make them drift). All tasks are compiled first, in parallel threads
+(XLA compiles release the GIL), so the wall time is that of the slowest compiles, not
+their sum; compile and run times are reported separately.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def native_episodes(name, rvs, steps):
+    from envs.metaworld.native import NativeEnv
+
+    env = NativeEnv(name, len(rvs), stop_on_success=False, max_steps=steps)
+    expert = jax.jit(jax.vmap(env.task.expert))
+    s = env.reset(rvs)
+    obs, rew, suc = [], [], []
+    for _ in range(steps):
+        s = env.step(s, np.clip(np.asarray(expert(s.obs)), -1, 1))
+        obs.append(np.asarray(s.obs)); rew.append(np.asarray(s.reward)); suc.append(np.asarray(s.success))
+    env.close()
+    return np.stack(obs), np.stack(rew), np.stack(suc)
+
+
+def main(argv=None):
+    from envs.metaworld import registry
+    from envs.metaworld.mjx_backend import MjxEnv, expert_rollout_fn
+    from envs.metaworld.variations import eval_variations
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--tasks", nargs="+", default=["MT50"])
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--compare-steps", type=int, default=50)
+    ap.add_argument("--compile-threads", type=int, default=os.cpu_count())
+    ap.add_argument("--budget-s", type=float, default=None, help="stop running new tasks after this")
+    ap.add_argument("--no-native", action="store_true")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    names = registry.resolve(args.tasks)
+    seeds = list(range(args.seeds))
+    t_start = time.perf_counter()
+
+    def build(name):
+        t = time.perf_counter()
+        env = MjxEnv(name, len(seeds), stop_on_success=False)
+        rvs = jnp.asarray(eval_variations(name, seeds), jnp.float32)
+        fn = jax.jit(expert_rollout_fn(env, args.steps)).lower(rvs).compile()
+        return name, env, rvs, fn, time.perf_counter() - t
+
+    compiled = {}
+    with ThreadPoolExecutor(max(1, args.compile_threads)) as pool:
+        for name, env, rvs, fn, dt in pool.map(build, names):
+            compiled[name] = (env, rvs, fn, dt)
+            print(f"compiled {name} in {dt:.0f} s", flush=True)
+    t_compiled = time.perf_counter() - t_start
+    upstream = {}
+    ref_path = os.path.join(os.path.dirname(__file__), "..", "docs", "data", "metaworld_expert_native_cpu.json")
+    if os.path.exists(ref_path):
+        ref = json.load(open(ref_path))
+        if ref.get("seeds") == args.seeds:
+            upstream = {r["task"]: r["upstream"] for r in ref["rows"]}
+    rows = []
+    print(f"{'task':30s} {'mjx':>5s} {'native':>6s} {'upstr':>5s} {'same':>5s} {'obs diff':>9s} {'rew diff':>9s} {'run s':>6s}")
+    for name in names:
+        if args.budget_s and time.perf_counter() - t_start > args.budget_s:
+            print(f"budget reached; not run: {name}", flush=True)
+            continue
+        env, rvs, fn, dt_compile = compiled[name]
+        t = time.perf_counter()
+        final, traj = fn(rvs)
+        traj = jax.tree.map(np.asarray, traj)
+        dt_run = time.perf_counter() - t
+        mjx_ok = traj["success"].any(0)
+        row = dict(task=name, seeds=args.seeds, mjx_sr=float(mjx_ok.mean()), compile_s=dt_compile, run_s=dt_run,
+                   mjx_env_steps_per_s=args.seeds * args.steps / dt_run, upstream_sr=upstream.get(name))
+        if not args.no_native:
+            obs, rew, suc = native_episodes(name, np.asarray(eval_variations(name, seeds)), args.steps)
+            nat_ok = suc.any(0)
+            k = args.compare_steps
+            row.update(native_sr=float(nat_ok.mean()), same_outcome=int((nat_ok == mjx_ok).sum()),
+                       obs_diff=float(np.abs(obs[:k] - traj["obs"][:k]).max()),
+                       reward_diff=float(np.abs(rew[:k] - traj["reward"][:k]).max()))
+        rows.append(row)
+        print(f"{name:30s} {row['mjx_sr']:5.2f} {row.get('native_sr', float('nan')):6.2f} "
+              f"{row['upstream_sr'] if row['upstream_sr'] is not None else float('nan'):5.2f} "
+              f"{row.get('same_outcome', -1):5d} {row.get('obs_diff', float('nan')):9.2e} "
+              f"{row.get('reward_diff', float('nan')):9.2e} {dt_run:6.1f}", flush=True)
+    out = dict(rows=rows, compile_wall_s=t_compiled, total_s=time.perf_counter() - t_start,
+               device=jax.devices()[0].device_kind, rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+               mean_mjx_sr=float(np.mean([r["mjx_sr"] for r in rows])) if rows else None)
+    try:
+        out["device_peak_bytes"] = (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use")
+    except Exception:  # noqa: BLE001
+        pass
+    print(f"compile wall {t_compiled:.0f} s, total {out['total_s']:.0f} s, mean MJX SR {out['mean_mjx_sr']}")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
