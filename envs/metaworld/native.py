@@ -150,19 +150,19 @@ class NativeEnv:
             raise ValueError(f"{self.name}: actions must have shape {(self.num_envs, ACTION_DIM)}, "
                              f"got {actions.shape}")
         done = np.asarray(state.done)
-        low, high = self.mocap_low, self.mocap_high
+        # SawyerXYZEnv.set_xyz_action for every env at once: the float32 delta (as upstream
+        # computes it) added to the float64 mocap position, clipped to the mocap box. The
+        # buffer holds each env's mocap position as of its last step or reset.
+        delta = np.clip(actions[:, :3], -1, 1) * ACTION_SCALE
+        mocap = np.clip(self._buf["mocap_pos"][:, 0] + delta, self.mocap_low, self.mocap_high)
 
         def one(i):
             if done[i]:
                 return
-            m, d, a = self.model(i), self.datas[i], actions[i]
-            # SawyerXYZEnv.set_xyz_action (float32 delta, as upstream computes it)
-            delta = np.clip(a[:3], -1, 1) * ACTION_SCALE
-            pos = d.mocap_pos + delta[None]
-            pos[0] = np.clip(pos[0], low, high)
-            d.mocap_pos[:] = pos
-            d.mocap_quat[:] = MOCAP_QUAT
-            d.ctrl[:] = (a[3], -a[3])
+            m, d = self.model(i), self.datas[i]
+            d.mocap_pos[0] = mocap[i]
+            d.mocap_quat[0] = MOCAP_QUAT
+            d.ctrl[0], d.ctrl[1] = actions[i, 3], -actions[i, 3]
             mujoco.mj_step(m, d, nstep=FRAME_SKIP)
             mujoco.mj_forward(m, d)
             self._gather(i)
