@@ -68,8 +68,11 @@ class ViTAttention(nn.Module):
         hd = self.width // self.heads
         qkv = nn.Dense(3 * self.width, dtype=self.dtype, name="qkv")(x)
         q, k, v = jnp.split(qkv.reshape(b, n, 3, self.heads, hd), 3, axis=2)
-        out = jax.nn.dot_product_attention(q[:, :, 0], k[:, :, 0], v[:, :, 0],
-                                           implementation=attention_implementation())
+        impl = attention_implementation()
+        q, k, v = q[:, :, 0], k[:, :, 0], v[:, :, 0]
+        if impl == "cudnn" and q.dtype == jnp.float32:  # cuDNN's fused kernel is 16-bit only
+            q, k, v = (t.astype(jnp.bfloat16) for t in (q, k, v))
+        out = jax.nn.dot_product_attention(q, k, v, implementation=impl).astype(x.dtype)
         return nn.Dense(self.width, dtype=self.dtype, name="proj")(out.reshape(b, n, self.width))
 
 
