@@ -142,3 +142,22 @@ def test_mjx_done_state_unchanged(mjx_pair):
     for old, new in zip(jax.tree.leaves(s), jax.tree.leaves(s2)):
         np.testing.assert_array_equal(np.asarray(old)[0], np.asarray(new)[0])
     assert int(s2.steps[1]) == 1 and int(s2.steps[0]) == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["window-close-v3"])  # the reset that writes qpos without a forward
+def test_task_reset_and_step_trace_on_mjx(name):
+    """The task's reset (written once against the Sim ops) and a step trace on MjxSim with
+    the shapes and dtypes the state promises (eval_shape: no compile)."""
+    import jax.numpy as jnp
+
+    from envs.metaworld.mjx_backend import MjxEnv
+
+    env = MjxEnv(name, 1)
+    rv = jnp.asarray(eval_rand_vecs()[name][0], jnp.float32)
+    st = jax.eval_shape(env.reset_one, rv)
+    assert st.obs.shape == (39,) and st.proprio.shape == (44,)
+    st2 = jax.eval_shape(env.step_one, st, jnp.zeros(4))
+    assert jax.tree.structure(st2) == jax.tree.structure(st)
+    assert all(a.shape == b.shape and a.dtype == b.dtype
+               for a, b in zip(jax.tree.leaves(st), jax.tree.leaves(st2)))
