@@ -57,6 +57,19 @@ def attention_implementation():
     return impl
 
 
+def padded_attention(q, k, v, implementation=None, multiple: int = 64):
+    """dot_product_attention on sequences zero-padded to a multiple of `multiple`, the real
+    length passed as query/key lengths so the padding is neither attended to nor returned
+    (what cuDNN's fused kernel needs for ViT's 197 tokens). q, k, v: [B, T, H, hd]."""
+    b, n = q.shape[:2]
+    pad = -n % multiple
+    q, k, v = (jnp.pad(t, ((0, 0), (0, pad), (0, 0), (0, 0))) for t in (q, k, v))
+    lens = jnp.full((b,), n, jnp.int32)
+    out = jax.nn.dot_product_attention(q, k, v, implementation=implementation, query_seq_lengths=lens,
+                                       key_value_seq_lengths=lens)
+    return out[:, :n]
+
+
 class ViTAttention(nn.Module):
     width: int
     heads: int
@@ -70,9 +83,12 @@ class ViTAttention(nn.Module):
         q, k, v = jnp.split(qkv.reshape(b, n, 3, self.heads, hd), 3, axis=2)
         impl = attention_implementation()
         q, k, v = q[:, :, 0], k[:, :, 0], v[:, :, 0]
-        if impl == "cudnn" and q.dtype == jnp.float32:  # cuDNN's fused kernel is 16-bit only
+        if impl == "cudnn":
+            # cuDNN's fused kernel is 16-bit only and refuses 197-token sequences
             q, k, v = (t.astype(jnp.bfloat16) for t in (q, k, v))
-        out = jax.nn.dot_product_attention(q, k, v, implementation=impl).astype(x.dtype)
+            out = padded_attention(q, k, v, impl).astype(x.dtype)
+        else:
+            out = jax.nn.dot_product_attention(q, k, v, implementation=impl).astype(x.dtype)
         return nn.Dense(self.width, dtype=self.dtype, name="proj")(out.reshape(b, n, self.width))
 
 

@@ -234,3 +234,15 @@ def test_param_report_phase_counts():
     pos = 196 * 768
     assert ph["phase1"]["trainable"] == rep["total"] - ph["phase2"]["trainable"] - pos
     assert 150e6 < ph["phase1"]["trainable"] < 151e6 and 51e6 < ph["phase2+blocks"]["trainable"] < 52e6
+
+
+def test_padded_attention_equals_plain_attention():
+    """The padding used for cuDNN's fused attention (197 -> 256 tokens, real lengths given)
+    changes nothing, checked with XLA's implementation on CPU."""
+    from dm_jax.vit import padded_attention
+
+    q, k, v = (jax.random.normal(jax.random.PRNGKey(i), (2, 197, 4, 16)) for i in range(3))
+    ref = jax.nn.dot_product_attention(q, k, v)
+    out = padded_attention(q, k, v, "xla")
+    assert out.shape == ref.shape
+    assert float(jnp.abs(out - ref).max()) < 1e-5
