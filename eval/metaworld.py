@@ -151,6 +151,9 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     from envs.metaworld.variations import eval_variations
 
     names, seeds = list(names), list(seeds)
+    if backend == "mjx" and (policy.needs_frames or video):
+        raise ValueError("frames come from the native backend's renderer: image models and --video "
+                         "need --backend native")
     envs = [make_env(name, len(seeds), backend) for name in names]
     renderers = None
     if policy.needs_frames or video:
@@ -305,6 +308,9 @@ def main(argv=None) -> int:
         if not policies:
             raise ValueError("nothing to evaluate: give --checkpoint and/or --reference")
         expert_data = expert_returns_from_data(args.expert_data) if args.expert_data else None
+        if args.backend == "mjx" and (args.video or any(p.needs_frames for p in policies)):
+            raise ValueError("frames come from the native backend's renderer: image models and --video "
+                             "need --backend native")
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

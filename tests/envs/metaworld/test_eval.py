@@ -45,3 +45,26 @@ def test_cli_writes_tables_and_rejects_bad_input(tmp_path, capsys):
     assert E.main(["--reference", "expert", "--tasks", "push", "--seeds", "51"]) == 2
     assert E.main(["--tasks", "push"]) == 2  # nothing to evaluate
     assert E.main(["--reference", "expert", "--tasks", "push", "--expert-data", str(tmp_path)]) == 2
+    assert E.main(["--reference", "expert", "--tasks", "push", "--backend", "mjx", "--video", "x.gif"]) == 2
+
+
+def test_video_of_expert_episodes(tmp_path):
+    from PIL import Image
+
+    gif = tmp_path / "ep.gif"
+    assert E.main(["--reference", "expert", "--tasks", "reach", "--seeds", "2", "--video", str(gif)]) == 0
+    im = Image.open(gif)
+    assert im.size == (2 * 224, 224) and im.n_frames > 5   # two episodes side by side
+
+
+def test_expert_score_from_collected_data(tmp_path):
+    from envs.metaworld import collect
+
+    data = str(tmp_path / "d")
+    collect.collect(["reach-v3"], data, 3, obs="state", progress_bar=False, log=lambda *a: None)
+    returns = E.expert_returns_from_data(data)["reach-v3"]
+    assert len(returns) == 3
+    rows = E.evaluate(["reach-v3"], [E.random_policy()], range(2), window=2,
+                      expert_data=E.expert_returns_from_data(data), log=lambda *a: None)
+    assert rows[0]["expert_return"] == pytest.approx(E.expert_return(returns, 2))
+    assert rows[0]["expert_score"] == pytest.approx(rows[0]["ret"] / rows[0]["expert_return"])
