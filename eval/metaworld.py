@@ -94,11 +94,16 @@ def random_policy() -> HostPolicy:
     return HostPolicy("random", lambda task_of_env: None, act)
 
 
+GOAL_SLICE = slice(36, 39)  # the goal's place in the 39-d observation
+
+
 def model_policy(model, params, obj, text_prompt: Callable[[str], tuple[np.ndarray, np.ndarray]] | None,
-                 *, greedy: bool = True) -> HostPolicy:
+                 *, greedy: bool = True, goal_hidden: bool = False) -> HostPolicy:
     """The trained model through dm_jax.policy.act, one batch over every env of every task;
     `text_prompt(task)` -> (features [L, d], mask [L]) of the task's description (the
-    checkpoint's frozen text encoder)."""
+    checkpoint's frozen text encoder). `goal_hidden`: the model sees the goal coordinates as
+    zeros (Meta-World's partially observable setting; the env and the reference policies
+    still see them)."""
     from dm_jax import policy as policy_lib
 
     act_fn = policy_lib.make_act(model, obj, domain="metaworld", greedy=greedy)
@@ -122,7 +127,11 @@ def model_policy(model, params, obj, text_prompt: Callable[[str], tuple[np.ndarr
 
     def act(carry, obs, frames, rng):
         ctx, prompt = carry
-        inputs = dict(state=obs["proprio"], timestep=obs["steps"])
+        state = obs["proprio"]
+        if goal_hidden:
+            state = np.array(state, copy=True)
+            state[:, GOAL_SLICE] = 0.0
+        inputs = dict(state=state, timestep=obs["steps"])
         if uses_images:
             inputs["image"] = frames
         a, _, ctx = act_fn(params, ctx, inputs, prompt, rng)
@@ -281,6 +290,8 @@ def main(argv=None) -> int:
     ap.add_argument("--expert-data", default=None, metavar="DIR",
                     help="a collected dataset whose expert returns define the expert score")
     ap.add_argument("--sample", action="store_true", help="sample actions instead of greedy decoding")
+    ap.add_argument("--goal-hidden", action="store_true",
+                    help="the model sees the goal coordinates as zeros (partially observable)")
     ap.add_argument("--tasks-per-batch", type=int, default=None,
                     help="tasks stepped together (default: all; fewer bounds memory)")
     ap.add_argument("--json", default=None)
@@ -366,7 +377,7 @@ def _load_model_policy(args) -> HostPolicy:
             feats, mask = enc.encode_texts([text])
             return jnp.asarray(feats[0]), jnp.asarray(mask[0])
 
-    return model_policy(model, params, obj, text_prompt, greedy=not args.sample)
+    return model_policy(model, params, obj, text_prompt, greedy=not args.sample, goal_hidden=args.goal_hidden)
 
 
 def _write_video(path: str, name: str, policy: HostPolicy, n: int, backend: str) -> None:

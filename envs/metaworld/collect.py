@@ -43,6 +43,7 @@ PRESETS = {
     "ood1000": dict(tasks=("ML45-test",), episodes=1000),
 }
 PROGRESS_FILE = "collect_progress.json"
+GOAL_SLICE = slice(36, 39)  # the goal's place in the 39-d observation
 
 
 def _write_json_atomic(path: str, obj) -> None:
@@ -93,7 +94,7 @@ def run_wave(env: NativeEnv, expert, rand_vecs, renderer=None):
 
 def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, obs: str,
                  progress: dict, writer: DatasetWriter, threads: int | None, written: set,
-                 bar=None) -> dict:
+                 bar=None, goal_hidden: bool = False) -> dict:
     """Episodes [next, episodes) of one task. `written`: the (task, k) already in the
     dataset, which a wave interrupted before its progress update would otherwise repeat."""
     task_progress = progress.setdefault(name, dict(next=0, successes=0, failures=0, returns=[],
@@ -125,12 +126,16 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
             if (name, k) in written:
                 continue
             written.add((name, k))
+            state = np.stack(s["state"])
+            if goal_hidden:  # stored partially observable; the expert acted on the full obs
+                state[:, GOAL_SLICE] = 0.0
             writer.append(Episode(
-                task=name, domain="metaworld", state=np.stack(s["state"]),
+                task=name, domain="metaworld", state=state,
                 action=metaworld_action(np.stack(s["action"])), reward=np.asarray(s["reward"]),
                 success=np.asarray(s["success"]),
                 frames=np.stack(s["frames"]) if s["frames"] else None,
-                prompt_text=text, seed=k, return_=ret, extra=dict(rand_vec=rv.tolist())))
+                prompt_text=text, seed=k, return_=ret,
+                extra=dict(rand_vec=rv.tolist(), goal_hidden=goal_hidden)))
         if renderer is not None:
             renderer.close()
         env.close()
@@ -155,7 +160,8 @@ def summary(progress: dict) -> list[dict]:
 
 
 def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, obs: str = "image",
-            threads: int | None = None, log=print, progress_bar: bool = True) -> list[dict]:
+            threads: int | None = None, log=print, progress_bar: bool = True,
+            goal_hidden: bool = False) -> list[dict]:
     names = registry.resolve(tasks)
     for n in names:
         task_lib.make(n)  # unported or unknown tasks fail before any work
@@ -174,7 +180,8 @@ def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, o
         with tqdm(total=todo, desc="Meta-World expert episodes", disable=not progress_bar) as bar:
             for i, name in enumerate(names):
                 p = collect_task(name, out, episodes, seed=seed, batch=batch, obs=obs, progress=progress,
-                                 writer=writer, threads=threads, written=written, bar=bar)
+                                 writer=writer, threads=threads, written=written, bar=bar,
+                                 goal_hidden=goal_hidden)
                 n = p["successes"] + p["failures"]
                 log(f"[{i + 1}/{len(names)}] {name}: {n} episodes, {p['successes']} successful, "
                     f"expert SR {p['successes'] / max(n, 1):.3f}, {p['steps']} steps")
@@ -193,11 +200,14 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=32, help="envs stepped together")
     ap.add_argument("--threads", type=int, default=None, help="physics threads (default: all cores)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--goal-hidden", action="store_true",
+                    help="store the goal coordinates as zeros (the expert still sees them)")
     args = ap.parse_args(argv)
     preset = PRESETS[args.preset]
     try:
         rows = collect(args.tasks or preset["tasks"], args.out, args.episodes or preset["episodes"],
-                       seed=args.seed, batch=args.batch, obs=args.obs, threads=args.threads)
+                       seed=args.seed, batch=args.batch, obs=args.obs, threads=args.threads,
+                       goal_hidden=args.goal_hidden)
     except (ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -68,3 +68,38 @@ def test_expert_score_from_collected_data(tmp_path):
                       expert_data=E.expert_returns_from_data(data), log=lambda *a: None)
     assert rows[0]["expert_return"] == pytest.approx(E.expert_return(returns, 2))
     assert rows[0]["expert_score"] == pytest.approx(rows[0]["ret"] / rows[0]["expert_return"])
+
+
+def test_goal_hidden_zeroes_the_goal_for_the_model_only(monkeypatch, tmp_path):
+    """--goal-hidden: the model's state input has zeros where the goal is; the env (and so
+    the reference experts) still observe it. Collection stores hidden goals likewise."""
+    import types
+
+    import numpy as np
+
+    from dm_jax import policy as policy_lib
+    from envs.metaworld import collect
+    from dm_jax.data import EpisodeDataset
+
+    seen = []
+
+    def fake_make_act(model, obj, domain, greedy):
+        def act(params, ctx, inputs, prompt, rng):
+            seen.append(np.asarray(inputs["state"]))
+            return np.zeros((inputs["state"].shape[0], 4), np.float32), None, ctx
+        return act
+
+    monkeypatch.setattr(policy_lib, "make_act", fake_make_act)
+    monkeypatch.setattr(policy_lib, "init_context", lambda model, n: None)
+    model = types.SimpleNamespace(cfg=types.SimpleNamespace(uses_images=False))
+    obj = types.SimpleNamespace(uses_prompt=False)
+    for hidden in (False, True):
+        seen.clear()
+        E.run_tasks(["reach-v3"], E.model_policy(model, None, obj, None, goal_hidden=hidden), [0])
+        goal = np.stack(seen)[:, :, 36:39]
+        assert (np.abs(goal).max() == 0) == hidden
+    data = str(tmp_path / "d")
+    collect.collect(["reach-v3"], data, 1, obs="state", goal_hidden=True, progress_bar=False, log=lambda *a: None)
+    ep = EpisodeDataset(data).episode(0)
+    assert np.abs(ep.state[:, 36:39]).max() == 0 and np.abs(ep.state[:, :3]).max() > 0
+    assert ep.extra["goal_hidden"] is True and ep.success[-1]
