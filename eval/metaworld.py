@@ -94,9 +94,6 @@ def random_policy() -> HostPolicy:
     return HostPolicy("random", lambda task_of_env: None, act)
 
 
-GOAL_SLICE = slice(36, 39)  # the goal's place in the 39-d observation
-
-
 def model_policy(model, params, obj, text_prompt: Callable[[str], tuple[np.ndarray, np.ndarray]] | None,
                  *, greedy: bool = True, goal_hidden: bool = False) -> HostPolicy:
     """The trained model through dm_jax.policy.act, one batch over every env of every task;
@@ -105,6 +102,7 @@ def model_policy(model, params, obj, text_prompt: Callable[[str], tuple[np.ndarr
     zeros (Meta-World's partially observable setting; the env and the reference policies
     still see them)."""
     from dm_jax import policy as policy_lib
+    from envs.metaworld.task import GOAL_SLICE
 
     act_fn = policy_lib.make_act(model, obj, domain="metaworld", greedy=greedy)
     uses_images = model.cfg.uses_images

@@ -32,6 +32,7 @@ from dm_jax.tokenize import metaworld_action
 from . import registry
 from . import tasks as task_lib
 from .native import NativeEnv
+from .task import GOAL_SLICE
 from .variations import sample_variations
 
 PRESETS = {
@@ -43,7 +44,6 @@ PRESETS = {
     "ood1000": dict(tasks=("ML45-test",), episodes=1000),
 }
 PROGRESS_FILE = "collect_progress.json"
-GOAL_SLICE = slice(36, 39)  # the goal's place in the 39-d observation
 
 
 def _write_json_atomic(path: str, obj) -> None:

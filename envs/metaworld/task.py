@@ -35,6 +35,7 @@ HAND_SPACE_HIGH = np.array([0.525, 1.025, 0.7])
 OBS_OBJ_MAX_LEN = 14
 CURR_OBS_DIM = 18
 OBS_DIM = 39
+GOAL_SLICE = slice(36, 39)  # the goal's place in the 39-d observation
 ACTION_DIM = 4
 ACTION_SCALE = 1.0 / 100
 MAX_PATH_LENGTH = 500

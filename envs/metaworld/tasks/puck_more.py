@@ -14,7 +14,7 @@ import numpy as np
 
 from .. import rewards as R
 from ..task import Task, register
-from .common import action, first, move, set_obj_xyz
+from .common import action, first, move, place_puck, set_obj_xyz
 
 TARGET_RADIUS = 0.05
 XZ = np.array([0, 2])
@@ -48,6 +48,20 @@ def _pad_caging(v, c, obj, obj_radius, grip_margin, xz_margin, caged=0.95):
     caging = R.hamacher_product(y_caging, xz_caging)
     gripping = jnp.where(caging > caged, y_gripping, 0.0)
     return (caging + gripping) / 2
+
+
+def _sweep_reward(v, c, obs, target, grasped):
+    """sweep / sweep-into: 2 x caging + 6 x (caging AND in place), 10 on arrival."""
+    obj, tcp_opened = obs[4:7], obs[3]
+    obj_to_target = jnp.linalg.norm(obj - target)
+    tcp_to_obj = jnp.linalg.norm(obj - v.tcp_center)
+    in_place = R.tolerance(obj_to_target, bounds=(0, TARGET_RADIUS),
+                           margin=jnp.linalg.norm(c["obj_init_pos"] - target), sigmoid="long_tail")
+    reward = 2 * grasped + 6 * R.hamacher_product(grasped, in_place)
+    reward = jnp.where(obj_to_target < TARGET_RADIUS, 10.0, reward)
+    return reward, dict(success=obj_to_target <= 0.05, near_object=tcp_to_obj <= 0.03,
+                        grasp_success=v.touching("objGeom") & (tcp_opened > 0), grasp_reward=grasped,
+                        in_place_reward=in_place, obj_to_target=obj_to_target, unscaled_reward=reward)
 
 
 def _floor_ok(tcp_z, floor, margin):
@@ -91,16 +105,8 @@ class PushBack(_OneObject):
         return v.geom_pos("objGeom"), self.geom_quat(v, "objGeom")
 
     def reset(self, sim, rv):
-        xp = sim.xp
-        sim = sim.reset_hand(self.hand_init_pos)
-        v = sim.view()
-        init_tcp = v.tcp_center
-        obj_z = v.geom_pos("objGeom")[2]   # adjust_initObjPos keeps the geom's resting height
-        target = xp.concatenate([rv[3:5], obj_z[None]])
-        obj = xp.concatenate([rv[:2], obj_z[None]])
-        sim = set_obj_xyz(sim, obj)
-        sim = sim.set_site_pos("goal", target)
-        return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=init_tcp)
+        # adjust_initObjPos keeps the geom's resting height
+        return place_puck(sim, self.hand_init_pos, rv, resting_z=lambda v: v.geom_pos("objGeom")[2])
 
     def evaluate(self, v, c, obs, act):
         obj, tcp_opened = obs[4:7], obs[3]
@@ -392,18 +398,9 @@ class Sweep(_OneObject):
         return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=init_tcp)
 
     def evaluate(self, v, c, obs, act):
-        obj, tcp_opened = obs[4:7], obs[3]
-        target = c["target_pos"]
-        obj_to_target = jnp.linalg.norm(obj - target)
-        tcp_to_obj = jnp.linalg.norm(obj - v.tcp_center)
-        in_place = R.tolerance(obj_to_target, bounds=(0, TARGET_RADIUS),
-                               margin=jnp.linalg.norm(c["obj_init_pos"] - target), sigmoid="long_tail")
+        obj = obs[4:7]
         grasped = _pad_caging(v, c, obj, self.OBJ_RADIUS, self.OBJ_RADIUS + 0.01, 0.005)
-        reward = 2 * grasped + 6 * R.hamacher_product(grasped, in_place)
-        reward = jnp.where(obj_to_target < TARGET_RADIUS, 10.0, reward)
-        return reward, dict(success=obj_to_target <= 0.05, near_object=tcp_to_obj <= 0.03,
-                            grasp_success=v.touching("objGeom") & (tcp_opened > 0), grasp_reward=grasped,
-                            in_place_reward=in_place, obj_to_target=obj_to_target, unscaled_reward=reward)
+        return _sweep_reward(v, c, obs, c["target_pos"], grasped)
 
     def expert(self, obs):
         hand, raw, goal = obs[:3], obs[4:7], obs[-3:]
@@ -445,18 +442,10 @@ class SweepInto(_OneObject):
         return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=init_tcp)
 
     def evaluate(self, v, c, obs, act):
-        obj, tcp_opened = obs[4:7], obs[3]
+        obj = obs[4:7]
         target = jnp.stack([c["target_pos"][0], c["target_pos"][1], obj[2]])
-        obj_to_target = jnp.linalg.norm(obj - target)
-        tcp_to_obj = jnp.linalg.norm(obj - v.tcp_center)
-        in_place = R.tolerance(obj_to_target, bounds=(0, TARGET_RADIUS),
-                               margin=jnp.linalg.norm(c["obj_init_pos"] - target), sigmoid="long_tail")
         grasped = _pad_caging(v, c, obj, self.OBJ_RADIUS, self.OBJ_RADIUS + 0.005, 0.01)
-        reward = 2 * grasped + 6 * R.hamacher_product(grasped, in_place)
-        reward = jnp.where(obj_to_target < TARGET_RADIUS, 10.0, reward)
-        return reward, dict(success=obj_to_target <= 0.05, near_object=tcp_to_obj <= 0.03,
-                            grasp_success=v.touching("objGeom") & (tcp_opened > 0), grasp_reward=grasped,
-                            in_place_reward=in_place, obj_to_target=obj_to_target, unscaled_reward=reward)
+        return _sweep_reward(v, c, obs, target, grasped)
 
     def expert(self, obs):
         hand, raw, goal = obs[:3], obs[4:7], obs[-3:]

@@ -7,9 +7,19 @@ import jax.numpy as jnp
 
 from .. import rewards as R
 from ..task import Task, register
-from .common import action, first, move, set_obj_xyz
+from .common import action, first, move, place_puck
 
 TARGET_RADIUS = 0.05
+
+
+def reach_reward(v, c, hand_init_pos):
+    """reach / reach-wall: 10 x a long-tail tolerance of the tool-to-target distance, its
+    margin the hand start's distance. Returns (reward, tcp_to_target, in_place)."""
+    target = c["target_pos"]
+    tcp_to_target = jnp.linalg.norm(v.tcp_center - target)
+    margin = jnp.linalg.norm(jnp.asarray(hand_init_pos) - target)
+    in_place = R.tolerance(tcp_to_target, bounds=(0, TARGET_RADIUS), margin=margin, sigmoid="long_tail")
+    return 10 * in_place, tcp_to_target, in_place
 
 
 class _PuckTask(Task):
@@ -37,19 +47,10 @@ class Reach(_PuckTask):
     goal_high = (0.1, 0.9, 0.3)
 
     def reset(self, sim, rv):
-        sim = sim.reset_hand(self.hand_init_pos)
-        init_tcp = sim.view().tcp_center
-        target, obj = rv[3:], rv[:3]
-        sim = set_obj_xyz(sim, obj)
-        sim = sim.set_site_pos("goal", target)
-        return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=init_tcp)
+        return place_puck(sim, self.hand_init_pos, rv)
 
     def evaluate(self, v, c, obs, act):
-        target = c["target_pos"]
-        tcp_to_target = jnp.linalg.norm(v.tcp_center - target)
-        margin = jnp.linalg.norm(jnp.asarray(self.hand_init_pos) - target)
-        in_place = R.tolerance(tcp_to_target, bounds=(0, TARGET_RADIUS), margin=margin, sigmoid="long_tail")
-        reward = 10 * in_place
+        reward, tcp_to_target, in_place = reach_reward(v, c, self.hand_init_pos)
         return reward, dict(success=tcp_to_target <= 0.05, near_object=tcp_to_target, grasp_success=1.0,
                             grasp_reward=tcp_to_target, in_place_reward=in_place,
                             obj_to_target=tcp_to_target, unscaled_reward=reward)
@@ -68,16 +69,8 @@ class Push(_PuckTask):
     goal_high = (0.1, 0.9, 0.02)
 
     def reset(self, sim, rv):
-        xp = sim.xp
-        sim = sim.reset_hand(self.hand_init_pos)
-        v = sim.view()
-        init_tcp = v.tcp_center
-        obj_z = v.body_pos("obj")[2]   # fix_extreme_obj_pos keeps the puck's resting height
-        target = xp.concatenate([rv[3:5], obj_z[None]])
-        obj = xp.concatenate([rv[:2], obj_z[None]])
-        sim = set_obj_xyz(sim, obj)
-        sim = sim.set_site_pos("goal", target)
-        return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=init_tcp)
+        # fix_extreme_obj_pos keeps the puck's resting height
+        return place_puck(sim, self.hand_init_pos, rv, resting_z=lambda v: v.body_pos("obj")[2])
 
     def evaluate(self, v, c, obs, act):
         obj, tcp_opened = obs[4:7], obs[3]
@@ -117,12 +110,7 @@ class PickPlace(_PuckTask):
     goal_high = (0.1, 0.9, 0.3)
 
     def reset(self, sim, rv):
-        sim = sim.reset_hand(self.hand_init_pos)
-        v = sim.view()
-        consts = dict(init_tcp=v.tcp_center, target_pos=rv[3:], obj_init_pos=rv[:3])
-        sim = set_obj_xyz(sim, rv[:3])
-        sim = sim.set_site_pos("goal", rv[3:])
-        return sim, consts
+        return place_puck(sim, self.hand_init_pos, rv)
 
     def _caging(self, v, c, act, obj):
         """SawyerPickPlaceEnvV3's own _gripper_caging_reward. Upstream's init_left_pad /

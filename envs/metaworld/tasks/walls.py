@@ -8,7 +8,8 @@ import jax.numpy as jnp
 
 from .. import rewards as R
 from ..task import Task, register
-from .common import action, first, move, set_obj_xyz
+from .common import action, first, move, place_puck, set_obj_xyz
+from .reach_push_pick import reach_reward
 
 TARGET_RADIUS = 0.05
 
@@ -51,19 +52,10 @@ class ReachWall(_WallTask):
         return v.body_pos("obj"), self.geom_quat(v, "objGeom")
 
     def reset(self, sim, rv):
-        sim = sim.reset_hand(self.hand_init_pos)
-        init_tcp = sim.view().tcp_center
-        target, obj = rv[3:], rv[:3]
-        sim = set_obj_xyz(sim, obj)
-        sim = sim.set_site_pos("goal", target)
-        return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=init_tcp)
+        return place_puck(sim, self.hand_init_pos, rv)
 
     def evaluate(self, v, c, obs, act):
-        target = c["target_pos"]
-        tcp_to_target = jnp.linalg.norm(v.tcp_center - target)
-        margin = jnp.linalg.norm(jnp.asarray(self.hand_init_pos) - target)
-        in_place = R.tolerance(tcp_to_target, bounds=(0, TARGET_RADIUS), margin=margin, sigmoid="long_tail")
-        reward = 10 * in_place
+        reward, tcp_to_target, in_place = reach_reward(v, c, self.hand_init_pos)
         return reward, dict(success=tcp_to_target <= 0.05, near_object=0.0, grasp_success=0.0,
                             grasp_reward=0.0, in_place_reward=in_place, obj_to_target=tcp_to_target,
                             unscaled_reward=reward)
@@ -142,12 +134,7 @@ class PickPlaceWall(_WallTask):
 
     def reset(self, sim, rv):
         # (upstream's adjust_initObjPos result is overwritten by the variation right away)
-        sim = sim.reset_hand(self.hand_init_pos)
-        init_tcp = sim.view().tcp_center
-        target, obj = rv[3:], rv[:3]
-        sim = set_obj_xyz(sim, obj)
-        sim = sim.set_site_pos("goal", target)
-        return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=init_tcp)
+        return place_puck(sim, self.hand_init_pos, rv)
 
     def evaluate(self, v, c, obs, act):
         obj, tcp_opened = obs[4:7], obs[3]
