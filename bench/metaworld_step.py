@@ -85,34 +85,70 @@ def bench_native(name: str, batch: int, threads: int, steps: int) -> dict:
                 steps_per_s=batch * steps / dt, rss_mb=rss_mb())
 
 
-def bench_mjx(name: str, batch: int, steps: int, options) -> dict:
-    from envs.metaworld.mjx_backend import MjxEnv
+class MjxRow:
+    """One MJX row: a task's env at a batch size, its step compiled ahead of time (so many
+    rows compile in parallel threads: XLA releases the GIL), then timed on its own."""
 
-    t = time.perf_counter()
-    env = MjxEnv(name, batch, stop_on_success=False, max_steps=10**9, options=options)
-    build = time.perf_counter() - t
-    rv = variations(name, batch)
-    t = time.perf_counter()
-    state = env.reset(rv)
-    jax.block_until_ready(state.obs)
-    reset_first = time.perf_counter() - t
-    rng = np.random.default_rng(0)
-    acts = jax.numpy.asarray(rng.uniform(-1, 1, (steps + 1, batch, 4)).astype(np.float32))
-    step = jax.jit(jax.vmap(env.step_one), donate_argnums=0)  # the state's buffers are reused
-    t = time.perf_counter()
-    state = step(state, acts[0])
-    jax.block_until_ready(state.obs)
-    step_first = time.perf_counter() - t
-    t = time.perf_counter()
-    for k in range(steps):
-        state = step(state, acts[k + 1])
-    jax.block_until_ready(state.obs)
-    dt = time.perf_counter() - t
-    return dict(backend="mjx", task=name, batch=batch, threads=None, steps=steps,
-                steps_per_s=batch * steps / dt, step_ms=1e3 * dt / steps,
-                compile_reset_s=reset_first, compile_step_s=step_first, build_s=build,
-                contacts=int(env._data0.contact.dist.shape[0]),
-                rss_mb=rss_mb(), device_peak_bytes=device_peak())
+    def __init__(self, name: str, batch: int, options, reset_chunk: int = 1024):
+        from envs.metaworld.mjx_backend import MjxEnv
+
+        t = time.perf_counter()
+        self.env = MjxEnv(name, batch, stop_on_success=False, max_steps=10**9, options=options)
+        self.build_s = time.perf_counter() - t
+        self.name, self.batch, self.chunk = name, batch, min(batch, reset_chunk)
+        self.reset = jax.jit(jax.vmap(self.env.reset_one))
+        self.step = jax.jit(jax.vmap(self.env.step_one), donate_argnums=0)  # buffers reused
+
+    def compile(self):
+        """AOT-compile reset (one chunk) and step (the whole batch) from abstract shapes."""
+        t = time.perf_counter()
+        rv = jax.ShapeDtypeStruct((self.chunk, len(self.env.task.reset_low)), jax.numpy.float32)
+        self.reset_c = self.reset.lower(rv).compile()
+        state = jax.eval_shape(jax.vmap(self.env.reset_one), jax.ShapeDtypeStruct(
+            (self.batch, len(self.env.task.reset_low)), jax.numpy.float32))
+        act = jax.ShapeDtypeStruct((self.batch, 4), jax.numpy.float32)
+        self.step_c = self.step.lower(state, act).compile()
+        self.compile_s = time.perf_counter() - t
+        return self
+
+    def run(self, steps: int) -> dict:
+        rv = jax.numpy.asarray(variations(self.name, self.batch), jax.numpy.float32)
+        parts = [self.reset_c(rv[i:i + self.chunk]) for i in range(0, self.batch - self.chunk + 1, self.chunk)]
+        rest = self.batch % self.chunk
+        if rest:  # the last, short chunk: the first `rest` envs of a full one
+            parts.append(jax.tree.map(lambda x: x[:rest], self.reset_c(rv[-self.chunk:])))
+        state = jax.tree.map(lambda *xs: jax.numpy.concatenate(xs), *parts) if len(parts) > 1 else parts[0]
+        del parts
+        rng = np.random.default_rng(0)
+        acts = jax.numpy.asarray(rng.uniform(-1, 1, (steps + 1, self.batch, 4)).astype(np.float32))
+        state = self.step_c(state, acts[0])  # first run: allocation, autotuned kernels loaded
+        jax.block_until_ready(state.obs)
+        t = time.perf_counter()
+        for k in range(steps):
+            state = self.step_c(state, acts[k + 1])
+        jax.block_until_ready(state.obs)
+        dt = time.perf_counter() - t
+        row = dict(backend="mjx", task=self.name, batch=self.batch, threads=None, steps=steps,
+                   steps_per_s=self.batch * steps / dt, step_ms=1e3 * dt / steps, seconds=dt,
+                   compile_s=self.compile_s, build_s=self.build_s,
+                   contacts=int(self.env._data0.contact.dist.shape[0]),
+                   rss_mb=rss_mb(), device_peak_bytes=device_peak())
+        del state, acts
+        return row
+
+
+def compile_rows(specs, options, threads: int) -> list:
+    """Build and compile every (task, batch) row, `threads` at a time."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(spec):
+        try:
+            return MjxRow(spec[0], spec[1], options).compile()
+        except Exception as e:  # noqa: BLE001 (report, go on)
+            return (spec, f"{type(e).__name__}: {str(e)[:2000]}")
+
+    with ThreadPoolExecutor(max(1, threads)) as pool:
+        return list(pool.map(one, specs))
 
 
 def main(argv=None):
@@ -130,6 +166,12 @@ def main(argv=None):
                         "10 timed steps (about 6 min on one H100)")
     p.add_argument("--budget-s", type=float, default=None,
                    help="start no new row after this many seconds (--quick: 330); skipped rows are listed")
+    p.add_argument("--mix", type=int, default=None, metavar="N",
+                   help="also one MJX row for the whole task set: N envs split evenly over the tasks, "
+                        "each task's batch stepped in turn (steps/s = all env steps / all step time)")
+    p.add_argument("--compile-threads", type=int, default=os.cpu_count() or 1,
+                   help="MJX rows compiled in parallel (default: all cores)")
+    p.add_argument("--solver", default=None, choices=["newton", "cg"], help="MJX solver (model: newton)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
 
@@ -142,7 +184,7 @@ def main(argv=None):
         args.budget_s = 330.0 if args.budget_s is None else args.budget_s
     names = resolve(args.tasks) if args.tasks else task_lib.ported()
     names = [n for n in names if n in task_lib.TASK_CLASSES]
-    options = MjxOptions(iterations=args.iterations, ls_iterations=args.ls_iterations)
+    options = MjxOptions(iterations=args.iterations, ls_iterations=args.ls_iterations, solver=args.solver)
     cores = os.cpu_count() or 1
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}; tasks: {', '.join(names)}", flush=True)
     rows = []
@@ -160,8 +202,7 @@ def main(argv=None):
         peak = r.get("device_peak_bytes")
         extra = ""
         if r["backend"] == "mjx":
-            extra = (f" compile reset {r['compile_reset_s']:.1f}s step {r['compile_step_s']:.1f}s"
-                     f" step {r['step_ms']:.1f}ms contacts {r['contacts']}")
+            extra = f" compile {r['compile_s']:.0f}s step {r['step_ms']:.1f}ms contacts {r['contacts']}"
         print(f"{r['task']:26s} {r['backend']:9s} batch {r['batch']:6d} threads {str(r['threads']):4s} "
               f"{r['steps_per_s']:12.1f} steps/s  rss {r['rss_mb']:.0f}MB  device peak "
               f"{'-' if peak is None else f'{peak / 2**30:.2f}GiB'}{extra}", flush=True)
@@ -174,15 +215,46 @@ def main(argv=None):
                 for th in sorted({1, min(cores, b)}):
                     if not over_budget(f"{name} native batch {b} threads {th}"):
                         emit(bench_native(name, b, th, args.steps))
-        if "mjx" not in args.skip:
-            for b in args.batch:
-                if over_budget(f"{name} mjx batch {b}"):
-                    continue
-                try:
-                    emit(bench_mjx(name, b, args.steps, options))
-                except Exception as e:  # noqa: BLE001 (out of memory at a batch: report, go on)
-                    print(f"{name:26s} mjx       batch {b:6d} FAILED: {type(e).__name__}: {str(e)[:300]}", flush=True)
-                    rows.append(dict(backend="mjx", task=name, batch=b, error=f"{type(e).__name__}: {str(e)[:2000]}"))
+    if "mjx" not in args.skip:
+        specs = [(n, b) for n in names for b in args.batch]
+        n_sweep = len(specs)
+        if args.mix:  # the whole task set at once: args.mix envs split evenly over the tasks
+            specs += [(n, max(1, args.mix // len(names))) for n in names]
+        t = time.perf_counter()
+        built = compile_rows(specs, options, args.compile_threads)
+        print(f"compiled {len(specs)} MJX rows in {time.perf_counter() - t:.0f} s "
+              f"({args.compile_threads} threads)", flush=True)
+        mix_rows = []
+        for i, (spec, r) in enumerate(zip(specs, built)):
+            if isinstance(r, tuple):
+                print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} FAILED: {r[1][:300]}", flush=True)
+                rows.append(dict(backend="mjx", task=spec[0], batch=spec[1], error=r[1]))
+                continue
+            if over_budget(f"{spec[0]} mjx batch {spec[1]}"):
+                continue
+            try:
+                row = r.run(args.steps)
+            except Exception as e:  # noqa: BLE001 (out of memory at a batch: report, go on)
+                print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} FAILED: {type(e).__name__}: {str(e)[:300]}",
+                      flush=True)
+                rows.append(dict(backend="mjx", task=spec[0], batch=spec[1], error=f"{type(e).__name__}: {str(e)[:2000]}"))
+                continue
+            finally:
+                built[i] = r = None  # free the compiled programs as we go
+            if i >= n_sweep:
+                row["mix"] = True
+                mix_rows.append(row)
+            emit(row)
+        built.clear()
+        if mix_rows:  # every task stepped once per env step of the set: total steps / total time
+            steps = sum(r["batch"] * r["steps"] for r in mix_rows)
+            secs = sum(r["seconds"] for r in mix_rows)
+            agg = dict(backend="mjx", task=f"mix of {len(mix_rows)} tasks", batch=sum(r["batch"] for r in mix_rows),
+                       threads=None, steps=mix_rows[0]["steps"], steps_per_s=steps / secs, tasks=len(mix_rows),
+                       missing=[n for n in names if n not in {r["task"] for r in mix_rows}],
+                       rss_mb=rss_mb(), device_peak_bytes=device_peak(), step_ms=1e3 * secs / mix_rows[0]["steps"],
+                       compile_s=max(r["compile_s"] for r in mix_rows), contacts=-1)
+            emit(agg)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(dict(jax=jax.__version__, device=jax.devices()[0].device_kind, cpu_cores=cores,

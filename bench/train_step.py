@@ -5,8 +5,8 @@
 
 Each row: a jitted, state-donating update of the real loss on a synthetic batch already on
 the device (so the loader is not measured), data-parallel over the first `--devices`
-devices. FLOPs per step come from XLA's cost analysis of the compiled update (forward +
-backward + optimiser); MFU = FLOPs / step time / the card's dense bf16 peak. Peak host RSS and
+devices. FLOPs per step are counted from the update's jaxpr (bench/flops.py: forward +
+backward + optimiser matmuls); MFU = FLOPs / step time / the card's dense bf16 peak. Peak host RSS and
 the device's peak bytes in use are reported beside every speed figure.
 """
 
@@ -61,7 +61,66 @@ def synthetic_batch(cfg, batch: int, phase: int, rng: np.random.Generator) -> di
     return out
 
 
-def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devices: list, tokenization: str):
+def _kernel_table(trace_dir: str, top: int = 40) -> dict:
+    """Device time by kernel from a jax.profiler perfetto trace (Chrome trace JSON): the
+    events of the GPU's streams, summed by name and by kind (matmul, attention, other)."""
+    import glob
+    import gzip
+
+    paths = sorted(glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True))
+    if not paths:
+        return {"error": f"no trace under {trace_dir}"}
+    events = json.load(gzip.open(paths[-1])).get("traceEvents", [])
+    pname = {e["pid"]: e.get("args", {}).get("name", "") for e in events
+             if e.get("ph") == "M" and e.get("name") == "process_name"}
+    tname = {(e["pid"], e["tid"]): e.get("args", {}).get("name", "") for e in events
+             if e.get("ph") == "M" and e.get("name") == "thread_name"}
+    gpu_pids = {pid for pid, n in pname.items() if "gpu" in n.lower() or "/device:" in n.lower()}
+    # A GPU's lines: its streams (one event per kernel) and XLA's per-op / per-module lines
+    # over the same time; each is summed apart so nothing is counted twice.
+    lines: dict = {}
+    for e in events:
+        if e.get("ph") == "X" and e.get("pid") in gpu_pids and "dur" in e:
+            t = tname.get((e["pid"], e.get("tid")), "")
+            line = "ops" if "op" in t.lower() else "modules" if "module" in t.lower() else "kernels"
+            table = lines.setdefault(line, {})
+            table[e["name"]] = table.get(e["name"], 0.0) + float(e["dur"])
+    by_name = lines.get("kernels", {})
+    def kind(n: str) -> str:
+        low = n.lower()
+        if any(k in low for k in ("gemm", "xmma", "cublas", "cutlass", "sm90_", "matmul", "dot")):
+            return "matmul"
+        if any(k in low for k in ("flash", "fmha", "cudnn", "attention", "softmax")):
+            return "attention"
+        if any(k in low for k in ("memcpy", "memset")):
+            return "copy"
+        return "other"
+
+    by_kind: dict = {}
+    for n, d in by_name.items():
+        by_kind[kind(n)] = by_kind.get(kind(n), 0.0) + d
+    ranked = sorted(by_name.items(), key=lambda kv: -kv[1])[:top]
+    ops = sorted(lines.get("ops", {}).items(), key=lambda kv: -kv[1])[:top]
+    return {"trace": paths[-1], "process_names": sorted(set(pname.values())),
+            "thread_names": sorted({t for (pid, _), t in tname.items() if pid in gpu_pids}),
+            "total_us": sum(by_name.values()), "by_kind_us": by_kind,
+            "top": [{"name": n[:160], "us": d, "kind": kind(n)} for n, d in ranked],
+            "top_ops": [{"name": n[:160], "us": d} for n, d in ops]}
+
+
+def profile_steps(compiled, state, batch, k_act, k_obs, trace_dir: str, steps: int = 3):
+    """Run `steps` updates under jax.profiler and summarise the device time by kernel."""
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        for _ in range(steps):
+            state, m = compiled(state, batch, k_act, k_obs)
+        jax.block_until_ready(m["loss"])
+    table = _kernel_table(trace_dir)
+    table["steps"] = steps
+    return state, table
+
+
+def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devices: list, tokenization: str,
+              profile_dir: str | None = None):
     cfg = get_config(preset, tokenization=tokenization)
     obj = get_objective("dualmind", phase)
     model = DualMind(cfg, jnp.bfloat16 if bf16 else jnp.float32)
@@ -98,6 +157,10 @@ def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devic
         losses.append(m["loss"])
     jax.block_until_ready(state.params)
     dt = (time.perf_counter() - t0) / steps
+    profile = None
+    if profile_dir:
+        run_dir = os.path.join(profile_dir, f"{preset}_p{phase}_b{batch}_{os.environ.get('DM_JAX_ATTENTION', 'auto')}")
+        state, profile = profile_steps(compiled, state, dev_batch, k_act, k_obs, run_dir)
 
     stats = devices[0].memory_stats() or {}
     peak = peak_flops(devices[0])
@@ -116,6 +179,7 @@ def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devic
         "device_peak_mb": stats.get("peak_bytes_in_use", 0) / 2**20 if stats else None,
         "device_in_use_mb": stats.get("bytes_in_use", 0) / 2**20 if stats else None,
         "trainable_params": counts["trainable"], "total_params": counts["total"],
+        "profile": profile,
     }
 
 
@@ -132,6 +196,8 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
     ap.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
                     help="the encoder's attention backend (DM_JAX_ATTENTION; cudnn: fused attention, NVIDIA only)")
+    ap.add_argument("--profile", default=None, metavar="DIR",
+                    help="also trace 3 steps with jax.profiler into DIR and report device time by kernel")
     args = ap.parse_args(argv)
     if args.attention != "auto":
         os.environ["DM_JAX_ATTENTION"] = args.attention
@@ -144,13 +210,25 @@ def main(argv=None):
         for phase in phases:
             for b in args.batch:
                 r = bench_one(args.preset, phase, b * n if len(counts) > 1 else b, args.bf16, args.steps,
-                              jax.local_devices()[:n], args.tokenization)
+                              jax.local_devices()[:n], args.tokenization, args.profile)
                 rows.append(r)
                 mfu = f"{100 * r['mfu']:.1f}%" if r["mfu"] is not None else "-"
                 dev = f"{r['device_peak_mb']:.0f}" if r["device_peak_mb"] else "-"
                 print(f"{r['preset']:7} {phase:>2} {n:>3} {r['batch']:>5} {r['step_ms']:9.2f} "
                       f"{r['samples_per_s']:10.1f} {r['tflops_per_s']:8.2f} {mfu:>6} "
                       f"{r['peak_host_rss_mb']:8.0f} {dev:>8} {r['final_loss']:7.3f}", flush=True)
+                prof = r.get("profile") or {}
+                if prof.get("top"):
+                    tot = prof["total_us"] / prof["steps"] / 1e3
+                    kinds = ", ".join(f"{k} {v / prof['steps'] / 1e3:.1f}" for k, v in
+                                      sorted(prof["by_kind_us"].items(), key=lambda kv: -kv[1]))
+                    print(f"  device ms/step {tot:.1f}: {kinds}", flush=True)
+                    for k in prof["top"][:12]:
+                        print(f"    {k['us'] / prof['steps'] / 1e3:7.2f} ms {k['kind']:9s} {k['name'][:90]}", flush=True)
+                    for k in prof["top_ops"][:10]:
+                        print(f"    op {k['us'] / prof['steps'] / 1e3:7.2f} ms {k['name'][:90]}", flush=True)
+                elif prof:
+                    print(f"  profile: {prof}", flush=True)
                 if args.out:  # after every row: a run cut short still leaves its numbers
                     with open(args.out, "w") as f:
                         json.dump({"rows": rows, "jax": jax.__version__, "backend": jax.default_backend()}, f, indent=1)

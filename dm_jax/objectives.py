@@ -219,8 +219,11 @@ def loss_fn(params, batch, rng, *, model: DualMind, obj: Objective, target_obs=N
     if "forward" in obj.losses:
         if target_obs is None:
             raise ValueError("the forward-dynamics loss needs the EMA target encoder (target_obs)")
-        tgt = model.apply({"params": {**params, **target_obs}}, frames, state, method=DualMind.encode_obs)
-        tgt = jax.lax.stop_gradient(tgt.astype(jnp.float32))[:, 1:]
+        # the targets are the next steps' embeddings: step 0's frame is never a target, so
+        # the EMA encoder sees steps 1..T-1 only (a sixth less encoder work than all T)
+        tgt = model.apply({"params": {**params, **target_obs}}, None if frames is None else frames[:, 1:],
+                          state[:, 1:], method=DualMind.encode_obs)
+        tgt = jax.lax.stop_gradient(tgt.astype(jnp.float32))
         pred = apply(DualMind.forward_prediction, h)[:, :-1]
         mse = ((pred - tgt) ** 2).mean((-1, -2))
         terms["forward"] = (mse * pair_valid).sum() / jnp.maximum(pair_valid.sum(), 1)

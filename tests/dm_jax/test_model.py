@@ -221,6 +221,28 @@ def test_ema_target_is_a_copy_and_moves_by_tau(setup):
     assert new["state_proj"]["kernel"] is not online["state_proj"]["kernel"]
 
 
+def test_forward_dynamics_loss_is_mse_to_the_ema_encoding_of_the_next_step(setup):
+    """The loss by hand: causal pass -> forward head at t, against the EMA target's tokens of
+    step t+1 (a different target than the online encoder), over valid pairs only."""
+    model, params = setup
+    target = jax.tree_util.tree_map(lambda x: x * 0.9 + 0.01, O.init_target(params))
+    batch = make_batch(3)
+    batch["step_mask"] = batch["step_mask"].at[0, :2].set(False)  # left padding in sample 0
+    obj = dataclasses.replace(O.get_objective("dualmind", 1), losses=("forward",))
+    loss, _ = O.loss_fn(params, batch, jax.random.PRNGKey(0), model=model, obj=obj, target_obs=target, train=False)
+    ap = lambda p, m, *a: model.apply({"params": p}, *a, method=m)
+    obs = ap(params, DualMind.encode_obs, batch["image"], batch["state"])
+    tokens = ap(params, DualMind.sequence, obs, ap(params, DualMind.embed_actions, batch["action"]), batch["timestep"])
+    h = ap(params, DualMind.run_trunk, tokens, "main", batch["step_mask"], None, None, "none")
+    pred = ap(params, DualMind.forward_prediction, h)[:, :-1]
+    tgt = ap({**params, **target}, DualMind.encode_obs, batch["image"], batch["state"])[:, 1:]
+    mse = ((pred - tgt) ** 2).mean((-1, -2))
+    valid = batch["step_mask"][:, :-1] & batch["step_mask"][:, 1:]
+    want = (mse * valid).sum() / valid.sum()
+    np.testing.assert_allclose(float(loss), float(want), rtol=1e-5)
+    assert abs(float(want) - float(((mse * 1.0).mean()))) > 1e-6  # the mask matters here
+
+
 def test_param_report_phase_counts():
     from dm_jax.param_report import param_report
 
