@@ -1,0 +1,128 @@
+"""Wall time of the Meta-World evaluation with images (a benchmark, not a test): the paper-size
+image model, untrained (so no episode ends early: every one runs its 500 steps, the worst
+case), over a task set x N seeds through eval.metaworld.run_tasks (every env of every task
+in one batch, one policy call per step, MuJoCo frames 224x224), next to the same work done
+the reference way: a sequential loop over `metaworld`'s own envs rendering through their
+own renderer with the policy at batch 1, timed on a few steps and scaled to the same number
+of env steps.
+
+    MUJOCO_GL=egl python bench/eval_wall.py --tasks ML45 --seeds 10 --out eval_ml45.json   # GPU machine
+    MUJOCO_GL=egl python bench/eval_wall.py --tasks reach-v3 --seeds 2 --preset tiny --max-steps 20   # CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def untrained_policy(preset: str, seed: int = 0):
+    """A Phase II policy with random weights and random (fixed per task) text-prompt features."""
+    from dm_jax.config import get_config
+    from dm_jax.model import DualMind, init_params
+    from dm_jax.objectives import get_objective
+    from eval.metaworld import model_policy
+
+    cfg = get_config(preset)
+    model = DualMind(cfg, jnp.bfloat16 if jax.default_backend() == "gpu" else jnp.float32)
+    params = init_params(cfg, jax.random.PRNGKey(seed))
+    obj = get_objective("dualmind", 2)
+
+    def text_prompt(text):
+        r = np.random.default_rng(abs(hash(text)) % 2**32)
+        return jnp.asarray(r.normal(size=(16, cfg.text_prompt_dim)), jnp.float32), jnp.ones(16, bool)
+
+    return model_policy(model, params, obj, text_prompt), cfg
+
+
+def reference_loop(names, policy, steps: int) -> dict:
+    """`metaworld`'s env.step + env.render (its own MuJoCo renderer, corner2, 224x224) with the
+    policy at batch 1, one env after another: seconds per env step over `steps` steps of each task."""
+    from envs.metaworld.reference import ReferenceEnv, eval_rand_vecs
+
+    total, n = 0.0, 0
+    for name in names:
+        ref = ReferenceEnv(name, eval_rand_vecs()[name][0], render_mode="rgb_array", camera_name="corner2",
+                           width=224, height=224)
+        obs = ref.reset()
+        carry = policy.init([name])
+        frame = ref.env.render()
+        for k in range(steps + 1):
+            if k == 1:  # the first step compiles the batch-1 policy
+                t0 = time.perf_counter()
+            o = dict(obs=obs[None].astype(np.float32), proprio=np.zeros((1, 44), np.float32),
+                     steps=np.asarray([k], np.int32))
+            o["proprio"][0, :39] = obs
+            a, carry = policy.act(carry, o, np.ascontiguousarray(frame[None]), jax.random.PRNGKey(k))
+            obs, _, _ = ref.step(a[0, :4])
+            frame = ref.env.render()
+        total += time.perf_counter() - t0
+        n += steps
+        ref.close()
+    return dict(seconds_per_step=total / n, steps=n, tasks=len(names))
+
+
+def main(argv=None):
+    from envs.metaworld.registry import resolve
+    from eval.metaworld import run_tasks
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--tasks", nargs="+", default=["ML45"])
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--max-steps", type=int, default=None, help="cap the episodes (CPU smoke runs)")
+    ap.add_argument("--reference-tasks", type=int, default=3, help="tasks timed in the sequential metaworld loop")
+    ap.add_argument("--reference-steps", type=int, default=50)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    names = resolve(args.tasks)
+    policy, cfg = untrained_policy(args.preset)
+
+    if args.max_steps is not None:  # cap by wrapping the env's horizon
+        import envs.metaworld.native as native
+
+        orig = native.NativeEnv.__init__
+
+        def capped(self, *a, **kw):
+            kw.setdefault("max_steps", args.max_steps)
+            orig(self, *a, **kw)
+
+        native.NativeEnv.__init__ = capped
+    t0 = time.perf_counter()
+    out = run_tasks(names, policy, range(args.seeds))
+    wall = time.perf_counter() - t0
+    env_steps = int(sum(np.asarray(r["length"]).sum() for r in out.values()))
+    row = dict(tasks=len(names), seeds=args.seeds, preset=args.preset, env_steps=env_steps, wall_s=wall,
+               env_steps_per_s=env_steps / wall, device=jax.devices()[0].device_kind,
+               peak_host_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    try:
+        row["device_peak_mb"] = (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use", 0) / 2**20
+    except Exception:  # noqa: BLE001
+        pass
+    print(f"eval.metaworld run_tasks: {len(names)} tasks x {args.seeds} seeds, {env_steps} env steps "
+          f"with frames in {wall:.1f} s ({env_steps / wall:.0f} steps/s)", flush=True)
+    if args.reference_tasks:
+        ref = reference_loop(names[:args.reference_tasks], policy, args.reference_steps)
+        row["reference"] = ref
+        row["reference_extrapolated_s"] = ref["seconds_per_step"] * env_steps
+        print(f"sequential metaworld loop: {1 / ref['seconds_per_step']:.1f} steps/s over {ref['steps']} steps -> "
+              f"{row['reference_extrapolated_s']:.0f} s for the same {env_steps} env steps "
+              f"({row['reference_extrapolated_s'] / wall:.1f}x)", flush=True)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(row, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
