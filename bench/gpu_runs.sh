@@ -6,7 +6,7 @@
 #
 # Parts (seconds each, about):
 #   train    bench/train_step.py, paper preset, bf16, Phase I + II at batch 128, kernel profile  (200)
-#   cudnn    the same Phase I row with cuDNN's fused attention                                  (200)
+#   cudnn    the same Phase I row with cuDNN's fused attention, tokens padded to a multiple of 8 (300)
 #   native   bench/metaworld_step.py: metaworld's env.step vs NativeEnv on 1 and all cores     (60)
 #   mjx      bench/metaworld_step.py: MJX on 3 tasks at batch 1k / 8k / 64k                     (200)
 #   mix      MJX over all of ML45 at once (64k envs split over the 45 tasks)                    (400)
@@ -42,7 +42,7 @@ for part in "$@"; do
       MUJOCO_GL=disable timeout 200 python3 bench/train_step.py --preset paper --bf16 --phase both --batch 128 \
         --steps 10 --attention xla --profile /tmp/prof --out "$OUT/train_xla.json" 2>&1 | quiet | tail -45 ;;
     cudnn)
-      MUJOCO_GL=disable timeout 200 python3 bench/train_step.py --preset paper --bf16 --phase 1 --batch 128 \
+      MUJOCO_GL=disable DM_JAX_ATTENTION_PAD=${DM_JAX_ATTENTION_PAD:-8} timeout 300 python3 bench/train_step.py --preset paper --bf16 --phase 1 --batch 128 \
         --steps 10 --attention cudnn --profile /tmp/prof --out "$OUT/train_cudnn.json" 2>&1 | quiet | tail -30 ;;
     native)
       MUJOCO_GL=disable timeout 60 python3 bench/metaworld_step.py --tasks $TASKS3 --skip mjx --native-batch 256 \

@@ -4,14 +4,18 @@ rendering, random actions in [-1, 1] (the same physics work per step as a policy
     # CPU, tiny:
     XLA_FLAGS=--xla_cpu_use_fusion_emitters=false python bench/metaworld_step.py \
         --tasks reach-v3 --batch 8 --steps 5 --native-batch 1 8 --out /tmp/mw.json
-    # GPU (one H100), all ported tasks, about 6 minutes (no new row after 330 s):
-    python bench/metaworld_step.py --quick --out bench_metaworld.json
+    # GPU (one H100): three tasks at three batch sizes; then all of ML45 at once
+    python bench/metaworld_step.py --tasks reach-v3 pick-place-v3 door-open-v3 --skip metaworld native \
+        --batch 1024 8192 65536 --compile-threads 9 --out mjx.json
+    python bench/metaworld_step.py --tasks ML45 --skip metaworld native --batch --mix 65536 --out mix.json
 
 Rows:
   metaworld  upstream `env.step` in a Python loop, one process (the reference's speed)
   native     NativeEnv (MuJoCo C), threads=1 and threads=all cores, at --native-batch sizes
-  mjx        MjxEnv (adapted model, jit(vmap) step) at --batch sizes; compile time (the
-             first call) is reported apart from the timed steps
+  mjx        MjxEnv (adapted model, jit(vmap) step) at --batch sizes; every row is compiled
+             ahead of time first (in --compile-threads threads; compile time reported apart)
+  mix        with --mix N: every task of --tasks at N/len(tasks) envs, each stepped in turn:
+             the whole set's env steps over its summed step time
 Every speed figure comes with the peak host RSS (MB) so far and, for mjx, the device's
 peak bytes in use (jax.devices()[0].memory_stats(), when the backend reports it).
 """

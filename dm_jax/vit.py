@@ -57,6 +57,15 @@ def attention_implementation():
     return impl
 
 
+def attention_pad_multiple() -> int:
+    """DM_JAX_ATTENTION_PAD: the multiple the cuDNN path pads the 197 tokens to (default 64;
+    JAX's own check only needs an even length when training with a bias)."""
+    value = os.environ.get("DM_JAX_ATTENTION_PAD", "64")
+    if not value.isdigit() or int(value) < 1:
+        raise ValueError(f"DM_JAX_ATTENTION_PAD must be a positive integer, got {value!r}")
+    return int(value)
+
+
 def padded_attention(q, k, v, implementation=None, multiple: int = 64):
     """dot_product_attention on sequences zero-padded to a multiple of `multiple`, the real
     length passed as query/key lengths so the padding is neither attended to nor returned
@@ -86,7 +95,7 @@ class ViTAttention(nn.Module):
         if impl == "cudnn":
             # cuDNN's fused kernel is 16-bit only and refuses 197-token sequences
             q, k, v = (t.astype(jnp.bfloat16) for t in (q, k, v))
-            out = padded_attention(q, k, v, impl).astype(x.dtype)
+            out = padded_attention(q, k, v, impl, attention_pad_multiple()).astype(x.dtype)
         else:
             out = jax.nn.dot_product_attention(q, k, v, implementation=impl).astype(x.dtype)
         return nn.Dense(self.width, dtype=self.dtype, name="proj")(out.reshape(b, n, self.width))

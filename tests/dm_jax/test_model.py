@@ -265,6 +265,17 @@ def test_padded_attention_equals_plain_attention():
 
     q, k, v = (jax.random.normal(jax.random.PRNGKey(i), (2, 197, 4, 16)) for i in range(3))
     ref = jax.nn.dot_product_attention(q, k, v)
-    out = padded_attention(q, k, v, "xla")
-    assert out.shape == ref.shape
-    assert float(jnp.abs(out - ref).max()) < 1e-5
+    for multiple in (64, 8):
+        out = padded_attention(q, k, v, "xla", multiple)
+        assert out.shape == ref.shape
+        assert float(jnp.abs(out - ref).max()) < 1e-5
+
+
+def test_attention_pad_knob(monkeypatch):
+    from dm_jax.vit import attention_pad_multiple
+
+    monkeypatch.setenv("DM_JAX_ATTENTION_PAD", "8")
+    assert attention_pad_multiple() == 8
+    monkeypatch.setenv("DM_JAX_ATTENTION_PAD", "zero")
+    with pytest.raises(ValueError, match="DM_JAX_ATTENTION_PAD"):
+        attention_pad_multiple()
