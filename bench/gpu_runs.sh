@@ -5,8 +5,9 @@
 #   bash bench/gpu_runs.sh train native mjx          # results under $OUT (or ./gpu_out)
 #
 # Parts (seconds each, about):
-#   train    bench/train_step.py, paper preset, bf16, Phase I + II at batch 128, kernel profile  (200)
+#   train    bench/train_step.py, paper preset, bf16, Phase I (kernel profile + HLO) and II, b128 (320)
 #   cudnn    the same Phase I row with cuDNN's fused attention, tokens padded to a multiple of 8 (300)
+#   notriton the Phase I row with XLA's Triton GEMMs off (cuBLAS for every GEMM)               (200)
 #   native   bench/metaworld_step.py: metaworld's env.step vs NativeEnv on 1 and all cores     (60)
 #   mjx      bench/metaworld_step.py: MJX on 3 tasks at batch 1k / 8k / 64k                     (200)
 #   mix      MJX over all of ML45 at once (64k envs split over the 45 tasks)                    (400)
@@ -38,12 +39,20 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null
 for part in "$@"; do
   echo "=== $part $(date +%T)"
   case $part in
-    train)
-      MUJOCO_GL=disable timeout 200 python3 bench/train_step.py --preset paper --bf16 --phase both --batch 128 \
-        --steps 10 --attention xla --profile /tmp/prof --out "$OUT/train_xla.json" 2>&1 | quiet | tail -45 ;;
+    train)  # Phase I (the MFU target) first; its compile is ~95 s on the H200, Phase II's ~25 s
+      MUJOCO_GL=disable timeout 200 python3 bench/train_step.py --preset paper --bf16 --phase 1 --batch 128 \
+        --steps 10 --attention xla --profile /tmp/prof --out "$OUT/train_xla.json" 2>&1 | quiet | tail -30
+      cp /tmp/prof/*.hlo.txt.gz "$OUT/" 2>/dev/null
+      MUJOCO_GL=disable timeout 120 python3 bench/train_step.py --preset paper --bf16 --phase 2 --batch 128 \
+        --steps 10 --attention xla --out "$OUT/train_xla_p2.json" 2>&1 | quiet | tail -5 ;;
     cudnn)
-      MUJOCO_GL=disable DM_JAX_ATTENTION_PAD=${DM_JAX_ATTENTION_PAD:-8} timeout 300 python3 bench/train_step.py --preset paper --bf16 --phase 1 --batch 128 \
-        --steps 10 --attention cudnn --profile /tmp/prof --out "$OUT/train_cudnn.json" 2>&1 | quiet | tail -30 ;;
+      MUJOCO_GL=disable DM_JAX_ATTENTION_PAD=${DM_JAX_ATTENTION_PAD:-8} timeout 300 python3 bench/train_step.py \
+        --preset paper --bf16 --phase 1 --batch 128 --steps 10 --attention cudnn --profile /tmp/prof_cudnn \
+        --out "$OUT/train_cudnn.json" 2>&1 | quiet | tail -30 ;;
+    notriton)  # cuBLAS for every GEMM instead of XLA's Triton GEMM fusions
+      MUJOCO_GL=disable XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_triton_gemm=false" timeout 200 python3 \
+        bench/train_step.py --preset paper --bf16 --phase 1 --batch 128 --steps 10 --attention xla \
+        --profile /tmp/prof_nt --out "$OUT/train_notriton.json" 2>&1 | quiet | tail -30 ;;
     native)
       MUJOCO_GL=disable timeout 60 python3 bench/metaworld_step.py --tasks $TASKS3 --skip mjx --native-batch 256 \
         --steps 40 --metaworld-steps 300 --out "$OUT/native.json" 2>&1 | quiet | tail -12 ;;

@@ -79,12 +79,15 @@ def _kernel_table(trace_dir: str, top: int = 40) -> dict:
     # A GPU's lines: its streams (one event per kernel) and XLA's per-op / per-module lines
     # over the same time; each is summed apart so nothing is counted twice.
     lines: dict = {}
+    args_of: dict = {}
     for e in events:
         if e.get("ph") == "X" and e.get("pid") in gpu_pids and "dur" in e:
             t = tname.get((e["pid"], e.get("tid")), "")
             line = "ops" if "op" in t.lower() else "modules" if "module" in t.lower() else "kernels"
             table = lines.setdefault(line, {})
             table[e["name"]] = table.get(e["name"], 0.0) + float(e["dur"])
+            if line == "kernels" and e["name"] not in args_of:  # which HLO op launched it
+                args_of[e["name"]] = {k: str(v)[:200] for k, v in (e.get("args") or {}).items()}
     by_name = lines.get("kernels", {})
     def kind(n: str) -> str:
         low = n.lower()
@@ -104,7 +107,7 @@ def _kernel_table(trace_dir: str, top: int = 40) -> dict:
     return {"trace": paths[-1], "process_names": sorted(set(pname.values())),
             "thread_names": sorted({t for (pid, _), t in tname.items() if pid in gpu_pids}),
             "total_us": sum(by_name.values()), "by_kind_us": by_kind,
-            "top": [{"name": n[:160], "us": d, "kind": kind(n)} for n, d in ranked],
+            "top": [{"name": n[:160], "us": d, "kind": kind(n), "args": args_of.get(n, {})} for n, d in ranked],
             "top_ops": [{"name": n[:160], "us": d} for n, d in ops]}
 
 
@@ -161,6 +164,13 @@ def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devic
     if profile_dir:
         run_dir = os.path.join(profile_dir, f"{preset}_p{phase}_b{batch}_{os.environ.get('DM_JAX_ATTENTION', 'auto')}")
         state, profile = profile_steps(compiled, state, dev_batch, k_act, k_obs, run_dir)
+        # the optimised HLO, to map the profile's fusion names to what they compute
+        import gzip
+
+        hlo_path = run_dir + ".hlo.txt.gz"
+        with gzip.open(hlo_path, "wt") as f:
+            f.write(compiled.as_text())
+        profile["hlo"] = hlo_path
 
     stats = devices[0].memory_stats() or {}
     peak = peak_flops(devices[0])

@@ -13,6 +13,28 @@ import jax
 import jax.numpy as jnp
 
 
+class Pointwise(nn.Module):
+    """A 1x1 convolution with `groups` channel groups, computed as one einsum over the
+    channels (the parameter is nn.Conv's: kernel [1, 1, C_in / groups, C_out], so
+    checkpoints are unchanged): on GPUs, cuDNN's grouped convolution spent its time in
+    layout-slicing kernels, where a batched matmul is all the work there is."""
+
+    features: int
+    groups: int = 1
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        *lead, c = x.shape
+        g = self.groups
+        if c % g or self.features % g:
+            raise ValueError(f"channels {c} -> {self.features} do not split into {g} groups")
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (1, 1, c // g, self.features))
+        k = kernel.reshape(c // g, g, self.features // g).astype(self.dtype)
+        out = jnp.einsum("...gi,igo->...go", x.astype(self.dtype).reshape(*lead, g, c // g), k)
+        return out.reshape(*lead, self.features)
+
+
 class TokenLearner(nn.Module):
     """[N, P+1, C] ViT tokens (global token last) -> [N, num_tokens, D]."""
 
@@ -30,14 +52,12 @@ class TokenLearner(nn.Module):
         fmap = tokens[:, :-1].reshape(n, grid, grid, c)  # drop the global token
         # Attention maps: LN -> 1x1 grouped conv C->C -> 1x1 conv C->num_tokens; softmax over positions.
         a = nn.LayerNorm(1e-6, dtype=self.dtype, name="norm")(fmap)
-        a = nn.Conv(c, (1, 1), feature_group_count=self.groups, use_bias=False, dtype=self.dtype,
-                    name="attn_conv1")(a)
-        a = nn.Conv(self.num_tokens, (1, 1), use_bias=False, dtype=self.dtype, name="attn_conv2")(a)
+        a = Pointwise(c, self.groups, self.dtype, name="attn_conv1")(a)
+        a = Pointwise(self.num_tokens, 1, self.dtype, name="attn_conv2")(a)
         a = a.reshape(n, grid * grid, self.num_tokens).transpose(0, 2, 1)
         a = jax.nn.softmax(a.astype(jnp.float32), axis=-1).astype(self.dtype)
         # Features: the un-normalised map through its own 1x1 grouped conv.
-        f = nn.Conv(c, (1, 1), feature_group_count=self.groups, use_bias=False, dtype=self.dtype,
-                    name="feat_conv")(fmap).reshape(n, grid * grid, c)
+        f = Pointwise(c, self.groups, self.dtype, name="feat_conv")(fmap).reshape(n, grid * grid, c)
         pooled = jnp.einsum("nkp,npc->nkc", a, f)
         return nn.Dense(self.d_model, dtype=self.dtype, name="proj")(pooled)
 

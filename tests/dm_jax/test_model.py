@@ -279,3 +279,21 @@ def test_attention_pad_knob(monkeypatch):
     monkeypatch.setenv("DM_JAX_ATTENTION_PAD", "zero")
     with pytest.raises(ValueError, match="DM_JAX_ATTENTION_PAD"):
         attention_pad_multiple()
+
+
+@pytest.mark.parametrize("groups,features", [(4, 16), (1, 8)])
+def test_pointwise_equals_grouped_1x1_conv(groups, features):
+    """TokenLearner's 1x1 (grouped) convolutions as an einsum: same parameters, same outputs
+    as flax's nn.Conv, so converted and older checkpoints load unchanged."""
+    import flax.linen as nn
+
+    from dm_jax.tokenlearner import Pointwise
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 5, 5, 16))
+    conv = nn.Conv(features, (1, 1), feature_group_count=groups, use_bias=False)
+    params = conv.init(jax.random.PRNGKey(1), x)
+    ours = Pointwise(features, groups)
+    assert jax.tree.map(jnp.shape, ours.init(jax.random.PRNGKey(1), x)) == jax.tree.map(jnp.shape, params)
+    np.testing.assert_allclose(ours.apply(params, x), conv.apply(params, x), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="groups"):
+        Pointwise(6, 4).init(jax.random.PRNGKey(1), x)
