@@ -47,16 +47,41 @@ def _jitted(task_name: str, goal_observable: bool, stop_on_success: bool, max_st
     return init, step
 
 
+def _check_same_layout(name: str, shipped: mujoco.MjModel, model: mujoco.MjModel, touch_geoms) -> None:
+    """The jitted obs/reward functions read ids from the shipped model's Index: a replacement
+    model must have every one of them at the same place."""
+    a = Index.from_model(shipped, touch_geoms)
+    try:
+        b = Index.from_model(model, touch_geoms)
+    except ValueError as e:
+        raise ValueError(f"{name}: the given model does not fit the task: {e}") from e
+    for field in ("nq", "nv"):
+        if getattr(a, field) != getattr(b, field):
+            raise ValueError(f"{name}: the given model's {field} is {getattr(b, field)}, the task's is "
+                             f"{getattr(a, field)}")
+    for field in ("body", "site", "geom", "joint_qpos", "joint_dof"):
+        ta, tb = getattr(a, field), getattr(b, field)
+        moved = [k for k, v in ta.items() if tb.get(k) != v]
+        if moved:
+            raise ValueError(f"{name}: the given model moves or lacks {field} {moved[:5]} of the task's model")
+
+
 class NativeEnv:
     backend = "native"
 
     def __init__(self, task_name: str, num_envs: int, *, goal_observable: bool = True,
                  stop_on_success: bool = True, threads: int | None = None,
-                 max_steps: int = MAX_PATH_LENGTH):
+                 max_steps: int = MAX_PATH_LENGTH, model: mujoco.MjModel | None = None):
+        """`model`: step this MjModel instead of the task's shipped one, e.g. the MJX-adapted
+        geometry (mjx_model.adapt_for_mjx) or other solver settings; it must keep the shipped
+        model's bodies, sites, geoms and joints at the same ids."""
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         name = task_lib.make(task_name).name  # unknown / unported names: a clear error
         self.task, base = _loaded(name)
+        if model is not None:
+            _check_same_layout(name, base, model, self.task.touch_geoms)
+            base = model
         self.name = name
         self.base_model = base
         self.num_envs = num_envs

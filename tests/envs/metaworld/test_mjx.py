@@ -9,11 +9,9 @@ MJX compiles slowly on CPU (reset 55-150 s, step 60-150 s on 2 shared cores, dep
 load): one task, two envs, one compile of each; the slow tests take minutes, not seconds.
 """
 
-import copy
 import os
 
 import jax
-import mujoco
 import numpy as np
 import pytest
 
@@ -22,7 +20,6 @@ from envs.metaworld.mjx_model import AdaptReport, adapt_for_mjx, task_xml
 from envs.metaworld.native import NativeEnv
 from envs.metaworld.reference import eval_rand_vecs
 from envs.metaworld.registry import ALL_TASKS
-from envs.metaworld.sim import Index
 
 MJX_TASK = "pick-place-v3"
 STEPS = 60            # the expert's pads touch the puck at steps 29-31 and hold it after
@@ -55,12 +52,8 @@ def test_adapted_models_load_in_mjx():
 
 def native_env_on_model(name, model, num_envs=1, **kw):
     """A NativeEnv stepping `model` (here: the adapted one) instead of the shipped XML."""
-    env = NativeEnv(name, num_envs, threads=1, **kw)
-    env.task.index = Index.from_model(model, env.task.touch_geoms)
-    env.base_model = model
-    env.models = [copy.copy(model) for _ in range(num_envs)]
-    env.datas = [mujoco.MjData(m) for m in env.models]
-    env._buf = env._alloc(model)
+    env = NativeEnv(name, num_envs, threads=1, model=model, **kw)
+    assert all(m.geom_type.tolist() == model.geom_type.tolist() for m in env._thread_models)
     return env
 
 
@@ -161,3 +154,11 @@ def test_task_reset_and_step_trace_on_mjx(name):
     assert jax.tree.structure(st2) == jax.tree.structure(st)
     assert all(a.shape == b.shape and a.dtype == b.dtype
                for a, b in zip(jax.tree.leaves(st), jax.tree.leaves(st2)))
+
+
+def test_native_env_refuses_a_model_of_another_layout():
+    from envs.metaworld.sim import load_model
+
+    other = load_model(tasks.make("door-open-v3").xml_path)
+    with pytest.raises(ValueError, match="reach-v3: the given model"):
+        NativeEnv("reach-v3", 1, model=other)
