@@ -54,6 +54,17 @@ def variations(name: str, n: int) -> np.ndarray:
     return rv[np.arange(n) % len(rv)]
 
 
+def timed_steps(step, state, acts):
+    """One warm-up step (compiles, allocates), then len(acts) - 1 timed ones: (state, seconds)."""
+    state = step(state, acts[0])
+    jax.block_until_ready(state.obs)
+    t = time.perf_counter()
+    for k in range(1, len(acts)):
+        state = step(state, acts[k])
+    jax.block_until_ready(state.obs)
+    return state, time.perf_counter() - t
+
+
 def bench_metaworld(name: str, steps: int) -> dict:
     from envs.metaworld.reference import ReferenceEnv
 
@@ -77,13 +88,7 @@ def bench_native(name: str, batch: int, threads: int, steps: int) -> dict:
     state = env.reset(variations(name, batch))
     rng = np.random.default_rng(0)
     acts = rng.uniform(-1, 1, (steps + 1, batch, 4)).astype(np.float32)
-    state = env.step(state, acts[0])  # warm the jitted obs/reward functions
-    jax.block_until_ready(state.obs)
-    t = time.perf_counter()
-    for k in range(steps):
-        state = env.step(state, acts[k + 1])
-    jax.block_until_ready(state.obs)
-    dt = time.perf_counter() - t
+    state, dt = timed_steps(env.step, state, acts)
     env.close()
     return dict(backend="native", task=name, batch=batch, threads=env.threads, steps=steps,
                 steps_per_s=batch * steps / dt, rss_mb=rss_mb())
@@ -125,13 +130,7 @@ class MjxRow:
         del parts
         rng = np.random.default_rng(0)
         acts = jax.numpy.asarray(rng.uniform(-1, 1, (steps + 1, self.batch, 4)).astype(np.float32))
-        state = self.step_c(state, acts[0])  # first run: allocation, autotuned kernels loaded
-        jax.block_until_ready(state.obs)
-        t = time.perf_counter()
-        for k in range(steps):
-            state = self.step_c(state, acts[k + 1])
-        jax.block_until_ready(state.obs)
-        dt = time.perf_counter() - t
+        state, dt = timed_steps(self.step_c, state, acts)
         row = dict(backend="mjx", task=self.name, batch=self.batch, threads=None, steps=steps,
                    steps_per_s=self.batch * steps / dt, step_ms=1e3 * dt / steps, seconds=dt,
                    compile_s=self.compile_s, build_s=self.build_s,
