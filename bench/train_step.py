@@ -204,8 +204,8 @@ def main(argv=None):
                     help="device counts to run on (default: all local devices)")
     ap.add_argument("--tokenization", default="multi")
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
-    ap.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
-                    help="the encoder's attention backend (DM_JAX_ATTENTION; cudnn: fused attention, NVIDIA only)")
+    ap.add_argument("--attention", choices=["auto", "xla", "cudnn", "pallas"], default="auto",
+                    help="the encoder's attention backend (DM_JAX_ATTENTION; cudnn, pallas: fused attention, NVIDIA only)")
     ap.add_argument("--profile", default=None, metavar="DIR",
                     help="also trace 3 steps with jax.profiler into DIR and report device time by kernel")
     args = ap.parse_args(argv)

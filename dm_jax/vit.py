@@ -48,12 +48,13 @@ def normalize_frames(frames: jax.Array) -> jax.Array:
 
 
 def attention_implementation():
-    """jax.nn.dot_product_attention's backend for the encoder: DM_JAX_ATTENTION=cudnn asks
-    for cuDNN's fused (flash) attention on NVIDIA GPUs (bf16 only); unset, XLA chooses.
+    """The encoder's attention backend: DM_JAX_ATTENTION=cudnn asks jax.nn.dot_product_attention
+    for cuDNN's fused (flash) attention on NVIDIA GPUs (bf16 only), =pallas for JAX's Pallas
+    (Triton) flash-attention kernel (`pallas_attention`); unset, XLA chooses.
     Read at trace time, so a benchmark can compare both in one process."""
     impl = os.environ.get("DM_JAX_ATTENTION") or None
-    if impl not in (None, "xla", "cudnn"):
-        raise ValueError(f"DM_JAX_ATTENTION must be xla or cudnn, got {impl!r}")
+    if impl not in (None, "xla", "cudnn", "pallas"):
+        raise ValueError(f"DM_JAX_ATTENTION must be xla, cudnn or pallas, got {impl!r}")
     return impl
 
 
@@ -79,6 +80,23 @@ def padded_attention(q, k, v, implementation=None, multiple: int = 64):
     return out[:, :n]
 
 
+def pallas_attention(q, k, v, block: int = 128):
+    """Flash attention through JAX's Pallas (Triton) kernel, which reads q, k, v in the
+    [B, T, H, hd] layout the qkv projection writes (no transposes) and never stores the
+    T x T scores. The kernel needs T to be a multiple of its block: the tokens are padded
+    and the padding is put in its own segment (segment ids), so real tokens never attend to
+    it; the padded rows are cut off. Off the GPU the kernel runs in Pallas' interpreter
+    (slow; for tests)."""
+    from jax.experimental.pallas.ops.gpu.attention import mha
+
+    b, n, _, hd = q.shape
+    pad = -n % block
+    q, k, v = (jnp.pad(t, ((0, 0), (0, pad), (0, 0), (0, 0))) for t in (q, k, v))
+    segments = jnp.broadcast_to((jnp.arange(n + pad) < n).astype(jnp.int32), (b, n + pad))
+    out = mha(q, k, v, segments, sm_scale=hd ** -0.5, interpret=jax.default_backend() != "gpu")
+    return out[:, :n]
+
+
 class ViTAttention(nn.Module):
     width: int
     heads: int
@@ -92,7 +110,10 @@ class ViTAttention(nn.Module):
         q, k, v = jnp.split(qkv.reshape(b, n, 3, self.heads, hd), 3, axis=2)
         impl = attention_implementation()
         q, k, v = q[:, :, 0], k[:, :, 0], v[:, :, 0]
-        if impl == "cudnn":
+        if impl == "pallas":
+            q, k, v = (t.astype(jnp.bfloat16) if self.dtype == jnp.bfloat16 else t for t in (q, k, v))
+            out = pallas_attention(q, k, v).astype(x.dtype)
+        elif impl == "cudnn":
             # cuDNN's fused kernel is 16-bit only and refuses 197-token sequences
             q, k, v = (t.astype(jnp.bfloat16) for t in (q, k, v))
             out = padded_attention(q, k, v, impl, attention_pad_multiple()).astype(x.dtype)

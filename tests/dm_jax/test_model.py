@@ -297,3 +297,33 @@ def test_pointwise_equals_grouped_1x1_conv(groups, features):
     np.testing.assert_allclose(ours.apply(params, x), conv.apply(params, x), rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="groups"):
         Pointwise(6, 4).init(jax.random.PRNGKey(1), x)
+
+
+def test_pallas_attention_matches_plain_attention_and_its_gradient():
+    """The Pallas flash-attention path (padded, padding in its own segment), run by Pallas'
+    interpreter on CPU: same output and same gradients as plain attention."""
+    from dm_jax.vit import pallas_attention
+
+    q, k, v = (jax.random.normal(jax.random.PRNGKey(i), (2, 37, 2, 16)) for i in range(3))
+    ref = jax.nn.dot_product_attention(q, k, v)
+    out = pallas_attention(q, k, v, block=32)
+    assert out.shape == ref.shape and float(jnp.abs(out - ref).max()) < 1e-5
+    loss = lambda fn: (lambda *a: (fn(*a) * ref).sum())
+    g_ref = jax.grad(loss(jax.nn.dot_product_attention), argnums=(0, 1, 2))(q, k, v)
+    g = jax.grad(loss(lambda *a: pallas_attention(*a, block=32)), argnums=(0, 1, 2))(q, k, v)
+    for a, b in zip(g, g_ref):
+        assert float(jnp.abs(a - b).max()) < 1e-4
+
+
+def test_encoder_attention_backends_agree(setup, monkeypatch):
+    """DM_JAX_ATTENTION=pallas reaches the encoder (read at trace time) and changes nothing."""
+    model, params = setup
+    b = make_batch(5, b=1)
+    enc = lambda: model.apply({"params": params}, b["image"], b["state"], method=DualMind.encode_obs)
+    ref = enc()
+    monkeypatch.setenv("DM_JAX_ATTENTION", "pallas")
+    out = enc()
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=2e-5, rtol=1e-4)
+    monkeypatch.setenv("DM_JAX_ATTENTION", "flash")
+    with pytest.raises(ValueError, match="DM_JAX_ATTENTION"):
+        enc()
