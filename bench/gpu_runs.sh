@@ -11,6 +11,7 @@
 #   notriton the Phase I row with XLA's Triton GEMMs off (cuBLAS for every GEMM)               (200)
 #   native   bench/metaworld_step.py: metaworld's env.step vs NativeEnv on 1 and all cores     (60)
 #   mjx      bench/metaworld_step.py: MJX on 3 tasks at batch 1k / 8k / 64k                     (200)
+#   mjx10    the same with the solver capped at 10 iterations / 10 line-search steps            (200)
 #   mix      MJX over all of ML45 at once (64k envs split over the 45 tasks)                    (400)
 #   parity   bench/metaworld_mjx_parity.py: MJX vs native vs metaworld expert SR, MT50          (500)
 #   render   bench/metaworld_render.py over 1 / 8 / 16 processes (EGL on the card)              (120)
@@ -64,6 +65,10 @@ for part in "$@"; do
       MUJOCO_GL=disable timeout 200 python3 bench/metaworld_step.py --tasks $TASKS3 --skip metaworld native \
         --batch 1024 8192 65536 --compile-threads 9 --steps 10 --budget-s 185 --out "$OUT/mjx_step.json" 2>&1 \
         | quiet | tail -20 ;;
+    mjx10)  # the same with the solver capped at 10 / 10 (identical outcomes in MuJoCo C, docs/metaworld_mjx.md)
+      MUJOCO_GL=disable timeout 200 python3 bench/metaworld_step.py --tasks $TASKS3 --skip metaworld native \
+        --batch 1024 8192 65536 --compile-threads 9 --steps 10 --budget-s 185 --iterations 10 --ls-iterations 10 \
+        --out "$OUT/mjx_step_10.json" 2>&1 | quiet | tail -20 ;;
     mix)
       MUJOCO_GL=disable timeout 400 python3 bench/metaworld_step.py --tasks ML45 --skip metaworld native --batch \
         --mix 65536 --compile-threads 16 --steps 10 --budget-s 380 --out "$OUT/mjx_mix.json" 2>&1 | quiet | tail -60 ;;
