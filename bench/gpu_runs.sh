@@ -14,7 +14,7 @@
 #   mjx10    the same with the solver capped at 10 iterations / 10 line-search steps            (200)
 #   mix      MJX over all of ML45 at once (64k envs split over the 45 tasks)                    (400)
 #   parity   bench/metaworld_mjx_parity.py: MJX vs native vs metaworld expert SR, MT50          (500)
-#   render   bench/metaworld_render.py over 1 / 8 / 16 processes (EGL on the card)              (120)
+#   render   bench/metaworld_render.py over 1 / 8 / 16 processes, then 8 threads in 1 / 2 processes (240)
 #   eval     an untrained paper-size image checkpoint, eval.metaworld over ML45 x 10 seeds      (500)
 #
 # Needs the wheels in .whl/ (mujoco, mujoco-mjx, metaworld, gymnasium, ...) and, for
@@ -76,8 +76,10 @@ for part in "$@"; do
       MUJOCO_GL=disable timeout 500 python3 bench/metaworld_mjx_parity.py --tasks MT50 --seeds 10 --compile-threads 16 \
         --budget-s 480 --out "$OUT/mjx_parity.json" 2>&1 | quiet | tail -60 ;;
     render)
-      gl; timeout 120 python3 bench/metaworld_render.py --procs 1 8 16 --batch 16 --steps 100 \
-        --out "$OUT/render.json" 2>&1 | quiet | tail -8 ;;
+      gl; timeout 150 python3 bench/metaworld_render.py --procs 1 8 16 --threads 1 --batch 16 --steps 100 \
+        --out "$OUT/render.json" 2>&1 | quiet | tail -8
+      timeout 90 python3 bench/metaworld_render.py --procs 1 2 --threads 8 --batch 64 --steps 50 \
+        --out "$OUT/render_threads.json" 2>&1 | quiet | tail -8 ;;
     eval)
       gl; timeout 500 python3 bench/eval_wall.py --tasks ML45 --seeds 10 --out "$OUT/eval_ml45.json" 2>&1 \
         | quiet | tail -30 ;;

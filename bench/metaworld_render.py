@@ -4,7 +4,7 @@ over several processes (a benchmark, not a test).
     MUJOCO_GL=egl python bench/metaworld_render.py --procs 1 2 --batch 8 --steps 20          # CPU
     MUJOCO_GL=egl python bench/metaworld_render.py --procs 1 8 16 --batch 16 --steps 100 --out r.json  # GPU machine
 
-Each process owns one NativeEnv (threads=1) and one MuJoCo renderer (its own GL context:
+Each process owns one NativeEnv (threads=1) and a MuJoCo renderer on --threads threads (each its own GL context:
 EGL on the GPU machine's card, Mesa's software EGL on a CPU) and steps its batch with the
 scripted expert (envs that finish are reset, so every step is a real one). A row reports
 the total rendered env steps/s over all processes, the per-process rate, the share of time
@@ -26,7 +26,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def _worker(task: str, batch: int, steps: int, size: int, seed: int, barrier, out_q):
+def _worker(task: str, batch: int, steps: int, size: int, seed: int, barrier, out_q, threads: int = 1):
     import jax
     import numpy as np
 
@@ -35,7 +35,7 @@ def _worker(task: str, batch: int, steps: int, size: int, seed: int, barrier, ou
     from envs.metaworld.variations import sample_variations
 
     env = NativeEnv(task, batch, threads=1)
-    renderer = Renderer(env, size=size)
+    renderer = Renderer(env, size=size, threads=threads)
     expert = jax.jit(jax.vmap(env.task.expert))
     k = seed * 100000
     state = env.reset(sample_variations(env.task, seed, range(k, k + batch)))
@@ -71,10 +71,10 @@ def gpu_memory_mb():
         return None
 
 
-def run(task: str, procs: int, batch: int, steps: int, size: int) -> dict:
+def run(task: str, procs: int, batch: int, steps: int, size: int, threads: int = 1) -> dict:
     ctx = mp.get_context("spawn")
     barrier, q = ctx.Barrier(procs + 1), ctx.Queue()
-    ps = [ctx.Process(target=_worker, args=(task, batch, steps, size, i, barrier, q)) for i in range(procs)]
+    ps = [ctx.Process(target=_worker, args=(task, batch, steps, size, i, barrier, q, threads)) for i in range(procs)]
     for p in ps:
         p.start()
     barrier.wait()
@@ -86,7 +86,7 @@ def run(task: str, procs: int, batch: int, steps: int, size: int) -> dict:
     for p in ps:
         p.join()
     total = sum(r["steps"] for r in results)
-    return dict(task=task, procs=procs, batch=batch, size=size, steps_per_proc=steps * batch,
+    return dict(task=task, procs=procs, threads=threads, batch=batch, size=size, steps_per_proc=steps * batch,
                 rendered_steps_per_s=total / wall,
                 per_proc_steps_per_s=sum(r["steps"] / r["seconds"] for r in results) / procs,
                 render_share=sum(r["render_seconds"] for r in results) / sum(r["seconds"] for r in results),
@@ -100,17 +100,19 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=8, help="envs per process")
     ap.add_argument("--steps", type=int, default=20, help="timed env steps per process")
     ap.add_argument("--size", type=int, default=224)
+    ap.add_argument("--threads", type=int, nargs="+", default=[1],
+                    help="render threads per process (each its own GL context); rows for every procs x threads")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     rows = []
-    print(f"{'task':18s} {'procs':>5s} {'batch':>5s} {'steps/s':>9s} {'per proc':>9s} {'render%':>8s} "
+    print(f"{'task':18s} {'procs':>5s} {'thr':>4s} {'batch':>5s} {'steps/s':>9s} {'per proc':>9s} {'render%':>8s} "
           f"{'RSS MB':>8s} {'GPU MB':>8s}")
     for task in args.tasks:
-        for n in args.procs:
-            r = run(task, n, args.batch, args.steps, args.size)
+        for n, th in [(n, th) for n in args.procs for th in args.threads]:
+            r = run(task, n, args.batch, args.steps, args.size, th)
             rows.append(r)
-            print(f"{task:18s} {n:5d} {args.batch:5d} {r['rendered_steps_per_s']:9.0f} {r['per_proc_steps_per_s']:9.0f} "
+            print(f"{task:18s} {n:5d} {th:4d} {args.batch:5d} {r['rendered_steps_per_s']:9.0f} {r['per_proc_steps_per_s']:9.0f} "
                   f"{100 * r['render_share']:7.0f}% {r['host_rss_mb_sum']:8.0f} {r['gpu_mem_used_mb'] or 0:8.0f}",
                   flush=True)
     if args.out:

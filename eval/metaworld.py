@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from typing import Any, Callable
@@ -151,10 +152,11 @@ def make_env(name: str, n: int, backend: str):
 
 
 def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=None,
-              video: bool = False) -> dict[str, dict]:
+              video: bool = False, render_threads: int | None = None) -> dict[str, dict]:
     """One episode per (task, seed), every task's seeds in one env batch and all of them
     stepped together, so the policy runs once per step over every env. Returns per task
-    the per-seed success / return / length (and, with video, frames [T, n, H, W, 3])."""
+    the per-seed success / return / length (and, with video, frames [T, n, H, W, 3]).
+    Frames are drawn on `render_threads` threads (default: all cores), one GL context per task."""
     from envs.metaworld.variations import eval_variations
 
     names, seeds = list(names), list(seeds)
@@ -164,9 +166,9 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     envs = [make_env(name, len(seeds), backend) for name in names]
     renderers = None
     if policy.needs_frames or video:
-        from envs.metaworld.render import Renderer
+        from envs.metaworld.render import RenderFarm
 
-        renderers = [Renderer(env) for env in envs]
+        renderers = RenderFarm(envs, threads=render_threads or os.cpu_count() or 1)
     rng = jax.random.PRNGKey(0) if rng is None else rng
     states = [env.reset(eval_variations(name, seeds)) for name, env in zip(names, envs)]
     task_of_env = [name for name in names for _ in seeds]
@@ -177,7 +179,7 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     t = 0
     while not all(bool(np.all(s.done)) for s in states):
         obs = {k: np.concatenate([np.asarray(getattr(s, k)) for s in states]) for k in ("obs", "proprio", "steps")}
-        frames = np.concatenate([r.render(e) for r, e in zip(renderers, envs)]) if renderers else None
+        frames = renderers.render(envs) if renderers else None
         if video:
             recorded.append(frames)
         actions, carry = policy.act(carry, obs, frames, jax.random.fold_in(rng, t))
@@ -188,8 +190,8 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
             returns[i] += np.where(np.asarray(s.done), 0.0, np.asarray(new.reward))
             states[i] = new
         t += 1
-    for r in renderers or ():
-        r.close()
+    if renderers:
+        renderers.close()
     out = {}
     for i, (name, s) in enumerate(zip(names, states)):
         out[name] = dict(success=np.asarray(s.ever_success).astype(float), ret=returns[i],

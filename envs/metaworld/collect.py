@@ -111,7 +111,7 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
         env = NativeEnv(name, len(ks), threads=threads)
         if obs == "image":
             from .render import Renderer
-            renderer = Renderer(env)
+            renderer = Renderer(env, threads=env.threads)  # draws on as many threads as the physics
         expert = jax.jit(jax.vmap(env.task.expert))
         rvs = sample_variations(env.task, seed, ks)
         steps, ok = run_wave(env, expert, rvs, renderer)

@@ -91,3 +91,34 @@ def test_unknown_preset_task_and_obs_are_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="obs"):
         C.collect(["reach-v3"], str(tmp_path / "x"), 1, obs="pixels", progress_bar=False)
     assert C.main(["--preset", "tiny", "--tasks", "nope", "--out", str(tmp_path / "y")]) == 2
+
+
+def test_threaded_renderer_gives_the_same_frames():
+    env = NativeEnv("pick-place-v3", 5)
+    env.reset(sample_variations(env.task, 0, range(5)))
+    one, three = Renderer(env), Renderer(env, threads=3)
+    try:
+        np.testing.assert_array_equal(three.render(env), one.render(env))
+        np.testing.assert_array_equal(three.render(env, [4, 1]), one.render(env, [4, 1]))
+        assert len({f.tobytes() for f in one.render(env)}) == 5  # five different variations
+    finally:
+        one.close()
+        three.close()
+    with pytest.raises(ValueError, match="threads"):
+        Renderer(env, threads=0)
+
+
+def test_render_farm_matches_one_renderer_per_env():
+    from envs.metaworld.render import RenderFarm
+
+    envs = [NativeEnv(n, 2) for n in ("reach-v3", "pick-place-v3", "door-open-v3")]
+    for e in envs:
+        e.reset(sample_variations(e.task, 0, range(2)))
+    farm = RenderFarm(envs, threads=2)
+    singles = [Renderer(e) for e in envs]
+    try:
+        np.testing.assert_array_equal(farm.render(envs), np.concatenate([r.render(e) for r, e in zip(singles, envs)]))
+    finally:
+        farm.close()
+        for r in singles:
+            r.close()
