@@ -45,15 +45,18 @@ for part in "$@"; do
       MUJOCO_GL=disable timeout 200 python3 bench/train_step.py --preset paper --bf16 --phase 1 --batch 128 \
         --steps 10 --attention xla --profile /tmp/prof --out "$OUT/train_xla.json" 2>&1 | quiet | tail -30
       cp /tmp/prof/*.hlo.txt.gz "$OUT/" 2>/dev/null
+      python3 bench/hlo_fusions.py "$OUT/train_xla.json" /tmp/prof/paper_p1_b128_xla.hlo.txt.gz --top 30
       MUJOCO_GL=disable timeout 120 python3 bench/train_step.py --preset paper --bf16 --phase 2 --batch 128 \
         --steps 10 --attention xla --out "$OUT/train_xla_p2.json" 2>&1 | quiet | tail -5 ;;
     cudnn)
       MUJOCO_GL=disable DM_JAX_ATTENTION_PAD=${DM_JAX_ATTENTION_PAD:-8} timeout 300 python3 bench/train_step.py \
         --preset paper --bf16 --phase 1 --batch 128 --steps 10 --attention cudnn --profile /tmp/prof_cudnn \
-        --out "$OUT/train_cudnn.json" 2>&1 | quiet | tail -30 ;;
+        --out "$OUT/train_cudnn.json" 2>&1 | quiet | tail -30
+      python3 bench/hlo_fusions.py "$OUT/train_cudnn.json" /tmp/prof_cudnn/paper_p1_b128_cudnn.hlo.txt.gz --top 15 ;;
     pallas)  # JAX's Pallas (Triton) flash attention, BTNH layout, tokens padded to 256 in their own segment
       MUJOCO_GL=disable timeout 200 python3 bench/train_step.py --preset paper --bf16 --phase 1 --batch 128 \
-        --steps 10 --attention pallas --profile /tmp/prof_pallas --out "$OUT/train_pallas.json" 2>&1 | quiet | tail -30 ;;
+        --steps 10 --attention pallas --profile /tmp/prof_pallas --out "$OUT/train_pallas.json" 2>&1 | quiet | tail -30
+      python3 bench/hlo_fusions.py "$OUT/train_pallas.json" /tmp/prof_pallas/paper_p1_b128_pallas.hlo.txt.gz --top 15 ;;
     notriton)  # cuBLAS for every GEMM instead of XLA's Triton GEMM fusions
       MUJOCO_GL=disable XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_triton_gemm=false" timeout 200 python3 \
         bench/train_step.py --preset paper --bf16 --phase 1 --batch 128 --steps 10 --attention xla \
