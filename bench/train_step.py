@@ -123,8 +123,8 @@ def profile_steps(compiled, state, batch, k_act, k_obs, trace_dir: str, steps: i
 
 
 def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devices: list, tokenization: str,
-              profile_dir: str | None = None):
-    cfg = get_config(preset, tokenization=tokenization)
+              profile_dir: str | None = None, gelu: str = "exact"):
+    cfg = get_config(preset, tokenization=tokenization).replace(encoder={"gelu": gelu})
     obj = get_objective("dualmind", phase)
     model = DualMind(cfg, jnp.bfloat16 if bf16 else jnp.float32)
     mesh = Mesh(np.asarray(devices), ("data",))
@@ -162,7 +162,8 @@ def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devic
     dt = (time.perf_counter() - t0) / steps
     profile = None
     if profile_dir:
-        run_dir = os.path.join(profile_dir, f"{preset}_p{phase}_b{batch}_{os.environ.get('DM_JAX_ATTENTION', 'auto')}")
+        run_dir = os.path.join(profile_dir, f"{preset}_p{phase}_b{batch}_{os.environ.get('DM_JAX_ATTENTION', 'auto')}"
+                                            + ("" if gelu == "exact" else f"_{gelu}"))
         state, profile = profile_steps(compiled, state, dev_batch, k_act, k_obs, run_dir)
         # the optimised HLO, to map the profile's fusion names to what they compute
         import gzip
@@ -179,7 +180,7 @@ def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devic
     return {
         "preset": preset, "phase": phase, "tokenization": tokenization, "batch": batch, "bf16": bf16,
         "devices": len(devices), "device_kind": devices[0].device_kind,
-        "attention": os.environ.get("DM_JAX_ATTENTION", "auto"),
+        "attention": os.environ.get("DM_JAX_ATTENTION", "auto"), "gelu": gelu,
         "step_ms": dt * 1e3, "samples_per_s": batch / dt, "compile_s": compile_s,
         "flops_per_step": total_flops, "xla_cost_analysis_flops": xla_flops,
         "tflops_per_s": total_flops / dt / 1e12,
@@ -206,6 +207,8 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
     ap.add_argument("--attention", choices=["auto", "xla", "cudnn", "pallas"], default="auto",
                     help="the encoder's attention backend (DM_JAX_ATTENTION; cudnn, pallas: fused attention, NVIDIA only)")
+    ap.add_argument("--gelu", choices=["exact", "tanh"], default="exact",
+                    help="the encoder MLP's GELU (tanh: the approximation XLA can fuse into the GEMM)")
     ap.add_argument("--profile", default=None, metavar="DIR",
                     help="also trace 3 steps with jax.profiler into DIR and report device time by kernel")
     args = ap.parse_args(argv)
@@ -220,7 +223,7 @@ def main(argv=None):
         for phase in phases:
             for b in args.batch:
                 r = bench_one(args.preset, phase, b * n if len(counts) > 1 else b, args.bf16, args.steps,
-                              jax.local_devices()[:n], args.tokenization, args.profile)
+                              jax.local_devices()[:n], args.tokenization, args.profile, args.gelu)
                 rows.append(r)
                 mfu = f"{100 * r['mfu']:.1f}%" if r["mfu"] is not None else "-"
                 dev = f"{r['device_peak_mb']:.0f}" if r["device_peak_mb"] else "-"

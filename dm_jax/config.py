@@ -25,6 +25,10 @@ class EncoderConfig:
     heads: int = 12
     mlp_ratio: int = 4
     layernorm_eps: float = 1e-6
+    # The MLP's GELU: "exact" (erf, as MultiMAE/timm ViT-B) or "tanh" (the approximation,
+    # which XLA can fuse into cuBLAS's GEMM epilogue on GPUs; a speed option, differing from
+    # exact by < 1e-3 per activation)
+    gelu: str = "exact"
 
     @property
     def grid(self) -> int:
@@ -74,6 +78,8 @@ class ModelConfig:
                 f"encoder.width={self.encoder.width} is not divisible by encoder.heads={self.encoder.heads}")
         if self.encoder.image_size % self.encoder.patch_size:
             raise ValueError("encoder.image_size must be a multiple of encoder.patch_size")
+        if self.encoder.gelu not in ("exact", "tanh"):
+            raise ValueError(f"encoder.gelu must be exact or tanh; got {self.encoder.gelu!r}")
         if self.encoder.width % self.tokenlearner_groups:
             raise ValueError("encoder.width must be divisible by tokenlearner_groups")
         if self.text_prompt_dim < 1 or self.image_prompt_dim < 1:

@@ -128,6 +128,7 @@ class ViTBlock(nn.Module):
     mlp_ratio: int
     eps: float
     dtype: Any = jnp.float32
+    approximate_gelu: bool = False
 
     @nn.compact
     def __call__(self, x):
@@ -135,7 +136,7 @@ class ViTBlock(nn.Module):
             nn.LayerNorm(self.eps, dtype=self.dtype, name="norm1")(x))
         h = nn.LayerNorm(self.eps, dtype=self.dtype, name="norm2")(x)
         h = nn.Dense(self.mlp_ratio * self.width, dtype=self.dtype, name="fc1")(h)
-        h = nn.gelu(h, approximate=False)
+        h = nn.gelu(h, approximate=self.approximate_gelu)
         return x + nn.Dense(self.width, dtype=self.dtype, name="fc2")(h)
 
 
@@ -184,5 +185,6 @@ class ViTEncoder(nn.Module):
         global_token = self.param("global_token", nn.initializers.truncated_normal(0.02), (1, 1, cfg.width))
         x = jnp.concatenate([x, jnp.broadcast_to(global_token.astype(self.dtype), (n, 1, cfg.width))], axis=1)
         for i in range(cfg.depth):
-            x = ViTBlock(cfg.width, cfg.heads, cfg.mlp_ratio, cfg.layernorm_eps, self.dtype, name=f"blocks_{i}")(x)
+            x = ViTBlock(cfg.width, cfg.heads, cfg.mlp_ratio, cfg.layernorm_eps, self.dtype,
+                         approximate_gelu=cfg.gelu == "tanh", name=f"blocks_{i}")(x)
         return x

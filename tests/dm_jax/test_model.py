@@ -327,3 +327,19 @@ def test_encoder_attention_backends_agree(setup, monkeypatch):
     monkeypatch.setenv("DM_JAX_ATTENTION", "flash")
     with pytest.raises(ValueError, match="DM_JAX_ATTENTION"):
         enc()
+
+
+def test_tanh_gelu_option_is_close_to_exact_and_validated(setup):
+    """encoder.gelu="tanh" (a speed option) changes the tokens only slightly, keeps the
+    parameters, and an unknown value is a config error; older configs load as exact."""
+    model, params = setup
+    cfg = CFG.replace(encoder={"gelu": "tanh"})
+    b = make_batch(6, b=1)
+    enc = lambda m: m.apply({"params": params}, b["image"], b["state"], method=DualMind.encode_obs)
+    exact, tanh = np.asarray(enc(model)), np.asarray(enc(DualMind(cfg)))
+    assert 0 < np.abs(exact - tanh).max() < 5e-2
+    with pytest.raises(ValueError, match="gelu"):
+        CFG.replace(encoder={"gelu": "relu"})
+    d = CFG.to_dict()
+    del d["encoder"]["gelu"]
+    assert type(CFG).from_dict(d).encoder.gelu == "exact"
