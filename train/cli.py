@@ -50,6 +50,8 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
     ap.add_argument("--tokenization", choices=["multi", "single", "state_only"], default=None,
                     help="multi (TokenLearner, the paper), single (the /single ablation), state_only")
     ap.add_argument("--context", type=int, default=None, help="context length in steps (default: the preset's 6)")
+    ap.add_argument("--gelu", choices=["exact", "tanh"], default=None,
+                    help="the ViT MLP's GELU (default exact, as the pretrained encoders; tanh: the approximation)")
     ap.add_argument("--variant", choices=variants, default="dualmind")
     length = ap.add_mutually_exclusive_group(required=True)
     length.add_argument("--steps", type=int)
@@ -84,6 +86,8 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
 def main(phase: int, argv=None) -> dict:
     args = build_parser(phase).parse_args(argv)
     overrides = {k: v for k, v in (("tokenization", args.tokenization), ("context", args.context)) if v is not None}
+    if args.gelu is not None:
+        overrides["encoder"] = {"gelu": args.gelu}
     if phase == 2 and args.variant == "dualmind" and not args.init_from:
         sys.exit("error: --variant dualmind in Phase II needs --init-from <Phase I workdir>")
     tcfg = TrainConfig(

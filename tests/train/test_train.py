@@ -136,6 +136,18 @@ def test_checkpoint_config_mismatch_names_the_field(tmp_path, dataset):
         run(tcfg(tmp_path / "a", dataset, steps=2, resume=True, model_overrides={"encoder": {"depth": 1}}))
 
 
+def test_cli_gelu_option_reaches_the_checkpoint(tmp_path, dataset):
+    """--gelu tanh is recorded in the checkpoint's config, and a mismatch names encoder.gelu."""
+    from train.cli import main
+
+    main(1, ["--workdir", str(tmp_path / "g"), "--data", dataset, "--steps", "1", "--batch-size", "2",
+             "--gelu", "tanh", "--no-progress", "--ckpt-every", "1"])
+    meta, _, _ = ckpt_lib.read_meta(str(tmp_path / "g"))
+    assert meta["model_config"]["encoder"]["gelu"] == "tanh"
+    with pytest.raises(ckpt_lib.CheckpointError, match="encoder.gelu"):
+        ckpt_lib.load_params(str(tmp_path / "g"), get_config("tiny"))
+
+
 DP_SCRIPT = textwrap.dedent("""
     import json, sys
     import jax
