@@ -89,18 +89,8 @@ def main(argv=None):
     names = resolve(args.tasks)
     policy, cfg = untrained_policy(args.preset)
 
-    if args.max_steps is not None:  # cap by wrapping the env's horizon
-        import envs.metaworld.native as native
-
-        orig = native.NativeEnv.__init__
-
-        def capped(self, *a, **kw):
-            kw.setdefault("max_steps", args.max_steps)
-            orig(self, *a, **kw)
-
-        native.NativeEnv.__init__ = capped
     t0 = time.perf_counter()
-    out = run_tasks(names, policy, range(args.seeds))
+    out = run_tasks(names, policy, range(args.seeds), max_steps=args.max_steps)
     wall = time.perf_counter() - t0
     env_steps = int(sum(np.asarray(r["length"]).sum() for r in out.values()))
     row = dict(tasks=len(names), seeds=args.seeds, preset=args.preset, env_steps=env_steps, wall_s=wall,

@@ -110,8 +110,7 @@ class ViTAttention(nn.Module):
         q, k, v = jnp.split(qkv.reshape(b, n, 3, self.heads, hd), 3, axis=2)
         impl = attention_implementation()
         q, k, v = q[:, :, 0], k[:, :, 0], v[:, :, 0]
-        if impl == "pallas":
-            q, k, v = (t.astype(jnp.bfloat16) if self.dtype == jnp.bfloat16 else t for t in (q, k, v))
+        if impl == "pallas":  # q, k, v are already in the compute dtype (the qkv Dense's)
             out = pallas_attention(q, k, v).astype(x.dtype)
         elif impl == "cudnn":
             # cuDNN's fused kernel is 16-bit only and refuses 197-token sequences

@@ -139,20 +139,23 @@ def model_policy(model, params, obj, text_prompt: Callable[[str], tuple[np.ndarr
     return HostPolicy("model", init, act, needs_frames=uses_images)
 
 
-def make_env(name: str, n: int, backend: str):
+def make_env(name: str, n: int, backend: str, max_steps: int | None = None):
+    """max_steps: the episode horizon (None: Meta-World's 500)."""
+    kw = {} if max_steps is None else dict(max_steps=max_steps)
     if backend == "native":
         from envs.metaworld.native import NativeEnv
 
-        return NativeEnv(name, n)
+        return NativeEnv(name, n, **kw)
     if backend == "mjx":
         from envs.metaworld.mjx_backend import MjxEnv
 
-        return MjxEnv(name, n)
+        return MjxEnv(name, n, **kw)
     raise ValueError(f"unknown backend {backend!r}; valid: native, mjx")
 
 
 def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=None,
-              video: bool = False, render_threads: int | None = None) -> dict[str, dict]:
+              video: bool = False, render_threads: int | None = None,
+              max_steps: int | None = None) -> dict[str, dict]:
     """One episode per (task, seed), every task's seeds in one env batch and all of them
     stepped together, so the policy runs once per step over every env. Returns per task
     the per-seed success / return / length (and, with video, frames [T, n, H, W, 3]).
@@ -163,7 +166,7 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     if backend == "mjx" and (policy.needs_frames or video):
         raise ValueError("frames come from the native backend's renderer: image models and --video "
                          "need --backend native")
-    envs = [make_env(name, len(seeds), backend) for name in names]
+    envs = [make_env(name, len(seeds), backend, max_steps) for name in names]
     renderers = None
     if policy.needs_frames or video:
         from envs.metaworld.render import RenderFarm

@@ -53,7 +53,6 @@ class Renderer:
         self._r = _open(env.base_model, size)  # the calling thread's
         self._pool = ThreadPoolExecutor(threads) if threads > 1 else None
         self._local = threading.local()
-        self._workers: list = []
 
     def _draw(self, r, data) -> np.ndarray:
         r.update_scene(data, self.camera)
@@ -69,7 +68,6 @@ class Renderer:
         r = getattr(self._local, "r", None)
         if r is None:  # first task on this worker thread: its own context, kept for good
             r = self._local.r = _open(self._model, self.size)
-            self._workers.append(r)
         return r
 
     def render(self, env, which=None) -> np.ndarray:
@@ -104,7 +102,6 @@ class Renderer:
 
             list(self._pool.map(close_own, range(self.threads)))
             self._pool.shutdown()
-            self._workers.clear()
         self._r.close()
 
 

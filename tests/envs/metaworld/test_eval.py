@@ -103,3 +103,8 @@ def test_goal_hidden_zeroes_the_goal_for_the_model_only(monkeypatch, tmp_path):
     ep = EpisodeDataset(data).episode(0)
     assert np.abs(ep.state[:, 36:39]).max() == 0 and np.abs(ep.state[:, :3]).max() > 0
     assert ep.extra["goal_hidden"] is True and ep.success[-1]
+
+
+def test_run_tasks_episode_cap():
+    out = E.run_tasks(["reach-v3", "push-v3"], E.random_policy(), range(2), max_steps=7)
+    assert all(list(r["length"]) == [7, 7] for r in out.values())
