@@ -47,12 +47,11 @@ def _jitted(task_name: str, goal_observable: bool, stop_on_success: bool, max_st
     return init, step
 
 
-def _check_same_layout(name: str, shipped: mujoco.MjModel, model: mujoco.MjModel, touch_geoms) -> None:
-    """The jitted obs/reward functions read ids from the shipped model's Index: a replacement
-    model must have every one of them at the same place."""
-    a = Index.from_model(shipped, touch_geoms)
+def _check_same_layout(name: str, a: Index, model: mujoco.MjModel) -> None:
+    """The jitted obs/reward functions read ids from the shipped model's Index `a`: a
+    replacement model must have every one of them at the same place."""
     try:
-        b = Index.from_model(model, touch_geoms)
+        b = Index.from_model(model, a.touch_geoms)
     except ValueError as e:
         raise ValueError(f"{name}: the given model does not fit the task: {e}") from e
     for field in ("nq", "nv"):
@@ -80,7 +79,7 @@ class NativeEnv:
         name = task_lib.make(task_name).name  # unknown / unported names: a clear error
         self.task, base = _loaded(name)
         if model is not None:
-            _check_same_layout(name, base, model, self.task.touch_geoms)
+            _check_same_layout(name, self.task.index, model)
             base = model
         self.name = name
         self.base_model = base

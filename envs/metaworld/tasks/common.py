@@ -45,20 +45,29 @@ def isclose(a, b, atol):
     return jnp.abs(jnp.asarray(a) - jnp.asarray(b)) <= atol + 1e-5 * jnp.abs(jnp.asarray(b))
 
 
-def place_puck(sim, hand_init_pos, rv, resting_z=None):
-    """The puck tasks' reset: the hand reset, then the object at rv[:3] and the goal site at
-    rv[3:6] (reach, pick-place and their wall variants). `resting_z(view)`: keep the
-    object's height after the hand reset for both object and goal, taking only x-y from
-    the variation (push, push-back). Returns (sim, consts)."""
-    xp = sim.xp
+def place_object(sim, hand_init_pos, where):
+    """The one-object tasks' reset: the hand reset, then the object and the goal site where
+    `where(view) -> (obj, target)` puts them (it sees the scene after the hand reset).
+    Returns (sim, consts)."""
     sim = sim.reset_hand(hand_init_pos)
     v = sim.view()
-    init_tcp = v.tcp_center
-    if resting_z is None:
-        obj, target = rv[:3], rv[3:]
-    else:
-        z = resting_z(v)[None]
-        obj, target = xp.concatenate([rv[:2], z]), xp.concatenate([rv[3:5], z])
+    obj, target = where(v)
     sim = set_obj_xyz(sim, obj)
     sim = sim.set_site_pos("goal", target)
-    return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=init_tcp)
+    return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=v.tcp_center)
+
+
+def place_puck(sim, hand_init_pos, rv, resting_z=None):
+    """The puck tasks' reset: the object at rv[:3] and the goal site at rv[3:6] (reach,
+    pick-place and their wall variants). `resting_z(view)`: keep the object's height after
+    the hand reset for both object and goal, taking only x-y from the variation (push,
+    push-back). Returns (sim, consts)."""
+    xp = sim.xp
+    if resting_z is None:
+        return place_object(sim, hand_init_pos, lambda v: (rv[:3], rv[3:]))
+
+    def where(v):
+        z = resting_z(v)[None]
+        return xp.concatenate([rv[:2], z]), xp.concatenate([rv[3:5], z])
+
+    return place_object(sim, hand_init_pos, where)

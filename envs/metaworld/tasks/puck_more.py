@@ -14,7 +14,7 @@ import numpy as np
 
 from .. import rewards as R
 from ..task import Task, register
-from .common import action, first, move, place_puck, set_obj_xyz
+from .common import action, first, move, place_object, place_puck, set_obj_xyz
 
 TARGET_RADIUS = 0.05
 XZ = np.array([0, 2])
@@ -149,12 +149,7 @@ class PickOutOfHole(_OneObject):
         return v.body_pos("obj"), v.body_quat("obj")
 
     def reset(self, sim, rv):
-        sim = sim.reset_hand(self.hand_init_pos)
-        init_tcp = sim.view().tcp_center
-        obj, target = rv[:3], rv[3:]
-        sim = set_obj_xyz(sim, obj)
-        sim = sim.set_site_pos("goal", target)
-        return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=init_tcp)
+        return place_puck(sim, self.hand_init_pos, rv)
 
     def evaluate(self, v, c, obs, act):
         obj = obs[4:7]
@@ -337,14 +332,8 @@ class HandInsert(_OneObject):
 
     def reset(self, sim, rv):
         xp = sim.xp
-        sim = sim.reset_hand(self.hand_init_pos)
-        init_tcp = sim.view().tcp_center
         # z: init_config's 0.05 (the object z of the variation is not used)
-        obj = xp.concatenate([rv[:2], xp.array([0.05])])
-        target = rv[3:]
-        sim = set_obj_xyz(sim, obj)
-        sim = sim.set_site_pos("goal", target)
-        return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=init_tcp)
+        return place_object(sim, self.hand_init_pos, lambda v: (xp.concatenate([rv[:2], xp.array([0.05])]), rv[3:]))
 
     def evaluate(self, v, c, obs, act):
         obj, tcp_opened = obs[4:7], obs[3]
@@ -389,13 +378,9 @@ class Sweep(_OneObject):
 
     def reset(self, sim, rv):
         xp = sim.xp
-        sim = sim.reset_hand(self.hand_init_pos)
-        init_tcp = sim.view().tcp_center
         obj = xp.concatenate([rv[:2], xp.array([0.02])])
         target = xp.stack([xp.asarray(0.5), rv[1], xp.asarray(0.01)])   # off the table edge, level with the puck
-        sim = set_obj_xyz(sim, obj)
-        sim = sim.set_site_pos("goal", target)
-        return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=init_tcp)
+        return place_object(sim, self.hand_init_pos, lambda v: (obj, target))
 
     def evaluate(self, v, c, obs, act):
         obj = obs[4:7]
@@ -432,14 +417,8 @@ class SweepInto(_OneObject):
 
     def reset(self, sim, rv):
         xp = sim.xp
-        sim = sim.reset_hand(self.hand_init_pos)
-        v = sim.view()
-        init_tcp = v.tcp_center
-        target = xp.asarray(self.GOAL)
-        obj = xp.concatenate([rv[:2], v.body_pos("obj")[2:3]])
-        sim = set_obj_xyz(sim, obj)
-        sim = sim.set_site_pos("goal", target)
-        return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=init_tcp)
+        return place_object(sim, self.hand_init_pos,
+                            lambda v: (xp.concatenate([rv[:2], v.body_pos("obj")[2:3]]), xp.asarray(self.GOAL)))
 
     def evaluate(self, v, c, obs, act):
         obj = obs[4:7]
