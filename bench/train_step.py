@@ -205,8 +205,8 @@ def main(argv=None):
                     help="device counts to run on (default: all local devices)")
     ap.add_argument("--tokenization", default="multi")
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
-    ap.add_argument("--attention", choices=["auto", "xla", "cudnn", "pallas"], default="auto",
-                    help="the encoder's attention backend (DM_JAX_ATTENTION; cudnn, pallas: fused attention, NVIDIA only)")
+    ap.add_argument("--attention", choices=["auto", "xla", "cudnn", "pallas", "lean"], default="auto",
+                    help="the encoder's attention backend (DM_JAX_ATTENTION; cudnn, pallas: fused attention, NVIDIA only; lean: XLA with bf16 score tensors)")
     ap.add_argument("--gelu", choices=["exact", "tanh"], default="exact",
                     help="the encoder MLP's GELU (tanh: the approximation XLA can fuse into the GEMM)")
     ap.add_argument("--profile", default=None, metavar="DIR",

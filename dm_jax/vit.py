@@ -50,11 +50,12 @@ def normalize_frames(frames: jax.Array) -> jax.Array:
 def attention_implementation():
     """The encoder's attention backend: DM_JAX_ATTENTION=cudnn asks jax.nn.dot_product_attention
     for cuDNN's fused (flash) attention on NVIDIA GPUs (bf16 only), =pallas for JAX's Pallas
-    (Triton) flash-attention kernel (`pallas_attention`); unset, XLA chooses.
+    (Triton) flash-attention kernel (`pallas_attention`), =lean for `lean_attention` (XLA's
+    kernels, scores stored in the compute dtype); unset, XLA chooses.
     Read at trace time, so a benchmark can compare both in one process."""
     impl = os.environ.get("DM_JAX_ATTENTION") or None
-    if impl not in (None, "xla", "cudnn", "pallas"):
-        raise ValueError(f"DM_JAX_ATTENTION must be xla, cudnn or pallas, got {impl!r}")
+    if impl not in (None, "xla", "cudnn", "pallas", "lean"):
+        raise ValueError(f"DM_JAX_ATTENTION must be xla, cudnn, pallas or lean, got {impl!r}")
     return impl
 
 
@@ -97,6 +98,44 @@ def pallas_attention(q, k, v, block: int = 128):
     return out[:, :n]
 
 
+@jax.custom_vjp
+def lean_attention(q, k, v):
+    """Softmax attention on XLA's own kernels with every T x T tensor stored in the
+    compute dtype. jax.nn.dot_product_attention's XLA path writes the scores in float32 and
+    keeps float32 probabilities for the backward, so under bf16 the [B, heads, 197, 197]
+    tensors move twice the bytes they need; here the scores come out of the matmul in the
+    input dtype (accumulated in float32 inside it), the softmax runs in float32 inside one
+    fusion, and only bf16 probabilities are kept. The hand-written backward uses
+    rowsum(dP * P) = rowsum(dO * O) (as flash attention does), so no float32 T x T tensor
+    is ever stored either way. q, k, v: [B, T, H, hd]; q is scaled before the product
+    (T x hd elements instead of T x T)."""
+    return _lean_forward(q, k, v)[0]
+
+
+def _lean_forward(q, k, v):
+    scale = jnp.asarray(q.shape[-1] ** -0.5, q.dtype)
+    scores = jnp.einsum("btnh,bsnh->bnts", q * scale, k, preferred_element_type=jnp.float32).astype(q.dtype)
+    probs = jax.nn.softmax(scores.astype(jnp.float32), axis=-1).astype(q.dtype)
+    out = jnp.einsum("bnts,bsnh->btnh", probs, v, preferred_element_type=jnp.float32).astype(q.dtype)
+    return out, (q, k, v, probs, out)
+
+
+def _lean_backward(residuals, d_out):
+    q, k, v, probs, out = residuals
+    f32 = jnp.float32
+    scale = q.shape[-1] ** -0.5
+    d_v = jnp.einsum("bnts,btnh->bsnh", probs, d_out, preferred_element_type=f32).astype(v.dtype)
+    d_probs = jnp.einsum("btnh,bsnh->bnts", d_out, v, preferred_element_type=f32).astype(q.dtype)
+    row = jnp.einsum("btnh,btnh->bnt", d_out.astype(f32), out.astype(f32))[..., None]
+    d_scores = (probs.astype(f32) * (d_probs.astype(f32) - row) * scale).astype(q.dtype)
+    d_q = jnp.einsum("bnts,bsnh->btnh", d_scores, k, preferred_element_type=f32).astype(q.dtype)
+    d_k = jnp.einsum("bnts,btnh->bsnh", d_scores, q, preferred_element_type=f32).astype(k.dtype)
+    return d_q, d_k, d_v
+
+
+lean_attention.defvjp(_lean_forward, _lean_backward)
+
+
 class ViTAttention(nn.Module):
     width: int
     heads: int
@@ -112,6 +151,8 @@ class ViTAttention(nn.Module):
         q, k, v = q[:, :, 0], k[:, :, 0], v[:, :, 0]
         if impl == "pallas":  # q, k, v are already in the compute dtype (the qkv Dense's)
             out = pallas_attention(q, k, v).astype(x.dtype)
+        elif impl == "lean":
+            out = lean_attention(q, k, v).astype(x.dtype)
         elif impl == "cudnn":
             # cuDNN's fused kernel is 16-bit only and refuses 197-token sequences
             q, k, v = (t.astype(jnp.bfloat16) for t in (q, k, v))

@@ -315,15 +315,37 @@ def test_pallas_attention_matches_plain_attention_and_its_gradient():
         assert float(jnp.abs(a - b).max()) < 1e-4
 
 
+def test_lean_attention_matches_plain_attention_and_its_gradient():
+    """The lean path's hand-written backward: in float32 it equals autodiff through plain
+    attention; in bf16 (score tensors stored in bf16) it stays within bf16 rounding."""
+    from dm_jax.vit import lean_attention
+
+    q, k, v = (jax.random.normal(jax.random.PRNGKey(i), (2, 37, 3, 16)) for i in range(3))
+    w = jax.random.normal(jax.random.PRNGKey(9), q.shape)
+    loss = lambda fn: (lambda *a: (fn(*a).astype(jnp.float32) * w).sum())
+    ref = jax.nn.dot_product_attention(q, k, v)
+    g_ref = jax.grad(loss(jax.nn.dot_product_attention), argnums=(0, 1, 2))(q, k, v)
+    np.testing.assert_allclose(lean_attention(q, k, v), ref, atol=1e-5)
+    for a, b in zip(jax.grad(loss(lean_attention), argnums=(0, 1, 2))(q, k, v), g_ref):
+        np.testing.assert_allclose(a, b, atol=1e-4)
+    half = [t.astype(jnp.bfloat16) for t in (q, k, v)]
+    out = lean_attention(*half)
+    assert out.dtype == jnp.bfloat16 and float(jnp.abs(out.astype(jnp.float32) - ref).max()) < 0.05
+    for a, b in zip(jax.grad(loss(lean_attention), argnums=(0, 1, 2))(*half), g_ref):
+        assert a.dtype == jnp.bfloat16
+        assert float(jnp.abs(a.astype(jnp.float32) - b).max()) < 0.05 * float(jnp.abs(b).max())
+
+
 def test_encoder_attention_backends_agree(setup, monkeypatch):
-    """DM_JAX_ATTENTION=pallas reaches the encoder (read at trace time) and changes nothing."""
+    """DM_JAX_ATTENTION=pallas / lean reaches the encoder (read at trace time) and changes nothing."""
     model, params = setup
     b = make_batch(5, b=1)
     enc = lambda: model.apply({"params": params}, b["image"], b["state"], method=DualMind.encode_obs)
     ref = enc()
-    monkeypatch.setenv("DM_JAX_ATTENTION", "pallas")
-    out = enc()
-    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=2e-5, rtol=1e-4)
+    for backend in ("pallas", "lean"):
+        monkeypatch.setenv("DM_JAX_ATTENTION", backend)
+        out = enc()
+        np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=2e-5, rtol=1e-4)
     monkeypatch.setenv("DM_JAX_ATTENTION", "flash")
     with pytest.raises(ValueError, match="DM_JAX_ATTENTION"):
         enc()
