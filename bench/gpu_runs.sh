@@ -9,6 +9,8 @@
 #   cudnn    the same Phase I row with cuDNN's fused attention, tokens padded to a multiple of 8 (300)
 #   pallas   the Phase I row with the Pallas (Triton) flash-attention kernel                     (200)
 #   lean     the Phase I row with XLA attention whose score tensors stay bf16 (vit.lean_attention)   (200)
+#   ptanh    the Phase I row with Pallas attention and tanh GELU                                 (200)
+#   ctanh    the Phase I row with cuDNN attention (tokens padded once to 200) and tanh GELU      (300)
 #   tanh     the Phase I row with the encoder's GELU tanh-approximated                           (200)
 #   notriton the Phase I row with XLA's Triton GEMMs off (cuBLAS for every GEMM)               (200)
 #   native   bench/metaworld_step.py: metaworld's env.step vs NativeEnv on 1 and all cores     (60)
@@ -63,6 +65,14 @@ for part in "$@"; do
       MUJOCO_GL=disable timeout 200 python3 bench/train_step.py --preset paper --bf16 --phase 1 --batch 128 \
         --steps 10 --attention lean --profile /tmp/prof_lean --out "$OUT/train_lean.json" 2>&1 | quiet | tail -30
       python3 bench/hlo_fusions.py "$OUT/train_lean.json" /tmp/prof_lean/paper_p1_b128_lean.hlo.txt.gz --top 15 ;;
+    ptanh)
+      MUJOCO_GL=disable timeout 200 python3 bench/train_step.py --preset paper --bf16 --phase 1 --batch 128 \
+        --steps 10 --attention pallas --gelu tanh --profile /tmp/prof_ptanh --out "$OUT/train_pallas_tanh.json" 2>&1 \
+        | quiet | tail -16 ;;
+    ctanh)
+      MUJOCO_GL=disable DM_JAX_ATTENTION_PAD=${DM_JAX_ATTENTION_PAD:-8} timeout 300 python3 bench/train_step.py \
+        --preset paper --bf16 --phase 1 --batch 128 --steps 10 --attention cudnn --gelu tanh --profile /tmp/prof_ctanh \
+        --out "$OUT/train_cudnn_tanh.json" 2>&1 | quiet | tail -16 ;;
     tanh)  # the encoder MLP with tanh-approximate GELU (a GEMM-epilogue candidate for cuBLAS)
       MUJOCO_GL=disable timeout 200 python3 bench/train_step.py --preset paper --bf16 --phase 1 --batch 128 \
         --steps 10 --attention xla --gelu tanh --profile /tmp/prof_tanh --out "$OUT/train_tanh.json" 2>&1 \

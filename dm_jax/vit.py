@@ -81,6 +81,16 @@ def padded_attention(q, k, v, implementation=None, multiple: int = 64):
     return out[:, :n]
 
 
+def cudnn_attention(q, k, v, valid_tokens: int):
+    """cuDNN's fused attention on a sequence the encoder has already padded (`ViTEncoder`
+    pads its 197 tokens once, not in every layer): only the first `valid_tokens` are
+    attended to, and the padded queries come back as zeros. A module-level function so a
+    CPU test can stand XLA in for cuDNN."""
+    lens = jnp.full((q.shape[0],), valid_tokens, jnp.int32)
+    return jax.nn.dot_product_attention(q, k, v, implementation="cudnn", query_seq_lengths=lens,
+                                        key_value_seq_lengths=lens)
+
+
 def pallas_attention(q, k, v, block: int = 128):
     """Flash attention through JAX's Pallas (Triton) kernel, which reads q, k, v in the
     [B, T, H, hd] layout the qkv projection writes (no transposes) and never stores the
@@ -140,6 +150,7 @@ class ViTAttention(nn.Module):
     width: int
     heads: int
     dtype: Any = jnp.float32
+    valid_tokens: int | None = None  # set when the sequence carries padding (cuDNN path)
 
     @nn.compact
     def __call__(self, x):
@@ -156,7 +167,11 @@ class ViTAttention(nn.Module):
         elif impl == "cudnn":
             # cuDNN's fused kernel is 16-bit only and refuses 197-token sequences
             q, k, v = (t.astype(jnp.bfloat16) for t in (q, k, v))
-            out = padded_attention(q, k, v, impl, attention_pad_multiple()).astype(x.dtype)
+            if self.valid_tokens is None:
+                out = padded_attention(q, k, v, impl, attention_pad_multiple())
+            else:
+                out = cudnn_attention(q, k, v, self.valid_tokens)
+            out = out.astype(x.dtype)
         else:
             out = jax.nn.dot_product_attention(q, k, v, implementation=impl).astype(x.dtype)
         return nn.Dense(self.width, dtype=self.dtype, name="proj")(out.reshape(b, n, self.width))
@@ -169,10 +184,11 @@ class ViTBlock(nn.Module):
     eps: float
     dtype: Any = jnp.float32
     approximate_gelu: bool = False
+    valid_tokens: int | None = None
 
     @nn.compact
     def __call__(self, x):
-        x = x + ViTAttention(self.width, self.heads, self.dtype, name="attn")(
+        x = x + ViTAttention(self.width, self.heads, self.dtype, self.valid_tokens, name="attn")(
             nn.LayerNorm(self.eps, dtype=self.dtype, name="norm1")(x))
         h = nn.LayerNorm(self.eps, dtype=self.dtype, name="norm2")(x)
         h = nn.Dense(self.mlp_ratio * self.width, dtype=self.dtype, name="fc1")(h)
@@ -224,7 +240,15 @@ class ViTEncoder(nn.Module):
         x = x + pos.astype(self.dtype)
         global_token = self.param("global_token", nn.initializers.truncated_normal(0.02), (1, 1, cfg.width))
         x = jnp.concatenate([x, jnp.broadcast_to(global_token.astype(self.dtype), (n, 1, cfg.width))], axis=1)
+        tokens = x.shape[1]
+        # cuDNN's fused attention needs a padded sequence: pad once here rather than in each
+        # of the 12 layers (the per-layer pads and slices cost ~14 ms a Phase I step on an
+        # H100 for Pallas' 256). The padded rows stay finite (LayerNorm of zeros is its
+        # bias), are never attended to, and are cut off at the end.
+        pad = -tokens % attention_pad_multiple() if attention_implementation() == "cudnn" else 0
+        x = jnp.pad(x, ((0, 0), (0, pad), (0, 0)))
         for i in range(cfg.depth):
             x = ViTBlock(cfg.width, cfg.heads, cfg.mlp_ratio, cfg.layernorm_eps, self.dtype,
-                         approximate_gelu=cfg.gelu == "tanh", name=f"blocks_{i}")(x)
-        return x
+                         approximate_gelu=cfg.gelu == "tanh", valid_tokens=tokens if pad else None,
+                         name=f"blocks_{i}")(x)
+        return x[:, :tokens]

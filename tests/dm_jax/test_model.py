@@ -271,6 +271,34 @@ def test_padded_attention_equals_plain_attention():
         assert float(jnp.abs(out - ref).max()) < 1e-5
 
 
+def test_encoder_pads_once_for_cudnn(setup, monkeypatch):
+    """With DM_JAX_ATTENTION=cudnn the encoder pads its tokens once to the pad multiple and
+    every layer's attention sees the padded length with the real one as its valid count;
+    the tokens equal plain attention's. XLA stands in for cuDNN on the CPU."""
+    from dm_jax import vit
+
+    model, params = setup
+    b = make_batch(5, b=1)
+    enc = lambda: model.apply({"params": params}, b["image"], b["state"], method=DualMind.encode_obs)
+    ref = enc()
+    seen = []
+
+    def xla_masked(q, k, v, valid_tokens):
+        seen.append((q.shape[1], valid_tokens))
+        lens = jnp.full((q.shape[0],), valid_tokens, jnp.int32)
+        return jax.nn.dot_product_attention(q, k, v, query_seq_lengths=lens, key_value_seq_lengths=lens)
+
+    monkeypatch.setattr(vit, "cudnn_attention", xla_masked)
+    monkeypatch.setenv("DM_JAX_ATTENTION", "cudnn")
+    monkeypatch.setenv("DM_JAX_ATTENTION_PAD", "8")
+    out = enc()
+    cfg = model.cfg.encoder
+    tokens = cfg.grid ** 2 + 1
+    assert seen and set(seen) == {(tokens + (-tokens % 8), tokens)} and len(seen) == cfg.depth
+    assert tokens % 8, "the tiny preset's token count must need padding for this test"
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-2, rtol=1e-2)  # q, k, v in bf16
+
+
 def test_attention_pad_knob(monkeypatch):
     from dm_jax.vit import attention_pad_multiple
 
