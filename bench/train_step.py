@@ -30,6 +30,7 @@ from dm_jax.config import get_config  # noqa: E402
 from dm_jax.model import DualMind, init_params  # noqa: E402
 from dm_jax.objectives import get_objective, init_target, trainable_labels  # noqa: E402
 from bench.flops import count_flops  # noqa: E402
+from dm_jax.vit import resolve_attention  # noqa: E402
 from train.loop import TrainConfig, TrainState, describe_params, make_optimizer, make_update_fn  # noqa: E402
 
 # Dense bf16 peak FLOP/s by device kind (the SXM parts' datasheet figures).
@@ -122,6 +123,18 @@ def profile_steps(compiled, state, batch, k_act, k_obs, trace_dir: str, steps: i
     return state, table
 
 
+def count_flops_with_xla_attention(fn, *args) -> float:
+    saved = os.environ.get("DM_JAX_ATTENTION")
+    os.environ["DM_JAX_ATTENTION"] = "xla"
+    try:
+        return count_flops(fn, *args)
+    finally:
+        if saved is None:
+            del os.environ["DM_JAX_ATTENTION"]
+        else:
+            os.environ["DM_JAX_ATTENTION"] = saved
+
+
 def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devices: list, tokenization: str,
               profile_dir: str | None = None, gelu: str = "exact"):
     cfg = get_config(preset, tokenization=tokenization).replace(encoder={"gelu": gelu})
@@ -148,8 +161,12 @@ def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devic
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     xla_flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
     # Model FLOPs from the traced program (global batch): XLA's GPU cost analysis leaves out
-    # the cuBLAS/cuDNN calls (bench/flops.py).
-    flops = count_flops(update, state, dev_batch, k_act, k_obs)
+    # the cuBLAS/cuDNN calls (bench/flops.py). Always traced with plain XLA attention, so
+    # every attention backend is measured against the same model FLOPs: a Pallas kernel's
+    # products are invisible to the jaxpr count, and the cuDNN path's padded tokens are work
+    # the model does not need.
+    flops = count_flops_with_xla_attention(make_update_fn(model, obj, tx, labels, 0.005),
+                                           state, dev_batch, k_act, k_obs)
 
     state, m = compiled(state, dev_batch, k_act, k_obs)  # warm-up
     jax.block_until_ready(m["loss"])
@@ -180,7 +197,7 @@ def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devic
     return {
         "preset": preset, "phase": phase, "tokenization": tokenization, "batch": batch, "bf16": bf16,
         "devices": len(devices), "device_kind": devices[0].device_kind,
-        "attention": os.environ.get("DM_JAX_ATTENTION", "auto"), "gelu": gelu,
+        "attention": resolve_attention(model.dtype, cfg.encoder.width // cfg.encoder.heads), "gelu": gelu,
         "step_ms": dt * 1e3, "samples_per_s": batch / dt, "compile_s": compile_s,
         "flops_per_step": total_flops, "xla_cost_analysis_flops": xla_flops,
         "tflops_per_s": total_flops / dt / 1e12,

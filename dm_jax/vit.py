@@ -48,21 +48,49 @@ def normalize_frames(frames: jax.Array) -> jax.Array:
 
 
 def attention_implementation():
-    """The encoder's attention backend: DM_JAX_ATTENTION=cudnn asks jax.nn.dot_product_attention
-    for cuDNN's fused (flash) attention on NVIDIA GPUs (bf16 only), =pallas for JAX's Pallas
-    (Triton) flash-attention kernel (`pallas_attention`), =lean for `lean_attention` (XLA's
-    kernels, scores stored in the compute dtype); unset, XLA chooses.
-    Read at trace time, so a benchmark can compare both in one process."""
+    """The attention backend asked for by DM_JAX_ATTENTION: cudnn (cuDNN's fused flash
+    attention, NVIDIA only, 16-bit), pallas (JAX's Pallas/Triton flash kernel,
+    `pallas_attention`), lean (`lean_attention`: XLA's kernels, score tensors stored in the
+    compute dtype), xla (jax.nn.dot_product_attention's XLA path); unset: None, and
+    `resolve_attention` chooses. Read at trace time, so a benchmark can compare backends in
+    one process."""
     impl = os.environ.get("DM_JAX_ATTENTION") or None
     if impl not in (None, "xla", "cudnn", "pallas", "lean"):
         raise ValueError(f"DM_JAX_ATTENTION must be xla, cudnn, pallas or lean, got {impl!r}")
     return impl
 
 
+def cudnn_attention_available(dtype, head_dim: int) -> bool:
+    """Whether cuDNN's fused attention can run here: a CUDA GPU of compute capability 8.0
+    or later (Ampere, Hopper, ...), a 16-bit compute dtype and a head dimension that is a
+    multiple of 8 up to 128 (JAX's own checks in jax._src.cudnn)."""
+    if jnp.dtype(dtype) not in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)):
+        return False
+    if head_dim % 8 or head_dim > 128 or jax.default_backend() != "gpu":
+        return False
+    device = jax.local_devices()[0]
+    capability = getattr(device, "compute_capability", None)
+    if not capability or "cuda" not in getattr(device.client, "platform_version", "").lower():
+        return False
+    return tuple(int(x) for x in str(capability).split(".")[:2]) >= (8, 0)
+
+
+def resolve_attention(dtype, head_dim: int) -> str:
+    """The encoder's attention backend: DM_JAX_ATTENTION if set, else cuDNN's fused kernel
+    where it can run (it made the paper Phase I step 1.6x faster than XLA's attention on an
+    H100, docs/performance.md), else XLA's."""
+    impl = attention_implementation()
+    if impl is not None:
+        return impl
+    return "cudnn" if cudnn_attention_available(dtype, head_dim) else "xla"
+
+
 def attention_pad_multiple() -> int:
-    """DM_JAX_ATTENTION_PAD: the multiple the cuDNN path pads the 197 tokens to (default 64;
-    JAX's own check only needs an even length when training with a bias)."""
-    value = os.environ.get("DM_JAX_ATTENTION_PAD", "64")
+    """DM_JAX_ATTENTION_PAD: the multiple the cuDNN path pads the 197 tokens to (default 8,
+    i.e. 200 tokens, measured on an H100; every encoder matmul runs on the padded rows, so
+    256 would cost 30% more of them. JAX's own check only needs an even length when
+    training with a bias)."""
+    value = os.environ.get("DM_JAX_ATTENTION_PAD", "8")
     if not value.isdigit() or int(value) < 1:
         raise ValueError(f"DM_JAX_ATTENTION_PAD must be a positive integer, got {value!r}")
     return int(value)
@@ -151,6 +179,7 @@ class ViTAttention(nn.Module):
     heads: int
     dtype: Any = jnp.float32
     valid_tokens: int | None = None  # set when the sequence carries padding (cuDNN path)
+    attention: str = "xla"  # resolve_attention's choice, made once by the encoder
 
     @nn.compact
     def __call__(self, x):
@@ -158,7 +187,7 @@ class ViTAttention(nn.Module):
         hd = self.width // self.heads
         qkv = nn.Dense(3 * self.width, dtype=self.dtype, name="qkv")(x)
         q, k, v = jnp.split(qkv.reshape(b, n, 3, self.heads, hd), 3, axis=2)
-        impl = attention_implementation()
+        impl = self.attention
         q, k, v = q[:, :, 0], k[:, :, 0], v[:, :, 0]
         if impl == "pallas":  # q, k, v are already in the compute dtype (the qkv Dense's)
             out = pallas_attention(q, k, v).astype(x.dtype)
@@ -173,7 +202,7 @@ class ViTAttention(nn.Module):
                 out = cudnn_attention(q, k, v, self.valid_tokens)
             out = out.astype(x.dtype)
         else:
-            out = jax.nn.dot_product_attention(q, k, v, implementation=impl).astype(x.dtype)
+            out = jax.nn.dot_product_attention(q, k, v, implementation="xla").astype(x.dtype)
         return nn.Dense(self.width, dtype=self.dtype, name="proj")(out.reshape(b, n, self.width))
 
 
@@ -185,10 +214,11 @@ class ViTBlock(nn.Module):
     dtype: Any = jnp.float32
     approximate_gelu: bool = False
     valid_tokens: int | None = None
+    attention: str = "xla"
 
     @nn.compact
     def __call__(self, x):
-        x = x + ViTAttention(self.width, self.heads, self.dtype, self.valid_tokens, name="attn")(
+        x = x + ViTAttention(self.width, self.heads, self.dtype, self.valid_tokens, self.attention, name="attn")(
             nn.LayerNorm(self.eps, dtype=self.dtype, name="norm1")(x))
         h = nn.LayerNorm(self.eps, dtype=self.dtype, name="norm2")(x)
         h = nn.Dense(self.mlp_ratio * self.width, dtype=self.dtype, name="fc1")(h)
@@ -245,10 +275,11 @@ class ViTEncoder(nn.Module):
         # of the 12 layers (the per-layer pads and slices cost ~14 ms a Phase I step on an
         # H100 for Pallas' 256). The padded rows stay finite (LayerNorm of zeros is its
         # bias), are never attended to, and are cut off at the end.
-        pad = -tokens % attention_pad_multiple() if attention_implementation() == "cudnn" else 0
+        attention = resolve_attention(self.dtype, cfg.width // cfg.heads)
+        pad = -tokens % attention_pad_multiple() if attention == "cudnn" else 0
         x = jnp.pad(x, ((0, 0), (0, pad), (0, 0)))
         for i in range(cfg.depth):
             x = ViTBlock(cfg.width, cfg.heads, cfg.mlp_ratio, cfg.layernorm_eps, self.dtype,
                          approximate_gelu=cfg.gelu == "tanh", valid_tokens=tokens if pad else None,
-                         name=f"blocks_{i}")(x)
+                         attention=attention, name=f"blocks_{i}")(x)
         return x[:, :tokens]

@@ -299,11 +299,40 @@ def test_encoder_pads_once_for_cudnn(setup, monkeypatch):
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-2, rtol=1e-2)  # q, k, v in bf16
 
 
+def test_attention_backend_resolution(monkeypatch):
+    """Unset, the encoder uses cuDNN's fused attention only where it can run (a CUDA GPU of
+    compute capability >= 8.0, 16-bit compute, head dim a multiple of 8), else XLA's;
+    DM_JAX_ATTENTION overrides. A fake device stands in for the GPU."""
+    import types
+
+    from dm_jax import vit
+
+    monkeypatch.delenv("DM_JAX_ATTENTION", raising=False)
+    assert vit.resolve_attention(jnp.bfloat16, 64) == "xla"  # this CPU
+    device = types.SimpleNamespace(compute_capability="9.0",
+                                   client=types.SimpleNamespace(platform_version="PJRT C API\ncuda 12080"))
+    monkeypatch.setattr(vit.jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(vit.jax, "local_devices", lambda: [device])
+    assert vit.resolve_attention(jnp.bfloat16, 64) == "cudnn"
+    assert vit.resolve_attention(jnp.float16, 64) == "cudnn"
+    assert vit.resolve_attention(jnp.float32, 64) == "xla"
+    assert vit.resolve_attention(jnp.bfloat16, 12) == "xla"
+    monkeypatch.setenv("DM_JAX_ATTENTION", "pallas")
+    assert vit.resolve_attention(jnp.bfloat16, 64) == "pallas"
+    monkeypatch.delenv("DM_JAX_ATTENTION")
+    device.compute_capability = "7.5"
+    assert vit.resolve_attention(jnp.bfloat16, 64) == "xla"
+    device.compute_capability, device.client.platform_version = "9.0", "rocm 6.2"
+    assert vit.resolve_attention(jnp.bfloat16, 64) == "xla"
+
+
 def test_attention_pad_knob(monkeypatch):
     from dm_jax.vit import attention_pad_multiple
 
-    monkeypatch.setenv("DM_JAX_ATTENTION_PAD", "8")
+    monkeypatch.delenv("DM_JAX_ATTENTION_PAD", raising=False)
     assert attention_pad_multiple() == 8
+    monkeypatch.setenv("DM_JAX_ATTENTION_PAD", "64")
+    assert attention_pad_multiple() == 64
     monkeypatch.setenv("DM_JAX_ATTENTION_PAD", "zero")
     with pytest.raises(ValueError, match="DM_JAX_ATTENTION_PAD"):
         attention_pad_multiple()
