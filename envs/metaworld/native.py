@@ -8,7 +8,9 @@ threads, with observation, reward and success from the same pure functions as MJ
 The physics state lives in the env's MjData objects (one MjModel per thread; the body and
 site positions a reset edits are kept per env); `MetaWorldState` carries everything else, so the
 evaluators and the collector treat this backend and MJX alike. A done env is not
-stepped. Threads split the batch: MuJoCo releases the GIL inside mj_step/mj_forward.
+stepped. Threads split the batch: MuJoCo releases the GIL inside mj_step/mj_forward, so the
+workers run only those calls and everything else per step (actions in, snapshot out) runs
+vectorised on the calling thread.
 """
 
 from __future__ import annotations
@@ -65,6 +67,21 @@ def _check_same_layout(name: str, a: Index, model: mujoco.MjModel) -> None:
             raise ValueError(f"{name}: the given model moves or lacks {field} {moved[:5]} of the task's model")
 
 
+# The physics snapshot the jitted obs/reward functions read, copied per env from its MjData
+# after every step or reset (touch, the pad forces, is computed apart: _touch).
+_FIELDS = ("qpos", "qvel", "xpos", "xquat", "xmat", "site_xpos", "site_xmat", "geom_xpos",
+           "geom_xmat", "mocap_pos")
+_BASE = -1  # a model-content key: the base model's body and site positions (see NativeEnv._key)
+
+
+def _cpus() -> int:
+    """The CPUs this process may run on (a container's or taskset's share, where os.cpu_count
+    counts the host's)."""
+    if hasattr(os, "sched_getaffinity"):  # Linux
+        return len(os.sched_getaffinity(0)) or 1
+    return os.cpu_count() or 1
+
+
 class NativeEnv:
     backend = "native"
 
@@ -73,7 +90,8 @@ class NativeEnv:
                  max_steps: int = MAX_PATH_LENGTH, model: mujoco.MjModel | None = None):
         """`model`: step this MjModel instead of the task's shipped one, e.g. the MJX-adapted
         geometry (mjx_model.adapt_for_mjx) or other solver settings; it must keep the shipped
-        model's bodies, sites, geoms and joints at the same ids."""
+        model's bodies, sites, geoms and joints at the same ids.
+        `threads`: default, the CPUs this process may run on."""
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         name = task_lib.make(task_name).name  # unknown / unported names: a clear error
@@ -86,8 +104,10 @@ class NativeEnv:
         self.num_envs = num_envs
         self.goal_observable, self.stop_on_success, self.max_steps = goal_observable, stop_on_success, max_steps
         self.mocap_low, self.mocap_high = self.task.mocap_bounds
-        self.threads = max(1, min(threads or os.cpu_count() or 1, num_envs))
+        self.threads = max(1, min(threads or _cpus(), num_envs))
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        # Thread t steps the envs of chunk t, always with model t (so no two threads share a
+        # model); chunk t is one pool task, so one thread at a time uses it.
         self._chunks = np.array_split(np.arange(num_envs), self.threads)
         # One MjModel per thread (a model is ~20 MB with its meshes), not per env: the only
         # fields a reset edits are body_pos and site_pos, kept per env and written into the
@@ -98,11 +118,22 @@ class NativeEnv:
             self._model_of[chunk] = t
         self._body_pos = np.repeat(base.body_pos[None], num_envs, 0)
         self._site_pos = np.repeat(base.site_pos[None], num_envs, 0)
+        # Which body/site positions each thread model holds (an env's key: _BASE when they are
+        # the base model's, else the env's index), so that envs whose reset edits no position,
+        # and a thread's run of one env, skip rewriting them. None: unknown.
+        self._key = [_BASE] * num_envs
+        self._holds: list[int | None] = [_BASE] * self.threads
         self.datas = [mujoco.MjData(base) for _ in range(num_envs)]
+        touch = self.task.touch_geoms
+        self._pad_ids = np.array([self.task.index.geom[g] for g in ("leftpad_geom", "rightpad_geom")]
+                                 if touch else [], int)
+        self._touch_ids = np.array([self.task.index.geom[g] for g in touch], int)
         self._buf = self._alloc(base)
         self._init, self._transition = _jitted(name, goal_observable, stop_on_success, max_steps)
 
     # --- batch buffers of the physics snapshot ---------------------------------------------
+    # Each step and reset replaces these arrays rather than writing into them, so the ones
+    # handed to the jitted functions (Phys) are never changed afterwards and need no copy.
     def _alloc(self, m) -> dict[str, np.ndarray]:
         n = self.num_envs
         shapes = dict(qpos=(m.nq,), qvel=(m.nv,), xpos=(m.nbody, 3), xquat=(m.nbody, 4),
@@ -111,40 +142,61 @@ class NativeEnv:
                       touch=(2, len(self.task.touch_geoms)))
         return {k: np.zeros((n, *s)) for k, s in shapes.items()}
 
-    def _gather(self, i: int):
-        d, b = self.datas[i], self._buf
-        b["qpos"][i] = d.qpos
-        b["qvel"][i] = d.qvel
-        b["xpos"][i] = d.xpos
-        b["xquat"][i] = d.xquat
-        b["xmat"][i] = d.xmat
-        b["site_xpos"][i] = d.site_xpos
-        b["site_xmat"][i] = d.site_xmat
-        b["geom_xpos"][i] = d.geom_xpos
-        b["geom_xmat"][i] = d.geom_xmat
-        b["mocap_pos"][i] = d.mocap_pos
-        if self.task.touch_geoms:
-            b["touch"][i] = touch_forces_native(None, d, self.task.index)
+    def _gather(self, idx: np.ndarray):
+        """Copy envs idx's snapshot into the batch buffers, on the calling thread after the
+        physics: one array build per field over the envs (np.array of the list; np.stack
+        costs twice that), not an indexed copy per env and field as each worker used to do
+        while holding the GIL."""
+        ds = [self.datas[i] for i in idx.tolist()]
+        new = {f: np.array([getattr(d, f) for d in ds]) for f in _FIELDS}
+        new["touch"] = self._touch(ds)
+        for f, v in new.items():
+            if len(idx) == self.num_envs:
+                self._buf[f] = v
+            else:  # done envs keep their last snapshot
+                b = self._buf[f].copy()
+                b[idx] = v
+                self._buf[f] = b
+
+    def _touch(self, ds: list) -> np.ndarray:
+        """touch_forces_native of each data in ds. Most envs have no contact between a pad
+        and a touch geom (their forces are 0.0, as the function would sum nothing): one
+        vectorised test over all contacts finds the rest, and only those run the function
+        (so its numbers, summation order included, are the ones it gives)."""
+        out = np.zeros((len(ds), 2, len(self._touch_ids)))
+        if not len(self._touch_ids):
+            return out
+        ncon = np.array([d.ncon for d in ds])
+        some = np.flatnonzero(ncon)
+        if not len(some):
+            return out
+        geom = np.concatenate([ds[j].contact.geom[:ncon[j]] for j in some])  # [contacts, 2]
+        pair = np.isin(geom, self._pad_ids).any(1) & np.isin(geom, self._touch_ids).any(1)
+        for j in np.unique(np.repeat(some, ncon[some])[pair]):
+            out[j] = touch_forces_native(None, ds[j], self.task.index)
+        return out
 
     def model(self, i: int) -> mujoco.MjModel:
         """Env i's model: its thread's MjModel with env i's body and site positions."""
-        m = self._thread_models[self._model_of[i]]
-        m.body_pos[:] = self._body_pos[i]
-        m.site_pos[:] = self._site_pos[i]
+        t = int(self._model_of[i])
+        m = self._thread_models[t]
+        if self._holds[t] != self._key[i]:  # None (unknown) too
+            m.body_pos[:] = self._body_pos[i]
+            m.site_pos[:] = self._site_pos[i]
+            self._holds[t] = self._key[i]
         return m
 
     def _phys(self) -> Phys:
-        return Phys(**{k: v.copy() for k, v in self._buf.items()})
+        return Phys(**self._buf)
 
-    def _map(self, fn):
-        if self._pool is None:
-            for i in range(self.num_envs):
-                fn(i)
-            return
-        def run(chunk):
-            for i in chunk:
-                fn(i)
-        list(self._pool.map(run, self._chunks))
+    def _map(self, fn, chunks):
+        """fn(t, envs) for each thread's chunk (envs: an index array), on the pool."""
+        work = [(t, c) for t, c in enumerate(chunks) if len(c)]
+        if self._pool is None or len(work) < 2:
+            for t, c in work:
+                fn(t, c)
+        else:
+            list(self._pool.map(lambda w: fn(*w), work))
 
     # --- the env API ---------------------------------------------------------------------
     def reset(self, rand_vecs) -> MetaWorldState:
@@ -154,17 +206,24 @@ class NativeEnv:
             raise ValueError(f"{self.name}: rand_vecs must have shape {expect}, got {rand_vecs.shape}")
         consts = [None] * self.num_envs
 
-        def one(i):
-            self._body_pos[i] = self.base_model.body_pos
-            self._site_pos[i] = self.base_model.site_pos
-            m, d = self.model(i), self.datas[i]
-            mujoco.mj_resetData(m, d)
-            _, consts[i] = self.task.reset(NativeSim(m, d, self.task.index), rand_vecs[i])
-            self._body_pos[i] = m.body_pos
-            self._site_pos[i] = m.site_pos
-            self._gather(i)
+        # The task's reset is Python around ~250 hand-reset physics steps per env, so unlike a
+        # step it gains from running whole on the threads.
+        def chunk(t, envs):
+            for i in envs.tolist():
+                self._body_pos[i] = self.base_model.body_pos
+                self._site_pos[i] = self.base_model.site_pos
+                self._holds[t] = None  # the reset edits the model in place
+                m, d = self.model(i), self.datas[i]
+                mujoco.mj_resetData(m, d)
+                _, consts[i] = self.task.reset(NativeSim(m, d, self.task.index), rand_vecs[i])
+                self._body_pos[i] = m.body_pos
+                self._site_pos[i] = m.site_pos
+                same = (np.array_equal(m.body_pos, self.base_model.body_pos)
+                        and np.array_equal(m.site_pos, self.base_model.site_pos))
+                self._key[i] = self._holds[t] = _BASE if same else i
 
-        self._map(one)
+        self._map(chunk, self._chunks)
+        self._gather(np.arange(self.num_envs))
         stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x, np.float64) for x in xs]), *consts)
         return self._init(self._phys(), stacked)
 
@@ -179,19 +238,27 @@ class NativeEnv:
         # buffer holds each env's mocap position as of its last step or reset.
         delta = np.clip(actions[:, :3], -1, 1) * ACTION_SCALE
         mocap = np.clip(self._buf["mocap_pos"][:, 0] + delta, self.mocap_low, self.mocap_high)
+        ctrl = np.stack([actions[:, 3], -actions[:, 3]], 1).astype(np.float64)  # gripper r, l
+        live = np.flatnonzero(~done)  # a done env is not stepped
 
-        def one(i):
-            if done[i]:
-                return
-            m, d = self.model(i), self.datas[i]
-            d.mocap_pos[0] = mocap[i]
+        # Everything but the C physics runs here, on this thread, before and after the
+        # parallel part: the workers then hold the GIL only to enter mj_step/mj_forward (and
+        # to swap an env's body/site positions into their model), so they scale with cores
+        # instead of queueing for the GIL between envs.
+        for d, pos, c in zip([self.datas[i] for i in live.tolist()], mocap[live], ctrl[live]):
+            d.mocap_pos[0] = pos
             d.mocap_quat[0] = MOCAP_QUAT
-            d.ctrl[0], d.ctrl[1] = actions[i, 3], -actions[i, 3]
-            mujoco.mj_step(m, d, nstep=FRAME_SKIP)
-            mujoco.mj_forward(m, d)
-            self._gather(i)
+            d.ctrl[:2] = c
 
-        self._map(one)
+        def physics(t, envs):
+            for i in envs.tolist():
+                m, d = self.model(i), self.datas[i]
+                mujoco.mj_step(m, d, nstep=FRAME_SKIP)
+                mujoco.mj_forward(m, d)
+
+        self._map(physics, [c[~done[c]] for c in self._chunks])
+        if len(live):
+            self._gather(live)
         return self._transition(self._phys(), state, actions)
 
     def close(self):

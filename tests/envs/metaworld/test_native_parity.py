@@ -66,3 +66,35 @@ def test_threads_and_batching_do_not_change_episodes(name, variations):
     for i in range(4):
         np.testing.assert_array_equal(np.asarray(s.obs[i]), np.asarray(ss[i].obs[0]))
         assert float(s.reward[i]) == pytest.approx(float(ss[i].reward[0]), rel=1e-6)
+
+
+@pytest.mark.parametrize("name", ["reach-v3", "pick-place-v3", "door-open-v3"])
+def test_thread_count_does_not_change_the_batch(name, variations):
+    """The same batch on 1 and 3 threads: the whole state bit for bit, step by step, through
+    envs finishing (a done env is not stepped) and a second reset. The physics runs on the
+    threads, the mocap/ctrl writes and the snapshot gather (pad forces included) on the
+    calling thread; this pins that split to the serial order's numbers."""
+    import jax
+
+    rvs = variations[name][:6]
+    one, three = NativeEnv(name, 6, threads=1), NativeEnv(name, 6, threads=3)
+    expert = jax.jit(jax.vmap(one.task.expert))
+    a_state, b_state = one.reset(rvs), three.reset(rvs)
+    rng = np.random.default_rng(0)
+    some_done = some_touch = False
+    for k in range(70):
+        if k == 50:
+            a_state, b_state = one.reset(rvs[::-1]), three.reset(rvs[::-1])
+        a = np.asarray(expert(a_state.obs))
+        if k % 4 == 0:  # off the expert's path now and then
+            a = np.clip(a + rng.uniform(-1, 1, a.shape), -1, 1).astype(np.float32)
+        a_state, b_state = one.step(a_state, a), three.step(b_state, a)
+        for x, y in zip(jax.tree.leaves(a_state), jax.tree.leaves(b_state)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        some_done |= bool(np.asarray(a_state.done).any()) and not bool(np.asarray(a_state.done).all())
+        some_touch |= bool(one._buf["touch"].any())
+    one.close(), three.close()
+    if name == "reach-v3":
+        assert some_done  # the case is meaningful: a part of the batch stopped stepping
+    if name == "pick-place-v3":
+        assert some_touch  # the pad forces were nonzero for some env
