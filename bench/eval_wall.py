@@ -8,12 +8,15 @@ of env steps.
 
     MUJOCO_GL=egl python bench/eval_wall.py --tasks ML45 --seeds 10 --out eval_ml45.json   # GPU machine
     MUJOCO_GL=egl python bench/eval_wall.py --tasks reach-v3 --seeds 2 --preset tiny --max-steps 20   # CPU
+
+With --out the JSON is written (atomically) at the start (the settings, `complete: false`),
+after the batched evaluation and after the reference loop, so a run cut off by an outer
+timeout leaves what it finished.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import resource
 import sys
@@ -24,6 +27,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+
+from bench.jsonout import write_json  # noqa: E402
 
 
 def untrained_policy(preset: str, seed: int = 0):
@@ -87,6 +92,9 @@ def main(argv=None):
     args = ap.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     names = resolve(args.tasks)
+    write_json(args.out, dict(tasks=len(names), seeds=args.seeds, preset=args.preset, complete=False,
+                              stage="building the policy and running eval.metaworld.run_tasks",
+                              device=jax.devices()[0].device_kind, mujoco_gl=os.environ.get("MUJOCO_GL")))
     policy, cfg = untrained_policy(args.preset)
 
     t0 = time.perf_counter()
@@ -102,6 +110,9 @@ def main(argv=None):
         pass
     print(f"eval.metaworld run_tasks: {len(names)} tasks x {args.seeds} seeds, {env_steps} env steps "
           f"with frames in {wall:.1f} s ({env_steps / wall:.0f} steps/s)", flush=True)
+    row["mujoco_gl"] = os.environ.get("MUJOCO_GL")
+    write_json(args.out, dict(row, complete=not args.reference_tasks,
+                              stage="the sequential metaworld reference loop" if args.reference_tasks else "done"))
     if args.reference_tasks:
         ref = reference_loop(names[:args.reference_tasks], policy, args.reference_steps)
         row["reference"] = ref
@@ -109,9 +120,7 @@ def main(argv=None):
         print(f"sequential metaworld loop: {1 / ref['seconds_per_step']:.1f} steps/s over {ref['steps']} steps -> "
               f"{row['reference_extrapolated_s']:.0f} s for the same {env_steps} env steps "
               f"({row['reference_extrapolated_s'] / wall:.1f}x)", flush=True)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(row, f, indent=1)
+        write_json(args.out, dict(row, complete=True, stage="done"))
 
 
 if __name__ == "__main__":

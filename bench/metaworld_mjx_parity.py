@@ -11,7 +11,10 @@ of observations and rewards over the first --compare-steps steps of the episodes
 same expert in closed loop on each backend: identical until contact, then the adapted
 geometry and float32 make them drift). All tasks are compiled first, in parallel threads
 (XLA compiles release the GIL), so the wall time is that of the slowest compiles, not
-their sum; compile and run times are reported separately.
+their sum; compile and run times are reported separately. --budget-s stops new compiles and
+new task runs past it. With --out the JSON is rewritten (atomically) after every compile and
+every task, `complete: false` until the end, so a run cut off by an outer timeout leaves
+what it finished.
 """
 
 from __future__ import annotations
@@ -22,13 +25,15 @@ import os
 import resource
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+
+from bench.jsonout import write_json  # noqa: E402
 
 
 def native_episodes(name, rvs, steps):
@@ -56,26 +61,55 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--compare-steps", type=int, default=50)
     ap.add_argument("--compile-threads", type=int, default=os.cpu_count())
-    ap.add_argument("--budget-s", type=float, default=None, help="stop running new tasks after this")
+    ap.add_argument("--budget-s", type=float, default=None,
+                    help="start no compile and run no new task after this many seconds")
     ap.add_argument("--no-native", action="store_true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     names = registry.resolve(args.tasks)
     seeds = list(range(args.seeds))
     t_start = time.perf_counter()
+    rows, compile_s, not_compiled = [], {}, {}
+
+    def summary(complete=False):
+        out = dict(rows=rows, complete=complete, compile_s=compile_s, not_compiled=not_compiled,
+                   total_s=time.perf_counter() - t_start, device=jax.devices()[0].device_kind,
+                   rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                   mean_mjx_sr=float(np.mean([r["mjx_sr"] for r in rows])) if rows else None)
+        try:
+            out["device_peak_bytes"] = (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use")
+        except Exception:  # noqa: BLE001
+            pass
+        return out
 
     def build(name):
+        if args.budget_s and time.perf_counter() - t_start > args.budget_s:
+            return name, None, None, f"over --budget-s {args.budget_s:.0f}: not compiled", None
         t = time.perf_counter()
         env = MjxEnv(name, len(seeds), stop_on_success=False)
         rvs = jnp.asarray(eval_variations(name, seeds), jnp.float32)
         fn = jax.jit(expert_rollout_fn(env, args.steps)).lower(rvs).compile()
         return name, env, rvs, fn, time.perf_counter() - t
 
+    def build_or_error(name):
+        try:
+            return build(name)
+        except Exception as e:  # noqa: BLE001 (report, go on)
+            return name, None, None, f"{type(e).__name__}: {str(e)[:2000]}", None
+
     compiled = {}
+    write_json(args.out, summary())
     with ThreadPoolExecutor(max(1, args.compile_threads)) as pool:
-        for name, env, rvs, fn, dt in pool.map(build, names):
-            compiled[name] = (env, rvs, fn, dt)
-            print(f"compiled {name} in {dt:.0f} s", flush=True)
+        for fut in as_completed([pool.submit(build_or_error, n) for n in names]):  # as they finish
+            name, env, rvs, fn, dt = fut.result()
+            if env is None:
+                not_compiled[name] = fn
+                print(f"not compiled {name}: {fn[:300]}", flush=True)
+            else:
+                compiled[name] = (env, rvs, fn, dt)
+                compile_s[name] = dt
+                print(f"compiled {name} in {dt:.0f} s", flush=True)
+            write_json(args.out, summary())
     t_compiled = time.perf_counter() - t_start
     upstream = {}
     ref_path = os.path.join(os.path.dirname(__file__), "..", "docs", "data", "metaworld_expert_native_cpu.json")
@@ -83,13 +117,14 @@ def main(argv=None):
         ref = json.load(open(ref_path))
         if ref.get("seeds") == args.seeds:
             upstream = {r["task"]: r["upstream"] for r in ref["rows"]}
-    rows = []
     print(f"{'task':30s} {'mjx':>5s} {'native':>6s} {'upstr':>5s} {'same':>5s} {'obs diff':>9s} {'rew diff':>9s} {'run s':>6s}")
     for name in names:
         if args.budget_s and time.perf_counter() - t_start > args.budget_s:
             print(f"budget reached; not run: {name}", flush=True)
             continue
-        env, rvs, fn, dt_compile = compiled[name]
+        if name not in compiled:
+            continue
+        env, rvs, fn, dt_compile = compiled.pop(name)
         t = time.perf_counter()
         final, traj = fn(rvs)
         traj = jax.tree.map(np.asarray, traj)
@@ -109,17 +144,10 @@ def main(argv=None):
               f"{row['upstream_sr'] if row['upstream_sr'] is not None else float('nan'):5.2f} "
               f"{row.get('same_outcome', -1):5d} {row.get('obs_diff', float('nan')):9.2e} "
               f"{row.get('reward_diff', float('nan')):9.2e} {dt_run:6.1f}", flush=True)
-    out = dict(rows=rows, compile_wall_s=t_compiled, total_s=time.perf_counter() - t_start,
-               device=jax.devices()[0].device_kind, rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-               mean_mjx_sr=float(np.mean([r["mjx_sr"] for r in rows])) if rows else None)
-    try:
-        out["device_peak_bytes"] = (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use")
-    except Exception:  # noqa: BLE001
-        pass
+        write_json(args.out, dict(summary(), compile_wall_s=t_compiled))
+    out = dict(summary(complete=True), compile_wall_s=t_compiled)
+    write_json(args.out, out)
     print(f"compile wall {t_compiled:.0f} s, total {out['total_s']:.0f} s, mean MJX SR {out['mean_mjx_sr']}")
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(out, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -8,56 +8,144 @@ Each process owns one NativeEnv (threads=1) and a MuJoCo renderer on --threads t
 EGL on the GPU machine's card, Mesa's software EGL on a CPU) and steps its batch with the
 scripted expert (envs that finish are reset, so every step is a real one). A row reports
 the total rendered env steps/s over all processes, the per-process rate, the share of time
-spent rendering, the peak host RSS summed over processes and the GPU memory in use
-(nvidia-smi, where there is one), for each process count.
+spent rendering, the peak host RSS summed over processes, the GPU memory in use
+(nvidia-smi, where there is one) and the GL renderer string (the card or Mesa's llvmpipe),
+for each process count.
+
+Workers are started with 'spawn' (nothing of the parent's state is inherited) and run JAX
+on the CPU (--worker-jax cpu: JAX_PLATFORMS=cpu): their JAX work is NativeEnv's per-step
+rewards and the expert, tiny host-side programs, and a JAX process on the card would
+preallocate most of its memory, so a second one would fail. A worker that cannot create
+its renderer (or fails otherwise) reports one line naming MUJOCO_GL, the platform, the EGL
+libraries found and the exception; the configuration becomes an error row and the next one
+runs. With --out the JSON is rewritten (atomically) after every configuration.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import os
+import queue
 import resource
 import subprocess
 import sys
+import threading
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from bench.jsonout import write_json  # noqa: E402
 
-def _worker(task: str, batch: int, steps: int, size: int, seed: int, barrier, out_q, threads: int = 1):
-    import jax
-    import numpy as np
 
-    from envs.metaworld.native import NativeEnv
-    from envs.metaworld.render import Renderer
-    from envs.metaworld.variations import sample_variations
+def gl_setup() -> dict:
+    """What decides where MuJoCo's GL context comes from, for error messages and the JSON."""
+    import ctypes.util
+    import glob
+    import platform
 
-    env = NativeEnv(task, batch, threads=1)
-    renderer = Renderer(env, size=size, threads=threads)
-    expert = jax.jit(jax.vmap(env.task.expert))
-    k = seed * 100000
-    state = env.reset(sample_variations(env.task, seed, range(k, k + batch)))
-    k += batch
-    # warm up: compile, first frames
-    for _ in range(3):
-        renderer.render(env)
-        state = env.step(state, np.asarray(expert(state.obs)))
-    barrier.wait()
-    t_render = 0.0
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        if bool(np.any(state.done)):  # restart finished episodes so every step is real
-            state = env.reset(sample_variations(env.task, seed, range(k, k + batch)))
-            k += batch
-        t1 = time.perf_counter()
-        frames = renderer.render(env)
-        t_render += time.perf_counter() - t1
-        state = env.step(state, np.asarray(expert(state.obs)))
-    dt = time.perf_counter() - t0
-    assert frames.shape == (batch, size, size, 3)
-    out_q.put(dict(seconds=dt, steps=steps * batch, render_seconds=t_render,
+    vendors = sorted(os.path.basename(f) for d in ("/usr/share/glvnd/egl_vendor.d", "/etc/glvnd/egl_vendor.d")
+                     for f in glob.glob(os.path.join(d, "*.json")))
+    return dict(MUJOCO_GL=os.environ.get("MUJOCO_GL", "<unset>"),
+                PYOPENGL_PLATFORM=os.environ.get("PYOPENGL_PLATFORM", "<unset>"),
+                MUJOCO_EGL_DEVICE_ID=os.environ.get("MUJOCO_EGL_DEVICE_ID"),
+                platform=platform.platform(), libEGL=ctypes.util.find_library("EGL"),
+                libOSMesa=ctypes.util.find_library("OSMesa"), egl_vendors=vendors)
+
+
+def _describe(e: BaseException) -> str:
+    """The exception and its causes on one line (no traceback)."""
+    parts = []
+    while e is not None and len(parts) < 4:
+        parts.append(f"{type(e).__name__}: {str(e).strip()[:400]}")
+        e = e.__cause__ or e.__context__
+    return " <- ".join(parts)
+
+
+def _gl_renderer() -> str | None:
+    """GL_RENDERER of the context current on this thread (the card, or llvmpipe for software)."""
+    try:
+        from OpenGL import GL
+
+        return GL.glGetString(GL.GL_RENDERER).decode()
+    except Exception:  # noqa: BLE001 (informational only)
+        return None
+
+
+def _worker(task: str, batch: int, steps: int, size: int, seed: int, barrier, out_q, threads: int = 1,
+            worker_jax: str = "cpu"):
+    # Before JAX is imported: its per-step programs run on the CPU (see the module docstring).
+    if worker_jax == "cpu":
+        os.environ["JAX_PLATFORMS"] = "cpu"
+    else:  # JAX on the default backend: several processes share a card, so no preallocation
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    import faulthandler
+
+    faulthandler.enable()  # a native crash prints the Python stack of every thread
+    stage = "imports"
+    try:
+        import jax
+        import numpy as np
+
+        if worker_jax == "cpu":
+            jax.config.update("jax_platforms", "cpu")  # in case something imported jax already
+        stage = "import mujoco"  # it loads its GL backend (MUJOCO_GL) here
+        import mujoco  # noqa: F401
+
+        stage = "imports"
+        from envs.metaworld.native import NativeEnv
+        from envs.metaworld.render import Renderer
+        from envs.metaworld.variations import sample_variations
+
+        stage = "NativeEnv"
+        env = NativeEnv(task, batch, threads=1)
+        stage = "renderer"
+        renderer = Renderer(env, size=size, threads=threads)
+        gl_renderer = _gl_renderer()
+        stage = "expert"
+        expert = jax.jit(jax.vmap(env.task.expert))
+        k = seed * 100000
+        state = env.reset(sample_variations(env.task, seed, range(k, k + batch)))
+        k += batch
+        stage = "first frames"  # warm up: compile, first frames (threads > 1: their GL contexts)
+        for _ in range(3):
+            renderer.render(env)
+            state = env.step(state, np.asarray(expert(state.obs)))
+    except BaseException as e:  # noqa: BLE001 (one clear line to the parent, not a deep traceback)
+        msg = f"worker {seed}: {stage} failed: {_describe(e)}"
+        if stage in ("import mujoco", "renderer", "first frames"):
+            g = gl_setup()
+            msg = (f"worker {seed}: {stage} failed: no MuJoCo renderer with MUJOCO_GL={g['MUJOCO_GL']} "
+                   f"(PYOPENGL_PLATFORM={g['PYOPENGL_PLATFORM']}, MUJOCO_EGL_DEVICE_ID={g['MUJOCO_EGL_DEVICE_ID']}, "
+                   f"platform {g['platform']}, libEGL {g['libEGL']}, EGL vendors {g['egl_vendors']}, "
+                   f"libOSMesa {g['libOSMesa']}): {_describe(e)}")
+        out_q.put(dict(worker=seed, stage=stage, error=msg))
+        barrier.abort()  # the parent and the other workers stop waiting
+        return
+    try:
+        barrier.wait()
+    except threading.BrokenBarrierError:  # another worker failed: the parent reports it
+        renderer.close()
+        return
+    stage = "timed steps"
+    try:
+        t_render = 0.0
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            if bool(np.any(state.done)):  # restart finished episodes so every step is real
+                state = env.reset(sample_variations(env.task, seed, range(k, k + batch)))
+                k += batch
+            t1 = time.perf_counter()
+            frames = renderer.render(env)
+            t_render += time.perf_counter() - t1
+            state = env.step(state, np.asarray(expert(state.obs)))
+        dt = time.perf_counter() - t0
+        assert frames.shape == (batch, size, size, 3), frames.shape
+    except BaseException as e:  # noqa: BLE001
+        out_q.put(dict(worker=seed, stage=stage, error=f"worker {seed}: {stage} failed: {_describe(e)}"))
+        return
+    out_q.put(dict(worker=seed, seconds=dt, steps=steps * batch, render_seconds=t_render, gl_renderer=gl_renderer,
+                   jax_backend=jax.default_backend(),
                    rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
     renderer.close()
 
@@ -71,26 +159,73 @@ def gpu_memory_mb():
         return None
 
 
-def run(task: str, procs: int, batch: int, steps: int, size: int, threads: int = 1) -> dict:
-    ctx = mp.get_context("spawn")
+def run(task: str, procs: int, batch: int, steps: int, size: int, threads: int = 1, worker_jax: str = "cpu",
+        setup_timeout: float = 300.0) -> dict:
+    ctx = mp.get_context("spawn")  # never fork: no CUDA/JAX/GL state of this process in the workers
     barrier, q = ctx.Barrier(procs + 1), ctx.Queue()
-    ps = [ctx.Process(target=_worker, args=(task, batch, steps, size, i, barrier, q, threads)) for i in range(procs)]
+    ps = [ctx.Process(target=_worker, args=(task, batch, steps, size, i, barrier, q, threads, worker_jax))
+          for i in range(procs)]
     for p in ps:
         p.start()
-    barrier.wait()
+    row = dict(task=task, procs=procs, threads=threads, batch=batch, size=size, steps_per_proc=steps * batch)
+    # Wait at the barrier on a helper thread, watching for a worker that died without a word
+    # (a native crash) or a setup that hangs: either breaks the barrier.
+    passed = threading.Event()
+
+    def wait():
+        try:
+            barrier.wait()
+            passed.set()
+        except threading.BrokenBarrierError:
+            pass
+
+    waiter = threading.Thread(target=wait, daemon=True)
+    waiter.start()
+    t_setup = time.perf_counter()
+    while waiter.is_alive():
+        waiter.join(0.5)
+        if waiter.is_alive() and (any(p.exitcode is not None for p in ps)
+                                  or time.perf_counter() - t_setup > setup_timeout):
+            barrier.abort()
     t0 = time.perf_counter()
-    mem = None
-    results = [q.get() for _ in ps]
+    row["setup_s"] = t0 - t_setup
+    results, errors = [], []
+    while len(results) + len(errors) < procs:
+        try:
+            r = q.get(timeout=1.0)
+        except queue.Empty:
+            if all(p.exitcode is not None for p in ps):  # drain what is left, then give up on the rest
+                try:
+                    r = q.get(timeout=2.0)
+                except queue.Empty:
+                    break
+            else:
+                continue
+        (errors if "error" in r else results).append(r)
     wall = time.perf_counter() - t0
     mem = gpu_memory_mb()
     for p in ps:
-        p.join()
+        p.join(30)
+        if p.exitcode is None:
+            p.terminate()
+            p.join(5)
+    heard = {r["worker"] for r in results + errors}
+    errors += [dict(worker=i, error=f"worker {i} exited with code {p.exitcode} and no result "
+                                   "(a native crash: its stack is on stderr above)")
+               for i, p in enumerate(ps) if i not in heard and p.exitcode not in (0, None)]
+    if not passed.is_set() and not errors:
+        errors.append(dict(worker=None, error=f"the workers were not ready after {setup_timeout:.0f} s"))
+    if errors or len(results) < procs:
+        row["error"] = errors[0]["error"] if errors else f"only {len(results)} of {procs} workers reported"
+        row["worker_errors"] = [e["error"] for e in errors]
+        return row
     total = sum(r["steps"] for r in results)
-    return dict(task=task, procs=procs, threads=threads, batch=batch, size=size, steps_per_proc=steps * batch,
-                rendered_steps_per_s=total / wall,
-                per_proc_steps_per_s=sum(r["steps"] / r["seconds"] for r in results) / procs,
-                render_share=sum(r["render_seconds"] for r in results) / sum(r["seconds"] for r in results),
-                host_rss_mb_sum=sum(r["rss_mb"] for r in results), gpu_mem_used_mb=mem)
+    row.update(rendered_steps_per_s=total / wall,
+               per_proc_steps_per_s=sum(r["steps"] / r["seconds"] for r in results) / procs,
+               render_share=sum(r["render_seconds"] for r in results) / sum(r["seconds"] for r in results),
+               host_rss_mb_sum=sum(r["rss_mb"] for r in results), gpu_mem_used_mb=mem,
+               gl_renderer=results[0]["gl_renderer"], worker_jax_backend=results[0]["jax_backend"])
+    return row
 
 
 def main(argv=None):
@@ -102,23 +237,43 @@ def main(argv=None):
     ap.add_argument("--size", type=int, default=224)
     ap.add_argument("--threads", type=int, nargs="+", default=[1],
                     help="render threads per process (each its own GL context); rows for every procs x threads")
+    ap.add_argument("--worker-jax", choices=["cpu", "default"], default="cpu",
+                    help="JAX backend of the workers: cpu (JAX_PLATFORMS=cpu), or JAX's default (the GPU "
+                         "where there is one; no memory preallocation)")
+    ap.add_argument("--setup-timeout", type=float, default=300.0,
+                    help="seconds the workers may take to get ready (imports, env, renderer, first frames)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     rows = []
+    info = dict(cpu_count=os.cpu_count(), worker_jax=args.worker_jax, gl=gl_setup(), argv=sys.argv[1:])
+
+    def save(complete=False):
+        write_json(args.out, dict(rows=rows, complete=complete, **info))
+
+    print(f"MUJOCO_GL={info['gl']['MUJOCO_GL']}, workers' JAX: {args.worker_jax}", flush=True)
     print(f"{'task':18s} {'procs':>5s} {'thr':>4s} {'batch':>5s} {'steps/s':>9s} {'per proc':>9s} {'render%':>8s} "
-          f"{'RSS MB':>8s} {'GPU MB':>8s}")
+          f"{'RSS MB':>8s} {'GPU MB':>8s}  GL renderer", flush=True)
+    save()
     for task in args.tasks:
         for n, th in [(n, th) for n in args.procs for th in args.threads]:
-            r = run(task, n, args.batch, args.steps, args.size, th)
+            r = run(task, n, args.batch, args.steps, args.size, th, args.worker_jax, args.setup_timeout)
             rows.append(r)
-            print(f"{task:18s} {n:5d} {th:4d} {args.batch:5d} {r['rendered_steps_per_s']:9.0f} {r['per_proc_steps_per_s']:9.0f} "
-                  f"{100 * r['render_share']:7.0f}% {r['host_rss_mb_sum']:8.0f} {r['gpu_mem_used_mb'] or 0:8.0f}",
-                  flush=True)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(dict(rows=rows, cpu_count=os.cpu_count()), f, indent=1)
+            save()
+            if "error" in r:
+                print(f"{task:18s} {n:5d} {th:4d} {args.batch:5d} FAILED: {r['error']}", flush=True)
+                for e in r["worker_errors"][1:4]:
+                    print(f"{'':18s}   also: {e}", flush=True)
+                continue
+            print(f"{task:18s} {n:5d} {th:4d} {args.batch:5d} {r['rendered_steps_per_s']:9.0f} "
+                  f"{r['per_proc_steps_per_s']:9.0f} {100 * r['render_share']:7.0f}% {r['host_rss_mb_sum']:8.0f} "
+                  f"{r['gpu_mem_used_mb'] or 0:8.0f}  {r['gl_renderer']}", flush=True)
+    save(complete=True)
+    failed = sum("error" in r for r in rows)
+    if failed:
+        print(f"{failed} of {len(rows)} configurations failed", flush=True)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -12,18 +12,26 @@ rendering, random actions in [-1, 1] (the same physics work per step as a policy
 Rows:
   metaworld  upstream `env.step` in a Python loop, one process (the reference's speed)
   native     NativeEnv (MuJoCo C), threads=1 and threads=all cores, at --native-batch sizes
-  mjx        MjxEnv (adapted model, jit(vmap) step) at --batch sizes; every row is compiled
-             ahead of time first (in --compile-threads threads; compile time reported apart)
+  mjx        MjxEnv (adapted model, jit(vmap) step) at --batch sizes, in waves of increasing
+             batch: a wave's rows (every task at one batch) are compiled ahead of time in
+             --compile-threads threads (compile time reported apart), then timed one by one,
+             so no compile runs while a row is timed and the small rows finish first
+             (--compile-all-first: one wave of every row, the old order)
   mix        with --mix N: every task of --tasks at N/len(tasks) envs, each stepped in turn:
-             the whole set's env steps over its summed step time
+             the whole set's env steps over its summed step time (a last wave of its own)
 Every speed figure comes with the peak host RSS (MB) so far and, for mjx, the device's
 peak bytes in use (jax.devices()[0].memory_stats(), when the backend reports it).
+
+--budget-s covers compiles too: no compile starts past it, nor one that the slowest compile
+(+ timing) so far says would end past it; skipped rows are listed with the reason. With
+--out the JSON is rewritten (atomically) after every row, with the compiles in flight and
+`complete: false` until the end, so a run killed by an outer timeout leaves its finished rows.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import itertools
 import os
 import resource
 import sys
@@ -33,6 +41,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+
+from bench.jsonout import write_json  # noqa: E402
 
 
 def rss_mb() -> float:
@@ -140,15 +150,25 @@ class MjxRow:
         return row
 
 
-def compile_rows(specs, options, threads: int) -> list:
-    """Build and compile every (task, batch) row, `threads` at a time."""
+def compile_wave(specs, options, threads: int, may_start, started, finished) -> list:
+    """Build and compile the (task, batch, mix) rows of one wave, `threads` at a time, in order.
+    A row starts only if may_start(spec) returns None (else it is ("skipped", reason));
+    started(spec) / finished(spec, result, seconds) are called on the compiling thread.
+    Returns, per spec, an MjxRow or ("skipped" | "error", message)."""
     from concurrent.futures import ThreadPoolExecutor
 
     def one(spec):
+        why = may_start(spec)
+        if why:
+            return ("skipped", why)
+        started(spec)
+        t = time.perf_counter()
         try:
-            return MjxRow(spec[0], spec[1], options).compile()
+            r = MjxRow(spec[0], spec[1], options).compile()
         except Exception as e:  # noqa: BLE001 (report, go on)
-            return (spec, f"{type(e).__name__}: {str(e)[:2000]}")
+            r = ("error", f"{type(e).__name__}: {str(e)[:2000]}")
+        finished(spec, r, time.perf_counter() - t)
+        return r
 
     with ThreadPoolExecutor(max(1, threads)) as pool:
         return list(pool.map(one, specs))
@@ -168,12 +188,15 @@ def main(argv=None):
                    help="GPU: all ported tasks, MJX at batch 4096 only, native 1 thread + all at 64, "
                         "10 timed steps (about 6 min on one H100)")
     p.add_argument("--budget-s", type=float, default=None,
-                   help="start no new row after this many seconds (--quick: 330); skipped rows are listed")
+                   help="start no new row or MJX compile after this many seconds, nor a compile that would "
+                        "end past it going by the slowest so far (--quick: 330); skipped rows are listed")
     p.add_argument("--mix", type=int, default=None, metavar="N",
                    help="also one MJX row for the whole task set: N envs split evenly over the tasks, "
                         "each task's batch stepped in turn (steps/s = all env steps / all step time)")
     p.add_argument("--compile-threads", type=int, default=os.cpu_count() or 1,
                    help="MJX rows compiled in parallel (default: all cores)")
+    p.add_argument("--compile-all-first", action="store_true",
+                   help="MJX: compile every row before timing any (one wave) instead of wave by batch size")
     p.add_argument("--solver", default=None, choices=["newton", "cg"], help="MJX solver (model: newton)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
@@ -192,16 +215,60 @@ def main(argv=None):
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}; tasks: {', '.join(names)}", flush=True)
     rows = []
     t_start = time.perf_counter()
+    compiling = {}  # (task, batch, mix) -> start time, for the JSON of a run killed mid-compile
+    slowest = dict(compile=0.0, run=0.0)  # the slowest MJX compile and timing so far (s)
+
+    def elapsed() -> float:
+        return time.perf_counter() - t_start
+
+    def save(complete: bool = False):
+        write_json(args.out, dict(
+            jax=jax.__version__, device=jax.devices()[0].device_kind, cpu_cores=cores, argv=sys.argv[1:],
+            complete=complete, elapsed_s=round(elapsed(), 1), rows=rows,
+            compiling=[dict(task=k[0], batch=k[1], mix=k[2], started_at_s=round(t - t_start, 1))
+                       for k, t in list(compiling.items())]))
+
+    def skip(what: str, why: str, **extra):
+        print(f"skipped ({why}): {what}", flush=True)
+        rows.append(dict(skipped=what, reason=why, **extra))
+        save()
 
     def over_budget(what: str) -> bool:
-        if args.budget_s is not None and time.perf_counter() - t_start > args.budget_s:
-            print(f"skipped (over --budget-s {args.budget_s:.0f}): {what}", flush=True)
-            rows.append(dict(skipped=what))
+        if args.budget_s is not None and elapsed() > args.budget_s:
+            skip(what, f"over --budget-s {args.budget_s:.0f} at {elapsed():.0f} s")
             return True
         return False
 
+    def may_start(spec) -> str | None:  # on a compile thread, before a row's compile
+        if args.budget_s is None:
+            return None
+        el, est = elapsed(), slowest["compile"] + slowest["run"]
+        if el > args.budget_s:
+            return f"over --budget-s {args.budget_s:.0f} at {el:.0f} s"
+        if slowest["compile"] and el + est > args.budget_s:
+            return (f"would end past --budget-s {args.budget_s:.0f}: at {el:.0f} s, slowest compile + timing "
+                    f"so far {est:.0f} s")
+        return None
+
+    def started(spec):
+        compiling[spec] = time.perf_counter()
+        print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} compiling (at {elapsed():.0f} s)", flush=True)
+        save()
+
+    def finished(spec, r, dt):
+        compiling.pop(spec, None)
+        if isinstance(r, tuple):
+            print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} compile FAILED after {dt:.0f} s: {r[1][:300]}",
+                  flush=True)
+        else:
+            slowest["compile"] = max(slowest["compile"], dt)
+            print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} compiled in {dt:.1f} s (build {r.build_s:.1f} s; "
+                  f"at {elapsed():.0f} s)", flush=True)
+        save()
+
     def emit(r):
         rows.append(r)
+        save()
         peak = r.get("device_peak_bytes")
         extra = ""
         if r["backend"] == "mjx":
@@ -210,6 +277,7 @@ def main(argv=None):
               f"{r['steps_per_s']:12.1f} steps/s  rss {r['rss_mb']:.0f}MB  device peak "
               f"{'-' if peak is None else f'{peak / 2**30:.2f}GiB'}{extra}", flush=True)
 
+    save()
     for name in names:
         if "metaworld" not in args.skip and not over_budget(f"{name} metaworld"):
             emit(bench_metaworld(name, args.metaworld_steps))
@@ -219,36 +287,53 @@ def main(argv=None):
                     if not over_budget(f"{name} native batch {b} threads {th}"):
                         emit(bench_native(name, b, th, args.steps))
     if "mjx" not in args.skip:
-        specs = [(n, b) for n in names for b in args.batch]
-        n_sweep = len(specs)
+        sweep = sorted(((n, b, False) for n in names for b in args.batch), key=lambda s: s[1])  # stable
+        waves = [list(g) for _, g in itertools.groupby(sweep, key=lambda s: s[1])]
         if args.mix:  # the whole task set at once: args.mix envs split evenly over the tasks
-            specs += [(n, max(1, args.mix // len(names))) for n in names]
-        t = time.perf_counter()
-        built = compile_rows(specs, options, args.compile_threads)
-        print(f"compiled {len(specs)} MJX rows in {time.perf_counter() - t:.0f} s "
-              f"({args.compile_threads} threads)", flush=True)
+            waves.append([(n, max(1, args.mix // len(names)), True) for n in names])
+        if args.compile_all_first:
+            waves = [[s for w in waves for s in w]]
         mix_rows = []
-        for i, (spec, r) in enumerate(zip(specs, built)):
-            if isinstance(r, tuple):
-                print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} FAILED: {r[1][:300]}", flush=True)
-                rows.append(dict(backend="mjx", task=spec[0], batch=spec[1], error=r[1]))
-                continue
-            if over_budget(f"{spec[0]} mjx batch {spec[1]}"):
-                continue
-            try:
-                row = r.run(args.steps)
-            except Exception as e:  # noqa: BLE001 (out of memory at a batch: report, go on)
-                print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} FAILED: {type(e).__name__}: {str(e)[:300]}",
-                      flush=True)
-                rows.append(dict(backend="mjx", task=spec[0], batch=spec[1], error=f"{type(e).__name__}: {str(e)[:2000]}"))
-                continue
-            finally:
-                built[i] = r = None  # free the compiled programs as we go
-            if i >= n_sweep:
-                row["mix"] = True
-                mix_rows.append(row)
-            emit(row)
-        built.clear()
+        for wave in waves:
+            t = time.perf_counter()
+            built = compile_wave(wave, options, args.compile_threads, may_start, started, finished)
+            n_ok = sum(not isinstance(r, tuple) for r in built)
+            print(f"compiled {n_ok} of {len(wave)} MJX rows (batch {', '.join(sorted({str(s[1]) for s in wave}))}) "
+                  f"in {time.perf_counter() - t:.0f} s ({args.compile_threads} threads; at {elapsed():.0f} s)",
+                  flush=True)
+            for i, (spec, r) in enumerate(zip(wave, built)):
+                what = f"{spec[0]} mjx batch {spec[1]}"
+                if isinstance(r, tuple):
+                    if r[0] == "skipped":
+                        skip(what, r[1], backend="mjx", task=spec[0], batch=spec[1])
+                    else:
+                        print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} FAILED: {r[1][:300]}", flush=True)
+                        rows.append(dict(backend="mjx", task=spec[0], batch=spec[1], error=r[1]))
+                        save()
+                    continue
+                if args.budget_s is not None and elapsed() > args.budget_s:
+                    skip(what, f"compiled, but over --budget-s {args.budget_s:.0f} at {elapsed():.0f} s",
+                         backend="mjx", task=spec[0], batch=spec[1], compile_s=r.compile_s)
+                    built[i] = r = None
+                    continue
+                t_run = time.perf_counter()
+                try:
+                    row = r.run(args.steps)
+                except Exception as e:  # noqa: BLE001 (out of memory at a batch: report, go on)
+                    print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} FAILED: {type(e).__name__}: {str(e)[:300]}",
+                          flush=True)
+                    rows.append(dict(backend="mjx", task=spec[0], batch=spec[1], compile_s=r.compile_s,
+                                     error=f"{type(e).__name__}: {str(e)[:2000]}"))
+                    save()
+                    continue
+                finally:
+                    built[i] = r = None  # free the compiled programs as we go
+                    slowest["run"] = max(slowest["run"], time.perf_counter() - t_run)
+                if spec[2]:
+                    row["mix"] = True
+                    mix_rows.append(row)
+                emit(row)
+            built.clear()
         if mix_rows:  # every task stepped once per env step of the set: total steps / total time
             steps = sum(r["batch"] * r["steps"] for r in mix_rows)
             secs = sum(r["seconds"] for r in mix_rows)
@@ -258,10 +343,8 @@ def main(argv=None):
                        rss_mb=rss_mb(), device_peak_bytes=device_peak(), step_ms=1e3 * secs / mix_rows[0]["steps"],
                        compile_s=max(r["compile_s"] for r in mix_rows), contacts=-1)
             emit(agg)
+    save(complete=True)
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(dict(jax=jax.__version__, device=jax.devices()[0].device_kind, cpu_cores=cores,
-                           rows=rows), f, indent=1)
         print(f"wrote {args.out}")
 
 
