@@ -8,6 +8,7 @@ blocks with qkv bias, and no final LayerNorm. Parameter names mirror timm/MultiM
 
 from __future__ import annotations
 
+import logging
 import os
 from typing import Any
 
@@ -196,10 +197,19 @@ class ViTAttention(nn.Module):
         elif impl == "cudnn":
             # cuDNN's fused kernel is 16-bit only and refuses 197-token sequences
             q, k, v = (t.astype(jnp.bfloat16) for t in (q, k, v))
-            if self.valid_tokens is None:
-                out = padded_attention(q, k, v, impl, attention_pad_multiple())
-            else:
-                out = cudnn_attention(q, k, v, self.valid_tokens)
+            try:
+                if self.valid_tokens is None:
+                    out = padded_attention(q, k, v, impl, attention_pad_multiple())
+                else:
+                    out = cudnn_attention(q, k, v, self.valid_tokens)
+            except (NotImplementedError, RuntimeError) as err:  # JAX's trace-time checks
+                if attention_implementation() == "cudnn":
+                    raise  # asked for by name: say why it cannot run
+                # chosen automatically (resolve_attention): XLA's attention on the same tokens
+                logging.getLogger(__name__).warning("cuDNN attention refused (%s); using XLA's", err)
+                lens = jnp.full((b,), n if self.valid_tokens is None else self.valid_tokens, jnp.int32)
+                out = jax.nn.dot_product_attention(q, k, v, implementation="xla", query_seq_lengths=lens,
+                                                   key_value_seq_lengths=lens)
             out = out.astype(x.dtype)
         else:
             out = jax.nn.dot_product_attention(q, k, v, implementation="xla").astype(x.dtype)

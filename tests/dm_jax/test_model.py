@@ -299,20 +299,28 @@ def test_encoder_pads_once_for_cudnn(setup, monkeypatch):
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-2, rtol=1e-2)  # q, k, v in bf16
 
 
-def test_attention_backend_resolution(monkeypatch):
-    """Unset, the encoder uses cuDNN's fused attention only where it can run (a CUDA GPU of
-    compute capability >= 8.0, 16-bit compute, head dim a multiple of 8), else XLA's;
-    DM_JAX_ATTENTION overrides. A fake device stands in for the GPU."""
+def fake_cuda_device(monkeypatch):
+    """Make dm_jax.vit see one CUDA GPU of compute capability 9.0 (its checks only)."""
     import types
 
     from dm_jax import vit
 
-    monkeypatch.delenv("DM_JAX_ATTENTION", raising=False)
-    assert vit.resolve_attention(jnp.bfloat16, 64) == "xla"  # this CPU
     device = types.SimpleNamespace(compute_capability="9.0",
                                    client=types.SimpleNamespace(platform_version="PJRT C API\ncuda 12080"))
     monkeypatch.setattr(vit.jax, "default_backend", lambda: "gpu")
     monkeypatch.setattr(vit.jax, "local_devices", lambda: [device])
+    return device
+
+
+def test_attention_backend_resolution(monkeypatch):
+    """Unset, the encoder uses cuDNN's fused attention only where it can run (a CUDA GPU of
+    compute capability >= 8.0, 16-bit compute, head dim a multiple of 8), else XLA's;
+    DM_JAX_ATTENTION overrides. A fake device stands in for the GPU."""
+    from dm_jax import vit
+
+    monkeypatch.delenv("DM_JAX_ATTENTION", raising=False)
+    assert vit.resolve_attention(jnp.bfloat16, 64) == "xla"  # this CPU
+    device = fake_cuda_device(monkeypatch)
     assert vit.resolve_attention(jnp.bfloat16, 64) == "cudnn"
     assert vit.resolve_attention(jnp.float16, 64) == "cudnn"
     assert vit.resolve_attention(jnp.float32, 64) == "xla"
@@ -324,6 +332,30 @@ def test_attention_backend_resolution(monkeypatch):
     assert vit.resolve_attention(jnp.bfloat16, 64) == "xla"
     device.compute_capability, device.client.platform_version = "9.0", "rocm 6.2"
     assert vit.resolve_attention(jnp.bfloat16, 64) == "xla"
+
+
+def test_automatic_cudnn_falls_back_to_xla_when_refused(setup, monkeypatch):
+    """Where cuDNN was chosen automatically and JAX's checks refuse the call, the encoder
+    runs XLA's attention on the same padded tokens (same result); asked for by name, the
+    refusal is raised."""
+    from dm_jax import vit
+
+    model, params = setup
+    b = make_batch(5, b=1)
+    enc = lambda: model.apply({"params": params}, b["image"], b["state"], method=DualMind.encode_obs)
+    monkeypatch.delenv("DM_JAX_ATTENTION", raising=False)
+    ref = enc()
+
+    def refuse(*args, **kwargs):
+        raise NotImplementedError("Unsupported sequence length (test)")
+
+    monkeypatch.setattr(vit, "cudnn_attention", refuse)
+    monkeypatch.setattr(vit, "cudnn_attention_available", lambda dtype, head_dim: True)
+    out = enc()  # automatic: cuDNN chosen, refused, XLA used
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-2, rtol=1e-2)
+    monkeypatch.setenv("DM_JAX_ATTENTION", "cudnn")
+    with pytest.raises(NotImplementedError, match="test"):
+        enc()
 
 
 def test_attention_pad_knob(monkeypatch):
