@@ -30,6 +30,7 @@ from dm_jax.config import get_config  # noqa: E402
 from dm_jax.model import DualMind, init_params  # noqa: E402
 from dm_jax.objectives import get_objective, init_target, trainable_labels  # noqa: E402
 from bench.flops import count_flops  # noqa: E402
+from bench.jsonout import write_json  # noqa: E402
 from dm_jax.vit import resolve_attention  # noqa: E402
 from train.loop import TrainConfig, TrainState, describe_params, make_optimizer, make_update_fn  # noqa: E402
 
@@ -124,15 +125,10 @@ def profile_steps(compiled, state, batch, k_act, k_obs, trace_dir: str, steps: i
 
 
 def count_flops_with_xla_attention(fn, *args) -> float:
-    saved = os.environ.get("DM_JAX_ATTENTION")
-    os.environ["DM_JAX_ATTENTION"] = "xla"
-    try:
+    from unittest import mock
+
+    with mock.patch.dict(os.environ, {"DM_JAX_ATTENTION": "xla"}):  # read at trace time
         return count_flops(fn, *args)
-    finally:
-        if saved is None:
-            del os.environ["DM_JAX_ATTENTION"]
-        else:
-            os.environ["DM_JAX_ATTENTION"] = saved
 
 
 def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devices: list, tokenization: str,
@@ -259,9 +255,8 @@ def main(argv=None):
                         print(f"    op {k['us'] / prof['steps'] / 1e3:7.2f} ms {k['name'][:90]}", flush=True)
                 elif prof:
                     print(f"  profile: {prof}", flush=True)
-                if args.out:  # after every row: a run cut short still leaves its numbers
-                    with open(args.out, "w") as f:
-                        json.dump({"rows": rows, "jax": jax.__version__, "backend": jax.default_backend()}, f, indent=1)
+                # after every row, atomically: a run cut short still leaves its numbers
+                write_json(args.out, {"rows": rows, "jax": jax.__version__, "backend": jax.default_backend()})
     return rows
 
 

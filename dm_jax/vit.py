@@ -97,19 +97,6 @@ def attention_pad_multiple() -> int:
     return int(value)
 
 
-def padded_attention(q, k, v, implementation=None, multiple: int = 64):
-    """dot_product_attention on sequences zero-padded to a multiple of `multiple`, the real
-    length passed as query/key lengths so the padding is neither attended to nor returned
-    (what cuDNN's fused kernel needs for ViT's 197 tokens). q, k, v: [B, T, H, hd]."""
-    b, n = q.shape[:2]
-    pad = -n % multiple
-    q, k, v = (jnp.pad(t, ((0, 0), (0, pad), (0, 0), (0, 0))) for t in (q, k, v))
-    lens = jnp.full((b,), n, jnp.int32)
-    out = jax.nn.dot_product_attention(q, k, v, implementation=implementation, query_seq_lengths=lens,
-                                       key_value_seq_lengths=lens)
-    return out[:, :n]
-
-
 def cudnn_attention(q, k, v, valid_tokens: int):
     """cuDNN's fused attention on a sequence the encoder has already padded (`ViTEncoder`
     pads its 197 tokens once, not in every layer): only the first `valid_tokens` are
@@ -195,19 +182,18 @@ class ViTAttention(nn.Module):
         elif impl == "lean":
             out = lean_attention(q, k, v).astype(x.dtype)
         elif impl == "cudnn":
-            # cuDNN's fused kernel is 16-bit only and refuses 197-token sequences
+            # cuDNN's fused kernel is 16-bit only and refuses 197-token sequences: the encoder
+            # has padded them (valid_tokens)
             q, k, v = (t.astype(jnp.bfloat16) for t in (q, k, v))
+            valid = n if self.valid_tokens is None else self.valid_tokens
             try:
-                if self.valid_tokens is None:
-                    out = padded_attention(q, k, v, impl, attention_pad_multiple())
-                else:
-                    out = cudnn_attention(q, k, v, self.valid_tokens)
+                out = cudnn_attention(q, k, v, valid)
             except (NotImplementedError, RuntimeError) as err:  # JAX's trace-time checks
                 if attention_implementation() == "cudnn":
                     raise  # asked for by name: say why it cannot run
                 # chosen automatically (resolve_attention): XLA's attention on the same tokens
                 logging.getLogger(__name__).warning("cuDNN attention refused (%s); using XLA's", err)
-                lens = jnp.full((b,), n if self.valid_tokens is None else self.valid_tokens, jnp.int32)
+                lens = jnp.full((b,), valid, jnp.int32)
                 out = jax.nn.dot_product_attention(q, k, v, implementation="xla", query_seq_lengths=lens,
                                                    key_value_seq_lengths=lens)
             out = out.astype(x.dtype)
@@ -290,6 +276,6 @@ class ViTEncoder(nn.Module):
         x = jnp.pad(x, ((0, 0), (0, pad), (0, 0)))
         for i in range(cfg.depth):
             x = ViTBlock(cfg.width, cfg.heads, cfg.mlp_ratio, cfg.layernorm_eps, self.dtype,
-                         approximate_gelu=cfg.gelu == "tanh", valid_tokens=tokens if pad else None,
+                         approximate_gelu=cfg.gelu == "tanh", valid_tokens=tokens if attention == "cudnn" else None,
                          attention=attention, name=f"blocks_{i}")(x)
         return x[:, :tokens]

@@ -258,20 +258,8 @@ def test_param_report_phase_counts():
     assert 150e6 < ph["phase1"]["trainable"] < 151e6 and 51e6 < ph["phase2+blocks"]["trainable"] < 52e6
 
 
-def test_padded_attention_equals_plain_attention():
-    """The padding used for cuDNN's fused attention (197 -> 256 tokens, real lengths given)
-    changes nothing, checked with XLA's implementation on CPU."""
-    from dm_jax.vit import padded_attention
-
-    q, k, v = (jax.random.normal(jax.random.PRNGKey(i), (2, 197, 4, 16)) for i in range(3))
-    ref = jax.nn.dot_product_attention(q, k, v)
-    for multiple in (64, 8):
-        out = padded_attention(q, k, v, "xla", multiple)
-        assert out.shape == ref.shape
-        assert float(jnp.abs(out - ref).max()) < 1e-5
-
-
-def test_encoder_pads_once_for_cudnn(setup, monkeypatch):
+@pytest.mark.parametrize("multiple", [8, 64])
+def test_encoder_pads_once_for_cudnn(setup, monkeypatch, multiple):
     """With DM_JAX_ATTENTION=cudnn the encoder pads its tokens once to the pad multiple and
     every layer's attention sees the padded length with the real one as its valid count;
     the tokens equal plain attention's. XLA stands in for cuDNN on the CPU."""
@@ -290,12 +278,12 @@ def test_encoder_pads_once_for_cudnn(setup, monkeypatch):
 
     monkeypatch.setattr(vit, "cudnn_attention", xla_masked)
     monkeypatch.setenv("DM_JAX_ATTENTION", "cudnn")
-    monkeypatch.setenv("DM_JAX_ATTENTION_PAD", "8")
+    monkeypatch.setenv("DM_JAX_ATTENTION_PAD", str(multiple))
     out = enc()
     cfg = model.cfg.encoder
     tokens = cfg.grid ** 2 + 1
-    assert seen and set(seen) == {(tokens + (-tokens % 8), tokens)} and len(seen) == cfg.depth
-    assert tokens % 8, "the tiny preset's token count must need padding for this test"
+    assert seen and set(seen) == {(tokens + (-tokens % multiple), tokens)} and len(seen) == cfg.depth
+    assert tokens % multiple, "the tiny preset's token count must need padding for this test"
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-2, rtol=1e-2)  # q, k, v in bf16
 
 
