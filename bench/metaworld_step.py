@@ -35,7 +35,9 @@ import itertools
 import os
 import resource
 import sys
+import threading
 import time
+from concurrent.futures import Future
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -118,15 +120,39 @@ class MjxRow:
         self.reset = jax.jit(jax.vmap(self.env.reset_one))
         self.step = jax.jit(jax.vmap(self.env.step_one), donate_argnums=0)  # buffers reused
 
+    # compiled resets by (task, chunk, options): a task's rows at every batch reset in chunks of
+    # the same size with the same model constants, so they share one reset program
+    _resets: dict = {}
+    _resets_lock = threading.Lock()
+
     def compile(self):
-        """AOT-compile reset (one chunk) and step (the whole batch) from abstract shapes."""
+        """AOT-compile reset (one chunk; shared by the task's rows) and step (the whole batch)."""
         t = time.perf_counter()
-        rv = jax.ShapeDtypeStruct((self.chunk, len(self.env.task.reset_low)), jax.numpy.float32)
-        self.reset_c = self.reset.lower(rv).compile()
+        key = (self.name, self.chunk, self.env.options)
+        with MjxRow._resets_lock:
+            pending = MjxRow._resets.get(key)
+            if pending is None:  # this row compiles it; a row of the same task waits for it
+                pending = MjxRow._resets[key] = Future()
+                mine = True
+            else:
+                mine = False
+        if mine:
+            try:
+                rv = jax.ShapeDtypeStruct((self.chunk, len(self.env.task.reset_low)), jax.numpy.float32)
+                pending.set_result(self.reset.lower(rv).compile())
+            except BaseException as e:
+                pending.set_exception(e)
+                with MjxRow._resets_lock:
+                    MjxRow._resets.pop(key, None)
+                raise
+        self.reset_c = pending.result()
+        self.reset_compile_s = time.perf_counter() - t if mine else 0.0
+        t_step = time.perf_counter()
         state = jax.eval_shape(jax.vmap(self.env.reset_one), jax.ShapeDtypeStruct(
             (self.batch, len(self.env.task.reset_low)), jax.numpy.float32))
         act = jax.ShapeDtypeStruct((self.batch, 4), jax.numpy.float32)
         self.step_c = self.step.lower(state, act).compile()
+        self.step_compile_s = time.perf_counter() - t_step
         self.compile_s = time.perf_counter() - t
         return self
 
@@ -143,7 +169,8 @@ class MjxRow:
         state, dt = timed_steps(self.step_c, state, acts)
         row = dict(backend="mjx", task=self.name, batch=self.batch, threads=None, steps=steps,
                    steps_per_s=self.batch * steps / dt, step_ms=1e3 * dt / steps, seconds=dt,
-                   compile_s=self.compile_s, build_s=self.build_s,
+                   compile_s=self.compile_s, reset_compile_s=self.reset_compile_s,
+                   step_compile_s=self.step_compile_s, build_s=self.build_s,
                    contacts=int(self.env._data0.contact.dist.shape[0]),
                    rss_mb=rss_mb(), device_peak_bytes=device_peak())
         del state, acts
@@ -262,8 +289,8 @@ def main(argv=None):
                   flush=True)
         else:
             slowest["compile"] = max(slowest["compile"], dt)
-            print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} compiled in {dt:.1f} s (build {r.build_s:.1f} s; "
-                  f"at {elapsed():.0f} s)", flush=True)
+            print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} compiled in {dt:.1f} s (build {r.build_s:.1f} s, "
+                  f"reset {r.reset_compile_s:.1f} s, step {r.step_compile_s:.1f} s; at {elapsed():.0f} s)", flush=True)
         save()
 
     def emit(r):

@@ -1,0 +1,73 @@
+"""Meta-World expert-collection throughput (a benchmark, not a test): `envs.metaworld.collect`
+into a fresh directory, timed, with what it wrote.
+
+    MUJOCO_GL=egl python bench/metaworld_collect.py --tasks reach-v3 pick-place-v3 door-open-v3 \
+        --episodes 64 --batch 64 --out collect.json                      # GPU machine
+    MUJOCO_GL=egl python bench/metaworld_collect.py --tasks reach-v3 --episodes 4 --batch 4   # CPU
+
+One row per --obs mode (image, state): episodes/s, stored frames (steps)/s and MB/s written
+(the dataset directory's size over the wall time, compile and the first frames included, as
+a user of `collect` sees it), expert SR, peak host RSS. The JSON is rewritten (atomically)
+after every row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import shutil
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from bench.jsonout import write_json  # noqa: E402
+
+
+def dir_bytes(path: str) -> int:
+    return sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(path) for f in fs)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--tasks", nargs="+", default=["reach-v3", "pick-place-v3", "door-open-v3"])
+    p.add_argument("--episodes", type=int, default=32, help="episodes per task")
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--threads", type=int, default=None, help="physics + render threads (default: all cores)")
+    p.add_argument("--obs", nargs="+", default=["image", "state"], choices=["image", "state"])
+    p.add_argument("--out", default=None, help="write the rows as JSON here")
+    args = p.parse_args(argv)
+
+    import jax
+
+    from envs.metaworld.collect import collect
+
+    rows = []
+    meta = dict(jax=jax.__version__, cpu_cores=os.cpu_count(), argv=sys.argv[1:],
+                MUJOCO_GL=os.environ.get("MUJOCO_GL"))
+    for obs in args.obs:
+        out = tempfile.mkdtemp(prefix=f"mw_collect_{obs}_")
+        t = time.perf_counter()
+        summary = collect(args.tasks, out, args.episodes, batch=args.batch, obs=obs, threads=args.threads,
+                          progress_bar=False, log=lambda *_: None)
+        wall = time.perf_counter() - t
+        episodes = sum(r["episodes"] for r in summary)
+        steps = sum(r["steps"] for r in summary)
+        nbytes = dir_bytes(out)
+        row = dict(obs=obs, tasks=len(args.tasks), episodes=episodes, written=sum(r["written"] for r in summary),
+                   steps=steps, seconds=wall, episodes_per_s=episodes / wall, steps_per_s=steps / wall,
+                   mb_written=nbytes / 1e6, mb_per_s=nbytes / 1e6 / wall,
+                   expert_sr=sum(r["written"] for r in summary) / max(episodes, 1),
+                   rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+        rows.append(row)
+        shutil.rmtree(out, ignore_errors=True)
+        write_json(args.out, dict(meta, rows=rows, complete=obs == args.obs[-1]))
+        print(f"{obs:5s} {episodes:5d} episodes {steps:7d} steps in {wall:6.1f} s: {row['episodes_per_s']:6.2f} "
+              f"episodes/s {row['steps_per_s']:8.1f} steps/s {row['mb_per_s']:6.1f} MB/s "
+              f"(expert SR {row['expert_sr']:.3f}, rss {row['rss_mb']:.0f} MB)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
