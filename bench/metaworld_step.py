@@ -106,6 +106,19 @@ def bench_native(name: str, batch: int, threads: int, steps: int) -> dict:
                 steps_per_s=batch * steps / dt, rss_mb=rss_mb())
 
 
+# XLA options for programs whose speed does not matter (a row's reset runs once): LLVM at -O0
+# without its expensive passes and no GPU autotuning; reset compiles ~1.4x faster on the CPU
+FAST_COMPILE = dict(xla_backend_optimization_level=0, xla_llvm_disable_expensive_passes=True,
+                    xla_gpu_autotune_level=0)
+
+
+def compile_fast(lowered):
+    try:
+        return lowered.compile(FAST_COMPILE)
+    except Exception:  # noqa: BLE001 (an XLA that refuses an option: compile as usual)
+        return lowered.compile()
+
+
 class MjxRow:
     """One MJX row: a task's env at a batch size, its step compiled ahead of time (so many
     rows compile in parallel threads: XLA releases the GIL), then timed on its own."""
@@ -139,7 +152,7 @@ class MjxRow:
         if mine:
             try:
                 rv = jax.ShapeDtypeStruct((self.chunk, len(self.env.task.reset_low)), jax.numpy.float32)
-                pending.set_result(self.reset.lower(rv).compile())
+                pending.set_result(compile_fast(self.reset.lower(rv)))
             except BaseException as e:
                 pending.set_exception(e)
                 with MjxRow._resets_lock:
