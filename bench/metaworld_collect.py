@@ -5,10 +5,11 @@ into a fresh directory, timed, with what it wrote.
         --episodes 64 --batch 64 --out collect.json                      # GPU machine
     MUJOCO_GL=egl python bench/metaworld_collect.py --tasks reach-v3 --episodes 4 --batch 4   # CPU
 
-One row per --obs mode (image, state): episodes/s, stored frames (steps)/s and MB/s written
-(the dataset directory's size over the wall time, compile and the first frames included, as
-a user of `collect` sees it), expert SR, peak host RSS. The JSON is rewritten (atomically)
-after every row.
+Per --obs mode (image, state), a row after each task, cumulative over the tasks so far:
+episodes/s, stored frames (steps)/s and MB/s written (the dataset directory's size over the
+wall time, compile and the first frames included, as a user of `collect` sees it), expert
+SR, peak host RSS. The JSON is rewritten (atomically) after every row, so a run cut off by
+a time limit keeps the tasks it finished.
 """
 
 from __future__ import annotations
@@ -49,25 +50,31 @@ def main(argv=None):
                 MUJOCO_GL=os.environ.get("MUJOCO_GL"))
     for obs in args.obs:
         out = tempfile.mkdtemp(prefix=f"mw_collect_{obs}_")
-        t = time.perf_counter()
-        summary = collect(args.tasks, out, args.episodes, batch=args.batch, obs=obs, threads=args.threads,
-                          progress_bar=False, log=lambda *_: None)
-        wall = time.perf_counter() - t
-        episodes = sum(r["episodes"] for r in summary)
-        steps = sum(r["steps"] for r in summary)
-        nbytes = dir_bytes(out)
-        row = dict(obs=obs, tasks=len(args.tasks), episodes=episodes, written=sum(r["written"] for r in summary),
-                   steps=steps, seconds=wall, episodes_per_s=episodes / wall, steps_per_s=steps / wall,
-                   mb_written=nbytes / 1e6, mb_per_s=nbytes / 1e6 / wall,
-                   expert_sr=sum(r["written"] for r in summary) / max(episodes, 1),
-                   rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
-        rows.append(row)
+        t, summary = time.perf_counter(), []
+        for i, task in enumerate(args.tasks):  # one task at a time: a row (and the JSON) after each
+            t_task = time.perf_counter()
+            rows_now = collect([task], out, args.episodes, batch=args.batch, obs=obs, threads=args.threads,
+                               progress_bar=False, log=lambda *_: None)
+            summary = [r for r in rows_now if r["task"] in args.tasks[:i + 1]]
+            task_row = next(r for r in rows_now if r["task"] == task)
+            wall = time.perf_counter() - t
+            episodes = sum(r["episodes"] for r in summary)
+            steps = sum(r["steps"] for r in summary)
+            nbytes = dir_bytes(out)
+            row = dict(obs=obs, tasks=i + 1, last_task=task, task_seconds=time.perf_counter() - t_task,
+                       task_steps=task_row["steps"], episodes=episodes,
+                       written=sum(r["written"] for r in summary), steps=steps, seconds=wall,
+                       episodes_per_s=episodes / wall, steps_per_s=steps / wall, mb_written=nbytes / 1e6,
+                       mb_per_s=nbytes / 1e6 / wall, expert_sr=sum(r["written"] for r in summary) / max(episodes, 1),
+                       rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+            rows.append(row)
+            last = obs == args.obs[-1] and i == len(args.tasks) - 1
+            write_json(args.out, dict(meta, rows=rows, complete=last))
+            print(f"{obs:5s} {i + 1}/{len(args.tasks)} tasks ({task}): {episodes:5d} episodes {steps:7d} steps in "
+                  f"{wall:6.1f} s: {row['episodes_per_s']:6.2f} episodes/s {row['steps_per_s']:8.1f} steps/s "
+                  f"{row['mb_per_s']:6.1f} MB/s (expert SR {row['expert_sr']:.3f}, rss {row['rss_mb']:.0f} MB)",
+                  flush=True)
         shutil.rmtree(out, ignore_errors=True)
-        write_json(args.out, dict(meta, rows=rows, complete=obs == args.obs[-1]))
-        print(f"{obs:5s} {episodes:5d} episodes {steps:7d} steps in {wall:6.1f} s: {row['episodes_per_s']:6.2f} "
-              f"episodes/s {row['steps_per_s']:8.1f} steps/s {row['mb_per_s']:6.1f} MB/s "
-              f"(expert SR {row['expert_sr']:.3f}, rss {row['rss_mb']:.0f} MB)", flush=True)
-
 
 if __name__ == "__main__":
     main()

@@ -8,8 +8,15 @@ from dm_jax.data.episodes import (
     Episode,
     EpisodeDataset,
 )
-from dm_jax.data.loader import WindowLoader, make_loader
 from dm_jax.data.synthetic import write_synthetic_dataset
+
+
+def __getattr__(name):  # the loader (and Grain) only when asked for: writers need neither
+    if name in ("WindowLoader", "make_loader"):
+        from dm_jax.data import loader
+
+        return getattr(loader, name)
+    raise AttributeError(f"module 'dm_jax.data' has no attribute {name!r}")
 
 __all__ = [
     "DOMAINS",

@@ -480,3 +480,15 @@ def test_state_only_synthetic_data_has_no_image_keys(tmp_path):
     assert not ds.has_frames and ds.episode(0).frames is None
     b = next(make_loader([(ds, 1.0)], image_size=32, batch_size=4, seed=0))
     assert "image" not in b and "prompt_image" not in b and b["state"].shape == (4, 6, 44)
+
+
+def test_writers_import_without_the_loader():
+    """Collection (envs.metaworld.collect) writes datasets where Grain is not installed (the GPU
+    machine's image): dm_jax.data imports the loader, and Grain, only when asked for."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import dm_jax.data as d; assert 'grain' not in sys.modules, 'grain imported'; "
+            "assert 'dm_jax.data.loader' not in sys.modules; d.make_loader; assert 'grain' in sys.modules; "
+            "from dm_jax.data import WindowLoader")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
