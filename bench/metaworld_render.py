@@ -3,6 +3,7 @@ over several processes (a benchmark, not a test).
 
     MUJOCO_GL=egl python bench/metaworld_render.py --procs 1 2 --batch 8 --steps 20          # CPU
     MUJOCO_GL=egl python bench/metaworld_render.py --procs 1 8 16 --batch 16 --steps 100 --out r.json  # GPU machine
+    MUJOCO_GL=egl python bench/metaworld_render.py --procs 1 --batch 16 --tiled on off   # tiled vs per-frame
 
 Each process owns one NativeEnv (threads=1) and a MuJoCo renderer on --threads threads (each its own GL context:
 EGL on the GPU machine's card, Mesa's software EGL on a CPU) and steps its batch with the
@@ -10,7 +11,8 @@ scripted expert (envs that finish are reset, so every step is a real one). A row
 the total rendered env steps/s over all processes, the per-process rate, the share of time
 spent rendering, the peak host RSS summed over processes, the GPU memory in use
 (nvidia-smi, where there is one) and the GL renderer string (the card or Mesa's llvmpipe),
-for each process count.
+for each process count and rendering mode (--tiled on: the Renderer's tiled path, one
+readback per batch; off: mujoco.Renderer one frame at a time; rows for each given).
 
 Workers are started with 'spawn' (nothing of the parent's state is inherited) and run JAX
 on the CPU (--worker-jax cpu: JAX_PLATFORMS=cpu): their JAX work is NativeEnv's per-step
@@ -73,7 +75,7 @@ def _gl_renderer() -> str | None:
 
 
 def _worker(task: str, batch: int, steps: int, size: int, seed: int, barrier, out_q, threads: int = 1,
-            worker_jax: str = "cpu"):
+            worker_jax: str = "cpu", tiled: bool = True):
     # Before JAX is imported: its per-step programs run on the CPU (see the module docstring).
     if worker_jax == "cpu":
         os.environ["JAX_PLATFORMS"] = "cpu"
@@ -100,7 +102,7 @@ def _worker(task: str, batch: int, steps: int, size: int, seed: int, barrier, ou
         stage = "NativeEnv"
         env = NativeEnv(task, batch, threads=1)
         stage = "renderer"
-        renderer = Renderer(env, size=size, threads=threads)
+        renderer = Renderer(env, size=size, threads=threads, tiled=tiled)
         gl_renderer = _gl_renderer()
         stage = "expert"
         expert = jax.jit(jax.vmap(env.task.expert))
@@ -160,14 +162,15 @@ def gpu_memory_mb():
 
 
 def run(task: str, procs: int, batch: int, steps: int, size: int, threads: int = 1, worker_jax: str = "cpu",
-        setup_timeout: float = 300.0) -> dict:
+        setup_timeout: float = 300.0, tiled: bool = True) -> dict:
     ctx = mp.get_context("spawn")  # never fork: no CUDA/JAX/GL state of this process in the workers
     barrier, q = ctx.Barrier(procs + 1), ctx.Queue()
-    ps = [ctx.Process(target=_worker, args=(task, batch, steps, size, i, barrier, q, threads, worker_jax))
+    ps = [ctx.Process(target=_worker, args=(task, batch, steps, size, i, barrier, q, threads, worker_jax, tiled))
           for i in range(procs)]
     for p in ps:
         p.start()
-    row = dict(task=task, procs=procs, threads=threads, batch=batch, size=size, steps_per_proc=steps * batch)
+    row = dict(task=task, procs=procs, threads=threads, tiled=tiled, batch=batch, size=size,
+               steps_per_proc=steps * batch)
     # Wait at the barrier on a helper thread, watching for a worker that died without a word
     # (a native crash) or a setup that hangs: either breaks the barrier.
     passed = threading.Event()
@@ -237,6 +240,8 @@ def main(argv=None):
     ap.add_argument("--size", type=int, default=224)
     ap.add_argument("--threads", type=int, nargs="+", default=[1],
                     help="render threads per process (each its own GL context); rows for every procs x threads")
+    ap.add_argument("--tiled", nargs="+", choices=["on", "off"], default=["on"],
+                    help="on: tiled rendering (one readback per batch), off: one frame at a time; rows for each")
     ap.add_argument("--worker-jax", choices=["cpu", "default"], default="cpu",
                     help="JAX backend of the workers: cpu (JAX_PLATFORMS=cpu), or JAX's default (the GPU "
                          "where there is one; no memory preallocation)")
@@ -252,20 +257,21 @@ def main(argv=None):
         write_json(args.out, dict(rows=rows, complete=complete, **info))
 
     print(f"MUJOCO_GL={info['gl']['MUJOCO_GL']}, workers' JAX: {args.worker_jax}", flush=True)
-    print(f"{'task':18s} {'procs':>5s} {'thr':>4s} {'batch':>5s} {'steps/s':>9s} {'per proc':>9s} {'render%':>8s} "
-          f"{'RSS MB':>8s} {'GPU MB':>8s}  GL renderer", flush=True)
+    print(f"{'task':18s} {'procs':>5s} {'thr':>4s} {'tiled':>5s} {'batch':>5s} {'steps/s':>9s} {'per proc':>9s} "
+          f"{'render%':>8s} {'RSS MB':>8s} {'GPU MB':>8s}  GL renderer", flush=True)
     save()
     for task in args.tasks:
-        for n, th in [(n, th) for n in args.procs for th in args.threads]:
-            r = run(task, n, args.batch, args.steps, args.size, th, args.worker_jax, args.setup_timeout)
+        for n, th, tl in [(n, th, tl) for n in args.procs for th in args.threads for tl in args.tiled]:
+            r = run(task, n, args.batch, args.steps, args.size, th, args.worker_jax, args.setup_timeout,
+                    tiled=tl == "on")
             rows.append(r)
             save()
             if "error" in r:
-                print(f"{task:18s} {n:5d} {th:4d} {args.batch:5d} FAILED: {r['error']}", flush=True)
+                print(f"{task:18s} {n:5d} {th:4d} {tl:>5s} {args.batch:5d} FAILED: {r['error']}", flush=True)
                 for e in r["worker_errors"][1:4]:
                     print(f"{'':18s}   also: {e}", flush=True)
                 continue
-            print(f"{task:18s} {n:5d} {th:4d} {args.batch:5d} {r['rendered_steps_per_s']:9.0f} "
+            print(f"{task:18s} {n:5d} {th:4d} {tl:>5s} {args.batch:5d} {r['rendered_steps_per_s']:9.0f} "
                   f"{r['per_proc_steps_per_s']:9.0f} {100 * r['render_share']:7.0f}% {r['host_rss_mb_sum']:8.0f} "
                   f"{r['gpu_mem_used_mb'] or 0:8.0f}  {r['gl_renderer']}", flush=True)
     save(complete=True)
