@@ -36,6 +36,8 @@ SETTINGS = {
     "adapted 2/4": dict(iterations=2, ls_iterations=4),
     "adapted 1/4": dict(iterations=1, ls_iterations=4),
     "adapted CG 10/10": dict(solver="cg", iterations=10, ls_iterations=10),
+    "adapted pyramidal 50/50": dict(cone="pyramidal"),
+    "adapted pyramidal 10/10": dict(cone="pyramidal", iterations=10, ls_iterations=10),
 }
 
 

@@ -14,8 +14,9 @@ Rows:
   native     NativeEnv (MuJoCo C), threads=1 and threads=all cores, at --native-batch sizes
   mjx        MjxEnv (adapted model, jit(vmap) step) at --batch sizes, in waves of increasing
              batch: a wave's rows (every task at one batch) are compiled ahead of time in
-             --compile-threads threads (compile time reported apart), then timed one by one,
-             so no compile runs while a row is timed and the small rows finish first
+             --compile-threads threads (compile time reported apart) and each is timed as
+             soon as its compile is done (the row records how many compiles were still in
+             flight on the CPU meanwhile), so the small rows finish first
              (--compile-all-first: one wave of every row, the old order)
   mix        with --mix N: every task of --tasks at N/len(tasks) envs, each stepped in turn:
              the whole set's env steps over its summed step time (a last wave of its own)
@@ -31,6 +32,7 @@ peak bytes in use (jax.devices()[0].memory_stats(), when the backend reports it)
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import os
 import resource
@@ -169,7 +171,7 @@ class MjxRow:
         self.compile_s = time.perf_counter() - t
         return self
 
-    def run(self, steps: int) -> dict:
+    def run(self, steps: int, profile_dir: str | None = None) -> dict:
         rv = jax.numpy.asarray(variations(self.name, self.batch), jax.numpy.float32)
         parts = [self.reset_c(rv[i:i + self.chunk]) for i in range(0, self.batch - self.chunk + 1, self.chunk)]
         rest = self.batch % self.chunk
@@ -180,38 +182,55 @@ class MjxRow:
         rng = np.random.default_rng(0)
         acts = jax.numpy.asarray(rng.uniform(-1, 1, (steps + 1, self.batch, 4)).astype(np.float32))
         state, dt = timed_steps(self.step_c, state, acts)
+        profile = None
+        if profile_dir:  # 2 more steps under the profiler: kernel launches and time by JAX scope
+            from bench.profiling import scope_table
+
+            trace = os.path.join(profile_dir, f"{self.name}_b{self.batch}")
+            with jax.profiler.trace(trace, create_perfetto_trace=True):
+                for k in range(2):
+                    state = self.step_c(state, acts[k])
+                jax.block_until_ready(state.obs)
+            profile = scope_table(trace, self.step_c.as_text(), steps=2)
         row = dict(backend="mjx", task=self.name, batch=self.batch, threads=None, steps=steps,
+                   iterations=self.env.options.iterations, ls_iterations=self.env.options.ls_iterations,
                    steps_per_s=self.batch * steps / dt, step_ms=1e3 * dt / steps, seconds=dt,
                    compile_s=self.compile_s, reset_compile_s=self.reset_compile_s,
                    step_compile_s=self.step_compile_s, build_s=self.build_s,
                    contacts=int(self.env._data0.contact.dist.shape[0]),
                    rss_mb=rss_mb(), device_peak_bytes=device_peak())
+        if profile is not None:
+            row["profile"] = profile
         del state, acts
         return row
 
 
-def compile_wave(specs, options, threads: int, may_start, started, finished) -> list:
-    """Build and compile the (task, batch, mix) rows of one wave, `threads` at a time, in order.
-    A row starts only if may_start(spec) returns None (else it is ("skipped", reason));
-    started(spec) / finished(spec, result, seconds) are called on the compiling thread.
-    Returns, per spec, an MjxRow or ("skipped" | "error", message)."""
-    from concurrent.futures import ThreadPoolExecutor
+def compile_wave(specs, options, threads: int, may_start, started, finished):
+    """Build and compile the (task, batch, mix) rows of one wave, `threads` at a time, in order,
+    yielding (spec, result) as each compile finishes, so a row is timed as soon as it is ready
+    instead of waiting for the wave's slowest compile (session 5: one task's compile took over
+    475 s while two others sat compiled). A row starts only if may_start(spec) returns None
+    (else its result is ("skipped", reason)); started(spec) / finished(spec, result, seconds)
+    are called on the compiling thread. A result is an MjxRow or ("skipped" | "error", message)."""
+    from concurrent.futures import ThreadPoolExecutor, as_completed
 
     def one(spec):
         why = may_start(spec)
         if why:
-            return ("skipped", why)
+            return spec, ("skipped", why)
         started(spec)
         t = time.perf_counter()
         try:
-            r = MjxRow(spec[0], spec[1], options).compile()
+            caps = dict(iterations=spec[3][0], ls_iterations=spec[3][1]) if spec[3] else {}
+            r = MjxRow(spec[0], spec[1], dataclasses.replace(options, **caps)).compile()
         except Exception as e:  # noqa: BLE001 (report, go on)
             r = ("error", f"{type(e).__name__}: {str(e)[:2000]}")
         finished(spec, r, time.perf_counter() - t)
-        return r
+        return spec, r
 
     with ThreadPoolExecutor(max(1, threads)) as pool:
-        return list(pool.map(one, specs))
+        for fut in as_completed([pool.submit(one, spec) for spec in specs]):
+            yield fut.result()
 
 
 def main(argv=None):
@@ -224,6 +243,9 @@ def main(argv=None):
     p.add_argument("--skip", nargs="*", default=[], choices=["metaworld", "native", "mjx"])
     p.add_argument("--iterations", type=int, default=None, help="MJX solver iterations (model: 50)")
     p.add_argument("--ls-iterations", type=int, default=None, help="MJX line-search iterations (model: 50)")
+    p.add_argument("--caps", nargs="+", default=None, metavar="I/L",
+                   help="MJX rows for each solver cap, e.g. 50/50 10/10 ('model': as shipped); overrides "
+                        "--iterations/--ls-iterations")
     p.add_argument("--quick", action="store_true",
                    help="GPU: all ported tasks, MJX at batch 4096 only, native 1 thread + all at 64, "
                         "10 timed steps (about 6 min on one H100)")
@@ -238,6 +260,9 @@ def main(argv=None):
     p.add_argument("--compile-all-first", action="store_true",
                    help="MJX: compile every row before timing any (one wave) instead of wave by batch size")
     p.add_argument("--solver", default=None, choices=["newton", "cg"], help="MJX solver (model: newton)")
+    p.add_argument("--profile", default=None, metavar="DIR",
+                   help="MJX: after timing a row, trace 2 steps with jax.profiler into DIR and record the kernel "
+                        "launches and device time per step by JAX scope (collision, solver, line search...)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
 
@@ -265,7 +290,7 @@ def main(argv=None):
         write_json(args.out, dict(
             jax=jax.__version__, device=jax.devices()[0].device_kind, cpu_cores=cores, argv=sys.argv[1:],
             complete=complete, elapsed_s=round(elapsed(), 1), rows=rows,
-            compiling=[dict(task=k[0], batch=k[1], mix=k[2], started_at_s=round(t - t_start, 1))
+            compiling=[dict(task=k[0], batch=k[1], mix=k[2], caps=k[3], started_at_s=round(t - t_start, 1))
                        for k, t in list(compiling.items())]))
 
     def skip(what: str, why: str, **extra):
@@ -290,19 +315,22 @@ def main(argv=None):
                     f"so far {est:.0f} s")
         return None
 
+    def label(spec) -> str:
+        return spec[0] + (f" {spec[3][0]}/{spec[3][1]}" if spec[3] else "")
+
     def started(spec):
         compiling[spec] = time.perf_counter()
-        print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} compiling (at {elapsed():.0f} s)", flush=True)
+        print(f"{label(spec):26s} mjx       batch {spec[1]:6d} compiling (at {elapsed():.0f} s)", flush=True)
         save()
 
     def finished(spec, r, dt):
         compiling.pop(spec, None)
         if isinstance(r, tuple):
-            print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} compile FAILED after {dt:.0f} s: {r[1][:300]}",
+            print(f"{label(spec):26s} mjx       batch {spec[1]:6d} compile FAILED after {dt:.0f} s: {r[1][:300]}",
                   flush=True)
         else:
             slowest["compile"] = max(slowest["compile"], dt)
-            print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} compiled in {dt:.1f} s (build {r.build_s:.1f} s, "
+            print(f"{label(spec):26s} mjx       batch {spec[1]:6d} compiled in {dt:.1f} s (build {r.build_s:.1f} s, "
                   f"reset {r.reset_compile_s:.1f} s, step {r.step_compile_s:.1f} s; at {elapsed():.0f} s)", flush=True)
         save()
 
@@ -313,7 +341,16 @@ def main(argv=None):
         extra = ""
         if r["backend"] == "mjx":
             extra = f" compile {r['compile_s']:.0f}s step {r['step_ms']:.1f}ms contacts {r['contacts']}"
-        print(f"{r['task']:26s} {r['backend']:9s} batch {r['batch']:6d} threads {str(r['threads']):4s} "
+            prof = r.get("profile") or {}
+            if "by_scope" in prof:
+                extra += (f"\n    profile: {prof['launches_per_step']:.0f} kernel launches, "
+                          f"{prof['kernel_us_per_step'] / 1e3:.1f} ms of kernels a step; by scope:")
+                for e in prof["by_scope"][:12]:
+                    extra += f"\n    {e['us_per_step'] / 1e3:8.2f} ms {e['launches_per_step']:7.0f} launches  {e['scope']}"
+            elif prof:
+                extra += f"\n    profile: {prof.get('error')}"
+        caps = f" {r['iterations']}/{r['ls_iterations']}" if r.get("iterations") else ""
+        print(f"{r['task'] + caps:26s} {r['backend']:9s} batch {r['batch']:6d} threads {str(r['threads']):4s} "
               f"{r['steps_per_s']:12.1f} steps/s  rss {r['rss_mb']:.0f}MB  device peak "
               f"{'-' if peak is None else f'{peak / 2**30:.2f}GiB'}{extra}", flush=True)
 
@@ -327,53 +364,53 @@ def main(argv=None):
                     if not over_budget(f"{name} native batch {b} threads {th}"):
                         emit(bench_native(name, b, th, args.steps))
     if "mjx" not in args.skip:
-        sweep = sorted(((n, b, False) for n in names for b in args.batch), key=lambda s: s[1])  # stable
+        caps = [None if c == "model" else tuple(int(x) for x in c.split("/")) for c in args.caps] if args.caps \
+            else [None]
+        sweep = sorted(((n, b, False, c) for c in caps for n in names for b in args.batch), key=lambda s: s[1])
         waves = [list(g) for _, g in itertools.groupby(sweep, key=lambda s: s[1])]
         if args.mix:  # the whole task set at once: args.mix envs split evenly over the tasks
-            waves.append([(n, max(1, args.mix // len(names)), True) for n in names])
+            waves.append([(n, max(1, args.mix // len(names)), True, caps[0]) for n in names])
         if args.compile_all_first:
             waves = [[s for w in waves for s in w]]
         mix_rows = []
         for wave in waves:
-            t = time.perf_counter()
-            built = compile_wave(wave, options, args.compile_threads, may_start, started, finished)
-            n_ok = sum(not isinstance(r, tuple) for r in built)
-            print(f"compiled {n_ok} of {len(wave)} MJX rows (batch {', '.join(sorted({str(s[1]) for s in wave}))}) "
-                  f"in {time.perf_counter() - t:.0f} s ({args.compile_threads} threads; at {elapsed():.0f} s)",
-                  flush=True)
-            for i, (spec, r) in enumerate(zip(wave, built)):
-                what = f"{spec[0]} mjx batch {spec[1]}"
+            t, n_ok = time.perf_counter(), 0
+            for spec, r in compile_wave(wave, options, args.compile_threads, may_start, started, finished):
+                what = f"{label(spec)} mjx batch {spec[1]}"
                 if isinstance(r, tuple):
                     if r[0] == "skipped":
                         skip(what, r[1], backend="mjx", task=spec[0], batch=spec[1])
                     else:
-                        print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} FAILED: {r[1][:300]}", flush=True)
+                        print(f"{label(spec):26s} mjx       batch {spec[1]:6d} FAILED: {r[1][:300]}", flush=True)
                         rows.append(dict(backend="mjx", task=spec[0], batch=spec[1], error=r[1]))
                         save()
                     continue
+                n_ok += 1
                 if args.budget_s is not None and elapsed() > args.budget_s:
                     skip(what, f"compiled, but over --budget-s {args.budget_s:.0f} at {elapsed():.0f} s",
                          backend="mjx", task=spec[0], batch=spec[1], compile_s=r.compile_s)
-                    built[i] = r = None
                     continue
-                t_run = time.perf_counter()
+                t_run, in_flight = time.perf_counter(), len(compiling)
                 try:
-                    row = r.run(args.steps)
+                    row = r.run(args.steps, args.profile if spec[1] == min(args.batch or [spec[1]]) else None)
                 except Exception as e:  # noqa: BLE001 (out of memory at a batch: report, go on)
-                    print(f"{spec[0]:26s} mjx       batch {spec[1]:6d} FAILED: {type(e).__name__}: {str(e)[:300]}",
+                    print(f"{label(spec):26s} mjx       batch {spec[1]:6d} FAILED: {type(e).__name__}: {str(e)[:300]}",
                           flush=True)
                     rows.append(dict(backend="mjx", task=spec[0], batch=spec[1], compile_s=r.compile_s,
                                      error=f"{type(e).__name__}: {str(e)[:2000]}"))
                     save()
                     continue
                 finally:
-                    built[i] = r = None  # free the compiled programs as we go
+                    r = None  # free the compiled programs as we go
                     slowest["run"] = max(slowest["run"], time.perf_counter() - t_run)
+                row["compiles_in_flight"] = in_flight  # other rows compiling (on the CPU) while this one ran
                 if spec[2]:
                     row["mix"] = True
                     mix_rows.append(row)
                 emit(row)
-            built.clear()
+            print(f"compiled {n_ok} of {len(wave)} MJX rows (batch {', '.join(sorted({str(s[1]) for s in wave}))}) "
+                  f"in {time.perf_counter() - t:.0f} s ({args.compile_threads} threads; at {elapsed():.0f} s)",
+                  flush=True)
         if mix_rows:  # every task stepped once per env step of the set: total steps / total time
             steps = sum(r["batch"] * r["steps"] for r in mix_rows)
             secs = sum(r["seconds"] for r in mix_rows)

@@ -31,6 +31,7 @@ from dm_jax.model import DualMind, init_params  # noqa: E402
 from dm_jax.objectives import get_objective, init_target, trainable_labels  # noqa: E402
 from bench.flops import count_flops  # noqa: E402
 from bench.jsonout import write_json  # noqa: E402
+from bench.profiling import kernel_table  # noqa: E402
 from dm_jax.vit import resolve_attention  # noqa: E402
 from train.loop import TrainConfig, TrainState, describe_params, make_optimizer, make_update_fn  # noqa: E402
 
@@ -63,63 +64,13 @@ def synthetic_batch(cfg, batch: int, phase: int, rng: np.random.Generator) -> di
     return out
 
 
-def _kernel_table(trace_dir: str, top: int = 40) -> dict:
-    """Device time by kernel from a jax.profiler perfetto trace (Chrome trace JSON): the
-    events of the GPU's streams, summed by name and by kind (matmul, attention, other)."""
-    import glob
-    import gzip
-
-    paths = sorted(glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True))
-    if not paths:
-        return {"error": f"no trace under {trace_dir}"}
-    events = json.load(gzip.open(paths[-1])).get("traceEvents", [])
-    pname = {e["pid"]: e.get("args", {}).get("name", "") for e in events
-             if e.get("ph") == "M" and e.get("name") == "process_name"}
-    tname = {(e["pid"], e["tid"]): e.get("args", {}).get("name", "") for e in events
-             if e.get("ph") == "M" and e.get("name") == "thread_name"}
-    gpu_pids = {pid for pid, n in pname.items() if "gpu" in n.lower() or "/device:" in n.lower()}
-    # A GPU's lines: its streams (one event per kernel) and XLA's per-op / per-module lines
-    # over the same time; each is summed apart so nothing is counted twice.
-    lines: dict = {}
-    args_of: dict = {}
-    for e in events:
-        if e.get("ph") == "X" and e.get("pid") in gpu_pids and "dur" in e:
-            t = tname.get((e["pid"], e.get("tid")), "")
-            line = "ops" if "op" in t.lower() else "modules" if "module" in t.lower() else "kernels"
-            table = lines.setdefault(line, {})
-            table[e["name"]] = table.get(e["name"], 0.0) + float(e["dur"])
-            if line == "kernels" and e["name"] not in args_of:  # which HLO op launched it
-                args_of[e["name"]] = {k: str(v)[:200] for k, v in (e.get("args") or {}).items()}
-    by_name = lines.get("kernels", {})
-    def kind(n: str) -> str:
-        low = n.lower()
-        if any(k in low for k in ("gemm", "xmma", "cublas", "cutlass", "sm90_", "matmul", "dot")):
-            return "matmul"
-        if any(k in low for k in ("flash", "fmha", "cudnn", "attention", "softmax")):
-            return "attention"
-        if any(k in low for k in ("memcpy", "memset")):
-            return "copy"
-        return "other"
-
-    by_kind: dict = {}
-    for n, d in by_name.items():
-        by_kind[kind(n)] = by_kind.get(kind(n), 0.0) + d
-    ranked = sorted(by_name.items(), key=lambda kv: -kv[1])[:top]
-    ops = sorted(lines.get("ops", {}).items(), key=lambda kv: -kv[1])[:top]
-    return {"trace": paths[-1], "process_names": sorted(set(pname.values())),
-            "thread_names": sorted({t for (pid, _), t in tname.items() if pid in gpu_pids}),
-            "total_us": sum(by_name.values()), "by_kind_us": by_kind,
-            "top": [{"name": n[:160], "us": d, "kind": kind(n), "args": args_of.get(n, {})} for n, d in ranked],
-            "top_ops": [{"name": n[:160], "us": d} for n, d in ops]}
-
-
 def profile_steps(compiled, state, batch, k_act, k_obs, trace_dir: str, steps: int = 3):
     """Run `steps` updates under jax.profiler and summarise the device time by kernel."""
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
         for _ in range(steps):
             state, m = compiled(state, batch, k_act, k_obs)
         jax.block_until_ready(m["loss"])
-    table = _kernel_table(trace_dir)
+    table = kernel_table(trace_dir)
     table["steps"] = steps
     return state, table
 

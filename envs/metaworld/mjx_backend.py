@@ -12,6 +12,8 @@ fields Meta-World's resets edit). `MjxEnv.reset_one` / `step_one` are pure per-e
 functions, jit(vmap)-ed by `reset` / `step`; `MjxState` is a MetaWorldState with the
 physics (data, body_pos, site_pos) as extra fields. The model is adapted for MJX by
 mjx_model.adapt_for_mjx (docs/metaworld_mjx.md); float32 is MJX's default precision.
+Importing this module swaps MJX's elliptic-cone Newton Hessian for mjx_solver's (the same
+matrix without a dense nefc x nefc intermediate).
 """
 
 from __future__ import annotations
@@ -25,11 +27,16 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from . import mjx_solver
 from . import tasks as task_lib
 from .env import MetaWorldState, initial_state, transition
 from .mjx_model import MjxOptions, adapt_for_mjx
 from .sim import FRAME_SKIP, HAND_RESET_STEPS, MOCAP_QUAT, Index, Phys, View
 from .task import ACTION_DIM, ACTION_SCALE, MAX_PATH_LENGTH
+
+
+# MJX's Newton step for elliptic cones without its dense nefc x nefc matrix (mjx_solver.py)
+BATCHED_ELLIPTIC_HESSIAN = mjx_solver.install()
 
 
 def _touch_ids(index: Index):

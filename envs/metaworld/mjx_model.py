@@ -24,7 +24,7 @@ local; docs/metaworld_mjx.md says why each keeps the task:
    margin 0, and a box/sphere/capsule is inflated by the margin it loses (the finger pads'
    1 mm), so its contacts start and settle where they did.
 5. The mocap weld's eq_data is set as Meta-World sets it (sim.load_model).
-6. Solver levers (`iterations`, `ls_iterations`, `solver`; shipped: Newton 50/50) and
+6. Solver levers (`iterations`, `ls_iterations`, `solver`, `cone`; shipped: Newton 50/50, elliptic) and
    MJX's contact caps (`max_geom_pairs`, `max_contact_points` numerics) are options,
    all off / as shipped by default. MJX computes in float32 by default (jax x64 off).
 """
@@ -58,6 +58,7 @@ class MjxOptions:
     iterations: int | None = None          # solver iterations (None: the model's, 50)
     ls_iterations: int | None = None       # line-search iterations (None: the model's, 50)
     solver: str | None = None              # "newton" | "cg" (None: the model's, Newton)
+    cone: str | None = None                # "elliptic" | "pyramidal" friction cones (None: the model's, elliptic)
     max_geom_pairs: int | None = None      # MJX broad-phase cap per collision group
     max_contact_points: int | None = None  # MJX cap on contacts per condim group
     prune_distance: float | None = 0.01    # exclude body pairs that never come this close (None: off)
@@ -263,6 +264,11 @@ def adapt_for_mjx(model_or_xml_path, task=None, options: MjxOptions = MjxOptions
     if options.solver is not None:
         spec.option.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON,
                               "cg": mujoco.mjtSolver.mjSOL_CG}[options.solver.lower()]
+    if options.cone is not None:  # MJX's Newton builds a dense nefc x nefc matrix for elliptic cones
+        cones = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}
+        if options.cone.lower() not in cones:
+            raise ValueError(f"cone must be one of {sorted(cones)}, got {options.cone!r}")
+        spec.option.cone = cones[options.cone.lower()]
     for key in ("max_geom_pairs", "max_contact_points"):
         val = getattr(options, key)
         if val is not None:
