@@ -4,6 +4,7 @@ over several processes (a benchmark, not a test).
     MUJOCO_GL=egl python bench/metaworld_render.py --procs 1 2 --batch 8 --steps 20          # CPU
     MUJOCO_GL=egl python bench/metaworld_render.py --procs 1 8 16 --batch 16 --steps 100 --out r.json  # GPU machine
     MUJOCO_GL=egl python bench/metaworld_render.py --procs 1 --batch 16 --tiled on off   # tiled vs per-frame
+    MUJOCO_GL=egl python bench/metaworld_render.py --procs --farm-procs 1 8 16 --farm-batch 450 --steps 20  # farm only
 
 Each process owns one NativeEnv (threads=1) and a MuJoCo renderer on --threads threads (each its own GL context:
 EGL on the GPU machine's card, Mesa's software EGL on a CPU) and steps its batch with the
@@ -21,6 +22,18 @@ preallocate most of its memory, so a second one would fail. A worker that cannot
 its renderer (or fails otherwise) reports one line naming MUJOCO_GL, the platform, the EGL
 libraries found and the exception; the configuration becomes an error row and the next one
 runs. With --out the JSON is rewritten (atomically) after every configuration.
+
+Two designs, rows marked `design` in the table and the JSON:
+- procs (--procs P): P processes, each with its own NativeEnv of --batch envs and its own
+  renderer, as above (physics and drawing in every process);
+- farm (--farm-procs P, default none): the collector's and evaluator's arrangement with
+  --render-procs: one main process (spawned like the workers, its JAX as --worker-jax) with
+  a NativeEnv of --farm-batch envs (default --batch; physics on --farm-threads threads,
+  default all cores) stepping with the expert, and a render_procs.ProcessRenderFarm over P
+  processes drawing its frames. The row's steps/s are rendered env steps/s of that one
+  batch, render% the main process's share of time waiting for frames, RSS the peak RSS of
+  the main process plus its P workers (/proc VmHWM, else psutil's current RSS; each also
+  counts the shared-memory pages it touched).
 """
 
 from __future__ import annotations
@@ -161,6 +174,123 @@ def gpu_memory_mb():
         return None
 
 
+def _rss_mb(pid: int | None = None) -> float | None:
+    """Peak RSS of a process in MB (/proc VmHWM; where there is no /proc, psutil's current RSS)."""
+    try:
+        with open(f"/proc/{pid or 'self'}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    try:
+        import psutil
+
+        return psutil.Process(pid or os.getpid()).memory_info().rss / 2**20
+    except Exception:  # noqa: BLE001 (informational only)
+        return None
+
+
+def _farm_main(task: str, batch: int, steps: int, size: int, procs: int, threads: int | None, out_q,
+               worker_jax: str = "cpu", tiled: bool = True, setup_timeout: float = 300.0):
+    """The farm design's main process: a NativeEnv of `batch` envs stepping with the expert,
+    its frames drawn by a ProcessRenderFarm of `procs` processes."""
+    if worker_jax == "cpu":
+        os.environ["JAX_PLATFORMS"] = "cpu"
+    else:
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    import faulthandler
+
+    faulthandler.enable()
+    stage, farm = "imports", None
+    try:
+        t_setup = time.perf_counter()
+        import jax
+        import numpy as np
+
+        if worker_jax == "cpu":
+            jax.config.update("jax_platforms", "cpu")
+        from envs.metaworld.native import NativeEnv
+        from envs.metaworld.render_procs import ProcessRenderFarm
+        from envs.metaworld.variations import sample_variations
+
+        stage = "NativeEnv"
+        env = NativeEnv(task, batch, threads=threads)
+        stage = "render farm"  # its own errors name MUJOCO_GL and the worker's stage
+        farm = ProcessRenderFarm(env, procs, size=size, tiled=tiled, timeout=setup_timeout)
+        stage = "expert"
+        expert = jax.jit(jax.vmap(env.task.expert))
+        k = 0
+        state = env.reset(sample_variations(env.task, 0, range(k, k + batch)))
+        k += batch
+        stage = "first frames"
+        for _ in range(3):
+            farm.render(env)
+            state = env.step(state, np.asarray(expert(state.obs)))
+        setup = time.perf_counter() - t_setup
+        stage = "timed steps"
+        t_render = 0.0
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            if bool(np.any(state.done)):
+                state = env.reset(sample_variations(env.task, 0, range(k, k + batch)))
+                k += batch
+            t1 = time.perf_counter()
+            frames = farm.render(env)
+            t_render += time.perf_counter() - t1
+            state = env.step(state, np.asarray(expert(state.obs)))
+        dt = time.perf_counter() - t0
+        assert frames.shape == (batch, size, size, 3), frames.shape
+        rss = [_rss_mb()] + [_rss_mb(pid) for pid in farm.pids]
+        out_q.put(dict(seconds=dt, steps=steps * batch, render_seconds=t_render, setup_s=setup,
+                       gl_renderer=farm.gl_renderers[0], jax_backend=jax.default_backend(),
+                       physics_threads=env.threads, rss_mb=None if None in rss else sum(rss),
+                       main_rss_mb=rss[0], gpu_mem_used_mb=gpu_memory_mb()))
+    except BaseException as e:  # noqa: BLE001 (one line to the parent)
+        out_q.put(dict(error=f"farm main: {stage} failed: {_describe(e)}"))
+    finally:
+        if farm is not None:
+            farm.close()
+
+
+def run_farm(task: str, procs: int, batch: int, steps: int, size: int, threads: int | None = None,
+             worker_jax: str = "cpu", setup_timeout: float = 300.0, tiled: bool = True) -> dict:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_farm_main, args=(task, batch, steps, size, procs, threads, q, worker_jax, tiled,
+                                             setup_timeout))
+    row = dict(design="farm", task=task, procs=procs, threads=1, tiled=tiled, batch=batch, size=size,
+               steps_per_proc=steps * batch)
+    p.start()
+    t0 = time.perf_counter()
+    r = None
+    while r is None:
+        try:
+            r = q.get(timeout=1.0)
+        except queue.Empty:
+            if p.exitcode is not None:
+                try:
+                    r = q.get(timeout=2.0)
+                except queue.Empty:
+                    r = dict(error=f"farm main exited with code {p.exitcode} and no result "
+                                   "(a native crash: its stack is on stderr above)")
+            elif time.perf_counter() - t0 > setup_timeout + 60 + 10 * steps:
+                p.terminate()
+                r = dict(error=f"farm main gave no result within {setup_timeout + 60 + 10 * steps:.0f} s")
+    p.join(30)
+    if p.exitcode is None:
+        p.terminate()
+        p.join(5)
+    if "error" in r:
+        row.update(error=r["error"], worker_errors=[r["error"]])
+        return row
+    row.update(rendered_steps_per_s=r["steps"] / r["seconds"], per_proc_steps_per_s=r["steps"] / r["seconds"] / procs,
+               render_share=r["render_seconds"] / r["seconds"], host_rss_mb_sum=r["rss_mb"],
+               main_rss_mb=r["main_rss_mb"], gpu_mem_used_mb=r["gpu_mem_used_mb"], gl_renderer=r["gl_renderer"],
+               worker_jax_backend=r["jax_backend"], physics_threads=r["physics_threads"], setup_s=r["setup_s"])
+    return row
+
+
 def run(task: str, procs: int, batch: int, steps: int, size: int, threads: int = 1, worker_jax: str = "cpu",
         setup_timeout: float = 300.0, tiled: bool = True) -> dict:
     ctx = mp.get_context("spawn")  # never fork: no CUDA/JAX/GL state of this process in the workers
@@ -169,7 +299,7 @@ def run(task: str, procs: int, batch: int, steps: int, size: int, threads: int =
           for i in range(procs)]
     for p in ps:
         p.start()
-    row = dict(task=task, procs=procs, threads=threads, tiled=tiled, batch=batch, size=size,
+    row = dict(design="procs", task=task, procs=procs, threads=threads, tiled=tiled, batch=batch, size=size,
                steps_per_proc=steps * batch)
     # Wait at the barrier on a helper thread, watching for a worker that died without a word
     # (a native crash) or a setup that hangs: either breaks the barrier.
@@ -234,7 +364,13 @@ def run(task: str, procs: int, batch: int, steps: int, size: int, threads: int =
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--tasks", nargs="+", default=["pick-place-v3"])
-    ap.add_argument("--procs", type=int, nargs="+", default=[1])
+    ap.add_argument("--procs", type=int, nargs="*", default=[1],
+                    help="procs design rows: P processes each stepping and drawing its own batch (none: no rows)")
+    ap.add_argument("--farm-procs", type=int, nargs="*", default=[],
+                    help="farm design rows: one main process, frames from a ProcessRenderFarm of P processes")
+    ap.add_argument("--farm-batch", type=int, default=None, help="the farm main's envs (default: --batch)")
+    ap.add_argument("--farm-threads", type=int, default=None,
+                    help="the farm main's physics threads (default: all cores)")
     ap.add_argument("--batch", type=int, default=8, help="envs per process")
     ap.add_argument("--steps", type=int, default=20, help="timed env steps per process")
     ap.add_argument("--size", type=int, default=224)
@@ -257,22 +393,30 @@ def main(argv=None):
         write_json(args.out, dict(rows=rows, complete=complete, **info))
 
     print(f"MUJOCO_GL={info['gl']['MUJOCO_GL']}, workers' JAX: {args.worker_jax}", flush=True)
-    print(f"{'task':18s} {'procs':>5s} {'thr':>4s} {'tiled':>5s} {'batch':>5s} {'steps/s':>9s} {'per proc':>9s} "
-          f"{'render%':>8s} {'RSS MB':>8s} {'GPU MB':>8s}  GL renderer", flush=True)
+    print(f"{'design':6s} {'task':18s} {'procs':>5s} {'thr':>4s} {'tiled':>5s} {'batch':>5s} {'steps/s':>9s} "
+          f"{'per proc':>9s} {'render%':>8s} {'RSS MB':>8s} {'GPU MB':>8s}  GL renderer", flush=True)
     save()
+    farm_batch = args.farm_batch or args.batch
     for task in args.tasks:
-        for n, th, tl in [(n, th, tl) for n in args.procs for th in args.threads for tl in args.tiled]:
-            r = run(task, n, args.batch, args.steps, args.size, th, args.worker_jax, args.setup_timeout,
-                    tiled=tl == "on")
+        configs = [("procs", n, th, tl, args.batch) for n in args.procs for th in args.threads for tl in args.tiled]
+        configs += [("farm", n, 1, tl, farm_batch) for n in args.farm_procs for tl in args.tiled]
+        for design, n, th, tl, batch in configs:
+            if design == "procs":
+                r = run(task, n, batch, args.steps, args.size, th, args.worker_jax, args.setup_timeout,
+                        tiled=tl == "on")
+            else:
+                r = run_farm(task, n, batch, args.steps, args.size, args.farm_threads, args.worker_jax,
+                             args.setup_timeout, tiled=tl == "on")
             rows.append(r)
             save()
+            head = f"{design:6s} {task:18s} {n:5d} {th:4d} {tl:>5s} {batch:5d}"
             if "error" in r:
-                print(f"{task:18s} {n:5d} {th:4d} {tl:>5s} {args.batch:5d} FAILED: {r['error']}", flush=True)
+                print(f"{head} FAILED: {r['error']}", flush=True)
                 for e in r["worker_errors"][1:4]:
-                    print(f"{'':18s}   also: {e}", flush=True)
+                    print(f"{'':25s}   also: {e}", flush=True)
                 continue
-            print(f"{task:18s} {n:5d} {th:4d} {tl:>5s} {args.batch:5d} {r['rendered_steps_per_s']:9.0f} "
-                  f"{r['per_proc_steps_per_s']:9.0f} {100 * r['render_share']:7.0f}% {r['host_rss_mb_sum']:8.0f} "
+            print(f"{head} {r['rendered_steps_per_s']:9.0f} {r['per_proc_steps_per_s']:9.0f} "
+                  f"{100 * r['render_share']:7.0f}% {r['host_rss_mb_sum'] or 0:8.0f} "
                   f"{r['gpu_mem_used_mb'] or 0:8.0f}  {r['gl_renderer']}", flush=True)
     save(complete=True)
     failed = sum("error" in r for r in rows)

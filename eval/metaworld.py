@@ -3,6 +3,7 @@
 
     python -m eval.metaworld --checkpoint runs/p2/ckpt --tasks ML45 --seeds 10
     python -m eval.metaworld --reference expert random --tasks MT10 --seeds 10 --obs state
+    python -m eval.metaworld --checkpoint runs/p2/ckpt --tasks ML45 --seeds 10 --render-procs 8
 
 Seed k of a task is the k-th variation of metaworld.MT50(seed=0) (envs/metaworld/variations),
 so episodes start from exactly the placements upstream evaluates. Reported per task: SR
@@ -11,6 +12,12 @@ where the expert return is GATO's: the best mean over W consecutive expert episo
 (`expert_return`, W = --window, default 100) of the task's collected expert episodes
 (--expert-data, the collection's progress file) or, without it, of a fresh expert run on
 the evaluated seeds. Expert and random policies are reference rows.
+
+Frames (image models, --video) are drawn in this process (render.RenderFarm, one GL context
+per task on all cores' threads) or, with --render-procs N, by N worker processes
+(render_procs.ProcessRenderFarm): the same frames, but GL contexts of separate processes
+draw in parallel where threads of one process do not (the GPU machine: ~2.2k vs ~300
+frames/s, and ML45 x 10 seeds draws 450 frames a step).
 """
 
 from __future__ import annotations
@@ -155,11 +162,12 @@ def make_env(name: str, n: int, backend: str, max_steps: int | None = None):
 
 def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=None,
               video: bool = False, render_threads: int | None = None,
-              max_steps: int | None = None) -> dict[str, dict]:
+              max_steps: int | None = None, render_procs: int = 0) -> dict[str, dict]:
     """One episode per (task, seed), every task's seeds in one env batch and all of them
     stepped together, so the policy runs once per step over every env. Returns per task
     the per-seed success / return / length (and, with video, frames [T, n, H, W, 3]).
-    Frames are drawn on `render_threads` threads (default: all cores), one GL context per task."""
+    Frames are drawn on `render_threads` threads (default: all cores), one GL context per task,
+    or with `render_procs` > 0 by that many worker processes (render_procs.ProcessRenderFarm)."""
     from envs.metaworld.variations import eval_variations
 
     names, seeds = list(names), list(seeds)
@@ -168,33 +176,39 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
                          "need --backend native")
     envs = [make_env(name, len(seeds), backend, max_steps) for name in names]
     renderers = None
-    if policy.needs_frames or video:
+    if (policy.needs_frames or video) and render_procs > 0:
+        from envs.metaworld.render_procs import ProcessRenderFarm
+
+        renderers = ProcessRenderFarm(envs, render_procs)
+    elif policy.needs_frames or video:
         from envs.metaworld.render import RenderFarm
 
         renderers = RenderFarm(envs, threads=render_threads or os.cpu_count() or 1)
     rng = jax.random.PRNGKey(0) if rng is None else rng
-    states = [env.reset(eval_variations(name, seeds)) for name, env in zip(names, envs)]
-    task_of_env = [name for name in names for _ in seeds]
-    carry = policy.init(task_of_env)
-    n = len(seeds)
-    returns = np.zeros((len(names), n))
-    recorded = []
-    t = 0
-    while not all(bool(np.all(s.done)) for s in states):
-        obs = {k: np.concatenate([np.asarray(getattr(s, k)) for s in states]) for k in ("obs", "proprio", "steps")}
-        frames = renderers.render(envs) if renderers else None
-        if video:
-            recorded.append(frames)
-        actions, carry = policy.act(carry, obs, frames, jax.random.fold_in(rng, t))
-        for i, (env, s) in enumerate(zip(envs, states)):
-            if bool(np.all(s.done)):
-                continue
-            new = env.step(s, actions[i * n:(i + 1) * n])
-            returns[i] += np.where(np.asarray(s.done), 0.0, np.asarray(new.reward))
-            states[i] = new
-        t += 1
-    if renderers:
-        renderers.close()
+    try:
+        states = [env.reset(eval_variations(name, seeds)) for name, env in zip(names, envs)]
+        task_of_env = [name for name in names for _ in seeds]
+        carry = policy.init(task_of_env)
+        n = len(seeds)
+        returns = np.zeros((len(names), n))
+        recorded = []
+        t = 0
+        while not all(bool(np.all(s.done)) for s in states):
+            obs = {k: np.concatenate([np.asarray(getattr(s, k)) for s in states]) for k in ("obs", "proprio", "steps")}
+            frames = renderers.render(envs) if renderers else None
+            if video:
+                recorded.append(frames)
+            actions, carry = policy.act(carry, obs, frames, jax.random.fold_in(rng, t))
+            for i, (env, s) in enumerate(zip(envs, states)):
+                if bool(np.all(s.done)):
+                    continue
+                new = env.step(s, actions[i * n:(i + 1) * n])
+                returns[i] += np.where(np.asarray(s.done), 0.0, np.asarray(new.reward))
+                states[i] = new
+            t += 1
+    finally:  # a ProcessRenderFarm holds processes and shared memory: freed on errors too
+        if renderers:
+            renderers.close()
     out = {}
     for i, (name, s) in enumerate(zip(names, states)):
         out[name] = dict(success=np.asarray(s.ever_success).astype(float), ret=returns[i],
@@ -220,9 +234,10 @@ def expert_returns_from_data(path: str) -> dict[str, list[float]]:
 
 
 def evaluate(tasks, policies: list[HostPolicy], seeds, *, backend="native", window=DEFAULT_WINDOW,
-             expert_data: dict | None = None, tasks_per_batch: int | None = None, log=print) -> list[dict]:
+             expert_data: dict | None = None, tasks_per_batch: int | None = None, log=print,
+             render_procs: int = 0) -> list[dict]:
     """Rows (task, policy, sr, ret, expert_score, ...) for every task and policy. Tasks run
-    `tasks_per_batch` at a time (default: all at once)."""
+    `tasks_per_batch` at a time (default: all at once). `render_procs`: see run_tasks."""
     tasks, seeds = list(tasks), list(seeds)
     k = tasks_per_batch or len(tasks)
     results: dict[str, dict] = {p.name: {} for p in policies}
@@ -231,7 +246,8 @@ def evaluate(tasks, policies: list[HostPolicy], seeds, *, backend="native", wind
     for p in runs:
         results.setdefault(p.name, {})
         for i in range(0, len(tasks), k):
-            results[p.name].update(run_tasks(tasks[i:i + k], p, seeds, backend=backend))
+            results[p.name].update(run_tasks(tasks[i:i + k], p, seeds, backend=backend,
+                                             render_procs=render_procs))
         log(f"{p.name}: mean SR {np.mean([results[p.name][t]['success'].mean() for t in tasks]):.3f}")
     rows = []
     for name in tasks:
@@ -297,6 +313,8 @@ def main(argv=None) -> int:
                     help="the model sees the goal coordinates as zeros (partially observable)")
     ap.add_argument("--tasks-per-batch", type=int, default=None,
                     help="tasks stepped together (default: all; fewer bounds memory)")
+    ap.add_argument("--render-procs", type=int, default=0,
+                    help="draw frames in N worker processes (0: in this process, on threads)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None)
     ap.add_argument("--video", default=None, help="write a GIF of the first policy's episodes of the first task")
@@ -312,6 +330,8 @@ def main(argv=None) -> int:
         names = registry.resolve(args.tasks)
         for n in names:
             task_lib.make(n)
+        if args.render_procs < 0:
+            raise ValueError(f"--render-procs must be >= 0, got {args.render_procs}")
         if not 1 <= args.seeds <= 50:
             raise ValueError(f"--seeds must be in 1..50 (upstream pre-draws 50 variations), got {args.seeds}")
         policies = []
@@ -331,7 +351,8 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     rows = evaluate(names, policies, range(args.seeds), backend=args.backend, window=args.window,
-                    expert_data=expert_data, tasks_per_batch=args.tasks_per_batch)
+                    expert_data=expert_data, tasks_per_batch=args.tasks_per_batch,
+                    render_procs=args.render_procs)
     dt = time.perf_counter() - t0
     title = (f"Meta-World: {len(names)} tasks x {args.seeds} seeds, {args.backend} backend, "
              f"expert window W={args.window}")
@@ -346,7 +367,7 @@ def main(argv=None) -> int:
             json.dump(dict(rows=rows, means=means(rows), seconds=dt, window=args.window, backend=args.backend,
                            checkpoint=args.checkpoint, tasks=list(names), seeds=args.seeds), f, indent=1)
     if args.video:
-        _write_video(args.video, names[0], policies[0], min(args.seeds, 4), args.backend)
+        _write_video(args.video, names[0], policies[0], min(args.seeds, 4), args.backend, args.render_procs)
     return 0
 
 
@@ -383,10 +404,10 @@ def _load_model_policy(args) -> HostPolicy:
     return model_policy(model, params, obj, text_prompt, greedy=not args.sample, goal_hidden=args.goal_hidden)
 
 
-def _write_video(path: str, name: str, policy: HostPolicy, n: int, backend: str) -> None:
+def _write_video(path: str, name: str, policy: HostPolicy, n: int, backend: str, render_procs: int = 0) -> None:
     from PIL import Image
 
-    r = run_task(name, policy, range(n), backend=backend, video=True)
+    r = run_task(name, policy, range(n), backend=backend, video=True, render_procs=render_procs)
     frames = r["frames"]  # [T, n, H, W, 3]
     row = np.concatenate([frames[:, i] for i in range(frames.shape[1])], axis=2)
     images = [Image.fromarray(f) for f in row]

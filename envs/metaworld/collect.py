@@ -2,6 +2,7 @@
 
     python -m envs.metaworld.collect --preset tiny --out data/mw-tiny
     python -m envs.metaworld.collect --preset ML45 --out data/ml45 [--obs state] [--batch 64]
+    python -m envs.metaworld.collect --preset ML45 --out data/ml45 --render-procs 8  # GPU machine
 
 Per task, episodes are drawn in waves of `--batch` envs (one task's native batch) that step
 in lock step until every one has stopped. Each stored step pairs the observation o_t (the
@@ -9,6 +10,12 @@ in lock step until every one has stopped. Each stored step pairs the observation
 taken from it (spec 5); episodes end at the first success. Failed expert episodes are not
 written but counted, and every episode's return goes into the per-task summary (the expert
 score's reference, spec 6).
+
+Frames are drawn in this process (render.Renderer, on as many threads as the physics) or,
+with `--render-procs N`, by N worker processes (render_procs.ProcessRenderFarm, one farm
+per task, kept across its waves of the same size): the same frames either way, but GL
+contexts of separate processes draw in parallel where threads of one process do not (the
+GPU machine: ~2.2k vs ~300 frames/s).
 
 Episode k of a task always uses the same variation (variations.episode_key), so an
 interrupted collection resumes from its progress file and writes the same episodes as an
@@ -94,9 +101,10 @@ def run_wave(env: NativeEnv, expert, rand_vecs, renderer=None):
 
 def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, obs: str,
                  progress: dict, writer: DatasetWriter, threads: int | None, written: set,
-                 bar=None, goal_hidden: bool = False) -> dict:
+                 bar=None, goal_hidden: bool = False, render_procs: int = 0) -> dict:
     """Episodes [next, episodes) of one task. `written`: the (task, k) already in the
-    dataset, which a wave interrupted before its progress update would otherwise repeat."""
+    dataset, which a wave interrupted before its progress update would otherwise repeat.
+    `render_procs` > 0: frames from a ProcessRenderFarm of that many processes."""
     task_progress = progress.setdefault(name, dict(next=0, successes=0, failures=0, returns=[],
                                                    steps=0, seconds=0.0))
     if task_progress["next"] == 0:  # no progress file: continue after what the dataset holds
@@ -104,47 +112,60 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
     if task_progress["next"] >= episodes:
         return task_progress
     t0 = time.time()
-    renderer = None
+    renderer = farm = None
     text = registry.DESCRIPTIONS[name]
-    while task_progress["next"] < episodes:
-        ks = list(range(task_progress["next"], min(episodes, task_progress["next"] + batch)))
-        env = NativeEnv(name, len(ks), threads=threads)
-        if obs == "image":
-            from .render import Renderer
-            renderer = Renderer(env, threads=env.threads)  # draws on as many threads as the physics
-        expert = jax.jit(jax.vmap(env.task.expert))
-        rvs = sample_variations(env.task, seed, ks)
-        steps, ok = run_wave(env, expert, rvs, renderer)
-        for k, rv, s, good in zip(ks, rvs, steps, ok):
-            ret = float(np.sum(s["reward"]))
-            task_progress["returns"].append(ret)
-            task_progress["steps"] += len(s["action"])
-            if not good:
-                task_progress["failures"] += 1
-                continue
-            task_progress["successes"] += 1
-            if (name, k) in written:
-                continue
-            written.add((name, k))
-            state = np.stack(s["state"])
-            if goal_hidden:  # stored partially observable; the expert acted on the full obs
-                state[:, GOAL_SLICE] = 0.0
-            writer.append(Episode(
-                task=name, domain="metaworld", state=state,
-                action=metaworld_action(np.stack(s["action"])), reward=np.asarray(s["reward"]),
-                success=np.asarray(s["success"]),
-                frames=np.stack(s["frames"]) if s["frames"] else None,
-                prompt_text=text, seed=k, return_=ret,
-                extra=dict(rand_vec=rv.tolist(), goal_hidden=goal_hidden)))
-        if renderer is not None:
-            renderer.close()
-        env.close()
-        task_progress["next"] = ks[-1] + 1
-        task_progress["seconds"] += time.time() - t0
-        if bar is not None:
-            bar.update(len(ks))
-        t0 = time.time()
-        _write_json_atomic(os.path.join(out, PROGRESS_FILE), progress)
+    try:
+        while task_progress["next"] < episodes:
+            ks = list(range(task_progress["next"], min(episodes, task_progress["next"] + batch)))
+            env = NativeEnv(name, len(ks), threads=threads)
+            if obs == "image" and render_procs > 0:
+                from .render_procs import ProcessRenderFarm
+
+                if farm is not None and farm.sizes != [env.num_envs]:  # the last, smaller wave
+                    farm.close()
+                    farm = None
+                if farm is None:  # its workers start once per task and wave size, not per wave
+                    farm = ProcessRenderFarm([env], render_procs)
+                renderer = farm
+            elif obs == "image":
+                from .render import Renderer
+                renderer = Renderer(env, threads=env.threads)  # draws on as many threads as the physics
+            expert = jax.jit(jax.vmap(env.task.expert))
+            rvs = sample_variations(env.task, seed, ks)
+            steps, ok = run_wave(env, expert, rvs, renderer)
+            for k, rv, s, good in zip(ks, rvs, steps, ok):
+                ret = float(np.sum(s["reward"]))
+                task_progress["returns"].append(ret)
+                task_progress["steps"] += len(s["action"])
+                if not good:
+                    task_progress["failures"] += 1
+                    continue
+                task_progress["successes"] += 1
+                if (name, k) in written:
+                    continue
+                written.add((name, k))
+                state = np.stack(s["state"])
+                if goal_hidden:  # stored partially observable; the expert acted on the full obs
+                    state[:, GOAL_SLICE] = 0.0
+                writer.append(Episode(
+                    task=name, domain="metaworld", state=state,
+                    action=metaworld_action(np.stack(s["action"])), reward=np.asarray(s["reward"]),
+                    success=np.asarray(s["success"]),
+                    frames=np.stack(s["frames"]) if s["frames"] else None,
+                    prompt_text=text, seed=k, return_=ret,
+                    extra=dict(rand_vec=rv.tolist(), goal_hidden=goal_hidden)))
+            if renderer is not None and renderer is not farm:
+                renderer.close()
+            env.close()
+            task_progress["next"] = ks[-1] + 1
+            task_progress["seconds"] += time.time() - t0
+            if bar is not None:
+                bar.update(len(ks))
+            t0 = time.time()
+            _write_json_atomic(os.path.join(out, PROGRESS_FILE), progress)
+    finally:
+        if farm is not None:  # worker processes and shared memory: freed however the task ends
+            farm.close()
     return task_progress
 
 
@@ -161,7 +182,11 @@ def summary(progress: dict) -> list[dict]:
 
 def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, obs: str = "image",
             threads: int | None = None, log=print, progress_bar: bool = True,
-            goal_hidden: bool = False) -> list[dict]:
+            goal_hidden: bool = False, render_procs: int = 0) -> list[dict]:
+    """`render_procs`: 0 draws frames in this process (render.Renderer), N > 0 in N worker
+    processes (render_procs.ProcessRenderFarm); the same frames."""
+    if render_procs < 0:
+        raise ValueError(f"render_procs must be >= 0, got {render_procs}")
     names = registry.resolve(tasks)
     for n in names:
         task_lib.make(n)  # unported or unknown tasks fail before any work
@@ -181,7 +206,7 @@ def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, o
             for i, name in enumerate(names):
                 p = collect_task(name, out, episodes, seed=seed, batch=batch, obs=obs, progress=progress,
                                  writer=writer, threads=threads, written=written, bar=bar,
-                                 goal_hidden=goal_hidden)
+                                 goal_hidden=goal_hidden, render_procs=render_procs)
                 n = p["successes"] + p["failures"]
                 log(f"[{i + 1}/{len(names)}] {name}: {n} episodes, {p['successes']} successful, "
                     f"expert SR {p['successes'] / max(n, 1):.3f}, {p['steps']} steps")
@@ -199,6 +224,8 @@ def main(argv=None) -> int:
     ap.add_argument("--obs", choices=("image", "state"), default="image", help="state: no rendering")
     ap.add_argument("--batch", type=int, default=32, help="envs stepped together")
     ap.add_argument("--threads", type=int, default=None, help="physics threads (default: all cores)")
+    ap.add_argument("--render-procs", type=int, default=0,
+                    help="draw frames in N worker processes (0: in this process, on the physics threads)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--goal-hidden", action="store_true",
                     help="store the goal coordinates as zeros (the expert still sees them)")
@@ -207,7 +234,7 @@ def main(argv=None) -> int:
     try:
         rows = collect(args.tasks or preset["tasks"], args.out, args.episodes or preset["episodes"],
                        seed=args.seed, batch=args.batch, obs=args.obs, threads=args.threads,
-                       goal_hidden=args.goal_hidden)
+                       goal_hidden=args.goal_hidden, render_procs=args.render_procs)
     except (ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

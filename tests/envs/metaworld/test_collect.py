@@ -71,6 +71,20 @@ def test_image_collection_renders_corner2_frames(tmp_path):
     loader.close()
 
 
+def test_image_collection_with_render_procs_stores_the_same_frames(tmp_path):
+    # frames drawn by worker processes (ProcessRenderFarm) are the in-process renderer's
+    here, there = str(tmp_path / "here"), str(tmp_path / "there")
+    for out, procs in ((here, 0), (there, 1)):
+        C.collect(["reach-v3"], out, 2, obs="image", batch=2, render_procs=procs, progress_bar=False,
+                  log=lambda *a: None)
+    a, b = _episodes(here), _episodes(there)
+    assert set(a) == set(b) == {("reach-v3", 0), ("reach-v3", 1)}
+    for key in a:
+        assert a[key].frames.shape[0] == len(a[key]) > 1
+        np.testing.assert_array_equal(a[key].frames, b[key].frames)
+        np.testing.assert_array_equal(a[key].state, b[key].state)
+
+
 def test_renderer_is_upright_and_deterministic():
     env = NativeEnv("reach-v3", 1)
     env.reset(sample_variations(env.task, 0, [0]))
