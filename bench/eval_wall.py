@@ -88,6 +88,8 @@ def main(argv=None):
     ap.add_argument("--max-steps", type=int, default=None, help="cap the episodes (CPU smoke runs)")
     ap.add_argument("--reference-tasks", type=int, default=3, help="tasks timed in the sequential metaworld loop")
     ap.add_argument("--reference-steps", type=int, default=50)
+    ap.add_argument("--render-procs", type=int, default=0,
+                    help="draw the frames in this many worker processes (0: threads in this process)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -98,7 +100,7 @@ def main(argv=None):
     policy, cfg = untrained_policy(args.preset)
 
     t0 = time.perf_counter()
-    out = run_tasks(names, policy, range(args.seeds), max_steps=args.max_steps)
+    out = run_tasks(names, policy, range(args.seeds), max_steps=args.max_steps, render_procs=args.render_procs)
     wall = time.perf_counter() - t0
     env_steps = int(sum(np.asarray(r["length"]).sum() for r in out.values()))
     row = dict(tasks=len(names), seeds=args.seeds, preset=args.preset, env_steps=env_steps, wall_s=wall,

@@ -125,15 +125,16 @@ for part in "$@"; do
       MUJOCO_GL=disable lim 500 60 python3 bench/metaworld_mjx_parity.py --tasks MT50 --seeds 10 --compile-threads 16 \
         --budget-s 480 --out "$OUT/mjx_parity.json" ;;
     render)  # spawned workers, their JAX on the CPU; a renderer that fails names MUJOCO_GL and the EGL setup
-      gl; lim 210 16 python3 bench/metaworld_render.py --procs 1 8 16 --threads 1 --batch 16 --steps 100 \
-        --tiled on off --out "$OUT/render.json"
+      gl; lim 240 16 python3 bench/metaworld_render.py --procs 1 8 16 --threads 1 --batch 16 --steps 60 \
+        --tiled on off --farm-procs 8 16 --farm-batch 256 --out "$OUT/render.json"
       lim 90 8 python3 bench/metaworld_render.py --procs 1 2 --threads 8 --batch 64 --steps 50 \
         --tiled on --out "$OUT/render_threads.json" ;;
     collect)  # envs.metaworld.collect into the dataset format: images (EGL on the card), then state only
-      gl; lim 150 6 python3 bench/metaworld_collect.py --tasks $TASKS3 --episodes 64 --batch 64 \
+      gl; lim 150 8 python3 bench/metaworld_collect.py --tasks $TASKS3 --episodes 64 --batch 64 --render-procs 8 \
         --out "$OUT/collect.json" ;;
     eval)
-      gl; lim "${EVAL_LIMIT:-500}" 30 python3 bench/eval_wall.py --tasks ML45 --seeds 10 --out "$OUT/eval_ml45.json" ;;
+      gl; lim "${EVAL_LIMIT:-500}" 30 python3 bench/eval_wall.py --tasks ML45 --seeds 10 --render-procs 12 \
+        --out "$OUT/eval_ml45.json" ;;
     *) echo "unknown part $part" | tee -a "$LOG"; PART_RC=2 ;;
   esac
   echo "=== $part exit $PART_RC after $((SECONDS - t_part)) s; full output in $LOG" | tee -a "$LOG"

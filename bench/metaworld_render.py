@@ -51,30 +51,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench.jsonout import write_json  # noqa: E402
-
-
-def gl_setup() -> dict:
-    """What decides where MuJoCo's GL context comes from, for error messages and the JSON."""
-    import ctypes.util
-    import glob
-    import platform
-
-    vendors = sorted(os.path.basename(f) for d in ("/usr/share/glvnd/egl_vendor.d", "/etc/glvnd/egl_vendor.d")
-                     for f in glob.glob(os.path.join(d, "*.json")))
-    return dict(MUJOCO_GL=os.environ.get("MUJOCO_GL", "<unset>"),
-                PYOPENGL_PLATFORM=os.environ.get("PYOPENGL_PLATFORM", "<unset>"),
-                MUJOCO_EGL_DEVICE_ID=os.environ.get("MUJOCO_EGL_DEVICE_ID"),
-                platform=platform.platform(), libEGL=ctypes.util.find_library("EGL"),
-                libOSMesa=ctypes.util.find_library("OSMesa"), egl_vendors=vendors)
-
-
-def _describe(e: BaseException) -> str:
-    """The exception and its causes on one line (no traceback)."""
-    parts = []
-    while e is not None and len(parts) < 4:
-        parts.append(f"{type(e).__name__}: {str(e).strip()[:400]}")
-        e = e.__cause__ or e.__context__
-    return " <- ".join(parts)
+from envs.metaworld.gl_info import describe as _describe, failure, gl_setup  # noqa: E402
 
 
 def _gl_renderer() -> str | None:
@@ -85,6 +62,27 @@ def _gl_renderer() -> str | None:
         return GL.glGetString(GL.GL_RENDERER).decode()
     except Exception:  # noqa: BLE001 (informational only)
         return None
+
+
+def timed_loop(env, expert, render, state, steps: int, seed: int, k: int, size: int):
+    """`steps` expert env steps of `env`, each after rendering its frames with `render(env)`;
+    finished episodes restart (new variations from k on) so every step is a real one.
+    Returns (seconds, seconds spent in render)."""
+    import numpy as np
+
+    from envs.metaworld.variations import sample_variations
+
+    t_render, t0 = 0.0, time.perf_counter()
+    for _ in range(steps):
+        if bool(np.any(state.done)):
+            state = env.reset(sample_variations(env.task, seed, range(k, k + env.num_envs)))
+            k += env.num_envs
+        t1 = time.perf_counter()
+        frames = render(env)
+        t_render += time.perf_counter() - t1
+        state = env.step(state, np.asarray(expert(state.obs)))
+    assert frames.shape == (env.num_envs, size, size, 3), frames.shape
+    return time.perf_counter() - t0, t_render
 
 
 def _worker(task: str, batch: int, steps: int, size: int, seed: int, barrier, out_q, threads: int = 1,
@@ -127,13 +125,7 @@ def _worker(task: str, batch: int, steps: int, size: int, seed: int, barrier, ou
             renderer.render(env)
             state = env.step(state, np.asarray(expert(state.obs)))
     except BaseException as e:  # noqa: BLE001 (one clear line to the parent, not a deep traceback)
-        msg = f"worker {seed}: {stage} failed: {_describe(e)}"
-        if stage in ("import mujoco", "renderer", "first frames"):
-            g = gl_setup()
-            msg = (f"worker {seed}: {stage} failed: no MuJoCo renderer with MUJOCO_GL={g['MUJOCO_GL']} "
-                   f"(PYOPENGL_PLATFORM={g['PYOPENGL_PLATFORM']}, MUJOCO_EGL_DEVICE_ID={g['MUJOCO_EGL_DEVICE_ID']}, "
-                   f"platform {g['platform']}, libEGL {g['libEGL']}, EGL vendors {g['egl_vendors']}, "
-                   f"libOSMesa {g['libOSMesa']}): {_describe(e)}")
+        msg = failure(f"worker {seed}", stage, e)
         out_q.put(dict(worker=seed, stage=stage, error=msg))
         barrier.abort()  # the parent and the other workers stop waiting
         return
@@ -144,18 +136,7 @@ def _worker(task: str, batch: int, steps: int, size: int, seed: int, barrier, ou
         return
     stage = "timed steps"
     try:
-        t_render = 0.0
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            if bool(np.any(state.done)):  # restart finished episodes so every step is real
-                state = env.reset(sample_variations(env.task, seed, range(k, k + batch)))
-                k += batch
-            t1 = time.perf_counter()
-            frames = renderer.render(env)
-            t_render += time.perf_counter() - t1
-            state = env.step(state, np.asarray(expert(state.obs)))
-        dt = time.perf_counter() - t0
-        assert frames.shape == (batch, size, size, 3), frames.shape
+        dt, t_render = timed_loop(env, expert, renderer.render, state, steps, seed, k, size)
     except BaseException as e:  # noqa: BLE001
         out_q.put(dict(worker=seed, stage=stage, error=f"worker {seed}: {stage} failed: {_describe(e)}"))
         return
@@ -229,18 +210,7 @@ def _farm_main(task: str, batch: int, steps: int, size: int, procs: int, threads
             state = env.step(state, np.asarray(expert(state.obs)))
         setup = time.perf_counter() - t_setup
         stage = "timed steps"
-        t_render = 0.0
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            if bool(np.any(state.done)):
-                state = env.reset(sample_variations(env.task, 0, range(k, k + batch)))
-                k += batch
-            t1 = time.perf_counter()
-            frames = farm.render(env)
-            t_render += time.perf_counter() - t1
-            state = env.step(state, np.asarray(expert(state.obs)))
-        dt = time.perf_counter() - t0
-        assert frames.shape == (batch, size, size, 3), frames.shape
+        dt, t_render = timed_loop(env, expert, farm.render, state, steps, 0, k, size)
         rss = [_rss_mb()] + [_rss_mb(pid) for pid in farm.pids]
         out_q.put(dict(seconds=dt, steps=steps * batch, render_seconds=t_render, setup_s=setup,
                        gl_renderer=farm.gl_renderers[0], jax_backend=jax.default_backend(),

@@ -71,6 +71,8 @@ from multiprocessing import get_context, shared_memory
 
 import numpy as np
 
+from .gl_info import failure
+
 # The positions mjv_updateScene reads from an MjData with the Renderer's options (a default
 # mjvOption: no frames, joints, contacts or labels; Meta-World models have no tendons, flexes
 # or skins), and the state that determines them.
@@ -90,30 +92,6 @@ def _close_open_farms():
             farm.close()
         except Exception:  # noqa: BLE001 (best effort at exit)
             pass
-
-
-def gl_setup() -> dict:
-    """What decides where MuJoCo's GL context comes from (for error messages)."""
-    import ctypes.util
-    import glob
-    import platform
-
-    vendors = sorted(os.path.basename(f) for d in ("/usr/share/glvnd/egl_vendor.d", "/etc/glvnd/egl_vendor.d")
-                     for f in glob.glob(os.path.join(d, "*.json")))
-    return dict(MUJOCO_GL=os.environ.get("MUJOCO_GL", "<unset>"),
-                PYOPENGL_PLATFORM=os.environ.get("PYOPENGL_PLATFORM", "<unset>"),
-                MUJOCO_EGL_DEVICE_ID=os.environ.get("MUJOCO_EGL_DEVICE_ID"),
-                platform=platform.platform(), libEGL=ctypes.util.find_library("EGL"),
-                libOSMesa=ctypes.util.find_library("OSMesa"), egl_vendors=vendors)
-
-
-def _describe(e: BaseException) -> str:
-    """The exception and its causes on one line (no traceback)."""
-    parts = []
-    while e is not None and len(parts) < 4:
-        parts.append(f"{type(e).__name__}: {str(e).strip()[:400]}")
-        e = e.__cause__ or e.__context__
-    return " <- ".join(parts)
 
 
 @contextlib.contextmanager
@@ -256,14 +234,7 @@ def _worker(w: int, jobs: list, in_name: str, out_name: str, n_total: int, size:
                 out[g0 + js] = r.render(b, js.tolist())
             say("done", seq, time.perf_counter() - t0)
     except BaseException as e:  # noqa: BLE001 (one clear line to the caller, not a traceback)
-        if stage in _GL_STAGES:
-            g = gl_setup()
-            msg = (f"render worker {w}: {stage} failed: no MuJoCo renderer with MUJOCO_GL={g['MUJOCO_GL']} "
-                   f"(PYOPENGL_PLATFORM={g['PYOPENGL_PLATFORM']}, MUJOCO_EGL_DEVICE_ID={g['MUJOCO_EGL_DEVICE_ID']}, "
-                   f"platform {g['platform']}, libEGL {g['libEGL']}, EGL vendors {g['egl_vendors']}, "
-                   f"libOSMesa {g['libOSMesa']}): {_describe(e)}")
-        else:
-            msg = f"render worker {w}: {stage} failed: {_describe(e)}"
+        msg = failure(f"render worker {w}", stage, e, _GL_STAGES)
         try:
             say("error", stage, msg)
         except Exception:  # noqa: BLE001 (the caller is gone)
