@@ -16,8 +16,8 @@
 #   native   bench/metaworld_step.py: metaworld's env.step vs NativeEnv on 1 and all cores     (60)
 #   mjx      bench/metaworld_step.py: MJX pick-place at 1k / 8k / 32k, solver 50/50 and 10/10, profiled (480; MJX_LIMIT=s)
 #   mjx3     MJX on 3 tasks at batch 1k / 8k / 64k, solver as shipped                           (480; MJX_LIMIT=s)
-#   mix      MJX over all of ML45 at once (64k envs split over the 45 tasks)                    (400)
-#   parity   bench/metaworld_mjx_parity.py: MJX vs native vs metaworld expert SR, MT50          (500)
+#   mix      MJX over all of ML45 at once (64k envs split over the 45 tasks) (560; MIX_LIMIT, MIX_CAPS=10/10)
+#   parity   bench/metaworld_mjx_parity.py: MJX vs native vs metaworld expert SR, MT50 (500; PARITY_LIMIT, PARITY_CAPS=10/10)
 #   render   bench/metaworld_render.py over 1 / 8 / 16 processes (tiled and per-frame), then 8 threads in 1 / 2 (300)
 #   collect  bench/metaworld_collect.py: envs.metaworld.collect, 3 tasks x 64 episodes, image and state (150)
 #   eval     an untrained paper-size image checkpoint, eval.metaworld over ML45 x 10 seeds      (500; EVAL_LIMIT=s)
@@ -119,11 +119,13 @@ for part in "$@"; do
         native --batch 1024 8192 65536 --compile-threads 9 --steps 10 --budget-s $(( ${MJX_LIMIT:-480} - 15 )) \
         --out "$OUT/mjx_step3.json" ;;
     mix)
-      MUJOCO_GL=disable lim 400 60 python3 bench/metaworld_step.py --tasks ML45 --skip metaworld native --batch \
-        --mix 65536 --compile-threads 16 --steps 10 --budget-s 380 --out "$OUT/mjx_mix.json" ;;
+      MUJOCO_GL=disable lim "${MIX_LIMIT:-560}" 60 python3 bench/metaworld_step.py --tasks ML45 --skip metaworld native \
+        --batch --mix 65536 --compile-threads 16 --steps 10 ${MIX_CAPS:+--caps $MIX_CAPS} \
+        --budget-s $(( ${MIX_LIMIT:-560} - 20 )) --out "$OUT/mjx_mix.json" ;;
     parity)
-      MUJOCO_GL=disable lim 500 60 python3 bench/metaworld_mjx_parity.py --tasks MT50 --seeds 10 --compile-threads 16 \
-        --budget-s 480 --out "$OUT/mjx_parity.json" ;;
+      MUJOCO_GL=disable lim "${PARITY_LIMIT:-500}" 60 python3 bench/metaworld_mjx_parity.py --tasks MT50 --seeds 10 \
+        --compile-threads 16 ${PARITY_CAPS:+--caps $PARITY_CAPS} --budget-s $(( ${PARITY_LIMIT:-500} - 20 )) \
+        --out "$OUT/mjx_parity.json" ;;
     render)  # spawned workers, their JAX on the CPU; a renderer that fails names MUJOCO_GL and the EGL setup
       gl; lim 240 16 python3 bench/metaworld_render.py --procs 1 8 16 --threads 1 --batch 16 --steps 60 \
         --tiled on off --farm-procs 8 16 --farm-batch 256 --out "$OUT/render.json"

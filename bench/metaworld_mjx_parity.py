@@ -1,5 +1,6 @@
 """MJX backend vs native backend vs metaworld, task by task (a benchmark, not a test):
-scripted-expert episodes on the evaluation variations, whole episodes jitted on MJX.
+scripted-expert episodes on the evaluation variations, jitted on MJX in chunks of --chunk
+steps (a task stops once all its episodes have succeeded).
 
     python bench/metaworld_mjx_parity.py --tasks MT50 --seeds 10 --compile-threads 16 --out p.json   # GPU
     XLA_FLAGS=--xla_cpu_use_fusion_emitters=false python bench/metaworld_mjx_parity.py --tasks reach --seeds 2 --steps 30
@@ -52,7 +53,8 @@ def native_episodes(name, rvs, steps):
 
 def main(argv=None):
     from envs.metaworld import registry
-    from envs.metaworld.mjx_backend import MjxEnv, expert_rollout_fn
+    from bench.metaworld_step import compile_fast
+    from envs.metaworld.mjx_backend import MjxEnv, expert_chunk_fn
     from envs.metaworld.variations import eval_variations
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -63,10 +65,18 @@ def main(argv=None):
     ap.add_argument("--compile-threads", type=int, default=os.cpu_count())
     ap.add_argument("--budget-s", type=float, default=None,
                     help="start no compile and run no new task after this many seconds")
+    ap.add_argument("--chunk", type=int, default=25,
+                    help="MJX env steps per compiled chunk; the episodes stop at the first chunk after which every "
+                         "one has succeeded (success is 'ever within --steps', so stopping early changes no outcome)")
+    ap.add_argument("--caps", default=None, metavar="I/L", help="MJX solver caps, e.g. 10/10 (default: as shipped)")
     ap.add_argument("--no-native", action="store_true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     names = registry.resolve(args.tasks)
+    from envs.metaworld.mjx_model import MjxOptions
+
+    caps = tuple(int(x) for x in args.caps.split("/")) if args.caps else (None, None)
+    options = MjxOptions(iterations=caps[0], ls_iterations=caps[1])
     seeds = list(range(args.seeds))
     t_start = time.perf_counter()
     rows, compile_s, not_compiled = [], {}, {}
@@ -86,10 +96,12 @@ def main(argv=None):
         if args.budget_s and time.perf_counter() - t_start > args.budget_s:
             return name, None, None, f"over --budget-s {args.budget_s:.0f}: not compiled", None
         t = time.perf_counter()
-        env = MjxEnv(name, len(seeds), stop_on_success=False)
+        env = MjxEnv(name, len(seeds), stop_on_success=False, options=options)
         rvs = jnp.asarray(eval_variations(name, seeds), jnp.float32)
-        fn = jax.jit(expert_rollout_fn(env, args.steps)).lower(rvs).compile()
-        return name, env, rvs, fn, time.perf_counter() - t
+        reset = compile_fast(jax.jit(jax.vmap(env.reset_one)).lower(rvs))  # runs once: fast XLA options
+        state = jax.eval_shape(jax.vmap(env.reset_one), rvs)
+        chunk = jax.jit(expert_chunk_fn(env, min(args.chunk, args.steps))).lower(state).compile()
+        return name, env, rvs, (reset, chunk), time.perf_counter() - t
 
     def build_or_error(name):
         try:
@@ -126,16 +138,24 @@ def main(argv=None):
             continue
         env, rvs, fn, dt_compile = compiled.pop(name)
         t = time.perf_counter()
-        final, traj = fn(rvs)
-        traj = jax.tree.map(np.asarray, traj)
+        reset, chunk = fn
+        state, parts, ever = reset(rvs), [], np.zeros(len(seeds), bool)
+        for _ in range(-(-args.steps // min(args.chunk, args.steps))):  # chunks until every episode succeeded
+            state, tr = chunk(state)
+            parts.append(jax.tree.map(np.asarray, tr))
+            ever |= parts[-1]["success"].any(0)
+            if ever.all():
+                break
+        traj = {k: np.concatenate([p[k] for p in parts])[:args.steps] for k in parts[0]}
         dt_run = time.perf_counter() - t
         mjx_ok = traj["success"].any(0)
+        ran = len(traj["success"])
         row = dict(task=name, seeds=args.seeds, mjx_sr=float(mjx_ok.mean()), compile_s=dt_compile, run_s=dt_run,
-                   mjx_env_steps_per_s=args.seeds * args.steps / dt_run, upstream_sr=upstream.get(name))
+                   mjx_steps_run=ran, caps=args.caps, mjx_env_steps_per_s=args.seeds * ran / dt_run, upstream_sr=upstream.get(name))
         if not args.no_native:
             obs, rew, suc = native_episodes(name, np.asarray(eval_variations(name, seeds)), args.steps)
             nat_ok = suc.any(0)
-            k = args.compare_steps
+            k = min(args.compare_steps, ran)
             row.update(native_sr=float(nat_ok.mean()), same_outcome=int((nat_ok == mjx_ok).sum()),
                        obs_diff=float(np.abs(obs[:k] - traj["obs"][:k]).max()),
                        reward_diff=float(np.abs(rew[:k] - traj["reward"][:k]).max()))

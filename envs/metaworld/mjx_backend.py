@@ -237,16 +237,14 @@ class MjxEnv:
         pass
 
 
-def expert_rollout_fn(env: MjxEnv, steps: int = MAX_PATH_LENGTH):
-    """A pure function rand_vecs [B, R] -> (final MjxState, trajectory) running the task's
-    scripted expert for `steps` env steps in one `lax.scan` (PureJaxRL style: the whole
-    episode is one program). trajectory: obs [T, B, 39], reward [T, B], success [T, B],
-    done [T, B] (after each step). Jit it, or lower/compile it ahead of time."""
+def expert_chunk_fn(env: MjxEnv, steps: int):
+    """A pure function state -> (state, trajectory) running the task's scripted expert for
+    `steps` env steps in one `lax.scan` from a batched MjxState. trajectory: obs [T, B, 39],
+    reward [T, B], success [T, B], done [T, B] (after each step). Called in chunks from the
+    host, it lets a caller stop once every episode is over (bench/metaworld_mjx_parity.py)."""
     expert = jax.vmap(env.task.expert)
 
-    def run(rand_vecs):
-        state = jax.vmap(env.reset_one)(rand_vecs)
-
+    def run(state):
         def body(s, _):
             a = jnp.clip(expert(s.obs), -1.0, 1.0)
             s = jax.vmap(env.step_one)(s, a)
@@ -254,5 +252,17 @@ def expert_rollout_fn(env: MjxEnv, steps: int = MAX_PATH_LENGTH):
 
         final, (obs, reward, success, done) = jax.lax.scan(body, state, None, length=steps)
         return final, dict(obs=obs, reward=reward, success=success, done=done)
+
+    return run
+
+
+def expert_rollout_fn(env: MjxEnv, steps: int = MAX_PATH_LENGTH):
+    """A pure function rand_vecs [B, R] -> (final MjxState, trajectory): reset, then the
+    task's scripted expert for `steps` env steps (expert_chunk_fn), the whole episode one
+    program (PureJaxRL style). Jit it, or lower/compile it ahead of time."""
+    chunk = expert_chunk_fn(env, steps)
+
+    def run(rand_vecs):
+        return chunk(jax.vmap(env.reset_one)(rand_vecs))
 
     return run

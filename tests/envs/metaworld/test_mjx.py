@@ -162,3 +162,22 @@ def test_native_env_refuses_a_model_of_another_layout():
     other = load_model(tasks.make("door-open-v3").xml_path)
     with pytest.raises(ValueError, match="reach-v3: the given model"):
         NativeEnv("reach-v3", 1, model=other)
+
+
+@pytest.mark.slow
+def test_expert_chunks_trace_like_the_whole_rollout():
+    """expert_chunk_fn (the parity bench's chunks) and expert_rollout_fn (reset + one chunk)
+    give the trajectory layout [T, B, ...] and the env's state structure (eval_shape: no compile)."""
+    import jax.numpy as jnp
+
+    from envs.metaworld.mjx_backend import MjxEnv, expert_chunk_fn, expert_rollout_fn
+
+    env = MjxEnv("reach-v3", 2, stop_on_success=False)
+    rvs = jnp.asarray(eval_rand_vecs()["reach-v3"][:2], jnp.float32)
+    state = jax.eval_shape(jax.vmap(env.reset_one), rvs)
+    after, traj = jax.eval_shape(expert_chunk_fn(env, 3), state)
+    assert jax.tree.structure(after) == jax.tree.structure(state)
+    assert traj["obs"].shape == (3, 2, 39) and traj["success"].shape == (3, 2) and traj["reward"].shape == (3, 2)
+    final, whole = jax.eval_shape(expert_rollout_fn(env, 3), rvs)
+    assert jax.tree.structure(final) == jax.tree.structure(state)
+    assert {k: v.shape for k, v in whole.items()} == {k: v.shape for k, v in traj.items()}
