@@ -18,7 +18,10 @@ def gpu_events(trace_dir: str):
     """(line, name, dur_us, args) of every complete event on a GPU; line is "kernels" (a
     stream: one event per kernel), "ops" or "modules" (XLA's lines over the same time, so
     each line is summed apart and nothing is counted twice). Also returns the trace path and
-    the process / GPU thread names. Raises FileNotFoundError when there is no trace."""
+    the process / GPU thread names. Without a GPU in the trace (the CPU backend), the XLA CPU
+    runtime's per-op events (those naming an `hlo_op`) are the "kernels": on a GPU each of
+    them would be a kernel launch, so their count per step is the launch count to expect.
+    Raises FileNotFoundError when there is no trace."""
     paths = sorted(glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True))
     if not paths:
         raise FileNotFoundError(f"no trace under {trace_dir}")
@@ -34,7 +37,10 @@ def gpu_events(trace_dir: str):
             t = tname.get((e["pid"], e.get("tid")), "")
             line = "ops" if "op" in t.lower() else "modules" if "module" in t.lower() else "kernels"
             out.append((line, e["name"], float(e["dur"]), e.get("args") or {}))
-    meta = dict(trace=paths[-1], process_names=sorted(set(pname.values())),
+    if not gpu_pids:  # the CPU backend: XLA's runtime events, one per executed HLO op
+        out = [("kernels", e["name"], float(e["dur"]), e["args"]) for e in events
+               if e.get("ph") == "X" and "dur" in e and "hlo_op" in (e.get("args") or {})]
+    meta = dict(trace=paths[-1], process_names=sorted(set(pname.values())), device="gpu" if gpu_pids else "cpu",
                 thread_names=sorted({t for (pid, _), t in tname.items() if pid in gpu_pids}))
     return out, meta
 
@@ -99,12 +105,16 @@ def scope_of(op_name: str, depth: int) -> str:
 
 def scope_table(trace_dir: str, hlo_text: str, steps: int, depth: int = 8, top: int = 30) -> dict:
     """Kernel launches and device time per step by JAX scope (see scope_of), for a trace of
-    `steps` calls of one compiled program whose optimised HLO is `hlo_text`."""
+    `steps` calls of one compiled program whose optimised HLO is `hlo_text` (events of other
+    programs, e.g. the host's small jits, are left out where the trace names their module)."""
     try:
         events, meta = gpu_events(trace_dir)
     except FileNotFoundError as e:
         return {"error": str(e)}
     names = hlo_op_names(hlo_text)
+    module = re.match(r"\s*HloModule\s+([\w.\-]+)", hlo_text)
+    if module:
+        events = [ev for ev in events if ev[3].get("hlo_module") in (None, module.group(1))]
     by_scope: dict = {}
     launches, total = 0, 0.0
     for line, name, dur, args in events:

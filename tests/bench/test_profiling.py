@@ -11,7 +11,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspa
 from bench.profiling import kernel_table, scope_of, scope_table  # noqa: E402
 
 HLO = """
-HloModule jit_step_one
+HloModule jit_step_one, entry_computation_layout={}
   %fusion.12 = f32[8,711,15]{2,1,0} fusion(%p0), kind=kLoop, metadata={op_name="jit(step_one)/vmap()/while/body/eval_jaxpr/step/forward/solve/while/body/dot_general"}
   ROOT %loop_add-fusion.3 = f32[8,3]{1,0} fusion(%p1), kind=kLoop, metadata={op_name="jit(step_one)/vmap()/while/body/step/forward/collision/add"}
 """
@@ -57,3 +57,20 @@ def test_scope_of_drops_wrappers_and_the_primitive():
     name = "jit(step_one)/vmap()/while/body/eval_jaxpr/step/forward/solve/while/body/dot_general"
     assert scope_of(name, 3) == "while/body/step"
     assert scope_of("jit(f)/add", 4) == "(top)"
+
+
+def test_cpu_trace_counts_xla_ops_of_the_program(tmp_path):
+    """On the CPU backend there is no GPU stream: XLA's runtime events (one per executed HLO op)
+    stand in for kernel launches, and other programs' ops are left out by module name."""
+    d = tmp_path / "plugins" / "profile" / "run"
+    d.mkdir(parents=True)
+    meta = [dict(ph="M", name="process_name", pid=5, args=dict(name="/host:CPU")),
+            dict(ph="M", name="thread_name", pid=5, tid=1, args=dict(name="tf_XLAEigen/1"))]
+    ev = [dict(ph="X", pid=5, tid=1, name="fusion.12", dur=2.0, args=dict(hlo_op="fusion.12", hlo_module="jit_step_one"))] * 4
+    ev += [dict(ph="X", pid=5, tid=1, name="copy", dur=9.0, args=dict(hlo_op="copy", hlo_module="jit_squeeze"))]
+    ev += [dict(ph="X", pid=5, tid=1, name="python work", dur=50.0, args={})]
+    with gzip.open(d / "h.trace.json.gz", "wt") as f:
+        json.dump(dict(traceEvents=meta + ev), f)
+    t = scope_table(str(tmp_path), HLO, steps=2, depth=6)
+    assert t["device"] == "cpu" and t["launches_per_step"] == 2.0 and t["kernel_us_per_step"] == 4.0
+    assert t["by_scope"][0]["scope"] == "while/body/step/forward/solve/while"
