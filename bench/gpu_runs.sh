@@ -15,6 +15,7 @@
 #   notriton the Phase I row with XLA's Triton GEMMs off (cuBLAS for every GEMM)               (200)
 #   native   bench/metaworld_step.py: metaworld's env.step vs NativeEnv on 1 and all cores     (60)
 #   mjx      bench/metaworld_step.py: MJX pick-place at 1k / 8k / 32k, solver 50/50 and 10/10, profiled (480; MJX_LIMIT=s)
+#   mjxgraph the mjx part's 10/10 rows with XLA command buffers (CUDA graphs) for while/conditional (480)
 #   mjx3     MJX on 3 tasks at batch 1k / 8k / 64k, solver as shipped                           (480; MJX_LIMIT=s)
 #   mix      MJX over all of ML45 at once (64k envs split over the 45 tasks) (560; MIX_LIMIT, MIX_CAPS=10/10)
 #   parity   bench/metaworld_mjx_parity.py: MJX vs native vs metaworld expert SR, MT50 (500; PARITY_LIMIT, PARITY_CAPS=10/10)
@@ -114,6 +115,12 @@ for part in "$@"; do
       MUJOCO_GL=disable lim "${MJX_LIMIT:-480}" 40 python3 bench/metaworld_step.py --tasks pick-place-v3 --skip metaworld \
         native --batch 1024 8192 32768 --caps 50/50 10/10 --compile-threads 8 --steps 10 --profile /tmp/mjxprof \
         --budget-s $(( ${MJX_LIMIT:-480} - 15 )) --out "$OUT/mjx_step.json" ;;
+    mjxgraph)  # the mjx part's 10/10 rows with XLA command buffers (CUDA graphs) for while loops and conditionals too:
+      # the MJX step is ~26k small kernels (docs/metaworld_mjx.md), so launch cost is the lever to measure
+      MUJOCO_GL=disable XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,WHILE,CONDITIONAL" \
+        lim "${MJX_LIMIT:-480}" 30 python3 bench/metaworld_step.py --tasks pick-place-v3 --skip metaworld native \
+        --batch 1024 8192 32768 --caps 10/10 --compile-threads 4 --steps 10 --profile /tmp/mjxprof_graph \
+        --budget-s $(( ${MJX_LIMIT:-480} - 15 )) --out "$OUT/mjx_step_graph.json" ;;
     mjx3)  # the three tasks at 1k / 8k / 64k, solver as shipped (the session-4 plan; ~5 min of compiles a task)
       MUJOCO_GL=disable lim "${MJX_LIMIT:-480}" 20 python3 bench/metaworld_step.py --tasks $TASKS3 --skip metaworld \
         native --batch 1024 8192 65536 --compile-threads 9 --steps 10 --budget-s $(( ${MJX_LIMIT:-480} - 15 )) \
