@@ -245,8 +245,8 @@ class _PerFrame:
 class DataBatch:
     """What a Renderer reads of a NativeEnv, for MjData that no NativeEnv holds (a render
     worker's copies, envs/metaworld/render_procs.py): the model (`base_model`), the MjData
-    (`datas`, drawn as they are) and a name for error messages. `Renderer(batch)` or
-    `Renderer.from_model(model, datas)` makes a renderer for it, `render(batch)` draws it."""
+    (`datas`, drawn as they are) and a name for error messages. `Renderer(batch)` makes a
+    renderer for it, `render(batch)` draws it."""
 
     def __init__(self, model, datas, name: str = "model"):
         self.base_model, self.datas, self.name = model, list(datas), name
@@ -257,7 +257,7 @@ class DataBatch:
 
 
 class Renderer:
-    """Frames of a NativeEnv's batch (or of a DataBatch, see `from_model`). `tiled` (default):
+    """Frames of a NativeEnv's batch (or of a DataBatch). `tiled` (default):
     one readback per batch (or per pass of at most `max_tiles` tiles, and of a buffer of at most
     `max_buffer` px a side), else mujoco.Renderer frame by frame; the same frames either way.
     `threads`: see the module docstring. Close it on the thread that made it."""
@@ -292,12 +292,6 @@ class Renderer:
             self._r = _PerFrame(self._model, size, camera, effects)
         self._pool = ThreadPoolExecutor(threads) if threads > 1 else None
         self._local = threading.local()
-
-    @classmethod
-    def from_model(cls, model, datas, name: str = "model", **kw) -> "Renderer":
-        """A Renderer for MjData of `model` (sized, tiled, for len(datas) of them), built
-        without a NativeEnv; draw them with `render(DataBatch(model, datas))`."""
-        return cls(DataBatch(model, datas, name), **kw)
 
     def _open(self):
         """A new renderer (GL context and, tiled, its tile buffer) for the calling thread."""

@@ -32,21 +32,16 @@ Shared-memory protocol (multiprocessing.shared_memory; one Pipe per worker for m
   offset; the output block is the frames, uint8 [N, size, size, 3] in env order;
 - render(): the caller writes every env's drawing state into the input block, sends
   ("render", seq, which) to each worker with envs to draw, and waits for ("done", seq, s);
-- a worker copies its envs' rows into its MjData (and, sync="state", its model), draws them
-  and writes each frame into its row of the output block; the caller returns a copy of it.
-What travels (`sync`):
-- "drawn" (default): the positions MuJoCo's scene update reads with the Renderer's options
-  (geom/site/camera xpos and xmat, light position and direction; DRAWN_FIELDS): the worker's
-  MjData are drawn exactly as the env's are, whatever state they are in. ~5 KB an env.
-- "state": qpos, mocap_pos, mocap_quat and the env's body_pos/site_pos model edits (written
-  into the worker's model only where they differ from what it holds), then mj_kinematics +
-  mj_camlight, the cheapest recomputation that gives mj_forward's positions. ~1.2 KB an env.
-  Identical frames whenever an env's positions are those of its qpos, as after every
-  NativeEnv.step (mj_forward ends it), but not right after a reset for 22 of the 50 tasks:
-  15 resets move the goal site after their last mj_forward, 7 end with physics steps
-  (mj_step leaves the positions of the start of its last substep: the arm, some objects).
-  The in-process Renderer draws the data as they are, stale positions included, hence
-  "drawn" by default (over all 50 tasks, at the reset and after steps: identical frames).
+- a worker copies its envs' rows into its MjData, draws them and writes each frame into its
+  row of the output block; the caller returns a copy of it.
+What travels: the positions MuJoCo's scene update reads with the Renderer's options
+(geom/site/camera xpos and xmat, light position and direction; DRAWN_FIELDS, ~5 KB an env),
+so the worker's MjData are drawn exactly as the env's are, whatever state they are in. Not
+the state (qpos, mocap, the model edits) with the positions recomputed in the worker: that
+is ~1.2 KB an env, but right after a reset 22 of the 50 tasks hold positions that are not
+those of their qpos (15 resets move the goal site after their last mj_forward, 7 end with
+physics steps, whose positions are those of the start of the last substep), and the
+in-process Renderer draws the data as they are.
 
 Failures are one RuntimeError in the caller, never a hang: a worker that cannot start (no
 GL: the message names MUJOCO_GL, the stage and the GL libraries found), reports an error,
@@ -78,8 +73,6 @@ from .gl_info import failure
 # or skins), and the state that determines them.
 DRAWN_FIELDS = ("geom_xpos", "geom_xmat", "site_xpos", "site_xmat", "cam_xpos", "cam_xmat",
                 "light_xpos", "light_xdir")
-STATE_FIELDS = ("qpos", "mocap_pos", "mocap_quat", "body_pos", "site_pos")
-_MODEL_FIELDS = ("body_pos", "site_pos")  # model edits, NativeEnv._body_pos / _site_pos
 _GL_STAGES = ("import mujoco", "renderer", "first frames", "render")
 _ENV_LOCK = threading.Lock()
 _OPEN = weakref.WeakSet()  # farms not closed yet: closed at interpreter exit
@@ -128,7 +121,7 @@ def _exit_text(code) -> str:
 # --- the worker -------------------------------------------------------------------------------
 
 def _worker(w: int, jobs: list, in_name: str, out_name: str, n_total: int, size: int, camera: str,
-            effects: bool, tiled: bool, sync: str, conn, env: dict):
+            effects: bool, tiled: bool, conn, env: dict):
     _set_environ(env)  # already inherited; again in case the platform did not pass it
     if "jax" in sys.modules:  # the caller's __main__ imported it: keep it off the accelerator
         try:
@@ -192,23 +185,11 @@ def _worker(w: int, jobs: list, in_name: str, out_name: str, n_total: int, size:
             pass
         say("ready", dict(pid=os.getpid(), gl_renderer=gl_renderer))
 
-        def copy_in(model, datas, rows, js):
-            if sync == "drawn":
-                for j in js:
-                    d = datas[j]
-                    for f in DRAWN_FIELDS:
-                        getattr(d, f)[:] = rows[f][j]
-                return
-            for j in js:  # "state"
+        def copy_in(datas, rows, js):
+            for j in js:
                 d = datas[j]
-                for f in _MODEL_FIELDS:  # this env's model edits, where they differ
-                    if not np.array_equal(getattr(model, f), rows[f][j]):
-                        getattr(model, f)[:] = rows[f][j]
-                d.qpos[:] = rows["qpos"][j]
-                d.mocap_pos[:] = rows["mocap_pos"][j]
-                d.mocap_quat[:] = rows["mocap_quat"][j]
-                mujoco.mj_kinematics(model, d)
-                mujoco.mj_camlight(model, d)
+                for f in DRAWN_FIELDS:
+                    getattr(d, f)[:] = rows[f][j]
 
         while True:
             stage = "waiting"
@@ -230,7 +211,7 @@ def _worker(w: int, jobs: list, in_name: str, out_name: str, n_total: int, size:
                     js = js[(js >= 0) & (js < n)]
                     if not len(js):
                         continue
-                copy_in(model, datas, rows, js.tolist())
+                copy_in(datas, rows, js.tolist())
                 out[g0 + js] = r.render(b, js.tolist())
             say("done", seq, time.perf_counter() - t0)
     except BaseException as e:  # noqa: BLE001 (one clear line to the caller, not a traceback)
@@ -270,7 +251,7 @@ class ProcessRenderFarm:
     worker_seconds (each worker's time in the last render)."""
 
     def __init__(self, envs, procs: int, size: int = 224, camera: str = "corner2", effects: bool = False,
-                 tiled: bool = True, *, sync: str = "drawn", timeout: float = 300.0,
+                 tiled: bool = True, *, timeout: float = 300.0,
                  mujoco_gl: str | None = None):
         self._closed, self._lock, self._seq = True, threading.Lock(), 0
         self._procs, self._conns, self._blocks, self._in, self._out = [], [], [], None, None
@@ -283,9 +264,7 @@ class ProcessRenderFarm:
             raise ValueError("no envs to render")
         if procs < 1:
             raise ValueError(f"procs must be >= 1, got {procs}")
-        if sync not in ("drawn", "state"):
-            raise ValueError(f"sync must be 'drawn' or 'state', got {sync!r}")
-        self.size, self.camera, self.sync, self.timeout = size, camera, sync, timeout
+        self.size, self.camera, self.timeout = size, camera, timeout
         self.names = [e.name for e in envs]
         self.sizes = [e.num_envs for e in envs]
         self._models = [e.base_model for e in envs]
@@ -293,16 +272,14 @@ class ProcessRenderFarm:
             m = e.base_model
             if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
                 raise ValueError(f"{e.name}: the model has no camera {camera!r}")
-            if m.ntendon or m.nskin or m.nflex:  # drawn from fields neither sync sends
+            if m.ntendon or m.nskin or m.nflex:  # drawn from fields the farm does not send
                 raise ValueError(f"{e.name}: models with tendons, skins or flexes are not supported")
-        fields = DRAWN_FIELDS if sync == "drawn" else STATE_FIELDS
         # the input block's layout: per task and field [num_envs, ...] float64
         layouts, off = [], 0
         for e in envs:
             lay = {}
-            for f in fields:
-                src = e.base_model if f in _MODEL_FIELDS else e.datas[0]
-                shape = tuple(getattr(src, f).shape)
+            for f in DRAWN_FIELDS:
+                shape = tuple(getattr(e.datas[0], f).shape)
                 lay[f] = (off, shape)
                 off += 8 * e.num_envs * int(np.prod(shape))
             layouts.append(lay)
@@ -347,7 +324,7 @@ class ProcessRenderFarm:
                 mine, theirs = ctx.Pipe()
                 p = ctx.Process(target=_worker, name=f"render-worker-{w}", daemon=True,
                                 args=(w, jobs, self._blocks[0].name, self._blocks[1].name, total, size, camera,
-                                      effects, tiled, sync, theirs, env))
+                                      effects, tiled, theirs, env))
                 with _environ(env):
                     p.start()
                 theirs.close()
@@ -431,12 +408,7 @@ class ProcessRenderFarm:
                     return np.zeros((0, self.size, self.size, 3), np.uint8)
             for e, rows in zip(envs, self._in):
                 for f, view in rows.items():
-                    if f == "body_pos":
-                        view[:] = e._body_pos
-                    elif f == "site_pos":
-                        view[:] = e._site_pos
-                    else:
-                        np.stack([getattr(d, f) for d in e.datas], out=view)
+                    np.stack([getattr(d, f) for d in e.datas], out=view)
             self._seq += 1
             todo = []
             for w, (a, b) in enumerate(self.shares):

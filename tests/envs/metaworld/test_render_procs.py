@@ -44,17 +44,16 @@ def _reference(envs):
     return np.concatenate(frames)
 
 
-@pytest.mark.parametrize("procs,sync", [(2, "drawn"), (1, "drawn"), (2, "state")])
-def test_farm_frames_equal_the_in_process_renderer(procs, sync):
+@pytest.mark.parametrize("procs", [2, 1])
+def test_farm_frames_equal_the_in_process_renderer(procs):
     rng = np.random.default_rng(procs)
     pairs = _envs()
     envs = [e for e, _ in pairs]
-    with ProcessRenderFarm(envs, procs, sync=sync) as farm:
+    with ProcessRenderFarm(envs, procs) as farm:
         assert farm.shares == ([(0, 2), (2, 4)] if procs == 2 else [(0, 4)])
-        if sync == "drawn":  # right after the reset too: stale positions travel as they are
-            np.testing.assert_array_equal(farm.render(envs), _reference(envs))
-        # "state" recomputes positions from qpos: equal once a step's mj_forward has run
-        # (pick-place's reset moves the goal site after its last mj_forward)
+        # right after the reset too: stale positions (pick-place's reset moves the goal site
+        # after its last mj_forward) travel as they are
+        np.testing.assert_array_equal(farm.render(envs), _reference(envs))
         _step(pairs, rng)
         first = farm.render(envs)
         ref = _reference(envs)
