@@ -19,6 +19,10 @@
 #   mjx3     MJX on 3 tasks at batch 1k / 8k / 64k, solver as shipped                           (480; MJX_LIMIT=s)
 #   mix      MJX over all of ML45 at once (64k envs split over the 45 tasks) (560; MIX_LIMIT, MIX_CAPS=10/10)
 #   parity   bench/metaworld_mjx_parity.py: MJX vs native vs metaworld expert SR, MT50 (500; PARITY_LIMIT, PARITY_CAPS=10/10)
+#   warp     MJX's Warp route (needs .warp/, carried a part per call): WarpEnv steps/s at 1k / 8k / 64k on 3 tasks,
+#            then physics + batch ray-cast rendering (bench/metaworld_warp_render.py)      (390; WARP_STEP_LIMIT, WARP_RENDER_LIMIT)
+#   warpmix  WarpEnv over all of ML45 at once (64k envs split over the 45 tasks)              (300; MIX_LIMIT, MIX_N)
+#   warpparity  WarpEnv vs native vs metaworld expert SR, MT50 x 10                            (500; PARITY_LIMIT)
 #   render   bench/metaworld_render.py over 1 / 8 / 16 processes (tiled and per-frame), then 8 threads in 1 / 2 (300)
 #   collect  bench/metaworld_collect.py: envs.metaworld.collect, 3 tasks x 64 episodes, image and state (150)
 #   eval     an untrained paper-size image checkpoint, eval.metaworld over ML45 x 10 seeds      (500; EVAL_LIMIT=s)
@@ -47,6 +51,30 @@ if [ -d .whl ] && [ ! -d /tmp/site/mujoco ]; then  # (installed once per machine
     >> "$LOG" 2>&1 || { tail -20 "$LOG"; exit 1; }
 fi
 [ -d /tmp/site/mujoco ] && export PYTHONPATH=/tmp/site${PYTHONPATH:+:$PYTHONPATH}
+# MJX's Warp route (mujoco + mujoco-mjx 3.17, warp-lang 1.18 without its CPU compiler, in one
+# xz'd tar of 116 MB, too big for one call's carry): each call may carry one part, .warp/partNN;
+# parts wait in /tmp/warp_parts (a warm machine keeps /tmp) until all are there, then the
+# bundle is checked against .warp/sha256 and unpacked into /tmp/site317, which the warp parts
+# put first on PYTHONPATH (metaworld and the rest still come from /tmp/site)
+WARP_SHA=f37add4d8e7d35e09d325e06ca2481e02007af599207df26cc10187ea41c747f
+if [ -d .warp ] && [ ! -d /tmp/site317/warp ]; then
+  mkdir -p /tmp/warp_parts && cp -n .warp/part* /tmp/warp_parts/ 2>/dev/null
+  ls -la /tmp/warp_parts >> "$LOG" 2>&1
+  if [ "$(ls /tmp/warp_parts | wc -l)" -ge 2 ]; then
+    if [ "$(cat /tmp/warp_parts/part* | sha256sum | cut -d' ' -f1)" = "$WARP_SHA" ]; then
+      mkdir -p /tmp/w317 /tmp/site317 && cat /tmp/warp_parts/part* | xz -d | tar -x -C /tmp/w317 \
+        && python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site317 \
+          /tmp/w317/*.whl >> "$LOG" 2>&1 && cp -r /tmp/w317/warp /tmp/w317/warp_lang-*.dist-info /tmp/site317/ \
+        && echo "warp route installed in /tmp/site317" | tee -a "$LOG"
+    else
+      echo "warp bundle: parts in /tmp/warp_parts do not match WARP_SHA" | tee -a "$LOG"
+    fi
+  else
+    echo "warp bundle: $(ls /tmp/warp_parts | wc -l) of 2 parts on this machine" | tee -a "$LOG"
+  fi
+fi
+# (JAX keeps 60% of the card, not 75%: MuJoCo Warp allocates its scratch and render buffers itself)
+w317() { export PYTHONPATH=/tmp/site317:/tmp/site WARP_CACHE_PATH=/tmp/warp_cache XLA_PYTHON_CLIENT_MEM_FRACTION=0.6; }
 quiet() { grep -v "Warning\|c_arg = \|^  warnings.warn"; }
 # lim SECONDS TAIL CMD...: CMD under `timeout SECONDS`, its whole output appended to $LOG, its
 # last TAIL lines (warnings filtered) on the console, then its exit code; PART_RC keeps the last
@@ -133,6 +161,23 @@ for part in "$@"; do
       MUJOCO_GL=disable lim "${PARITY_LIMIT:-500}" 60 python3 bench/metaworld_mjx_parity.py --tasks MT50 --seeds 10 \
         --compile-threads 16 ${PARITY_CAPS:+--caps $PARITY_CAPS} --budget-s $(( ${PARITY_LIMIT:-500} - 20 )) \
         --out "$OUT/mjx_parity.json" ;;
+    warp)  # MJX's Warp route: WarpEnv steps/s (3 tasks at 1k / 8k / 64k; the first row also compiles MuJoCo
+      # Warp's CUDA kernels, cached in WARP_CACHE_PATH), then physics + batch ray-cast rendering at 224x224
+      w317; gl
+      lim "${WARP_STEP_LIMIT:-240}" 30 python3 bench/metaworld_step.py --impl warp --tasks $TASKS3 --skip metaworld \
+        native --batch 1024 8192 65536 --compile-threads 1 --steps 20 --budget-s $(( ${WARP_STEP_LIMIT:-240} - 30 )) \
+        --out "$OUT/warp_step.json"
+      lim "${WARP_RENDER_LIMIT:-150}" 12 python3 bench/metaworld_warp_render.py --tasks pick-place-v3 --batch 256 1024 4096 \
+        --steps 20 --budget-s $(( ${WARP_RENDER_LIMIT:-150} - 40 )) --png-dir "$OUT/png" --out "$OUT/warp_render.json" ;;
+    warpmix)  # MuJoCo Warp over all of ML45 at once: 64k envs split over the 45 tasks, each stepped in turn
+      w317
+      lim "${MIX_LIMIT:-300}" 30 python3 bench/metaworld_step.py --impl warp --tasks ML45 --skip metaworld native \
+        --batch --mix ${MIX_N:-65536} --compile-threads 8 --steps 10 --budget-s $(( ${MIX_LIMIT:-300} - 20 )) \
+        --out "$OUT/warp_mix.json" ;;
+    warpparity)  # MuJoCo Warp vs native vs metaworld: expert success on all 50 tasks x 10 seeds
+      w317
+      lim "${PARITY_LIMIT:-500}" 60 python3 bench/metaworld_mjx_parity.py --impl warp --tasks MT50 --seeds 10 \
+        --compile-threads 8 --budget-s $(( ${PARITY_LIMIT:-500} - 20 )) --out "$OUT/warp_parity.json" ;;
     render)  # spawned workers, their JAX on the CPU; a renderer that fails names MUJOCO_GL and the EGL setup
       gl; lim 240 16 python3 bench/metaworld_render.py --procs 1 8 16 --threads 1 --batch 16 --steps 60 \
         --tiled on off --farm-procs 8 16 --farm-batch 256 --out "$OUT/render.json"

@@ -69,6 +69,8 @@ def main(argv=None):
                     help="MJX env steps per compiled chunk; the episodes stop at the first chunk after which every "
                          "one has succeeded (success is 'ever within --steps', so stopping early changes no outcome)")
     ap.add_argument("--caps", default=None, metavar="I/L", help="MJX solver caps, e.g. 10/10 (default: as shipped)")
+    ap.add_argument("--impl", default="jax", choices=["jax", "warp"],
+                    help="MJX route: 'jax' (MjxEnv, adapted models) or 'warp' (WarpEnv, MuJoCo Warp, shipped models)")
     ap.add_argument("--no-native", action="store_true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -82,7 +84,7 @@ def main(argv=None):
     rows, compile_s, not_compiled = [], {}, {}
 
     def summary(complete=False):
-        out = dict(rows=rows, complete=complete, compile_s=compile_s, not_compiled=not_compiled,
+        out = dict(impl=args.impl, rows=rows, complete=complete, compile_s=compile_s, not_compiled=not_compiled,
                    total_s=time.perf_counter() - t_start, device=jax.devices()[0].device_kind,
                    rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                    mean_mjx_sr=float(np.mean([r["mjx_sr"] for r in rows])) if rows else None)
@@ -96,10 +98,15 @@ def main(argv=None):
         if args.budget_s and time.perf_counter() - t_start > args.budget_s:
             return name, None, None, f"over --budget-s {args.budget_s:.0f}: not compiled", None
         t = time.perf_counter()
-        env = MjxEnv(name, len(seeds), stop_on_success=False, options=options)
+        if args.impl == "warp":
+            from envs.metaworld.warp_backend import WarpEnv
+
+            env = WarpEnv(name, len(seeds), stop_on_success=False)
+        else:
+            env = MjxEnv(name, len(seeds), stop_on_success=False, options=options)
         rvs = jnp.asarray(eval_variations(name, seeds), jnp.float32)
-        reset = compile_fast(jax.jit(jax.vmap(env.reset_one)).lower(rvs))  # runs once: fast XLA options
-        state = jax.eval_shape(jax.vmap(env.reset_one), rvs)
+        reset = compile_fast(jax.jit(env.batch_reset).lower(rvs))  # runs once: fast XLA options
+        state = jax.eval_shape(env.batch_reset, rvs)
         chunk = jax.jit(expert_chunk_fn(env, min(args.chunk, args.steps))).lower(state).compile()
         return name, env, rvs, (reset, chunk), time.perf_counter() - t
 
@@ -111,8 +118,15 @@ def main(argv=None):
 
     compiled = {}
     write_json(args.out, summary())
+    first = []
+    if args.impl == "warp" and names:  # the first Warp build alone: Warp's runtime and its FFI targets
+        first = [names[0]]             # are set up on first use, which is not thread-safe
     with ThreadPoolExecutor(max(1, args.compile_threads)) as pool:
-        for fut in as_completed([pool.submit(build_or_error, n) for n in names]):  # as they finish
+        futures = [pool.submit(build_or_error, n) for n in first]
+        for f in futures:
+            f.result()
+        futures += [pool.submit(build_or_error, n) for n in names if n not in first]
+        for fut in as_completed(futures):  # as they finish
             name, env, rvs, fn, dt = fut.result()
             if env is None:
                 not_compiled[name] = fn

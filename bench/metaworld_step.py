@@ -125,15 +125,23 @@ class MjxRow:
     """One MJX row: a task's env at a batch size, its step compiled ahead of time (so many
     rows compile in parallel threads: XLA releases the GIL), then timed on its own."""
 
-    def __init__(self, name: str, batch: int, options, reset_chunk: int = 1024):
-        from envs.metaworld.mjx_backend import MjxEnv
-
+    def __init__(self, name: str, batch: int, options, reset_chunk: int = 1024, impl: str = "jax"):
         t = time.perf_counter()
-        self.env = MjxEnv(name, batch, stop_on_success=False, max_steps=10**9, options=options)
+        if impl == "warp":  # MuJoCo Warp on the shipped model; the whole batch resets at once (the
+            # contact pool is sized for num_envs worlds)
+            from envs.metaworld.warp_backend import WarpEnv
+
+            self.env = WarpEnv(name, batch, stop_on_success=False, max_steps=10**9)
+            reset_chunk = batch
+        else:
+            from envs.metaworld.mjx_backend import MjxEnv
+
+            self.env = MjxEnv(name, batch, stop_on_success=False, max_steps=10**9, options=options)
+        self.impl = impl
         self.build_s = time.perf_counter() - t
         self.name, self.batch, self.chunk = name, batch, min(batch, reset_chunk)
-        self.reset = jax.jit(jax.vmap(self.env.reset_one))
-        self.step = jax.jit(jax.vmap(self.env.step_one), donate_argnums=0)  # buffers reused
+        self.reset = jax.jit(self.env.batch_reset)
+        self.step = jax.jit(self.env.batch_step, donate_argnums=0)  # buffers reused
 
     # compiled resets by (task, chunk, options): a task's rows at every batch reset in chunks of
     # the same size with the same model constants, so they share one reset program
@@ -143,7 +151,7 @@ class MjxRow:
     def compile(self):
         """AOT-compile reset (one chunk; shared by the task's rows) and step (the whole batch)."""
         t = time.perf_counter()
-        key = (self.name, self.chunk, self.env.options)
+        key = (self.name, self.chunk, self.env.options, self.impl)
         with MjxRow._resets_lock:
             pending = MjxRow._resets.get(key)
             if pending is None:  # this row compiles it; a row of the same task waits for it
@@ -163,7 +171,7 @@ class MjxRow:
         self.reset_c = pending.result()
         self.reset_compile_s = time.perf_counter() - t if mine else 0.0
         t_step = time.perf_counter()
-        state = jax.eval_shape(jax.vmap(self.env.reset_one), jax.ShapeDtypeStruct(
+        state = jax.eval_shape(self.env.batch_reset, jax.ShapeDtypeStruct(
             (self.batch, len(self.env.task.reset_low)), jax.numpy.float32))
         act = jax.ShapeDtypeStruct((self.batch, 4), jax.numpy.float32)
         self.step_c = self.step.lower(state, act).compile()
@@ -192,20 +200,26 @@ class MjxRow:
                     state = self.step_c(state, acts[k])
                 jax.block_until_ready(state.obs)
             profile = scope_table(trace, self.step_c.as_text(), steps=2)
-        row = dict(backend="mjx", task=self.name, batch=self.batch, threads=None, steps=steps,
-                   iterations=self.env.options.iterations, ls_iterations=self.env.options.ls_iterations,
+        opts = self.env.options
+        row = dict(backend="mjx", impl=self.impl, task=self.name, batch=self.batch, threads=None, steps=steps,
+                   iterations=opts.iterations if opts else None, ls_iterations=opts.ls_iterations if opts else None,
                    steps_per_s=self.batch * steps / dt, step_ms=1e3 * dt / steps, seconds=dt,
                    compile_s=self.compile_s, reset_compile_s=self.reset_compile_s,
                    step_compile_s=self.step_compile_s, build_s=self.build_s,
-                   contacts=int(self.env._data0.contact.dist.shape[0]),
+                   contacts=(self.env.naconmax // self.batch if self.impl == "warp"
+                             else int(self.env._data0.contact.dist.shape[0])),
                    rss_mb=rss_mb(), device_peak_bytes=device_peak())
+        if self.impl == "warp":  # how full the shared contact pool and the constraint rows got
+            from envs.metaworld.warp_backend import overflow
+
+            row["warp_fill"] = overflow(state)
         if profile is not None:
             row["profile"] = profile
         del state, acts
         return row
 
 
-def compile_wave(specs, options, threads: int, may_start, started, finished):
+def compile_wave(specs, options, threads: int, may_start, started, finished, impl: str = "jax"):
     """Build and compile the (task, batch, mix) rows of one wave, `threads` at a time, in order,
     yielding (spec, result) as each compile finishes, so a row is timed as soon as it is ready
     instead of waiting for the wave's slowest compile (session 5: one task's compile took over
@@ -222,7 +236,7 @@ def compile_wave(specs, options, threads: int, may_start, started, finished):
         t = time.perf_counter()
         try:
             caps = dict(iterations=spec[3][0], ls_iterations=spec[3][1]) if spec[3] else {}
-            r = MjxRow(spec[0], spec[1], dataclasses.replace(options, **caps)).compile()
+            r = MjxRow(spec[0], spec[1], dataclasses.replace(options, **caps), impl=impl).compile()
         except Exception as e:  # noqa: BLE001 (report, go on)
             r = ("error", f"{type(e).__name__}: {str(e)[:2000]}")
         finished(spec, r, time.perf_counter() - t)
@@ -259,6 +273,9 @@ def main(argv=None):
                    help="MJX rows compiled in parallel (default: all cores)")
     p.add_argument("--compile-all-first", action="store_true",
                    help="MJX: compile every row before timing any (one wave) instead of wave by batch size")
+    p.add_argument("--impl", default="jax", choices=["jax", "warp"],
+                   help="MJX rows: 'jax' (MjxEnv, adapted models) or 'warp' (WarpEnv: MuJoCo Warp, shipped models; "
+                        "needs mujoco-mjx[warp] >= 3.17, compiles its kernels itself: use --compile-threads 1)")
     p.add_argument("--solver", default=None, choices=["newton", "cg"], help="MJX solver (model: newton)")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="MJX: after timing a row, trace 2 steps with jax.profiler into DIR and record the kernel "
@@ -341,6 +358,9 @@ def main(argv=None):
         extra = ""
         if r["backend"] == "mjx":
             extra = f" compile {r['compile_s']:.0f}s step {r['step_ms']:.1f}ms contacts {r['contacts']}"
+            if "warp_fill" in r:
+                extra += (f" (warp: {r['warp_fill']['nacon']} of {r['warp_fill']['naconmax']} contact slots, "
+                          f"nefc max {r['warp_fill']['nefc_max']} of {r['warp_fill']['njmax']})")
             prof = r.get("profile") or {}
             if "by_scope" in prof:
                 extra += (f"\n    profile: {prof['launches_per_step']:.0f} kernel launches, "
@@ -350,7 +370,8 @@ def main(argv=None):
             elif prof:
                 extra += f"\n    profile: {prof.get('error')}"
         caps = f" {r['iterations']}/{r['ls_iterations']}" if r.get("iterations") else ""
-        print(f"{r['task'] + caps:26s} {r['backend']:9s} batch {r['batch']:6d} threads {str(r['threads']):4s} "
+        backend = r["backend"] + ("-warp" if r.get("impl") == "warp" else "")
+        print(f"{r['task'] + caps:26s} {backend:9s} batch {r['batch']:6d} threads {str(r['threads']):4s} "
               f"{r['steps_per_s']:12.1f} steps/s  rss {r['rss_mb']:.0f}MB  device peak "
               f"{'-' if peak is None else f'{peak / 2**30:.2f}GiB'}{extra}", flush=True)
 
@@ -375,7 +396,12 @@ def main(argv=None):
         mix_rows = []
         for wave in waves:
             t, n_ok = time.perf_counter(), 0
-            for spec, r in compile_wave(wave, options, args.compile_threads, may_start, started, finished):
+            results = compile_wave(wave, options, args.compile_threads, may_start,
+                                   started, finished, impl=args.impl)
+            if args.impl == "warp":  # MuJoCo Warp captures CUDA graphs: another thread's device work (a
+                # model upload, a compile) during a capture invalidates it, so build all, then time
+                results = list(results)
+            for spec, r in results:
                 what = f"{label(spec)} mjx batch {spec[1]}"
                 if isinstance(r, tuple):
                     if r[0] == "skipped":
@@ -414,7 +440,7 @@ def main(argv=None):
         if mix_rows:  # every task stepped once per env step of the set: total steps / total time
             steps = sum(r["batch"] * r["steps"] for r in mix_rows)
             secs = sum(r["seconds"] for r in mix_rows)
-            agg = dict(backend="mjx", task=f"mix of {len(mix_rows)} tasks", batch=sum(r["batch"] for r in mix_rows),
+            agg = dict(backend="mjx", impl=args.impl, task=f"mix of {len(mix_rows)} tasks", batch=sum(r["batch"] for r in mix_rows),
                        threads=None, steps=mix_rows[0]["steps"], steps_per_s=steps / secs, tasks=len(mix_rows),
                        missing=[n for n in names if n not in {r["task"] for r in mix_rows}],
                        rss_mb=rss_mb(), device_peak_bytes=device_peak(), step_ms=1e3 * secs / mix_rows[0]["steps"],

@@ -187,8 +187,8 @@ class MjxEnv:
         self.goal_observable, self.stop_on_success, self.max_steps = goal_observable, stop_on_success, max_steps
         low, high = self.task.mocap_bounds
         self._low, self._high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
-        self.reset_batch = jax.jit(jax.vmap(self.reset_one))
-        self.step_batch = jax.jit(jax.vmap(self.step_one))
+        self.reset_batch = jax.jit(self.batch_reset)
+        self.step_batch = jax.jit(self.batch_step)
 
     def _sim(self, data, body_pos, site_pos) -> MjxSim:
         return MjxSim(model=self.mx, data=data, body_pos=body_pos, site_pos=site_pos, index=self.task.index)
@@ -217,6 +217,13 @@ class MjxEnv:
         new = MjxState.wrap(new, sim)
         # a done env is not stepped: its physics stays too (transition kept the rest)
         return jax.tree.map(lambda old, nw: jnp.where(state.done, old, nw), state, new)
+
+    # the batch functions (pure; jitted by reset / step; the expert rollouts scan them)
+    def batch_reset(self, rand_vecs) -> MjxState:
+        return jax.vmap(self.reset_one)(rand_vecs)
+
+    def batch_step(self, state: MjxState, actions) -> MjxState:
+        return jax.vmap(self.step_one)(state, actions)
 
     # --- the env API ---------------------------------------------------------------------
     def reset(self, rand_vecs) -> MjxState:
@@ -247,7 +254,7 @@ def expert_chunk_fn(env: MjxEnv, steps: int):
     def run(state):
         def body(s, _):
             a = jnp.clip(expert(s.obs), -1.0, 1.0)
-            s = jax.vmap(env.step_one)(s, a)
+            s = env.batch_step(s, a)
             return s, (s.obs, s.reward, s.success, s.done)
 
         final, (obs, reward, success, done) = jax.lax.scan(body, state, None, length=steps)
@@ -263,6 +270,6 @@ def expert_rollout_fn(env: MjxEnv, steps: int = MAX_PATH_LENGTH):
     chunk = expert_chunk_fn(env, steps)
 
     def run(rand_vecs):
-        return chunk(jax.vmap(env.reset_one)(rand_vecs))
+        return chunk(env.batch_reset(rand_vecs))
 
     return run

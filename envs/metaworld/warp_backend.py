@@ -1,0 +1,198 @@
+"""The Warp route for MJX: a batch of one task's envs stepped by MuJoCo Warp
+(`mjx.put_model(..., impl='warp')`) on the *unchanged* Meta-World model, behind MjxEnv's API.
+
+    env = WarpEnv("pick-place-v3", num_envs=65536)
+    state = env.reset(rand_vecs)                 # float [65536, R] task variations
+    state = env.step(state, actions)             # float [65536, 4]
+
+Why a second MJX route: MJX's JAX implementation cannot collide the shipped models
+(cylinder-box, cylinder-mesh and margin box-mesh pairs), so mjx_backend steps adapted
+models (mjx_model.py); MuJoCo Warp collides all 50 as shipped and runs each solver stage as
+one CUDA kernel over every world instead of XLA's chain of small kernels.
+
+What it needs (docs/metaworld_mjx.md, "The Warp route"): mujoco and mujoco-mjx >= 3.17 and
+warp-lang (the `warp` extra of mujoco-mjx), which the pinned `metaworld` 3.1.1
+(mujoco==3.3.0) does not allow in one resolver run. It is therefore an optional install; on
+mujoco 3.3.0 constructing a WarpEnv raises an error that says so. `sim.load_model` already
+writes Meta-World's 11 weld values into the first 11 of mujoco 3.17's 12, so the models load
+unchanged.
+
+Differences from mjx_backend, all from how MuJoCo Warp lays out a batch:
+  * Contacts of all worlds share one pool of `naconmax` slots (`contacts_per_env` x
+    num_envs), tagged with their world; constraint rows stay per world (`njmax` each). A
+    world's pad-contact forces (Meta-World's `touching_object`) are therefore summed over
+    the whole batch after the vmapped physics (`touch_forces_warp`), not inside it.
+  * A done env's state (obs, reward, success) is frozen exactly as in MjxEnv, and so are
+    its per-world physics fields (`Data.where`); the shared contact pool is simply the one
+    the last step computed.
+  * Overflowing `naconmax` or `njmax` drops contacts: `overflow(state)` reports it, and the
+    benchmarks record it with every row.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from . import tasks as task_lib
+from .env import initial_state, transition
+from .mjx_backend import MjxEnv, MjxSim, MjxState
+from .sim import FRAME_SKIP, MOCAP_QUAT, Index, Phys, View, load_model
+from .task import ACTION_SCALE, MAX_PATH_LENGTH
+
+# Per-env contact budget: the shipped models make 4 (reach, idle) to ~30 (a grasp against
+# the table with the arm's meshes near fixtures) active contacts; 64 leaves headroom, and
+# overflow is reported, not silent.
+CONTACTS_PER_ENV = 64
+# Constraint rows per world: 2 mocap welds (12 rows) + elliptic contacts (3 rows each for
+# condim 3, more for condim 4/6) + joint limits. 256 overflowed on window-open/close (the
+# H200 run: 247 and 261 rows in a world), so 512.
+NJMAX = 512
+
+
+def warp_available() -> str | None:
+    """None when MJX's Warp route can run here, else the reason it cannot."""
+    major_minor = tuple(int(x) for x in mujoco.__version__.split(".")[:2])
+    if major_minor < (3, 17):
+        return (f"the Warp route needs mujoco and mujoco-mjx >= 3.17 with warp-lang "
+                f"(pip install 'mujoco-mjx[warp]>=3.17'); this is mujoco {mujoco.__version__}")
+    try:
+        import mujoco.mjx.warp as mjxw
+    except ImportError as e:  # pragma: no cover (3.17 ships the module)
+        return f"mujoco.mjx.warp is missing ({e})"
+    if not mjxw.WARP_INSTALLED:
+        return "warp-lang is not importable (pip install warp-lang, the `warp` extra of mujoco-mjx)"
+    return None
+
+
+def phys_warp(d, index: Index, touch) -> Phys:
+    """Phys of one world's Data (inside vmap), with its touch forces given."""
+    nb, ns, ng = d.xpos.shape[0], d.site_xpos.shape[0], d.geom_xpos.shape[0]
+    return Phys(qpos=d.qpos, qvel=d.qvel, xpos=d.xpos, xquat=d.xquat, xmat=d.xmat.reshape(nb, 9),
+                site_xpos=d.site_xpos, site_xmat=d.site_xmat.reshape(ns, 9), geom_xpos=d.geom_xpos,
+                geom_xmat=d.geom_xmat.reshape(ng, 9), mocap_pos=d.mocap_pos, touch=touch)
+
+
+def touch_forces_warp(data, index: Index, num_envs: int):
+    """[num_envs, 2, T] summed normal force of each world's pad-geom contacts with the
+    task's touch geoms (sim.touch_forces_native), from a batched warp Data: contact slot c
+    (of the shared pool, valid below nacon) belongs to world contact__worldid[c]; its normal
+    row is efc_address[c, 0] of that world's constraint rows."""
+    T = len(index.touch_geoms)
+    if T == 0:
+        return jnp.zeros((num_envs, 2, 0), jnp.float32)
+    impl = data._impl
+    geom = impl.contact__geom                                                   # [C, 2]
+    world = impl.contact__worldid                                               # [C]
+    row = impl.contact__efc_address[:, 0]                                       # [C]
+    C = geom.shape[0]
+    valid = (jnp.arange(C) < impl.nacon.reshape(-1)[0]) & (row >= 0)
+    force = impl.efc__force[jnp.clip(world, 0, num_envs - 1), jnp.clip(row, 0, None)]
+    force = jnp.where(valid, force, 0.0)
+    pads = jnp.array([index.geom["leftpad_geom"], index.geom["rightpad_geom"]])
+    geoms = jnp.array([index.geom[g] for g in index.touch_geoms])
+    g1, g2 = geom[:, 0], geom[:, 1]
+    has_pad = (g1[None] == pads[:, None]) | (g2[None] == pads[:, None])          # [2, C]
+    has_geom = (g1[None] == geoms[:, None]) | (g2[None] == geoms[:, None])       # [T, C]
+    per_contact = jnp.where(has_pad[:, None, :] & has_geom[None, :, :], force[None, None, :], 0.0)
+    out = jnp.zeros((num_envs, 2, T), jnp.float32)
+    return out.at[jnp.clip(world, 0, num_envs - 1)].add(jnp.moveaxis(per_contact, -1, 0))
+
+
+@struct.dataclass
+class WarpSim(MjxSim):
+    """MjxSim on a warp Data: the same functional ops; its view has no touch forces (a
+    task's reset reads positions only; step rewards get them from touch_forces_warp)."""
+
+    def view(self) -> View:
+        touch = jnp.zeros((2, len(self.index.touch_geoms)), jnp.float32)
+        return View(phys_warp(self.data, self.index, touch), self.index, jnp)
+
+
+class WarpEnv(MjxEnv):
+    """MjxEnv's API on MuJoCo Warp with the task's shipped model (see the module doc)."""
+
+    backend = "warp"
+
+    def __init__(self, task_name: str, num_envs: int, *, goal_observable: bool = True,
+                 stop_on_success: bool = True, max_steps: int = MAX_PATH_LENGTH,
+                 contacts_per_env: int = CONTACTS_PER_ENV, njmax: int = NJMAX):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        why = warp_available()
+        if why:
+            raise RuntimeError(f"WarpEnv: {why}")
+        self.task = task_lib.make(task_name)
+        self.name = self.task.name
+        self.options = None
+        self.model = load_model(self.task.xml_path)
+        self.task.index = Index.from_model(self.model, self.task.touch_geoms)
+        self.mx = mjx.put_model(self.model, impl="warp")
+        self.naconmax, self.njmax = int(contacts_per_env) * num_envs, int(njmax)
+        d0 = mjx.make_data(self.model, impl="warp", naconmax=self.naconmax, njmax=self.njmax)
+        mocap_body = np.nonzero(self.model.body_mocapid >= 0)[0]
+        order = self.model.body_mocapid[mocap_body]
+        mpos, mquat = np.zeros((self.model.nmocap, 3)), np.zeros((self.model.nmocap, 4))
+        mpos[order], mquat[order] = self.model.body_pos[mocap_body], self.model.body_quat[mocap_body]
+        self._data0 = d0.replace(mocap_pos=jnp.asarray(mpos, d0.mocap_pos.dtype),
+                                 mocap_quat=jnp.asarray(mquat, d0.mocap_quat.dtype))
+        self.num_envs = num_envs
+        self.goal_observable, self.stop_on_success, self.max_steps = goal_observable, stop_on_success, max_steps
+        low, high = self.task.mocap_bounds
+        self._low, self._high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
+        self.reset_batch = jax.jit(self.batch_reset)
+        self.step_batch = jax.jit(self.batch_step)
+
+    def _sim(self, data, body_pos, site_pos) -> WarpSim:
+        return WarpSim(model=self.mx, data=data, body_pos=body_pos, site_pos=site_pos, index=self.task.index)
+
+    # --- the pure functions (batched: the touch forces need the whole batch) ----------------
+    def reset_one(self, rand_vec) -> MjxState:
+        sim = self._sim(self._data0, self.mx.body_pos, self.mx.site_pos)
+        sim, consts = self.task.reset(sim, jnp.asarray(rand_vec, jnp.float32))
+        st = initial_state(self.task, sim.view().p, consts, goal_observable=self.goal_observable)
+        return MjxState.wrap(st, sim)
+
+    def _physics_one(self, state: MjxState, action) -> MjxState:
+        a = jnp.asarray(action, jnp.float32)
+        sim = self._sim(state.data, state.body_pos, state.site_pos)
+        delta = jnp.clip(a[:3], -1, 1) * ACTION_SCALE
+        pos = sim.data.mocap_pos + delta[None]
+        pos = pos.at[0].set(jnp.clip(pos[0], self._low, self._high))
+        sim = sim.set_mocap(pos[0], MOCAP_QUAT)
+        sim = sim.simulate(jnp.stack([a[3], -a[3]]), FRAME_SKIP).forward()
+        # a done env's per-world physics stays (Data.where keeps the shared contact pool)
+        return state.replace(data=sim.data.where(state.done, state.data))
+
+    def _transition_one(self, old: MjxState, stepped: MjxState, touch, action) -> MjxState:
+        phys = phys_warp(stepped.data, self.task.index, touch)
+        new = transition(self.task, phys, old.base(), jnp.asarray(action, jnp.float32),
+                         goal_observable=self.goal_observable, stop_on_success=self.stop_on_success,
+                         max_steps=self.max_steps)
+        return MjxState(**{f: getattr(new, f) for f in new.__dataclass_fields__}, data=stepped.data,
+                        body_pos=old.body_pos, site_pos=old.site_pos)
+
+    def batch_step(self, state: MjxState, actions) -> MjxState:
+        stepped = jax.vmap(self._physics_one)(state, actions)
+        touch = touch_forces_warp(stepped.data, self.task.index, self.num_envs)
+        return jax.vmap(self._transition_one)(state, stepped, touch, actions)
+
+    def step_one(self, state, action):
+        raise NotImplementedError("WarpEnv steps whole batches (batch_step): a world's touch "
+                                  "forces are read from the batch's shared contact pool")
+
+
+def overflow(state: MjxState) -> dict:
+    """How full the batch's contact pool and constraint rows are (a batched warp state):
+    contacts in use / naconmax, and the largest per-world nefc / njmax; over 1.0 drops some."""
+    impl = state.data._impl
+    nacon = int(np.asarray(impl.nacon).reshape(-1)[0])
+    naconmax = int(impl.contact__geom.shape[0])
+    nefc = int(np.asarray(impl.nefc).max())
+    njmax = int(impl.efc__force.shape[-1])
+    return dict(nacon=nacon, naconmax=naconmax, contact_fill=nacon / max(naconmax, 1),
+                nefc_max=nefc, njmax=njmax, efc_fill=nefc / max(njmax, 1))
