@@ -16,7 +16,7 @@ $(BIN)/.installed: pyproject.toml
 	$(BIN)/pip install -q --no-deps $(NODEPS)
 	touch $@
 
-.PHONY: setup demo test
+.PHONY: setup demo test test-warp
 setup: $(BIN)/.installed
 
 demo: setup
@@ -24,3 +24,17 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -n 2 -q
+
+# MJX's Warp route needs mujoco 3.17 + warp-lang beside metaworld 3.1.1 (which pins mujoco 3.3.0):
+# its own environment, .venv-warp (requirements-warp.txt), and its tests run there; with
+# DM_JAX_REQUIRE_WARP=1 a missing route fails them instead of skipping.
+WARP_BIN := .venv-warp/bin
+$(WARP_BIN)/.installed: requirements-warp.txt
+	$(PY) -m venv .venv-warp
+	$(WARP_BIN)/pip install -q --upgrade pip
+	$(WARP_BIN)/pip install -q -r requirements-warp.txt
+	$(WARP_BIN)/pip install -q --no-deps metaworld==3.1.1
+	touch $@
+
+test-warp: $(WARP_BIN)/.installed
+	DM_JAX_REQUIRE_WARP=1 $(WARP_BIN)/python -m pytest -q -p no:cacheprovider tests/envs/metaworld/test_warp_backend.py

@@ -243,7 +243,13 @@ def compile_wave(specs, options, threads: int, may_start, started, finished, imp
         return spec, r
 
     with ThreadPoolExecutor(max(1, threads)) as pool:
-        for fut in as_completed([pool.submit(one, spec) for spec in specs]):
+        futures = []
+        if impl == "warp" and specs:  # the first Warp row alone: Warp's runtime and its FFI targets are
+            # set up on first use, which is not thread-safe (the H200 mix lost its first 5 rows to it)
+            futures.append(pool.submit(one, specs[0]))
+            futures[0].result()
+        futures += [pool.submit(one, spec) for spec in specs[len(futures):]]
+        for fut in as_completed(futures):
             yield fut.result()
 
 

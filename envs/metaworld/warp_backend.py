@@ -103,14 +103,78 @@ def touch_forces_warp(data, index: Index, num_envs: int):
     return out.at[jnp.clip(world, 0, num_envs - 1)].add(jnp.moveaxis(per_contact, -1, 0))
 
 
+def _qmul(a, b):
+    w1, x1, y1, z1 = a[0], a[1], a[2], a[3]
+    w2, x2, y2, z2 = b[0], b[1], b[2], b[3]
+    return jnp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def _qmat(q):
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+class StaticGeoms:
+    """The geoms MuJoCo Warp treats as static: on a body welded to the world (body_weldid 0)
+    that no mocap body carries. Their world poses are computed once, in make_data, and never
+    again (mujoco_warp smooth._geom_local_to_global), so a reset that moves such a body
+    through model.body_pos (Meta-World's window, drawer and button housings, ...) would leave
+    their collision geometry where the shipped model put it: the H200 parity run failed
+    drawer-open/close, window-open/close and button-press-topdown that way (the window
+    frame's stale geoms blocked the sash). `poses(body_pos)` recomputes them from an env's
+    body_pos; WarpSim.set_body_pos writes them into the env's Data."""
+
+    def __init__(self, m: mujoco.MjModel):
+        static = [b for b in range(1, m.nbody)
+                  if m.body_weldid[b] == 0 and m.body_mocapid[m.body_rootid[b]] == -1]
+        self.bodies = static                                           # parents come first (ids ascend)
+        self.parent = {b: int(m.body_parentid[b]) for b in static}
+        self.body_quat = np.asarray(m.body_quat, np.float32)
+        ok = set(static)
+        self.geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in ok], np.int64)
+        self.geom_body = [int(m.geom_bodyid[g]) for g in self.geoms]
+        self.geom_pos = np.asarray(m.geom_pos[self.geoms], np.float32)
+        self.geom_quat = np.asarray(m.geom_quat[self.geoms], np.float32)
+
+    def poses(self, body_pos):
+        """(geom_xpos [G, 3], geom_xmat [G, 3, 3]) of the static geoms for this body_pos."""
+        xpos = {0: jnp.zeros(3, jnp.float32)}
+        xquat = {0: jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32)}
+        for b in self.bodies:
+            p = self.parent[b]
+            xpos[b] = xpos[p] + _qmat(xquat[p]) @ body_pos[b].astype(jnp.float32)
+            xquat[b] = _qmul(xquat[p], jnp.asarray(self.body_quat[b]))
+        gpos = [xpos[b] + _qmat(xquat[b]) @ jnp.asarray(self.geom_pos[k]) for k, b in enumerate(self.geom_body)]
+        gmat = [_qmat(_qmul(xquat[b], jnp.asarray(self.geom_quat[k]))) for k, b in enumerate(self.geom_body)]
+        return jnp.stack(gpos), jnp.stack(gmat)
+
+
 @struct.dataclass
 class WarpSim(MjxSim):
-    """MjxSim on a warp Data: the same functional ops; its view has no touch forces (a
-    task's reset reads positions only; step rewards get them from touch_forces_warp)."""
+    """MjxSim on a warp Data: the same functional ops, except that moving a body also moves
+    its static geoms (StaticGeoms); its view has no touch forces (a task's reset reads
+    positions only; step rewards get them from touch_forces_warp)."""
+
+    static: StaticGeoms = struct.field(pytree_node=False, default=None)
 
     def view(self) -> View:
         touch = jnp.zeros((2, len(self.index.touch_geoms)), jnp.float32)
         return View(phys_warp(self.data, self.index, touch), self.index, jnp)
+
+    def set_body_pos(self, name, pos):
+        sim = super().set_body_pos(name, pos)
+        st = self.static
+        if st is None or len(st.geoms) == 0:
+            return sim
+        gpos, gmat = st.poses(sim.body_pos)
+        d = sim.data
+        xmat = d.geom_xmat.reshape(-1, 3, 3).at[st.geoms].set(gmat.astype(d.geom_xmat.dtype))
+        d = d.replace(geom_xpos=d.geom_xpos.at[st.geoms].set(gpos.astype(d.geom_xpos.dtype)),
+                      geom_xmat=xmat.reshape(d.geom_xmat.shape))
+        return sim.replace(data=d)
 
 
 class WarpEnv(MjxEnv):
@@ -132,6 +196,7 @@ class WarpEnv(MjxEnv):
         self.model = load_model(self.task.xml_path)
         self.task.index = Index.from_model(self.model, self.task.touch_geoms)
         self.mx = mjx.put_model(self.model, impl="warp")
+        self.static = StaticGeoms(self.model)
         self.naconmax, self.njmax = int(contacts_per_env) * num_envs, int(njmax)
         d0 = mjx.make_data(self.model, impl="warp", naconmax=self.naconmax, njmax=self.njmax)
         mocap_body = np.nonzero(self.model.body_mocapid >= 0)[0]
@@ -148,7 +213,8 @@ class WarpEnv(MjxEnv):
         self.step_batch = jax.jit(self.batch_step)
 
     def _sim(self, data, body_pos, site_pos) -> WarpSim:
-        return WarpSim(model=self.mx, data=data, body_pos=body_pos, site_pos=site_pos, index=self.task.index)
+        return WarpSim(model=self.mx, data=data, body_pos=body_pos, site_pos=site_pos, index=self.task.index,
+                       static=self.static)
 
     # --- the pure functions (batched: the touch forces need the whole batch) ----------------
     def reset_one(self, rand_vec) -> MjxState:
