@@ -90,6 +90,8 @@ def main(argv=None):
     ap.add_argument("--reference-steps", type=int, default=50)
     ap.add_argument("--render-procs", type=int, default=0,
                     help="draw the frames in this many worker processes (0: threads in this process)")
+    ap.add_argument("--backend", default="native", choices=["native", "warp"],
+                    help="native: MuJoCo C + OpenGL frames; warp: MuJoCo Warp physics + its ray-cast frames on the GPU")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -100,10 +102,12 @@ def main(argv=None):
     policy, cfg = untrained_policy(args.preset)
 
     t0 = time.perf_counter()
-    out = run_tasks(names, policy, range(args.seeds), max_steps=args.max_steps, render_procs=args.render_procs)
+    out = run_tasks(names, policy, range(args.seeds), max_steps=args.max_steps, render_procs=args.render_procs,
+                    backend=args.backend)
     wall = time.perf_counter() - t0
     env_steps = int(sum(np.asarray(r["length"]).sum() for r in out.values()))
-    row = dict(tasks=len(names), seeds=args.seeds, preset=args.preset, env_steps=env_steps, wall_s=wall,
+    row = dict(backend=args.backend, tasks=len(names), seeds=args.seeds, preset=args.preset, env_steps=env_steps,
+               wall_s=wall,
                env_steps_per_s=env_steps / wall, device=jax.devices()[0].device_kind,
                peak_host_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     try:

@@ -157,7 +157,16 @@ def make_env(name: str, n: int, backend: str, max_steps: int | None = None):
         from envs.metaworld.mjx_backend import MjxEnv
 
         return MjxEnv(name, n, **kw)
-    raise ValueError(f"unknown backend {backend!r}; valid: native, mjx")
+    if backend == "warp":
+        from envs.metaworld.warp_backend import WarpEnv
+
+        return WarpEnv(name, n, **kw)
+    raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
+
+
+BACKENDS = ("native", "mjx", "warp")
+FRAMES_NEED = ("frames come from the native backend's OpenGL renderer or MuJoCo Warp's ray caster: image "
+               "models and --video need --backend native or warp")
 
 
 def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=None,
@@ -172,11 +181,14 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
 
     names, seeds = list(names), list(seeds)
     if backend == "mjx" and (policy.needs_frames or video):
-        raise ValueError("frames come from the native backend's renderer: image models and --video "
-                         "need --backend native")
+        raise ValueError(FRAMES_NEED)
     envs = [make_env(name, len(seeds), backend, max_steps) for name in names]
     renderers = None
-    if (policy.needs_frames or video) and render_procs > 0:
+    if (policy.needs_frames or video) and backend == "warp":  # on the GPU, each task's batch in one call
+        from envs.metaworld.render_warp import WarpRenderer
+
+        renderers = _WarpFrames([WarpRenderer(env) for env in envs])
+    elif (policy.needs_frames or video) and render_procs > 0:
         from envs.metaworld.render_procs import ProcessRenderFarm
 
         renderers = ProcessRenderFarm(envs, render_procs)
@@ -195,7 +207,10 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
         t = 0
         while not all(bool(np.all(s.done)) for s in states):
             obs = {k: np.concatenate([np.asarray(getattr(s, k)) for s in states]) for k in ("obs", "proprio", "steps")}
-            frames = renderers.render(envs) if renderers else None
+            if isinstance(renderers, _WarpFrames):  # the frames of the states themselves
+                frames, states = renderers.render(states)
+            else:
+                frames = renderers.render(envs) if renderers else None
             if video:
                 recorded.append(frames)
             actions, carry = policy.act(carry, obs, frames, jax.random.fold_in(rng, t))
@@ -216,6 +231,25 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
         if video:
             out[name]["frames"] = np.stack([f[i * n:(i + 1) * n] for f in recorded])
     return out
+
+
+class _WarpFrames:
+    """One WarpRenderer per task: frames of the tasks' states, concatenated in task order (the
+    states come back too: MJX threads the render's execution token through their Data)."""
+
+    def __init__(self, renderers):
+        self.renderers = renderers
+
+    def render(self, states):
+        frames, out = [], []
+        for r, s in zip(self.renderers, states):
+            f, s = r.render(s)
+            frames.append(f)
+            out.append(s)
+        return np.concatenate([np.asarray(f) for f in frames]), out
+
+    def close(self):
+        self.renderers = []
 
 
 def run_task(name: str, policy: HostPolicy, seeds, **kw) -> dict:
@@ -300,7 +334,9 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", default=None, help="a Phase II (or single-phase) checkpoint directory")
     ap.add_argument("--tasks", nargs="+", default=["ML45"], help="task or set names: ML45, ML45-test, ML10, MT10, MT50")
     ap.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 per task (at most 50)")
-    ap.add_argument("--backend", choices=("native", "mjx"), default="native")
+    ap.add_argument("--backend", choices=BACKENDS, default="native",
+                    help="native: MuJoCo C on the CPU (frames: OpenGL); mjx: MJX's JAX route (state only); warp: "
+                         "MJX's Warp route on the GPU, frames from its ray caster (needs mujoco-mjx[warp] >= 3.17)")
     ap.add_argument("--obs", choices=("state", "image"), default=None,
                     help="what the model sees (default: image if the model has an image encoder)")
     ap.add_argument("--reference", nargs="*", default=[], choices=("expert", "random"),
@@ -343,8 +379,7 @@ def main(argv=None) -> int:
             raise ValueError("nothing to evaluate: give --checkpoint and/or --reference")
         expert_data = expert_returns_from_data(args.expert_data) if args.expert_data else None
         if args.backend == "mjx" and (args.video or any(p.needs_frames for p in policies)):
-            raise ValueError("frames come from the native backend's renderer: image models and --video "
-                             "need --backend native")
+            raise ValueError(FRAMES_NEED)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

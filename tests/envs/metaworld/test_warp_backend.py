@@ -198,3 +198,47 @@ def test_warp_env_done_envs_stay_frozen():
     np.testing.assert_array_equal(np.asarray(s.data.qpos), np.asarray(s2.data.qpos))
     with pytest.raises(ValueError, match="actions must have shape"):
         env.step(s, np.ones((3, 4), np.float32))
+
+
+# --- eval.metaworld on the Warp route (physics and frames) --------------------------------
+
+@pytest.mark.slow
+def test_eval_on_warp_matches_native_and_renders(tmp_path):
+    """`eval.metaworld --backend warp`: the expert's outcomes are native's, and an image
+    policy gets 224x224 frames of the envs' own states from MuJoCo Warp's ray caster, close
+    to the OpenGL frames of the same states (a ray caster shades differently: not equal)."""
+    needs_warp()
+    from eval import metaworld as E
+
+    rows = {b: E.evaluate(["reach-v3", "window-close-v3"], [E.expert_policy()], range(2), backend=b,
+                          log=lambda *a: None) for b in ("native", "warp")}
+    for nat, wrp in zip(rows["native"], rows["warp"]):
+        assert nat["task"] == wrp["task"] and nat["sr"] == wrp["sr"] == 1.0
+        assert max(abs(a - b) for a, b in zip(nat["per_seed"]["length"], wrp["per_seed"]["length"])) <= 2
+
+    seen = []
+    expert = E.expert_policy()
+
+    def act(carry, obs, frames, rng):
+        seen.append(frames)
+        return expert.act(carry, obs, frames, rng)
+
+    looker = E.HostPolicy("looker", expert.init, act, needs_frames=True)
+    E.run_tasks(["reach-v3"], looker, [0, 1], backend="warp", max_steps=3)
+    assert len(seen) == 3 and seen[0].shape == (2, 224, 224, 3) and seen[0].dtype == np.uint8
+    assert seen[0].std() > 10 and not np.array_equal(seen[0], seen[-1])   # a scene, and it moves
+    from envs.metaworld.native import NativeEnv
+    from envs.metaworld.render import Renderer
+    from envs.metaworld.variations import eval_variations
+
+    env = NativeEnv("reach-v3", 2)
+    env.reset(eval_variations("reach-v3", [0, 1]))
+    gl = Renderer(env).render(env)
+    assert np.abs(gl.astype(int) - seen[0].astype(int)).mean() < 25
+
+    gif = tmp_path / "warp.gif"
+    assert E.main(["--reference", "expert", "--tasks", "reach", "--seeds", "2", "--backend", "warp",
+                   "--video", str(gif)]) == 0
+    from PIL import Image
+
+    assert Image.open(gif).size == (2 * 224, 224)
