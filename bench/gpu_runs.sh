@@ -23,6 +23,7 @@
 #            then physics + batch ray-cast rendering (bench/metaworld_warp_render.py)      (390; WARP_STEP_LIMIT, WARP_RENDER_LIMIT)
 #   warpmix  WarpEnv over all of ML45 at once (64k envs split over the 45 tasks)              (300; MIX_LIMIT, MIX_N)
 #   warpparity  WarpEnv vs native vs metaworld expert SR, MT50 x 10                            (500; PARITY_LIMIT)
+#   collectwarp  the collect part with --backend warp, 3 tasks x 512 episodes in waves of 256   (200)
 #   evalwarp the eval part with --backend warp (MuJoCo Warp physics + ray-cast frames)          (400; EVAL_LIMIT)
 #   render   bench/metaworld_render.py over 1 / 8 / 16 processes (tiled and per-frame), then 8 threads in 1 / 2 (300)
 #   collect  bench/metaworld_collect.py: envs.metaworld.collect, 3 tasks x 64 episodes, image and state (150)
@@ -179,6 +180,9 @@ for part in "$@"; do
       w317
       lim "${PARITY_LIMIT:-500}" 60 python3 bench/metaworld_mjx_parity.py --impl warp --tasks MT50 --seeds 10 \
         --compile-threads 8 --budget-s $(( ${PARITY_LIMIT:-500} - 20 )) --out "$OUT/warp_parity.json" ;;
+    collectwarp)  # the collect part with --backend warp (MuJoCo Warp physics, ray-cast frames), waves of 256
+      w317; gl; lim 200 8 python3 bench/metaworld_collect.py --tasks $TASKS3 --episodes 512 --batch 256 --backend warp \
+        --out "$OUT/collect_warp.json" ;;
     evalwarp)  # the eval part on MJX's Warp route: physics and ray-cast frames on the GPU, no reference loop
       w317; gl; lim "${EVAL_LIMIT:-400}" 30 python3 bench/eval_wall.py --tasks ML45 --seeds 10 --backend warp \
         --reference-tasks 0 --out "$OUT/eval_ml45_warp.json" ;;

@@ -40,6 +40,8 @@ def main(argv=None):
     p.add_argument("--render-procs", type=int, default=0,
                    help="draw the frames in this many worker processes (0: threads in this process)")
     p.add_argument("--obs", nargs="+", default=["image", "state"], choices=["image", "state"])
+    p.add_argument("--backend", default="native", choices=["native", "warp"],
+                   help="native: MuJoCo C + OpenGL frames; warp: MuJoCo Warp physics + ray-cast frames (GPU)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
 
@@ -56,7 +58,7 @@ def main(argv=None):
         for i, task in enumerate(args.tasks):  # one task at a time: a row (and the JSON) after each
             t_task = time.perf_counter()
             rows_now = collect([task], out, args.episodes, batch=args.batch, obs=obs, threads=args.threads,
-                               render_procs=args.render_procs if obs == "image" else 0,
+                               render_procs=args.render_procs if obs == "image" else 0, backend=args.backend,
                                progress_bar=False, log=lambda *_: None)
             summary = [r for r in rows_now if r["task"] in args.tasks[:i + 1]]
             task_row = next(r for r in rows_now if r["task"] == task)
@@ -64,7 +66,7 @@ def main(argv=None):
             episodes = sum(r["episodes"] for r in summary)
             steps = sum(r["steps"] for r in summary)
             nbytes = dir_bytes(out)
-            row = dict(obs=obs, render_procs=args.render_procs, tasks=i + 1, last_task=task, task_seconds=time.perf_counter() - t_task,
+            row = dict(backend=args.backend, obs=obs, render_procs=args.render_procs, tasks=i + 1, last_task=task, task_seconds=time.perf_counter() - t_task,
                        task_steps=task_row["steps"], episodes=episodes,
                        written=sum(r["written"] for r in summary), steps=steps, seconds=wall,
                        episodes_per_s=episodes / wall, steps_per_s=steps / wall, mb_written=nbytes / 1e6,

@@ -17,6 +17,11 @@ per task, kept across its waves of the same size): the same frames either way, b
 contexts of separate processes draw in parallel where threads of one process do not (the
 GPU machine: ~2.2k vs ~300 frames/s).
 
+With `--backend warp` (GPU, mujoco-mjx[warp] >= 3.17: docs/metaworld_mjx.md) the physics is
+MuJoCo Warp's and the frames come from its batch ray caster (render_warp.py): every env of
+a wave stepped and drawn on the card. Its pixels are not OpenGL's, so a dataset records its
+renderer (`renderer.json`) and a collection that would mix the two is refused.
+
 Episode k of a task always uses the same variation (variations.episode_key), so an
 interrupted collection resumes from its progress file and writes the same episodes as an
 uninterrupted one.
@@ -74,9 +79,25 @@ def load_progress(out: str) -> dict:
         raise ValueError(f"{path}: unreadable progress file ({e}); delete it to recount from the dataset") from e
 
 
-def run_wave(env: NativeEnv, expert, rand_vecs, renderer=None):
-    """One batch of expert episodes to the end. Returns per env: lists of per-step
-    state/action/reward/success (and frames), plus the final success flag and return."""
+RENDERER_FILE = "renderer.json"
+
+
+def check_renderer(out: str, renderer: str) -> None:
+    """Record the dataset's frame renderer ('opengl' | 'warp'); refuse to add the other's frames."""
+    path = os.path.join(out, RENDERER_FILE)
+    if os.path.exists(path):
+        with open(path) as f:
+            have = json.load(f).get("renderer")
+        if have != renderer:
+            raise ValueError(f"{out} holds frames rendered by {have!r}; this collection would add {renderer!r} "
+                             f"frames (the two renderers' pixels differ): use a new --out or the same --backend")
+    else:
+        _write_json_atomic(path, dict(renderer=renderer))
+
+
+def run_wave(env, expert, rand_vecs, renderer=None):
+    """One batch of expert episodes to the end (a NativeEnv or a WarpEnv). Returns per env:
+    lists of per-step state/action/reward/success (and frames), plus the final success flag."""
     state = env.reset(rand_vecs)
     n = env.num_envs
     steps = [dict(state=[], action=[], reward=[], success=[], frames=[]) for _ in range(n)]
@@ -84,7 +105,13 @@ def run_wave(env: NativeEnv, expert, rand_vecs, renderer=None):
         live = ~np.asarray(state.done)
         obs = np.asarray(state.obs)
         actions = np.clip(np.asarray(expert(obs)), -1.0, 1.0).astype(np.float32)
-        frames = renderer.render(env) if renderer is not None else None
+        if renderer is None:
+            frames = None
+        elif getattr(renderer, "renders_state", False):  # WarpRenderer: the frames of the state itself
+            frames, state = renderer.render(state)
+            frames = np.asarray(frames)
+        else:
+            frames = renderer.render(env)
         new = env.step(state, actions)
         reward, success = np.asarray(new.reward), np.asarray(new.success)
         for i in np.flatnonzero(live):
@@ -101,7 +128,7 @@ def run_wave(env: NativeEnv, expert, rand_vecs, renderer=None):
 
 def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, obs: str,
                  progress: dict, writer: DatasetWriter, threads: int | None, written: set,
-                 bar=None, goal_hidden: bool = False, render_procs: int = 0) -> dict:
+                 bar=None, goal_hidden: bool = False, render_procs: int = 0, backend: str = "native") -> dict:
     """Episodes [next, episodes) of one task. `written`: the (task, k) already in the
     dataset, which a wave interrupted before its progress update would otherwise repeat.
     `render_procs` > 0: frames from a ProcessRenderFarm of that many processes."""
@@ -113,23 +140,34 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
         return task_progress
     t0 = time.time()
     renderer = farm = None
+    warp = {}  # backend warp: wave size -> (WarpEnv, WarpRenderer), built (and compiled) once per task and size
     text = registry.DESCRIPTIONS[name]
     try:
         while task_progress["next"] < episodes:
             ks = list(range(task_progress["next"], min(episodes, task_progress["next"] + batch)))
-            env = NativeEnv(name, len(ks), threads=threads)
-            if obs == "image" and render_procs > 0:
-                from .render_procs import ProcessRenderFarm
+            if backend == "warp":
+                if len(ks) not in warp:
+                    from .render_warp import WarpRenderer
+                    from .warp_backend import WarpEnv
 
-                if farm is not None and farm.sizes != [env.num_envs]:  # the last, smaller wave
-                    farm.close()
-                    farm = None
-                if farm is None:  # its workers start once per task and wave size, not per wave
-                    farm = ProcessRenderFarm([env], render_procs)
-                renderer = farm
-            elif obs == "image":
-                from .render import Renderer
-                renderer = Renderer(env, threads=env.threads)  # draws on as many threads as the physics
+                    wenv = WarpEnv(name, len(ks))
+                    warp[len(ks)] = (wenv, WarpRenderer(wenv) if obs == "image" else None)
+                env, renderer = warp[len(ks)]
+                farm = renderer  # kept across waves (not closed per wave)
+            else:
+                env = NativeEnv(name, len(ks), threads=threads)
+                if obs == "image" and render_procs > 0:
+                    from .render_procs import ProcessRenderFarm
+
+                    if farm is not None and farm.sizes != [env.num_envs]:  # the last, smaller wave
+                        farm.close()
+                        farm = None
+                    if farm is None:  # its workers start once per task and wave size, not per wave
+                        farm = ProcessRenderFarm([env], render_procs)
+                    renderer = farm
+                elif obs == "image":
+                    from .render import Renderer
+                    renderer = Renderer(env, threads=env.threads)  # draws on as many threads as the physics
             expert = jax.jit(jax.vmap(env.task.expert))
             rvs = sample_variations(env.task, seed, ks)
             steps, ok = run_wave(env, expert, rvs, renderer)
@@ -164,8 +202,8 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
             t0 = time.time()
             _write_json_atomic(os.path.join(out, PROGRESS_FILE), progress)
     finally:
-        if farm is not None:  # worker processes and shared memory: freed however the task ends
-            farm.close()
+        if farm is not None and backend != "warp":  # worker processes and shared memory: freed however
+            farm.close()                             # the task ends
     return task_progress
 
 
@@ -182,11 +220,20 @@ def summary(progress: dict) -> list[dict]:
 
 def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, obs: str = "image",
             threads: int | None = None, log=print, progress_bar: bool = True,
-            goal_hidden: bool = False, render_procs: int = 0) -> list[dict]:
+            goal_hidden: bool = False, render_procs: int = 0, backend: str = "native") -> list[dict]:
     """`render_procs`: 0 draws frames in this process (render.Renderer), N > 0 in N worker
-    processes (render_procs.ProcessRenderFarm); the same frames."""
+    processes (render_procs.ProcessRenderFarm); the same frames. `backend`: 'native'
+    (MuJoCo C, OpenGL frames) or 'warp' (MuJoCo Warp physics and ray-cast frames)."""
     if render_procs < 0:
         raise ValueError(f"render_procs must be >= 0, got {render_procs}")
+    if backend not in ("native", "warp"):
+        raise ValueError(f"backend must be 'native' or 'warp', got {backend!r}")
+    if backend == "warp":
+        from .warp_backend import warp_available
+
+        why = warp_available()
+        if why:
+            raise RuntimeError(f"--backend warp: {why}")
     names = registry.resolve(tasks)
     for n in names:
         task_lib.make(n)  # unported or unknown tasks fail before any work
@@ -195,6 +242,8 @@ def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, o
     from tqdm import tqdm
 
     os.makedirs(out, exist_ok=True)
+    if obs == "image":
+        check_renderer(out, "warp" if backend == "warp" else "opengl")
     progress = load_progress(out)
     with DatasetWriter(out) as writer:
         written = set()
@@ -206,7 +255,7 @@ def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, o
             for i, name in enumerate(names):
                 p = collect_task(name, out, episodes, seed=seed, batch=batch, obs=obs, progress=progress,
                                  writer=writer, threads=threads, written=written, bar=bar,
-                                 goal_hidden=goal_hidden, render_procs=render_procs)
+                                 goal_hidden=goal_hidden, render_procs=render_procs, backend=backend)
                 n = p["successes"] + p["failures"]
                 log(f"[{i + 1}/{len(names)}] {name}: {n} episodes, {p['successes']} successful, "
                     f"expert SR {p['successes'] / max(n, 1):.3f}, {p['steps']} steps")
@@ -226,6 +275,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="physics threads (default: all cores)")
     ap.add_argument("--render-procs", type=int, default=0,
                     help="draw frames in N worker processes (0: in this process, on the physics threads)")
+    ap.add_argument("--backend", choices=("native", "warp"), default="native",
+                    help="native: MuJoCo C + OpenGL frames; warp: MuJoCo Warp physics + ray-cast frames (GPU)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--goal-hidden", action="store_true",
                     help="store the goal coordinates as zeros (the expert still sees them)")
@@ -234,7 +285,7 @@ def main(argv=None) -> int:
     try:
         rows = collect(args.tasks or preset["tasks"], args.out, args.episodes or preset["episodes"],
                        seed=args.seed, batch=args.batch, obs=args.obs, threads=args.threads,
-                       goal_hidden=args.goal_hidden, render_procs=args.render_procs)
+                       goal_hidden=args.goal_hidden, render_procs=args.render_procs, backend=args.backend)
     except (ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

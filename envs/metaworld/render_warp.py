@@ -35,6 +35,8 @@ def unpack_rgb(packed, size: int):
 
 
 class WarpRenderer:
+    renders_state = True  # render(state) -> (frames, state), not render(env) as render.py's renderers
+
     def __init__(self, env, size: int = FRAME_SIZE, camera: str = CAMERA, shadows: bool = False):
         if getattr(env, "backend", None) != "warp":
             raise TypeError(f"WarpRenderer renders a WarpEnv, got {type(env).__name__}")
@@ -48,6 +50,9 @@ class WarpRenderer:
             cam_active=[camera], use_textures=True, use_shadows=shadows, render_skybox=False)
         self.ctx = self._context.pytree()
         self.render = jax.jit(self.render_fn)
+
+    def close(self):
+        pass
 
     def render_fn(self, state):
         """(batched MjxState) -> (uint8 [num_envs, size, size, 3], state with the post-render Data)."""

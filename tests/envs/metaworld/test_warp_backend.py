@@ -118,6 +118,16 @@ def test_unpack_rgb_channels_and_orientation():
     np.testing.assert_array_equal(img[0], want)
 
 
+def test_a_dataset_keeps_one_renderer(tmp_path):
+    from envs.metaworld.collect import RENDERER_FILE, check_renderer
+
+    check_renderer(str(tmp_path), "opengl")
+    assert (tmp_path / RENDERER_FILE).exists()
+    check_renderer(str(tmp_path), "opengl")                       # the same renderer: fine
+    with pytest.raises(ValueError, match="rendered by 'opengl'"):
+        check_renderer(str(tmp_path), "warp")
+
+
 @pytest.mark.skipif(WARP_MISSING is None, reason="the route is installed here")
 def test_warp_env_says_what_is_missing():
     from envs.metaworld.warp_backend import WarpEnv
@@ -242,3 +252,22 @@ def test_eval_on_warp_matches_native_and_renders(tmp_path):
     from PIL import Image
 
     assert Image.open(gif).size == (2 * 224, 224)
+
+
+@pytest.mark.slow
+def test_collect_on_warp(tmp_path):
+    """`envs.metaworld.collect --backend warp`: expert episodes with Warp frames in the dataset
+    format, waves of one size reuse one compiled env, and the dataset refuses OpenGL frames."""
+    needs_warp()
+    from dm_jax.data import EpisodeDataset
+    from envs.metaworld.collect import collect
+
+    out = str(tmp_path / "mw")
+    rows = collect(["reach-v3"], out, 4, batch=2, backend="warp", progress_bar=False, log=lambda *a: None)
+    assert rows[0]["episodes"] == 4 and rows[0]["expert_sr"] == 1.0
+    ds = EpisodeDataset(out)
+    assert len(ds) == 4
+    ep = ds.episode(0)
+    assert ep.frames.shape[1:] == (224, 224, 3) and len(ep.frames) == len(ep.action)
+    with pytest.raises(ValueError, match="rendered by 'warp'"):
+        collect(["reach-v3"], out, 6, batch=2, progress_bar=False, log=lambda *a: None)
