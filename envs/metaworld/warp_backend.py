@@ -25,8 +25,8 @@ Differences from mjx_backend, all from how MuJoCo Warp lays out a batch:
   * A done env's state (obs, reward, success) is frozen exactly as in MjxEnv, and so are
     its per-world physics fields (`Data.where`); the shared contact pool is simply the one
     the last step computed.
-  * Overflowing `naconmax` or `njmax` drops contacts: `overflow(state)` reports it, and the
-    benchmarks record it with every row.
+  * Overflowing `naconmax`, `naccdmax` or `njmax` drops contacts: `overflow(state)` reports
+    it (with MuJoCo Warp's per-world overflow flags), and the benchmarks record it with every row.
 """
 
 from __future__ import annotations
@@ -48,6 +48,10 @@ from .task import ACTION_SCALE, MAX_PATH_LENGTH
 # the table with the arm's meshes near fixtures) active contacts; 64 leaves headroom, and
 # overflow is reported, not silent.
 CONTACTS_PER_ENV = 64
+# CCD (convex-convex, GJK/EPA) contact slots per env, within the contact pool. MuJoCo Warp's
+# default is the whole pool, and its narrow phase allocates naccdmax x (polygon vertices)
+# buffers: 1.66 GB at 65,536 envs x 64, which failed on the H200 for pick-place and door-open.
+CCD_PER_ENV = 16
 # Constraint rows per world: 2 mocap welds (12 rows) + elliptic contacts (3 rows each for
 # condim 3, more for condim 4/6) + joint limits. 256 overflowed on window-open/close (the
 # H200 run: 247 and 261 rows in a world), so 512.
@@ -184,7 +188,8 @@ class WarpEnv(MjxEnv):
 
     def __init__(self, task_name: str, num_envs: int, *, goal_observable: bool = True,
                  stop_on_success: bool = True, max_steps: int = MAX_PATH_LENGTH,
-                 contacts_per_env: int = CONTACTS_PER_ENV, njmax: int = NJMAX):
+                 contacts_per_env: int = CONTACTS_PER_ENV, njmax: int = NJMAX,
+                 ccd_per_env: int = CCD_PER_ENV):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         why = warp_available()
@@ -198,7 +203,9 @@ class WarpEnv(MjxEnv):
         self.mx = mjx.put_model(self.model, impl="warp")
         self.static = StaticGeoms(self.model)
         self.naconmax, self.njmax = int(contacts_per_env) * num_envs, int(njmax)
-        d0 = mjx.make_data(self.model, impl="warp", naconmax=self.naconmax, njmax=self.njmax)
+        self.naccdmax = min(int(ccd_per_env) * num_envs, self.naconmax)
+        d0 = mjx.make_data(self.model, impl="warp", naconmax=self.naconmax, njmax=self.njmax,
+                           naccdmax=self.naccdmax)
         mocap_body = np.nonzero(self.model.body_mocapid >= 0)[0]
         order = self.model.body_mocapid[mocap_body]
         mpos, mquat = np.zeros((self.model.nmocap, 3)), np.zeros((self.model.nmocap, 4))
@@ -254,11 +261,18 @@ class WarpEnv(MjxEnv):
 
 def overflow(state: MjxState) -> dict:
     """How full the batch's contact pool and constraint rows are (a batched warp state):
-    contacts in use / naconmax, and the largest per-world nefc / njmax; over 1.0 drops some."""
+    contacts in use / naconmax, the largest per-world nefc / njmax, and MuJoCo Warp's
+    per-world overflow flags of the last step as {flag: worlds} (NEFC, CCD, NARROWPHASE: rows or
+    contacts dropped; ITERATIONS / LS_ITERATIONS: the solver stopped at its iteration cap)."""
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
     impl = state.data._impl
     nacon = int(np.asarray(impl.nacon).reshape(-1)[0])
     naconmax = int(impl.contact__geom.shape[0])
     nefc = int(np.asarray(impl.nefc).max())
     njmax = int(impl.efc__force.shape[-1])
+    flags = np.asarray(impl.overflow).reshape(-1).astype(np.int64)
+    hit = {t.name: int(((flags & int(t.value)) != 0).sum()) for t in OverflowType
+           if t.name not in ("NONE", "ALL") and ((flags & int(t.value)) != 0).any()}
     return dict(nacon=nacon, naconmax=naconmax, contact_fill=nacon / max(naconmax, 1),
-                nefc_max=nefc, njmax=njmax, efc_fill=nefc / max(njmax, 1))
+                nefc_max=nefc, njmax=njmax, efc_fill=nefc / max(njmax, 1), flags=hit)
