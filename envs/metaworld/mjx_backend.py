@@ -175,7 +175,11 @@ class MjxEnv:
         self.model = adapt_for_mjx(self.task.xml_path, self.task, options)
         self.task.index = Index.from_model(self.model, self.task.touch_geoms)
         self.mx = mjx.put_model(self.model)
-        d0 = mjx.make_data(self.mx)
+        self._setup(mjx.make_data(self.mx), num_envs, goal_observable, stop_on_success, max_steps)
+
+    def _setup(self, d0, num_envs, goal_observable, stop_on_success, max_steps):
+        """The rest of __init__, shared with warp_backend.WarpEnv: the initial Data, the episode
+        settings, the mocap box and the jitted batch functions."""
         mocap_body = np.nonzero(self.model.body_mocapid >= 0)[0]
         order = self.model.body_mocapid[mocap_body]
         mpos, mquat = np.zeros((self.model.nmocap, 3)), np.zeros((self.model.nmocap, 4))

@@ -206,18 +206,7 @@ class WarpEnv(MjxEnv):
         self.naccdmax = min(int(ccd_per_env) * num_envs, self.naconmax)
         d0 = mjx.make_data(self.model, impl="warp", naconmax=self.naconmax, njmax=self.njmax,
                            naccdmax=self.naccdmax)
-        mocap_body = np.nonzero(self.model.body_mocapid >= 0)[0]
-        order = self.model.body_mocapid[mocap_body]
-        mpos, mquat = np.zeros((self.model.nmocap, 3)), np.zeros((self.model.nmocap, 4))
-        mpos[order], mquat[order] = self.model.body_pos[mocap_body], self.model.body_quat[mocap_body]
-        self._data0 = d0.replace(mocap_pos=jnp.asarray(mpos, d0.mocap_pos.dtype),
-                                 mocap_quat=jnp.asarray(mquat, d0.mocap_quat.dtype))
-        self.num_envs = num_envs
-        self.goal_observable, self.stop_on_success, self.max_steps = goal_observable, stop_on_success, max_steps
-        low, high = self.task.mocap_bounds
-        self._low, self._high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
-        self.reset_batch = jax.jit(self.batch_reset)
-        self.step_batch = jax.jit(self.batch_step)
+        self._setup(d0, num_envs, goal_observable, stop_on_success, max_steps)
 
     def _sim(self, data, body_pos, site_pos) -> WarpSim:
         return WarpSim(model=self.mx, data=data, body_pos=body_pos, site_pos=site_pos, index=self.task.index,
