@@ -57,19 +57,20 @@ fi
 # xz'd tar of 116 MB, too big for one call's carry): each call may carry one part, .warp/partNN;
 # parts wait in /tmp/warp_parts (a warm machine keeps /tmp) until all are there, then the
 # bundle is checked against .warp/sha256 and unpacked into /tmp/site317, which the warp parts
-# put first on PYTHONPATH (metaworld and the rest still come from /tmp/site)
-WARP_SHA=f37add4d8e7d35e09d325e06ca2481e02007af599207df26cc10187ea41c747f
+# put first on PYTHONPATH (metaworld and the rest still come from /tmp/site).
+# bench/make_warp_bundle.sh builds .warp/.
 if [ -d .warp ] && [ ! -d /tmp/site317/warp ]; then
   mkdir -p /tmp/warp_parts && cp -n .warp/part* /tmp/warp_parts/ 2>/dev/null
+  [ -f .warp/sha256 ] && cp .warp/sha256 /tmp/warp_sha256
   ls -la /tmp/warp_parts >> "$LOG" 2>&1
   if [ "$(ls /tmp/warp_parts | wc -l)" -ge 2 ]; then
-    if [ "$(cat /tmp/warp_parts/part* | sha256sum | cut -d' ' -f1)" = "$WARP_SHA" ]; then
+    if [ "$(cat /tmp/warp_parts/part* | sha256sum | cut -d' ' -f1)" = "$(cut -d' ' -f1 /tmp/warp_sha256 2>/dev/null)" ]; then
       mkdir -p /tmp/w317 /tmp/site317 && cat /tmp/warp_parts/part* | xz -d | tar -x -C /tmp/w317 \
         && python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site317 \
           /tmp/w317/*.whl >> "$LOG" 2>&1 && cp -r /tmp/w317/warp /tmp/w317/warp_lang-*.dist-info /tmp/site317/ \
         && echo "warp route installed in /tmp/site317" | tee -a "$LOG"
     else
-      echo "warp bundle: parts in /tmp/warp_parts do not match WARP_SHA" | tee -a "$LOG"
+      echo "warp bundle: parts in /tmp/warp_parts do not match .warp/sha256" | tee -a "$LOG"
     fi
   else
     echo "warp bundle: $(ls /tmp/warp_parts | wc -l) of 2 parts on this machine" | tee -a "$LOG"
