@@ -182,20 +182,19 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     names, seeds = list(names), list(seeds)
     if backend == "mjx" and (policy.needs_frames or video):
         raise ValueError(FRAMES_NEED)
-    envs = [make_env(name, len(seeds), backend, max_steps) for name in names]
     renderers = None
-    if (policy.needs_frames or video) and backend == "warp":  # on the GPU, each task's batch in one call
-        from envs.metaworld.render_warp import WarpRenderer
+    if backend == "warp":  # on the GPU, each task's batch in one call; frames from the states themselves
+        envs, renderers = _warp_envs(names, len(seeds), max_steps, policy.needs_frames or video)
+    else:
+        envs = [make_env(name, len(seeds), backend, max_steps) for name in names]
+        if (policy.needs_frames or video) and render_procs > 0:
+            from envs.metaworld.render_procs import ProcessRenderFarm
 
-        renderers = _WarpFrames([WarpRenderer(env) for env in envs])
-    elif (policy.needs_frames or video) and render_procs > 0:
-        from envs.metaworld.render_procs import ProcessRenderFarm
+            renderers = ProcessRenderFarm(envs, render_procs)
+        elif policy.needs_frames or video:
+            from envs.metaworld.render import RenderFarm
 
-        renderers = ProcessRenderFarm(envs, render_procs)
-    elif policy.needs_frames or video:
-        from envs.metaworld.render import RenderFarm
-
-        renderers = RenderFarm(envs, threads=render_threads or os.cpu_count() or 1)
+            renderers = RenderFarm(envs, threads=render_threads or os.cpu_count() or 1)
     rng = jax.random.PRNGKey(0) if rng is None else rng
     try:
         states = [env.reset(eval_variations(name, seeds)) for name, env in zip(names, envs)]
@@ -231,6 +230,26 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
         if video:
             out[name]["frames"] = np.stack([f[i * n:(i + 1) * n] for f in recorded])
     return out
+
+
+def _warp_envs(names, n: int, max_steps, frames: bool, threads: int = 8):
+    """WarpEnvs (and WarpRenderers) for every task, compiled ahead of time in `threads`
+    threads before any runs (WarpEnv.precompile): ML45's 45 programs compile in parallel
+    instead of one after another at their first step. The first is built alone: Warp's runtime
+    and its FFI targets are set up on first use, which is not thread-safe."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from envs.metaworld.render_warp import WarpRenderer
+
+    def build(name):
+        env = make_env(name, n, "warp", max_steps).precompile()
+        return env, (WarpRenderer(env).precompile(env.state_shape) if frames else None)
+
+    built = [build(names[0])] if names else []
+    with ThreadPoolExecutor(max(1, min(threads, len(names)))) as pool:
+        built += list(pool.map(build, names[1:]))
+    envs = [e for e, _ in built]
+    return envs, (_WarpFrames([r for _, r in built]) if frames else None)
 
 
 class _WarpFrames:

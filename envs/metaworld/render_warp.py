@@ -51,6 +51,11 @@ class WarpRenderer:
         self.ctx = self._context.pytree()
         self.render = jax.jit(self.render_fn)
 
+    def precompile(self, state_shape) -> "WarpRenderer":
+        """Compile render for a batched state of this shape now (WarpEnv.precompile's twin)."""
+        self.render = jax.jit(self.render_fn).lower(state_shape).compile()
+        return self
+
     def close(self):
         pass
 

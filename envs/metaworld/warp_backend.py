@@ -42,7 +42,7 @@ from . import tasks as task_lib
 from .env import initial_state, transition
 from .mjx_backend import MjxEnv, MjxSim, MjxState
 from .sim import FRAME_SKIP, MOCAP_QUAT, Index, Phys, View, load_model
-from .task import ACTION_SCALE, MAX_PATH_LENGTH
+from .task import ACTION_DIM, ACTION_SCALE, MAX_PATH_LENGTH
 
 # Per-env contact budget: the shipped models make 4 (reach, idle) to ~30 (a grasp against
 # the table with the arm's meshes near fixtures) active contacts; 64 leaves headroom, and
@@ -207,6 +207,19 @@ class WarpEnv(MjxEnv):
         d0 = mjx.make_data(self.model, impl="warp", naconmax=self.naconmax, njmax=self.njmax,
                            naccdmax=self.naccdmax)
         self._setup(d0, num_envs, goal_observable, stop_on_success, max_steps)
+
+    def precompile(self) -> "WarpEnv":
+        """Compile reset and step for this batch now (ahead of time) instead of at their first
+        call, so that many envs can be compiled in parallel threads before any runs: MuJoCo Warp
+        captures CUDA graphs when a program runs, and device work from another thread during a
+        capture breaks it, so compiles must not overlap runs (eval.metaworld does this)."""
+        rv = jax.ShapeDtypeStruct((self.num_envs, len(self.task.reset_low)), jnp.float32)
+        state = jax.eval_shape(self.batch_reset, rv)
+        act = jax.ShapeDtypeStruct((self.num_envs, ACTION_DIM), jnp.float32)
+        self.reset_batch = jax.jit(self.batch_reset).lower(rv).compile()
+        self.step_batch = jax.jit(self.batch_step).lower(state, act).compile()
+        self.state_shape = state
+        return self
 
     def _sim(self, data, body_pos, site_pos) -> WarpSim:
         return WarpSim(model=self.mx, data=data, body_pos=body_pos, site_pos=site_pos, index=self.task.index,
