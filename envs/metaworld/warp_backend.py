@@ -22,6 +22,8 @@ Differences from mjx_backend, all from how MuJoCo Warp lays out a batch:
     num_envs), tagged with their world; constraint rows stay per world (`njmax` each). A
     world's pad-contact forces (Meta-World's `touching_object`) are therefore summed over
     the whole batch after the vmapped physics (`touch_forces_warp`), not inside it.
+  * Geoms on bodies welded to the world get their poses once, in make_data; a reset that
+    moves such a body (a fixture) recomputes them (StaticGeoms, WarpSim.set_body_pos).
   * A done env's state (obs, reward, success) is frozen exactly as in MjxEnv, and so are
     its per-world physics fields (`Data.where`); the shared contact pool is simply the one
     the last step computed.
@@ -190,8 +192,10 @@ class WarpEnv(MjxEnv):
                  stop_on_success: bool = True, max_steps: int = MAX_PATH_LENGTH,
                  contacts_per_env: int = CONTACTS_PER_ENV, njmax: int = NJMAX,
                  ccd_per_env: int = CCD_PER_ENV):
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        for what, v in (("num_envs", num_envs), ("contacts_per_env", contacts_per_env), ("njmax", njmax),
+                        ("ccd_per_env", ccd_per_env)):
+            if int(v) < 1:
+                raise ValueError(f"{what} must be >= 1, got {v}")
         why = warp_available()
         if why:
             raise RuntimeError(f"WarpEnv: {why}")

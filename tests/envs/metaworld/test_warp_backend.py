@@ -134,6 +134,8 @@ def test_warp_env_says_what_is_missing():
 
     with pytest.raises(RuntimeError, match="Warp route needs mujoco"):
         WarpEnv("reach-v3", 2)
+    with pytest.raises(ValueError, match="contacts_per_env must be >= 1"):
+        WarpEnv("reach-v3", 2, contacts_per_env=0)
 
 
 # --- WarpEnv against NativeEnv (mujoco >= 3.17 with warp-lang) ------------------------------
