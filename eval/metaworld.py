@@ -17,7 +17,10 @@ Frames (image models, --video) are drawn in this process (render.RenderFarm, one
 per task on all cores' threads) or, with --render-procs N, by N worker processes
 (render_procs.ProcessRenderFarm): the same frames, but GL contexts of separate processes
 draw in parallel where threads of one process do not (the GPU machine: ~2.2k vs ~300
-frames/s, and ML45 x 10 seeds draws 450 frames a step).
+frames/s, and ML45 x 10 seeds draws 450 frames a step). With --backend warp (GPU, MJX's
+Warp route: docs/metaworld_mjx.md) physics and frames are MuJoCo Warp's: each task's batch
+stepped and ray-cast on the card, every task compiled ahead of time in parallel; its frames
+are not OpenGL's, so evaluate a model on the renderer its data was collected with.
 """
 
 from __future__ import annotations
