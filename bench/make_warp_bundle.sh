@@ -9,7 +9,7 @@
 #   bash bench/make_warp_bundle.sh          # ~3 min on 2 cores; downloads ~180 MB from PyPI (OUTDIR=.warp)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-PY=${PY:-.venv/bin/python}
+PY=${PY:-$PWD/.venv/bin/python}
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 $PY -m pip download -q --no-deps --python-version 3.12 --only-binary=:all: --platform manylinux_2_28_x86_64 \
