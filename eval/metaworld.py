@@ -371,6 +371,8 @@ def main(argv=None) -> int:
                     help="the model sees the goal coordinates as zeros (partially observable)")
     ap.add_argument("--tasks-per-batch", type=int, default=None,
                     help="tasks stepped together (default: all; fewer bounds memory)")
+    ap.add_argument("--any-renderer", action="store_true",
+                    help="evaluate an image model on frames from a renderer its training data did not use")
     ap.add_argument("--render-procs", type=int, default=0,
                     help="draw frames in N worker processes (0: in this process, on threads)")
     ap.add_argument("--json", default=None)
@@ -428,6 +430,21 @@ def main(argv=None) -> int:
     return 0
 
 
+RENDERER_OF_BACKEND = {"native": "opengl", "warp": "warp"}
+
+
+def check_frame_renderer(meta: dict, backend: str, where: str = "the checkpoint") -> None:
+    """An image model sees frames from the renderer its training data was drawn with: refuse the
+    other (OpenGL and MuJoCo Warp pixels differ). A checkpoint that recorded no renderer
+    (state data, older runs) is not checked."""
+    trained = meta.get("frame_renderers") or []
+    mine = RENDERER_OF_BACKEND.get(backend)
+    if trained and mine not in trained:
+        other = [b for b, r in RENDERER_OF_BACKEND.items() if r in trained]
+        raise ValueError(f"{where} was trained on frames from {', '.join(trained)}; --backend {backend} renders "
+                         f"with {mine}: use --backend {' or '.join(other)} (or --any-renderer to evaluate anyway)")
+
+
 def _load_model_policy(args) -> HostPolicy:
     from dm_jax.model import DualMind
     from dm_jax.prompts import PromptEncoderError, encoder_for_checkpoint
@@ -445,6 +462,8 @@ def _load_model_policy(args) -> HostPolicy:
         raise ValueError(f"--obs {args.obs}: the checkpoint's model "
                          f"{'has' if cfg.uses_images else 'has no'} image encoder "
                          f"(tokenization {cfg.tokenization!r})")
+    if cfg.uses_images and not args.any_renderer:
+        check_frame_renderer(meta, args.backend, where=f"checkpoint {args.checkpoint}")
     text_prompt = None
     if obj.uses_prompt:
         try:

@@ -218,7 +218,7 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
 
     `loader_factory(seed) -> loader` overrides the dataset loader (benchmarks/tests).
     """
-    from dm_jax.data import EpisodeDataset, make_loader  # the data stack is a host-side edge
+    from dm_jax.data import EpisodeDataset, dataset_renderer, make_loader  # the data stack is a host-side edge
 
     if os.environ.get("JAX_COORDINATOR_ADDRESS"):
         jax.distributed.initialize()
@@ -304,6 +304,9 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         "train_config": {k: v for k, v in dataclasses.asdict(tcfg).items() if k not in ("progress", "stop_after")},
         "prompt_texts": list(getattr(loader, "prompt_texts", [])), "tasks": list(getattr(loader, "tasks", [])),
         "prompt_encoder": encoder.identity if encoder is not None else None, "param_counts": counts,
+        # which renderer drew each dataset's frames (eval.metaworld checks an image model against it)
+        "frame_renderers": sorted({r for r in (dataset_renderer(p) for p in (tcfg.data or ()) if loader_factory is None)
+                                   if r}),
     }
     os.makedirs(tcfg.workdir, exist_ok=True)
     writer = _summary_writer(tcfg.workdir)

@@ -3,10 +3,12 @@ synthetic domain for tests and smoke runs (synthetic.py). Layout: docs/dataset.m
 
 from dm_jax.data.episodes import (
     DOMAINS,
+    RENDERER_FILE,
     DatasetError,
     DatasetWriter,
     Episode,
     EpisodeDataset,
+    dataset_renderer,
 )
 from dm_jax.data.synthetic import write_synthetic_dataset
 
@@ -24,7 +26,9 @@ __all__ = [
     "DatasetWriter",
     "Episode",
     "EpisodeDataset",
+    "RENDERER_FILE",
     "WindowLoader",
+    "dataset_renderer",
     "make_loader",
     "write_synthetic_dataset",
 ]

@@ -751,3 +751,24 @@ class DatasetWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+# --- which renderer drew a dataset's frames -------------------------------------------------
+# Meta-World frames come from MuJoCo's OpenGL renderer or MuJoCo Warp's ray caster, whose
+# pixels differ (envs/metaworld/render_warp.py); the collector writes the one it used here, a
+# training run records its datasets' renderers in the checkpoint, and eval.metaworld refuses
+# to show an image model frames from the other one.
+RENDERER_FILE = "renderer.json"
+
+
+def dataset_renderer(path) -> str | None:
+    """The renderer ('opengl' | 'warp') recorded in a dataset directory, None if none is (state-only
+    data, the maze domain, or a dataset collected before renderers were recorded)."""
+    f = Path(path) / RENDERER_FILE
+    if not f.exists():
+        return None
+    try:
+        with open(f) as fh:
+            return json.load(fh)["renderer"]
+    except (OSError, ValueError, KeyError) as e:
+        raise DatasetError(f"{f}: unreadable renderer record ({e})") from e

@@ -38,7 +38,7 @@ import time
 import jax
 import numpy as np
 
-from dm_jax.data import DatasetWriter, Episode, EpisodeDataset
+from dm_jax.data import RENDERER_FILE, DatasetWriter, Episode, EpisodeDataset, dataset_renderer
 from dm_jax.tokenize import metaworld_action
 
 from . import registry
@@ -79,15 +79,11 @@ def load_progress(out: str) -> dict:
         raise ValueError(f"{path}: unreadable progress file ({e}); delete it to recount from the dataset") from e
 
 
-RENDERER_FILE = "renderer.json"
-
-
 def check_renderer(out: str, renderer: str) -> None:
     """Record the dataset's frame renderer ('opengl' | 'warp'); refuse to add the other's frames."""
     path = os.path.join(out, RENDERER_FILE)
     if os.path.exists(path):
-        with open(path) as f:
-            have = json.load(f).get("renderer")
+        have = dataset_renderer(out)
         if have != renderer:
             raise ValueError(f"{out} holds frames rendered by {have!r}; this collection would add {renderer!r} "
                              f"frames (the two renderers' pixels differ): use a new --out or the same --backend")

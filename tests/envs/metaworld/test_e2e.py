@@ -14,9 +14,13 @@ from train.cli import main as train_main
 def test_collect_train_evaluate(tmp_path):
     data, p1, p2 = str(tmp_path / "data"), str(tmp_path / "p1"), str(tmp_path / "p2")
     collect.collect(["reach-v3", "push-v3"], data, 4, obs="state", progress_bar=False, log=lambda *a: None)
+    collect.check_renderer(data, "opengl")  # as an image collection records it: the checkpoint keeps it
     common = ["--data", data, "--preset", "tiny", "--tokenization", "state_only", "--batch", "8"]
     train_main(1, ["--workdir", p1, "--steps", "20", *common])
     train_main(2, ["--workdir", p2, "--steps", "40", "--init-from", p1, *common])
+    from train.checkpoint import load_params
+
+    assert load_params(p2)[2]["frame_renderers"] == ["opengl"]
     hist = [json.loads(line) for line in open(f"{p2}/history.jsonl")]
     assert hist[-1]["loss"] < hist[0]["loss"]
     out = tmp_path / "eval.json"

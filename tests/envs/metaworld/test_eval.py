@@ -108,3 +108,13 @@ def test_goal_hidden_zeroes_the_goal_for_the_model_only(monkeypatch, tmp_path):
 def test_run_tasks_episode_cap():
     out = E.run_tasks(["reach-v3", "push-v3"], E.random_policy(), range(2), max_steps=7)
     assert all(list(r["length"]) == [7, 7] for r in out.values())
+
+
+def test_an_image_model_keeps_its_training_renderer():
+    meta = {"frame_renderers": ["opengl"]}
+    E.check_frame_renderer(meta, "native")
+    with pytest.raises(ValueError, match="trained on frames from opengl; --backend warp renders with warp: "
+                                         "use --backend native"):
+        E.check_frame_renderer(meta, "warp")
+    E.check_frame_renderer({"frame_renderers": ["opengl", "warp"]}, "warp")
+    E.check_frame_renderer({}, "warp")                       # nothing recorded: not checked

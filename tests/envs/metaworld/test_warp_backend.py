@@ -126,6 +126,12 @@ def test_a_dataset_keeps_one_renderer(tmp_path):
     check_renderer(str(tmp_path), "opengl")                       # the same renderer: fine
     with pytest.raises(ValueError, match="rendered by 'opengl'"):
         check_renderer(str(tmp_path), "warp")
+    from dm_jax.data import DatasetError, dataset_renderer
+
+    assert dataset_renderer(str(tmp_path)) == "opengl" and dataset_renderer(str(tmp_path / "none")) is None
+    (tmp_path / RENDERER_FILE).write_text("{not json")
+    with pytest.raises(DatasetError, match="unreadable renderer record"):
+        dataset_renderer(str(tmp_path))
 
 
 @pytest.mark.skipif(WARP_MISSING is None, reason="the route is installed here")
