@@ -45,7 +45,7 @@ def opengl_frame(env, state, k: int = 0):
     """The OpenGL (render.py) frame of env k's physics in a batched WarpEnv state."""
     import mujoco
 
-    from envs.metaworld.render import CAMERA, FRAME_SIZE, _PerFrame
+    from envs.metaworld.render import DataBatch, Renderer
 
     m = copy.copy(env.model)
     m.body_pos[:] = np.asarray(state.body_pos[k], np.float64)
@@ -54,9 +54,10 @@ def opengl_frame(env, state, k: int = 0):
     d.qpos[:], d.qvel[:] = np.asarray(state.data.qpos[k]), np.asarray(state.data.qvel[k])
     d.mocap_pos[:], d.mocap_quat[:] = np.asarray(state.data.mocap_pos[k]), np.asarray(state.data.mocap_quat[k])
     mujoco.mj_forward(m, d)
-    r = _PerFrame(m, FRAME_SIZE, CAMERA, effects=False)
+    batch = DataBatch(m, [d], env.name)
+    r = Renderer(batch)
     try:
-        return r.frame(d)
+        return r.render(batch)[0]
     finally:
         r.close()
 

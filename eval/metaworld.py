@@ -209,7 +209,7 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
         t = 0
         while not all(bool(np.all(s.done)) for s in states):
             obs = {k: np.concatenate([np.asarray(getattr(s, k)) for s in states]) for k in ("obs", "proprio", "steps")}
-            if isinstance(renderers, _WarpFrames):  # the frames of the states themselves
+            if getattr(renderers, "renders_state", False):  # Warp: the frames of the states themselves
                 frames, states = renderers.render(states)
             else:
                 frames = renderers.render(envs) if renderers else None
@@ -257,7 +257,10 @@ def _warp_envs(names, n: int, max_steps, frames: bool, threads: int = 8):
 
 class _WarpFrames:
     """One WarpRenderer per task: frames of the tasks' states, concatenated in task order (the
-    states come back too: MJX threads the render's execution token through their Data)."""
+    states come back too: MJX threads the render's execution token through their Data). The
+    tasks' frames are joined on the device and copied to the host once a step, not per task."""
+
+    renders_state = True
 
     def __init__(self, renderers):
         self.renderers = renderers
@@ -268,7 +271,7 @@ class _WarpFrames:
             f, s = r.render(s)
             frames.append(f)
             out.append(s)
-        return np.concatenate([np.asarray(f) for f in frames]), out
+        return np.asarray(jnp.concatenate(frames)), out
 
     def close(self):
         self.renderers = []
@@ -430,13 +433,12 @@ def main(argv=None) -> int:
     return 0
 
 
-RENDERER_OF_BACKEND = {"native": "opengl", "warp": "warp"}
-
-
 def check_frame_renderer(meta: dict, backend: str, where: str = "the checkpoint") -> None:
     """An image model sees frames from the renderer its training data was drawn with: refuse the
     other (OpenGL and MuJoCo Warp pixels differ). A checkpoint that recorded no renderer
     (state data, older runs) is not checked."""
+    from envs.metaworld.collect import RENDERER_OF_BACKEND
+
     trained = meta.get("frame_renderers") or []
     mine = RENDERER_OF_BACKEND.get(backend)
     if trained and mine not in trained:

@@ -79,6 +79,10 @@ def load_progress(out: str) -> dict:
         raise ValueError(f"{path}: unreadable progress file ({e}); delete it to recount from the dataset") from e
 
 
+# which renderer draws a backend's frames (recorded in a dataset, checked by eval.metaworld)
+RENDERER_OF_BACKEND = {"native": "opengl", "warp": "warp"}
+
+
 def check_renderer(out: str, renderer: str) -> None:
     """Record the dataset's frame renderer ('opengl' | 'warp'); refuse to add the other's frames."""
     path = os.path.join(out, RENDERER_FILE)
@@ -104,7 +108,7 @@ def run_wave(env, expert, rand_vecs, renderer=None):
         if renderer is None:
             frames = None
         elif getattr(renderer, "renders_state", False):  # WarpRenderer: the frames of the state itself
-            frames, state = renderer.render(state)
+            frames, state = renderer.render(state)          # (and the state, with MJX's render token)
             frames = np.asarray(frames)
         else:
             frames = renderer.render(env)
@@ -141,7 +145,7 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
     try:
         while task_progress["next"] < episodes:
             ks = list(range(task_progress["next"], min(episodes, task_progress["next"] + batch)))
-            if backend == "warp":
+            if backend == "warp":  # no per-wave close: the env and renderer are reused
                 if len(ks) not in warp:
                     from .render_warp import WarpRenderer
                     from .warp_backend import WarpEnv
@@ -149,7 +153,6 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
                     wenv = WarpEnv(name, len(ks))
                     warp[len(ks)] = (wenv, WarpRenderer(wenv) if obs == "image" else None)
                 env, renderer = warp[len(ks)]
-                farm = renderer  # kept across waves (not closed per wave)
             else:
                 env = NativeEnv(name, len(ks), threads=threads)
                 if obs == "image" and render_procs > 0:
@@ -188,9 +191,10 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
                     frames=np.stack(s["frames"]) if s["frames"] else None,
                     prompt_text=text, seed=k, return_=ret,
                     extra=dict(rand_vec=rv.tolist(), goal_hidden=goal_hidden)))
-            if renderer is not None and renderer is not farm:
-                renderer.close()
-            env.close()
+            if backend != "warp":
+                if renderer is not None and renderer is not farm:
+                    renderer.close()
+                env.close()
             task_progress["next"] = ks[-1] + 1
             task_progress["seconds"] += time.time() - t0
             if bar is not None:
@@ -198,8 +202,8 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
             t0 = time.time()
             _write_json_atomic(os.path.join(out, PROGRESS_FILE), progress)
     finally:
-        if farm is not None and backend != "warp":  # worker processes and shared memory: freed however
-            farm.close()                             # the task ends
+        if farm is not None:  # worker processes and shared memory: freed however the task ends
+            farm.close()
     return task_progress
 
 
@@ -222,8 +226,8 @@ def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, o
     (MuJoCo C, OpenGL frames) or 'warp' (MuJoCo Warp physics and ray-cast frames)."""
     if render_procs < 0:
         raise ValueError(f"render_procs must be >= 0, got {render_procs}")
-    if backend not in ("native", "warp"):
-        raise ValueError(f"backend must be 'native' or 'warp', got {backend!r}")
+    if backend not in RENDERER_OF_BACKEND:
+        raise ValueError(f"backend must be one of {', '.join(RENDERER_OF_BACKEND)}, got {backend!r}")
     if backend == "warp":
         from .warp_backend import warp_available
 
@@ -239,7 +243,7 @@ def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, o
 
     os.makedirs(out, exist_ok=True)
     if obs == "image":
-        check_renderer(out, "warp" if backend == "warp" else "opengl")
+        check_renderer(out, RENDERER_OF_BACKEND[backend])
     progress = load_progress(out)
     with DatasetWriter(out) as writer:
         written = set()

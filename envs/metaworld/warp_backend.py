@@ -252,8 +252,7 @@ class WarpEnv(MjxEnv):
         new = transition(self.task, phys, old.base(), jnp.asarray(action, jnp.float32),
                          goal_observable=self.goal_observable, stop_on_success=self.stop_on_success,
                          max_steps=self.max_steps)
-        return MjxState(**{f: getattr(new, f) for f in new.__dataclass_fields__}, data=stepped.data,
-                        body_pos=old.body_pos, site_pos=old.site_pos)
+        return stepped.replace(**{f: getattr(new, f) for f in new.__dataclass_fields__})
 
     def batch_step(self, state: MjxState, actions) -> MjxState:
         stepped = jax.vmap(self._physics_one)(state, actions)
