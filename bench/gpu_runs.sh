@@ -177,10 +177,12 @@ for part in "$@"; do
       lim "${MIX_LIMIT:-300}" 30 python3 bench/metaworld_step.py --impl warp --tasks ML45 --skip metaworld native \
         --batch --mix ${MIX_N:-65536} --compile-threads 8 --steps 10 --budget-s $(( ${MIX_LIMIT:-300} - 20 )) \
         --out "$OUT/warp_mix.json" ;;
-    warpparity)  # MuJoCo Warp vs native vs metaworld: expert success on all 50 tasks x 10 seeds
+    warpparity)  # MuJoCo Warp vs native vs metaworld: expert success on all 50 tasks x 10 seeds; the native
+      # episodes (MuJoCo C 3.17, no GPU needed) come from the file --native-only made on the CPU
       w317
       lim "${PARITY_LIMIT:-500}" 60 python3 bench/metaworld_mjx_parity.py --impl warp --tasks MT50 --seeds 10 \
-        --compile-threads 8 --budget-s $(( ${PARITY_LIMIT:-500} - 20 )) --out "$OUT/warp_parity.json" ;;
+        --compile-threads 8 --native-ref docs/data/native_ref_mt50_mujoco317.npz \
+        --budget-s $(( ${PARITY_LIMIT:-500} - 20 )) --out "$OUT/warp_parity.json" ;;
     collectwarp)  # the collect part with --backend warp (MuJoCo Warp physics, ray-cast frames), waves of 256
       w317; gl; lim 200 8 python3 bench/metaworld_collect.py --tasks $TASKS3 --episodes 512 --batch 256 --backend warp \
         --out "$OUT/collect_warp.json" ;;

@@ -16,6 +16,14 @@ their sum; compile and run times are reported separately. --budget-s stops new c
 new task runs past it. With --out the JSON is rewritten (atomically) after every compile and
 every task, `complete: false` until the end, so a run cut off by an outer timeout leaves
 what it finished.
+
+The native episodes need no GPU: `--native-only ref.npz` runs just them (MuJoCo C, on any
+machine with the same mujoco) and saves, per task, the success of each seed and the first
+--compare-steps observations and rewards; `--native-ref ref.npz` on the GPU machine then
+compares against that file instead of spending device time on 500 native steps a task
+(a task missing from the file, or a file made with other seeds, steps or mujoco, is an error).
+
+    .venv-warp/bin/python bench/metaworld_mjx_parity.py --tasks MT50 --native-only docs/data/native_ref_mt50_mujoco317.npz
 """
 
 from __future__ import annotations
@@ -51,6 +59,43 @@ def native_episodes(name, rvs, steps):
     return np.stack(obs), np.stack(rew), np.stack(suc)
 
 
+def native_reference(name, seeds, steps, compare_steps):
+    """One task's native comparison data: per-seed success within `steps`, first observations and rewards."""
+    from envs.metaworld.variations import eval_variations
+
+    obs, rew, suc = native_episodes(name, np.asarray(eval_variations(name, seeds)), steps)
+    return dict(success=suc.any(0), obs=obs[:compare_steps], reward=rew[:compare_steps])
+
+
+def save_native_ref(path, refs: dict, meta: dict) -> None:
+    """All tasks so far in one .npz, written next to `path` and moved over it (never half-written)."""
+    arrays = {f"{t}/{k}": v for t, r in refs.items() for k, v in r.items()}
+    arrays.update({f"meta/{k}": np.asarray(v) for k, v in meta.items()})
+    tmp = f"{path}.tmp{os.getpid()}.npz"
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def load_native_ref(path, names, meta: dict) -> dict:
+    """The native comparison data of `names` from a --native-only file, checked against this run's settings."""
+    try:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001 (a clear message, not numpy's traceback)
+        raise SystemExit(f"--native-ref {path}: not a readable native reference file ({type(e).__name__}: {e})")
+    for k, want in meta.items():
+        got = arrays.get(f"meta/{k}")
+        ok = got is not None and (int(got) >= int(want) if k == "compare_steps"
+                                  else got.tolist() == np.asarray(want).tolist())
+        if not ok:
+            raise SystemExit(f"--native-ref {path}: made with {k}={None if got is None else got.tolist()}, "
+                             f"this run has {k}={np.asarray(want).tolist()}")
+    missing = [n for n in names if f"{n}/success" not in arrays]
+    if missing:
+        raise SystemExit(f"--native-ref {path}: no native episodes for {', '.join(missing)}")
+    return {n: {k: arrays[f"{n}/{k}"] for k in ("success", "obs", "reward")} for n in names}
+
+
 def main(argv=None):
     from envs.metaworld import registry
     from bench.metaworld_step import compile_fast
@@ -72,6 +117,10 @@ def main(argv=None):
     ap.add_argument("--impl", default="jax", choices=["jax", "warp"],
                     help="MJX route: 'jax' (MjxEnv, adapted models) or 'warp' (WarpEnv, MuJoCo Warp, shipped models)")
     ap.add_argument("--no-native", action="store_true")
+    ap.add_argument("--native-only", default=None, metavar="NPZ",
+                    help="run only the native episodes and save them here (for --native-ref on another machine)")
+    ap.add_argument("--native-ref", default=None, metavar="NPZ",
+                    help="compare against the native episodes saved by --native-only instead of running them")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     names = registry.resolve(args.tasks)
@@ -80,6 +129,20 @@ def main(argv=None):
     caps = tuple(int(x) for x in args.caps.split("/")) if args.caps else (None, None)
     options = MjxOptions(iterations=caps[0], ls_iterations=caps[1])
     seeds = list(range(args.seeds))
+    import mujoco
+
+    ref_meta = dict(seeds=seeds, steps=args.steps, compare_steps=args.compare_steps, mujoco=mujoco.__version__)
+    if args.native_only:
+        refs, t0 = {}, time.perf_counter()
+        for name in names:
+            t = time.perf_counter()
+            refs[name] = native_reference(name, seeds, args.steps, args.compare_steps)
+            save_native_ref(args.native_only, refs, ref_meta)
+            print(f"{name:30s} native SR {refs[name]['success'].mean():.2f} ({time.perf_counter() - t:.1f} s)",
+                  flush=True)
+        print(f"{len(refs)} tasks in {time.perf_counter() - t0:.0f} s -> {args.native_only}")
+        return
+    native_refs = load_native_ref(args.native_ref, names, ref_meta) if args.native_ref else None
     t_start = time.perf_counter()
     rows, compile_s, not_compiled = [], {}, {}
 
@@ -167,12 +230,13 @@ def main(argv=None):
         row = dict(task=name, seeds=args.seeds, mjx_sr=float(mjx_ok.mean()), compile_s=dt_compile, run_s=dt_run,
                    mjx_steps_run=ran, caps=args.caps, mjx_env_steps_per_s=args.seeds * ran / dt_run, upstream_sr=upstream.get(name))
         if not args.no_native:
-            obs, rew, suc = native_episodes(name, np.asarray(eval_variations(name, seeds)), args.steps)
-            nat_ok = suc.any(0)
+            nat = native_refs[name] if native_refs else native_reference(name, seeds, args.steps, args.compare_steps)
+            nat_ok = nat["success"]
             k = min(args.compare_steps, ran)
             row.update(native_sr=float(nat_ok.mean()), same_outcome=int((nat_ok == mjx_ok).sum()),
-                       obs_diff=float(np.abs(obs[:k] - traj["obs"][:k]).max()),
-                       reward_diff=float(np.abs(rew[:k] - traj["reward"][:k]).max()))
+                       obs_diff=float(np.abs(nat["obs"][:k] - traj["obs"][:k]).max()),
+                       reward_diff=float(np.abs(nat["reward"][:k] - traj["reward"][:k]).max()),
+                       native_from=args.native_ref or "this run")
         rows.append(row)
         print(f"{name:30s} {row['mjx_sr']:5.2f} {row.get('native_sr', float('nan')):6.2f} "
               f"{row['upstream_sr'] if row['upstream_sr'] is not None else float('nan'):5.2f} "
