@@ -77,6 +77,8 @@ if [ -d .warp ] && [ ! -d /tmp/site317/warp ]; then
   fi
 fi
 # (JAX keeps 60% of the card, not 75%: MuJoCo Warp allocates its scratch and render buffers itself)
+# (every warp part runs gl too: mujoco 3.17 imports its EGL renderer at import when MUJOCO_GL=egl,
+# which the GPU image sets, and fails without the loader)
 w317() { export PYTHONPATH=/tmp/site317:/tmp/site WARP_CACHE_PATH=/tmp/warp_cache XLA_PYTHON_CLIENT_MEM_FRACTION=0.6; }
 quiet() { grep -v "Warning\|c_arg = \|^  warnings.warn"; }
 # lim SECONDS TAIL CMD...: CMD under `timeout SECONDS`, its whole output appended to $LOG, its
@@ -173,13 +175,13 @@ for part in "$@"; do
       lim "${WARP_RENDER_LIMIT:-150}" 12 python3 bench/metaworld_warp_render.py --tasks pick-place-v3 --batch 256 1024 4096 \
         --steps 20 --budget-s $(( ${WARP_RENDER_LIMIT:-150} - 40 )) --png-dir "$OUT/png" --out "$OUT/warp_render.json" ;;
     warpmix)  # MuJoCo Warp over all of ML45 at once: 64k envs split over the 45 tasks, each stepped in turn
-      w317
+      w317; gl
       lim "${MIX_LIMIT:-300}" 30 python3 bench/metaworld_step.py --impl warp --tasks ML45 --skip metaworld native \
         --batch --mix ${MIX_N:-65536} --compile-threads 8 --steps 10 --budget-s $(( ${MIX_LIMIT:-300} - 20 )) \
         --out "$OUT/warp_mix.json" ;;
     warpparity)  # MuJoCo Warp vs native vs metaworld: expert success on all 50 tasks x 10 seeds; the native
       # episodes (MuJoCo C 3.17, no GPU needed) come from the file --native-only made on the CPU
-      w317
+      w317; gl
       lim "${PARITY_LIMIT:-500}" 60 python3 bench/metaworld_mjx_parity.py --impl warp --tasks MT50 --seeds 10 \
         --compile-threads 8 --native-ref docs/data/native_ref_mt50_mujoco317.npz \
         --budget-s $(( ${PARITY_LIMIT:-500} - 20 )) --out "$OUT/warp_parity.json" ;;
