@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from .render import CAMERA, FRAME_SIZE
+from .warp_backend import WARP_SETUP_LOCK
 
 
 def unpack_rgb(packed, size: int):
@@ -45,9 +46,10 @@ class WarpRenderer:
             raise ValueError(f"unknown camera {camera!r} for {env.name}; cameras: {', '.join(names)}")
         self.env, self.size, self.camera = env, size, camera
         # the context holds warp arrays sized for num_envs worlds (not visible to JAX): keep it alive
-        self._context = mjx.create_render_context(
-            mjm=env.model, nworld=env.num_envs, cam_res=(size, size), render_rgb=True, render_depth=False,
-            cam_active=[camera], use_textures=True, use_shadows=shadows, render_skybox=False)
+        with WARP_SETUP_LOCK:  # not while another thread's put_model has Warp's default device on the CPU
+            self._context = mjx.create_render_context(
+                mjm=env.model, nworld=env.num_envs, cam_res=(size, size), render_rgb=True, render_depth=False,
+                cam_active=[camera], use_textures=True, use_shadows=shadows, render_skybox=False)
         self.ctx = self._context.pytree()
         self.render = jax.jit(self.render_fn)
 

@@ -33,6 +33,8 @@ Differences from mjx_backend, all from how MuJoCo Warp lays out a batch:
 
 from __future__ import annotations
 
+import threading
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -45,6 +47,15 @@ from .env import initial_state, transition
 from .mjx_backend import MjxEnv, MjxSim, MjxState
 from .sim import FRAME_SKIP, MOCAP_QUAT, Index, Phys, View, load_model
 from .task import ACTION_DIM, ACTION_SCALE, MAX_PATH_LENGTH
+
+# MJX's Warp put_model / make_data switch Warp's process-wide default device to the CPU
+# while they run (`with wp.ScopedDevice("cpu")`, then back), and create_render_context
+# allocates and launches on whatever the default is at that moment. Two threads setting up
+# at once (eval.metaworld builds ML45's 45 envs and renderers in 8) can therefore build a
+# render context on the CPU: on the H100 (session 8) that failed in Warp's CPU compiler,
+# which the GPU bundle leaves out. Every Warp host-side setup here takes this lock; the
+# compiles (precompile) run outside it, in parallel.
+WARP_SETUP_LOCK = threading.Lock()
 
 # Per-env contact budget: the shipped models make 4 (reach, idle) to ~30 (a grasp against
 # the table with the arm's meshes near fixtures) active contacts; 64 leaves headroom, and
@@ -204,12 +215,13 @@ class WarpEnv(MjxEnv):
         self.options = None
         self.model = load_model(self.task.xml_path)
         self.task.index = Index.from_model(self.model, self.task.touch_geoms)
-        self.mx = mjx.put_model(self.model, impl="warp")
         self.static = StaticGeoms(self.model)
         self.naconmax, self.njmax = int(contacts_per_env) * num_envs, int(njmax)
         self.naccdmax = min(int(ccd_per_env) * num_envs, self.naconmax)
-        d0 = mjx.make_data(self.model, impl="warp", naconmax=self.naconmax, njmax=self.njmax,
-                           naccdmax=self.naccdmax)
+        with WARP_SETUP_LOCK:
+            self.mx = mjx.put_model(self.model, impl="warp")
+            d0 = mjx.make_data(self.model, impl="warp", naconmax=self.naconmax, njmax=self.njmax,
+                               naccdmax=self.naccdmax)
         self._setup(d0, num_envs, goal_observable, stop_on_success, max_steps)
 
     def precompile(self) -> "WarpEnv":

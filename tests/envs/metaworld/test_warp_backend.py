@@ -263,6 +263,48 @@ def test_eval_on_warp_matches_native_and_renders(tmp_path):
 
 
 @pytest.mark.slow
+def test_threaded_warp_setup_never_overlaps(monkeypatch):
+    """MJX's Warp put_model / make_data switch Warp's process-wide default device to the CPU
+    while they run, so a render context built meanwhile in another thread lands on the CPU
+    (session 8 on the H100: `eval.metaworld --backend warp` failed so, in Warp's CPU compiler).
+    eval.metaworld builds its envs and renderers in threads: no two of these calls may overlap.
+    (On the CPU the default device is the CPU anyway, so the overlap itself is what is counted.)"""
+    import threading
+    import time
+
+    needs_warp()
+    from mujoco import mjx
+
+    from envs.metaworld import render_warp, warp_backend
+    from eval import metaworld as E
+
+    active, peak, count = [0], [0], threading.Lock()
+
+    def counted(fn):
+        def wrapper(*args, **kwargs):
+            with count:
+                active[0] += 1
+                peak[0] = max(peak[0], active[0])
+            try:
+                time.sleep(0.05)  # widen the window that two unserialised calls would share
+                return fn(*args, **kwargs)
+            finally:
+                with count:
+                    active[0] -= 1
+        return wrapper
+
+    for name in ("put_model", "make_data", "create_render_context"):
+        monkeypatch.setattr(mjx, name, counted(getattr(mjx, name)))
+    # the compiles run outside the lock and are slow on the CPU: only the setup is under test
+    monkeypatch.setattr(warp_backend.WarpEnv, "precompile", lambda self: setattr(self, "state_shape", None) or self)
+    monkeypatch.setattr(render_warp.WarpRenderer, "precompile", lambda self, shape: self)
+    names = ["reach-v3", "window-close-v3", "drawer-open-v3", "button-press-v3"]
+    envs, frames = E._warp_envs(names, 2, 10, frames=True, threads=3)
+    assert [e.name for e in envs] == names and frames is not None
+    assert peak[0] == 1, f"{peak[0]} Warp setup calls ran at once"
+
+
+@pytest.mark.slow
 def test_collect_on_warp(tmp_path):
     """`envs.metaworld.collect --backend warp`: expert episodes with Warp frames in the dataset
     format, waves of one size reuse one compiled env, and the dataset refuses OpenGL frames."""
