@@ -25,6 +25,8 @@
 #   warpparity  WarpEnv vs native vs metaworld expert SR, MT50 x 10                            (500; PARITY_LIMIT)
 #   collectwarp  the collect part with --backend warp, 3 tasks x 512 episodes in waves of 256   (200)
 #   evalwarp the eval part with --backend warp (MuJoCo Warp physics + ray-cast frames)          (400; EVAL_LIMIT)
+#   kcache   MuJoCo Warp's compiled CUDA kernels (/tmp/warp_cache) back as $OUT/warp_kcache.tar.xz.NN, 15 MB
+#            parts (+ .sha256), for .wkc/ here: a later fresh machine that is carried .wkc/ skips the compile (20)
 #   render   bench/metaworld_render.py over 1 / 8 / 16 processes (tiled and per-frame), then 8 threads in 1 / 2 (300)
 #   collect  bench/metaworld_collect.py: envs.metaworld.collect, 3 tasks x 64 episodes, image and state (150)
 #   eval     an untrained paper-size image checkpoint, eval.metaworld over ML45 x 10 seeds      (500; EVAL_LIMIT=s)
@@ -74,6 +76,17 @@ if [ -d .warp ] && [ ! -d /tmp/site317/warp ]; then
     fi
   else
     echo "warp bundle: $(ls /tmp/warp_parts | wc -l) of 2 parts on this machine" | tee -a "$LOG"
+  fi
+fi
+# MuJoCo Warp's CUDA kernels take ~4 minutes to compile on a fresh machine (session 8, H100: ~25 s
+# for each of five CCD kernel variants alone). The kcache part sends them back; carried as .wkc/
+# (ignored; all its parts in one call, with the sha256), they are unpacked into WARP_CACHE_PATH,
+# where Warp finds a module by its hash and loads it instead of compiling it again.
+if [ -d .wkc ] && [ ! -d /tmp/warp_cache ]; then
+  if [ "$(cat .wkc/warp_kcache.tar.xz.* | sha256sum | cut -d' ' -f1)" = "$(cut -d' ' -f1 .wkc/warp_kcache.sha256 2>/dev/null)" ]; then
+    cat .wkc/warp_kcache.tar.xz.* | xz -d | tar -x -C /tmp && echo "warp kernel cache: $(ls /tmp/warp_cache | wc -l) entries unpacked" | tee -a "$LOG"
+  else
+    echo "warp kernel cache: .wkc/ parts do not match .wkc/warp_kcache.sha256; compiling instead" | tee -a "$LOG"
   fi
 fi
 # (JAX keeps 60% of the card, not 75%: MuJoCo Warp allocates its scratch and render buffers itself)
@@ -191,6 +204,15 @@ for part in "$@"; do
     evalwarp)  # the eval part on MJX's Warp route: physics and ray-cast frames on the GPU, no reference loop
       w317; gl; lim "${EVAL_LIMIT:-400}" 30 python3 bench/eval_wall.py --tasks ML45 --seeds 10 --backend warp \
         --reference-tasks 0 --out "$OUT/eval_ml45_warp.json" ;;
+    kcache)  # the compiled Warp kernels, for the next fresh machine (see .wkc above)
+      if [ -d /tmp/warp_cache ]; then
+        tar -C /tmp -cf - warp_cache | xz -T0 -6 > /tmp/warp_kcache.tar.xz \
+          && split -b 15M -d /tmp/warp_kcache.tar.xz "$OUT/warp_kcache.tar.xz." \
+          && sha256sum /tmp/warp_kcache.tar.xz | cut -d' ' -f1 > "$OUT/warp_kcache.sha256" \
+          && echo "warp kernel cache: $(du -sh /tmp/warp_cache | cut -f1) in $(ls "$OUT"/warp_kcache.tar.xz.* | wc -l) parts of $(du -h /tmp/warp_kcache.tar.xz | cut -f1)" | tee -a "$LOG"
+      else
+        echo "kcache: no /tmp/warp_cache on this machine (no warp part has run)" | tee -a "$LOG"; PART_RC=1
+      fi ;;
     render)  # spawned workers, their JAX on the CPU; a renderer that fails names MUJOCO_GL and the EGL setup
       gl; lim 240 16 python3 bench/metaworld_render.py --procs 1 8 16 --threads 1 --batch 16 --steps 60 \
         --tiled on off --farm-procs 8 16 --farm-batch 256 --out "$OUT/render.json"
