@@ -64,6 +64,9 @@ class HostPolicy:
     init(task_of_env: list[str]) -> carry;
     act(carry, obs: dict(obs [N,39], proprio [N,44], steps [N]), frames [N,H,W,3] or None,
         rng) -> (actions float32 [N, 4], carry).
+    Frames are uint8: a numpy array from the OpenGL renderers, a jax.Array on the device on
+    the Warp route (rendered there; a model on the same device reads them where they are,
+    `np.asarray(frames)` copies them to the host).
     """
 
     name: str
@@ -214,7 +217,7 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
             else:
                 frames = renderers.render(envs) if renderers else None
             if video:
-                recorded.append(frames)
+                recorded.append(np.asarray(frames))
             actions, carry = policy.act(carry, obs, frames, jax.random.fold_in(rng, t))
             for i, (env, s) in enumerate(zip(envs, states)):
                 if bool(np.all(s.done)):
@@ -258,7 +261,9 @@ def _warp_envs(names, n: int, max_steps, frames: bool, threads: int = 8):
 class _WarpFrames:
     """One WarpRenderer per task: frames of the tasks' states, concatenated in task order (the
     states come back too: MJX threads the render's execution token through their Data). The
-    tasks' frames are joined on the device and copied to the host once a step, not per task."""
+    frames stay on the device: ML45 x 10's are 68 MB a step, which a copy to the host and back
+    to the model would move twice (~1.5 GB/s measured for the copy out on the H200: ~45 ms a
+    step, ~20 s an eval each way); run_tasks copies them only to record a video."""
 
     renders_state = True
 
@@ -271,7 +276,7 @@ class _WarpFrames:
             f, s = r.render(s)
             frames.append(f)
             out.append(s)
-        return np.asarray(jnp.concatenate(frames)), out
+        return jnp.concatenate(frames), out
 
     def close(self):
         self.renderers = []

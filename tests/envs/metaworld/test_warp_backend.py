@@ -225,6 +225,8 @@ def test_eval_on_warp_matches_native_and_renders(tmp_path):
     """`eval.metaworld --backend warp`: the expert's outcomes are native's, and an image
     policy gets 224x224 frames of the envs' own states from MuJoCo Warp's ray caster, close
     to the OpenGL frames of the same states (a ray caster shades differently: not equal)."""
+    import jax
+
     needs_warp()
     from eval import metaworld as E
 
@@ -243,6 +245,8 @@ def test_eval_on_warp_matches_native_and_renders(tmp_path):
 
     looker = E.HostPolicy("looker", expert.init, act, needs_frames=True)
     E.run_tasks(["reach-v3"], looker, [0, 1], backend="warp", max_steps=3)
+    assert all(isinstance(f, jax.Array) for f in seen), "Warp frames should reach the policy on the device"
+    seen = [np.asarray(f) for f in seen]
     assert len(seen) == 3 and seen[0].shape == (2, 224, 224, 3) and seen[0].dtype == np.uint8
     assert seen[0].std() > 10 and not np.array_equal(seen[0], seen[-1])   # a scene, and it moves
     from envs.metaworld.native import NativeEnv
