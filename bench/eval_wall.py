@@ -102,13 +102,14 @@ def main(argv=None):
     policy, cfg = untrained_policy(args.preset)
 
     t0 = time.perf_counter()
+    timings = {}
     out = run_tasks(names, policy, range(args.seeds), max_steps=args.max_steps, render_procs=args.render_procs,
-                    backend=args.backend)
+                    backend=args.backend, timings=timings)
     wall = time.perf_counter() - t0
     env_steps = int(sum(np.asarray(r["length"]).sum() for r in out.values()))
     row = dict(backend=args.backend, tasks=len(names), seeds=args.seeds, preset=args.preset, env_steps=env_steps,
                wall_s=wall,
-               env_steps_per_s=env_steps / wall, device=jax.devices()[0].device_kind,
+               env_steps_per_s=env_steps / wall, timings_s=timings, device=jax.devices()[0].device_kind,
                peak_host_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     try:
         row["device_peak_mb"] = (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use", 0) / 2**20
@@ -116,6 +117,10 @@ def main(argv=None):
         pass
     print(f"eval.metaworld run_tasks: {len(names)} tasks x {args.seeds} seeds, {env_steps} env steps "
           f"with frames in {wall:.1f} s ({env_steps / wall:.0f} steps/s)", flush=True)
+    loop = max(timings.get("steps", 1) - 1, 1)
+    print("  where it went: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items() if k != "steps")
+          + f"; per later step: " + ", ".join(f"{k} {1e3 * timings.get(k, 0.0) / loop:.1f} ms"
+                                              for k in ("obs", "render", "policy", "env_step")), flush=True)
     row["mujoco_gl"] = os.environ.get("MUJOCO_GL")
     write_json(args.out, dict(row, complete=not args.reference_tasks,
                               stage="the sequential metaworld reference loop" if args.reference_tasks else "done"))

@@ -89,8 +89,10 @@ def expert_policy() -> HostPolicy:
     """The scripted experts (each task's jnp expert on its own envs' observations)."""
     def init(task_of_env):
         from envs.metaworld import tasks
+        from envs.metaworld.native import on_cpu
 
-        return [(sl, jax.jit(jax.vmap(tasks.make(name).expert))) for name, sl in _task_slices(task_of_env)]
+        # host observations of a few envs a task: on the CPU device, not a round trip to a GPU per task
+        return [(sl, on_cpu(jax.jit(jax.vmap(tasks.make(name).expert)))) for name, sl in _task_slices(task_of_env)]
 
     def act(parts, obs, frames, rng):
         out = np.zeros((obs["obs"].shape[0], 4), np.float32)
@@ -177,14 +179,20 @@ FRAMES_NEED = ("frames come from the native backend's OpenGL renderer or MuJoCo 
 
 def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=None,
               video: bool = False, render_threads: int | None = None,
-              max_steps: int | None = None, render_procs: int = 0) -> dict[str, dict]:
+              max_steps: int | None = None, render_procs: int = 0,
+              timings: dict | None = None) -> dict[str, dict]:
     """One episode per (task, seed), every task's seeds in one env batch and all of them
     stepped together, so the policy runs once per step over every env. Returns per task
     the per-seed success / return / length (and, with video, frames [T, n, H, W, 3]).
     Frames are drawn on `render_threads` threads (default: all cores), one GL context per task,
-    or with `render_procs` > 0 by that many worker processes (render_procs.ProcessRenderFarm)."""
+    or with `render_procs` > 0 by that many worker processes (render_procs.ProcessRenderFarm).
+    `timings`: a dict filled with where the wall time went (seconds): build (envs and
+    renderers, Warp's compiles included), reset, policy_init, first_step (the first loop
+    step whole: the policy's and the envs' first-call compiles), then over the other steps
+    obs, render, policy and env_step, and steps (the loop's count)."""
     from envs.metaworld.variations import eval_variations
 
+    clock = _Clock(timings)
     names, seeds = list(names), list(seeds)
     if backend == "mjx" and (policy.needs_frames or video):
         raise ValueError(FRAMES_NEED)
@@ -201,31 +209,39 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
             from envs.metaworld.render import RenderFarm
 
             renderers = RenderFarm(envs, threads=render_threads or os.cpu_count() or 1)
+    clock.lap("build")
     rng = jax.random.PRNGKey(0) if rng is None else rng
     try:
         states = [env.reset(eval_variations(name, seeds)) for name, env in zip(names, envs)]
+        clock.lap("reset")
         task_of_env = [name for name in names for _ in seeds]
         carry = policy.init(task_of_env)
+        clock.lap("policy_init")
         n = len(seeds)
         returns = np.zeros((len(names), n))
         recorded = []
         t = 0
         while not all(bool(np.all(s.done)) for s in states):
             obs = {k: np.concatenate([np.asarray(getattr(s, k)) for s in states]) for k in ("obs", "proprio", "steps")}
+            clock.lap("obs", t)
             if getattr(renderers, "renders_state", False):  # Warp: the frames of the states themselves
                 frames, states = renderers.render(states)
             else:
                 frames = renderers.render(envs) if renderers else None
             if video:
                 recorded.append(np.asarray(frames))
+            clock.lap("render", t)
             actions, carry = policy.act(carry, obs, frames, jax.random.fold_in(rng, t))
+            clock.lap("policy", t)
             for i, (env, s) in enumerate(zip(envs, states)):
                 if bool(np.all(s.done)):
                     continue
                 new = env.step(s, actions[i * n:(i + 1) * n])
                 returns[i] += np.where(np.asarray(s.done), 0.0, np.asarray(new.reward))
                 states[i] = new
+            clock.lap("env_step", t)
             t += 1
+        clock.count("steps", t)
     finally:  # a ProcessRenderFarm holds processes and shared memory: freed on errors too
         if renderers:
             renderers.close()
@@ -236,6 +252,27 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
         if video:
             out[name]["frames"] = np.stack([f[i * n:(i + 1) * n] for f in recorded])
     return out
+
+
+class _Clock:
+    """run_tasks' wall-time breakdown into a caller's dict (nothing when it is None): lap(key)
+    adds the time since the last lap to key; in the loop, step 0's laps all go to
+    first_step, where the first calls compile."""
+
+    def __init__(self, out: dict | None):
+        self.out, self.t = out, time.perf_counter()
+
+    def lap(self, key: str, step: int | None = None):
+        if self.out is None:
+            return
+        now = time.perf_counter()
+        key = "first_step" if step == 0 else key
+        self.out[key] = self.out.get(key, 0.0) + now - self.t
+        self.t = now
+
+    def count(self, key: str, value: int):
+        if self.out is not None:
+            self.out[key] = value
 
 
 def _warp_envs(names, n: int, max_steps, frames: bool, threads: int = 8):

@@ -43,7 +43,7 @@ from dm_jax.tokenize import metaworld_action
 
 from . import registry
 from . import tasks as task_lib
-from .native import NativeEnv
+from .native import NativeEnv, on_cpu
 from .task import GOAL_SLICE
 from .variations import sample_variations
 
@@ -168,6 +168,8 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
                     from .render import Renderer
                     renderer = Renderer(env, threads=env.threads)  # draws on as many threads as the physics
             expert = jax.jit(jax.vmap(env.task.expert))
+            if env.backend == "native":  # host observations: the expert runs beside them (native.on_cpu)
+                expert = on_cpu(expert)
             rvs = sample_variations(env.task, seed, ks)
             steps, ok = run_wave(env, expert, rvs, renderer)
             for k, rv, s, good in zip(ks, rvs, steps, ok):

@@ -40,13 +40,27 @@ def _loaded(task_name: str):
     return task, base
 
 
+def on_cpu(fn):
+    """fn run on the host's first CPU device whatever JAX's default device is. NativeEnv is
+    the CPU backend: its physics snapshot is built on the host and read back there every
+    step. Where the default is a GPU (the GPU machine), its jitted obs/reward/success
+    functions would otherwise compile for the card and, on every step of every task's small
+    batch, copy the snapshot in, launch a few dozen tiny kernels and wait to copy the state
+    out (eval.metaworld over ML45 does that 45 times a step)."""
+    @functools.wraps(fn)
+    def run(*args):
+        with jax.default_device(jax.devices("cpu")[0]):
+            return fn(*args)
+    return run
+
+
 @functools.lru_cache(maxsize=None)
 def _jitted(task_name: str, goal_observable: bool, stop_on_success: bool, max_steps: int):
     task, _ = _loaded(task_name)
     init = jax.jit(jax.vmap(functools.partial(initial_state, task, goal_observable=goal_observable)))
     step = jax.jit(jax.vmap(functools.partial(transition, task, goal_observable=goal_observable,
                                               stop_on_success=stop_on_success, max_steps=max_steps)))
-    return init, step
+    return on_cpu(init), on_cpu(step)
 
 
 def _check_same_layout(name: str, a: Index, model: mujoco.MjModel) -> None:

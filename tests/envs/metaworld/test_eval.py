@@ -110,6 +110,30 @@ def test_run_tasks_episode_cap():
     assert all(list(r["length"]) == [7, 7] for r in out.values())
 
 
+def test_run_tasks_wall_time_breakdown():
+    """timings says where the wall time went: the parts add up to the call, the loop counts
+    its steps, and a policy that sleeps shows up under policy (the benchmark's breakdown)."""
+    import time
+
+    slow = E.random_policy()
+    act = slow.act
+
+    def sleepy(carry, obs, frames, rng):
+        time.sleep(0.02)
+        return act(carry, obs, frames, rng)
+
+    timings = {}
+    t0 = time.perf_counter()
+    E.run_tasks(["reach-v3"], E.HostPolicy("sleepy", slow.init, sleepy), range(2), max_steps=6, timings=timings)
+    wall = time.perf_counter() - t0
+    assert timings["steps"] == 6
+    parts = {k: v for k, v in timings.items() if k != "steps"}
+    assert set(parts) == {"build", "reset", "policy_init", "first_step", "obs", "render", "policy", "env_step"}
+    assert all(v >= 0 for v in parts.values()) and sum(parts.values()) <= wall
+    assert sum(parts.values()) > 0.8 * wall
+    assert timings["policy"] >= 5 * 0.02 and timings["render"] < 0.02   # 5 later steps; no frames asked for
+
+
 def test_an_image_model_keeps_its_training_renderer():
     meta = {"frame_renderers": ["opengl"]}
     E.check_frame_renderer(meta, "native")

@@ -98,3 +98,33 @@ def test_thread_count_does_not_change_the_batch(name, variations):
         assert some_done  # the case is meaningful: a part of the batch stopped stepping
     if name == "pick-place-v3":
         assert some_touch  # the pad forces were nonzero for some env
+
+
+PIN_SCRIPT = """
+import jax, numpy as np
+jax.config.update("jax_default_device", jax.devices()[1])   # stands in for a GPU default
+from envs.metaworld.native import NativeEnv
+from envs.metaworld.variations import eval_variations
+env = NativeEnv("reach-v3", 2, threads=1)
+s = env.reset(eval_variations("reach-v3", [0, 1]))
+s = env.step(s, np.zeros((2, 4), np.float32))
+print("DEVICES", sorted({str(d) for x in jax.tree.leaves(s) for d in x.devices()}))
+"""
+
+
+def test_native_runs_its_jitted_functions_on_the_cpu_device():
+    """NativeEnv is the CPU backend: its obs/reward/success functions run on the host's first
+    CPU device even where JAX's default device is another (a GPU on the GPU machine, where
+    they would otherwise go to the card on every step of every task). A second host device
+    as the default stands in for the GPU."""
+    import os
+    import subprocess
+    import sys
+
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    env = dict(os.environ, PYTHONPATH=repo, JAX_PLATFORMS="cpu",
+               XLA_FLAGS="--xla_force_host_platform_device_count=2 --xla_cpu_use_fusion_emitters=false")
+    res = subprocess.run([sys.executable, "-c", PIN_SCRIPT], env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    line = [l for l in res.stdout.splitlines() if l.startswith("DEVICES")][-1]
+    assert line == "DEVICES ['cpu:0']", line
