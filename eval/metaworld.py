@@ -31,6 +31,7 @@ import json
 import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable
 
 import jax
@@ -154,13 +155,14 @@ def model_policy(model, params, obj, text_prompt: Callable[[str], tuple[np.ndarr
     return HostPolicy("model", init, act, needs_frames=uses_images)
 
 
-def make_env(name: str, n: int, backend: str, max_steps: int | None = None):
-    """max_steps: the episode horizon (None: Meta-World's 500)."""
+def make_env(name: str, n: int, backend: str, max_steps: int | None = None, threads: int | None = None):
+    """max_steps: the episode horizon (None: Meta-World's 500); threads: NativeEnv's physics
+    threads (None: its default, the CPUs)."""
     kw = {} if max_steps is None else dict(max_steps=max_steps)
     if backend == "native":
         from envs.metaworld.native import NativeEnv
 
-        return NativeEnv(name, n, **kw)
+        return NativeEnv(name, n, threads=threads, **kw)
     if backend == "mjx":
         from envs.metaworld.mjx_backend import MjxEnv
 
@@ -179,13 +181,18 @@ FRAMES_NEED = ("frames come from the native backend's OpenGL renderer or MuJoCo 
 
 def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=None,
               video: bool = False, render_threads: int | None = None,
-              max_steps: int | None = None, render_procs: int = 0,
+              max_steps: int | None = None, render_procs: int = 0, env_threads: int | None = None,
               timings: dict | None = None) -> dict[str, dict]:
     """One episode per (task, seed), every task's seeds in one env batch and all of them
     stepped together, so the policy runs once per step over every env. Returns per task
     the per-seed success / return / length (and, with video, frames [T, n, H, W, 3]).
     Frames are drawn on `render_threads` threads (default: all cores), one GL context per task,
     or with `render_procs` > 0 by that many worker processes (render_procs.ProcessRenderFarm).
+    `env_threads` (native backend; default: the CPUs, at most one a task): the tasks' envs
+    are reset and stepped that many at a time, each on its own thread with the CPUs left
+    over for its own physics threads. MuJoCo's physics and XLA release the GIL, so the
+    tasks' first-call compiles and their steps overlap; the states are the same as one task
+    after another (NativeEnv gives the same numbers on any thread count).
     `timings`: a dict filled with where the wall time went (seconds): build (envs and
     renderers, Warp's compiles included), reset, policy_init, first_step (the first loop
     step whole: the policy's and the envs' first-call compiles), then over the other steps
@@ -200,7 +207,20 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     if backend == "warp":  # on the GPU, each task's batch in one call; frames from the states themselves
         envs, renderers = _warp_envs(names, len(seeds), max_steps, policy.needs_frames or video)
     else:
-        envs = [make_env(name, len(seeds), backend, max_steps) for name in names]
+        cpus = os.cpu_count() or 1
+        if backend != "native":
+            env_threads = 1
+        env_threads = max(1, min(env_threads or cpus, len(names)))
+        inner = max(1, cpus // env_threads) if backend == "native" else None
+
+        def build(name):  # loading the task's model (XML and meshes) is most of it, and parallel
+            return make_env(name, len(seeds), backend, max_steps, threads=inner)
+
+        if env_threads > 1:
+            with ThreadPoolExecutor(env_threads) as builders:
+                envs = list(builders.map(build, names))
+        else:
+            envs = [build(name) for name in names]
         if (policy.needs_frames or video) and render_procs > 0:
             from envs.metaworld.render_procs import ProcessRenderFarm
 
@@ -211,8 +231,10 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
             renderers = RenderFarm(envs, threads=render_threads or os.cpu_count() or 1)
     clock.lap("build")
     rng = jax.random.PRNGKey(0) if rng is None else rng
+    pool = ThreadPoolExecutor(env_threads) if backend != "warp" and env_threads > 1 else None
+    each = (lambda fn: list(pool.map(fn, range(len(envs))))) if pool else (lambda fn: [fn(i) for i in range(len(envs))])
     try:
-        states = [env.reset(eval_variations(name, seeds)) for name, env in zip(names, envs)]
+        states = each(lambda i: envs[i].reset(eval_variations(names[i], seeds)))
         clock.lap("reset")
         task_of_env = [name for name in names for _ in seeds]
         carry = policy.init(task_of_env)
@@ -233,18 +255,22 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
             clock.lap("render", t)
             actions, carry = policy.act(carry, obs, frames, jax.random.fold_in(rng, t))
             clock.lap("policy", t)
-            for i, (env, s) in enumerate(zip(envs, states)):
-                if bool(np.all(s.done)):
-                    continue
-                new = env.step(s, actions[i * n:(i + 1) * n])
-                returns[i] += np.where(np.asarray(s.done), 0.0, np.asarray(new.reward))
-                states[i] = new
+            def step(i, states=states, actions=actions):
+                s = states[i]
+                return None if bool(np.all(s.done)) else envs[i].step(s, actions[i * n:(i + 1) * n])
+
+            for i, new in enumerate(each(step)):
+                if new is not None:
+                    returns[i] += np.where(np.asarray(states[i].done), 0.0, np.asarray(new.reward))
+                    states[i] = new
             clock.lap("env_step", t)
             t += 1
         clock.count("steps", t)
     finally:  # a ProcessRenderFarm holds processes and shared memory: freed on errors too
         if renderers:
             renderers.close()
+        if pool:
+            pool.shutdown()
     out = {}
     for i, (name, s) in enumerate(zip(names, states)):
         out[name] = dict(success=np.asarray(s.ever_success).astype(float), ret=returns[i],
@@ -280,8 +306,6 @@ def _warp_envs(names, n: int, max_steps, frames: bool, threads: int = 8):
     threads before any runs (WarpEnv.precompile): ML45's 45 programs compile in parallel
     instead of one after another at their first step. The first is built alone: Warp's runtime
     and its FFI targets are set up on first use, which is not thread-safe."""
-    from concurrent.futures import ThreadPoolExecutor
-
     from envs.metaworld.render_warp import WarpRenderer
 
     def build(name):

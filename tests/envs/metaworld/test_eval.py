@@ -110,6 +110,19 @@ def test_run_tasks_episode_cap():
     assert all(list(r["length"]) == [7, 7] for r in out.values())
 
 
+def test_tasks_stepped_on_threads_give_the_same_episodes():
+    """env_threads: the tasks' NativeEnvs reset and step side by side on threads; every
+    episode (success, return, length) is the one a task-after-task loop gives."""
+    names = ["reach-v3", "pick-place-v3", "door-open-v3"]
+    one = E.run_tasks(names, E.expert_policy(), range(2), env_threads=1, max_steps=60)
+    three = E.run_tasks(names, E.expert_policy(), range(2), env_threads=3, max_steps=60)
+    assert one.keys() == three.keys()
+    for name in names:
+        for k in ("success", "ret", "length"):
+            np.testing.assert_array_equal(one[name][k], three[name][k])
+    assert one["reach-v3"]["success"].all()   # an episode that ends early is among them
+
+
 def test_run_tasks_wall_time_breakdown():
     """timings says where the wall time went: the parts add up to the call, the loop counts
     its steps, and a policy that sleeps shows up under policy (the benchmark's breakdown)."""
