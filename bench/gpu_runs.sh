@@ -14,6 +14,7 @@
 #   tanh     the Phase I row with the encoder's GELU tanh-approximated                           (200)
 #   notriton the Phase I row with XLA's Triton GEMMs off (cuBLAS for every GEMM)               (200)
 #   native   bench/metaworld_step.py: metaworld's env.step vs NativeEnv on 1 and all cores     (60)
+#   native45 the same over all 45 ML45 tasks, batch 64 (the 2-core CPU's ML45 table's twin)     (150)
 #   mjx      bench/metaworld_step.py: MJX pick-place at 1k / 8k / 32k, solver 50/50 and 10/10, profiled (480; MJX_LIMIT=s)
 #   mjxgraph the mjx part's 10/10 rows with XLA command buffers (CUDA graphs) for while/conditional (480)
 #   mjx3     MJX on 3 tasks at batch 1k / 8k / 64k, solver as shipped                           (480; MJX_LIMIT=s)
@@ -156,6 +157,9 @@ for part in "$@"; do
     native)
       MUJOCO_GL=disable lim 60 12 python3 bench/metaworld_step.py --tasks $TASKS3 --skip mjx --native-batch 256 \
         --steps 40 --metaworld-steps 300 --out "$OUT/native.json" ;;
+    native45)
+      MUJOCO_GL=disable lim 150 6 python3 bench/metaworld_step.py --tasks ML45 --skip mjx --native-batch 64 \
+        --steps 20 --metaworld-steps 300 --budget-s 130 --out "$OUT/native45.json" ;;
     mjx)  # pick-place at 1k / 8k / 32k, solver as shipped (50/50) and capped at 10/10, in one process (rows compile
       # in parallel, each timed as soon as it is compiled); the 1k rows also profiled (kernel launches by JAX scope)
       MUJOCO_GL=disable lim "${MJX_LIMIT:-480}" 40 python3 bench/metaworld_step.py --tasks pick-place-v3 --skip metaworld \
