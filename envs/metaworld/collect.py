@@ -109,10 +109,11 @@ def run_wave(env, expert, rand_vecs, renderer=None):
             frames = None
         elif getattr(renderer, "renders_state", False):  # WarpRenderer: the frames of the state itself
             frames, state = renderer.render(state)          # (and the state, with MJX's render token)
-            frames = np.asarray(frames)
+            frames.copy_to_host_async()  # the copy to the host runs while the card steps (below)
         else:
             frames = renderer.render(env)
         new = env.step(state, actions)
+        frames = None if frames is None else np.asarray(frames)
         reward, success = np.asarray(new.reward), np.asarray(new.success)
         for i in np.flatnonzero(live):
             s = steps[i]
