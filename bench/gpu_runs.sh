@@ -80,9 +80,10 @@ if [ -d .warp ] && [ ! -d /tmp/site317/warp ]; then
   fi
 fi
 # MuJoCo Warp's CUDA kernels take ~4 minutes to compile on a fresh machine (session 8, H100: ~25 s
-# for each of five CCD kernel variants alone). The kcache part sends them back; carried as .wkc/
-# (ignored; all its parts in one call, with the sha256), they are unpacked into WARP_CACHE_PATH,
-# where Warp finds a module by its hash and loads it instead of compiling it again.
+# for each of five CCD kernel variants alone). bench/warp_aot_cache.py compiles them on the CPU
+# (Warp's NVRTC needs no card), and the kcache part sends back what a card compiled; carried as
+# .wkc/ (ignored; all its parts in one call, with the sha256), they are unpacked into
+# WARP_CACHE_PATH, where Warp finds a module by its hash and loads it instead of compiling it.
 if [ -d .wkc ] && [ ! -d /tmp/warp_cache ]; then
   if [ "$(cat .wkc/warp_kcache.tar.xz.* | sha256sum | cut -d' ' -f1)" = "$(cut -d' ' -f1 .wkc/warp_kcache.sha256 2>/dev/null)" ]; then
     cat .wkc/warp_kcache.tar.xz.* | xz -d | tar -x -C /tmp && echo "warp kernel cache: $(ls /tmp/warp_cache | wc -l) entries unpacked" | tee -a "$LOG"
