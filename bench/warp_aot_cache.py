@@ -55,8 +55,10 @@ def create_modules(names, log=print) -> None:
         t = time.perf_counter()
         env = WarpEnv(name, 2)
         state = env.step(env.reset(eval_variations(name, [0, 1])), np.zeros((2, 4), np.float32))
-        frames, state = WarpRenderer(env).render(state)
+        renderer = WarpRenderer(env)  # alive until its frames are read: the FFI call finds it by id
+        frames, state = renderer.render(state)
         np.asarray(frames)
+        del renderer
         log(f"{name}: modules created in {time.perf_counter() - t:.1f} s")
 
 
