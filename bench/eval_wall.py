@@ -119,7 +119,7 @@ def main(argv=None):
           f"with frames in {wall:.1f} s ({env_steps / wall:.0f} steps/s)", flush=True)
     loop = max(timings.get("steps", 1) - 1, 1)
     print("  where it went: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items() if k != "steps")
-          + f"; per later step: " + ", ".join(f"{k} {1e3 * timings.get(k, 0.0) / loop:.1f} ms"
+          + "; per later step: " + ", ".join(f"{k} {1e3 * timings.get(k, 0.0) / loop:.1f} ms"
                                               for k in ("obs", "render", "policy", "env_step")), flush=True)
     row["mujoco_gl"] = os.environ.get("MUJOCO_GL")
     write_json(args.out, dict(row, complete=not args.reference_tasks,

@@ -203,38 +203,32 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     names, seeds = list(names), list(seeds)
     if backend == "mjx" and (policy.needs_frames or video):
         raise ValueError(FRAMES_NEED)
+    # native: the tasks' envs side by side on one pool (built, reset and stepped), each with the
+    # CPUs left over as its physics threads
+    cpus = os.cpu_count() or 1
+    env_threads = max(1, min(env_threads or cpus, len(names))) if backend == "native" else 1
+    pool = ThreadPoolExecutor(env_threads) if env_threads > 1 else None
+    each = (lambda fn, xs: list(pool.map(fn, xs))) if pool else (lambda fn, xs: [fn(x) for x in xs])
     renderers = None
-    if backend == "warp":  # on the GPU, each task's batch in one call; frames from the states themselves
-        envs, renderers = _warp_envs(names, len(seeds), max_steps, policy.needs_frames or video)
-    else:
-        cpus = os.cpu_count() or 1
-        if backend != "native":
-            env_threads = 1
-        env_threads = max(1, min(env_threads or cpus, len(names)))
-        inner = max(1, cpus // env_threads) if backend == "native" else None
-
-        def build(name):  # loading the task's model (XML and meshes) is most of it, and parallel
-            return make_env(name, len(seeds), backend, max_steps, threads=inner)
-
-        if env_threads > 1:
-            with ThreadPoolExecutor(env_threads) as builders:
-                envs = list(builders.map(build, names))
-        else:
-            envs = [build(name) for name in names]
-        if (policy.needs_frames or video) and render_procs > 0:
-            from envs.metaworld.render_procs import ProcessRenderFarm
-
-            renderers = ProcessRenderFarm(envs, render_procs)
-        elif policy.needs_frames or video:
-            from envs.metaworld.render import RenderFarm
-
-            renderers = RenderFarm(envs, threads=render_threads or os.cpu_count() or 1)
-    clock.lap("build")
-    rng = jax.random.PRNGKey(0) if rng is None else rng
-    pool = ThreadPoolExecutor(env_threads) if backend != "warp" and env_threads > 1 else None
-    each = (lambda fn: list(pool.map(fn, range(len(envs))))) if pool else (lambda fn: [fn(i) for i in range(len(envs))])
     try:
-        states = each(lambda i: envs[i].reset(eval_variations(names[i], seeds)))
+        if backend == "warp":  # on the GPU, each task's batch in one call; frames from the states themselves
+            envs, renderers = _warp_envs(names, len(seeds), max_steps, policy.needs_frames or video)
+        else:
+            inner = max(1, cpus // env_threads) if backend == "native" else None
+            # (loading a task's model, XML and meshes, is most of a build, and runs in parallel)
+            envs = each(lambda name: make_env(name, len(seeds), backend, max_steps, threads=inner), names)
+            if (policy.needs_frames or video) and render_procs > 0:
+                from envs.metaworld.render_procs import ProcessRenderFarm
+
+                renderers = ProcessRenderFarm(envs, render_procs)
+            elif policy.needs_frames or video:
+                from envs.metaworld.render import RenderFarm
+
+                renderers = RenderFarm(envs, threads=render_threads or os.cpu_count() or 1)
+        clock.lap("build")
+        rng = jax.random.PRNGKey(0) if rng is None else rng
+        tasks = range(len(envs))
+        states = each(lambda i: envs[i].reset(eval_variations(names[i], seeds)), tasks)
         clock.lap("reset")
         task_of_env = [name for name in names for _ in seeds]
         carry = policy.init(task_of_env)
@@ -255,18 +249,19 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
             clock.lap("render", t)
             actions, carry = policy.act(carry, obs, frames, jax.random.fold_in(rng, t))
             clock.lap("policy", t)
-            def step(i, states=states, actions=actions):
+
+            def step(i):
                 s = states[i]
                 return None if bool(np.all(s.done)) else envs[i].step(s, actions[i * n:(i + 1) * n])
 
-            for i, new in enumerate(each(step)):
+            for i, new in enumerate(each(step, tasks)):  # all stepped before any state is replaced
                 if new is not None:
                     returns[i] += np.where(np.asarray(states[i].done), 0.0, np.asarray(new.reward))
                     states[i] = new
             clock.lap("env_step", t)
             t += 1
         clock.count("steps", t)
-    finally:  # a ProcessRenderFarm holds processes and shared memory: freed on errors too
+    finally:  # the pool, and a ProcessRenderFarm (processes, shared memory): freed on errors too
         if renderers:
             renderers.close()
         if pool:

@@ -49,9 +49,14 @@ def on_cpu(fn):
     out (eval.metaworld over ML45 does that 45 times a step)."""
     @functools.wraps(fn)
     def run(*args):
-        with jax.default_device(jax.devices("cpu")[0]):
+        with jax.default_device(_host_cpu()):
             return fn(*args)
     return run
+
+
+@functools.cache
+def _host_cpu():
+    return jax.devices("cpu")[0]
 
 
 @functools.lru_cache(maxsize=None)
