@@ -237,8 +237,9 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
         returns = np.zeros((len(names), n))
         recorded = []
         t = 0
-        while not all(bool(np.all(s.done)) for s in states):
-            obs = {k: np.concatenate([np.asarray(getattr(s, k)) for s in states]) for k in ("obs", "proprio", "steps")}
+        host = _on_host(states)
+        while not all(bool(np.all(h["done"])) for h in host):
+            obs = {k: np.concatenate([h[k] for h in host]) for k in ("obs", "proprio", "steps")}
             clock.lap("obs", t)
             if getattr(renderers, "renders_state", False):  # Warp: the frames of the states themselves
                 frames, states = renderers.render(states)
@@ -249,15 +250,17 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
             clock.lap("render", t)
             actions, carry = policy.act(carry, obs, frames, jax.random.fold_in(rng, t))
             clock.lap("policy", t)
+            was_done = [np.asarray(h["done"]) for h in host]
 
             def step(i):
-                s = states[i]
-                return None if bool(np.all(s.done)) else envs[i].step(s, actions[i * n:(i + 1) * n])
+                return None if was_done[i].all() else envs[i].step(states[i], actions[i * n:(i + 1) * n])
 
             for i, new in enumerate(each(step, tasks)):  # all stepped before any state is replaced
                 if new is not None:
-                    returns[i] += np.where(np.asarray(states[i].done), 0.0, np.asarray(new.reward))
                     states[i] = new
+            host = _on_host(states)
+            for i, h in enumerate(host):
+                returns[i] += np.where(was_done[i], 0.0, h["reward"])
             clock.lap("env_step", t)
             t += 1
         clock.count("steps", t)
@@ -273,6 +276,14 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
         if video:
             out[name]["frames"] = np.stack([f[i * n:(i + 1) * n] for f in recorded])
     return out
+
+
+def _on_host(states) -> list[dict]:
+    """The fields the loop reads of every task's state, copied to the host in one go: on the
+    GPU the copies start together and the loop waits once, not once a field a task (45 tasks
+    x 5 fields a step). A done env's reward is its last step's again; the loop counts it once."""
+    keys = ("obs", "proprio", "steps", "done", "reward")
+    return jax.device_get([{k: getattr(s, k) for k in keys} for s in states])
 
 
 class _Clock:

@@ -155,3 +155,28 @@ def test_an_image_model_keeps_its_training_renderer():
         E.check_frame_renderer(meta, "warp")
     E.check_frame_renderer({"frame_renderers": ["opengl", "warp"]}, "warp")
     E.check_frame_renderer({}, "warp")                       # nothing recorded: not checked
+
+
+def test_run_tasks_returns_sum_each_episodes_rewards_until_it_ends():
+    """The loop's returns against a hand loop over the same env: each seed's rewards summed
+    up to and including its last step (the expert's reach episodes end at different steps,
+    so a reward counted after the end, or one missed, changes the sum)."""
+    from envs.metaworld.variations import eval_variations
+
+    seeds = range(3)
+    out = E.run_tasks(["reach-v3"], E.expert_policy(), seeds, max_steps=80)["reach-v3"]
+    env = E.make_env("reach-v3", 3, "native", 80)
+    policy = E.expert_policy()
+    carry = policy.init(["reach-v3"] * 3)
+    s = env.reset(eval_variations("reach-v3", list(seeds)))
+    total, steps = np.zeros(3), np.zeros(3, int)
+    while not np.all(s.done):
+        obs = {k: np.asarray(getattr(s, k)) for k in ("obs", "proprio", "steps")}
+        a, carry = policy.act(carry, obs, None, None)
+        live = ~np.asarray(s.done)
+        s = env.step(s, a)
+        total += np.where(live, np.asarray(s.reward), 0.0)
+        steps += live
+    assert len(set(steps.tolist())) > 1           # the seeds' episodes end at different steps
+    np.testing.assert_array_equal(out["length"], steps)
+    np.testing.assert_allclose(out["ret"], total, rtol=1e-6)
