@@ -215,6 +215,9 @@ for part in "$@"; do
           && split -b 15M -d /tmp/warp_kcache.tar.xz "$OUT/warp_kcache.tar.xz." \
           && sha256sum /tmp/warp_kcache.tar.xz | cut -d' ' -f1 > "$OUT/warp_kcache.sha256" \
           && echo "warp kernel cache: $(du -sh /tmp/warp_cache | cut -f1) in $(ls "$OUT"/warp_kcache.tar.xz.* | wc -l) parts of $(du -h /tmp/warp_kcache.tar.xz | cut -f1)" | tee -a "$LOG"
+        # (JAX's compiled programs for the same runs: their size says whether carrying them too,
+        # to skip a fresh machine's ~3 min of JAX compiles, would fit a call)
+        echo "jax compilation cache: $(du -sh "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null | cut -f1) in $(ls "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null | wc -l) entries" | tee -a "$LOG"
       else
         echo "kcache: no /tmp/warp_cache on this machine (no warp part has run)" | tee -a "$LOG"; PART_RC=1
       fi ;;
