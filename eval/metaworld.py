@@ -250,7 +250,7 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
             clock.lap("render", t)
             actions, carry = policy.act(carry, obs, frames, jax.random.fold_in(rng, t))
             clock.lap("policy", t)
-            was_done = [np.asarray(h["done"]) for h in host]
+            was_done = [h["done"] for h in host]  # (numpy already: _on_host)
 
             def step(i):
                 return None if was_done[i].all() else envs[i].step(states[i], actions[i * n:(i + 1) * n])
