@@ -31,6 +31,7 @@
 #   render   bench/metaworld_render.py over 1 / 8 / 16 processes (tiled and per-frame), then 8 threads in 1 / 2 (300)
 #   collect  bench/metaworld_collect.py: envs.metaworld.collect, 3 tasks x 64 episodes, image and state (150)
 #   eval     an untrained paper-size image checkpoint, eval.metaworld over ML45 x 10 seeds      (500; EVAL_LIMIT=s)
+#            in EVAL_LANES lanes (default 2: each lane's frames drawn while the other acts and steps)
 #
 # Every part's whole stdout+stderr goes to $OUT/gpu_runs.log, one file, so it comes back
 # even when a part fails or is cut off (the device tool returns at most 8 files from $OUT:
@@ -231,7 +232,7 @@ for part in "$@"; do
         --out "$OUT/collect.json" ;;
     eval)
       gl; lim "${EVAL_LIMIT:-500}" 30 python3 bench/eval_wall.py --tasks ML45 --seeds 10 --render-procs 12 \
-        --out "$OUT/eval_ml45.json" ;;
+        --lanes "${EVAL_LANES:-2}" --out "$OUT/eval_ml45_lanes${EVAL_LANES:-2}.json" ;;
     *) echo "unknown part $part" | tee -a "$LOG"; PART_RC=2 ;;
   esac
   echo "=== $part exit $PART_RC after $((SECONDS - t_part)) s; full output in $LOG" | tee -a "$LOG"

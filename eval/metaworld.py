@@ -3,7 +3,7 @@
 
     python -m eval.metaworld --checkpoint runs/p2/ckpt --tasks ML45 --seeds 10
     python -m eval.metaworld --reference expert random --tasks MT10 --seeds 10 --obs state
-    python -m eval.metaworld --checkpoint runs/p2/ckpt --tasks ML45 --seeds 10 --render-procs 8
+    python -m eval.metaworld --checkpoint runs/p2/ckpt --tasks ML45 --seeds 10 --render-procs 8 --lanes 2
 
 Seed k of a task is the k-th variation of metaworld.MT50(seed=0) (envs/metaworld/variations),
 so episodes start from exactly the placements upstream evaluates. Reported per task: SR
@@ -182,7 +182,7 @@ FRAMES_NEED = ("frames come from the native backend's OpenGL renderer or MuJoCo 
 def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=None,
               video: bool = False, render_threads: int | None = None,
               max_steps: int | None = None, render_procs: int = 0, env_threads: int | None = None,
-              timings: dict | None = None) -> dict[str, dict]:
+              lanes: int = 1, timings: dict | None = None) -> dict[str, dict]:
     """One episode per (task, seed), every task's seeds in one env batch and all of them
     stepped together, so the policy runs once per step over every env. Returns per task
     the per-seed success / return / length (and, with video, frames [T, n, H, W, 3]).
@@ -193,89 +193,153 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     over for its own physics threads. MuJoCo's physics and XLA release the GIL, so the
     tasks' first-call compiles and their steps overlap; the states are the same as one task
     after another (NativeEnv gives the same numbers on any thread count).
+    `lanes` (native backend, no video): the seeds split into that many groups, each with its
+    own envs, renderer (with render_procs: its own worker processes) and policy carry, taken
+    in turn. While one lane's actions are computed (on the GPU) and its physics stepped (on
+    the CPUs), the next lane's frames are drawn on another thread, so drawing overlaps the
+    policy and the physics instead of waiting for them: a step costs about the larger of
+    the two, not their sum. The episodes are the ones a single lane gives (the policy sees
+    each env's own history; a model's batch is smaller, its numbers equal up to rounding).
     `timings`: a dict filled with where the wall time went (seconds): build (envs and
     renderers, Warp's compiles included), reset, policy_init, first_step (the first loop
     step whole: the policy's and the envs' first-call compiles), then over the other steps
-    obs, render, policy and env_step, and steps (the loop's count)."""
+    obs, render (with lanes: waiting for frames drawn ahead), policy and env_step, and
+    steps (the loop's count)."""
     from envs.metaworld.variations import eval_variations
 
     clock = _Clock(timings)
     names, seeds = list(names), list(seeds)
-    if backend == "mjx" and (policy.needs_frames or video):
+    frames_needed = policy.needs_frames or video
+    if backend == "mjx" and frames_needed:
         raise ValueError(FRAMES_NEED)
+    if not isinstance(lanes, int) or lanes < 1:
+        raise ValueError(f"lanes must be an int >= 1, got {lanes!r}")
+    if lanes > 1 and backend != "native":
+        raise ValueError(f"lanes > 1 overlaps OpenGL drawing with the policy and the physics: it needs "
+                         f"backend native, got {backend!r} (the Warp route's calls are already asynchronous)")
+    if lanes > 1 and video:
+        raise ValueError("video records one lane's frames: use lanes=1")
+    groups = [[seeds[j] for j in idx] for idx in np.array_split(np.arange(len(seeds)), lanes) if len(idx)]
     # native: the tasks' envs side by side on one pool (built, reset and stepped), each with the
     # CPUs left over as its physics threads
     cpus = os.cpu_count() or 1
     env_threads = max(1, min(env_threads or cpus, len(names))) if backend == "native" else 1
     pool = ThreadPoolExecutor(env_threads) if env_threads > 1 else None
     each = (lambda fn, xs: list(pool.map(fn, xs))) if pool else (lambda fn, xs: [fn(x) for x in xs])
-    renderers = None
+    drawer = ThreadPoolExecutor(1) if len(groups) > 1 and frames_needed else None  # the next lane's frames
+    ln: list[_Lane] = []
     try:
-        if backend == "warp":  # on the GPU, each task's batch in one call; frames from the states themselves
-            envs, renderers = _warp_envs(names, len(seeds), max_steps, policy.needs_frames or video)
-        else:
-            inner = max(1, cpus // env_threads) if backend == "native" else None
-            # (loading a task's model, XML and meshes, is most of a build, and runs in parallel)
-            envs = each(lambda name: make_env(name, len(seeds), backend, max_steps, threads=inner), names)
-            if (policy.needs_frames or video) and render_procs > 0:
-                from envs.metaworld.render_procs import ProcessRenderFarm
+        for group in groups:
+            if backend == "warp":  # on the GPU, each task's batch in one call; frames from the states themselves
+                envs, renderers = _warp_envs(names, len(group), max_steps, frames_needed)
+            else:
+                inner = max(1, cpus // env_threads) if backend == "native" else None
+                # (loading a task's model, XML and meshes, is most of a build, and runs in parallel)
+                envs = each(lambda name: make_env(name, len(group), backend, max_steps, threads=inner), names)
+                renderers = None
+                if frames_needed and render_procs > 0:
+                    from envs.metaworld.render_procs import ProcessRenderFarm
 
-                renderers = ProcessRenderFarm(envs, render_procs)
-            elif policy.needs_frames or video:
-                from envs.metaworld.render import RenderFarm
+                    renderers = ProcessRenderFarm(envs, render_procs)
+                elif frames_needed:
+                    from envs.metaworld.render import RenderFarm
 
-                renderers = RenderFarm(envs, threads=render_threads or os.cpu_count() or 1)
+                    renderers = RenderFarm(envs, threads=render_threads or os.cpu_count() or 1)
+            ln.append(_Lane(group, envs, renderers))
         clock.lap("build")
         rng = jax.random.PRNGKey(0) if rng is None else rng
-        tasks = range(len(envs))
-        states = each(lambda i: envs[i].reset(eval_variations(names[i], seeds)), tasks)
+        tasks = range(len(names))
+        for lane in ln:
+            lane.states = each(lambda i: lane.envs[i].reset(eval_variations(names[i], lane.seeds)), tasks)
+            lane.host = _on_host(lane.states)
+            lane.returns = np.zeros((len(names), len(lane.seeds)))
         clock.lap("reset")
-        task_of_env = [name for name in names for _ in seeds]
-        carry = policy.init(task_of_env)
+        for lane in ln:
+            lane.carry = policy.init([name for name in names for _ in lane.seeds])
         clock.lap("policy_init")
-        n = len(seeds)
-        returns = np.zeros((len(names), n))
         recorded = []
+        ahead = {}  # lane -> the future of its frames, drawn while the lane before it acts and steps
         t = 0
-        host = _on_host(states)
-        while not all(bool(np.all(h["done"])) for h in host):
-            obs = {k: np.concatenate([h[k] for h in host]) for k in ("obs", "proprio", "steps")}
-            clock.lap("obs", t)
-            if getattr(renderers, "renders_state", False):  # Warp: the frames of the states themselves
-                frames, states = renderers.render(states)
-            else:
-                frames = renderers.render(envs) if renderers else None
-            if video:
-                recorded.append(np.asarray(frames))
-            clock.lap("render", t)
-            actions, carry = policy.act(carry, obs, frames, jax.random.fold_in(rng, t))
-            clock.lap("policy", t)
-            was_done = [h["done"] for h in host]  # (numpy already: _on_host)
-
-            def step(i):
-                return None if was_done[i].all() else envs[i].step(states[i], actions[i * n:(i + 1) * n])
-
-            for i, new in enumerate(each(step, tasks)):  # all stepped before any state is replaced
-                if new is not None:
-                    states[i] = new
-            host = _on_host(states)
-            for i, h in enumerate(host):
-                returns[i] += np.where(was_done[i], 0.0, h["reward"])
-            clock.lap("env_step", t)
+        while not all(lane.finished() for lane in ln):
+            for g, lane in enumerate(ln):
+                if lane.finished():
+                    continue
+                obs = {k: np.concatenate([h[k] for h in lane.host]) for k in ("obs", "proprio", "steps")}
+                clock.lap("obs", t)
+                frames = ahead.pop(g).result() if g in ahead else lane.frames() if frames_needed else None
+                if video:
+                    recorded.append(np.asarray(frames))
+                clock.lap("render", t)
+                # the next unfinished lane's frames, while this one acts and steps (its envs are not
+                # touched until its turn; lane 0's next frames come after its step of this round)
+                nxt = next((k % len(ln) for k in range(g + 1, g + len(ln)) if not ln[k % len(ln)].finished()), None)
+                if drawer and nxt is not None:
+                    ahead[nxt] = drawer.submit(ln[nxt].frames)
+                key = jax.random.fold_in(rng, t)
+                actions, lane.carry = policy.act(lane.carry, obs, frames,
+                                                 key if len(ln) == 1 else jax.random.fold_in(key, g))
+                clock.lap("policy", t)
+                lane.step(actions, each)
+                clock.lap("env_step", t)
             t += 1
         clock.count("steps", t)
-    finally:  # the pool, and a ProcessRenderFarm (processes, shared memory): freed on errors too
-        if renderers:
-            renderers.close()
+    finally:  # the pools, and a ProcessRenderFarm (processes, shared memory): freed on errors too
+        if drawer:
+            drawer.shutdown(wait=True, cancel_futures=True)
+        for lane in ln:
+            if lane.renderers:
+                lane.renderers.close()
         if pool:
             pool.shutdown()
     out = {}
-    for i, (name, s) in enumerate(zip(names, states)):
-        out[name] = dict(success=np.asarray(s.ever_success).astype(float), ret=returns[i],
-                         length=np.asarray(s.steps))
+    for i, name in enumerate(names):
+        states = [lane.states[i] for lane in ln]
+        out[name] = dict(success=np.concatenate([np.asarray(s.ever_success) for s in states]).astype(float),
+                         ret=np.concatenate([lane.returns[i] for lane in ln]),
+                         length=np.concatenate([np.asarray(s.steps) for s in states]))
         if video:
+            n = len(seeds)
             out[name]["frames"] = np.stack([f[i * n:(i + 1) * n] for f in recorded])
     return out
+
+
+@dataclasses.dataclass(eq=False)
+class _Lane:
+    """run_tasks' envs of one group of seeds (one env batch a task), with their renderer, states
+    (and their host copies: _on_host), returns so far and the policy's carry."""
+
+    seeds: list
+    envs: list
+    renderers: Any = None
+    states: list = None
+    host: list = None
+    returns: np.ndarray = None
+    carry: Any = None
+
+    def finished(self) -> bool:
+        return all(bool(np.all(h["done"])) for h in self.host)
+
+    def frames(self):
+        if getattr(self.renderers, "renders_state", False):  # Warp: the frames of the states themselves
+            frames, self.states = self.renderers.render(self.states)
+            return frames
+        return self.renderers.render(self.envs)
+
+    def step(self, actions, each):
+        """Every unfinished task's envs stepped (all before any state is replaced); a reward
+        counts until its env's episode has ended."""
+        n = len(self.seeds)
+        was_done = [h["done"] for h in self.host]  # (numpy already: _on_host)
+
+        def step(i):
+            return None if was_done[i].all() else self.envs[i].step(self.states[i], actions[i * n:(i + 1) * n])
+
+        for i, new in enumerate(each(step, range(len(self.envs)))):
+            if new is not None:
+                self.states[i] = new
+        self.host = _on_host(self.states)
+        for i, h in enumerate(self.host):
+            self.returns[i] += np.where(was_done[i], 0.0, h["reward"])
 
 
 def _on_host(states) -> list[dict]:
@@ -366,9 +430,10 @@ def expert_returns_from_data(path: str) -> dict[str, list[float]]:
 
 def evaluate(tasks, policies: list[HostPolicy], seeds, *, backend="native", window=DEFAULT_WINDOW,
              expert_data: dict | None = None, tasks_per_batch: int | None = None, log=print,
-             render_procs: int = 0) -> list[dict]:
+             render_procs: int = 0, lanes: int = 1) -> list[dict]:
     """Rows (task, policy, sr, ret, expert_score, ...) for every task and policy. Tasks run
-    `tasks_per_batch` at a time (default: all at once). `render_procs`: see run_tasks."""
+    `tasks_per_batch` at a time (default: all at once). `render_procs`, `lanes`: see run_tasks
+    (lanes only for policies that need frames; the others run in one)."""
     tasks, seeds = list(tasks), list(seeds)
     k = tasks_per_batch or len(tasks)
     results: dict[str, dict] = {p.name: {} for p in policies}
@@ -378,7 +443,8 @@ def evaluate(tasks, policies: list[HostPolicy], seeds, *, backend="native", wind
         results.setdefault(p.name, {})
         for i in range(0, len(tasks), k):
             results[p.name].update(run_tasks(tasks[i:i + k], p, seeds, backend=backend,
-                                             render_procs=render_procs))
+                                             render_procs=render_procs,
+                                             lanes=lanes if p.needs_frames else 1))
         log(f"{p.name}: mean SR {np.mean([results[p.name][t]['success'].mean() for t in tasks]):.3f}")
     rows = []
     for name in tasks:
@@ -450,6 +516,10 @@ def main(argv=None) -> int:
                     help="evaluate an image model on frames from a renderer its training data did not use")
     ap.add_argument("--render-procs", type=int, default=0,
                     help="draw frames in N worker processes (0: in this process, on threads)")
+    ap.add_argument("--lanes", type=int, default=1,
+                    help="image models, native backend: split the seeds into N lanes whose frames are drawn "
+                         "while the lane before acts and steps (2 overlaps OpenGL drawing with the policy and "
+                         "the physics; each lane has its own renderer)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None)
     ap.add_argument("--video", default=None, help="write a GIF of the first policy's episodes of the first task")
@@ -467,6 +537,11 @@ def main(argv=None) -> int:
             task_lib.make(n)
         if args.render_procs < 0:
             raise ValueError(f"--render-procs must be >= 0, got {args.render_procs}")
+        if args.lanes < 1:
+            raise ValueError(f"--lanes must be >= 1, got {args.lanes}")
+        if args.lanes > 1 and args.backend != "native":
+            raise ValueError(f"--lanes > 1 overlaps OpenGL drawing with the policy and the physics: it needs "
+                             f"--backend native, got {args.backend}")
         if not 1 <= args.seeds <= 50:
             raise ValueError(f"--seeds must be in 1..50 (upstream pre-draws 50 variations), got {args.seeds}")
         policies = []
@@ -486,7 +561,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     rows = evaluate(names, policies, range(args.seeds), backend=args.backend, window=args.window,
                     expert_data=expert_data, tasks_per_batch=args.tasks_per_batch,
-                    render_procs=args.render_procs)
+                    render_procs=args.render_procs, lanes=args.lanes)
     dt = time.perf_counter() - t0
     title = (f"Meta-World: {len(names)} tasks x {args.seeds} seeds, {args.backend} backend, "
              f"expert window W={args.window}")

@@ -180,3 +180,82 @@ def test_run_tasks_returns_sum_each_episodes_rewards_until_it_ends():
     assert len(set(steps.tolist())) > 1           # the seeds' episodes end at different steps
     np.testing.assert_array_equal(out["length"], steps)
     np.testing.assert_allclose(out["ret"], total, rtol=1e-6)
+
+
+def _frame_steered_expert(log=None, sleep=0.0):
+    """The expert, its first action steered by a hash of each env's frame: an env given
+    another state's frame (a lane's frames drawn before its step) moves differently."""
+    import time
+
+    base = E.expert_policy()
+
+    def act(carry, obs, frames, rng):
+        t0 = time.perf_counter()
+        time.sleep(sleep)
+        a, carry = base.act(carry, obs, None, rng)
+        a = np.array(a, copy=True)
+        a[:, 0] = np.clip(a[:, 0] + 0.3 * np.sin(1e3 * frames.reshape(len(a), -1).mean(1)), -1, 1)
+        if log is not None:
+            log.append(("act", t0, time.perf_counter()))
+        return a, carry
+
+    return E.HostPolicy("steered", base.init, act, needs_frames=True)
+
+
+def test_lanes_give_the_same_episodes_as_one_lane():
+    """lanes=2: the seeds in two lanes, each lane's frames drawn while the other acts and
+    steps; every episode is the one a single lane gives, frames included (the policy is
+    steered by them, so a frame of the wrong step changes the episode)."""
+    names = ["reach-v3", "push-v3"]
+    one = E.run_tasks(names, _frame_steered_expert(), range(3), max_steps=12)
+    two = E.run_tasks(names, _frame_steered_expert(), range(3), max_steps=12, lanes=2)
+    for name in names:
+        np.testing.assert_array_equal(one[name]["length"], two[name]["length"])
+        np.testing.assert_array_equal(one[name]["success"], two[name]["success"])
+        np.testing.assert_allclose(one[name]["ret"], two[name]["ret"], rtol=1e-6)
+    plain = E.run_tasks(names, E.expert_policy(), range(3), max_steps=12)
+    assert not np.allclose(plain["push-v3"]["ret"], one["push-v3"]["ret"], rtol=1e-6)  # the frames steer
+
+
+def test_lanes_draw_the_next_lanes_frames_while_one_acts(monkeypatch):
+    """With two lanes a lane's frames are drawn while the other lane's policy runs (the
+    overlap the lanes are for); with one lane drawing and acting take turns."""
+    import time
+
+    from envs.metaworld.render import RenderFarm
+
+    log = []
+    draw = RenderFarm.render
+
+    def logged(self, envs):
+        t0 = time.perf_counter()
+        out = draw(self, envs)
+        log.append(("render", t0, time.perf_counter()))
+        return out
+
+    monkeypatch.setattr(RenderFarm, "render", logged)
+
+    def overlaps():
+        acts = [(a, b) for k, a, b in log if k == "act"]
+        draws = [(a, b) for k, a, b in log if k == "render"]
+        return sum(a < d1 and d0 < b for a, b in acts for d0, d1 in draws)
+
+    E.run_tasks(["reach-v3"], _frame_steered_expert(log, sleep=0.05), range(2), max_steps=4)
+    assert overlaps() == 0 and len(log) == 8
+    log.clear()
+    E.run_tasks(["reach-v3"], _frame_steered_expert(log, sleep=0.05), range(2), max_steps=4, lanes=2)
+    assert len(log) == 16 and overlaps() >= 6   # every act but the last's
+
+
+def test_lanes_reject_bad_settings():
+    with pytest.raises(ValueError, match="lanes must be an int >= 1"):
+        E.run_tasks(["reach-v3"], E.random_policy(), range(2), max_steps=2, lanes=0)
+    with pytest.raises(ValueError, match="needs backend native"):
+        E.run_tasks(["reach-v3"], E.random_policy(), range(2), max_steps=2, lanes=2, backend="mjx")
+    with pytest.raises(ValueError, match="video"):
+        E.run_tasks(["reach-v3"], E.random_policy(), range(2), max_steps=2, lanes=2, video=True)
+    assert E.main(["--reference", "expert", "--tasks", "reach", "--lanes", "0"]) == 2
+    assert E.main(["--reference", "expert", "--tasks", "reach", "--lanes", "2", "--backend", "mjx"]) == 2
+    # more lanes than seeds: one lane a seed
+    out = E.run_tasks(["reach-v3"], _frame_steered_expert(), range(2), max_steps=3, lanes=5)
+    assert list(out["reach-v3"]["length"]) == [3, 3]
