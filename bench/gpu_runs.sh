@@ -231,8 +231,15 @@ for part in "$@"; do
       gl; lim 150 8 python3 bench/metaworld_collect.py --tasks $TASKS3 --episodes 64 --batch 64 --render-procs 8 \
         --out "$OUT/collect.json" ;;
     eval)
-      gl; lim "${EVAL_LIMIT:-500}" 30 python3 bench/eval_wall.py --tasks ML45 --seeds 10 --render-procs 12 \
-        --lanes "${EVAL_LANES:-2}" --out "$OUT/eval_ml45_lanes${EVAL_LANES:-2}.json" ;;
+      # (two lanes start 2 x 12 EGL processes; if that fails within 2 minutes, one lane runs instead)
+      gl; t_eval=$SECONDS; lanes=${EVAL_LANES:-2}
+      if ! lim "${EVAL_LIMIT:-500}" 30 python3 bench/eval_wall.py --tasks ML45 --seeds 10 --render-procs 12 \
+          --lanes "$lanes" --out "$OUT/eval_ml45_lanes$lanes.json" && [ "$lanes" -gt 1 ] \
+          && [ $((SECONDS - t_eval)) -lt 120 ]; then
+        echo "eval: $lanes lanes failed after $((SECONDS - t_eval)) s; one lane instead" | tee -a "$LOG"; PART_RC=0
+        lim $((${EVAL_LIMIT:-500} - SECONDS + t_eval)) 30 python3 bench/eval_wall.py --tasks ML45 --seeds 10 \
+          --render-procs 12 --lanes 1 --out "$OUT/eval_ml45_lanes1.json"
+      fi ;;
     *) echo "unknown part $part" | tee -a "$LOG"; PART_RC=2 ;;
   esac
   echo "=== $part exit $PART_RC after $((SECONDS - t_part)) s; full output in $LOG" | tee -a "$LOG"
