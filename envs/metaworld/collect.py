@@ -30,10 +30,13 @@ uninterrupted one.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import numpy as np
@@ -129,14 +132,19 @@ def run_wave(env, expert, rand_vecs, renderer=None):
 
 def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, obs: str,
                  progress: dict, writer: DatasetWriter, threads: int | None, written: set,
-                 bar=None, goal_hidden: bool = False, render_procs: int = 0, backend: str = "native") -> dict:
+                 bar=None, goal_hidden: bool = False, render_procs: int = 0, backend: str = "native",
+                 lock=None, stop=None) -> dict:
     """Episodes [next, episodes) of one task. `written`: the (task, k) already in the
     dataset, which a wave interrupted before its progress update would otherwise repeat.
-    `render_procs` > 0: frames from a ProcessRenderFarm of that many processes."""
-    task_progress = progress.setdefault(name, dict(next=0, successes=0, failures=0, returns=[],
-                                                   steps=0, seconds=0.0))
-    if task_progress["next"] == 0:  # no progress file: continue after what the dataset holds
-        task_progress["next"] = max([k + 1 for t, k in written if t == name], default=0)
+    `render_procs` > 0: frames from a ProcessRenderFarm of that many processes. `lock`
+    (tasks collected at once on threads): held while the shared writer, progress, `written`
+    and bar are used; `stop` (a threading.Event): no new wave once it is set."""
+    lock = lock or contextlib.nullcontext()
+    with lock:
+        task_progress = progress.setdefault(name, dict(next=0, successes=0, failures=0, returns=[],
+                                                       steps=0, seconds=0.0))
+        if task_progress["next"] == 0:  # no progress file: continue after what the dataset holds
+            task_progress["next"] = max([k + 1 for t, k in written if t == name], default=0)
     if task_progress["next"] >= episodes:
         return task_progress
     t0 = time.time()
@@ -144,7 +152,7 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
     warp = {}  # backend warp: wave size -> (WarpEnv, WarpRenderer), built (and compiled) once per task and size
     text = registry.DESCRIPTIONS[name]
     try:
-        while task_progress["next"] < episodes:
+        while task_progress["next"] < episodes and not (stop and stop.is_set()):
             ks = list(range(task_progress["next"], min(episodes, task_progress["next"] + batch)))
             if backend == "warp":  # no per-wave close: the env and renderer are reused
                 if len(ks) not in warp:
@@ -173,41 +181,48 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
                 expert = on_cpu(expert)
             rvs = sample_variations(env.task, seed, ks)
             steps, ok = run_wave(env, expert, rvs, renderer)
-            for k, rv, s, good in zip(ks, rvs, steps, ok):
-                ret = float(np.sum(s["reward"]))
-                task_progress["returns"].append(ret)
-                task_progress["steps"] += len(s["action"])
-                if not good:
-                    task_progress["failures"] += 1
-                    continue
-                task_progress["successes"] += 1
-                if (name, k) in written:
-                    continue
-                written.add((name, k))
-                state = np.stack(s["state"])
-                if goal_hidden:  # stored partially observable; the expert acted on the full obs
-                    state[:, GOAL_SLICE] = 0.0
-                writer.append(Episode(
-                    task=name, domain="metaworld", state=state,
-                    action=metaworld_action(np.stack(s["action"])), reward=np.asarray(s["reward"]),
-                    success=np.asarray(s["success"]),
-                    frames=np.stack(s["frames"]) if s["frames"] else None,
-                    prompt_text=text, seed=k, return_=ret,
-                    extra=dict(rand_vec=rv.tolist(), goal_hidden=goal_hidden)))
             if backend != "warp":
                 if renderer is not None and renderer is not farm:
                     renderer.close()
                 env.close()
-            task_progress["next"] = ks[-1] + 1
-            task_progress["seconds"] += time.time() - t0
-            if bar is not None:
-                bar.update(len(ks))
-            t0 = time.time()
-            _write_json_atomic(os.path.join(out, PROGRESS_FILE), progress)
+            with lock:  # the wave's stats, episodes and progress together: a resume sees all or none
+                _store_wave(name, ks, rvs, steps, ok, task_progress, writer, written, text, goal_hidden)
+                task_progress["next"] = ks[-1] + 1
+                task_progress["seconds"] += time.time() - t0
+                if bar is not None:
+                    bar.update(len(ks))
+                t0 = time.time()
+                _write_json_atomic(os.path.join(out, PROGRESS_FILE), progress)
     finally:
         if farm is not None:  # worker processes and shared memory: freed however the task ends
             farm.close()
     return task_progress
+
+
+def _store_wave(name, ks, rvs, steps, ok, task_progress, writer, written, text, goal_hidden):
+    """A wave's episodes into the task's stats (every return) and the dataset (the successful
+    ones not already written)."""
+    for k, rv, s, good in zip(ks, rvs, steps, ok):
+        ret = float(np.sum(s["reward"]))
+        task_progress["returns"].append(ret)
+        task_progress["steps"] += len(s["action"])
+        if not good:
+            task_progress["failures"] += 1
+            continue
+        task_progress["successes"] += 1
+        if (name, k) in written:
+            continue
+        written.add((name, k))
+        state = np.stack(s["state"])
+        if goal_hidden:  # stored partially observable; the expert acted on the full obs
+            state[:, GOAL_SLICE] = 0.0
+        writer.append(Episode(
+            task=name, domain="metaworld", state=state,
+            action=metaworld_action(np.stack(s["action"])), reward=np.asarray(s["reward"]),
+            success=np.asarray(s["success"]),
+            frames=np.stack(s["frames"]) if s["frames"] else None,
+            prompt_text=text, seed=k, return_=ret,
+            extra=dict(rand_vec=rv.tolist(), goal_hidden=goal_hidden)))
 
 
 def summary(progress: dict) -> list[dict]:
@@ -223,12 +238,22 @@ def summary(progress: dict) -> list[dict]:
 
 def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, obs: str = "image",
             threads: int | None = None, log=print, progress_bar: bool = True,
-            goal_hidden: bool = False, render_procs: int = 0, backend: str = "native") -> list[dict]:
+            goal_hidden: bool = False, render_procs: int = 0, backend: str = "native",
+            tasks_at_once: int = 1) -> list[dict]:
     """`render_procs`: 0 draws frames in this process (render.Renderer), N > 0 in N worker
     processes (render_procs.ProcessRenderFarm); the same frames. `backend`: 'native'
-    (MuJoCo C, OpenGL frames) or 'warp' (MuJoCo Warp physics and ray-cast frames)."""
+    (MuJoCo C, OpenGL frames) or 'warp' (MuJoCo Warp physics and ray-cast frames).
+    `tasks_at_once` (native): that many tasks collected side by side on threads, each with
+    its share of the physics threads and of the render processes. A task's wave is a chain
+    of short waits (physics, frames, expert, writing); several tasks' chains fill each
+    other's gaps. Every (task, episode) is the same as one task after another; only the
+    order of the episode files differs."""
     if render_procs < 0:
         raise ValueError(f"render_procs must be >= 0, got {render_procs}")
+    if not isinstance(tasks_at_once, int) or tasks_at_once < 1:
+        raise ValueError(f"tasks_at_once must be an int >= 1, got {tasks_at_once!r}")
+    if tasks_at_once > 1 and backend != "native":
+        raise ValueError(f"tasks_at_once > 1 needs backend native, got {backend!r} (a Warp wave runs on the card)")
     if backend not in RENDERER_OF_BACKEND:
         raise ValueError(f"backend must be one of {', '.join(RENDERER_OF_BACKEND)}, got {backend!r}")
     if backend == "warp":
@@ -254,14 +279,37 @@ def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, o
             ds = EpisodeDataset(out)
             written = {(t, int(k)) for t, k in zip(ds.column("task"), ds.column("seed"))}
         todo = sum(max(0, episodes - progress.get(n, {}).get("next", 0)) for n in names)
-        with tqdm(total=todo, desc="Meta-World expert episodes", disable=not progress_bar) as bar:
-            for i, name in enumerate(names):
+        at_once = min(tasks_at_once, len(names))
+        if at_once > 1:  # each task its share of the cores and render processes
+            threads = threads or max(1, (os.cpu_count() or 1) // at_once)
+            render_procs = max(1, render_procs // at_once) if render_procs else 0
+        lock, stop, finished = threading.Lock(), threading.Event(), []
+
+        def one(name):
+            try:
                 p = collect_task(name, out, episodes, seed=seed, batch=batch, obs=obs, progress=progress,
                                  writer=writer, threads=threads, written=written, bar=bar,
-                                 goal_hidden=goal_hidden, render_procs=render_procs, backend=backend)
+                                 goal_hidden=goal_hidden, render_procs=render_procs, backend=backend,
+                                 lock=lock, stop=stop)
+            except BaseException:
+                stop.set()  # the other tasks end after their current wave
+                raise
+            with lock:
+                finished.append(name)
                 n = p["successes"] + p["failures"]
-                log(f"[{i + 1}/{len(names)}] {name}: {n} episodes, {p['successes']} successful, "
+                log(f"[{len(finished)}/{len(names)}] {name}: {n} episodes, {p['successes']} successful, "
                     f"expert SR {p['successes'] / max(n, 1):.3f}, {p['steps']} steps")
+
+        with tqdm(total=todo, desc="Meta-World expert episodes", disable=not progress_bar) as bar:
+            if at_once == 1:
+                for name in names:
+                    one(name)
+            else:
+                with ThreadPoolExecutor(at_once) as pool:
+                    for f in [pool.submit(one, name) for name in names]:
+                        f.result()
+    if set(progress) >= set(names):  # the summary in the order asked for
+        progress = {**{n: progress[n] for n in names}, **progress}
     rows = summary(progress)
     _write_json_atomic(os.path.join(out, "collect_summary.json"), rows)
     return rows
@@ -280,6 +328,9 @@ def main(argv=None) -> int:
                     help="draw frames in N worker processes (0: in this process, on the physics threads)")
     ap.add_argument("--backend", choices=("native", "warp"), default="native",
                     help="native: MuJoCo C + OpenGL frames; warp: MuJoCo Warp physics + ray-cast frames (GPU)")
+    ap.add_argument("--tasks-at-once", type=int, default=1,
+                    help="native: collect N tasks side by side on threads, each with its share of the "
+                         "physics threads and of --render-procs")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--goal-hidden", action="store_true",
                     help="store the goal coordinates as zeros (the expert still sees them)")
@@ -288,7 +339,8 @@ def main(argv=None) -> int:
     try:
         rows = collect(args.tasks or preset["tasks"], args.out, args.episodes or preset["episodes"],
                        seed=args.seed, batch=args.batch, obs=args.obs, threads=args.threads,
-                       goal_hidden=args.goal_hidden, render_procs=args.render_procs, backend=args.backend)
+                       goal_hidden=args.goal_hidden, render_procs=args.render_procs, backend=args.backend,
+                       tasks_at_once=args.tasks_at_once)
     except (ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

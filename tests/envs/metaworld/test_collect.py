@@ -2,6 +2,7 @@
 
 import json
 import os
+import time
 
 import numpy as np
 import pytest
@@ -136,3 +137,59 @@ def test_render_farm_matches_one_renderer_per_env():
         farm.close()
         for r in singles:
             r.close()
+
+
+def test_tasks_collected_at_once_store_the_same_episodes(tmp_path):
+    """tasks_at_once: tasks side by side on threads (the shared writer, progress file and bar
+    behind a lock); every (task, episode) and the summary are those of one task after another."""
+    names = ["reach-v3", "push-v3", "drawer-close-v3"]
+    one, three = str(tmp_path / "one"), str(tmp_path / "three")
+    rows1 = C.collect(names, one, 2, obs="image", batch=2, progress_bar=False, log=lambda *a: None)
+    lines = []
+    rows3 = C.collect(names, three, 2, obs="image", batch=2, progress_bar=False, log=lines.append,
+                      tasks_at_once=3)
+    a, b = _episodes(one), _episodes(three)
+    assert set(a) == set(b) == {(t, k) for t in names for k in range(2)}
+    for key in a:
+        for field in ("state", "action", "reward", "frames"):
+            np.testing.assert_array_equal(getattr(a[key], field), getattr(b[key], field))
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "seconds"} for r in rows]
+    assert strip(rows1) == strip(rows3) and [r["task"] for r in rows3] == names
+    assert len(lines) == 3 and all(l.startswith(f"[{i + 1}/3]") for i, l in enumerate(lines))
+    progress = json.load(open(os.path.join(three, C.PROGRESS_FILE)))
+    assert {n: progress[n]["next"] for n in names} == dict.fromkeys(names, 2)
+
+
+def test_a_failing_task_stops_the_others_and_the_collection_resumes(tmp_path, monkeypatch):
+    """One task's error ends the tasks beside it after their current wave, is raised, and
+    leaves a progress file from which a second run completes the same dataset."""
+    names = ["reach-v3", "push-v3"]
+    out, ref = str(tmp_path / "out"), str(tmp_path / "ref")
+    C.collect(names, ref, 4, obs="state", batch=2, progress_bar=False, log=lambda *a: None)
+    run_wave = C.run_wave
+
+    def failing(env, expert, rvs, renderer=None):
+        if env.task.name == "push-v3":
+            raise RuntimeError("push broke")
+        time.sleep(1.0)  # reach's first wave is still running when push fails
+        return run_wave(env, expert, rvs, renderer)
+
+    monkeypatch.setattr(C, "run_wave", failing)
+    with pytest.raises(RuntimeError, match="push broke"):
+        C.collect(names, out, 4, obs="state", batch=2, progress_bar=False, log=lambda *a: None, tasks_at_once=2)
+    progress = json.load(open(os.path.join(out, C.PROGRESS_FILE)))
+    assert progress["reach-v3"]["next"] == 2 and progress["push-v3"]["next"] == 0   # stopped after its wave
+    monkeypatch.setattr(C, "run_wave", run_wave)
+    C.collect(names, out, 4, obs="state", batch=2, progress_bar=False, log=lambda *a: None, tasks_at_once=2)
+    a, b = _episodes(ref), _episodes(out)
+    assert set(a) == set(b)
+    for key in a:
+        np.testing.assert_array_equal(a[key].action, b[key].action)
+
+
+def test_tasks_at_once_rejects_bad_settings(tmp_path):
+    with pytest.raises(ValueError, match="tasks_at_once must be an int >= 1"):
+        C.collect(["reach-v3"], str(tmp_path / "a"), 1, obs="state", tasks_at_once=0, progress_bar=False)
+    with pytest.raises(ValueError, match="needs backend native"):
+        C.collect(["reach-v3"], str(tmp_path / "b"), 1, obs="state", tasks_at_once=2, backend="warp",
+                  progress_bar=False)
