@@ -30,6 +30,7 @@
 #            parts (+ .sha256), for .wkc/ here: a later fresh machine that is carried .wkc/ skips the compile (20)
 #   render   bench/metaworld_render.py over 1 / 8 / 16 processes (tiled and per-frame), then 8 threads in 1 / 2 (300)
 #   collect  bench/metaworld_collect.py: envs.metaworld.collect, 3 tasks x 64 episodes, image and state (150)
+#   collectmany  the image rows of collect with the 3 tasks side by side (--tasks-at-once 3, 12 render procs)  (150)
 #   eval     an untrained paper-size image checkpoint, eval.metaworld over ML45 x 10 seeds      (500; EVAL_LIMIT=s)
 #            in EVAL_LANES lanes (default 2: each lane's frames drawn while the other acts and steps)
 #
@@ -230,6 +231,9 @@ for part in "$@"; do
     collect)  # envs.metaworld.collect into the dataset format: images (EGL on the card), then state only
       gl; lim 150 8 python3 bench/metaworld_collect.py --tasks $TASKS3 --episodes 64 --batch 64 --render-procs 8 \
         --out "$OUT/collect.json" ;;
+    collectmany)  # the same image collection with the 3 tasks side by side (--tasks-at-once 3, 4 render procs each)
+      gl; lim 150 8 python3 bench/metaworld_collect.py --tasks $TASKS3 --episodes 64 --batch 64 --render-procs 12 \
+        --tasks-at-once 3 --obs image --out "$OUT/collect_at_once.json" ;;
     eval)
       # (two lanes start 2 x 12 EGL processes; if that fails within 2 minutes, one lane runs instead)
       gl; t_eval=$SECONDS; lanes=${EVAL_LANES:-2}

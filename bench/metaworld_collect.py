@@ -42,6 +42,8 @@ def main(argv=None):
     p.add_argument("--obs", nargs="+", default=["image", "state"], choices=["image", "state"])
     p.add_argument("--backend", default="native", choices=["native", "warp"],
                    help="native: MuJoCo C + OpenGL frames; warp: MuJoCo Warp physics + ray-cast frames (GPU)")
+    p.add_argument("--tasks-at-once", type=int, default=1,
+                   help="collect the tasks side by side on threads (collect's tasks_at_once): one row for all")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
 
@@ -55,27 +57,34 @@ def main(argv=None):
     for obs in args.obs:
         out = tempfile.mkdtemp(prefix=f"mw_collect_{obs}_")
         t, summary = time.perf_counter(), []
-        for i, task in enumerate(args.tasks):  # one task at a time: a row (and the JSON) after each
+        # one task at a time, a row (and the JSON) after each; or all side by side, one row
+        groups = [args.tasks] if args.tasks_at_once > 1 else [[t] for t in args.tasks]
+        done = []
+        for i, group in enumerate(groups):
             t_task = time.perf_counter()
-            rows_now = collect([task], out, args.episodes, batch=args.batch, obs=obs, threads=args.threads,
+            rows_now = collect(group, out, args.episodes, batch=args.batch, obs=obs, threads=args.threads,
                                render_procs=args.render_procs if obs == "image" else 0, backend=args.backend,
-                               progress_bar=False, log=lambda *_: None)
-            summary = [r for r in rows_now if r["task"] in args.tasks[:i + 1]]
-            task_row = next(r for r in rows_now if r["task"] == task)
+                               progress_bar=False, log=lambda *_: None, tasks_at_once=args.tasks_at_once)
+            done += group
+            summary = [r for r in rows_now if r["task"] in done]
+            task = group[-1]
+            task_rows = [r for r in rows_now if r["task"] in group]
             wall = time.perf_counter() - t
             episodes = sum(r["episodes"] for r in summary)
             steps = sum(r["steps"] for r in summary)
             nbytes = dir_bytes(out)
-            row = dict(backend=args.backend, obs=obs, render_procs=args.render_procs, tasks=i + 1, last_task=task, task_seconds=time.perf_counter() - t_task,
-                       task_steps=task_row["steps"], episodes=episodes,
+            row = dict(backend=args.backend, obs=obs, render_procs=args.render_procs,
+                       tasks_at_once=args.tasks_at_once, tasks=len(done), last_task=task,
+                       task_seconds=time.perf_counter() - t_task,
+                       task_steps=sum(r["steps"] for r in task_rows), episodes=episodes,
                        written=sum(r["written"] for r in summary), steps=steps, seconds=wall,
                        episodes_per_s=episodes / wall, steps_per_s=steps / wall, mb_written=nbytes / 1e6,
                        mb_per_s=nbytes / 1e6 / wall, expert_sr=sum(r["written"] for r in summary) / max(episodes, 1),
                        rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
             rows.append(row)
-            last = obs == args.obs[-1] and i == len(args.tasks) - 1
+            last = obs == args.obs[-1] and i == len(groups) - 1
             write_json(args.out, dict(meta, rows=rows, complete=last))
-            print(f"{obs:5s} {i + 1}/{len(args.tasks)} tasks ({task}): {episodes:5d} episodes {steps:7d} steps in "
+            print(f"{obs:5s} {len(done)}/{len(args.tasks)} tasks ({task}): {episodes:5d} episodes {steps:7d} steps in "
                   f"{wall:6.1f} s: {row['episodes_per_s']:6.2f} episodes/s {row['steps_per_s']:8.1f} steps/s "
                   f"{row['mb_per_s']:6.1f} MB/s (expert SR {row['expert_sr']:.3f}, rss {row['rss_mb']:.0f} MB)",
                   flush=True)
