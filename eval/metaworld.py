@@ -179,6 +179,17 @@ FRAMES_NEED = ("frames come from the native backend's OpenGL renderer or MuJoCo 
                "models and --video need --backend native or warp")
 
 
+def check_lanes(lanes, backend: str, video: bool = False) -> None:
+    """run_tasks' `lanes` (and the CLI's --lanes) against the backend: a clear error, before any work."""
+    if not isinstance(lanes, int) or lanes < 1:
+        raise ValueError(f"lanes must be an int >= 1, got {lanes!r}")
+    if lanes > 1 and backend != "native":
+        raise ValueError(f"lanes > 1 overlaps OpenGL drawing with the policy and the physics: it needs "
+                         f"backend native, got {backend!r} (the Warp route's calls are already asynchronous)")
+    if lanes > 1 and video:
+        raise ValueError("video records one lane's frames: use lanes=1")
+
+
 def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=None,
               video: bool = False, render_threads: int | None = None,
               max_steps: int | None = None, render_procs: int = 0, env_threads: int | None = None,
@@ -212,13 +223,7 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     frames_needed = policy.needs_frames or video
     if backend == "mjx" and frames_needed:
         raise ValueError(FRAMES_NEED)
-    if not isinstance(lanes, int) or lanes < 1:
-        raise ValueError(f"lanes must be an int >= 1, got {lanes!r}")
-    if lanes > 1 and backend != "native":
-        raise ValueError(f"lanes > 1 overlaps OpenGL drawing with the policy and the physics: it needs "
-                         f"backend native, got {backend!r} (the Warp route's calls are already asynchronous)")
-    if lanes > 1 and video:
-        raise ValueError("video records one lane's frames: use lanes=1")
+    check_lanes(lanes, backend, video)
     groups = [[seeds[j] for j in idx] for idx in np.array_split(np.arange(len(seeds)), lanes) if len(idx)]
     # native: the tasks' envs side by side on one pool (built, reset and stepped), each with the
     # CPUs left over as its physics threads
@@ -266,7 +271,10 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
                     continue
                 obs = {k: np.concatenate([h[k] for h in lane.host]) for k in ("obs", "proprio", "steps")}
                 clock.lap("obs", t)
-                frames = ahead.pop(g).result() if g in ahead else lane.frames() if frames_needed else None
+                if g in ahead:  # drawn while the lane before acted and stepped
+                    frames = ahead.pop(g).result()
+                else:
+                    frames = lane.frames() if frames_needed else None
                 if video:
                     recorded.append(np.asarray(frames))
                 clock.lap("render", t)
@@ -537,11 +545,7 @@ def main(argv=None) -> int:
             task_lib.make(n)
         if args.render_procs < 0:
             raise ValueError(f"--render-procs must be >= 0, got {args.render_procs}")
-        if args.lanes < 1:
-            raise ValueError(f"--lanes must be >= 1, got {args.lanes}")
-        if args.lanes > 1 and args.backend != "native":
-            raise ValueError(f"--lanes > 1 overlaps OpenGL drawing with the policy and the physics: it needs "
-                             f"--backend native, got {args.backend}")
+        check_lanes(args.lanes, args.backend)
         if not 1 <= args.seeds <= 50:
             raise ValueError(f"--seeds must be in 1..50 (upstream pre-draws 50 variations), got {args.seeds}")
         policies = []

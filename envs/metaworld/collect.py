@@ -308,8 +308,8 @@ def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, o
                 with ThreadPoolExecutor(at_once) as pool:
                     for f in [pool.submit(one, name) for name in names]:
                         f.result()
-    if set(progress) >= set(names):  # the summary in the order asked for
-        progress = {**{n: progress[n] for n in names}, **progress}
+    # the summary in the order asked for (tasks side by side enter the progress in any order)
+    progress = {**{n: progress[n] for n in names if n in progress}, **progress}
     rows = summary(progress)
     _write_json_atomic(os.path.join(out, "collect_summary.json"), rows)
     return rows
