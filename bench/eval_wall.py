@@ -29,6 +29,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench.jsonout import write_json  # noqa: E402
+from bench.memory import TreeMemory  # noqa: E402
 
 
 def untrained_policy(preset: str, seed: int = 0):
@@ -105,20 +106,23 @@ def main(argv=None):
 
     t0 = time.perf_counter()
     timings = {}
-    out = run_tasks(names, policy, range(args.seeds), max_steps=args.max_steps, render_procs=args.render_procs,
-                    backend=args.backend, lanes=args.lanes, timings=timings)
+    with TreeMemory() as mem:  # the main process and its render workers
+        out = run_tasks(names, policy, range(args.seeds), max_steps=args.max_steps, render_procs=args.render_procs,
+                        backend=args.backend, lanes=args.lanes, timings=timings)
     wall = time.perf_counter() - t0
     env_steps = int(sum(np.asarray(r["length"]).sum() for r in out.values()))
     row = dict(backend=args.backend, lanes=args.lanes, tasks=len(names), seeds=args.seeds, preset=args.preset, env_steps=env_steps,
                wall_s=wall,
                env_steps_per_s=env_steps / wall, timings_s=timings, device=jax.devices()[0].device_kind,
-               peak_host_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+               peak_host_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, **mem.summary())
     try:
         row["device_peak_mb"] = (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use", 0) / 2**20
     except Exception:  # noqa: BLE001
         pass
     print(f"eval.metaworld run_tasks: {len(names)} tasks x {args.seeds} seeds, {env_steps} env steps "
-          f"with frames in {wall:.1f} s ({env_steps / wall:.0f} steps/s)", flush=True)
+          f"with frames in {wall:.1f} s ({env_steps / wall:.0f} steps/s); host RSS: main {row['peak_host_rss_mb']:.0f} MB, "
+          f"tree of {row['tree_max_procs']} processes {row['tree_rss_peak_mb'] or 0:.0f} MB at its peak "
+          f"(sum of their own peaks {row['tree_hwm_sum_mb'] or 0:.0f} MB)", flush=True)
     loop = max(timings.get("steps", 1) - 1, 1)
     print("  where it went: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items() if k != "steps")
           + "; per later step: " + ", ".join(f"{k} {1e3 * timings.get(k, 0.0) / loop:.1f} ms"

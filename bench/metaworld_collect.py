@@ -8,8 +8,9 @@ into a fresh directory, timed, with what it wrote.
 Per --obs mode (image, state), a row after each task, cumulative over the tasks so far:
 episodes/s, stored frames (steps)/s and MB/s written (the dataset directory's size over the
 wall time, compile and the first frames included, as a user of `collect` sees it), expert
-SR, peak host RSS. The JSON is rewritten (atomically) after every row, so a run cut off by
-a time limit keeps the tasks it finished.
+SR, peak host RSS (the main process's, and its process tree's with the render workers:
+bench/memory.py). The JSON is rewritten (atomically) after every row, so a run cut off by a
+time limit keeps the tasks it finished.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench.jsonout import write_json  # noqa: E402
+from bench.memory import TreeMemory  # noqa: E402
 
 
 def dir_bytes(path: str) -> int:
@@ -62,9 +64,10 @@ def main(argv=None):
         done = []
         for i, group in enumerate(groups):
             t_task = time.perf_counter()
-            rows_now = collect(group, out, args.episodes, batch=args.batch, obs=obs, threads=args.threads,
-                               render_procs=args.render_procs if obs == "image" else 0, backend=args.backend,
-                               progress_bar=False, log=lambda *_: None, tasks_at_once=args.tasks_at_once)
+            with TreeMemory() as mem:  # the main process and its render workers
+                rows_now = collect(group, out, args.episodes, batch=args.batch, obs=obs, threads=args.threads,
+                                   render_procs=args.render_procs if obs == "image" else 0, backend=args.backend,
+                                   progress_bar=False, log=lambda *_: None, tasks_at_once=args.tasks_at_once)
             done += group
             summary = [r for r in rows_now if r["task"] in done]
             task = group[-1]
@@ -80,13 +83,14 @@ def main(argv=None):
                        written=sum(r["written"] for r in summary), steps=steps, seconds=wall,
                        episodes_per_s=episodes / wall, steps_per_s=steps / wall, mb_written=nbytes / 1e6,
                        mb_per_s=nbytes / 1e6 / wall, expert_sr=sum(r["written"] for r in summary) / max(episodes, 1),
-                       rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+                       rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, **mem.summary())
             rows.append(row)
             last = obs == args.obs[-1] and i == len(groups) - 1
             write_json(args.out, dict(meta, rows=rows, complete=last))
             print(f"{obs:5s} {len(done)}/{len(args.tasks)} tasks ({task}): {episodes:5d} episodes {steps:7d} steps in "
                   f"{wall:6.1f} s: {row['episodes_per_s']:6.2f} episodes/s {row['steps_per_s']:8.1f} steps/s "
-                  f"{row['mb_per_s']:6.1f} MB/s (expert SR {row['expert_sr']:.3f}, rss {row['rss_mb']:.0f} MB)",
+                  f"{row['mb_per_s']:6.1f} MB/s (expert SR {row['expert_sr']:.3f}, rss {row['rss_mb']:.0f} MB, "
+                  f"{row['tree_max_procs']} processes {row['tree_rss_peak_mb'] or 0:.0f} MB)",
                   flush=True)
         shutil.rmtree(out, ignore_errors=True)
 

@@ -51,6 +51,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench.jsonout import write_json  # noqa: E402
+from bench.memory import process_peak_rss_mb  # noqa: E402
 from envs.metaworld.gl_info import describe as _describe, failure, gl_setup  # noqa: E402
 
 
@@ -155,23 +156,6 @@ def gpu_memory_mb():
         return None
 
 
-def _rss_mb(pid: int | None = None) -> float | None:
-    """Peak RSS of a process in MB (/proc VmHWM; where there is no /proc, psutil's current RSS)."""
-    try:
-        with open(f"/proc/{pid or 'self'}/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    try:
-        import psutil
-
-        return psutil.Process(pid or os.getpid()).memory_info().rss / 2**20
-    except Exception:  # noqa: BLE001 (informational only)
-        return None
-
-
 def _farm_main(task: str, batch: int, steps: int, size: int, procs: int, threads: int | None, out_q,
                worker_jax: str = "cpu", tiled: bool = True, setup_timeout: float = 300.0):
     """The farm design's main process: a NativeEnv of `batch` envs stepping with the expert,
@@ -211,7 +195,7 @@ def _farm_main(task: str, batch: int, steps: int, size: int, procs: int, threads
         setup = time.perf_counter() - t_setup
         stage = "timed steps"
         dt, t_render = timed_loop(env, expert, farm.render, state, steps, 0, k, size)
-        rss = [_rss_mb()] + [_rss_mb(pid) for pid in farm.pids]
+        rss = [process_peak_rss_mb()] + [process_peak_rss_mb(pid) for pid in farm.pids]
         out_q.put(dict(seconds=dt, steps=steps * batch, render_seconds=t_render, setup_s=setup,
                        gl_renderer=farm.gl_renderers[0], jax_backend=jax.default_backend(),
                        physics_threads=env.threads, rss_mb=None if None in rss else sum(rss),
