@@ -13,6 +13,9 @@
 #   ctanh    the Phase I row with cuDNN attention (tokens padded once to 200) and tanh GELU      (300)
 #   tanh     the Phase I row with the encoder's GELU tanh-approximated                           (200)
 #   notriton the Phase I row with XLA's Triton GEMMs off (cuBLAS for every GEMM)               (200)
+#   multi    issue 7: bench/train_step.py, paper preset, bf16, one phase (MULTI_PHASE=1|2) on 1, 2 and all GPUs
+#            (MULTI_DEVICES), 32 samples a GPU, scaling efficiency, then 50 updates at global batch 64 on each
+#            device count against the 1-GPU loss curve (--loss-steps)                                  (560; MULTI_LIMIT)
 #   native   bench/metaworld_step.py: metaworld's env.step vs NativeEnv on 1 and all cores     (60)
 #   native45 the same over all 45 ML45 tasks, batch 64 (the 2-core CPU's ML45 table's twin)     (150)
 #   mjx      bench/metaworld_step.py: MJX pick-place at 1k / 8k / 32k, solver 50/50 and 10/10, profiled (480; MJX_LIMIT=s)
@@ -131,6 +134,11 @@ for part in "$@"; do
       lim 60 40 python3 bench/hlo_fusions.py "$OUT/train_xla.json" /tmp/prof/paper_p1_b128_xla.hlo.txt.gz --top 30
       MUJOCO_GL=disable lim 120 5 python3 bench/train_step.py --preset paper --bf16 --phase 2 --batch 128 \
         --steps 10 --attention xla --out "$OUT/train_xla_p2.json" ;;
+    multi)  # issue 7 on a machine of several GPUs: MULTI_PHASE=1 or 2 (one phase a call), MULTI_DEVICES="1 2 8"
+      n_gpu=$(nvidia-smi -L | wc -l)
+      MUJOCO_GL=disable lim "${MULTI_LIMIT:-560}" 40 python3 bench/train_step.py --preset paper --bf16 \
+        --phase "${MULTI_PHASE:-1}" --batch "${MULTI_BATCH:-32}" --steps 10 --devices ${MULTI_DEVICES:-1 2 $n_gpu} \
+        --loss-steps 50 --loss-batch "${MULTI_LOSS_BATCH:-64}" --out "$OUT/train_multi_p${MULTI_PHASE:-1}.json" ;;
     cudnn)
       MUJOCO_GL=disable DM_JAX_ATTENTION_PAD=${DM_JAX_ATTENTION_PAD:-8} lim 300 30 python3 bench/train_step.py \
         --preset paper --bf16 --phase 1 --batch 128 --steps 10 --attention cudnn --profile /tmp/prof_cudnn \

@@ -82,8 +82,11 @@ def count_flops_with_xla_attention(fn, *args) -> float:
         return count_flops(fn, *args)
 
 
-def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devices: list, tokenization: str,
-              profile_dir: str | None = None, gelu: str = "exact"):
+def setup(preset: str, phase: int, batch: int, bf16: bool, devices: list, tokenization: str, gelu: str,
+          schedule_steps: int):
+    """The model, the sharded train state and synthetic batch, and the jitted update, data-parallel
+    over `devices` (state replicated, batch split along its first axis). The same arguments give
+    the same parameters and batch whatever the device count."""
     cfg = get_config(preset, tokenization=tokenization).replace(encoder={"gelu": gelu})
     obj = get_objective("dualmind", phase)
     model = DualMind(cfg, jnp.bfloat16 if bf16 else jnp.float32)
@@ -92,14 +95,37 @@ def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devic
     params = init_params(cfg, jax.random.PRNGKey(0))
     labels = trainable_labels(params, cfg, obj)
     tcfg = TrainConfig(workdir="", data=(), phase=phase, lr=5e-5 if phase == 1 else 1e-4)
-    tx = make_optimizer(tcfg, labels, steps + 10)
+    tx = make_optimizer(tcfg, labels, schedule_steps)
     target = init_target(params) if obj.needs_target else None
     state = jax.device_put(TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), target,
                                       jax.random.PRNGKey(1)), repl)
     host_batch = synthetic_batch(cfg, batch, phase, np.random.default_rng(0))
     dev_batch = {k: jax.device_put(v, data) for k, v in host_batch.items()}
-    update = jax.jit(make_update_fn(model, obj, tx, labels, 0.005), out_shardings=(repl, repl), donate_argnums=0)
-    k_act, k_obs = jnp.int32(2), jnp.int32(1)
+    update_fn = make_update_fn(model, obj, tx, labels, 0.005)
+    update = jax.jit(update_fn, out_shardings=(repl, repl), donate_argnums=0)
+    return dict(cfg=cfg, model=model, labels=labels, tx=tx, state=state, batch=dev_batch, update_fn=update_fn,
+                update=update, keys=(jnp.int32(2), jnp.int32(1)))
+
+
+def loss_curve(preset: str, phase: int, batch: int, bf16: bool, steps: int, devices: list, tokenization: str,
+               gelu: str = "exact") -> list[float]:
+    """The loss of `steps` updates from the same start on the same global batch, over `devices`:
+    run on 1 and on N devices, the curves should agree (data parallelism changes only where the
+    batch's gradient is summed)."""
+    s = setup(preset, phase, batch, bf16, devices, tokenization, gelu, steps + 10)
+    state, losses = s["state"], []
+    for _ in range(steps):
+        state, m = s["update"](state, s["batch"], *s["keys"])
+        losses.append(m["loss"])
+    return [float(x) for x in jax.device_get(losses)]
+
+
+def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devices: list, tokenization: str,
+              profile_dir: str | None = None, gelu: str = "exact"):
+    s = setup(preset, phase, batch, bf16, devices, tokenization, gelu, steps + 10)
+    cfg, model, labels, state, dev_batch, update = (s[k] for k in ("cfg", "model", "labels", "state", "batch",
+                                                                   "update"))
+    k_act, k_obs = s["keys"]
 
     t0 = time.perf_counter()
     compiled = update.lower(state, dev_batch, k_act, k_obs).compile()
@@ -112,8 +138,7 @@ def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devic
     # every attention backend is measured against the same model FLOPs: a Pallas kernel's
     # products are invisible to the jaxpr count, and the cuDNN path's padded tokens are work
     # the model does not need.
-    flops = count_flops_with_xla_attention(make_update_fn(model, obj, tx, labels, 0.005),
-                                           state, dev_batch, k_act, k_obs)
+    flops = count_flops_with_xla_attention(s["update_fn"], state, dev_batch, k_act, k_obs)
 
     state, m = compiled(state, dev_batch, k_act, k_obs)  # warm-up
     jax.block_until_ready(m["loss"])
@@ -140,7 +165,7 @@ def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devic
     stats = devices[0].memory_stats() or {}
     peak = peak_flops(devices[0])
     total_flops = flops
-    counts = describe_params(params, labels)
+    counts = describe_params(state.params, labels)
     return {
         "preset": preset, "phase": phase, "tokenization": tokenization, "batch": batch, "bf16": bf16,
         "devices": len(devices), "device_kind": devices[0].device_kind,
@@ -158,6 +183,30 @@ def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devic
     }
 
 
+def scaling(rows: list[dict]) -> list[dict]:
+    """Scaling efficiency of every multi-device row: its samples/s over N x the 1-device row's of
+    the same phase and per-device batch (weak scaling: N devices take N x the batch)."""
+    one = {(r["phase"], r["batch"]): r for r in rows if r["devices"] == 1}
+    out = []
+    for r in rows:
+        base = one.get((r["phase"], r["batch"] // r["devices"]))
+        if r["devices"] > 1 and base is not None:
+            out.append(dict(phase=r["phase"], devices=r["devices"], batch_per_device=base["batch"],
+                            samples_per_s=r["samples_per_s"], one_device_samples_per_s=base["samples_per_s"],
+                            efficiency=r["samples_per_s"] / (r["devices"] * base["samples_per_s"]), mfu=r["mfu"]))
+    return out
+
+
+def compare_losses(curves: dict[int, list[float]], rtol: float) -> dict:
+    """Each device count's loss curve against the 1-device curve: the largest relative gap over the
+    steps, and whether every curve stays within `rtol` of it."""
+    ref = np.asarray(curves[1])
+    gaps = {n: float(np.max(np.abs(np.asarray(c) - ref) / np.maximum(np.abs(ref), 1e-12)))
+            for n, c in curves.items() if n != 1}
+    return dict(curves={str(n): c for n, c in curves.items()}, max_rel_gap={str(n): g for n, g in gaps.items()},
+                rtol=rtol, match=all(g <= rtol for g in gaps.values()))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="tiny")
@@ -168,6 +217,12 @@ def main(argv=None):
     ap.add_argument("--devices", type=int, nargs="+", default=None,
                     help="device counts to run on (default: all local devices)")
     ap.add_argument("--tokenization", default="multi")
+    ap.add_argument("--loss-steps", type=int, default=0,
+                    help="also run this many updates at the global batch --loss-batch on every device count and "
+                         "check that the loss curves match the 1-device curve")
+    ap.add_argument("--loss-batch", type=int, default=None, help="the loss check's global batch (default: --batch's first)")
+    ap.add_argument("--loss-rtol", type=float, default=None,
+                    help="the loss check's tolerance, relative (default: 2e-2 with --bf16, 1e-4 in float32)")
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
     ap.add_argument("--attention", choices=["auto", "xla", "cudnn", "pallas", "lean"], default="auto",
                     help="the encoder's attention backend (DM_JAX_ATTENTION; cudnn, pallas: fused attention, NVIDIA only; lean: XLA with bf16 score tensors)")
@@ -180,7 +235,16 @@ def main(argv=None):
         os.environ["DM_JAX_ATTENTION"] = args.attention
     phases = [1, 2] if args.phase == "both" else [int(args.phase)]
     counts = args.devices or [jax.local_device_count()]
+    if max(counts) > jax.local_device_count() or min(counts) < 1:
+        ap.error(f"--devices {counts}: this machine has {jax.local_device_count()} {jax.default_backend()} device(s)")
+    loss_batch = args.loss_batch or args.batch[0]
+    if args.loss_steps:
+        if 1 not in counts:
+            ap.error("--loss-steps compares every device count with 1 device: put 1 in --devices")
+        if bad := [n for n in counts if loss_batch % n]:
+            ap.error(f"--loss-batch {loss_batch} does not split evenly over {bad} devices")
     rows = []
+    result = {"rows": rows, "jax": jax.__version__, "backend": jax.default_backend()}
     print(f"{'preset':7} {'ph':>2} {'dev':>3} {'batch':>5} {'step ms':>9} {'samples/s':>10} {'TFLOP/s':>8} "
           f"{'MFU':>6} {'host MB':>8} {'dev MB':>8} {'loss':>7}", flush=True)
     for n in counts:
@@ -207,8 +271,28 @@ def main(argv=None):
                 elif prof:
                     print(f"  profile: {prof}", flush=True)
                 # after every row, atomically: a run cut short still leaves its numbers
-                write_json(args.out, {"rows": rows, "jax": jax.__version__, "backend": jax.default_backend()})
-    return rows
+                result["scaling"] = scaling(rows)
+                write_json(args.out, result)
+    for r in result.get("scaling", []):
+        print(f"phase {r['phase']} on {r['devices']} devices, {r['batch_per_device']} samples each: "
+              f"{r['samples_per_s']:.1f} samples/s, {100 * r['efficiency']:.1f}% of {r['devices']} x "
+              f"{r['one_device_samples_per_s']:.1f} (1 device)", flush=True)
+    if args.loss_steps:
+        rtol = args.loss_rtol if args.loss_rtol is not None else (2e-2 if args.bf16 else 1e-4)
+        result["loss_check"] = {}
+        for phase in phases:
+            curves = {}
+            for n in sorted(counts):
+                curves[n] = loss_curve(args.preset, phase, loss_batch, args.bf16, args.loss_steps,
+                                       jax.local_devices()[:n], args.tokenization, args.gelu)
+                check = dict(compare_losses(curves, rtol), global_batch=loss_batch, steps=args.loss_steps)
+                result["loss_check"][str(phase)] = check
+                write_json(args.out, result)
+            gaps = ", ".join(f"{n} devices {g:.2e}" for n, g in check["max_rel_gap"].items())
+            print(f"phase {phase} loss over {args.loss_steps} steps at global batch {loss_batch}: "
+                  f"1 device {curves[1][0]:.4f} -> {curves[1][-1]:.4f}; largest relative gap to it: {gaps} "
+                  f"({'within' if check['match'] else 'OUTSIDE'} {rtol:g})", flush=True)
+    return result
 
 
 if __name__ == "__main__":
