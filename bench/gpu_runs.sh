@@ -135,9 +135,9 @@ for part in "$@"; do
       MUJOCO_GL=disable lim 120 5 python3 bench/train_step.py --preset paper --bf16 --phase 2 --batch 128 \
         --steps 10 --attention xla --out "$OUT/train_xla_p2.json" ;;
     multi)  # issue 7 on a machine of several GPUs: MULTI_PHASE=1 or 2 (one phase a call), MULTI_DEVICES="1 2 8"
-      n_gpu=$(nvidia-smi -L | wc -l)
+      counts=${MULTI_DEVICES:-$(printf '%s\n' 1 2 "$(nvidia-smi -L | wc -l)" | sort -nu | tr '\n' ' ')}
       MUJOCO_GL=disable lim "${MULTI_LIMIT:-560}" 40 python3 bench/train_step.py --preset paper --bf16 \
-        --phase "${MULTI_PHASE:-1}" --batch "${MULTI_BATCH:-32}" --steps 10 --devices ${MULTI_DEVICES:-1 2 $n_gpu} \
+        --phase "${MULTI_PHASE:-1}" --batch "${MULTI_BATCH:-32}" --steps 10 --devices $counts \
         --loss-steps 50 --loss-batch "${MULTI_LOSS_BATCH:-64}" --out "$OUT/train_multi_p${MULTI_PHASE:-1}.json" ;;
     cudnn)
       MUJOCO_GL=disable DM_JAX_ATTENTION_PAD=${DM_JAX_ATTENTION_PAD:-8} lim 300 30 python3 bench/train_step.py \
