@@ -206,16 +206,17 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     after another (NativeEnv gives the same numbers on any thread count).
     `lanes` (native backend, no video): the seeds split into that many groups, each with its
     own envs, renderer (with render_procs: its own worker processes) and policy carry, taken
-    in turn. While one lane's actions are computed (on the GPU) and its physics stepped (on
-    the CPUs), the next lane's frames are drawn on another thread, so drawing overlaps the
-    policy and the physics instead of waiting for them: a step costs about the larger of
-    the two, not their sum. The episodes are the ones a single lane gives (the policy sees
-    each env's own history; a model's batch is smaller, its numbers equal up to rounding).
+    in turn. While one lane's actions are computed (on the GPU), the next lane's frames are
+    drawn on one helper thread (once that lane's own step is done) and the lane before's
+    physics is stepped on another (on the CPUs), so drawing, the policy and the physics
+    overlap instead of waiting for each other. The episodes are the ones a single lane gives
+    (the policy sees each env's own history; a model's batch is smaller, its numbers equal
+    up to rounding).
     `timings`: a dict filled with where the wall time went (seconds): build (envs and
     renderers, Warp's compiles included), reset, policy_init, first_step (the first loop
     step whole: the policy's and the envs' first-call compiles), then over the other steps
-    obs, render (with lanes: waiting for frames drawn ahead), policy and env_step, and
-    steps (the loop's count)."""
+    obs, render (with lanes: waiting for frames drawn ahead), policy and env_step (with
+    lanes: waiting for the step run behind), and steps (the loop's count)."""
     from envs.metaworld.variations import eval_variations
 
     clock = _Clock(timings)
@@ -232,6 +233,7 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     pool = ThreadPoolExecutor(env_threads) if env_threads > 1 else None
     each = (lambda fn, xs: list(pool.map(fn, xs))) if pool else (lambda fn, xs: [fn(x) for x in xs])
     drawer = ThreadPoolExecutor(1) if len(groups) > 1 and frames_needed else None  # the next lane's frames
+    stepper = ThreadPoolExecutor(1) if len(groups) > 1 else None  # a lane's physics behind the next's policy
     ln: list[_Lane] = []
     try:
         for group in groups:
@@ -263,37 +265,47 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
             lane.carry = policy.init([name for name in names for _ in lane.seeds])
         clock.lap("policy_init")
         recorded = []
-        ahead = {}  # lane -> the future of its frames, drawn while the lane before it acts and steps
+        ahead = {}  # lane -> the future of its frames, drawn while the lane before it acts
         t = 0
-        while not all(lane.finished() for lane in ln):
+        while True:
+            acted = False
             for g, lane in enumerate(ln):
+                lane.settle()  # its physics, stepped behind while the lane before it acted
+                clock.lap("env_step", t)
                 if lane.finished():
                     continue
+                acted = True
                 obs = {k: np.concatenate([h[k] for h in lane.host]) for k in ("obs", "proprio", "steps")}
                 clock.lap("obs", t)
-                if g in ahead:  # drawn while the lane before acted and stepped
+                if g in ahead:  # drawn while the lane before acted
                     frames = ahead.pop(g).result()
                 else:
                     frames = lane.frames() if frames_needed else None
                 if video:
                     recorded.append(np.asarray(frames))
                 clock.lap("render", t)
-                # the next unfinished lane's frames, while this one acts and steps (its envs are not
-                # touched until its turn; lane 0's next frames come after its step of this round)
+                # the next lane's frames, while this one acts: drawn once that lane's own step
+                # (maybe still running behind) is done, so never a frame of the wrong step
                 nxt = next((k % len(ln) for k in range(g + 1, g + len(ln)) if not ln[k % len(ln)].finished()), None)
                 if drawer and nxt is not None:
-                    ahead[nxt] = drawer.submit(ln[nxt].frames)
+                    ahead[nxt] = drawer.submit(ln[nxt].settled_frames)
                 key = jax.random.fold_in(rng, t)
                 actions, lane.carry = policy.act(lane.carry, obs, frames,
                                                  key if len(ln) == 1 else jax.random.fold_in(key, g))
                 clock.lap("policy", t)
-                lane.step(actions, each)
+                if stepper:  # this lane's physics on the CPUs while the next lane's policy runs
+                    lane.pending = stepper.submit(lane.step, actions, each)
+                else:
+                    lane.step(actions, each)
                 clock.lap("env_step", t)
+            if not acted:
+                break
             t += 1
         clock.count("steps", t)
     finally:  # the pools, and a ProcessRenderFarm (processes, shared memory): freed on errors too
-        if drawer:
-            drawer.shutdown(wait=True, cancel_futures=True)
+        for ex in (drawer, stepper):
+            if ex:
+                ex.shutdown(wait=True, cancel_futures=True)
         for lane in ln:
             if lane.renderers:
                 lane.renderers.close()
@@ -323,9 +335,24 @@ class _Lane:
     host: list = None
     returns: np.ndarray = None
     carry: Any = None
+    pending: Any = None  # the future of its step, running behind (lanes > 1)
+
+    def settle(self) -> None:
+        """Wait for the lane's step running behind, if any (and raise its error). Cleared only
+        once done: the drawer thread reads `pending` to wait for the same step."""
+        if self.pending is not None:
+            self.pending.result()
+            self.pending = None
 
     def finished(self) -> bool:
         return all(bool(np.all(h["done"])) for h in self.host)
+
+    def settled_frames(self):
+        """frames() once the lane's own step is done (on the drawer thread, while that step
+        may still run on the stepper); None if the step ended the lane's last episode."""
+        if self.pending is not None:
+            self.pending.result()
+        return None if self.finished() else self.frames()
 
     def frames(self):
         if getattr(self.renderers, "renders_state", False):  # Warp: the frames of the states themselves

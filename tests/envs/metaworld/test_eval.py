@@ -247,6 +247,51 @@ def test_lanes_draw_the_next_lanes_frames_while_one_acts(monkeypatch):
     assert len(log) == 16 and overlaps() >= 6   # every act but the last's
 
 
+def test_lanes_step_one_lanes_physics_while_the_next_lane_acts(monkeypatch):
+    """With two lanes a lane's physics runs behind, on a helper thread while the next lane's
+    policy runs; with one lane stepping and acting take turns. The episodes stay a single
+    lane's, so the frames drawn ahead waited for their lane's step."""
+    import threading
+    import time
+
+    from envs.metaworld.native import NativeEnv
+
+    log, threads = [], set()
+    step = NativeEnv.step
+
+    def logged(self, state, action):
+        t0 = time.perf_counter()
+        time.sleep(0.02)  # long enough to be caught overlapping an act, if it does
+        out = step(self, state, action)
+        log.append(("step", t0, time.perf_counter()))
+        threads.add(threading.current_thread().name)
+        return out
+
+    monkeypatch.setattr(NativeEnv, "step", logged)
+
+    def overlaps():
+        acts = [(a, b) for k, a, b in log if k == "act"]
+        steps = [(a, b) for k, a, b in log if k == "step"]
+        return sum(a < s1 and s0 < b for a, b in acts for s0, s1 in steps)
+
+    names = ["reach-v3", "push-v3"]
+    # (acts of 0.2 s: longer than the next lane's frames take on a CPU's software GL, so the
+    # next act starts while the step behind still runs)
+    one = E.run_tasks(names, _frame_steered_expert(log, sleep=0.2), range(2), max_steps=3)
+    assert overlaps() == 0 and len(log) == 3 + 3 * 2  # 3 acts, 3 steps of each task
+    log.clear()
+    threads.clear()
+    two = E.run_tasks(names, _frame_steered_expert(log, sleep=0.2), range(2), max_steps=3, lanes=2)
+    assert len(log) == 6 + 6 * 2
+    # each lane's steps (both tasks) overlap the next act, but for the last lane's last ones
+    # and, in round 0, the second lane's (queued behind the first lane's first-call compile)
+    assert overlaps() >= 2 * 4
+    assert threading.main_thread().name not in threads
+    for name in names:
+        np.testing.assert_array_equal(one[name]["length"], two[name]["length"])
+        np.testing.assert_allclose(one[name]["ret"], two[name]["ret"], rtol=1e-6)
+
+
 def test_lanes_reject_bad_settings():
     with pytest.raises(ValueError, match="lanes must be an int >= 1"):
         E.run_tasks(["reach-v3"], E.random_policy(), range(2), max_steps=2, lanes=0)
