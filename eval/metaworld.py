@@ -350,8 +350,9 @@ class _Lane:
     def settled_frames(self):
         """frames() once the lane's own step is done (on the drawer thread, while that step
         may still run on the stepper); None if the step ended the lane's last episode."""
-        if self.pending is not None:
-            self.pending.result()
+        pending = self.pending  # (read once: the main thread's settle() may clear it meanwhile)
+        if pending is not None:
+            pending.result()
         return None if self.finished() else self.frames()
 
     def frames(self):

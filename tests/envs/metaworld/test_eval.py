@@ -202,6 +202,13 @@ def _frame_steered_expert(log=None, sleep=0.0):
     return E.HostPolicy("steered", base.init, act, needs_frames=True)
 
 
+def _overlaps(log, kind: str) -> int:
+    """How many (act, `kind`) pairs of the log's (kind, start, end) calls overlap in time."""
+    acts = [(a, b) for k, a, b in log if k == "act"]
+    others = [(a, b) for k, a, b in log if k == kind]
+    return sum(a0 < b1 and b0 < a1 for a0, a1 in acts for b0, b1 in others)
+
+
 def test_lanes_give_the_same_episodes_as_one_lane():
     """lanes=2: the seeds in two lanes, each lane's frames drawn while the other acts and
     steps; every episode is the one a single lane gives, frames included (the policy is
@@ -236,9 +243,7 @@ def test_lanes_draw_the_next_lanes_frames_while_one_acts(monkeypatch):
     monkeypatch.setattr(RenderFarm, "render", logged)
 
     def overlaps():
-        acts = [(a, b) for k, a, b in log if k == "act"]
-        draws = [(a, b) for k, a, b in log if k == "render"]
-        return sum(a < d1 and d0 < b for a, b in acts for d0, d1 in draws)
+        return _overlaps(log, "render")
 
     E.run_tasks(["reach-v3"], _frame_steered_expert(log, sleep=0.05), range(2), max_steps=4)
     assert overlaps() == 0 and len(log) == 8
@@ -270,9 +275,7 @@ def test_lanes_step_one_lanes_physics_while_the_next_lane_acts(monkeypatch):
     monkeypatch.setattr(NativeEnv, "step", logged)
 
     def overlaps():
-        acts = [(a, b) for k, a, b in log if k == "act"]
-        steps = [(a, b) for k, a, b in log if k == "step"]
-        return sum(a < s1 and s0 < b for a, b in acts for s0, s1 in steps)
+        return _overlaps(log, "step")
 
     names = ["reach-v3", "push-v3"]
     # (acts of 0.2 s: longer than the next lane's frames take on a CPU's software GL, so the
