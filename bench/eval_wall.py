@@ -93,6 +93,8 @@ def main(argv=None):
                     help="draw the frames in this many worker processes (0: threads in this process)")
     ap.add_argument("--lanes", type=int, default=1,
                     help="native: seeds split into N lanes whose frames are drawn while the lane before acts and steps")
+    ap.add_argument("--step-behind", action="store_true",
+                    help="with --lanes 2+: a lane's physics stepped while the next lane's policy runs")
     ap.add_argument("--backend", default="native", choices=["native", "warp"],
                     help="native: MuJoCo C + OpenGL frames; warp: MuJoCo Warp physics + its ray-cast frames on the GPU")
     ap.add_argument("--out", default=None)
@@ -108,10 +110,10 @@ def main(argv=None):
     timings = {}
     with TreeMemory() as mem:  # the main process and its render workers
         out = run_tasks(names, policy, range(args.seeds), max_steps=args.max_steps, render_procs=args.render_procs,
-                        backend=args.backend, lanes=args.lanes, timings=timings)
+                        backend=args.backend, lanes=args.lanes, step_behind=args.step_behind, timings=timings)
     wall = time.perf_counter() - t0
     env_steps = int(sum(np.asarray(r["length"]).sum() for r in out.values()))
-    row = dict(backend=args.backend, lanes=args.lanes, tasks=len(names), seeds=args.seeds, preset=args.preset, env_steps=env_steps,
+    row = dict(backend=args.backend, lanes=args.lanes, step_behind=args.step_behind, tasks=len(names), seeds=args.seeds, preset=args.preset, env_steps=env_steps,
                wall_s=wall,
                env_steps_per_s=env_steps / wall, timings_s=timings, device=jax.devices()[0].device_kind,
                peak_host_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, **mem.summary())

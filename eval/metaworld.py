@@ -179,8 +179,9 @@ FRAMES_NEED = ("frames come from the native backend's OpenGL renderer or MuJoCo 
                "models and --video need --backend native or warp")
 
 
-def check_lanes(lanes, backend: str, video: bool = False) -> None:
-    """run_tasks' `lanes` (and the CLI's --lanes) against the backend: a clear error, before any work."""
+def check_lanes(lanes, backend: str, video: bool = False, step_behind: bool = False) -> None:
+    """run_tasks' `lanes` and `step_behind` (and the CLI's --lanes, --step-behind) against the
+    backend: a clear error, before any work."""
     if not isinstance(lanes, int) or lanes < 1:
         raise ValueError(f"lanes must be an int >= 1, got {lanes!r}")
     if lanes > 1 and backend != "native":
@@ -188,12 +189,15 @@ def check_lanes(lanes, backend: str, video: bool = False) -> None:
                          f"backend native, got {backend!r} (the Warp route's calls are already asynchronous)")
     if lanes > 1 and video:
         raise ValueError("video records one lane's frames: use lanes=1")
+    if step_behind and lanes < 2:
+        raise ValueError("step_behind steps one lane's physics while the next lane's policy runs: "
+                         f"it needs lanes >= 2, got {lanes}")
 
 
 def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=None,
               video: bool = False, render_threads: int | None = None,
               max_steps: int | None = None, render_procs: int = 0, env_threads: int | None = None,
-              lanes: int = 1, timings: dict | None = None) -> dict[str, dict]:
+              lanes: int = 1, step_behind: bool = False, timings: dict | None = None) -> dict[str, dict]:
     """One episode per (task, seed), every task's seeds in one env batch and all of them
     stepped together, so the policy runs once per step over every env. Returns per task
     the per-seed success / return / length (and, with video, frames [T, n, H, W, 3]).
@@ -206,12 +210,14 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     after another (NativeEnv gives the same numbers on any thread count).
     `lanes` (native backend, no video): the seeds split into that many groups, each with its
     own envs, renderer (with render_procs: its own worker processes) and policy carry, taken
-    in turn. While one lane's actions are computed (on the GPU), the next lane's frames are
-    drawn on one helper thread (once that lane's own step is done) and the lane before's
-    physics is stepped on another (on the CPUs), so drawing, the policy and the physics
-    overlap instead of waiting for each other. The episodes are the ones a single lane gives
-    (the policy sees each env's own history; a model's batch is smaller, its numbers equal
-    up to rounding).
+    in turn. While one lane's actions are computed (on the GPU) and its physics stepped (on
+    the CPUs), the next lane's frames are drawn on a helper thread, so drawing overlaps the
+    policy and the physics instead of waiting for them. `step_behind` (lanes > 1; not yet
+    measured on a GPU, so off by default) also steps a lane's physics on a second helper
+    thread while the next lane's policy runs, so the policy and the physics overlap too
+    (a lane's frames are then drawn once its step is done). The episodes are the ones a
+    single lane gives (the policy sees each env's own history; a model's batch is smaller,
+    its numbers equal up to rounding).
     `timings`: a dict filled with where the wall time went (seconds): build (envs and
     renderers, Warp's compiles included), reset, policy_init, first_step (the first loop
     step whole: the policy's and the envs' first-call compiles), then over the other steps
@@ -224,7 +230,7 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     frames_needed = policy.needs_frames or video
     if backend == "mjx" and frames_needed:
         raise ValueError(FRAMES_NEED)
-    check_lanes(lanes, backend, video)
+    check_lanes(lanes, backend, video, step_behind)
     groups = [[seeds[j] for j in idx] for idx in np.array_split(np.arange(len(seeds)), lanes) if len(idx)]
     # native: the tasks' envs side by side on one pool (built, reset and stepped), each with the
     # CPUs left over as its physics threads
@@ -233,7 +239,7 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     pool = ThreadPoolExecutor(env_threads) if env_threads > 1 else None
     each = (lambda fn, xs: list(pool.map(fn, xs))) if pool else (lambda fn, xs: [fn(x) for x in xs])
     drawer = ThreadPoolExecutor(1) if len(groups) > 1 and frames_needed else None  # the next lane's frames
-    stepper = ThreadPoolExecutor(1) if len(groups) > 1 else None  # a lane's physics behind the next's policy
+    stepper = ThreadPoolExecutor(1) if step_behind and len(groups) > 1 else None  # physics behind the next policy
     ln: list[_Lane] = []
     try:
         for group in groups:
@@ -335,7 +341,7 @@ class _Lane:
     host: list = None
     returns: np.ndarray = None
     carry: Any = None
-    pending: Any = None  # the future of its step, running behind (lanes > 1)
+    pending: Any = None  # the future of its step, running behind (step_behind)
 
     def settle(self) -> None:
         """Wait for the lane's step running behind, if any (and raise its error). Cleared only
@@ -466,10 +472,10 @@ def expert_returns_from_data(path: str) -> dict[str, list[float]]:
 
 def evaluate(tasks, policies: list[HostPolicy], seeds, *, backend="native", window=DEFAULT_WINDOW,
              expert_data: dict | None = None, tasks_per_batch: int | None = None, log=print,
-             render_procs: int = 0, lanes: int = 1) -> list[dict]:
+             render_procs: int = 0, lanes: int = 1, step_behind: bool = False) -> list[dict]:
     """Rows (task, policy, sr, ret, expert_score, ...) for every task and policy. Tasks run
-    `tasks_per_batch` at a time (default: all at once). `render_procs`, `lanes`: see run_tasks
-    (lanes only for policies that need frames; the others run in one)."""
+    `tasks_per_batch` at a time (default: all at once). `render_procs`, `lanes`, `step_behind`:
+    see run_tasks (lanes only for policies that need frames; the others run in one)."""
     tasks, seeds = list(tasks), list(seeds)
     k = tasks_per_batch or len(tasks)
     results: dict[str, dict] = {p.name: {} for p in policies}
@@ -480,7 +486,8 @@ def evaluate(tasks, policies: list[HostPolicy], seeds, *, backend="native", wind
         for i in range(0, len(tasks), k):
             results[p.name].update(run_tasks(tasks[i:i + k], p, seeds, backend=backend,
                                              render_procs=render_procs,
-                                             lanes=lanes if p.needs_frames else 1))
+                                             lanes=lanes if p.needs_frames else 1,
+                                             step_behind=step_behind and p.needs_frames))
         log(f"{p.name}: mean SR {np.mean([results[p.name][t]['success'].mean() for t in tasks]):.3f}")
     rows = []
     for name in tasks:
@@ -556,6 +563,9 @@ def main(argv=None) -> int:
                     help="image models, native backend: split the seeds into N lanes whose frames are drawn "
                          "while the lane before acts and steps (2 overlaps OpenGL drawing with the policy and "
                          "the physics; each lane has its own renderer)")
+    ap.add_argument("--step-behind", action="store_true",
+                    help="with --lanes 2+: also step a lane's physics while the next lane's policy runs "
+                         "(the same episodes; not yet measured on a GPU)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None)
     ap.add_argument("--video", default=None, help="write a GIF of the first policy's episodes of the first task")
@@ -573,7 +583,7 @@ def main(argv=None) -> int:
             task_lib.make(n)
         if args.render_procs < 0:
             raise ValueError(f"--render-procs must be >= 0, got {args.render_procs}")
-        check_lanes(args.lanes, args.backend)
+        check_lanes(args.lanes, args.backend, step_behind=args.step_behind)
         if not 1 <= args.seeds <= 50:
             raise ValueError(f"--seeds must be in 1..50 (upstream pre-draws 50 variations), got {args.seeds}")
         policies = []
@@ -593,7 +603,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     rows = evaluate(names, policies, range(args.seeds), backend=args.backend, window=args.window,
                     expert_data=expert_data, tasks_per_batch=args.tasks_per_batch,
-                    render_procs=args.render_procs, lanes=args.lanes)
+                    render_procs=args.render_procs, lanes=args.lanes, step_behind=args.step_behind)
     dt = time.perf_counter() - t0
     title = (f"Meta-World: {len(names)} tasks x {args.seeds} seeds, {args.backend} backend, "
              f"expert window W={args.window}")

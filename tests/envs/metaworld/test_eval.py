@@ -216,10 +216,13 @@ def test_lanes_give_the_same_episodes_as_one_lane():
     names = ["reach-v3", "push-v3"]
     one = E.run_tasks(names, _frame_steered_expert(), range(3), max_steps=12)
     two = E.run_tasks(names, _frame_steered_expert(), range(3), max_steps=12, lanes=2)
+    # and with each lane's physics stepped behind the next lane's policy
+    behind = E.run_tasks(names, _frame_steered_expert(), range(3), max_steps=12, lanes=2, step_behind=True)
     for name in names:
-        np.testing.assert_array_equal(one[name]["length"], two[name]["length"])
-        np.testing.assert_array_equal(one[name]["success"], two[name]["success"])
-        np.testing.assert_allclose(one[name]["ret"], two[name]["ret"], rtol=1e-6)
+        for other in (two, behind):
+            np.testing.assert_array_equal(one[name]["length"], other[name]["length"])
+            np.testing.assert_array_equal(one[name]["success"], other[name]["success"])
+            np.testing.assert_allclose(one[name]["ret"], other[name]["ret"], rtol=1e-6)
     plain = E.run_tasks(names, E.expert_policy(), range(3), max_steps=12)
     assert not np.allclose(plain["push-v3"]["ret"], one["push-v3"]["ret"], rtol=1e-6)  # the frames steer
 
@@ -253,9 +256,9 @@ def test_lanes_draw_the_next_lanes_frames_while_one_acts(monkeypatch):
 
 
 def test_lanes_step_one_lanes_physics_while_the_next_lane_acts(monkeypatch):
-    """With two lanes a lane's physics runs behind, on a helper thread while the next lane's
-    policy runs; with one lane stepping and acting take turns. The episodes stay a single
-    lane's, so the frames drawn ahead waited for their lane's step."""
+    """step_behind: a lane's physics runs behind, on a helper thread while the next lane's
+    policy runs; without it (one lane or two) stepping and acting take turns. The episodes
+    stay a single lane's, so the frames drawn ahead waited for their lane's step."""
     import threading
     import time
 
@@ -283,8 +286,12 @@ def test_lanes_step_one_lanes_physics_while_the_next_lane_acts(monkeypatch):
     one = E.run_tasks(names, _frame_steered_expert(log, sleep=0.2), range(2), max_steps=3)
     assert overlaps() == 0 and len(log) == 3 + 3 * 2  # 3 acts, 3 steps of each task
     log.clear()
+    E.run_tasks(names, _frame_steered_expert(log, sleep=0.2), range(2), max_steps=3, lanes=2)
+    assert overlaps() == 0 and len(log) == 6 + 6 * 2
+    log.clear()
     threads.clear()
-    two = E.run_tasks(names, _frame_steered_expert(log, sleep=0.2), range(2), max_steps=3, lanes=2)
+    two = E.run_tasks(names, _frame_steered_expert(log, sleep=0.2), range(2), max_steps=3, lanes=2,
+                      step_behind=True)
     assert len(log) == 6 + 6 * 2
     # each lane's steps (both tasks) overlap the next act, but for the last lane's last ones
     # and, in round 0, the second lane's (queued behind the first lane's first-call compile)
@@ -302,6 +309,9 @@ def test_lanes_reject_bad_settings():
         E.run_tasks(["reach-v3"], E.random_policy(), range(2), max_steps=2, lanes=2, backend="mjx")
     with pytest.raises(ValueError, match="video"):
         E.run_tasks(["reach-v3"], E.random_policy(), range(2), max_steps=2, lanes=2, video=True)
+    with pytest.raises(ValueError, match="step_behind .* needs lanes >= 2, got 1"):
+        E.run_tasks(["reach-v3"], E.random_policy(), range(2), max_steps=2, step_behind=True)
+    assert E.main(["--reference", "expert", "--tasks", "reach", "--step-behind"]) == 2
     assert E.main(["--reference", "expert", "--tasks", "reach", "--lanes", "0"]) == 2
     assert E.main(["--reference", "expert", "--tasks", "reach", "--lanes", "2", "--backend", "mjx"]) == 2
     # more lanes than seeds: one lane a seed
