@@ -113,8 +113,8 @@ def main(argv=None):
                         backend=args.backend, lanes=args.lanes, step_behind=args.step_behind, timings=timings)
     wall = time.perf_counter() - t0
     env_steps = int(sum(np.asarray(r["length"]).sum() for r in out.values()))
-    row = dict(backend=args.backend, lanes=args.lanes, step_behind=args.step_behind, tasks=len(names), seeds=args.seeds, preset=args.preset, env_steps=env_steps,
-               wall_s=wall,
+    row = dict(backend=args.backend, lanes=args.lanes, step_behind=args.step_behind, tasks=len(names),
+               seeds=args.seeds, preset=args.preset, env_steps=env_steps, wall_s=wall,
                env_steps_per_s=env_steps / wall, timings_s=timings, device=jax.devices()[0].device_kind,
                peak_host_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, **mem.summary())
     try:

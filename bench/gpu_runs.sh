@@ -252,7 +252,7 @@ for part in "$@"; do
       # (EVAL_BEHIND=1: each lane's physics stepped while the next lane's policy runs, --step-behind)
       behind=; [ "${EVAL_BEHIND:-0}" = 1 ] && [ "$lanes" -gt 1 ] && behind=--step-behind
       if ! lim "${EVAL_LIMIT:-500}" 30 python3 bench/eval_wall.py --tasks ML45 --seeds 10 --render-procs 12 $capped \
-          --lanes "$lanes" $behind --out "$OUT/eval_ml45_lanes$lanes${EVAL_BEHIND:+_behind$EVAL_BEHIND}${EVAL_STEPS:+_steps$EVAL_STEPS}.json" \
+          --lanes "$lanes" $behind --out "$OUT/eval_ml45_lanes$lanes${behind:+_behind}${EVAL_STEPS:+_steps$EVAL_STEPS}.json" \
           && [ "$lanes" -gt 1 ] \
           && [ $((SECONDS - t_eval)) -lt 120 ]; then
         echo "eval: $lanes lanes failed after $((SECONDS - t_eval)) s; one lane instead" | tee -a "$LOG"; PART_RC=0

@@ -60,7 +60,7 @@ def main(argv=None):
         out = tempfile.mkdtemp(prefix=f"mw_collect_{obs}_")
         t, summary = time.perf_counter(), []
         # one task at a time, a row (and the JSON) after each; or all side by side, one row
-        groups = [args.tasks] if args.tasks_at_once > 1 else [[t] for t in args.tasks]
+        groups = [args.tasks] if args.tasks_at_once > 1 else [[name] for name in args.tasks]
         done = []
         for i, group in enumerate(groups):
             t_task = time.perf_counter()

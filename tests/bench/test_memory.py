@@ -1,5 +1,6 @@
 """bench/memory.py: the process-tree memory the benchmarks report beside their speeds."""
 
+import json
 import os
 import subprocess
 import sys
@@ -35,9 +36,17 @@ def test_tree_memory_counts_a_grandchilds_memory():
     assert out["tree_hwm_sum_mb"] >= main + 190
 
 
+_LONE = ("import json, time; from bench.memory import TreeMemory, process_peak_rss_mb\n"
+         "with TreeMemory(interval=0.05) as mem:\n    time.sleep(0.1)\n"
+         "print(json.dumps(dict(mem.summary(), own_peak_mb=process_peak_rss_mb())))")
+
+
 def test_tree_memory_of_a_lone_process_is_its_own():
-    with TreeMemory(interval=0.05) as mem:
-        time.sleep(0.1)
-    out = mem.summary()
+    # (in a fresh interpreter: this one may hold children of earlier tests, render workers)
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    res = subprocess.run([sys.executable, "-c", _LONE], cwd=repo, capture_output=True, text=True, timeout=60,
+                         env=dict(os.environ, PYTHONPATH=repo))
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads(res.stdout.splitlines()[-1])
     assert out["tree_max_procs"] == 1
-    assert out["tree_rss_peak_mb"] <= process_peak_rss_mb() + 1
+    assert out["tree_rss_peak_mb"] <= out["own_peak_mb"] + 1
