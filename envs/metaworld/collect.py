@@ -8,8 +8,11 @@ Per task, episodes are drawn in waves of `--batch` envs (one task's native batch
 in lock step until every one has stopped. Each stored step pairs the observation o_t (the
 39-d vector zero-padded to 44, and the 224x224 corner2 frame) with the expert action a_t
 taken from it (spec 5); episodes end at the first success. Failed expert episodes are not
-written but counted, and every episode's return goes into the per-task summary (the expert
-score's reference, spec 6).
+written but counted, and every episode's return goes into the per-task summary. The first
+`--full-return-episodes` episodes of each task (default 100) run on past their first success
+to the 500-step horizon, still storing steps only up to it: their full-horizon returns
+(`full_returns` in the progress file) are the expert score's reference, since evaluation
+runs every episode over the whole horizon too.
 
 Frames are drawn in this process (render.Renderer, on as many threads as the physics) or,
 with `--render-procs N`, by N worker processes (render_procs.ProcessRenderFarm, one farm
@@ -59,6 +62,10 @@ PRESETS = {
     "ood1000": dict(tasks=("ML45-test",), episodes=1000),
 }
 PROGRESS_FILE = "collect_progress.json"
+# The first episodes of every task also run past their first success to the 500-step horizon:
+# evaluation compares an agent's full-horizon return with these (the expert score), and the
+# default covers one expert-return window (eval.metaworld's W = 100).
+FULL_RETURN_EPISODES = 100
 
 
 def _write_json_atomic(path: str, obj) -> None:
@@ -100,15 +107,21 @@ def check_renderer(out: str, renderer: str) -> None:
 
 def run_wave(env, expert, rand_vecs, renderer=None):
     """One batch of expert episodes to the end (a NativeEnv or a WarpEnv). Returns per env:
-    lists of per-step state/action/reward/success (and frames), plus the final success flag."""
+    lists of per-step state/action/reward/success (and frames) up to and including its first
+    success (what the dataset stores), the final success flag, and each env's return over
+    every step the env ran. An env built with `stop_on_success=False` runs the whole horizon:
+    its stored steps still end at the first success, and its return is the full-horizon
+    return that evaluation compares an agent with."""
     state = env.reset(rand_vecs)
     n = env.num_envs
     steps = [dict(state=[], action=[], reward=[], success=[], frames=[]) for _ in range(n)]
+    returns = np.zeros(n)
     while not bool(np.all(state.done)):
         live = ~np.asarray(state.done)
+        stored = live & ~np.asarray(state.ever_success)  # steps up to the first success are written
         obs = np.asarray(state.obs)
         actions = np.clip(np.asarray(expert(obs)), -1.0, 1.0).astype(np.float32)
-        if renderer is None:
+        if renderer is None or not stored.any():
             frames = None
         elif getattr(renderer, "renders_state", False):  # WarpRenderer: the frames of the state itself
             frames, state = renderer.render(state)          # (and the state, with MJX's render token)
@@ -118,7 +131,8 @@ def run_wave(env, expert, rand_vecs, renderer=None):
         new = env.step(state, actions)
         frames = None if frames is None else np.asarray(frames)
         reward, success = np.asarray(new.reward), np.asarray(new.success)
-        for i in np.flatnonzero(live):
+        returns += np.where(live, reward, 0.0)
+        for i in np.flatnonzero(stored):
             s = steps[i]
             s["state"].append(obs[i])
             s["action"].append(actions[i])
@@ -127,22 +141,26 @@ def run_wave(env, expert, rand_vecs, renderer=None):
             if frames is not None:
                 s["frames"].append(frames[i])
         state = new
-    return steps, np.asarray(state.ever_success)
+    return steps, np.asarray(state.ever_success), returns
 
 
 def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, obs: str,
                  progress: dict, writer: DatasetWriter, threads: int | None, written: set,
                  bar=None, goal_hidden: bool = False, render_procs: int = 0, backend: str = "native",
-                 lock=None, stop=None) -> dict:
+                 lock=None, stop=None, full_return_episodes: int = 0) -> dict:
     """Episodes [next, episodes) of one task. `written`: the (task, k) already in the
     dataset, which a wave interrupted before its progress update would otherwise repeat.
     `render_procs` > 0: frames from a ProcessRenderFarm of that many processes. `lock`
     (tasks collected at once on threads): held while the shared writer, progress, `written`
-    and bar are used; `stop` (a threading.Event): no new wave once it is set."""
+    and bar are used; `stop` (a threading.Event): no new wave once it is set.
+    `full_return_episodes`: episodes [0, N) run the whole 500-step horizon (their stored steps
+    still end at the first success) and their full-horizon returns are recorded in
+    `full_returns`, the expert score's reference; a wave never mixes the two kinds."""
     lock = lock or contextlib.nullcontext()
     with lock:
         task_progress = progress.setdefault(name, dict(next=0, successes=0, failures=0, returns=[],
-                                                       steps=0, seconds=0.0))
+                                                       full_returns=[], steps=0, seconds=0.0))
+        task_progress.setdefault("full_returns", [])
         if task_progress["next"] == 0:  # no progress file: continue after what the dataset holds
             task_progress["next"] = max([k + 1 for t, k in written if t == name], default=0)
     if task_progress["next"] >= episodes:
@@ -153,17 +171,19 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
     text = registry.DESCRIPTIONS[name]
     try:
         while task_progress["next"] < episodes and not (stop and stop.is_set()):
-            ks = list(range(task_progress["next"], min(episodes, task_progress["next"] + batch)))
+            first = task_progress["next"]
+            full = first < full_return_episodes
+            ks = list(range(first, min(episodes, first + batch, full_return_episodes if full else episodes)))
             if backend == "warp":  # no per-wave close: the env and renderer are reused
-                if len(ks) not in warp:
+                if (len(ks), full) not in warp:
                     from .render_warp import WarpRenderer
                     from .warp_backend import WarpEnv
 
-                    wenv = WarpEnv(name, len(ks))
-                    warp[len(ks)] = (wenv, WarpRenderer(wenv) if obs == "image" else None)
-                env, renderer = warp[len(ks)]
+                    wenv = WarpEnv(name, len(ks), stop_on_success=not full)
+                    warp[len(ks), full] = (wenv, WarpRenderer(wenv) if obs == "image" else None)
+                env, renderer = warp[len(ks), full]
             else:
-                env = NativeEnv(name, len(ks), threads=threads)
+                env = NativeEnv(name, len(ks), threads=threads, stop_on_success=not full)
                 if obs == "image" and render_procs > 0:
                     from .render_procs import ProcessRenderFarm
 
@@ -180,13 +200,15 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
             if env.backend == "native":  # host observations: the expert runs beside them (native.on_cpu)
                 expert = on_cpu(expert)
             rvs = sample_variations(env.task, seed, ks)
-            steps, ok = run_wave(env, expert, rvs, renderer)
+            steps, ok, full_ret = run_wave(env, expert, rvs, renderer)
             if backend != "warp":
                 if renderer is not None and renderer is not farm:
                     renderer.close()
                 env.close()
             with lock:  # the wave's stats, episodes and progress together: a resume sees all or none
                 _store_wave(name, ks, rvs, steps, ok, task_progress, writer, written, text, goal_hidden)
+                if full:
+                    task_progress["full_returns"] += [float(r) for r in full_ret]
                 task_progress["next"] = ks[-1] + 1
                 task_progress["seconds"] += time.time() - t0
                 if bar is not None:
@@ -200,8 +222,8 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
 
 
 def _store_wave(name, ks, rvs, steps, ok, task_progress, writer, written, text, goal_hidden):
-    """A wave's episodes into the task's stats (every return) and the dataset (the successful
-    ones not already written)."""
+    """A wave's episodes into the task's stats (every stored episode's return) and the dataset
+    (the successful ones not already written)."""
     for k, rv, s, good in zip(ks, rvs, steps, ok):
         ret = float(np.sum(s["reward"]))
         task_progress["returns"].append(ret)
@@ -232,6 +254,8 @@ def summary(progress: dict) -> list[dict]:
         rows.append(dict(task=name, episodes=n, written=p["successes"], steps=p["steps"],
                          expert_sr=p["successes"] / max(n, 1),
                          mean_return=float(np.mean(p["returns"])) if p["returns"] else 0.0,
+                         full_return_episodes=len(p.get("full_returns", [])),
+                         mean_full_return=float(np.mean(p["full_returns"])) if p.get("full_returns") else None,
                          seconds=round(p["seconds"], 2)))
     return rows
 
@@ -239,7 +263,7 @@ def summary(progress: dict) -> list[dict]:
 def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, obs: str = "image",
             threads: int | None = None, log=print, progress_bar: bool = True,
             goal_hidden: bool = False, render_procs: int = 0, backend: str = "native",
-            tasks_at_once: int = 1) -> list[dict]:
+            tasks_at_once: int = 1, full_return_episodes: int = FULL_RETURN_EPISODES) -> list[dict]:
     """`render_procs`: 0 draws frames in this process (render.Renderer), N > 0 in N worker
     processes (render_procs.ProcessRenderFarm); the same frames. `backend`: 'native'
     (MuJoCo C, OpenGL frames) or 'warp' (MuJoCo Warp physics and ray-cast frames).
@@ -247,7 +271,10 @@ def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, o
     its share of the physics threads and of the render processes. A task's wave is a chain
     of short waits (physics, frames, expert, writing); several tasks' chains fill each
     other's gaps. Every (task, episode) is the same as one task after another; only the
-    order of the episode files differs."""
+    order of the episode files differs. `full_return_episodes`: the first N episodes of each
+    task run the whole horizon, recording their full-horizon returns (`full_returns`)."""
+    if not isinstance(full_return_episodes, int) or full_return_episodes < 0:
+        raise ValueError(f"full_return_episodes must be an int >= 0, got {full_return_episodes!r}")
     if render_procs < 0:
         raise ValueError(f"render_procs must be >= 0, got {render_procs}")
     if not isinstance(tasks_at_once, int) or tasks_at_once < 1:
@@ -290,7 +317,7 @@ def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, o
                 p = collect_task(name, out, episodes, seed=seed, batch=batch, obs=obs, progress=progress,
                                  writer=writer, threads=threads, written=written, bar=bar,
                                  goal_hidden=goal_hidden, render_procs=render_procs, backend=backend,
-                                 lock=lock, stop=stop)
+                                 lock=lock, stop=stop, full_return_episodes=full_return_episodes)
             except BaseException:
                 stop.set()  # the other tasks end after their current wave
                 raise
@@ -332,6 +359,9 @@ def main(argv=None) -> int:
                     help="native: collect N tasks side by side on threads, each with its share of the "
                          "physics threads and of --render-procs")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--full-return-episodes", type=int, default=FULL_RETURN_EPISODES,
+                    help="the first N episodes of each task run the whole horizon and record their full-horizon "
+                         "returns (the expert score's reference)")
     ap.add_argument("--goal-hidden", action="store_true",
                     help="store the goal coordinates as zeros (the expert still sees them)")
     args = ap.parse_args(argv)
@@ -340,7 +370,7 @@ def main(argv=None) -> int:
         rows = collect(args.tasks or preset["tasks"], args.out, args.episodes or preset["episodes"],
                        seed=args.seed, batch=args.batch, obs=args.obs, threads=args.threads,
                        goal_hidden=args.goal_hidden, render_procs=args.render_procs, backend=args.backend,
-                       tasks_at_once=args.tasks_at_once)
+                       tasks_at_once=args.tasks_at_once, full_return_episodes=args.full_return_episodes)
     except (ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

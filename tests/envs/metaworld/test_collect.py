@@ -4,6 +4,7 @@ import json
 import os
 import time
 
+import jax
 import numpy as np
 import pytest
 
@@ -52,9 +53,41 @@ def test_state_collection_pairs_obs_with_actions_and_resumes(tmp_path):
 def test_failed_expert_episodes_are_counted_not_written(tmp_path, monkeypatch):
     # A policy that never moves cannot succeed: every episode is counted as a failure.
     env = NativeEnv("push-v3", 2, max_steps=20)
-    steps, ok = C.run_wave(env, lambda obs: np.zeros((obs.shape[0], 4), np.float32),
-                           sample_variations(env.task, 0, [0, 1]))
+    steps, ok, returns = C.run_wave(env, lambda obs: np.zeros((obs.shape[0], 4), np.float32),
+                                    sample_variations(env.task, 0, [0, 1]))
     assert not ok.any() and all(len(s["action"]) == 20 for s in steps)
+    np.testing.assert_allclose(returns, [np.sum(s["reward"]) for s in steps], rtol=1e-6)
+
+
+def test_first_episodes_record_full_horizon_returns_and_store_the_same_steps(tmp_path):
+    """Episodes [0, N) run all 500 steps for their full-horizon return (the expert score's
+    reference), while the dataset still ends each at its first success."""
+    full, short = str(tmp_path / "full"), str(tmp_path / "short")
+    quiet = dict(obs="state", batch=2, progress_bar=False, log=lambda *a: None)
+    C.collect(["reach-v3"], full, 3, full_return_episodes=2, **quiet)
+    C.collect(["reach-v3"], short, 3, full_return_episodes=0, **quiet)
+    a, b = _episodes(full), _episodes(short)
+    assert set(a) == set(b)
+    for key in a:
+        np.testing.assert_array_equal(a[key].state, b[key].state)
+        np.testing.assert_array_equal(a[key].action, b[key].action)
+    p_full, p_short = C.load_progress(full)["reach-v3"], C.load_progress(short)["reach-v3"]
+    assert p_full["returns"] == p_short["returns"] and p_short["full_returns"] == []
+    assert len(p_full["full_returns"]) == 2
+    # the full-horizon return of episode 0, by a hand loop over all 500 steps of its variation
+    env = NativeEnv("reach-v3", 1, stop_on_success=False)
+    expert = C.on_cpu(jax.jit(jax.vmap(env.task.expert)))
+    s = env.reset(np.asarray(a[("reach-v3", 0)].extra["rand_vec"])[None])
+    total = 0.0
+    for _ in range(500):
+        s = env.step(s, np.clip(np.asarray(expert(np.asarray(s.obs))), -1, 1).astype(np.float32))
+        total += float(s.reward[0])
+    assert bool(s.done[0])
+    np.testing.assert_allclose(p_full["full_returns"][0], total, rtol=1e-5)
+    # reward keeps coming after the first success: the full return exceeds the stored one
+    assert p_full["full_returns"][0] > 2 * p_full["returns"][0]
+    summary = json.load(open(os.path.join(full, "collect_summary.json")))
+    assert summary[0]["full_return_episodes"] == 2
 
 
 def test_image_collection_renders_corner2_frames(tmp_path):
