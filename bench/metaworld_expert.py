@@ -4,7 +4,7 @@ next to metaworld's own policies in metaworld's own envs, on the same evaluation
     python bench/metaworld_expert.py --tasks MT50 --seeds 10 --out expert.json --markdown expert.md
     python bench/metaworld_expert.py --tasks reach push --backend mjx --seeds 10       # GPU machine
 
-Episodes stop at the first success, horizon 500 (spec 6). Also reports each side's wall
+Episodes stop at the first success, horizon 500 (docs/design.md, Evaluation: Meta-World). Also reports each side's wall
 time (ours batched over the seeds, upstream one env after another).
 """
 

@@ -20,7 +20,7 @@ what it finished.
 The native episodes need no GPU: `--native-only ref.npz` runs just them (MuJoCo C, on any
 machine with the same mujoco) and saves, per task, the success of each seed and the first
 --compare-steps observations and rewards; `--native-ref ref.npz` on the GPU machine then
-compares against that file instead of spending device time on 500 native steps a task
+compares against that file instead of running 500 native steps a task there
 (a task missing from the file, or a file made with other seeds, steps or mujoco, is an error).
 
     .venv-warp/bin/python bench/metaworld_mjx_parity.py --tasks MT50 --native-only docs/data/native_ref_mt50_mujoco317.npz

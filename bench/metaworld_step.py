@@ -222,7 +222,7 @@ class MjxRow:
 def compile_wave(specs, options, threads: int, may_start, started, finished, impl: str = "jax"):
     """Build and compile the (task, batch, mix) rows of one wave, `threads` at a time, in order,
     yielding (spec, result) as each compile finishes, so a row is timed as soon as it is ready
-    instead of waiting for the wave's slowest compile (session 5: one task's compile took over
+    instead of waiting for the wave's slowest compile (on an H100 host: one task's compile took over
     475 s while two others sat compiled). A row starts only if may_start(spec) returns None
     (else its result is ("skipped", reason)); started(spec) / finished(spec, result, seconds)
     are called on the compiling thread. A result is an MjxRow or ("skipped" | "error", message)."""
@@ -285,7 +285,7 @@ def main(argv=None):
     p.add_argument("--solver", default=None, choices=["newton", "cg"], help="MJX solver (model: newton)")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="MJX: after timing a row, trace 2 steps with jax.profiler into DIR and record the kernel "
-                        "launches and device time per step by JAX scope (collision, solver, line search...)")
+                        "launches and GPU kernel time per step by JAX scope (collision, solver, line search...)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
 

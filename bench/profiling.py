@@ -1,4 +1,4 @@
-"""Device time from a jax.profiler trace (a benchmark tool): the perfetto/Chrome trace JSON
+"""GPU kernel time from a jax.profiler trace (a benchmark tool): the perfetto/Chrome trace JSON
 that `jax.profiler.trace(dir, create_perfetto_trace=True)` writes, read back as the GPU's
 events. `kernel_table` sums them by kernel name and kind (the train-step benchmark);
 `scope_table` sums them by the JAX source scope of the HLO op that launched each kernel
@@ -57,7 +57,7 @@ def kernel_kind(name: str) -> str:
 
 
 def kernel_table(trace_dir: str, top: int = 40) -> dict:
-    """Device time by kernel name and by kind (matmul, attention, copy, other)."""
+    """Kernel time by kernel name and by kind (matmul, attention, copy, other)."""
     try:
         events, meta = gpu_events(trace_dir)
     except FileNotFoundError as e:
@@ -104,7 +104,7 @@ def scope_of(op_name: str, depth: int) -> str:
 
 
 def scope_table(trace_dir: str, hlo_text: str, steps: int, depth: int = 8, top: int = 30) -> dict:
-    """Kernel launches and device time per step by JAX scope (see scope_of), for a trace of
+    """Kernel launches and kernel time per step by JAX scope (see scope_of), for a trace of
     `steps` calls of one compiled program whose optimised HLO is `hlo_text` (events of other
     programs, e.g. the host's small jits, are left out where the trace names their module)."""
     try:

@@ -65,7 +65,7 @@ def synthetic_batch(cfg, batch: int, phase: int, rng: np.random.Generator) -> di
 
 
 def profile_steps(compiled, state, batch, k_act, k_obs, trace_dir: str, steps: int = 3):
-    """Run `steps` updates under jax.profiler and summarise the device time by kernel."""
+    """Run `steps` updates under jax.profiler and summarise the GPU time by kernel."""
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
         for _ in range(steps):
             state, m = compiled(state, batch, k_act, k_obs)
@@ -229,7 +229,7 @@ def main(argv=None):
     ap.add_argument("--gelu", choices=["exact", "tanh"], default="exact",
                     help="the encoder MLP's GELU (tanh: the approximation XLA can fuse into the GEMM)")
     ap.add_argument("--profile", default=None, metavar="DIR",
-                    help="also trace 3 steps with jax.profiler into DIR and report device time by kernel")
+                    help="also trace 3 steps with jax.profiler into DIR and report GPU time by kernel")
     args = ap.parse_args(argv)
     if args.attention != "auto":
         os.environ["DM_JAX_ATTENTION"] = args.attention

@@ -1,4 +1,4 @@
-"""Model presets `paper`, `small` and `tiny` as frozen dataclasses (spec 1).
+"""Model presets `paper`, `small` and `tiny` as frozen dataclasses (docs/design.md, Model).
 
 A config is plain data: hashable, so it can be a static argument of a jitted function,
 and serialisable to JSON, so a checkpoint records exactly what it was trained with.
@@ -16,7 +16,7 @@ PromptMode = Literal["xattn", "prefix", "none"]
 
 @dataclasses.dataclass(frozen=True)
 class EncoderConfig:
-    """ViT image encoder (spec 1.1). `paper` is ViT-B/16 on 224x224."""
+    """ViT image encoder (docs/design.md, Image encoder). `paper` is ViT-B/16 on 224x224."""
 
     image_size: int = 224
     patch_size: int = 16
@@ -41,7 +41,7 @@ class EncoderConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """The Enc-Dec Control Transformer (spec 1.2-1.5)."""
+    """The Enc-Dec Control Transformer (docs/design.md, Model)."""
 
     encoder: EncoderConfig = EncoderConfig()
     # "multi": TokenLearner -> `image_tokens` tokens per frame (the paper);
@@ -60,7 +60,7 @@ class ModelConfig:
     state_dim: int = 44
     action_dims: int = 5
     action_bins: int = 256
-    # Widths of the frozen prompt features (spec 3): text features go through `prompt_proj`
+    # Widths of the frozen prompt features (docs/design.md, Prompts): text features go through `prompt_proj`
     # (all-MiniLM-L6-v2 384, CLIP text 512, hashed-words any), goal-image features through
     # `goal_proj` (CLIP image patches 768, or the model's own image encoder: encoder.width).
     # Training sets both from the chosen prompt encoder (dm_jax/prompts).

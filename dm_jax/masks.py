@@ -1,4 +1,4 @@
-"""The three attention masks of spec 1.4, built once per (context, tokens-per-step).
+"""The three attention masks (docs/design.md, Masks), built once per (context, tokens-per-step).
 
 A step is laid out as [obs_1 .. obs_{K-1}, action] (K = 10 for the paper). Masks are boolean
 [L, L] numpy arrays (query row, key column; True = may attend), L = context * K. They are

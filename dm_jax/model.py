@@ -1,6 +1,6 @@
 """The Enc-Dec Control Transformer: one Flax module, called through its methods.
 
-Data flow for a window of T steps (spec 1):
+Data flow for a window of T steps (docs/design.md, Model):
   frames [B,T,S,S,3] --ViT--> [B*T, P+1, C] --TokenLearner--> image tokens [B,T,n,D]
   state  [B,T,44]    --Linear(no bias)-->                          state token [B,T,1,D]
   action [B,T,5]     --mu-law tokens -> 5 x Embed -> tanh -> concat -> Linear--> [B,T,D]

@@ -1,4 +1,4 @@
-"""Phase I and Phase II objectives and the training variants of spec 4.
+"""Phase I and Phase II objectives and the training variants (docs/design.md, Variants).
 
 One pure loss function, `loss_fn(params, batch, rng, ...)`, whose terms are chosen by an
 `Objective` (a variant in a phase). Terms:
@@ -32,7 +32,7 @@ class Objective:
     phase: int
     losses: tuple[str, ...]
     prompt_mode: str  # "none" | "xattn" | "prefix"
-    # "used": every parameter the losses touch trains; "phase2": the spec-3 freeze set
+    # "used": every parameter the losses touch trains; "phase2": the Phase II set (docs/design.md, Phase II)
     # (cross-attention, the text and goal-image prompt projections, BC head); "phase2+blocks": that plus the causal
     # blocks (what the paper's 51.1M Phase II count corresponds to).
     trainable: str = "used"
@@ -103,7 +103,7 @@ def trainable_labels(params, cfg: ModelConfig, obj: Objective):
         is_xattn = top == "trunk" and sub.startswith(XATTN_PREFIX)
         is_block = top == "trunk" and not is_xattn
         if top == "image_encoder" and sub == "pos_embed":
-            return "freeze"  # spec 1.1: a fixed position embedding
+            return "freeze"  # a fixed position code (docs/design.md, Image encoder)
         if obj.trainable in ("phase2", "phase2+blocks"):
             train = is_xattn or top in ("prompt_proj", "goal_proj", "bc_head") or (obj.trainable == "phase2+blocks" and is_block)
         else:
@@ -118,7 +118,7 @@ def trainable_labels(params, cfg: ModelConfig, obj: Objective):
 
 # ------------------------------------------------------------------ curriculum + masks
 def hindsight_curriculum(epoch: int, epochs: int, context: int) -> tuple[int, int]:
-    """(k_actions, k_obs) for epoch e of E (spec 2)."""
+    """(k_actions, k_obs) for epoch e of E (docs/design.md, Hindsight curriculum)."""
     k = max(1, (context * (epoch + 1)) // max(epochs, 1))
     return min(k, context), min(context // 2, k)
 

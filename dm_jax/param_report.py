@@ -4,7 +4,7 @@
 
 Counts come from the abstract parameter tree (`jax.eval_shape`), so even `paper` costs no
 memory. Phase I = DualMind's self-supervised phase; Phase II = its prompt-conditioned phase
-with the spec's freeze set, and with `--train-blocks` (causal blocks trained too).
+with its freeze set (docs/design.md, Phase II), and with `--train-blocks` (causal blocks trained too).
 """
 
 from __future__ import annotations

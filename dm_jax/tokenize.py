@@ -1,4 +1,4 @@
-"""Tokenisers shared by data, losses and policy (spec 1.3).
+"""Tokenisers shared by data, losses and policy (docs/design.md, Tokens).
 
 One place for: the 44-d state padding, the mu-law action tokeniser (5 dims x 256 bins) with
 bin-centre decoding, and the conversions between each domain's native action and the shared
@@ -32,7 +32,7 @@ def pad_state(state):
 
 
 def encode_action(x):
-    """Continuous action in [-1, 1] -> int32 token in 0..255 (spec 1.3)."""
+    """Continuous action in [-1, 1] -> int32 token in 0..255 (docs/design.md, Tokens)."""
     x = jnp.asarray(x, jnp.float32)
     c = jnp.sign(x) * jnp.log(MU * jnp.abs(x) + 1.0)
     return jnp.clip(jnp.floor((c + 1.0) * (ACTION_BINS / 2)), 0, ACTION_BINS - 1).astype(jnp.int32)
@@ -80,5 +80,5 @@ def habitat_action_tokens():
 
 def habitat_logits(logits):
     """[..., 5, 256] action logits -> [..., 4] logits of the discrete ImageNav actions
-    (dim 0 restricted to the 4 valid tokens: the 4-way softmax of spec 6)."""
+    (dim 0 restricted to the 4 valid tokens: the 4-way softmax of docs/design.md, Evaluation: ImageNav maze)."""
     return jnp.take(logits[..., 0, :], habitat_action_tokens(), axis=-1)

@@ -1,4 +1,4 @@
-"""From ViT tokens to the Control Transformer's image tokens (spec 1.2).
+"""From ViT tokens to the Control Transformer's image tokens (docs/design.md, Image tokens).
 
 `TokenLearner` is V1.1: 196 patch tokens -> 8 learned spatial soft-pools -> Linear to D.
 `SingleTokenPool` is the `/single` ablation: mean-pool -> LayerNorm -> Linear -> one token.

@@ -1,4 +1,4 @@
-"""Control Transformer (spec 1.5): pre-LN causal blocks with a cross-attention layer before
+"""Control Transformer (docs/design.md, Control Transformer): pre-LN causal blocks with a cross-attention layer before
 each block (Phase II "XAttn"), and a final LayerNorm."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ class MultiHeadAttention(nn.Module):
     """q from `x`, k/v from `kv`; q/k/v/out projections with bias; softmax / sqrt(d_head).
 
     `mask` is boolean and broadcastable to [B, heads, Lq, Lk]. Written out rather than
-    `jax.nn.dot_product_attention` because the spec puts dropout on the attention weights.
+    `jax.nn.dot_product_attention` because the model puts dropout on the attention weights.
     """
 
     d_model: int
@@ -68,7 +68,7 @@ class CausalBlock(nn.Module):
 
 
 class CrossAttention(nn.Module):
-    """x = x + Attn(LN(x) -> q, prompt -> k, v); x = x + FF(LN(x)). No dropout (spec 1.5)."""
+    """x = x + Attn(LN(x) -> q, prompt -> k, v); x = x + FF(LN(x)). No dropout (docs/design.md, Control Transformer)."""
 
     d_model: int
     heads: int
@@ -86,7 +86,7 @@ class CrossAttention(nn.Module):
 
 class ControlTransformer(nn.Module):
     """[B, L, D] tokens -> [B, L, D]. With `prompt` given, cross-attention layer i runs
-    before causal block i, in training and at inference alike (spec 3's fix)."""
+    before causal block i, in training and at inference alike (docs/design.md, Departures)."""
 
     d_model: int
     layers: int

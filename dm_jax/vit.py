@@ -1,4 +1,4 @@
-"""ViT image encoder (spec 1.1): the MultiMAE-B RGB encoder layout.
+"""ViT image encoder (docs/design.md, Image encoder): the MultiMAE-B RGB encoder layout.
 
 Patch embedding (a strided conv, as MultiMAE's RGB input adapter) plus a fixed (frozen)
 2-D sin-cos position embedding, one learned global token appended AFTER the patches, pre-LayerNorm
@@ -261,7 +261,7 @@ class ViTEncoder(nn.Module):
         n = x.shape[0]
         # A parameter only so that converted checkpoints can bring their own (MultiMAE's
         # buffer, timm's learned table); initialised to the fixed sin-cos code and always
-        # frozen (objectives.trainable_labels), as spec 1.1's fixed embedding.
+        # frozen (objectives.trainable_labels): a fixed code (docs/design.md, Image encoder).
         pos = self.param("pos_embed", lambda *_: jnp.asarray(sincos_2d(cfg.grid, cfg.width))[None])
         x = x + pos.astype(self.dtype)
         global_token = self.param("global_token", nn.initializers.truncated_normal(0.02), (1, 1, cfg.width))

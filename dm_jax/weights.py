@@ -7,7 +7,7 @@ Two source layouts:
   mlp.fc1,mlp.fc2}`; the other input adapters and the decoders are ignored.
 - timm `vit_base_patch16_224`: `patch_embed.proj`, `cls_token`, `pos_embed` [1, 1+N, C]
   (learned, the class token's entry first), `blocks.{i}.…`, `norm`, `head` (both ignored: we
-  have no final LayerNorm, spec 1.1). The class token plays our global token: attention is
+  have no final LayerNorm, docs/design.md, Image encoder). The class token plays our global token: attention is
   order-free, so moving it after the patches changes nothing, and its position embedding
   is folded into the token itself.
 
@@ -131,7 +131,7 @@ def from_multimae(sd: Mapping[str, Any], cfg: EncoderConfig) -> dict[str, Any]:
     if f"encoder.{cfg.depth}.attn.qkv.weight" in sd:
         raise WeightError(f"MultiMAE checkpoint has more than the config's {cfg.depth} blocks")
     if sd["global_tokens"].shape[1] != 1:
-        raise WeightError(f"MultiMAE checkpoint has {sd['global_tokens'].shape[1]} global tokens; spec 1.1 uses one")
+        raise WeightError(f"MultiMAE checkpoint has {sd['global_tokens'].shape[1]} global tokens; the model uses one")
     params = {"patch_embed": _patch(sd, "input_adapters.rgb.proj"),
               "global_token": sd["global_tokens"][:, :1]}
     if "input_adapters.rgb.pos_emb" in sd:

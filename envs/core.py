@@ -22,7 +22,7 @@ class State:
     """The part of an episode's state that every env has (one env; vmap adds a batch axis).
 
     obs:     what the agent sees, uint8 [H, W, 3].
-    proprio: the model's state vector, float32 [44] (spec 1.3); zeros where a domain has none.
+    proprio: the model's state vector, float32 [44] (docs/design.md, Tokens); zeros where a domain has none.
     reward:  float32 [], the reward of the last transition.
     done:    bool [], the episode is over; `step` leaves a done state unchanged.
     steps:   int32 [], actions taken in this episode.

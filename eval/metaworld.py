@@ -1,4 +1,4 @@
-"""Meta-World evaluation (spec 6, paper Tables 7/8): per task and seed one episode of at most
+"""Meta-World evaluation (docs/design.md, Evaluation: Meta-World): per task and seed one episode of at most
 500 steps, stopping at the first success, all seeds of a task batched; greedy decoding.
 
     python -m eval.metaworld --checkpoint runs/p2/ckpt --tasks ML45 --seeds 10
@@ -547,7 +547,7 @@ def main(argv=None) -> int:
                     help="what the model sees (default: image if the model has an image encoder)")
     ap.add_argument("--reference", nargs="*", default=[], choices=("expert", "random"),
                     help="reference policies to evaluate beside the model")
-    ap.add_argument("--window", type=int, default=DEFAULT_WINDOW, help="expert-return window W (spec 6)")
+    ap.add_argument("--window", type=int, default=DEFAULT_WINDOW, help="expert-return window W (docs/design.md)")
     ap.add_argument("--expert-data", default=None, metavar="DIR",
                     help="a collected dataset whose expert returns define the expert score")
     ap.add_argument("--sample", action="store_true", help="sample actions instead of greedy decoding")

@@ -40,8 +40,8 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
     variants = [v for v, phases in VARIANT_PHASES.items() if phase in phases]
     d = PHASE_DEFAULTS[phase]
     what = ("Phase I: self-supervised forward dynamics, inverse dynamics and random masked hindsight "
-            "control (spec 2)" if phase == 1 else
-            "Phase II: prompt-conditioned imitation (spec 3), and the single-phase baselines")
+            "control (docs/design.md, Phase I)" if phase == 1 else
+            "Phase II: prompt-conditioned imitation (docs/design.md, Phase II), and the single-phase baselines")
     ap = argparse.ArgumentParser(prog=f"python -m train.phase{phase}", description=what)
     ap.add_argument("--workdir", required=True, help="checkpoints, TensorBoard logs and history.jsonl go here")
     ap.add_argument("--data", nargs="+", required=True, help="episode dataset directories")

@@ -7,7 +7,8 @@
 2. trains DualMind's Phase I (self-supervised) on them, then Phase II (goal-image prompted
    imitation through cross-attention) from that checkpoint;
 3. evaluates the model with eval.habitat next to the expert and a random policy (actions
-   sampled from the 4-way softmax, spec 6), and prints the SR/SPL table. Nothing is downloaded; every stage resumes from what it wrote.
+   sampled from the 4-way softmax: docs/design.md, Evaluation: ImageNav maze), and prints the SR/SPL
+   table. Nothing is downloaded; every stage resumes from what it wrote.
 """
 
 from __future__ import annotations

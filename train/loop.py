@@ -190,7 +190,7 @@ def make_prompt_encoder(tcfg: TrainConfig, cfg: ModelConfig) -> tuple[PromptEnco
 
 # ------------------------------------------------------------------ state init
 def merge_phase1(fresh, phase1):
-    """Phase II init (spec 3): encoders, causal blocks and Phase I heads from the Phase I
+    """Phase II init (docs/design.md, Phase II): encoders, causal blocks and Phase I heads from the Phase I
     checkpoint; cross-attention, prompt projection and BC head fresh."""
     out = dict(fresh)
     for key, value in phase1.items():

@@ -74,7 +74,7 @@ class DatasetError(ValueError):
 @dataclasses.dataclass(eq=False)
 class Episode:
     """One episode; step t pairs the observation o_t with the action a_t taken from it, and
-    reward[t] / success[t] are what the environment returned for that action (spec 5).
+    reward[t] / success[t] are what the environment returned for that action (docs/design.md, Data protocol).
 
     Arrays are coerced to the stored dtypes on construction. `state` may be narrower than
     44 (Meta-World's 39-d observation): it is zero-padded with `tokenize.pad_state`.

@@ -1,4 +1,4 @@
-"""A Grain pipeline of fixed-length windows over episode datasets (spec 1.4, 5).
+"""A Grain pipeline of fixed-length windows over episode datasets (docs/design.md, Sequence).
 
 Every step of every episode ends exactly one window, so an epoch trains on each step once
 as the newest step of its context, and a window that would start before the episode is
@@ -33,7 +33,7 @@ from absl import flags as absl_flags
 from dm_jax.data.episodes import DOMAINS, EpisodeDataset
 from dm_jax.tokenize import ACTION_DIMS, STATE_DIM
 
-# Spec 1.1: RandomResizedCrop(scale 0.8-1.0, torchvision's default aspect 3/4-4/3) and
+# docs/design.md, Training: RandomResizedCrop(scale 0.8-1.0, torchvision's default aspect 3/4-4/3) and
 # brightness jitter 0.2.
 CROP_SCALE = (0.8, 1.0)
 CROP_RATIO = (3.0 / 4.0, 4.0 / 3.0)
@@ -311,7 +311,7 @@ def make_loader(
     An epoch is the total number of windows over all sources; with several sources each
     contributes by weight, so small sources repeat within an "epoch" and large ones do not
     finish. With one source, epoch e is exactly one pass in its own shuffled order.
-    `num_epochs=None` streams forever. `augment` applies the spec 1.1 augmentation (only to
+    `num_epochs=None` streams forever. `augment` applies the augmentation of docs/design.md, Training (only to
     frames; the prompt image is only resized); without it frames are resized with INTER_AREA.
     `num_workers > 0` runs the pipeline in spawned processes (Grain's mp_prefetch): the main
     script needs an `if __name__ == "__main__":` guard. `read_threads` decode in parallel

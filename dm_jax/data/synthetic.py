@@ -68,7 +68,7 @@ def make_episode(episode_seed: int, *, frame_size: int = 64, max_len: int = 20) 
     pos, positions, actions, rewards, successes = start.copy(), [], [], [], []
     for _ in range(max_len):
         a = np.clip(expert_action(pos, goal) + rng.normal(0.0, ACTION_NOISE, 2), -1.0, 1.0)
-        positions.append(pos.copy())  # o_t is stored with the a_t taken from it (spec 5)
+        positions.append(pos.copy())  # o_t is stored with the a_t taken from it (docs/design.md, Data protocol)
         actions.append(a)
         pos = np.clip(pos + STEP * a, -1.0, 1.0)
         dist = float(np.linalg.norm(pos - goal))

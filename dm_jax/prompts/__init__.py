@@ -1,4 +1,4 @@
-"""Frozen prompt encoders for Phase II (spec 3) and the host-side prompt tables.
+"""Frozen prompt encoders for Phase II (docs/design.md, Prompts) and the host-side prompt tables.
 
 The prompt encoder is frozen, so every distinct task text (and goal image, with CLIP) is
 encoded once into a feature sequence [L, dim] with a mask, cached on disk next to the

@@ -1,4 +1,4 @@
-"""Frozen prompt encoders behind one interface, with cached outputs (spec 3).
+"""Frozen prompt encoders behind one interface, with cached outputs (docs/design.md, Prompts).
 
     enc = build_prompt_encoder("minilm")                       # text: all-MiniLM-L6-v2 (384)
     enc = build_prompt_encoder("clip", clip_weights="ViT-B-16.pt")  # text + images: CLIP (512 / 768)

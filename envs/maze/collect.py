@@ -4,7 +4,7 @@
     python -m envs.maze.collect --preset habitat50k --out data/habitat50k [--batch 256]
 
 Each stored step pairs the observation o_t with the expert's action a_t taken from it
-(spec 5); the 44-d state vector is zero (the maze has none); the prompt is the goal image.
+(docs/design.md, Data protocol); the 44-d state vector is zero (the maze has none); the prompt is the goal image.
 Episodes are drawn in waves of `--batch` envs that step in lock step (jitted chunks of
 `--chunk` steps) until every one has stopped; finished episodes are then written
 atomically (dm_jax.data.DatasetWriter). Episode k of scene s always comes from the same
@@ -34,7 +34,7 @@ from .expert import expert_action
 from .metrics import episode_metrics, success
 from .splits import scene_names
 
-# Spec 5 / paper A.3. The evaluation scenes are in-distribution (the paper collects data
+# docs/design.md, Data protocol (paper A.3). The evaluation scenes are in-distribution (the paper collects data
 # in every scene it evaluates on), so the training presets include them.
 PRESETS = {
     "tiny": dict(scenes=("eval",), episodes=24),

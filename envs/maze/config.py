@@ -2,7 +2,7 @@
 
 The defaults follow Habitat ImageNav as the paper ran it: a LoCoBot-sized agent
 (radius 0.18 m), 0.25 m forward steps, 30 degree turns, 1000 steps, success within 1.0 m,
-a 90 degree camera at 1.25 m, 224x224 RGB (spec 6). Being hashable, a config can be a
+a 90 degree camera at 1.25 m, 224x224 RGB (docs/design.md, Evaluation: ImageNav maze). Being hashable, a config can be a
 static argument of a jitted function and a key of the scene cache.
 """
 

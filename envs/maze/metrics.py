@@ -1,4 +1,4 @@
-"""ImageNav episode metrics (spec 6, Anderson et al. 2018), pure jnp, batch-agnostic.
+"""ImageNav episode metrics (docs/design.md, Evaluation: ImageNav maze; Anderson et al. 2018), pure jnp.
 
 success: STOP was called within `success_distance` (1.0 m) of the goal, measured in a
          straight line, as Habitat's ImageNav success does;

@@ -5,7 +5,7 @@ Wolfenstein-style renderers); the hit gives the perpendicular distance, the wall
 where along the face it was hit. Each pixel of the column is then a wall texel, or the
 floor or the ceiling, whose colour depends on the row only (flat, distance shaded).
 
-What keeps it fast on a CPU (docs/measurements.md, re-measured in bench/maze_render.py):
+What keeps it fast on a CPU (docs/maze.md, Rendering; measured by bench/maze_render.py):
 - the DDA is an early-exit while_loop (a fixed-length loop or an unrolled one is slower);
 - everything per column (texture base index, shade, the row -> texel-row mapping as a
   fixed-point affine map) is computed once and fenced with lax.optimization_barrier;

@@ -7,9 +7,9 @@
 Per task, episodes are drawn in waves of `--batch` envs (one task's native batch) that step
 in lock step until every one has stopped. Each stored step pairs the observation o_t (the
 39-d vector zero-padded to 44, and the 224x224 corner2 frame) with the expert action a_t
-taken from it (spec 5); episodes end at the first success. Failed expert episodes are not
+taken from it (docs/design.md, Data protocol); episodes end at the first success. Failed expert episodes are not
 written but counted, and every episode's return goes into the per-task summary (the expert
-score's reference, spec 6).
+score's reference, docs/design.md, Evaluation: Meta-World).
 
 Frames are drawn in this process (render.Renderer, on as many threads as the physics) or,
 with `--render-procs N`, by N worker processes (render_procs.ProcessRenderFarm, one farm

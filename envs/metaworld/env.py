@@ -27,7 +27,7 @@ class MetaWorldState:
     """One Meta-World episode (vmap adds a batch axis to every field).
 
     obs:        float32 [39], the observation after the last step (clipped as upstream).
-    proprio:    float32 [44], obs zero-padded (the model's state vector, spec 1.3).
+    proprio:    float32 [44], obs zero-padded (the model's state vector, docs/design.md, Tokens).
     reward:     float32 [], reward of the last step.
     done:       bool [], episode over (horizon, or first success when stop_on_success).
     steps:      int32 [], actions taken.

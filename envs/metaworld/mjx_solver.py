@@ -6,7 +6,7 @@ nefc x nefc matrix C = diag(efc_D * active) plus each contact's cone Hessian blo
 blocks added one contact at a time (a Python loop, unrolled at trace time into one
 dynamic-update-slice per contact: 180 for pick-place), and forms H = J' C J. For
 pick-place (nefc 711) that is a 2 MB matrix per env: at 65,536 envs the program asked for
-123 GiB and did not compile on an 80 GB H100 (session 5), and the per-contact updates are
+123 GiB and did not compile on an 80 GB H100 (2026-12-13), and the per-contact updates are
 a long chain of small kernels in every solver iteration.
 
 The same H, summed differently:

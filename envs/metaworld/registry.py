@@ -1,5 +1,5 @@
 """The Meta-World task registry: the 50 v3 task names, the benchmark sets, and each task's
-text description (the Phase II prompt, spec 3).
+text description (the Phase II prompt, docs/design.md, Prompts).
 
     resolve(["ML10", "reach-v3"])   -> the task names, in set order, deduplicated
     DESCRIPTIONS["reach-v3"]        -> "reach a goal position"
@@ -27,7 +27,7 @@ ALL_TASKS = (
     "sweep-into-v3", "sweep-v3", "window-open-v3", "window-close-v3",
 )
 
-# The 5 held-out tasks of ML45 (spec 5: DualMind's few-shot tasks).
+# The 5 held-out tasks of ML45 (DualMind's few-shot tasks: docs/design.md, Data protocol).
 ML45_TEST = ("bin-picking-v3", "box-close-v3", "hand-insert-v3", "door-lock-v3", "door-unlock-v3")
 ML45_TRAIN = tuple(t for t in ALL_TASKS if t not in ML45_TEST)
 ML10_TRAIN = ("reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-close-v3",

@@ -8,7 +8,7 @@ Choices (applied identically at collection and evaluation):
   rotated by 180 degrees (a rotation, not a mirror), so the table is at the bottom.
 - Rendered at the frame size directly (the original renders 256 and resizes to 224).
 - Shadows, reflections and the skybox are off by default: on a CPU's software GL they
-  cost 5x (measurements.md: ~12 vs ~50 frames/s at 224x224); `effects=True` keeps them.
+  cost 5x (docs/metaworld.md, Choices: ~12 vs ~50 frames/s at 224x224); `effects=True` keeps them.
 On a machine with no display set MUJOCO_GL=egl (or osmesa); the GPU machine renders on the
 card through EGL.
 

@@ -52,7 +52,7 @@ from .task import ACTION_DIM, ACTION_SCALE, MAX_PATH_LENGTH
 # while they run (`with wp.ScopedDevice("cpu")`, then back), and create_render_context
 # allocates and launches on whatever the default is at that moment. Two threads setting up
 # at once (eval.metaworld builds ML45's 45 envs and renderers in 8) can therefore build a
-# render context on the CPU: on the H100 (session 8) that failed in Warp's CPU compiler,
+# render context on the CPU: on an H100 (2026-12-13) that failed in Warp's CPU compiler,
 # which the GPU bundle leaves out. Every Warp host-side setup here takes this lock; the
 # compiles (precompile) run outside it, in parallel.
 WARP_SETUP_LOCK = threading.Lock()

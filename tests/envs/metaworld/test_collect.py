@@ -33,7 +33,7 @@ def test_state_collection_pairs_obs_with_actions_and_resumes(tmp_path):
     for key in a:
         np.testing.assert_array_equal(a[key].state, b[key].state)
         np.testing.assert_array_equal(a[key].action, b[key].action)
-    # spec 5: step t holds o_t and the action taken from it; the episode ends at first success
+    # docs/design.md, Data protocol: step t holds o_t and the action taken from it; the episode ends at first success
     ep = a[("push-v3", 1)]
     rv = np.asarray(ep.extra["rand_vec"])
     np.testing.assert_allclose(rv, sample_variations(NativeEnv("push-v3", 1).task, 0, [1])[0])
