@@ -1,13 +1,13 @@
-"""bench/warp_aot_cache.py's pure parts (the compile itself needs warp-lang: a GPU-session
+"""tools/warp_aot_cache.py's pure parts (the compile itself needs warp-lang: a packaging
 helper, run by hand): the block sizes a module is compiled at, and the packed parts that
-bench/gpu_runs.sh unpacks from .wkc/ (checked against their sha256, unpacked as warp_cache/)."""
+tools/offline_install.sh unpacks from .wkc/ (checked against their sha256, unpacked as warp_cache/)."""
 
 import hashlib
 import os
 import subprocess
 import types
 
-from bench import warp_aot_cache as A
+from tools import warp_aot_cache as A
 
 
 def test_block_sizes_follow_the_module_kind():
@@ -20,7 +20,7 @@ def test_block_sizes_follow_the_module_kind():
     assert A.block_dims(mod("_update_gradient_cholesky_blocked__locals__kernel_1")) == (None,)
 
 
-def test_pack_splits_and_restores_as_gpu_runs_does(tmp_path, monkeypatch):
+def test_pack_splits_and_restores_as_offline_install_does(tmp_path, monkeypatch):
     cache = tmp_path / "cache"
     entry = cache / "wp_mod_abc1234"
     entry.mkdir(parents=True)

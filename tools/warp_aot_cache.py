@@ -1,12 +1,11 @@
-"""MuJoCo Warp's CUDA kernels for the GPU machine, compiled here on the CPU (a GPU-session
-helper, not a test): a fresh GPU machine spends ~4 minutes compiling them before its first
-Warp step (session 8, H100: ~25 s for each of five CCD kernel variants alone), out of a
-30-minute device budget.
+"""MuJoCo Warp's CUDA kernels compiled ahead of time on a CPU, packed for a GPU host (a packaging
+helper, not a test): a fresh GPU host compiles them for ~4 minutes before its first Warp step (on
+an H100: ~25 s for each of five CCD kernel variants alone), and this cache lets it load them instead.
 
 Warp builds a module's kernels from Python source when a WarpEnv or WarpRenderer first
 uses them, and names its cache entry by a hash of that source and the module's options.
-On this CPU the same tasks create the same modules with the same hashes as on the card
-(checked against the H100's log: `_efc_contact_init` 50939fb, `_qfrc_smooth` 8b82398,
+On a CPU the same tasks create the same modules with the same hashes as on the card
+(checked against an H100's log: `_efc_contact_init` 50939fb, `_qfrc_smooth` 8b82398,
 `_solve_done` a390241), and Warp's NVRTC compiles CUDA without a GPU. So this script
 
   1. builds a WarpEnv (and a WarpRenderer) for every task and runs a reset, a step and a
@@ -14,16 +13,19 @@ On this CPU the same tasks create the same modules with the same hashes as on th
   2. compiles each module for sm_`--arch` (90: the H100 and H200) into the layout of
      Warp's kernel cache (`wp_<module>_<hash>/<same>.sm90.cubin` and `.meta`; the CUDA
      sources are dropped);
-  3. packs that as `warp_cache/` in `warp_kcache.tar.xz.NN` parts of 15 MB and a sha256:
-     the files `bench/gpu_runs.sh kcache` writes on the card, which gpu_runs.sh unpacks
-     from `.wkc/` on a fresh machine before any Warp part.
+  3. packs that as `warp_cache/` in `warp_kcache.tar.xz.NN` parts of 15 MiB and a sha256,
+     which tools/offline_install.sh unpacks from `.wkc/` into the host's WARP_CACHE_PATH.
+
+`--pack DIR` skips 1 and 2 and packs an existing kernel cache instead (a GPU host's own
+WARP_CACHE_PATH, to carry what the card compiled to the next fresh host).
 
 Not covered: kernels MuJoCo Warp builds only for CUDA devices (a few tiled solver
 variants, which the CPU never creates) and modules whose kernels are all generic; the card
 compiles those itself. A cubin the card's driver refuses is compiled again there.
 
-    .venv-warp/bin/python bench/warp_aot_cache.py --out .wkc          # all 50 tasks, ~25 min on 2 cores
-    .venv-warp/bin/python bench/warp_aot_cache.py --tasks reach-v3 --out /tmp/wkc
+    .venv-warp/bin/python tools/warp_aot_cache.py --out .wkc          # all 50 tasks, ~25 min on 2 cores
+    .venv-warp/bin/python tools/warp_aot_cache.py --tasks reach-v3 --out /tmp/wkc
+    python3 tools/warp_aot_cache.py --pack /tmp/warp_cache --out wkc  # on the GPU host
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-PART_BYTES = 15 * 2**20  # the device returns files of at most 16 MiB; gpu_runs.sh kcache splits the same way
+PART_BYTES = 15 * 2**20  # each part fits a transfer limited to 16 MiB a file
 
 
 def create_modules(names, log=print) -> None:
@@ -65,7 +67,7 @@ def create_modules(names, log=print) -> None:
 # A module's cache entry is named by a hash that includes the block size it is launched
 # with. Most of MuJoCo Warp's modules run at Warp's default (256) or carry their own (the
 # CCD kernels: 64); these are launched with others (mujoco_warp's BlockDim defaults). Read
-# off the H100's session-8 log by matching every logged module's hash against the hashes
+# off an H100's compile log by matching every logged module's hash against the hashes
 # of block sizes 1..1024 here; each of these matched exactly one (nxn_broadphase: two).
 BLOCK_DIMS = {
     "_efc_contact_jac_dense": (32,),
@@ -129,7 +131,7 @@ def compile_modules(cache_dir: str, arch: int, threads: int, log=print) -> dict:
 
 def pack(cache_dir: str, out: str) -> list[str]:
     """cache_dir as warp_cache/ in an xz'd tar, split into PART_BYTES parts, plus its sha256,
-    written to out/ atomically (parts first, the sha256 last: gpu_runs.sh checks it)."""
+    written to out/ atomically (parts first, the sha256 last: tools/offline_install.sh checks it)."""
     os.makedirs(out, exist_ok=True)
     for f in os.listdir(out):
         if f.startswith("warp_kcache."):
@@ -159,7 +161,15 @@ def main(argv=None) -> int:
     ap.add_argument("--arch", type=int, default=90, help="CUDA compute capability (90: H100 / H200)")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="modules compiled at once")
     ap.add_argument("--out", default=".wkc", help="folder for warp_kcache.tar.xz.NN and warp_kcache.sha256")
+    ap.add_argument("--pack", default=None, metavar="DIR",
+                    help="pack this existing Warp kernel cache instead of compiling one (no warp-lang needed)")
     args = ap.parse_args(argv)
+    if args.pack:
+        if not os.path.isdir(args.pack):
+            raise SystemExit(f"warp_aot_cache: --pack {args.pack}: no such folder")
+        parts = pack(args.pack, args.out)
+        print(f"{args.pack} -> {len(parts)} part(s), {sum(map(os.path.getsize, parts)) / 2**20:.1f} MB in {args.out}/")
+        return 0
 
     from envs.metaworld.registry import resolve
     from envs.metaworld.warp_backend import warp_available
