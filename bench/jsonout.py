@@ -1,6 +1,6 @@
 """Atomic JSON results for the benchmarks: each write goes to a temporary file next to the
 target and is moved over it with os.replace, so a run killed at any moment (a `timeout`,
-the device call's limit) leaves either the previous complete file or the new one, never a
+a lost machine) leaves either the previous complete file or the new one, never a
 half-written one. The benchmarks call it after every finished row."""
 
 from __future__ import annotations
