@@ -39,7 +39,7 @@ def encode_action(x):
 
 
 def decode_action(tokens):
-    """Token -> the action at the centre of its bin (our decision; the release used the edge)."""
+    """Token -> the action at the centre of its bin (docs/design.md, Departures: the release used the edge)."""
     c = (tokens.astype(jnp.float32) + 0.5) / (ACTION_BINS / 2) - 1.0
     return jnp.sign(c) * (jnp.exp(jnp.abs(c)) - 1.0) / MU
 
