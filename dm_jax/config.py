@@ -136,6 +136,13 @@ PRESETS: dict[str, ModelConfig] = {
     "small": ModelConfig(
         encoder=EncoderConfig(image_size=224, patch_size=16, width=384, depth=6, heads=6),
         d_model=256, layers=4, heads=4, text_prompt_dim=384, image_prompt_dim=384),
+    # State tokens only (no image encoder in use), D = 128, 4 causal layers: a 2-core CPU trains
+    # it on ML45's 3.4M state steps (experiments/metaworld_state.py); chosen by measurement
+    # (bench/train_step.py, docs/performance.md).
+    "cpu": ModelConfig(
+        encoder=EncoderConfig(image_size=64, patch_size=8, width=64, depth=2, heads=2),
+        tokenization="state_only", image_tokens=4, d_model=128, layers=4, heads=4, text_prompt_dim=384,
+        image_prompt_dim=64),
     # Small enough for CPU tests and the quick-start demo: 64x64 frames, 8x8 patches.
     "tiny": ModelConfig(
         encoder=EncoderConfig(image_size=64, patch_size=8, width=64, depth=2, heads=2),

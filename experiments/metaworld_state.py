@@ -1,0 +1,86 @@
+"""Meta-World ML45 with state observations: DualMind and its baselines at one shared budget.
+
+    python -m experiments.metaworld_state --stage all --workdir runs/mw            # every run (hours)
+    python -m experiments.metaworld_state --stage all --workdir runs/mw --only ml45 dualmind_p1 dualmind dualmind_eval
+    python -m experiments.metaworld_state --stage report --workdir runs/mw --results results/metaworld_state
+    python -m experiments.metaworld_state --stage all --workdir /tmp/mw --scale tiny   # the CI-sized run
+
+Data: the 45 ML45 train tasks, 1,000 scripted-expert episodes each (about 3.4M steps), state
+observations (the 39-d vector; no frames), the first 100 episodes of each task also run to
+the 500-step horizon for the expert score's reference returns. Model: the `cpu` preset
+(state tokens only, D = 128, 4 causal layers), sized so a phase trains in about an hour on
+a 2-core CPU. Every method gets the same data, batch, learning-rate schedule and number of
+gradient steps in all: DualMind spends them as Phase I then Phase II (MiniLM text prompts,
+cross-attention), the single-phase baselines in one run. Evaluation: eval.metaworld on the
+45 tasks x 10 seeds (seed k = the k-th variation of metaworld.MT50(seed=0)), full-horizon
+returns, greedy decoding.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from experiments.runner import STAGES, Dataset, Evaluation, Experiment, Runner, StageError, Training
+
+# The budget of every method: Phase I and Phase II steps of DualMind; a single-phase
+# baseline runs PHASE1 + PHASE2 steps. Shared optimiser settings (not tuned per method).
+SCALES = {
+    "cpu": dict(tasks=("ML45",), episodes=1000, full_return_episodes=100, preset="cpu", phase1_steps=3000,
+                phase2_steps=3000, batch=128, lr=1e-3, warmup=200, eval_seeds=10, ckpt_every=250, log_every=25),
+    "tiny": dict(tasks=("reach-v3", "push-v3"), episodes=3, full_return_episodes=1, preset="tiny",
+                 phase1_steps=4, phase2_steps=4, batch=8, lr=1e-3, warmup=0, eval_seeds=1, ckpt_every=4,
+                 log_every=2),
+}
+
+
+def experiment(scale: str = "cpu") -> Experiment:
+    if scale not in SCALES:
+        raise StageError(f"unknown scale {scale!r}; valid: {', '.join(SCALES)}")
+    s = SCALES[scale]
+    data = Dataset("ml45", tuple(s["tasks"]), s["episodes"], full_return_episodes=s["full_return_episodes"])
+    shared = dict(data=("ml45",), batch_size=s["batch"], lr=s["lr"], preset=s["preset"],
+                  warmup_steps=s["warmup"], schedule="cosine", ckpt_every=s["ckpt_every"], log_every=s["log_every"],
+                  model_overrides=(("tokenization", "state_only"),) if s["preset"] != "cpu" else ())
+    p1, p2 = s["phase1_steps"], s["phase2_steps"]
+    trainings = [
+        Training("dualmind_p1", "dualmind", 1, steps=p1, **shared),
+        Training("dualmind", "dualmind", 2, steps=p2, init_from="dualmind_p1", **shared),
+        Training("dualmind_blocks", "dualmind", 2, steps=p2, init_from="dualmind_p1", train_blocks=True, **shared),
+    ]
+    trainings += [Training(v, v, 2, steps=p1 + p2, **shared) for v in ("il_only", "smart_only", "jointly", "gato_ct")]
+    evaluations = [Evaluation(f"{t.name}_eval", t.name, tuple(s["tasks"]), s["eval_seeds"], "ml45")
+                   for t in trainings if t.phase == 2]
+    return Experiment(
+        name=f"metaworld_state ({scale})", datasets=(data,), trainings=tuple(trainings),
+        evaluations=tuple(evaluations),
+        description=(f"ML45 state observations, {s['episodes']} expert episodes per task; preset {s['preset']}; "
+                     f"batch {s['batch']}, AdamW lr {s['lr']} (warmup {s['warmup']}, cosine); DualMind "
+                     f"{p1} Phase I + {p2} Phase II steps, single-phase baselines {p1 + p2} steps; "
+                     f"{s['eval_seeds']} seeds per task, full-horizon returns."))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.metaworld_state", description=__doc__.split("\n\n")[0],
+                                 epilog="example: python -m experiments.metaworld_state --stage all --workdir runs/mw",
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--stage", default="all", choices=("all",) + STAGES)
+    ap.add_argument("--workdir", required=True, help="data, runs, evaluations and stage markers go here")
+    ap.add_argument("--scale", default="cpu", choices=sorted(SCALES), help="cpu: the reproduction; tiny: CI")
+    ap.add_argument("--only", nargs="+", default=(), metavar="ITEM",
+                    help="limit the stages to these datasets, trainings and evaluations")
+    ap.add_argument("--results", default=None, help="where the report stage writes (default <workdir>/results)")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        runner = Runner(experiment(args.scale), args.workdir, results=args.results, only=tuple(args.only),
+                        progress=not args.no_progress)
+        runner.run(args.stage)
+    except StageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,270 @@
+"""Resumable experiment stages: collect -> phase1 -> phase2 -> eval -> report.
+
+An experiment is plain data (configs as code, one module per experiment): the datasets to
+collect, the training runs (each one `train.loop.run` call) and the evaluations. The runner
+takes one stage or all of them, in order, over a work directory:
+
+    <workdir>/data/<dataset>/          collected episodes (resumable collections)
+    <workdir>/train/<run>/             checkpoints, history.jsonl, TensorBoard scalars
+    <workdir>/eval/<evaluation>.json   per-task rows (and .md)
+    <workdir>/stages/<stage>.<item>.json   what finished: fingerprint, wall time, hardware
+
+Every item of a stage that finished has a marker; running the stage again skips it, and a
+marker whose fingerprint (the item's config) differs from the config asked for is refused,
+naming the item, rather than silently mixing two configurations. An item killed part-way has
+no marker: collections continue from their progress file and training runs from their last
+checkpoint (`--resume` semantics), so the result equals an uninterrupted run's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import platform
+import time
+from typing import Callable
+
+STAGES = ("collect", "phase1", "phase2", "eval", "report")
+
+
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+    """Expert episodes of `tasks` (task or set names), `episodes` per task."""
+
+    name: str
+    tasks: tuple[str, ...]
+    episodes: int
+    obs: str = "state"
+    batch: int = 64
+    full_return_episodes: int = 100
+
+
+@dataclasses.dataclass(frozen=True)
+class Training:
+    """One `train.loop.run`: `phase` 1 is DualMind's Phase I; phase 2 is its Phase II
+    (`init_from` a Phase I run) and every single-phase variant."""
+
+    name: str
+    variant: str
+    phase: int
+    data: tuple[str, ...]
+    steps: int
+    batch_size: int
+    lr: float
+    preset: str
+    seed: int = 0
+    init_from: str | None = None
+    train_blocks: bool = False
+    warmup_steps: int = 0
+    schedule: str = "constant"
+    clip_norm: float | None = None
+    weight_decay: float = 0.1
+    model_overrides: tuple[tuple[str, object], ...] = ()
+    prompt_encoder: str = "minilm"
+    ckpt_every: int = 500
+    log_every: int = 50
+
+
+@dataclasses.dataclass(frozen=True)
+class Evaluation:
+    """`eval.metaworld` of a training run's final checkpoint on `tasks` x `seeds`."""
+
+    name: str
+    training: str
+    tasks: tuple[str, ...]
+    seeds: int
+    expert_data: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    name: str
+    datasets: tuple[Dataset, ...]
+    trainings: tuple[Training, ...]
+    evaluations: tuple[Evaluation, ...]
+    description: str = ""
+
+    def __post_init__(self):
+        names = [d.name for d in self.datasets]
+        runs = {t.name: t for t in self.trainings}
+        for t in self.trainings:
+            missing = [d for d in t.data if d not in names]
+            if missing:
+                raise ValueError(f"training {t.name!r} reads unknown dataset(s) {missing}")
+            if t.init_from is not None and t.init_from not in runs:
+                raise ValueError(f"training {t.name!r} starts from unknown run {t.init_from!r}")
+        for e in self.evaluations:
+            if e.training not in runs:
+                raise ValueError(f"evaluation {e.name!r} names unknown training {e.training!r}")
+            if e.expert_data not in names:
+                raise ValueError(f"evaluation {e.name!r} names unknown dataset {e.expert_data!r}")
+
+    def training(self, name: str) -> Training:
+        return next(t for t in self.trainings if t.name == name)
+
+
+class StageError(ValueError):
+    pass
+
+
+def fingerprint(item) -> str:
+    """A short hash of an item's config: a finished item is reused only for the same config."""
+    text = json.dumps(dataclasses.asdict(item), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def hardware() -> str:
+    """The machine a stage ran on, in words: CPU model and cores, and JAX's devices."""
+    import jax
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    devices = jax.devices()
+    kinds = sorted({d.device_kind for d in devices})
+    return f"{cpu}, {os.cpu_count()} cores; JAX {jax.default_backend()}: {len(devices)} x {', '.join(kinds)}"
+
+
+class Runner:
+    """Runs an experiment's stages over `workdir`; `only` limits every stage to the named
+    items (datasets, trainings or evaluations), e.g. one training and its evaluation."""
+
+    def __init__(self, exp: Experiment, workdir: str, *, results: str | None = None,
+                 only: tuple[str, ...] = (), log: Callable[[str], None] = print, progress: bool = True):
+        self.exp, self.workdir, self.results, self.log, self.progress = exp, workdir, results, log, progress
+        known = ({d.name for d in exp.datasets} | {t.name for t in exp.trainings}
+                 | {e.name for e in exp.evaluations})
+        unknown = [n for n in only if n not in known]
+        if unknown:
+            raise StageError(f"unknown item(s) {unknown} in experiment {exp.name!r}; known: {', '.join(sorted(known))}")
+        self.only = set(only)
+
+    # ------------------------------------------------------------------ paths
+    def data_dir(self, name: str) -> str:
+        return os.path.join(self.workdir, "data", name)
+
+    def train_dir(self, name: str) -> str:
+        return os.path.join(self.workdir, "train", name)
+
+    def eval_path(self, name: str, ext: str = "json") -> str:
+        return os.path.join(self.workdir, "eval", f"{name}.{ext}")
+
+    def _marker(self, stage: str, item: str) -> str:
+        return os.path.join(self.workdir, "stages", f"{stage}.{item}.json")
+
+    # ------------------------------------------------------------------ stage bookkeeping
+    def done(self, stage: str, item) -> bool:
+        """Whether `item` of `stage` finished with this config; refuses a different config."""
+        path = self._marker(stage, item.name)
+        if not os.path.exists(path):
+            return False
+        with open(path) as f:
+            mark = json.load(f)
+        if mark["fingerprint"] != fingerprint(item):
+            raise StageError(f"{stage} {item.name!r} in {self.workdir} finished with another config "
+                             f"(fingerprint {mark['fingerprint']}, asked {fingerprint(item)}): use a new --workdir "
+                             f"or delete {path} and the item's outputs")
+        return True
+
+    def _finish(self, stage: str, item, seconds: float, **extra) -> None:
+        os.makedirs(os.path.dirname(self._marker(stage, item.name)), exist_ok=True)
+        mark = dict(stage=stage, item=item.name, fingerprint=fingerprint(item), seconds=round(seconds, 1),
+                    hardware=hardware(), finished=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+                    config=dataclasses.asdict(item), **extra)
+        path = self._marker(stage, item.name)
+        with open(path + ".tmp", "w") as f:
+            json.dump(mark, f, indent=1, default=str)
+        os.replace(path + ".tmp", path)
+        self.log(f"[{stage}] {item.name}: finished in {seconds:.1f} s on {mark['hardware']}")
+
+    def _selected(self, items) -> list:
+        return [i for i in items if not self.only or i.name in self.only]
+
+    def _each(self, stage: str, items, fn) -> None:
+        for item in self._selected(items):
+            if self.done(stage, item):
+                self.log(f"[{stage}] {item.name}: already finished, skipped")
+                continue
+            self.log(f"[{stage}] {item.name}: running on {hardware()}")
+            t0 = time.perf_counter()
+            extra = fn(item) or {}
+            self._finish(stage, item, time.perf_counter() - t0, **extra)
+
+    # ------------------------------------------------------------------ stages
+    def run(self, stage: str) -> None:
+        if stage == "all":
+            for s in STAGES:
+                self.run(s)
+            return
+        if stage not in STAGES:
+            raise StageError(f"unknown stage {stage!r}; valid: all, {', '.join(STAGES)}")
+        t0 = time.perf_counter()
+        getattr(self, f"stage_{stage}")()
+        self.log(f"stage {stage}: {time.perf_counter() - t0:.1f} s wall on {hardware()}")
+
+    def stage_collect(self) -> None:
+        from envs.metaworld.collect import collect
+
+        def one(d: Dataset):
+            rows = collect(list(d.tasks), self.data_dir(d.name), d.episodes, obs=d.obs, batch=d.batch,
+                           full_return_episodes=d.full_return_episodes, progress_bar=self.progress, log=self.log)
+            return dict(episodes=sum(r["episodes"] for r in rows), steps=sum(r["steps"] for r in rows))
+
+        self._each("collect", self.exp.datasets, one)
+
+    def _train(self, t: Training) -> dict:
+        from train.loop import TrainConfig, run
+
+        init = None
+        if t.init_from is not None:
+            init = self.train_dir(t.init_from)
+            if not self.done(f"phase{self.exp.training(t.init_from).phase}", self.exp.training(t.init_from)):
+                raise StageError(f"training {t.name!r} starts from {t.init_from!r}, which has not finished")
+        tcfg = TrainConfig(
+            workdir=self.train_dir(t.name), data=tuple(self.data_dir(d) for d in t.data), phase=t.phase,
+            variant=t.variant, preset=t.preset, model_overrides=dict(t.model_overrides), steps=t.steps,
+            batch_size=t.batch_size, lr=t.lr, weight_decay=t.weight_decay, warmup_steps=t.warmup_steps,
+            schedule=t.schedule, clip_norm=t.clip_norm, seed=t.seed, ckpt_every=t.ckpt_every,
+            log_every=t.log_every, init_from=init, train_blocks=t.train_blocks, prompt_encoder=t.prompt_encoder,
+            resume=True, progress=self.progress)
+        t0 = time.perf_counter()
+        summary = run(tcfg)
+        last = summary["history"][-1] if summary["history"] else {}
+        return dict(final={k: v for k, v in last.items()}, train_seconds=round(time.perf_counter() - t0, 1),
+                    checkpoint_step=summary["last_checkpoint"], params=summary["param_counts"])
+
+    def stage_phase1(self) -> None:
+        self._each("phase1", [t for t in self.exp.trainings if t.phase == 1], self._train)
+
+    def stage_phase2(self) -> None:
+        self._each("phase2", [t for t in self.exp.trainings if t.phase == 2], self._train)
+
+    def stage_eval(self) -> None:
+        from eval import metaworld as mw_eval
+
+        def one(e: Evaluation):
+            t = self.exp.training(e.training)
+            if not self.done(f"phase{t.phase}", t):
+                raise StageError(f"evaluation {e.name!r} needs training {t.name!r}, which has not finished")
+            os.makedirs(os.path.dirname(self.eval_path(e.name)), exist_ok=True)
+            argv = ["--checkpoint", self.train_dir(t.name), "--tasks", *e.tasks, "--seeds", str(e.seeds),
+                    "--expert-data", self.data_dir(e.expert_data),
+                    "--json", self.eval_path(e.name) + ".tmp", "--markdown", self.eval_path(e.name, "md")]
+            rc = mw_eval.main(argv)
+            if rc:
+                raise StageError(f"evaluation {e.name!r} failed (eval.metaworld exit code {rc})")
+            os.replace(self.eval_path(e.name) + ".tmp", self.eval_path(e.name))
+
+        self._each("eval", self.exp.evaluations, one)
+
+    def stage_report(self) -> None:
+        from experiments import report
+
+        out = self.results or os.path.join(self.workdir, "results")
+        written = report.write_report(self, out)
+        self.log(f"[report] wrote {len(written)} files under {out}")

@@ -1,0 +1,113 @@
+"""The experiment runner: every stage end to end on the tiny scale, a rerun that does nothing,
+a killed training that continues from its checkpoint, and a changed config that is refused."""
+
+import dataclasses
+import json
+import os
+
+import pytest
+
+from experiments import metaworld_state
+from experiments.runner import Runner, StageError, fingerprint
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    work = str(tmp_path_factory.mktemp("mw"))
+    logs = []
+    exp = metaworld_state.experiment("tiny")
+    only = ("ml45", "dualmind_p1", "dualmind", "dualmind_eval", "il_only", "il_only_eval")
+    runner = Runner(exp, work, only=only, log=logs.append, progress=False)
+    runner.run("all")
+    return runner, work, logs
+
+
+@pytest.mark.slow
+def test_all_stages_run_and_report(tiny_run):
+    runner, work, logs = tiny_run
+    for item in ("collect.ml45", "phase1.dualmind_p1", "phase2.dualmind", "phase2.il_only", "eval.dualmind_eval"):
+        mark = json.load(open(os.path.join(work, "stages", f"{item}.json")))
+        assert mark["seconds"] >= 0 and "cores" in mark["hardware"]
+    ev = json.load(open(runner.eval_path("dualmind_eval")))
+    tasks = {r["task"] for r in ev["rows"] if r["policy"] == "model"}
+    assert tasks == {"reach-v3", "push-v3"}
+    out = os.path.join(work, "results")
+    for name in ("dualmind_eval.json", "dualmind_eval.md", "il_only_eval.json", "summary.md", "sr_per_task.png",
+                 "learning_curves.png"):
+        assert os.path.getsize(os.path.join(out, name)) > 0, name
+    record = json.load(open(os.path.join(out, "dualmind_eval.json")))
+    # DualMind's budget counts its Phase I too: both phases' steps, as the baselines' single run
+    assert record["budget"]["total_steps"] == 8
+    il = json.load(open(os.path.join(out, "il_only_eval.json")))
+    assert il["budget"]["total_steps"] == 8
+    summary = open(os.path.join(out, "summary.md")).read()
+    assert "dualmind_eval" in summary and "il_only_eval" in summary and "reach-v3" in summary
+    assert any("stage eval" in line and "cores" in line for line in logs)
+
+
+@pytest.mark.slow
+def test_rerunning_finished_stages_does_nothing(tiny_run):
+    runner, work, _ = tiny_run
+    before = {f: os.path.getmtime(os.path.join(work, "stages", f)) for f in os.listdir(os.path.join(work, "stages"))}
+    ckpts = sorted(os.listdir(os.path.join(work, "train", "dualmind", "checkpoints")))
+    logs = []
+    Runner(runner.exp, work, only=tuple(runner.only), log=logs.append, progress=False).run("all")
+    after = {f: os.path.getmtime(os.path.join(work, "stages", f)) for f in os.listdir(os.path.join(work, "stages"))}
+    assert before == after
+    assert sorted(os.listdir(os.path.join(work, "train", "dualmind", "checkpoints"))) == ckpts
+    assert sum("already finished, skipped" in line for line in logs) == 6
+
+
+@pytest.mark.slow
+def test_a_changed_config_is_refused_naming_the_item(tiny_run):
+    runner, work, _ = tiny_run
+    exp = runner.exp
+    changed = dataclasses.replace(exp.training("dualmind"), lr=0.5)
+    exp2 = dataclasses.replace(exp, trainings=tuple(changed if t.name == "dualmind" else t for t in exp.trainings))
+    assert fingerprint(changed) != fingerprint(exp.training("dualmind"))
+    with pytest.raises(StageError, match="phase2 'dualmind'.*another config"):
+        Runner(exp2, work, only=("dualmind",), log=lambda *_: None, progress=False).run("phase2")
+
+
+@pytest.mark.slow
+def test_a_killed_training_continues_from_its_checkpoint(tiny_run, tmp_path, monkeypatch):
+    """A run stopped after 2 of its 4 steps (a kill between checkpoints) and run again ends with
+    the same losses as the uninterrupted run of the fixture."""
+    runner, work, _ = tiny_run
+    import shutil
+
+    from train import loop
+
+    work2 = str(tmp_path / "mw")
+    shutil.copytree(os.path.join(work, "data"), os.path.join(work2, "data"))
+    exp = dataclasses.replace(runner.exp, trainings=tuple(
+        dataclasses.replace(t, ckpt_every=2) if t.name == "il_only" else t for t in runner.exp.trainings))
+    real_run = loop.run
+
+    def killed(tcfg, **kw):
+        real_run(dataclasses.replace(tcfg, stop_after=2), **kw)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(loop, "run", killed)
+    r2 = Runner(exp, work2, only=("ml45", "il_only"), log=lambda *_: None, progress=False)
+    r2.run("collect")
+    with pytest.raises(KeyboardInterrupt):
+        r2.run("phase2")
+    assert not os.path.exists(os.path.join(work2, "stages", "phase2.il_only.json"))
+    monkeypatch.setattr(loop, "run", real_run)
+    r2.run("phase2")
+    resumed = [json.loads(line) for line in open(os.path.join(work2, "train", "il_only", "history.jsonl"))]
+    straight = [json.loads(line) for line in open(os.path.join(work, "train", "il_only", "history.jsonl"))]
+    last = {m["step"]: m["loss"] for m in resumed}
+    assert last[4] == pytest.approx({m["step"]: m["loss"] for m in straight}[4], rel=1e-6)
+
+
+def test_unknown_items_and_stages_are_named(tmp_path):
+    exp = metaworld_state.experiment("tiny")
+    with pytest.raises(StageError, match="unknown item.*'nope'"):
+        Runner(exp, str(tmp_path), only=("nope",))
+    with pytest.raises(StageError, match="unknown stage 'train'"):
+        Runner(exp, str(tmp_path)).run("train")
+    with pytest.raises(StageError, match="unknown scale 'huge'"):
+        metaworld_state.experiment("huge")
+    assert metaworld_state.main(["--workdir", str(tmp_path), "--only", "nope"]) == 2
