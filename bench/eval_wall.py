@@ -1,7 +1,7 @@
 """Wall time of the Meta-World evaluation with images (a benchmark, not a test): the paper-size
-image model, untrained (so no episode ends early: every one runs its 500 steps, the worst
-case), over a task set x N seeds through eval.metaworld.run_tasks (every env of every task
-in one batch, one policy call per step, MuJoCo frames 224x224), next to the same work done
+image model, untrained, every episode its full 500 steps (as every evaluation runs them),
+over a task set x N seeds through eval.metaworld.run_tasks (every env of every task in one
+batch, one policy call per step, MuJoCo frames 224x224), next to the same work done
 the reference way: a sequential loop over `metaworld`'s own envs rendering through their
 own renderer with the policy at batch 1, timed on a few steps and scaled to the same number
 of env steps.
@@ -33,22 +33,20 @@ from bench.memory import TreeMemory  # noqa: E402
 
 
 def untrained_policy(preset: str, seed: int = 0):
-    """A Phase II policy with random weights and random (fixed per task) text-prompt features."""
+    """A Phase II agent with random weights and hashed-words text prompts (no learned encoder
+    to load: the prompts' cost, a few tokens a task, is what matters here)."""
+    from dm_jax.agent import Agent
     from dm_jax.config import get_config
-    from dm_jax.model import DualMind, init_params
+    from dm_jax.model import init_params
     from dm_jax.objectives import get_objective
+    from dm_jax.prompts import build_prompt_encoder
     from eval.metaworld import model_policy
 
     cfg = get_config(preset)
-    model = DualMind(cfg, jnp.bfloat16 if jax.default_backend() == "gpu" else jnp.float32)
-    params = init_params(cfg, jax.random.PRNGKey(seed))
-    obj = get_objective("dualmind", 2)
-
-    def text_prompt(text):
-        r = np.random.default_rng(abs(hash(text)) % 2**32)
-        return jnp.asarray(r.normal(size=(16, cfg.text_prompt_dim)), jnp.float32), jnp.ones(16, bool)
-
-    return model_policy(model, params, obj, text_prompt), cfg
+    agent = Agent(cfg, init_params(cfg, jax.random.PRNGKey(seed)), get_objective("dualmind", 2),
+                  encoder=build_prompt_encoder("hashed-words", hashed_dim=cfg.text_prompt_dim),
+                  dtype=jnp.bfloat16 if jax.default_backend() == "gpu" else jnp.float32)
+    return model_policy(agent), cfg
 
 
 def reference_loop(names, policy, steps: int) -> dict:
@@ -93,8 +91,6 @@ def main(argv=None):
                     help="draw the frames in this many worker processes (0: threads in this process)")
     ap.add_argument("--lanes", type=int, default=1,
                     help="native: seeds split into N lanes whose frames are drawn while the lane before acts and steps")
-    ap.add_argument("--step-behind", action="store_true",
-                    help="with --lanes 2+: a lane's physics stepped while the next lane's policy runs")
     ap.add_argument("--backend", default="native", choices=["native", "warp"],
                     help="native: MuJoCo C + OpenGL frames; warp: MuJoCo Warp physics + its ray-cast frames on the GPU")
     ap.add_argument("--out", default=None)
@@ -110,10 +106,10 @@ def main(argv=None):
     timings = {}
     with TreeMemory() as mem:  # the main process and its render workers
         out = run_tasks(names, policy, range(args.seeds), max_steps=args.max_steps, render_procs=args.render_procs,
-                        backend=args.backend, lanes=args.lanes, step_behind=args.step_behind, timings=timings)
+                        backend=args.backend, lanes=args.lanes, timings=timings)
     wall = time.perf_counter() - t0
     env_steps = int(sum(np.asarray(r["length"]).sum() for r in out.values()))
-    row = dict(backend=args.backend, lanes=args.lanes, step_behind=args.step_behind, tasks=len(names),
+    row = dict(backend=args.backend, lanes=args.lanes, tasks=len(names),
                seeds=args.seeds, preset=args.preset, env_steps=env_steps, wall_s=wall,
                env_steps_per_s=env_steps / wall, timings_s=timings, device=jax.devices()[0].device_kind,
                peak_host_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, **mem.summary())

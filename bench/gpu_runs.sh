@@ -36,8 +36,7 @@
 #   collectmany  the image rows of collect with the 3 tasks side by side (--tasks-at-once 3, 12 render procs)  (150)
 #   eval     an untrained paper-size image checkpoint, eval.metaworld over ML45 x 10 seeds      (500; EVAL_LIMIT=s)
 #            in EVAL_LANES lanes (default 2: each lane's frames drawn while the other acts and steps);
-#            EVAL_STEPS=N caps the episodes at N steps and EVAL_REF_TASKS=0 skips the reference loop;
-#            EVAL_BEHIND=1 adds --step-behind (each lane's physics while the next lane's policy runs)
+#            EVAL_STEPS=N caps the episodes at N steps and EVAL_REF_TASKS=0 skips the reference loop
 #
 # Every part's whole stdout+stderr goes to $OUT/gpu_runs.log, one file, so it comes back
 # even when a part fails or is cut off (the device tool returns at most 8 files from $OUT:
@@ -249,10 +248,8 @@ for part in "$@"; do
       gl; t_eval=$SECONDS; lanes=${EVAL_LANES:-2}
       # (EVAL_STEPS caps the episodes, EVAL_REF_TASKS=0 skips the reference loop: a short look at the breakdown)
       capped="${EVAL_STEPS:+--max-steps $EVAL_STEPS} --reference-tasks ${EVAL_REF_TASKS:-3}"
-      # (EVAL_BEHIND=1: each lane's physics stepped while the next lane's policy runs, --step-behind)
-      behind=; [ "${EVAL_BEHIND:-0}" = 1 ] && [ "$lanes" -gt 1 ] && behind=--step-behind
       if ! lim "${EVAL_LIMIT:-500}" 30 python3 bench/eval_wall.py --tasks ML45 --seeds 10 --render-procs 12 $capped \
-          --lanes "$lanes" $behind --out "$OUT/eval_ml45_lanes$lanes${behind:+_behind}${EVAL_STEPS:+_steps$EVAL_STEPS}.json" \
+          --lanes "$lanes" --out "$OUT/eval_ml45_lanes$lanes${EVAL_STEPS:+_steps$EVAL_STEPS}.json" \
           && [ "$lanes" -gt 1 ] \
           && [ $((SECONDS - t_eval)) -lt 120 ]; then
         echo "eval: $lanes lanes failed after $((SECONDS - t_eval)) s; one lane instead" | tee -a "$LOG"; PART_RC=0

@@ -6,7 +6,8 @@ Each `act` call pushes the new observation, runs the trunk with the last action 
 empty (the block-causal mask keeps the state token from seeing it anyway), decodes the
 BC head at the last state token, and writes the chosen action back into the context.
 Inference uses the same layer order as training (cross-attention before every block) and
-dropout off (spec 3).
+dropout off (spec 3). `dm_jax.agent.Agent` binds these to a checkpoint's parameters,
+objective and prompt encoder; evaluators act through it.
 """
 
 from __future__ import annotations

@@ -26,12 +26,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dm_jax.model import DualMind
+from dm_jax.agent import Agent
+from dm_jax.prompts.args import add_prompt_args
 from envs.maze import DIFFICULTIES, MazeEnv, NUM_ACTIONS, episode_metrics, expert_action
 from envs.maze.splits import EVAL_SCENES
 from eval import report
-from eval.rollout import (expert_policy, model_policy, objective_from_meta, random_policy, record_episodes,
-                          run_episodes, write_gif)
+from eval.rollout import expert_policy, model_policy, random_policy, record_episodes, run_episodes, write_gif
 
 EVAL_DIFFICULTIES = ("easy", "medium", "hard")
 GROUP = ("policy", "scene", "difficulty")
@@ -96,31 +96,18 @@ def main(argv=None):
     ap.add_argument("--video-episodes", type=int, default=2)
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None)
-    from train.cli import add_prompt_args
-
     add_prompt_args(ap, defaults=False)
     args = ap.parse_args(argv)
-
-    from dm_jax.prompts import PromptEncoderError, encoder_for_checkpoint
-    from train.checkpoint import CheckpointError, load_params
 
     try:
         env = MazeEnv.from_names(args.scenes)
         policies = []
-        meta = None
+        agent = None
         if args.checkpoint:
-            cfg, params, meta = load_params(args.checkpoint)
-            obj = objective_from_meta(meta)
-            goal_encoder = None
-            if obj.uses_prompt:
-                enc = encoder_for_checkpoint(meta, prompt_encoder=args.prompt_encoder, clip_weights=args.clip_weights,
-                                             cache_dir=args.prompt_cache, parts=("image",),
-                                             where=f"checkpoint {args.checkpoint}")
-                enc.note_goal_images()
-                goal_encoder = enc.image_graph_fn()
-            policies.append(model_policy(DualMind(cfg), params, obj, env, domain="maze", greedy=not args.sample,
-                                         goal_encoder=goal_encoder))
-    except (ValueError, CheckpointError, PromptEncoderError) as e:
+            agent = Agent.load(args.checkpoint, prompt_encoder=args.prompt_encoder, clip_weights=args.clip_weights,
+                               prompt_cache=args.prompt_cache)
+            policies.append(model_policy(agent, env, domain="maze", greedy=not args.sample))
+    except ValueError as e:  # CheckpointError and PromptEncoderError included: one line naming the cause
         sys.exit(f"error: {e}")
     if "expert" in args.reference:
         policies.append(expert_policy(env, expert_action))
@@ -141,7 +128,7 @@ def main(argv=None):
     print(f"{len(records)} episodes in {dt:.1f} s")
     report.write(rows, json_path=args.json, markdown_path=args.markdown, group_keys=GROUP, metrics=METRICS,
                  extra={"seconds": dt, "checkpoint": args.checkpoint,
-                        "greedy": not args.sample, "step": meta.get("step") if meta else None}, title=title)
+                        "greedy": not args.sample, "step": agent.meta.get("step") if agent else None}, title=title)
     return rows
 
 

@@ -1,26 +1,31 @@
-"""Meta-World evaluation (spec 6, paper Tables 7/8): per task and seed one episode of at most
-500 steps, stopping at the first success, all seeds of a task batched; greedy decoding.
+"""Meta-World evaluation (paper Tables 7/8): per task and seed one episode over the full
+500-step horizon, all seeds of a task batched; greedy decoding.
 
     python -m eval.metaworld --checkpoint runs/p2/ckpt --tasks ML45 --seeds 10
     python -m eval.metaworld --reference expert random --tasks MT10 --seeds 10 --obs state
     python -m eval.metaworld --checkpoint runs/p2/ckpt --tasks ML45 --seeds 10 --render-procs 8 --lanes 2
 
 Seed k of a task is the k-th variation of metaworld.MT50(seed=0) (envs/metaworld/variations),
-so episodes start from exactly the placements upstream evaluates. Reported per task: SR
-(mean over seeds), return (mean), and the expert score = agent return / expert return,
-where the expert return is GATO's: the best mean over W consecutive expert episodes
-(`expert_return`, W = --window, default 100) of the task's collected expert episodes
-(--expert-data, the collection's progress file) or, without it, of a fresh expert run on
-the evaluated seeds. Expert and random policies are reference rows.
+so episodes start from exactly the placements upstream evaluates. Every episode runs all 500
+steps, also after a success, so that every return sums the rewards of the same horizon: an
+episode that stopped at its first success would collect fewer rewards than a failing one,
+and a failing agent could outscore the expert. Reported per task: SR (mean over seeds of
+success at any step), return (mean full-horizon return), and the expert score = agent
+return / expert return, where the expert return is GATO's: the best mean over W consecutive
+expert episodes (`expert_return`, W = --window, default 100) of the full-horizon returns
+of the task's collected expert episodes (--expert-data: the collection's progress file,
+`full_returns`) or, without it, of a fresh expert run on the evaluated seeds. Expert and
+random policies are reference rows.
 
 Frames (image models, --video) are drawn in this process (render.RenderFarm, one GL context
 per task on all cores' threads) or, with --render-procs N, by N worker processes
 (render_procs.ProcessRenderFarm): the same frames, but GL contexts of separate processes
 draw in parallel where threads of one process do not (the GPU machine: ~2.2k vs ~300
-frames/s, and ML45 x 10 seeds draws 450 frames a step). With --backend warp (GPU, MJX's
-Warp route: docs/metaworld_mjx.md) physics and frames are MuJoCo Warp's: each task's batch
-stepped and ray-cast on the card, every task compiled ahead of time in parallel; its frames
-are not OpenGL's, so evaluate a model on the renderer its data was collected with.
+frames/s, and ML45 x 10 seeds draws 450 frames a step). --lanes N (eval/lanes.py) draws
+one group of seeds' frames while another group acts and steps. With --backend warp (GPU,
+MJX's Warp route: docs/metaworld_mjx.md) physics and frames are MuJoCo Warp's: each task's
+batch stepped and ray-cast on the card, every task compiled ahead of time in parallel; its
+frames are not OpenGL's, so evaluate a model on the renderer its data was collected with.
 """
 
 from __future__ import annotations
@@ -37,6 +42,8 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from dm_jax.prompts.args import add_prompt_args
 
 DEFAULT_WINDOW = 100
 
@@ -111,34 +118,20 @@ def random_policy() -> HostPolicy:
     return HostPolicy("random", lambda task_of_env: None, act)
 
 
-def model_policy(model, params, obj, text_prompt: Callable[[str], tuple[np.ndarray, np.ndarray]] | None,
-                 *, greedy: bool = True, goal_hidden: bool = False) -> HostPolicy:
-    """The trained model through dm_jax.policy.act, one batch over every env of every task;
-    `text_prompt(task)` -> (features [L, d], mask [L]) of the task's description (the
-    checkpoint's frozen text encoder). `goal_hidden`: the model sees the goal coordinates as
-    zeros (Meta-World's partially observable setting; the env and the reference policies
-    still see them)."""
-    from dm_jax import policy as policy_lib
+def model_policy(agent, *, greedy: bool = True, goal_hidden: bool = False) -> HostPolicy:
+    """A `dm_jax.agent.Agent` acting on every env of every task in one batch, each env prompted
+    by its task's description. `goal_hidden`: the model sees the goal coordinates as zeros
+    (Meta-World's partially observable setting; the env and the reference policies still
+    see them)."""
     from envs.metaworld.task import GOAL_SLICE
 
-    act_fn = policy_lib.make_act(model, obj, domain="metaworld", greedy=greedy)
-    uses_images = model.cfg.uses_images
+    agent.require_policy()
+    agent.prompt_encoder("text")  # rebuilt and checked now: a missing or changed encoder fails before any env is built
 
     def init(task_of_env):
         from envs.metaworld.registry import DESCRIPTIONS
 
-        n = len(task_of_env)
-        ctx = policy_lib.init_context(model, n)
-        prompt = None
-        if obj.uses_prompt:
-            per_task = {t: text_prompt(DESCRIPTIONS[t]) for t in dict.fromkeys(task_of_env)}
-            length = max(f.shape[0] for f, _ in per_task.values())
-            pad = lambda x: np.pad(np.asarray(x), [(0, length - x.shape[0])] + [(0, 0)] * (x.ndim - 1))
-            feats = np.stack([pad(per_task[t][0]) for t in task_of_env])
-            mask = np.stack([pad(per_task[t][1]) for t in task_of_env])
-            prompt = policy_lib.make_prompt(model, params, {"prompt_features": jnp.asarray(feats),
-                                                            "prompt_mask": jnp.asarray(mask)})
-        return ctx, prompt
+        return agent.init_context(len(task_of_env)), agent.prompt_for_texts([DESCRIPTIONS[t] for t in task_of_env])
 
     def act(carry, obs, frames, rng):
         ctx, prompt = carry
@@ -147,18 +140,22 @@ def model_policy(model, params, obj, text_prompt: Callable[[str], tuple[np.ndarr
             state = np.array(state, copy=True)
             state[:, GOAL_SLICE] = 0.0
         inputs = dict(state=state, timestep=obs["steps"])
-        if uses_images:
+        if agent.uses_images:
             inputs["image"] = frames
-        a, _, ctx = act_fn(params, ctx, inputs, prompt, rng)
-        return np.asarray(a, np.float32), (ctx, prompt)
+        actions, ctx = agent.act(ctx, inputs, prompt, rng, domain="metaworld", greedy=greedy)
+        return np.asarray(actions, np.float32), (ctx, prompt)
 
-    return HostPolicy("model", init, act, needs_frames=uses_images)
+    return HostPolicy("model", init, act, needs_frames=agent.uses_images)
 
 
-def make_env(name: str, n: int, backend: str, max_steps: int | None = None, threads: int | None = None):
+def make_env(name: str, n: int, backend: str, max_steps: int | None = None, threads: int | None = None,
+             stop_on_success: bool = True):
     """max_steps: the episode horizon (None: Meta-World's 500); threads: NativeEnv's physics
-    threads (None: its default, the CPUs)."""
-    kw = {} if max_steps is None else dict(max_steps=max_steps)
+    threads (None: its default, the CPUs); stop_on_success: end an episode at its first
+    success (the evaluation runs the full horizon: False)."""
+    kw = dict(stop_on_success=stop_on_success)
+    if max_steps is not None:
+        kw["max_steps"] = max_steps
     if backend == "native":
         from envs.metaworld.native import NativeEnv
 
@@ -179,187 +176,150 @@ FRAMES_NEED = ("frames come from the native backend's OpenGL renderer or MuJoCo 
                "models and --video need --backend native or warp")
 
 
-def check_lanes(lanes, backend: str, video: bool = False, step_behind: bool = False) -> None:
-    """run_tasks' `lanes` and `step_behind` (and the CLI's --lanes, --step-behind) against the
-    backend: a clear error, before any work."""
-    if not isinstance(lanes, int) or lanes < 1:
-        raise ValueError(f"lanes must be an int >= 1, got {lanes!r}")
-    if lanes > 1 and backend != "native":
-        raise ValueError(f"lanes > 1 overlaps OpenGL drawing with the policy and the physics: it needs "
-                         f"backend native, got {backend!r} (the Warp route's calls are already asynchronous)")
-    if lanes > 1 and video:
-        raise ValueError("video records one lane's frames: use lanes=1")
-    if step_behind and lanes < 2:
-        raise ValueError("step_behind steps one lane's physics while the next lane's policy runs: "
-                         f"it needs lanes >= 2, got {lanes}")
-
-
 def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=None,
               video: bool = False, render_threads: int | None = None,
               max_steps: int | None = None, render_procs: int = 0, env_threads: int | None = None,
-              lanes: int = 1, step_behind: bool = False, timings: dict | None = None) -> dict[str, dict]:
-    """One episode per (task, seed), every task's seeds in one env batch and all of them
-    stepped together, so the policy runs once per step over every env. Returns per task
-    the per-seed success / return / length (and, with video, frames [T, n, H, W, 3]).
+              lanes: int = 1, timings: dict | None = None) -> dict[str, dict]:
+    """One full-horizon episode per (task, seed), every task's seeds in one env batch and all
+    of them stepped together, so the policy runs once per step over every env. Returns per
+    task the per-seed success (at any step), return (every step's reward), length (steps
+    run) and first_success (the step of the first success; -1: none), and with video the
+    frames [T, n, H, W, 3].
     Frames are drawn on `render_threads` threads (default: all cores), one GL context per task,
     or with `render_procs` > 0 by that many worker processes (render_procs.ProcessRenderFarm).
     `env_threads` (native backend; default: the CPUs, at most one a task): the tasks' envs
-    are reset and stepped that many at a time, each on its own thread with the CPUs left
-    over for its own physics threads. MuJoCo's physics and XLA release the GIL, so the
-    tasks' first-call compiles and their steps overlap; the states are the same as one task
-    after another (NativeEnv gives the same numbers on any thread count).
-    `lanes` (native backend, no video): the seeds split into that many groups, each with its
-    own envs, renderer (with render_procs: its own worker processes) and policy carry, taken
-    in turn. While one lane's actions are computed (on the GPU) and its physics stepped (on
-    the CPUs), the next lane's frames are drawn on a helper thread, so drawing overlaps the
-    policy and the physics instead of waiting for them. `step_behind` (lanes > 1; not yet
-    measured on a GPU, so off by default) also steps a lane's physics on a second helper
-    thread while the next lane's policy runs, so the policy and the physics overlap too
-    (a lane's frames are then drawn once its step is done). The episodes are the ones a
-    single lane gives (the policy sees each env's own history; a model's batch is smaller,
-    its numbers equal up to rounding).
+    are built, reset and stepped that many at a time (TaskPool).
+    `lanes` > 1: eval.lanes.run_tasks_in_lanes, the same episodes with the drawing overlapped.
     `timings`: a dict filled with where the wall time went (seconds): build (envs and
     renderers, Warp's compiles included), reset, policy_init, first_step (the first loop
     step whole: the policy's and the envs' first-call compiles), then over the other steps
-    obs, render (with lanes: waiting for frames drawn ahead), policy and env_step (with
-    lanes: waiting for the step run behind), and steps (the loop's count)."""
-    from envs.metaworld.variations import eval_variations
+    obs, render, policy and env_step, and steps (the loop's count)."""
+    if lanes != 1:
+        from eval.lanes import check_lanes, run_tasks_in_lanes
 
-    clock = _Clock(timings)
+        check_lanes(lanes, backend, video)
+        return run_tasks_in_lanes(names, policy, seeds, lanes=lanes, backend=backend, rng=rng,
+                                  render_threads=render_threads, max_steps=max_steps, render_procs=render_procs,
+                                  env_threads=env_threads, timings=timings)
     names, seeds = list(names), list(seeds)
     frames_needed = policy.needs_frames or video
     if backend == "mjx" and frames_needed:
         raise ValueError(FRAMES_NEED)
-    check_lanes(lanes, backend, video, step_behind)
-    groups = [[seeds[j] for j in idx] for idx in np.array_split(np.arange(len(seeds)), lanes) if len(idx)]
-    # native: the tasks' envs side by side on one pool (built, reset and stepped), each with the
-    # CPUs left over as its physics threads
-    cpus = os.cpu_count() or 1
-    env_threads = max(1, min(env_threads or cpus, len(names))) if backend == "native" else 1
-    pool = ThreadPoolExecutor(env_threads) if env_threads > 1 else None
-    each = (lambda fn, xs: list(pool.map(fn, xs))) if pool else (lambda fn, xs: [fn(x) for x in xs])
-    drawer = ThreadPoolExecutor(1) if len(groups) > 1 and frames_needed else None  # the next lane's frames
-    stepper = ThreadPoolExecutor(1) if step_behind and len(groups) > 1 else None  # physics behind the next policy
-    ln: list[_Lane] = []
-    try:
-        for group in groups:
-            if backend == "warp":  # on the GPU, each task's batch in one call; frames from the states themselves
-                envs, renderers = _warp_envs(names, len(group), max_steps, frames_needed)
-            else:
-                inner = max(1, cpus // env_threads) if backend == "native" else None
-                # (loading a task's model, XML and meshes, is most of a build, and runs in parallel)
-                envs = each(lambda name: make_env(name, len(group), backend, max_steps, threads=inner), names)
-                renderers = None
-                if frames_needed and render_procs > 0:
-                    from envs.metaworld.render_procs import ProcessRenderFarm
-
-                    renderers = ProcessRenderFarm(envs, render_procs)
-                elif frames_needed:
-                    from envs.metaworld.render import RenderFarm
-
-                    renderers = RenderFarm(envs, threads=render_threads or os.cpu_count() or 1)
-            ln.append(_Lane(group, envs, renderers))
-        clock.lap("build")
-        rng = jax.random.PRNGKey(0) if rng is None else rng
-        tasks = range(len(names))
-        for lane in ln:
-            lane.states = each(lambda i: lane.envs[i].reset(eval_variations(names[i], lane.seeds)), tasks)
-            lane.host = _on_host(lane.states)
-            lane.returns = np.zeros((len(names), len(lane.seeds)))
-        clock.lap("reset")
-        for lane in ln:
-            lane.carry = policy.init([name for name in names for _ in lane.seeds])
-        clock.lap("policy_init")
-        recorded = []
-        ahead = {}  # lane -> the future of its frames, drawn while the lane before it acts
-        t = 0
-        while True:
-            acted = False
-            for g, lane in enumerate(ln):
-                lane.settle()  # its physics, stepped behind while the lane before it acted
-                clock.lap("env_step", t)
-                if lane.finished():
-                    continue
-                acted = True
-                obs = {k: np.concatenate([h[k] for h in lane.host]) for k in ("obs", "proprio", "steps")}
+    rng = jax.random.PRNGKey(0) if rng is None else rng
+    clock = Stopwatch(timings)
+    recorded = []
+    with TaskPool(names, backend, env_threads) as pool:
+        batch = build_batch(names, seeds, backend, pool, frames=frames_needed, max_steps=max_steps,
+                            render_procs=render_procs, render_threads=render_threads)
+        try:  # (a ProcessRenderFarm's processes and shared memory: freed on errors too)
+            clock.lap("build")
+            batch.reset(pool)
+            clock.lap("reset")
+            carry = policy.init(batch.task_of_env)
+            clock.lap("policy_init")
+            t = 0
+            while not batch.finished():
+                obs = batch.observations()
                 clock.lap("obs", t)
-                if g in ahead:  # drawn while the lane before acted
-                    frames = ahead.pop(g).result()
-                else:
-                    frames = lane.frames() if frames_needed else None
+                frames = batch.frames() if frames_needed else None
                 if video:
                     recorded.append(np.asarray(frames))
                 clock.lap("render", t)
-                # the next lane's frames, while this one acts: drawn once that lane's own step
-                # (maybe still running behind) is done, so never a frame of the wrong step
-                nxt = next((k % len(ln) for k in range(g + 1, g + len(ln)) if not ln[k % len(ln)].finished()), None)
-                if drawer and nxt is not None:
-                    ahead[nxt] = drawer.submit(ln[nxt].settled_frames)
-                key = jax.random.fold_in(rng, t)
-                actions, lane.carry = policy.act(lane.carry, obs, frames,
-                                                 key if len(ln) == 1 else jax.random.fold_in(key, g))
+                actions, carry = policy.act(carry, obs, frames, jax.random.fold_in(rng, t))
                 clock.lap("policy", t)
-                if stepper:  # this lane's physics on the CPUs while the next lane's policy runs
-                    lane.pending = stepper.submit(lane.step, actions, each)
-                else:
-                    lane.step(actions, each)
+                batch.step(actions, pool)
                 clock.lap("env_step", t)
-            if not acted:
-                break
-            t += 1
-        clock.count("steps", t)
-    finally:  # the pools, and a ProcessRenderFarm (processes, shared memory): freed on errors too
-        for ex in (drawer, stepper):
-            if ex:
-                ex.shutdown(wait=True, cancel_futures=True)
-        for lane in ln:
-            if lane.renderers:
-                lane.renderers.close()
-        if pool:
-            pool.shutdown()
-    out = {}
-    for i, name in enumerate(names):
-        states = [lane.states[i] for lane in ln]
-        out[name] = dict(success=np.concatenate([np.asarray(s.ever_success) for s in states]).astype(float),
-                         ret=np.concatenate([lane.returns[i] for lane in ln]),
-                         length=np.concatenate([np.asarray(s.steps) for s in states]))
-        if video:
-            n = len(seeds)
+                t += 1
+            clock.count("steps", t)
+        finally:
+            batch.close()
+    out = merge_results([batch])
+    if video:
+        n = len(seeds)
+        for i, name in enumerate(names):
             out[name]["frames"] = np.stack([f[i * n:(i + 1) * n] for f in recorded])
     return out
 
 
-@dataclasses.dataclass(eq=False)
-class _Lane:
-    """run_tasks' envs of one group of seeds (one env batch a task), with their renderer, states
-    (and their host copies: _on_host), returns so far and the policy's carry."""
+class TaskPool:
+    """Runs a function over the tasks' envs side by side: on the native backend `threads`
+    tasks at a time (default: the CPUs, at most one a task), each with the CPUs left over as
+    its envs' physics threads (`physics_threads`). MuJoCo's physics and XLA release the GIL,
+    so the tasks' builds (loading models, XML and meshes), first-call compiles and steps
+    overlap; the states are the same as one task after another (NativeEnv gives the same
+    numbers on any thread count). Other backends: one task after another."""
 
+    def __init__(self, names, backend: str, threads: int | None = None):
+        cpus = os.cpu_count() or 1
+        self.threads = max(1, min(threads or cpus, len(names))) if backend == "native" else 1
+        self.physics_threads = max(1, cpus // self.threads) if backend == "native" else None
+        self._executor = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+
+    def map(self, fn, xs) -> list:
+        return list(self._executor.map(fn, xs)) if self._executor else [fn(x) for x in xs]
+
+    def __enter__(self) -> "TaskPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._executor:
+            self._executor.shutdown()
+
+
+def build_batch(names, seeds, backend: str, pool: TaskPool, *, frames: bool, max_steps: int | None = None,
+                render_procs: int = 0, render_threads: int | None = None) -> "EnvBatch":
+    """Every task's envs for `seeds` (one env batch a task, full horizon), with a renderer
+    when `frames`."""
+    if backend == "warp":  # on the GPU, each task's batch in one call; frames from the states themselves
+        envs, renderers = _warp_envs(names, len(seeds), max_steps, frames)
+    else:
+        envs = pool.map(lambda name: make_env(name, len(seeds), backend, max_steps, threads=pool.physics_threads,
+                                              stop_on_success=False), names)
+        renderers = None
+        if frames and render_procs > 0:
+            from envs.metaworld.render_procs import ProcessRenderFarm
+
+            renderers = ProcessRenderFarm(envs, render_procs)
+        elif frames:
+            from envs.metaworld.render import RenderFarm
+
+            renderers = RenderFarm(envs, threads=render_threads or os.cpu_count() or 1)
+    return EnvBatch(list(names), list(seeds), envs, renderers)
+
+
+@dataclasses.dataclass(eq=False)
+class EnvBatch:
+    """One env batch per task over the same seeds, with their renderer, states (and the host
+    copies the loop reads: _on_host), returns and first successes so far."""
+
+    names: list
     seeds: list
     envs: list
     renderers: Any = None
     states: list = None
     host: list = None
     returns: np.ndarray = None
-    carry: Any = None
-    pending: Any = None  # the future of its step, running behind (step_behind)
+    first_success: np.ndarray = None
 
-    def settle(self) -> None:
-        """Wait for the lane's step running behind, if any (and raise its error). Cleared only
-        once done: the drawer thread reads `pending` to wait for the same step."""
-        if self.pending is not None:
-            self.pending.result()
-            self.pending = None
+    @property
+    def task_of_env(self) -> list[str]:
+        return [name for name in self.names for _ in self.seeds]
+
+    def reset(self, pool: TaskPool) -> None:
+        from envs.metaworld.variations import eval_variations
+
+        self.states = pool.map(lambda i: self.envs[i].reset(eval_variations(self.names[i], self.seeds)),
+                               range(len(self.names)))
+        self.host = _on_host(self.states)
+        self.returns = np.zeros((len(self.names), len(self.seeds)))
+        self.first_success = np.full((len(self.names), len(self.seeds)), -1)
 
     def finished(self) -> bool:
         return all(bool(np.all(h["done"])) for h in self.host)
 
-    def settled_frames(self):
-        """frames() once the lane's own step is done (on the drawer thread, while that step
-        may still run on the stepper); None if the step ended the lane's last episode."""
-        pending = self.pending  # (read once: the main thread's settle() may clear it meanwhile)
-        if pending is not None:
-            pending.result()
-        return None if self.finished() else self.frames()
+    def observations(self) -> dict:
+        """obs [N, 39], proprio [N, 44], steps [N] of every env, tasks in order."""
+        return {k: np.concatenate([h[k] for h in self.host]) for k in ("obs", "proprio", "steps")}
 
     def frames(self):
         if getattr(self.renderers, "renders_state", False):  # Warp: the frames of the states themselves
@@ -367,48 +327,67 @@ class _Lane:
             return frames
         return self.renderers.render(self.envs)
 
-    def step(self, actions, each):
+    def step(self, actions, pool: TaskPool) -> None:
         """Every unfinished task's envs stepped (all before any state is replaced); a reward
-        counts until its env's episode has ended."""
+        counts until its env's episode has ended (the horizon)."""
         n = len(self.seeds)
         was_done = [h["done"] for h in self.host]  # (numpy already: _on_host)
 
         def step(i):
             return None if was_done[i].all() else self.envs[i].step(self.states[i], actions[i * n:(i + 1) * n])
 
-        for i, new in enumerate(each(step, range(len(self.envs)))):
+        for i, new in enumerate(pool.map(step, range(len(self.envs)))):
             if new is not None:
                 self.states[i] = new
         self.host = _on_host(self.states)
         for i, h in enumerate(self.host):
             self.returns[i] += np.where(was_done[i], 0.0, h["reward"])
+            first = (self.first_success[i] < 0) & h["ever_success"]
+            self.first_success[i] = np.where(first, h["steps"], self.first_success[i])
+
+    def close(self) -> None:
+        if self.renderers:
+            self.renderers.close()
+
+
+def merge_results(batches: list[EnvBatch]) -> dict[str, dict]:
+    """Per task, the per-seed results of every batch, batches (groups of seeds) in order."""
+    out = {}
+    for i, name in enumerate(batches[0].names):
+        states = [b.states[i] for b in batches]
+        out[name] = dict(success=np.concatenate([np.asarray(s.ever_success) for s in states]).astype(float),
+                         ret=np.concatenate([b.returns[i] for b in batches]),
+                         length=np.concatenate([np.asarray(s.steps) for s in states]),
+                         first_success=np.concatenate([b.first_success[i] for b in batches]))
+    return out
 
 
 def _on_host(states) -> list[dict]:
     """The fields the loop reads of every task's state, copied to the host in one go: on the
     GPU the copies start together and the loop waits once, not once a field a task (45 tasks
-    x 5 fields a step). A done env's reward is its last step's again; the loop counts it once."""
-    keys = ("obs", "proprio", "steps", "done", "reward")
+    x 6 fields a step). A done env's reward is its last step's again; the loop counts it once."""
+    keys = ("obs", "proprio", "steps", "done", "reward", "ever_success")
     return jax.device_get([{k: getattr(s, k) for k in keys} for s in states])
 
 
-class _Clock:
+class Stopwatch:
     """run_tasks' wall-time breakdown into a caller's dict (nothing when it is None): lap(key)
     adds the time since the last lap to key; in the loop, step 0's laps all go to
-    first_step, where the first calls compile."""
+    first_step, where the first calls compile. `clock`: where the time comes from."""
 
-    def __init__(self, out: dict | None):
-        self.out, self.t = out, time.perf_counter()
+    def __init__(self, out: dict | None, clock: Callable[[], float] | None = None):
+        self.clock = clock or time.perf_counter
+        self.out, self.t = out, self.clock()
 
-    def lap(self, key: str, step: int | None = None):
+    def lap(self, key: str, step: int | None = None) -> None:
         if self.out is None:
             return
-        now = time.perf_counter()
+        now = self.clock()
         key = "first_step" if step == 0 else key
         self.out[key] = self.out.get(key, 0.0) + now - self.t
         self.t = now
 
-    def count(self, key: str, value: int):
+    def count(self, key: str, value: int) -> None:
         if self.out is not None:
             self.out[key] = value
 
@@ -421,7 +400,7 @@ def _warp_envs(names, n: int, max_steps, frames: bool, threads: int = 8):
     from envs.metaworld.render_warp import WarpRenderer
 
     def build(name):
-        env = make_env(name, n, "warp", max_steps).precompile()
+        env = make_env(name, n, "warp", max_steps, stop_on_success=False).precompile()
         return env, (WarpRenderer(env).precompile(env.state_shape) if frames else None)
 
     built = [build(names[0])] if names else []
@@ -460,22 +439,29 @@ def run_task(name: str, policy: HostPolicy, seeds, **kw) -> dict:
 
 
 def expert_returns_from_data(path: str) -> dict[str, list[float]]:
-    """The collection's per-task expert returns (envs.metaworld.collect progress file)."""
-    import os
-
+    """Per task, the full-horizon returns of the collection's expert episodes in collection
+    order (`full_returns` of the envs.metaworld.collect progress file)."""
     from envs.metaworld.collect import PROGRESS_FILE, load_progress
 
     if not os.path.exists(os.path.join(path, PROGRESS_FILE)):
         raise ValueError(f"{path}: no {PROGRESS_FILE} (made by python -m envs.metaworld.collect)")
-    return {k: v["returns"] for k, v in load_progress(path).items()}
+    progress = load_progress(path)
+    missing = [task for task, p in progress.items() if "full_returns" not in p]
+    if missing:
+        raise ValueError(f"{path}: its {PROGRESS_FILE} has no full-horizon expert returns (full_returns) for "
+                         f"{', '.join(missing)}, so its returns are not comparable with the evaluation's "
+                         f"500-step ones: recollect the dataset with python -m envs.metaworld.collect")
+    return {task: p["full_returns"] for task, p in progress.items()}
 
 
 def evaluate(tasks, policies: list[HostPolicy], seeds, *, backend="native", window=DEFAULT_WINDOW,
              expert_data: dict | None = None, tasks_per_batch: int | None = None, log=print,
-             render_procs: int = 0, lanes: int = 1, step_behind: bool = False) -> list[dict]:
+             render_procs: int = 0, lanes: int = 1) -> list[dict]:
     """Rows (task, policy, sr, ret, expert_score, ...) for every task and policy. Tasks run
-    `tasks_per_batch` at a time (default: all at once). `render_procs`, `lanes`, `step_behind`:
-    see run_tasks (lanes only for policies that need frames; the others run in one)."""
+    `tasks_per_batch` at a time (default: all at once). `expert_data`: per task the expert's
+    full-horizon returns (expert_returns_from_data); a task without them gets a fresh expert
+    run. `render_procs`, `lanes`: see run_tasks (lanes only for policies that need frames;
+    the others run in one)."""
     tasks, seeds = list(tasks), list(seeds)
     k = tasks_per_batch or len(tasks)
     results: dict[str, dict] = {p.name: {} for p in policies}
@@ -486,8 +472,7 @@ def evaluate(tasks, policies: list[HostPolicy], seeds, *, backend="native", wind
         for i in range(0, len(tasks), k):
             results[p.name].update(run_tasks(tasks[i:i + k], p, seeds, backend=backend,
                                              render_procs=render_procs,
-                                             lanes=lanes if p.needs_frames else 1,
-                                             step_behind=step_behind and p.needs_frames))
+                                             lanes=lanes if p.needs_frames else 1))
         log(f"{p.name}: mean SR {np.mean([results[p.name][t]['success'].mean() for t in tasks]):.3f}")
     rows = []
     for name in tasks:
@@ -501,7 +486,8 @@ def evaluate(tasks, policies: list[HostPolicy], seeds, *, backend="native", wind
                              ret=float(r["ret"].mean()), expert_score=expert_score(float(r["ret"].mean()), ref),
                              expert_return=ref, episodes=len(seeds),
                              per_seed=dict(success=r["success"].tolist(), ret=r["ret"].tolist(),
-                                           length=r["length"].tolist())))
+                                           length=r["length"].tolist(),
+                                           first_success=r["first_success"].tolist())))
     return rows
 
 
@@ -515,10 +501,10 @@ def means(rows: list[dict]) -> dict[str, dict]:
 
 
 def markdown(rows: list[dict], title: str = "") -> str:
-    """Tables 7/8 layout: one row per task, SR / return / expert score per policy."""
+    """Tables 7/8 layout: one row per task, SR / full-horizon return / expert score per policy."""
     pols = list(dict.fromkeys(r["policy"] for r in rows))
     by = {(r["task"], r["policy"]): r for r in rows}
-    head = ["task"] + [f"{p} {m}" for p in pols for m in ("SR", "return", "score")]
+    head = ["task"] + [f"{p} {m}" for p in pols for m in ("SR", "return (500 steps)", "score")]
     lines = [f"### {title}", ""] if title else []
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for task in dict.fromkeys(r["task"] for r in rows):
@@ -563,19 +549,15 @@ def main(argv=None) -> int:
                     help="image models, native backend: split the seeds into N lanes whose frames are drawn "
                          "while the lane before acts and steps (2 overlaps OpenGL drawing with the policy and "
                          "the physics; each lane has its own renderer)")
-    ap.add_argument("--step-behind", action="store_true",
-                    help="with --lanes 2+: also step a lane's physics while the next lane's policy runs "
-                         "(the same episodes; not yet measured on a GPU)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None)
     ap.add_argument("--video", default=None, help="write a GIF of the first policy's episodes of the first task")
-    from train.cli import add_prompt_args
-
     add_prompt_args(ap, defaults=False)
     args = ap.parse_args(argv)
 
     from envs.metaworld import registry
     from envs.metaworld import tasks as task_lib
+    from eval.lanes import check_lanes
 
     try:
         names = registry.resolve(args.tasks)
@@ -583,13 +565,12 @@ def main(argv=None) -> int:
             task_lib.make(n)
         if args.render_procs < 0:
             raise ValueError(f"--render-procs must be >= 0, got {args.render_procs}")
-        check_lanes(args.lanes, args.backend, step_behind=args.step_behind)
+        check_lanes(args.lanes, args.backend)
         if not 1 <= args.seeds <= 50:
             raise ValueError(f"--seeds must be in 1..50 (upstream pre-draws 50 variations), got {args.seeds}")
         policies = []
-        meta = None
         if args.checkpoint:
-            policies.append(_load_model_policy(args))
+            policies.append(_model_policy_from_args(args))
         policies += [expert_policy() if r == "expert" else random_policy() for r in args.reference]
         if not policies:
             raise ValueError("nothing to evaluate: give --checkpoint and/or --reference")
@@ -603,10 +584,10 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     rows = evaluate(names, policies, range(args.seeds), backend=args.backend, window=args.window,
                     expert_data=expert_data, tasks_per_batch=args.tasks_per_batch,
-                    render_procs=args.render_procs, lanes=args.lanes, step_behind=args.step_behind)
+                    render_procs=args.render_procs, lanes=args.lanes)
     dt = time.perf_counter() - t0
-    title = (f"Meta-World: {len(names)} tasks x {args.seeds} seeds, {args.backend} backend, "
-             f"expert window W={args.window}")
+    title = (f"Meta-World: {len(names)} tasks x {args.seeds} seeds, full-horizon returns (500 steps), "
+             f"{args.backend} backend, expert window W={args.window}")
     text = markdown(rows, title)
     print(text)
     print(f"wall time {dt:.1f} s")
@@ -636,39 +617,20 @@ def check_frame_renderer(meta: dict, backend: str, where: str = "the checkpoint"
                          f"with {mine}: use --backend {' or '.join(other)} (or --any-renderer to evaluate anyway)")
 
 
-def _load_model_policy(args) -> HostPolicy:
-    from dm_jax.model import DualMind
-    from dm_jax.prompts import PromptEncoderError, encoder_for_checkpoint
-    from eval.rollout import objective_from_meta
-    from train.checkpoint import CheckpointError, load_params
+def _model_policy_from_args(args) -> HostPolicy:
+    from dm_jax.agent import Agent
 
-    try:
-        cfg, params, meta = load_params(args.checkpoint)
-    except CheckpointError as e:
-        raise ValueError(str(e)) from e
-    obj = objective_from_meta(meta)
-    model = DualMind(cfg)
+    agent = Agent.load(args.checkpoint, prompt_encoder=args.prompt_encoder, clip_weights=args.clip_weights,
+                       prompt_cache=args.prompt_cache)
+    cfg = agent.cfg
     want_images = cfg.uses_images if args.obs is None else args.obs == "image"
     if want_images != cfg.uses_images:
         raise ValueError(f"--obs {args.obs}: the checkpoint's model "
                          f"{'has' if cfg.uses_images else 'has no'} image encoder "
                          f"(tokenization {cfg.tokenization!r})")
     if cfg.uses_images and not args.any_renderer:
-        check_frame_renderer(meta, args.backend, where=f"checkpoint {args.checkpoint}")
-    text_prompt = None
-    if obj.uses_prompt:
-        try:
-            enc = encoder_for_checkpoint(meta, prompt_encoder=args.prompt_encoder, clip_weights=args.clip_weights,
-                                         cache_dir=args.prompt_cache, parts=("text",),
-                                         where=f"checkpoint {args.checkpoint}")
-        except PromptEncoderError as e:
-            raise ValueError(str(e)) from e
-
-        def text_prompt(text):
-            feats, mask = enc.encode_texts([text])
-            return jnp.asarray(feats[0]), jnp.asarray(mask[0])
-
-    return model_policy(model, params, obj, text_prompt, greedy=not args.sample, goal_hidden=args.goal_hidden)
+        check_frame_renderer(agent.meta, args.backend, where=f"checkpoint {args.checkpoint}")
+    return model_policy(agent, greedy=not args.sample, goal_hidden=args.goal_hidden)
 
 
 def _write_video(path: str, name: str, policy: HostPolicy, n: int, backend: str, render_procs: int = 0) -> None:

@@ -9,16 +9,10 @@ one call evaluates a whole batch of episodes with no Python in the loop.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
-
-from dm_jax import policy as policy_lib
-from dm_jax.image_ops import resize_jnp
-from dm_jax.model import DualMind
-from dm_jax.objectives import Objective
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,33 +39,21 @@ def run_episodes(env, policy: Policy, states, rng):
     return final
 
 
-def model_policy(model: DualMind, params, obj: Objective, env, *, domain: str = "maze", greedy: bool = True,
-                 goal_encoder: Callable | None = None) -> Policy:
-    """The trained model acting through dm_jax.policy.act, goal images as prompts.
-
-    `goal_encoder` (e.g. `PromptEncoder.image_graph_fn()`, CLIP): a pure function uint8
-    goal images -> (features, mask), run in the rollout on the goal image resized to the
-    model's frame size (what the training loader gave the encoder); None: the model's own
-    frozen image encoder encodes the goal image."""
-    act = functools.partial(policy_lib.act, model=model, obj=obj, domain=domain, greedy=greedy)
+def model_policy(agent, env, *, domain: str = "maze", greedy: bool = True) -> Policy:
+    """A `dm_jax.agent.Agent` acting in the rollout, each episode prompted by its goal image
+    (encoded as the agent's checkpoint records: CLIP's image tower or the model's own)."""
+    agent.require_policy()
+    agent.prompt_encoder("image")  # rebuilt and checked now: a missing or changed CLIP file fails before any rollout
 
     def init(states, rng):
-        ctx = policy_lib.init_context(model, states.done.shape[0])
-        prompt = None
-        if obj.uses_prompt:
-            goal = jax.vmap(env.goal_image)(states)
-            if goal_encoder is not None:
-                feats, _ = goal_encoder(resize_jnp(goal, model.cfg.encoder.image_size))
-                prompt = policy_lib.make_prompt(model, params, {"prompt_image_features": feats})
-            else:
-                prompt = policy_lib.make_prompt(model, params, {"prompt_image": goal})
-        return ctx, prompt
+        goals = jax.vmap(env.goal_image)(states)
+        return agent.init_context(states.done.shape[0]), agent.prompt_for_goal_images(goals)
 
     def step(carry, states, rng):
         ctx, prompt = carry
         obs = dict(image=states.obs, state=states.proprio, timestep=states.steps)
-        a, _, ctx = act(params, ctx, obs, prompt, rng)
-        return a, (ctx, prompt)
+        actions, ctx = agent.act(ctx, obs, prompt, rng, domain=domain, greedy=greedy)
+        return actions, (ctx, prompt)
 
     return Policy("model", init, step)
 
@@ -85,13 +67,6 @@ def random_policy(num_actions: int) -> Policy:
         return jax.random.randint(r, s.done.shape, 0, num_actions, jnp.int32), c
 
     return Policy("random", lambda s, r: (), step)
-
-
-def objective_from_meta(meta: dict) -> Objective:
-    d = dict(meta["objective"])
-    d["losses"] = tuple(d["losses"])
-    return Objective(**d)
-
 
 
 def record_episodes(env, policy: Policy, states, rng, max_steps: int | None = None):

@@ -6,34 +6,16 @@ import argparse
 import json
 import sys
 
+from dm_jax.checkpoint import CheckpointError
 from dm_jax.config import PRESETS
-from dm_jax.objectives import VARIANT_PHASES
-from dm_jax.prompts import DEFAULT_TEXT_ENCODER, TEXT_ENCODERS, PromptEncoderError
-from dm_jax.weights import WeightError
 from dm_jax.data import DatasetError
-from train.checkpoint import CheckpointError
+from dm_jax.objectives import VARIANT_PHASES
+from dm_jax.prompts import DEFAULT_TEXT_ENCODER, PromptEncoderError
+from dm_jax.prompts.args import add_prompt_args
+from dm_jax.weights import WeightError
 from train.loop import NonFiniteLoss, TrainConfig, run
 
 PHASE_DEFAULTS = {1: dict(lr=5e-5, batch_size=16), 2: dict(lr=1e-4, batch_size=128)}
-
-
-def add_prompt_args(ap: argparse.ArgumentParser, *, defaults: bool = True) -> None:
-    """--prompt-encoder / --clip-weights / --clip-act / --prompt-pooled / --prompt-cache
-    (shared with the evaluators, where `defaults=False` means "as the checkpoint records")."""
-    ap.add_argument("--prompt-encoder", choices=TEXT_ENCODERS, default=DEFAULT_TEXT_ENCODER if defaults else None,
-                    help="frozen text-prompt encoder: minilm (all-MiniLM-L6-v2, offline; the default), clip (CLIP "
-                         "ViT-B/16 text tower; needs --clip-weights), hashed-words (no semantics; tests)")
-    ap.add_argument("--clip-weights", default=None, metavar="PATH",
-                    help="OpenAI CLIP / open_clip ViT-B/16 checkpoint (.pt/.pth/.safetensors) you have; also encodes "
-                         "goal images (without it the model's own frozen Phase I encoder does, with a warning)")
-    if defaults:
-        ap.add_argument("--clip-act", choices=["quick_gelu", "gelu"], default="quick_gelu",
-                        help="CLIP MLP activation: quick_gelu (OpenAI's weights) or gelu (open_clip's non-quickgelu "
-                             "ViT-B-16 trainings)")
-        ap.add_argument("--prompt-pooled", action="store_true",
-                        help="one pooled prompt token (the original's) instead of the token sequence")
-    ap.add_argument("--prompt-cache", default=None, metavar="DIR",
-                    help="prompt feature cache (default: <first dataset>/prompt_cache)")
 
 
 def build_parser(phase: int) -> argparse.ArgumentParser:

@@ -22,13 +22,13 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from dm_jax import checkpoint as ckpt_lib
 from dm_jax.config import ModelConfig, get_config
 from dm_jax.model import DualMind, XATTN_PREFIX, init_params, param_count
 from dm_jax.objectives import (Objective, ema_update, get_objective, hindsight_curriculum, make_loss,
                                init_target, trainable_labels)
 from dm_jax.prompts import DEFAULT_TEXT_ENCODER, PromptEncoder, TextPromptTable, build_prompt_encoder
 from dm_jax.weights import load_encoder_into
-from train import checkpoint as ckpt_lib
 
 
 class NonFiniteLoss(RuntimeError):

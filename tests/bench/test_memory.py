@@ -4,7 +4,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -12,21 +11,24 @@ from bench.memory import TreeMemory, _status_kb, descendants, process_peak_rss_m
 
 pytestmark = pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs Linux /proc")
 
-# A child that starts a grandchild; the grandchild holds 200 MB (pages touched) for a while.
-_GRANDCHILD = "b = bytearray(200 * 2**20); import time; print('ready', flush=True); time.sleep(1.0)"
+# A child that starts a grandchild; the grandchild holds 200 MB (pages touched) until its stdin closes.
+_GRANDCHILD = "import sys; b = bytearray(200 * 2**20); print('ready', flush=True); sys.stdin.read()"
 _CHILD = (f"import subprocess, sys; p = subprocess.Popen([sys.executable, '-c', {_GRANDCHILD!r}]); "
           "sys.exit(p.wait())")
 
 
 def test_tree_memory_counts_a_grandchilds_memory():
+    """Sampled while the grandchild is known to hold its memory (it said so, and waits to be
+    let go): what the sampler's thread sees on its own schedule only adds to it."""
     alone_mb = _status_kb("self", "VmRSS") / 1024
     with TreeMemory(interval=0.05) as mem:
-        child = subprocess.Popen([sys.executable, "-c", _CHILD])
-        deadline = time.time() + 20
-        while len(descendants(os.getpid())) < 2 and time.time() < deadline:
-            time.sleep(0.02)
-        assert child.pid in descendants(os.getpid())
-        child.wait(timeout=30)
+        child = subprocess.Popen([sys.executable, "-c", _CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                 text=True)
+        assert child.stdout.readline().strip() == "ready"   # (the grandchild's, through the shared pipe)
+        assert child.pid in descendants(os.getpid()) and len(descendants(os.getpid())) >= 2
+        mem.sample()
+        child.stdin.close()                                   # the grandchild's stdin too: it exits
+        child.wait(timeout=60)
     out = mem.summary()
     main = process_peak_rss_mb()
     assert out["tree_max_procs"] >= 3  # this process, the child, the grandchild

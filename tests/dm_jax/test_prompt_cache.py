@@ -216,7 +216,7 @@ def _tcfg(workdir, data, **kw):
 
 
 def test_phase2_with_clip_caches_records_and_checks(tmp_path, dataset, clip_files):
-    from train import checkpoint as ckpt_lib
+    from dm_jax import checkpoint as ckpt_lib
     from train.loop import run
 
     if not _have_bpe():
@@ -241,18 +241,18 @@ def test_phase2_with_clip_caches_records_and_checks(tmp_path, dataset, clip_file
     with pytest.raises(PromptEncoderError, match="image.weights_sha256"):
         encoder_for_checkpoint(meta, clip_weights=clip_files[1], parts=("image",))
     # The maze policy with CLIP goal features, inside the jitted rollout.
-    from dm_jax.model import DualMind
+    from dm_jax.agent import Agent
     from envs.maze import MazeConfig, MazeEnv
     from eval.habitat import evaluate
-    from eval.rollout import model_policy, objective_from_meta
+    from eval.rollout import model_policy
     env = MazeEnv.from_names(("Convoy",), MazeConfig(max_steps=4))
-    pol = model_policy(DualMind(cfg), params, objective_from_meta(meta), env, goal_encoder=enc.image_graph_fn())
+    pol = model_policy(Agent.load(str(tmp_path / "clip")), env)
     recs = evaluate(env, [pol], episodes=2, seeds=1, difficulties=("easy",))
     assert len(recs) == 2
 
 
 def test_phase2_default_text_encoder_and_fallback_warning(tmp_path, dataset):
-    from train import checkpoint as ckpt_lib
+    from dm_jax import checkpoint as ckpt_lib
     from train.loop import run
 
     run(_tcfg(tmp_path / "hw", dataset, prompt_encoder="hashed-words"))

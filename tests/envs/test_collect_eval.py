@@ -5,10 +5,12 @@ import numpy as np
 import pytest
 
 from dm_jax import tokenize
+from dm_jax.agent import Agent
 from dm_jax.config import get_config
 from dm_jax.data import EpisodeDataset
-from dm_jax.model import DualMind, init_params
+from dm_jax.model import init_params
 from dm_jax.objectives import get_objective
+from dm_jax.prompts import build_prompt_encoder
 from envs.maze import MazeConfig, MazeEnv, NUM_ACTIONS, expert_action
 from envs.maze.collect import collect, preset_scenes
 from eval import report
@@ -69,12 +71,15 @@ def test_evaluate_expert_beats_random_on_the_same_episodes():
 
 
 def test_model_policy_runs_in_the_maze():
+    """An Agent in the jitted maze rollout, its goal images encoded by the model's own encoder
+    (no CLIP weights), greedy and sampled."""
     cfg = get_config("tiny", layers=1, encoder={"depth": 1})
-    model, params = DualMind(cfg), init_params(cfg, jax.random.PRNGKey(0))
+    agent = Agent(cfg, init_params(cfg, jax.random.PRNGKey(0)), get_objective("il_only", 2),
+                  encoder=build_prompt_encoder("hashed-words", hashed_dim=cfg.text_prompt_dim))
     env = MazeEnv.from_names(SCENES, MazeConfig(max_steps=8))
-    pol = model_policy(model, params, get_objective("il_only", 2), env)
-    recs = evaluate(env, [pol], episodes=2, seeds=1, difficulties=("easy",))
-    assert len(recs) == 4 and all(0.0 <= r["spl"] <= 1.0 for r in recs)
+    for greedy in (True, False):
+        recs = evaluate(env, [model_policy(agent, env, greedy=greedy)], episodes=2, seeds=1, difficulties=("easy",))
+        assert len(recs) == 4 and all(0.0 <= r["spl"] <= 1.0 for r in recs)
 
 
 def test_report_mean_and_std_over_seeds():

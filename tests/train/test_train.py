@@ -11,9 +11,9 @@ import jax
 import numpy as np
 import pytest
 
+from dm_jax import checkpoint as ckpt_lib
 from dm_jax.config import get_config
 from dm_jax.data import write_synthetic_dataset
-from train import checkpoint as ckpt_lib
 from train.loop import NonFiniteLoss, TrainConfig, run
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -204,9 +204,9 @@ def test_sigkilled_cli_run_resumes_to_the_same_losses(tmp_path, dataset):
     proc = subprocess.Popen(cmd(tmp_path / "killed"), env=env, cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     ckpts = tmp_path / "killed" / "checkpoints"
-    deadline = time.time() + 300
-    while time.time() < deadline and not (ckpts.exists() and any(p.name == "8" for p in ckpts.iterdir())):
-        time.sleep(0.2)
+    # (waits for the step-8 checkpoint for as long as the run lives: no deadline a loaded machine could miss)
+    while proc.poll() is None and not (ckpts.exists() and any(p.name == "8" for p in ckpts.iterdir())):
+        time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert (ckpts / "8").exists() and not (ckpts / "40").exists()

@@ -2,7 +2,6 @@
 
 import json
 import os
-import time
 
 import numpy as np
 import pytest
@@ -166,14 +165,19 @@ def test_a_failing_task_stops_the_others_and_the_collection_resumes(tmp_path, mo
     names = ["reach-v3", "push-v3"]
     out, ref = str(tmp_path / "out"), str(tmp_path / "ref")
     C.collect(names, ref, 4, obs="state", batch=2, progress_bar=False, log=lambda *a: None)
-    run_wave = C.run_wave
+    run_wave, collect_task, stops = C.run_wave, C.collect_task, []
+
+    def seen_stop(*args, **kwargs):  # the collection's stop event, as each task is handed it
+        stops.append(kwargs["stop"])
+        return collect_task(*args, **kwargs)
 
     def failing(env, expert, rvs, renderer=None):
         if env.task.name == "push-v3":
             raise RuntimeError("push broke")
-        time.sleep(1.0)  # reach's first wave is still running when push fails
-        return run_wave(env, expert, rvs, renderer)
+        assert stops[0].wait(timeout=300), "push's failure never stopped the collection"
+        return run_wave(env, expert, rvs, renderer)  # reach's first wave ends after push failed
 
+    monkeypatch.setattr(C, "collect_task", seen_stop)
     monkeypatch.setattr(C, "run_wave", failing)
     with pytest.raises(RuntimeError, match="push broke"):
         C.collect(names, out, 4, obs="state", batch=2, progress_bar=False, log=lambda *a: None, tasks_at_once=2)

@@ -18,7 +18,7 @@ def test_collect_train_evaluate(tmp_path):
     common = ["--data", data, "--preset", "tiny", "--tokenization", "state_only", "--batch", "8"]
     train_main(1, ["--workdir", p1, "--steps", "20", *common])
     train_main(2, ["--workdir", p2, "--steps", "40", "--init-from", p1, *common])
-    from train.checkpoint import load_params
+    from dm_jax.checkpoint import load_params
 
     assert load_params(p2)[2]["frame_renderers"] == ["opengl"]
     hist = [json.loads(line) for line in open(f"{p2}/history.jsonl")]
@@ -29,7 +29,7 @@ def test_collect_train_evaluate(tmp_path):
     rows = json.loads(out.read_text())["rows"]
     model = [r for r in rows if r["policy"] == "model"]
     assert [r["task"] for r in model] == ["reach-v3", "push-v3"]
-    assert all(0 < n <= 500 for r in model for n in r["per_seed"]["length"])
+    assert all(n == 500 for r in model for n in r["per_seed"]["length"])   # the full horizon
     assert all(r["expert_return"] > 0 for r in model)
     # a state-only model cannot be asked to look at images
     assert E.main(["--checkpoint", p2, "--tasks", "reach", "--seeds", "1", "--obs", "image"]) == 2

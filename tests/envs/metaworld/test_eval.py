@@ -1,4 +1,5 @@
-"""eval.metaworld: the expert score, reference policies, the CLI and its errors."""
+"""eval.metaworld: the expert score over full-horizon returns, reference policies, the plain loop and the
+lanes (eval.lanes), the CLI and its errors."""
 
 import json
 import math
@@ -20,14 +21,24 @@ def test_expert_return_is_the_best_window_mean():
     assert E.expert_score(50.0, 100.0) == 0.5 and math.isnan(E.expert_score(1.0, 0.0))
 
 
+def _zero_policy():
+    return E.HostPolicy("zero", lambda task_of_env: None,
+                        lambda carry, obs, frames, rng: (np.zeros((obs["obs"].shape[0], 4), np.float32), carry))
+
+
 def test_reference_policies_batched_over_seeds():
-    rows = E.evaluate(["reach-v3"], [E.expert_policy(), E.random_policy()], range(3), log=lambda *a: None)
+    """Every episode runs the full 500 steps, the expert's too (the reference of the score
+    here is a fresh expert run on the same seeds), so a policy that never succeeds collects
+    rewards over as many steps as the expert: it cannot outscore it."""
+    rows = E.evaluate(["reach-v3"], [E.expert_policy(), E.random_policy(), _zero_policy()], range(3),
+                      log=lambda *a: None)
     by = {r["policy"]: r for r in rows}
     assert by["expert"]["sr"] == 1.0 and by["expert"]["expert_score"] == pytest.approx(1.0)
-    assert by["random"]["sr"] == 0.0
-    lengths = by["expert"]["per_seed"]["length"]
-    assert all(0 < n < 500 for n in lengths)          # stopped at the first success
-    assert by["random"]["per_seed"]["length"] == [500] * 3
+    for failing in ("random", "zero"):
+        assert by[failing]["sr"] == 0.0 and by[failing]["per_seed"]["first_success"] == [-1] * 3
+        assert by[failing]["expert_score"] < 1.0 and by[failing]["expert_score"] < by["expert"]["expert_score"]
+    assert all(r["per_seed"]["length"] == [500] * 3 for r in rows)   # past the first success too
+    assert all(0 < n < 500 for n in by["expert"]["per_seed"]["first_success"])
     # seeds are upstream's variations: the same seed gives the same episode
     again = E.evaluate(["reach-v3"], [E.expert_policy()], [2], log=lambda *a: None)
     assert again[0]["per_seed"]["ret"][0] == pytest.approx(by["expert"]["per_seed"]["ret"][2], rel=1e-6)
@@ -57,46 +68,69 @@ def test_video_of_expert_episodes(tmp_path):
     assert im.size == (2 * 224, 224) and im.n_frames > 5   # two episodes side by side
 
 
-def test_expert_score_from_collected_data(tmp_path):
+def _progress_file(root, **tasks):
     from envs.metaworld import collect
 
-    data = str(tmp_path / "d")
-    collect.collect(["reach-v3"], data, 3, obs="state", progress_bar=False, log=lambda *a: None)
+    root.mkdir()
+    (root / collect.PROGRESS_FILE).write_text(json.dumps(tasks))
+    return str(root)
+
+
+def test_expert_score_from_collected_data(tmp_path):
+    """--expert-data: the collection's full-horizon expert returns define the score; a
+    dataset whose progress file predates them (returns of episodes stopped at their first
+    success only) is refused, naming the dataset and the fix."""
+    stats = dict(next=3, successes=3, failures=0, returns=[300.0, 280.0, 310.0], steps=240, seconds=1.0)
+    data = _progress_file(tmp_path / "d", **{"reach-v3": dict(stats, full_returns=[4500.0, 4300.0, 4700.0])})
     returns = E.expert_returns_from_data(data)["reach-v3"]
-    assert len(returns) == 3
-    rows = E.evaluate(["reach-v3"], [E.random_policy()], range(2), window=2,
-                      expert_data=E.expert_returns_from_data(data), log=lambda *a: None)
-    assert rows[0]["expert_return"] == pytest.approx(E.expert_return(returns, 2))
-    assert rows[0]["expert_score"] == pytest.approx(rows[0]["ret"] / rows[0]["expert_return"])
+    assert returns == [4500.0, 4300.0, 4700.0]
+    rows = E.evaluate(["reach-v3"], [_zero_policy()], range(2), window=2, expert_data=E.expert_returns_from_data(data),
+                      log=lambda *a: None)
+    assert rows[0]["expert_return"] == pytest.approx(4500.0)      # (4300 + 4700) / 2
+    assert rows[0]["expert_score"] == pytest.approx(rows[0]["ret"] / 4500.0)
+    old = _progress_file(tmp_path / "old", **{"reach-v3": stats})
+    with pytest.raises(ValueError, match=rf"{old}: .* no full-horizon expert returns \(full_returns\) for reach-v3.*"
+                                         "recollect"):
+        E.expert_returns_from_data(old)
+    assert E.main(["--reference", "expert", "--tasks", "reach", "--expert-data", old]) == 2
 
 
-def test_goal_hidden_zeroes_the_goal_for_the_model_only(monkeypatch, tmp_path):
+class _StateRecordingAgent:
+    """What model_policy asks of a dm_jax.agent.Agent: a state-only policy without prompts
+    that records the states it is given and acts with zeros."""
+
+    uses_images = False
+
+    def __init__(self):
+        self.seen = []
+
+    def require_policy(self):
+        pass
+
+    def prompt_encoder(self, kind):
+        return None
+
+    def init_context(self, n):
+        return None
+
+    def prompt_for_texts(self, texts):
+        return None
+
+    def act(self, context, inputs, prompt, rng, *, domain, greedy):
+        self.seen.append(np.asarray(inputs["state"]))
+        return np.zeros((inputs["state"].shape[0], 4), np.float32), context
+
+
+def test_goal_hidden_zeroes_the_goal_for_the_model_only(tmp_path):
     """--goal-hidden: the model's state input has zeros where the goal is; the env (and so
     the reference experts) still observe it. Collection stores hidden goals likewise."""
-    import types
-
-    import numpy as np
-
-    from dm_jax import policy as policy_lib
-    from envs.metaworld import collect
     from dm_jax.data import EpisodeDataset
+    from envs.metaworld import collect
 
-    seen = []
-
-    def fake_make_act(model, obj, domain, greedy):
-        def act(params, ctx, inputs, prompt, rng):
-            seen.append(np.asarray(inputs["state"]))
-            return np.zeros((inputs["state"].shape[0], 4), np.float32), None, ctx
-        return act
-
-    monkeypatch.setattr(policy_lib, "make_act", fake_make_act)
-    monkeypatch.setattr(policy_lib, "init_context", lambda model, n: None)
-    model = types.SimpleNamespace(cfg=types.SimpleNamespace(uses_images=False))
-    obj = types.SimpleNamespace(uses_prompt=False)
     for hidden in (False, True):
-        seen.clear()
-        E.run_tasks(["reach-v3"], E.model_policy(model, None, obj, None, goal_hidden=hidden), [0])
-        goal = np.stack(seen)[:, :, 36:39]
+        agent = _StateRecordingAgent()
+        E.run_tasks(["reach-v3"], E.model_policy(agent, goal_hidden=hidden), [0], max_steps=5)
+        goal = np.stack(agent.seen)[:, :, 36:39]
         assert (np.abs(goal).max() == 0) == hidden
     data = str(tmp_path / "d")
     collect.collect(["reach-v3"], data, 1, obs="state", goal_hidden=True, progress_bar=False, log=lambda *a: None)
@@ -120,31 +154,29 @@ def test_tasks_stepped_on_threads_give_the_same_episodes():
     for name in names:
         for k in ("success", "ret", "length"):
             np.testing.assert_array_equal(one[name][k], three[name][k])
-    assert one["reach-v3"]["success"].all()   # an episode that ends early is among them
+    assert one["reach-v3"]["success"].all()   # episodes that succeed are among them
 
 
-def test_run_tasks_wall_time_breakdown():
-    """timings says where the wall time went: the parts add up to the call, the loop counts
-    its steps, and a policy that sleeps shows up under policy (the benchmark's breakdown)."""
-    import time
+def test_run_tasks_wall_time_breakdown(monkeypatch):
+    """timings says where the wall time went: on a clock that only the policy advances (1 s a
+    call), the policy's calls after the first step land under policy, the first step's under
+    first_step, and nothing elsewhere; the loop counts its steps. Plain loop and lanes alike."""
+    import functools
 
-    slow = E.random_policy()
-    act = slow.act
+    now = [0.0]
+    monkeypatch.setattr(E, "Stopwatch", functools.partial(E.Stopwatch, clock=lambda: now[0]))
+    base = E.random_policy()
 
-    def sleepy(carry, obs, frames, rng):
-        time.sleep(0.02)
-        return act(carry, obs, frames, rng)
+    def ticking(carry, obs, frames, rng):
+        now[0] += 1.0
+        return base.act(carry, obs, frames, rng)
 
-    timings = {}
-    t0 = time.perf_counter()
-    E.run_tasks(["reach-v3"], E.HostPolicy("sleepy", slow.init, sleepy), range(2), max_steps=6, timings=timings)
-    wall = time.perf_counter() - t0
-    assert timings["steps"] == 6
-    parts = {k: v for k, v in timings.items() if k != "steps"}
-    assert set(parts) == {"build", "reset", "policy_init", "first_step", "obs", "render", "policy", "env_step"}
-    assert all(v >= 0 for v in parts.values()) and sum(parts.values()) <= wall
-    assert sum(parts.values()) > 0.8 * wall
-    assert timings["policy"] >= 5 * 0.02 and timings["render"] < 0.02   # 5 later steps; no frames asked for
+    policy = E.HostPolicy("ticking", base.init, ticking)
+    zero = dict.fromkeys(("build", "reset", "policy_init", "obs", "render", "env_step"), 0.0)
+    for lanes in (1, 2):
+        timings = {}
+        E.run_tasks(["reach-v3"], policy, range(2), max_steps=6, lanes=lanes, timings=timings)
+        assert timings == dict(zero, first_step=1.0 * lanes, policy=5.0 * lanes, steps=6)
 
 
 def test_an_image_model_keeps_its_training_renderer():
@@ -157,56 +189,59 @@ def test_an_image_model_keeps_its_training_renderer():
     E.check_frame_renderer({}, "warp")                       # nothing recorded: not checked
 
 
-def test_run_tasks_returns_sum_each_episodes_rewards_until_it_ends():
-    """The loop's returns against a hand loop over the same env: each seed's rewards summed
-    up to and including its last step (the expert's reach episodes end at different steps,
-    so a reward counted after the end, or one missed, changes the sum)."""
-    from envs.metaworld.variations import eval_variations
-
-    seeds = range(3)
-    out = E.run_tasks(["reach-v3"], E.expert_policy(), seeds, max_steps=80)["reach-v3"]
-    env = E.make_env("reach-v3", 3, "native", 80)
-    policy = E.expert_policy()
-    carry = policy.init(["reach-v3"] * 3)
-    s = env.reset(eval_variations("reach-v3", list(seeds)))
-    total, steps = np.zeros(3), np.zeros(3, int)
-    while not np.all(s.done):
-        obs = {k: np.asarray(getattr(s, k)) for k in ("obs", "proprio", "steps")}
-        a, carry = policy.act(carry, obs, None, None)
-        live = ~np.asarray(s.done)
-        s = env.step(s, a)
-        total += np.where(live, np.asarray(s.reward), 0.0)
-        steps += live
-    assert len(set(steps.tolist())) > 1           # the seeds' episodes end at different steps
-    np.testing.assert_array_equal(out["length"], steps)
-    np.testing.assert_allclose(out["ret"], total, rtol=1e-6)
-
-
-def _frame_steered_expert(log=None, sleep=0.0):
-    """The expert, its first action steered by a hash of each env's frame: an env given
-    another state's frame (a lane's frames drawn before its step) moves differently."""
-    import time
-
+def _there_and_away():
+    """The expert until step 70, then the hand driven away from the goal: reach's success
+    comes and goes."""
     base = E.expert_policy()
 
     def act(carry, obs, frames, rng):
-        t0 = time.perf_counter()
-        time.sleep(sleep)
+        a, carry = base.act(carry, obs, frames, rng)
+        away = np.clip(100 * (obs["obs"][:, :3] - obs["obs"][:, 36:39]), -1, 1)
+        late = obs["steps"][:, None] >= 70
+        return np.where(late, np.concatenate([away, np.zeros((len(a), 1))], 1), a).astype(np.float32), carry
+
+    return E.HostPolicy("there-and-away", base.init, act)
+
+
+def test_returns_cover_the_full_horizon_and_success_counts_at_any_step():
+    """The loop's returns against a hand loop over the same env: every seed's episode runs
+    all its steps past its first success, and its return sums every step's reward. A success
+    that is lost again (the hand leaves the goal) still counts."""
+    from envs.metaworld.variations import eval_variations
+
+    seeds, horizon = range(2), 120
+    out = E.run_tasks(["reach-v3"], _there_and_away(), seeds, max_steps=horizon)["reach-v3"]
+    env = E.make_env("reach-v3", 2, "native", horizon, stop_on_success=False)
+    policy = _there_and_away()
+    carry = policy.init(["reach-v3"] * 2)
+    s = env.reset(eval_variations("reach-v3", list(seeds)))
+    total, first = np.zeros(2), np.full(2, -1)
+    for t in range(horizon):
+        obs = {k: np.asarray(getattr(s, k)) for k in ("obs", "proprio", "steps")}
+        a, carry = policy.act(carry, obs, None, None)
+        s = env.step(s, a)
+        total += np.asarray(s.reward)
+        first = np.where((first < 0) & np.asarray(s.success), t + 1, first)
+    assert np.all(s.done) and not np.asarray(s.success).any()   # the horizon ended it, away from the goal
+    assert np.all((0 < first) & (first < 70))
+    np.testing.assert_array_equal(out["length"], [horizon] * 2)
+    np.testing.assert_array_equal(out["first_success"], first)
+    np.testing.assert_array_equal(out["success"], [1.0, 1.0])
+    np.testing.assert_allclose(out["ret"], total, rtol=1e-6)
+
+
+def _frame_steered_expert():
+    """The expert, its first action steered by a hash of each env's frame: an env given
+    another state's frame (a lane's frames drawn before its step) moves differently."""
+    base = E.expert_policy()
+
+    def act(carry, obs, frames, rng):
         a, carry = base.act(carry, obs, None, rng)
         a = np.array(a, copy=True)
         a[:, 0] = np.clip(a[:, 0] + 0.3 * np.sin(1e3 * frames.reshape(len(a), -1).mean(1)), -1, 1)
-        if log is not None:
-            log.append(("act", t0, time.perf_counter()))
         return a, carry
 
     return E.HostPolicy("steered", base.init, act, needs_frames=True)
-
-
-def _overlaps(log, kind: str) -> int:
-    """How many (act, `kind`) pairs of the log's (kind, start, end) calls overlap in time."""
-    acts = [(a, b) for k, a, b in log if k == "act"]
-    others = [(a, b) for k, a, b in log if k == kind]
-    return sum(a0 < b1 and b0 < a1 for a0, a1 in acts for b0, b1 in others)
 
 
 def test_lanes_give_the_same_episodes_as_one_lane():
@@ -216,90 +251,62 @@ def test_lanes_give_the_same_episodes_as_one_lane():
     names = ["reach-v3", "push-v3"]
     one = E.run_tasks(names, _frame_steered_expert(), range(3), max_steps=12)
     two = E.run_tasks(names, _frame_steered_expert(), range(3), max_steps=12, lanes=2)
-    # and with each lane's physics stepped behind the next lane's policy
-    behind = E.run_tasks(names, _frame_steered_expert(), range(3), max_steps=12, lanes=2, step_behind=True)
     for name in names:
-        for other in (two, behind):
-            np.testing.assert_array_equal(one[name]["length"], other[name]["length"])
-            np.testing.assert_array_equal(one[name]["success"], other[name]["success"])
-            np.testing.assert_allclose(one[name]["ret"], other[name]["ret"], rtol=1e-6)
+        for key in ("length", "success", "first_success"):
+            np.testing.assert_array_equal(one[name][key], two[name][key])
+        np.testing.assert_allclose(one[name]["ret"], two[name]["ret"], rtol=1e-6)
     plain = E.run_tasks(names, E.expert_policy(), range(3), max_steps=12)
     assert not np.allclose(plain["push-v3"]["ret"], one["push-v3"]["ret"], rtol=1e-6)  # the frames steer
 
 
 def test_lanes_draw_the_next_lanes_frames_while_one_acts(monkeypatch):
-    """With two lanes a lane's frames are drawn while the other lane's policy runs (the
-    overlap the lanes are for); with one lane drawing and acting take turns."""
-    import time
+    """With two lanes the next lane's frames are drawn on a helper thread while a lane's
+    policy runs: every act but the last waits for such a draw to begin, which only a draw
+    that does not wait for the act can give (one drawn on the loop's thread, before or
+    after the act, never releases it). With one lane every draw is the loop's, between acts."""
+    import threading
 
     from envs.metaworld.render import RenderFarm
 
-    log = []
+    log, helper_draws = [], threading.Semaphore(0)
     draw = RenderFarm.render
 
     def logged(self, envs):
-        t0 = time.perf_counter()
-        out = draw(self, envs)
-        log.append(("render", t0, time.perf_counter()))
-        return out
+        on_helper = threading.current_thread() is not threading.main_thread()
+        log.append("helper draw" if on_helper else "draw")
+        if on_helper:
+            helper_draws.release()
+        return draw(self, envs)
 
     monkeypatch.setattr(RenderFarm, "render", logged)
+    horizon, base = 3, E.expert_policy()
 
-    def overlaps():
-        return _overlaps(log, "render")
+    def waiting_policy(lanes: int):
+        inits = []
 
-    E.run_tasks(["reach-v3"], _frame_steered_expert(log, sleep=0.05), range(2), max_steps=4)
-    assert overlaps() == 0 and len(log) == 8
+        def init(task_of_env):
+            inits.append(len(inits))
+            return inits[-1], base.init(task_of_env)
+
+        def act(carry, obs, frames, rng):
+            lane, inner = carry
+            log.append(f"act {lane}")
+            last = lane == lanes - 1 and obs["steps"][0] == horizon - 1
+            if lanes > 1 and not last:
+                assert helper_draws.acquire(timeout=300), "no frames were drawn beside this act"
+            a, inner = base.act(inner, obs, frames, rng)
+            return a, (lane, inner)
+
+        return E.HostPolicy("waiting", init, act, needs_frames=True)
+
+    E.run_tasks(["reach-v3"], waiting_policy(1), range(2), max_steps=horizon)
+    assert log == ["draw", "act 0"] * horizon
     log.clear()
-    E.run_tasks(["reach-v3"], _frame_steered_expert(log, sleep=0.05), range(2), max_steps=4, lanes=2)
-    assert len(log) == 16 and overlaps() >= 6   # every act but the last's
-
-
-def test_lanes_step_one_lanes_physics_while_the_next_lane_acts(monkeypatch):
-    """step_behind: a lane's physics runs behind, on a helper thread while the next lane's
-    policy runs; without it (one lane or two) stepping and acting take turns. The episodes
-    stay a single lane's, so the frames drawn ahead waited for their lane's step."""
-    import threading
-    import time
-
-    from envs.metaworld.native import NativeEnv
-
-    log, threads = [], set()
-    step = NativeEnv.step
-
-    def logged(self, state, action):
-        t0 = time.perf_counter()
-        time.sleep(0.02)  # long enough to be caught overlapping an act, if it does
-        out = step(self, state, action)
-        log.append(("step", t0, time.perf_counter()))
-        threads.add(threading.current_thread().name)
-        return out
-
-    monkeypatch.setattr(NativeEnv, "step", logged)
-
-    def overlaps():
-        return _overlaps(log, "step")
-
-    names = ["reach-v3", "push-v3"]
-    # (acts of 0.2 s: longer than the next lane's frames take on a CPU's software GL, so the
-    # next act starts while the step behind still runs)
-    one = E.run_tasks(names, _frame_steered_expert(log, sleep=0.2), range(2), max_steps=3)
-    assert overlaps() == 0 and len(log) == 3 + 3 * 2  # 3 acts, 3 steps of each task
-    log.clear()
-    E.run_tasks(names, _frame_steered_expert(log, sleep=0.2), range(2), max_steps=3, lanes=2)
-    assert overlaps() == 0 and len(log) == 6 + 6 * 2
-    log.clear()
-    threads.clear()
-    two = E.run_tasks(names, _frame_steered_expert(log, sleep=0.2), range(2), max_steps=3, lanes=2,
-                      step_behind=True)
-    assert len(log) == 6 + 6 * 2
-    # each lane's steps (both tasks) overlap the next act, but for the last lane's last ones
-    # and, in round 0, the second lane's (queued behind the first lane's first-call compile)
-    assert overlaps() >= 2 * 4
-    assert threading.main_thread().name not in threads
-    for name in names:
-        np.testing.assert_array_equal(one[name]["length"], two[name]["length"])
-        np.testing.assert_allclose(one[name]["ret"], two[name]["ret"], rtol=1e-6)
+    E.run_tasks(["reach-v3"], waiting_policy(2), range(2), max_steps=horizon, lanes=2)
+    acts = [e for e in log if e.startswith("act")]
+    assert acts == ["act 0", "act 1"] * horizon
+    # lane 0's first frames are the loop's; then each act but the last had the next lane's drawn beside it
+    assert log.count("draw") == 1 and log.count("helper draw") == 2 * horizon - 1
 
 
 def test_lanes_reject_bad_settings():
@@ -309,9 +316,6 @@ def test_lanes_reject_bad_settings():
         E.run_tasks(["reach-v3"], E.random_policy(), range(2), max_steps=2, lanes=2, backend="mjx")
     with pytest.raises(ValueError, match="video"):
         E.run_tasks(["reach-v3"], E.random_policy(), range(2), max_steps=2, lanes=2, video=True)
-    with pytest.raises(ValueError, match="step_behind .* needs lanes >= 2, got 1"):
-        E.run_tasks(["reach-v3"], E.random_policy(), range(2), max_steps=2, step_behind=True)
-    assert E.main(["--reference", "expert", "--tasks", "reach", "--step-behind"]) == 2
     assert E.main(["--reference", "expert", "--tasks", "reach", "--lanes", "0"]) == 2
     assert E.main(["--reference", "expert", "--tasks", "reach", "--lanes", "2", "--backend", "mjx"]) == 2
     # more lanes than seeds: one lane a seed

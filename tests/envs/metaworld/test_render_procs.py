@@ -5,7 +5,6 @@ is no display, as the other rendering tests."""
 
 import os
 import signal
-import time
 from multiprocessing import shared_memory
 
 import numpy as np
@@ -73,10 +72,9 @@ def test_farm_frames_equal_the_in_process_renderer(procs):
 @pytest.mark.parametrize("gl,stage", [("no-such-gl", "import mujoco"), ("disable", "renderer")])
 def test_a_worker_without_gl_is_one_clear_error(gl, stage):
     env = NativeEnv("reach-v3", 1, threads=1)
-    t0 = time.monotonic()
+    # (the worker's own report, not the farm's "gave no answer within 60 s": its failure was seen)
     with pytest.raises(RuntimeError, match=f"{stage} failed: no MuJoCo renderer with MUJOCO_GL={gl}"):
         ProcessRenderFarm(env, 1, mujoco_gl=gl, timeout=60)
-    assert time.monotonic() - t0 < 30
 
 
 def test_close_frees_everything_and_a_dead_worker_is_a_clear_error():
@@ -96,10 +94,9 @@ def test_close_frees_everything_and_a_dead_worker_is_a_clear_error():
     farm = ProcessRenderFarm(env, 2, timeout=60)
     names = [b.name for b in farm._blocks]
     os.kill(farm.pids[1], signal.SIGKILL)
-    t0 = time.monotonic()
+    # (the death itself, not the farm's "gave no answer within 60 s": it was seen while waiting)
     with pytest.raises(RuntimeError, match="render worker 1 .*killed by SIGKILL.*MUJOCO_GL="):
         farm.render(env)
-    assert time.monotonic() - t0 < 30
     with pytest.raises(RuntimeError, match="closed"):  # a failure closes the farm
         farm.render(env)
     for name in names:

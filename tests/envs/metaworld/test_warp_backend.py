@@ -234,7 +234,8 @@ def test_eval_on_warp_matches_native_and_renders(tmp_path):
                           log=lambda *a: None) for b in ("native", "warp")}
     for nat, wrp in zip(rows["native"], rows["warp"]):
         assert nat["task"] == wrp["task"] and nat["sr"] == wrp["sr"] == 1.0
-        assert max(abs(a - b) for a, b in zip(nat["per_seed"]["length"], wrp["per_seed"]["length"])) <= 2
+        assert max(abs(a - b) for a, b in zip(nat["per_seed"]["first_success"],
+                                              wrp["per_seed"]["first_success"])) <= 2
 
     seen = []
     expert = E.expert_policy()

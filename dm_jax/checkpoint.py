@@ -1,10 +1,11 @@
 """Orbax checkpoints: parameters, optimiser/EMA state and a JSON record of the run.
 
 Layout: `<workdir>/checkpoints/<step>/{params, train, meta}`. `params` alone is enough to act
-(evaluators and Phase II initialisation read only it); `train` holds what `--resume` needs
-(optimiser state, EMA target encoder, PRNG key); `meta` is JSON: the model config, the
-objective, the loader's iterator state at that step, the prompt texts and the prompt
-encoder's record (names, weight/vocabulary SHA-256; checked on resume and by evaluators). Orbax writes each
+(`dm_jax.agent.Agent.load` and Phase II initialisation read only it and `meta`); `train`
+holds what `--resume` needs (optimiser state, EMA target encoder, PRNG key) and is absent
+from a checkpoint written by `Agent.save`; `meta` is JSON: the model config, the objective,
+the loader's iterator state at that step, the prompt texts and the prompt encoder's record
+(names, weight/vocabulary SHA-256; checked on resume and by evaluators). Orbax writes each
 step into a temporary directory and renames it when complete, so a killed run never
 leaves a half checkpoint that reads as whole.
 """
@@ -19,6 +20,9 @@ import orbax.checkpoint as ocp
 
 from dm_jax.config import ModelConfig, diff_configs
 from dm_jax.model import init_params
+from dm_jax.objectives import Objective
+
+ITEMS = ("params", "train", "meta")
 
 
 class CheckpointError(ValueError):
@@ -28,18 +32,18 @@ class CheckpointError(ValueError):
 def manager(workdir: str, max_to_keep: int = 3) -> ocp.CheckpointManager:
     return ocp.CheckpointManager(
         os.path.abspath(os.path.join(workdir, "checkpoints")),
-        item_names=("params", "train", "meta"),
+        item_names=ITEMS,
         options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
                                              enable_async_checkpointing=False),
     )
 
 
-def save(mgr: ocp.CheckpointManager, step: int, params, train_state: dict, meta: dict) -> None:
-    mgr.save(step, args=ocp.args.Composite(
-        params=ocp.args.StandardSave(params),
-        train=ocp.args.StandardSave(train_state),
-        meta=ocp.args.JsonSave(meta),
-    ), force=True)
+def save(mgr: ocp.CheckpointManager, step: int, params, train_state: dict | None, meta: dict) -> None:
+    """One step's items; `train_state` None writes an acting-only checkpoint (params + meta)."""
+    items = dict(params=ocp.args.StandardSave(params), meta=ocp.args.JsonSave(meta))
+    if train_state is not None:
+        items["train"] = ocp.args.StandardSave(train_state)
+    mgr.save(step, args=ocp.args.Composite(**items), force=True)
     mgr.wait_until_finished()
 
 
@@ -60,7 +64,7 @@ def _resolve(path: str) -> tuple[str, int]:
 
 def read_meta(path: str) -> tuple[dict, str, int]:
     ckpt_dir, step = _resolve(path)
-    mgr = ocp.CheckpointManager(ckpt_dir, item_names=("params", "train", "meta"))
+    mgr = ocp.CheckpointManager(ckpt_dir, item_names=ITEMS)
     try:
         meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
     except Exception as e:  # orbax raises many kinds here; the user needs the path
@@ -94,7 +98,7 @@ def load_params(path: str, expected: ModelConfig | None = None) -> tuple[ModelCo
     if expected is not None:
         check_config(expected, meta, path=f"{ckpt_dir}/{step}")
     abstract = jax.eval_shape(lambda: init_params(cfg, jax.random.PRNGKey(0)))
-    mgr = ocp.CheckpointManager(ckpt_dir, item_names=("params", "train", "meta"))
+    mgr = ocp.CheckpointManager(ckpt_dir, item_names=ITEMS)
     try:
         params = mgr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))["params"]
     except Exception as e:
@@ -102,3 +106,14 @@ def load_params(path: str, expected: ModelConfig | None = None) -> tuple[ModelCo
         raise CheckpointError(f"cannot restore parameters from {ckpt_dir}/{step} (written by an incompatible "
                               f"version or config?): {msg[:400]}{' …' if len(msg) > 400 else ''}") from e
     return cfg, params, meta
+
+
+def objective_from_meta(meta: dict, *, path: str = "") -> Objective:
+    """The Objective a checkpoint's metadata records (JSON turned the losses into a list)."""
+    try:
+        d = dict(meta["objective"])
+        d["losses"] = tuple(d["losses"])
+        return Objective(**d)
+    except (KeyError, TypeError) as e:
+        raise CheckpointError(f"checkpoint {path or '(metadata)'} records no readable objective: {e}") from None
+
