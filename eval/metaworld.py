@@ -1,6 +1,7 @@
 """Meta-World evaluation (docs/design.md, Evaluation: Meta-World; paper Tables 7/8): per task
 and seed one episode over the full 500-step horizon, all seeds of a task batched; greedy decoding.
 
+    python -m eval.metaworld --seeds 10                  # the shipped ML45 state model on ML45
     python -m eval.metaworld --checkpoint runs/p2/ckpt --tasks ML45 --seeds 10
     python -m eval.metaworld --reference expert random --tasks MT10 --seeds 10 --obs state
     python -m eval.metaworld --checkpoint runs/p2/ckpt --tasks ML45 --seeds 10 --render-procs 8 --lanes 2
@@ -46,6 +47,12 @@ import numpy as np
 from dm_jax.prompts.args import add_prompt_args
 
 DEFAULT_WINDOW = 100
+# The trained model shipped with the repository (experiments/metaworld_state.py, `--ship`):
+# DualMind on ML45 with state observations, evaluated when no --checkpoint is given, with the
+# full-horizon expert returns of its training data beside it as the expert score's reference.
+SHIPPED_CHECKPOINT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "checkpoints",
+                                  "metaworld_ml45_state")
+SHIPPED_EXPERT_RETURNS = "expert_returns.json"
 
 
 def expert_return(returns, window: int = DEFAULT_WINDOW) -> float:
@@ -440,9 +447,19 @@ def run_task(name: str, policy: HostPolicy, seeds, **kw) -> dict:
 
 def expert_returns_from_data(path: str) -> dict[str, list[float]]:
     """Per task, the full-horizon returns of the collection's expert episodes in collection
-    order (`full_returns` of the envs.metaworld.collect progress file)."""
+    order (`full_returns` of the envs.metaworld.collect progress file), from a dataset folder
+    or from a JSON file {task: [returns]} (a shipped checkpoint's `expert_returns.json`)."""
     from envs.metaworld.collect import PROGRESS_FILE, load_progress
 
+    if os.path.isfile(path):
+        try:
+            with open(path) as f:
+                table = json.load(f)
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"{path}: unreadable expert returns ({e})") from e
+        if not isinstance(table, dict) or not all(isinstance(v, list) for v in table.values()):
+            raise ValueError(f"{path}: expected a JSON object of task -> list of full-horizon returns")
+        return table
     if not os.path.exists(os.path.join(path, PROGRESS_FILE)):
         raise ValueError(f"{path}: no {PROGRESS_FILE} (made by python -m envs.metaworld.collect)")
     progress = load_progress(path)
@@ -522,8 +539,12 @@ def markdown(rows: list[dict], title: str = "") -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m eval.metaworld", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--checkpoint", default=None, help="a Phase II (or single-phase) checkpoint directory")
+    ap = argparse.ArgumentParser(prog="python -m eval.metaworld", description=__doc__.split("\n\n")[0],
+                                 epilog="example: python -m eval.metaworld --seeds 10 --tasks reach-v3 push-v3 "
+                                        "--json eval.json")
+    ap.add_argument("--checkpoint", default=None,
+                    help="a Phase II (or single-phase) checkpoint directory (default: the shipped ML45 state model, "
+                         "checkpoints/metaworld_ml45_state; 'none': reference policies only)")
     ap.add_argument("--tasks", nargs="+", default=["ML45"], help="task or set names: ML45, ML45-test, ML10, MT10, MT50")
     ap.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 per task (at most 50)")
     ap.add_argument("--backend", choices=BACKENDS, default="native",
@@ -535,7 +556,8 @@ def main(argv=None) -> int:
                     help="reference policies to evaluate beside the model")
     ap.add_argument("--window", type=int, default=DEFAULT_WINDOW, help="expert-return window W (docs/design.md)")
     ap.add_argument("--expert-data", default=None, metavar="DIR",
-                    help="a collected dataset whose expert returns define the expert score")
+                    help="a collected dataset (or an expert_returns.json) whose full-horizon expert returns define "
+                         "the expert score (default with the shipped model: its expert_returns.json)")
     ap.add_argument("--sample", action="store_true", help="sample actions instead of greedy decoding")
     ap.add_argument("--goal-hidden", action="store_true",
                     help="the model sees the goal coordinates as zeros (partially observable)")
@@ -569,11 +591,18 @@ def main(argv=None) -> int:
         if not 1 <= args.seeds <= 50:
             raise ValueError(f"--seeds must be in 1..50 (upstream pre-draws 50 variations), got {args.seeds}")
         policies = []
-        if args.checkpoint:
+        if args.checkpoint is None:
+            args.checkpoint = SHIPPED_CHECKPOINT
+            if not os.path.isdir(SHIPPED_CHECKPOINT):
+                raise ValueError(f"the shipped checkpoint {SHIPPED_CHECKPOINT} is missing: give --checkpoint PATH")
+            shipped = os.path.join(SHIPPED_CHECKPOINT, SHIPPED_EXPERT_RETURNS)
+            if args.expert_data is None and os.path.exists(shipped):
+                args.expert_data = shipped
+        if args.checkpoint.lower() != "none":
             policies.append(_model_policy_from_args(args))
         policies += [expert_policy() if r == "expert" else random_policy() for r in args.reference]
         if not policies:
-            raise ValueError("nothing to evaluate: give --checkpoint and/or --reference")
+            raise ValueError("nothing to evaluate: --checkpoint none needs --reference")
         expert_data = expert_returns_from_data(args.expert_data) if args.expert_data else None
         if args.backend == "mjx" and (args.video or any(p.needs_frames for p in policies)):
             raise ValueError(FRAMES_NEED)

@@ -4,6 +4,7 @@
     python -m experiments.metaworld_state --stage all --workdir runs/mw --only ml45 dualmind_p1 dualmind dualmind_eval
     python -m experiments.metaworld_state --stage report --workdir runs/mw --results results/metaworld_state
     python -m experiments.metaworld_state --stage all --workdir /tmp/mw --scale tiny   # the CI-sized run
+    python -m experiments.metaworld_state --workdir runs/mw --ship dualmind   # -> checkpoints/metaworld_ml45_state
 
 Data: the 45 ML45 train tasks, 1,000 scripted-expert episodes each (about 3.4M steps), state
 observations (the 39-d vector; no frames), the first 100 episodes of each task also run to
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from dm_jax.checkpoint import CheckpointError
 from experiments.runner import STAGES, Dataset, Evaluation, Experiment, Runner, StageError, Training
 
 # The budget of every method: Phase I and Phase II steps of DualMind; a single-phase
@@ -60,6 +62,30 @@ def experiment(scale: str = "cpu") -> Experiment:
                      f"{s['eval_seeds']} seeds per task, full-horizon returns."))
 
 
+def ship(runner: Runner, training: str, out: str) -> str:
+    """A finished training run as the shipped checkpoint `out` (what `python -m eval.metaworld`
+    evaluates by default): its parameters and record (dm_jax.agent.Agent.save), and beside them
+    the full-horizon expert returns of its training data, the expert score's reference."""
+    import json
+    import os
+
+    from dm_jax.agent import Agent
+    from eval.metaworld import SHIPPED_EXPERT_RETURNS, expert_returns_from_data
+
+    t = runner.exp.training(training)
+    if not runner.done(f"phase{t.phase}", t):
+        raise StageError(f"training {training!r} has not finished in {runner.workdir}")
+    if os.path.exists(out):
+        raise StageError(f"{out} exists: remove it first to ship another checkpoint there")
+    agent = Agent.load(runner.train_dir(training))
+    agent.require_policy()
+    agent.save(out)
+    returns = expert_returns_from_data(runner.data_dir(t.data[0]))
+    with open(os.path.join(out, SHIPPED_EXPERT_RETURNS), "w") as f:
+        json.dump(returns, f)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.metaworld_state", description=__doc__.split("\n\n")[0],
                                  epilog="example: python -m experiments.metaworld_state --stage all --workdir runs/mw",
@@ -70,13 +96,21 @@ def main(argv=None) -> int:
     ap.add_argument("--only", nargs="+", default=(), metavar="ITEM",
                     help="limit the stages to these datasets, trainings and evaluations")
     ap.add_argument("--results", default=None, help="where the report stage writes (default <workdir>/results)")
+    ap.add_argument("--ship", default=None, metavar="RUN",
+                    help="instead of a stage: write finished training RUN as the shipped checkpoint (--ship-to)")
+    ap.add_argument("--ship-to", default=None, help="default: the checkpoint eval.metaworld evaluates by default")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     try:
         runner = Runner(experiment(args.scale), args.workdir, results=args.results, only=tuple(args.only),
                         progress=not args.no_progress)
+        if args.ship:
+            from eval.metaworld import SHIPPED_CHECKPOINT
+
+            print(f"shipped {ship(runner, args.ship, args.ship_to or SHIPPED_CHECKPOINT)}")
+            return 0
         runner.run(args.stage)
-    except StageError as e:
+    except (StageError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

@@ -111,3 +111,24 @@ def test_unknown_items_and_stages_are_named(tmp_path):
     with pytest.raises(StageError, match="unknown scale 'huge'"):
         metaworld_state.experiment("huge")
     assert metaworld_state.main(["--workdir", str(tmp_path), "--only", "nope"]) == 2
+
+
+@pytest.mark.slow
+def test_a_shipped_checkpoint_is_what_eval_metaworld_evaluates(tiny_run, tmp_path):
+    runner, work, _ = tiny_run
+    from eval import metaworld as E
+
+    out = str(tmp_path / "shipped")
+    metaworld_state.ship(runner, "dualmind", out)
+    with open(os.path.join(out, "expert_returns.json")) as f:
+        returns = json.load(f)
+    assert set(returns) == {"reach-v3", "push-v3"} and all(len(v) == 1 for v in returns.values())
+    js = tmp_path / "e.json"
+    assert E.main(["--checkpoint", out, "--tasks", "reach", "--seeds", "1",
+                   "--expert-data", os.path.join(out, "expert_returns.json"), "--json", str(js)]) == 0
+    rows = json.loads(js.read_text())["rows"]
+    assert rows[0]["expert_return"] == pytest.approx(returns["reach-v3"][0])
+    with pytest.raises(StageError, match="exists"):
+        metaworld_state.ship(runner, "dualmind", out)
+    with pytest.raises(StageError, match="has not finished"):
+        metaworld_state.ship(runner, "jointly", str(tmp_path / "x"))

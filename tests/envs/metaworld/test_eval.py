@@ -46,24 +46,26 @@ def test_reference_policies_batched_over_seeds():
 
 def test_cli_writes_tables_and_rejects_bad_input(tmp_path, capsys):
     js, md = tmp_path / "r.json", tmp_path / "r.md"
-    assert E.main(["--reference", "expert", "--tasks", "push", "--seeds", "2", "--json", str(js),
-                   "--markdown", str(md)]) == 0
+    assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "push", "--seeds", "2",
+                   "--json", str(js), "--markdown", str(md)]) == 0
     out = json.loads(js.read_text())
     assert out["rows"][0]["task"] == "push-v3" and out["means"]["expert"]["sr"] == 1.0
     assert "| push-v3 |" in md.read_text()
     assert E.main(["--reference", "expert", "--tasks", "psh"]) == 2
     assert "unknown Meta-World task" in capsys.readouterr().err
     assert E.main(["--reference", "expert", "--tasks", "push", "--seeds", "51"]) == 2
-    assert E.main(["--tasks", "push"]) == 2  # nothing to evaluate
-    assert E.main(["--reference", "expert", "--tasks", "push", "--expert-data", str(tmp_path)]) == 2
-    assert E.main(["--reference", "expert", "--tasks", "push", "--backend", "mjx", "--video", "x.gif"]) == 2
+    assert E.main(["--checkpoint", "none", "--tasks", "push"]) == 2  # nothing to evaluate
+    assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "push",
+                   "--expert-data", str(tmp_path)]) == 2
+    assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "push", "--backend", "mjx",
+                   "--video", "x.gif"]) == 2
 
 
 def test_video_of_expert_episodes(tmp_path):
     from PIL import Image
 
     gif = tmp_path / "ep.gif"
-    assert E.main(["--reference", "expert", "--tasks", "reach", "--seeds", "2", "--video", str(gif)]) == 0
+    assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "reach", "--seeds", "2", "--video", str(gif)]) == 0
     im = Image.open(gif)
     assert im.size == (2 * 224, 224) and im.n_frames > 5   # two episodes side by side
 
@@ -92,7 +94,7 @@ def test_expert_score_from_collected_data(tmp_path):
     with pytest.raises(ValueError, match=rf"{old}: .* no full-horizon expert returns \(full_returns\) for reach-v3.*"
                                          "recollect"):
         E.expert_returns_from_data(old)
-    assert E.main(["--reference", "expert", "--tasks", "reach", "--expert-data", old]) == 2
+    assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "reach", "--expert-data", old]) == 2
 
 
 class _StateRecordingAgent:
@@ -316,8 +318,8 @@ def test_lanes_reject_bad_settings():
         E.run_tasks(["reach-v3"], E.random_policy(), range(2), max_steps=2, lanes=2, backend="mjx")
     with pytest.raises(ValueError, match="video"):
         E.run_tasks(["reach-v3"], E.random_policy(), range(2), max_steps=2, lanes=2, video=True)
-    assert E.main(["--reference", "expert", "--tasks", "reach", "--lanes", "0"]) == 2
-    assert E.main(["--reference", "expert", "--tasks", "reach", "--lanes", "2", "--backend", "mjx"]) == 2
+    assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "reach", "--lanes", "0"]) == 2
+    assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "reach", "--lanes", "2", "--backend", "mjx"]) == 2
     # more lanes than seeds: one lane a seed
     out = E.run_tasks(["reach-v3"], _frame_steered_expert(), range(2), max_steps=3, lanes=5)
     assert list(out["reach-v3"]["length"]) == [3, 3]

@@ -260,7 +260,7 @@ def test_eval_on_warp_matches_native_and_renders(tmp_path):
     assert np.abs(gl.astype(int) - seen[0].astype(int)).mean() < 25
 
     gif = tmp_path / "warp.gif"
-    assert E.main(["--reference", "expert", "--tasks", "reach", "--seeds", "2", "--backend", "warp",
+    assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "reach", "--seeds", "2", "--backend", "warp",
                    "--video", str(gif)]) == 0
     from PIL import Image
 
