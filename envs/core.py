@@ -1,14 +1,25 @@
-"""What every environment of this project shares: a base State and the env protocol.
+"""What every environment of this project shares: a base State and the env protocols.
 
-Environments are Brax/Playground style: a small object holds the static data (a scene
-table, a physics model) as jnp arrays, and `reset` / `step` are pure functions of their
-arguments, so `jax.jit(jax.vmap(env.step))` runs thousands of episodes at once with no
-Python in the loop. An env adds its own fields to `State` by subclassing it.
+Environments are Brax/Playground style: an object holds the static data (a scene table, a
+physics model) and `reset` / `step` map states to states. Two kinds exist:
+
+* `Env`, one episode per call, pure: the maze (envs/maze/env.py). `reset` takes the env's
+  own arguments (a key, a scene, a difficulty) and `jax.jit(jax.vmap(env.step))` runs
+  thousands of episodes at once with no Python in the loop.
+* `BatchEnv`, a batch of one task's episodes held by the env: Meta-World
+  (`envs.metaworld.make`, whatever the backend). `reset` takes the batch's task variations,
+  `step` the batch's actions, and the physics may live outside the state (MuJoCo C's MjData
+  on the native backend), so the calls are not pure there; `render` draws the batch and
+  `close` frees what the env holds (threads, GL contexts, render processes).
+
+Both take the state `step` returned last and leave a done episode unchanged. Neither
+promises a discrete action count: the maze's `num_actions` is its own, Meta-World's
+actions are float vectors. An env adds its own fields to `State` by subclassing it.
 """
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +32,8 @@ from dm_jax.tokenize import STATE_DIM
 class State:
     """The part of an episode's state that every env has (one env; vmap adds a batch axis).
 
-    obs:     what the agent sees, uint8 [H, W, 3].
+    obs:     what the agent observes: the maze's frame, uint8 [H, W, 3]; Meta-World's
+             observation vector, float32 [39].
     proprio: the model's state vector, float32 [44] (spec 1.3); zeros where a domain has none.
     reward:  float32 [], the reward of the last transition.
     done:    bool [], the episode is over; `step` leaves a done state unchanged.
@@ -35,18 +47,41 @@ class State:
     steps: jax.Array
 
 
+@runtime_checkable
 class Env(Protocol):
-    """The minimal interface the rollout and data-collection code relies on."""
+    """What every env offers: an episode horizon, a reset from the env's own arguments and a
+    step that leaves a done episode unchanged."""
 
-    num_actions: int
     max_steps: int
 
-    def reset(self, rng: jax.Array, *task: Any) -> State:
-        """A new episode, a pure function of the key and the env-specific task arguments."""
+    def reset(self, *args: Any) -> State:
+        """A new episode (a BatchEnv: a batch of them) from the env's own arguments."""
         ...
 
-    def step(self, state: State, action: jax.Array) -> State:
-        """One transition; a pure function, and a no-op on a state that is done."""
+    def step(self, state: State, action: Any) -> State:
+        """One transition of every episode in `state`; a done episode is returned unchanged."""
+        ...
+
+
+@runtime_checkable
+class BatchEnv(Env, Protocol):
+    """An env that holds a batch of `num_envs` episodes (every state field has that leading
+    axis) and draws them.
+
+    reset(variations) -> State, step(state, actions) -> State, as Env;
+    render(state) -> (frames uint8 [num_envs, H, W, 3], state): the frames of the state's
+    episodes and the state to carry on with (a renderer that threads an execution token
+    through the physics returns a new one; the others return it unchanged). An env that
+    cannot draw raises an error that says which env can;
+    close(): frees the threads, GL contexts and processes the env holds (idempotent).
+    """
+
+    num_envs: int
+
+    def render(self, state: State) -> tuple[Any, State]:
+        ...
+
+    def close(self) -> None:
         ...
 
 

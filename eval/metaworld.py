@@ -38,6 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.metaworld import BACKENDS
+
 DEFAULT_WINDOW = 100
 
 
@@ -156,25 +158,15 @@ def model_policy(model, params, obj, text_prompt: Callable[[str], tuple[np.ndarr
 
 
 def make_env(name: str, n: int, backend: str, max_steps: int | None = None, threads: int | None = None):
-    """max_steps: the episode horizon (None: Meta-World's 500); threads: NativeEnv's physics
-    threads (None: its default, the CPUs)."""
-    kw = {} if max_steps is None else dict(max_steps=max_steps)
-    if backend == "native":
-        from envs.metaworld.native import NativeEnv
+    """envs.metaworld.make for run_tasks: max_steps, the episode horizon (None: Meta-World's
+    500); threads, NativeEnv's physics threads (None: its default, the CPUs; only the native
+    backend takes it)."""
+    from envs.metaworld import make
 
-        return NativeEnv(name, n, threads=threads, **kw)
-    if backend == "mjx":
-        from envs.metaworld.mjx_backend import MjxEnv
-
-        return MjxEnv(name, n, **kw)
-    if backend == "warp":
-        from envs.metaworld.warp_backend import WarpEnv
-
-        return WarpEnv(name, n, **kw)
-    raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
+    options = {k: v for k, v in dict(max_steps=max_steps, threads=threads).items() if v is not None}
+    return make(name, n, backend, **options)
 
 
-BACKENDS = ("native", "mjx", "warp")
 FRAMES_NEED = ("frames come from the native backend's OpenGL renderer or MuJoCo Warp's ray caster: image "
                "models and --video need --backend native or warp")
 
@@ -418,17 +410,16 @@ def _warp_envs(names, n: int, max_steps, frames: bool, threads: int = 8):
     threads before any runs (WarpEnv.precompile): ML45's 45 programs compile in parallel
     instead of one after another at their first step. The first is built alone: Warp's runtime
     and its FFI targets are set up on first use, which is not thread-safe."""
-    from envs.metaworld.render_warp import WarpRenderer
-
     def build(name):
         env = make_env(name, n, "warp", max_steps).precompile()
-        return env, (WarpRenderer(env).precompile(env.state_shape) if frames else None)
+        if frames:  # the env's WarpRenderer, made and compiled now too
+            env.renderer().precompile(env.state_shape)
+        return env
 
-    built = [build(names[0])] if names else []
+    envs = [build(names[0])] if names else []
     with ThreadPoolExecutor(max(1, min(threads, len(names)))) as pool:
-        built += list(pool.map(build, names[1:]))
-    envs = [e for e, _ in built]
-    return envs, (_WarpFrames([r for _, r in built]) if frames else None)
+        envs += list(pool.map(build, names[1:]))
+    return envs, (_WarpFrames([e.renderer() for e in envs]) if frames else None)
 
 
 class _WarpFrames:

@@ -44,9 +44,9 @@ import numpy as np
 from dm_jax.data import RENDERER_FILE, DatasetWriter, Episode, EpisodeDataset, dataset_renderer
 from dm_jax.tokenize import metaworld_action
 
-from . import registry
+from . import make, registry
 from . import tasks as task_lib
-from .native import NativeEnv, on_cpu
+from .native import on_cpu
 from .task import GOAL_SLICE
 from .variations import sample_variations
 
@@ -148,43 +148,27 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
     if task_progress["next"] >= episodes:
         return task_progress
     t0 = time.time()
-    renderer = farm = None
-    warp = {}  # backend warp: wave size -> (WarpEnv, WarpRenderer), built (and compiled) once per task and size
+    # One env per task and wave size, kept across the task's waves: a Warp env compiles once,
+    # and a native env's renderer (GL contexts, or a farm's worker processes) starts once.
+    env = None
+    options = {} if threads is None else dict(threads=threads)
+    if render_procs > 0:
+        options["render_procs"] = render_procs
     text = registry.DESCRIPTIONS[name]
     try:
         while task_progress["next"] < episodes and not (stop and stop.is_set()):
             ks = list(range(task_progress["next"], min(episodes, task_progress["next"] + batch)))
-            if backend == "warp":  # no per-wave close: the env and renderer are reused
-                if len(ks) not in warp:
-                    from .render_warp import WarpRenderer
-                    from .warp_backend import WarpEnv
-
-                    wenv = WarpEnv(name, len(ks))
-                    warp[len(ks)] = (wenv, WarpRenderer(wenv) if obs == "image" else None)
-                env, renderer = warp[len(ks)]
-            else:
-                env = NativeEnv(name, len(ks), threads=threads)
-                if obs == "image" and render_procs > 0:
-                    from .render_procs import ProcessRenderFarm
-
-                    if farm is not None and farm.sizes != [env.num_envs]:  # the last, smaller wave
-                        farm.close()
-                        farm = None
-                    if farm is None:  # its workers start once per task and wave size, not per wave
-                        farm = ProcessRenderFarm([env], render_procs)
-                    renderer = farm
-                elif obs == "image":
-                    from .render import Renderer
-                    renderer = Renderer(env, threads=env.threads)  # draws on as many threads as the physics
+            if env is None or env.num_envs != len(ks):  # the first wave, or the last, smaller one
+                if env is not None:
+                    env.close()
+                    env = None
+                env = make(name, len(ks), backend, **options)
+            renderer = env.renderer() if obs == "image" else None
             expert = jax.jit(jax.vmap(env.task.expert))
             if env.backend == "native":  # host observations: the expert runs beside them (native.on_cpu)
                 expert = on_cpu(expert)
             rvs = sample_variations(env.task, seed, ks)
             steps, ok = run_wave(env, expert, rvs, renderer)
-            if backend != "warp":
-                if renderer is not None and renderer is not farm:
-                    renderer.close()
-                env.close()
             with lock:  # the wave's stats, episodes and progress together: a resume sees all or none
                 _store_wave(name, ks, rvs, steps, ok, task_progress, writer, written, text, goal_hidden)
                 task_progress["next"] = ks[-1] + 1
@@ -194,8 +178,8 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
                 t0 = time.time()
                 _write_json_atomic(os.path.join(out, PROGRESS_FILE), progress)
     finally:
-        if farm is not None:  # worker processes and shared memory: freed however the task ends
-            farm.close()
+        if env is not None:  # threads, GL contexts, a farm's processes and shared memory: freed however it ends
+            env.close()
     return task_progress
 
 

@@ -15,6 +15,7 @@ from flax import struct
 
 from dm_jax.tokenize import pad_state
 
+from .. import core
 from .sim import Phys, View
 from .task import MAX_PATH_LENGTH, Task
 
@@ -23,25 +24,22 @@ INFO_KEYS = ("success", "near_object", "grasp_success", "grasp_reward", "in_plac
 
 
 @struct.dataclass
-class MetaWorldState:
+class MetaWorldState(core.State):
     """One Meta-World episode (vmap adds a batch axis to every field).
 
+    core.State's fields, here:
     obs:        float32 [39], the observation after the last step (clipped as upstream).
     proprio:    float32 [44], obs zero-padded (the model's state vector, spec 1.3).
     reward:     float32 [], reward of the last step.
     done:       bool [], episode over (horizon, or first success when stop_on_success).
     steps:      int32 [], actions taken.
+    and Meta-World's own:
     success:    bool [], the last step's info["success"]; ever_success: at any step so far.
     prev:       float32 [18], the current frame of the last obs (the next obs's stacked frame).
     consts:     dict of arrays fixed at reset (target_pos, obj_init_pos, init_tcp, ...).
     info:       dict of float32 [], the last step's info (INFO_KEYS).
     """
 
-    obs: jax.Array
-    proprio: jax.Array
-    reward: jax.Array
-    done: jax.Array
-    steps: jax.Array
     success: jax.Array
     ever_success: jax.Array
     prev: jax.Array

@@ -12,12 +12,17 @@ fields Meta-World's resets edit). `MjxEnv.reset_one` / `step_one` are pure per-e
 functions, jit(vmap)-ed by `reset` / `step`; `MjxState` is a MetaWorldState with the
 physics (data, body_pos, site_pos) as extra fields. The model is adapted for MJX by
 mjx_model.adapt_for_mjx (docs/metaworld_mjx.md); float32 is MJX's default precision.
-Importing this module swaps MJX's elliptic-cone Newton Hessian for mjx_solver's (the same
-matrix without a dense nefc x nefc intermediate).
+Constructing an MjxEnv swaps MJX's elliptic-cone Newton Hessian for mjx_solver's (the same
+matrix without a dense nefc x nefc intermediate; `mjx_solver.install`); importing this
+module does not. MJX's JAX route has no renderer: `render` says which backends draw.
+
+MjxEnv's construction is split so that warp_backend.WarpEnv reuses it: `_physics_model`
+(the MjModel stepped) and `_device_model` (the MJX model and a Data) are what differ.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -33,10 +38,6 @@ from .env import MetaWorldState, initial_state, transition
 from .mjx_model import MjxOptions, adapt_for_mjx
 from .sim import FRAME_SKIP, HAND_RESET_STEPS, MOCAP_QUAT, Index, Phys, View
 from .task import ACTION_DIM, ACTION_SCALE, MAX_PATH_LENGTH
-
-
-# MJX's Newton step for elliptic cones without its dense nefc x nefc matrix (mjx_solver.py)
-BATCHED_ELLIPTIC_HESSIAN = mjx_solver.install()
 
 
 def _touch_ids(index: Index):
@@ -157,29 +158,35 @@ class MjxState(MetaWorldState):
 _BASE_FIELDS = tuple(f.name for f in MetaWorldState.__dataclass_fields__.values())
 
 
+# MjxOptions' fields: MjxEnv (and so make(backend="mjx")) takes each as a keyword argument too
+ADAPT_OPTIONS = tuple(f.name for f in dataclasses.fields(MjxOptions))
+
+
 class MjxEnv:
+    """A batch of one task's envs on MJX's JAX route (see the module doc). `options` (or any
+    of its fields as keyword arguments, e.g. `cone="pyramidal"`): how the model is adapted
+    for MJX (mjx_model.MjxOptions); None where a subclass steps the shipped model (WarpEnv)."""
+
     backend = "mjx"
+    ADAPT_OPTIONS = ADAPT_OPTIONS  # the keywords taken as `adapt_options` (envs.metaworld.backend_options)
 
     def __init__(self, task_name: str, num_envs: int, *, goal_observable: bool = True,
                  stop_on_success: bool = True, max_steps: int = MAX_PATH_LENGTH,
-                 options: MjxOptions = MjxOptions(), **adapt_options):
+                 options: MjxOptions | None = MjxOptions(), **adapt_options):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         if adapt_options:
-            import dataclasses
-
-            options = dataclasses.replace(options, **adapt_options)
+            unknown = sorted(set(adapt_options) - set(ADAPT_OPTIONS))
+            if unknown:
+                raise ValueError(f"{type(self).__name__}: unknown option {unknown[0]!r}; the adaptation's options: "
+                                 f"{', '.join(ADAPT_OPTIONS)}")
+            options = dataclasses.replace(options or MjxOptions(), **adapt_options)
         self.task = task_lib.make(task_name)
         self.name = self.task.name
         self.options = options
-        self.model = adapt_for_mjx(self.task.xml_path, self.task, options)
+        self.model = self._physics_model()
         self.task.index = Index.from_model(self.model, self.task.touch_geoms)
-        self.mx = mjx.put_model(self.model)
-        self._setup(mjx.make_data(self.mx), num_envs, goal_observable, stop_on_success, max_steps)
-
-    def _setup(self, d0, num_envs, goal_observable, stop_on_success, max_steps):
-        """The rest of __init__, shared with warp_backend.WarpEnv: the initial Data, the episode
-        settings, the mocap box and the jitted batch functions."""
+        self.mx, d0 = self._device_model(num_envs)
         mocap_body = np.nonzero(self.model.body_mocapid >= 0)[0]
         order = self.model.body_mocapid[mocap_body]
         mpos, mquat = np.zeros((self.model.nmocap, 3)), np.zeros((self.model.nmocap, 4))
@@ -193,6 +200,20 @@ class MjxEnv:
         self._low, self._high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
         self.reset_batch = jax.jit(self.batch_reset)
         self.step_batch = jax.jit(self.batch_step)
+
+    # --- what a subclass changes of the construction -------------------------------------
+    def _physics_model(self) -> mujoco.MjModel:
+        """The MjModel the envs step: the task's, adapted for MJX by `self.options`."""
+        if not isinstance(self.options, MjxOptions):
+            raise TypeError(f"options must be an mjx_model.MjxOptions, got {type(self.options).__name__}")
+        return adapt_for_mjx(self.task.xml_path, self.task, self.options)
+
+    def _device_model(self, num_envs: int):
+        """(the MJX model, one env's initial Data) of self.model. The JAX route's solver gets
+        mjx_solver's Newton Hessian here, before any of this env's functions is traced."""
+        self.batched_elliptic_hessian = mjx_solver.install()
+        mx = mjx.put_model(self.model)
+        return mx, mjx.make_data(mx)
 
     def _sim(self, data, body_pos, site_pos) -> MjxSim:
         return MjxSim(model=self.mx, data=data, body_pos=body_pos, site_pos=site_pos, index=self.task.index)
@@ -244,8 +265,17 @@ class MjxEnv:
                              f"got {actions.shape}")
         return self.step_batch(state, actions)
 
+    def renderer(self):
+        raise NotImplementedError(f"{self.name}: backend {self.backend!r} (MJX's JAX route) has no renderer; frames "
+                                  "come from backend 'native' (OpenGL) or 'warp' (MuJoCo Warp's ray caster)")
+
+    def render(self, state: MjxState):
+        """(frames, state) of the batch from the backend's renderer (the Warp route's); this
+        route has none, and says so."""
+        return self.renderer().render(state)
+
     def close(self):
-        pass
+        """Nothing to free: the batch's arrays go with the env."""
 
 
 def expert_chunk_fn(env: MjxEnv, steps: int):

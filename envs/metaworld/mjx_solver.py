@@ -21,8 +21,10 @@ the same sum in another order, so results agree to float rounding
 
 `install()` swaps it in for `mujoco.mjx._src.solver._update_gradient` (looked up at trace
 time by `solver.solve`), only for the mujoco-mjx version it was written against, and only
-for Newton + elliptic models (anything else goes to the original). mjx_backend installs it
-at import; set DM_JAX_MJX_DENSE_ELLIPTIC=1 to keep upstream's function.
+for Newton + elliptic models (anything else goes to the original). Importing this module
+changes nothing: MjxEnv's construction (so `envs.metaworld.make(..., backend="mjx")`) calls
+`install()`, which may be called any number of times; set DM_JAX_MJX_DENSE_ELLIPTIC=1 to
+keep upstream's function.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from mujoco.mjx._src.types import ConeType, SolverType
 WRITTEN_FOR = "3.3.0"  # the mujoco-mjx release whose _update_gradient this mirrors
 ORIGINAL_UPDATE_GRADIENT = _solver._update_gradient
 _log = logging.getLogger(__name__)
+_warned_version = False  # a mismatched mujoco-mjx is reported once, not at every env's construction
 
 
 def cone_hessian_sum(d, ctx) -> jax.Array:
@@ -70,13 +73,17 @@ def update_gradient(m, d, ctx):
 
 
 def install() -> bool:
-    """Use update_gradient in MJX's solver (from the next trace on). Returns whether it is on."""
+    """Use update_gradient in MJX's solver (from the next trace on); idempotent. Returns
+    whether it is on."""
+    global _warned_version
     if os.environ.get("DM_JAX_MJX_DENSE_ELLIPTIC", "") not in ("", "0"):
         _solver._update_gradient = ORIGINAL_UPDATE_GRADIENT
         return False
     if mujoco.__version__ != WRITTEN_FOR:
-        _log.warning("mujoco %s: MJX's dense elliptic-cone Hessian kept (the batched one mirrors %s)",
-                     mujoco.__version__, WRITTEN_FOR)
+        if not _warned_version:
+            _log.warning("mujoco %s: MJX's dense elliptic-cone Hessian kept (the batched one mirrors %s)",
+                         mujoco.__version__, WRITTEN_FOR)
+            _warned_version = True
         return False
     _solver._update_gradient = update_gradient
     return True

@@ -1,9 +1,11 @@
 """The native backend: a batch of one task's envs stepped by the MuJoCo C library on CPU
 threads, with observation, reward and success from the same pure functions as MJX.
 
-    env = NativeEnv("pick-place-v3", num_envs=64)
+    env = make("pick-place-v3", 64)              # envs.metaworld.make: a NativeEnv
     state = env.reset(rand_vecs)                 # float [64, R] task variations
     state = env.step(state, actions)             # float [64, 4]
+    frames, state = env.render(state)            # uint8 [64, 224, 224, 3], MuJoCo's OpenGL
+    env.close()
 
 The physics state lives in the env's MjData objects (one MjModel per thread; the body and
 site positions a reset edits are kept per env); `MetaWorldState` carries everything else, so the
@@ -11,6 +13,11 @@ evaluators and the collector treat this backend and MJX alike. A done env is not
 stepped. Threads split the batch: MuJoCo releases the GIL inside mj_step/mj_forward, so the
 workers run only those calls and everything else per step (actions in, snapshot out) runs
 vectorised on the calling thread.
+
+`render` draws the MjData as the last reset or step left them (render.py: the tiled
+OpenGL path, a GL context per render thread; or, with `render_procs`, a
+render_procs.ProcessRenderFarm of that many worker processes), made on first use and
+freed by `close`. A GL context is current in one thread: render and close on one thread.
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ import numpy as np
 
 from . import tasks as task_lib
 from .env import MetaWorldState, initial_state, transition
+from .render import CAMERA, FRAME_SIZE
 from .sim import FRAME_SKIP, MOCAP_QUAT, Index, NativeSim, Phys, load_model, phys_native, touch_forces_native
 from .task import ACTION_DIM, ACTION_SCALE, MAX_PATH_LENGTH
 
@@ -106,18 +114,34 @@ class NativeEnv:
 
     def __init__(self, task_name: str, num_envs: int, *, goal_observable: bool = True,
                  stop_on_success: bool = True, threads: int | None = None,
-                 max_steps: int = MAX_PATH_LENGTH, model: mujoco.MjModel | None = None):
+                 max_steps: int = MAX_PATH_LENGTH, model: mujoco.MjModel | None = None,
+                 render_size: int = FRAME_SIZE, camera: str = CAMERA, render_threads: int | None = None,
+                 render_procs: int = 0):
         """`model`: step this MjModel instead of the task's shipped one, e.g. the MJX-adapted
         geometry (mjx_model.adapt_for_mjx) or other solver settings; it must keep the shipped
         model's bodies, sites, geoms and joints at the same ids.
-        `threads`: default, the CPUs this process may run on."""
+        `threads`: default, the CPUs this process may run on.
+        `render_size`, `camera`: the frames of `render`; `render_threads` (default: as many
+        as the physics threads) draw them in this process, or `render_procs` > 0 worker
+        processes do (the GPU machine's fast path: render_procs.py)."""
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        render_counts = dict(render_size=(render_size, 1), render_procs=(render_procs, 0))
+        if render_threads is not None:
+            render_counts["render_threads"] = (render_threads, 1)
+        for what, (v, least) in render_counts.items():
+            if not isinstance(v, int) or v < least:
+                raise ValueError(f"{what} must be an int >= {least}, got {v!r}")
         name = task_lib.make(task_name).name  # unknown / unported names: a clear error
         self.task, base = _loaded(name)
         if model is not None:
             _check_same_layout(name, self.task.index, model)
             base = model
+        if mujoco.mj_name2id(base, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
+            cameras = sorted(base.camera(i).name for i in range(base.ncam))
+            raise ValueError(f"unknown camera {camera!r} for {name}; cameras: {', '.join(cameras)}")
+        self.render_size, self.camera, self.render_procs = render_size, camera, render_procs
+        self._renderer = None
         self.name = name
         self.base_model = base
         self.num_envs = num_envs
@@ -125,6 +149,7 @@ class NativeEnv:
         self.mocap_low, self.mocap_high = self.task.mocap_bounds
         self.threads = max(1, min(threads or _cpus(), num_envs))
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self.render_threads = render_threads or self.threads
         # Thread t steps the envs of chunk t, always with model t (so no two threads share a
         # model); chunk t is one pool task, so one thread at a time uses it.
         self._chunks = np.array_split(np.arange(num_envs), self.threads)
@@ -280,7 +305,32 @@ class NativeEnv:
             self._gather(live)
         return self._transition(self._phys(), state, actions)
 
+    def renderer(self):
+        """What draws this batch, made on first use: a render_procs.ProcessRenderFarm of
+        `render_procs` workers, else a render.Renderer on `render_threads` threads. Both draw
+        with `render(env)`."""
+        if self._renderer is None:
+            if self.render_procs > 0:
+                from .render_procs import ProcessRenderFarm
+
+                self._renderer = ProcessRenderFarm([self], self.render_procs, self.render_size, self.camera)
+            else:
+                from .render import Renderer
+
+                self._renderer = Renderer(self, self.render_size, self.camera, threads=self.render_threads)
+        return self._renderer
+
+    def render(self, state: MetaWorldState):
+        """(frames uint8 [num_envs, render_size, render_size, 3], state): the envs' physics as
+        the last reset or step left it, which is `state`'s; the state comes back as it is."""
+        return self.renderer().render(self), state
+
     def close(self):
+        """Frees the renderer (GL contexts, or the farm's processes and shared memory) and the
+        physics threads; idempotent."""
+        if self._renderer is not None:
+            renderer, self._renderer = self._renderer, None
+            renderer.close()
         if self._pool is not None:
             self._pool.shutdown()
             self._pool = None

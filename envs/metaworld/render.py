@@ -1,6 +1,7 @@
 """RGB frames of a native batch: camera `corner2`, 224x224, MuJoCo's OpenGL renderer.
 
-    renderer = Renderer(env)                    # env: a NativeEnv
+    frames, state = env.render(state)           # env: make(task, n), a NativeEnv
+    renderer = Renderer(env)                    # what env.render delegates to (made on first use)
     frames = renderer.render(env)               # uint8 [num_envs, 224, 224, 3]
 
 Choices (applied identically at collection and evaluation):

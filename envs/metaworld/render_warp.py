@@ -2,9 +2,10 @@
 (`mjx.create_render_context` / `mjx.refit_bvh` / `mjx.render`): camera `corner2`, 224x224,
 every world of the batch in one kernel, the frames never leaving the device unless asked.
 
-    env = WarpEnv("pick-place-v3", num_envs=4096)
-    renderer = WarpRenderer(env)
-    frames, state = renderer.render(state)       # uint8 [4096, 224, 224, 3] on the device
+    env = make("pick-place-v3", 4096, backend="warp")   # envs.metaworld.make
+    frames, state = env.render(state)            # uint8 [4096, 224, 224, 3] on the device
+    renderer = WarpRenderer(env)                 # what env.render delegates to (made on first use)
+    frames, state = renderer.render(state)
 
 Same framing as render.py's OpenGL frames (the camera as shipped, turned by 180 degrees so
 the table is at the bottom; no shadows, reflections or skybox), but not the same pixels: a

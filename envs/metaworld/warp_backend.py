@@ -1,9 +1,10 @@
 """The Warp route for MJX: a batch of one task's envs stepped by MuJoCo Warp
 (`mjx.put_model(..., impl='warp')`) on the *unchanged* Meta-World model, behind MjxEnv's API.
 
-    env = WarpEnv("pick-place-v3", num_envs=65536)
+    env = make("pick-place-v3", 65536, backend="warp")   # envs.metaworld.make: a WarpEnv
     state = env.reset(rand_vecs)                 # float [65536, R] task variations
     state = env.step(state, actions)             # float [65536, 4]
+    frames, state = env.render(state)            # uint8 [65536, 224, 224, 3], on the card
 
 Why a second MJX route: MJX's JAX implementation cannot collide the shipped models
 (cylinder-box, cylinder-mesh and margin box-mesh pairs), so mjx_backend steps adapted
@@ -42,9 +43,9 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from . import tasks as task_lib
 from .env import initial_state, transition
 from .mjx_backend import MjxEnv, MjxSim, MjxState
+from .render import CAMERA, FRAME_SIZE
 from .sim import FRAME_SKIP, MOCAP_QUAT, Index, Phys, View, load_model
 from .task import ACTION_DIM, ACTION_SCALE, MAX_PATH_LENGTH
 
@@ -195,34 +196,60 @@ class WarpSim(MjxSim):
 
 
 class WarpEnv(MjxEnv):
-    """MjxEnv's API on MuJoCo Warp with the task's shipped model (see the module doc)."""
+    """MjxEnv's API on MuJoCo Warp with the task's shipped model (see the module doc).
+    `render_size`, `camera`: the frames of `render` (render_warp.WarpRenderer, made on its
+    first use)."""
 
     backend = "warp"
 
     def __init__(self, task_name: str, num_envs: int, *, goal_observable: bool = True,
                  stop_on_success: bool = True, max_steps: int = MAX_PATH_LENGTH,
                  contacts_per_env: int = CONTACTS_PER_ENV, njmax: int = NJMAX,
-                 ccd_per_env: int = CCD_PER_ENV):
+                 ccd_per_env: int = CCD_PER_ENV, render_size: int = FRAME_SIZE, camera: str = CAMERA):
         for what, v in (("num_envs", num_envs), ("contacts_per_env", contacts_per_env), ("njmax", njmax),
-                        ("ccd_per_env", ccd_per_env)):
+                        ("ccd_per_env", ccd_per_env), ("render_size", render_size)):
             if int(v) < 1:
                 raise ValueError(f"{what} must be >= 1, got {v}")
         why = warp_available()
         if why:
             raise RuntimeError(f"WarpEnv: {why}")
-        self.task = task_lib.make(task_name)
-        self.name = self.task.name
-        self.options = None
-        self.model = load_model(self.task.xml_path)
-        self.task.index = Index.from_model(self.model, self.task.touch_geoms)
-        self.static = StaticGeoms(self.model)
+        # the contact pool and constraint rows that _device_model allocates
         self.naconmax, self.njmax = int(contacts_per_env) * num_envs, int(njmax)
         self.naccdmax = min(int(ccd_per_env) * num_envs, self.naconmax)
+        super().__init__(task_name, num_envs, goal_observable=goal_observable, stop_on_success=stop_on_success,
+                         max_steps=max_steps, options=None)  # the shipped model: nothing adapted
+        cameras = [self.model.camera(i).name for i in range(self.model.ncam)]
+        if camera not in cameras:
+            raise ValueError(f"unknown camera {camera!r} for {self.name}; cameras: {', '.join(sorted(cameras))}")
+        self.render_size, self.camera = int(render_size), camera
+        self._renderer = None
+        # read by _sim, so only once reset or step is traced (the jits above are lazy)
+        self.static = StaticGeoms(self.model)
+
+    def _physics_model(self) -> mujoco.MjModel:
+        return load_model(self.task.xml_path)
+
+    def _device_model(self, num_envs: int):
         with WARP_SETUP_LOCK:
-            self.mx = mjx.put_model(self.model, impl="warp")
+            mx = mjx.put_model(self.model, impl="warp")
             d0 = mjx.make_data(self.model, impl="warp", naconmax=self.naconmax, njmax=self.njmax,
                                naccdmax=self.naccdmax)
-        self._setup(d0, num_envs, goal_observable, stop_on_success, max_steps)
+        return mx, d0
+
+    def renderer(self):
+        """The batch's render_warp.WarpRenderer (made on first use: it holds a render context
+        sized for the batch)."""
+        if self._renderer is None:
+            from .render_warp import WarpRenderer
+
+            self._renderer = WarpRenderer(self, self.render_size, self.camera)
+        return self._renderer
+
+    def close(self):
+        """Drops the renderer (its render context goes with it)."""
+        if self._renderer is not None:
+            self._renderer.close()
+        self._renderer = None
 
     def precompile(self) -> "WarpEnv":
         """Compile reset and step for this batch now (ahead of time) instead of at their first

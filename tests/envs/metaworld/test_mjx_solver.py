@@ -1,5 +1,6 @@
 """mjx_solver: MJX's elliptic-cone Newton Hessian without the dense nefc x nefc matrix must
-give upstream's result (same sum, another order) and be what mjx_backend's traces use."""
+give upstream's result (same sum, another order) and be what MjxEnv's traces use (installed
+by its construction: test_make.py checks that an import alone does not)."""
 
 import mujoco
 import numpy as np
@@ -80,9 +81,10 @@ def test_other_cones_go_to_upstream():
     np.testing.assert_array_equal(np.asarray(b.Mgrad), np.asarray(a.Mgrad))
 
 
-def test_installed_for_mjx_backend_and_can_be_turned_off(monkeypatch):
+def test_installed_by_an_mjx_env_and_can_be_turned_off(monkeypatch):
     assert mujoco.__version__ == mjx_solver.WRITTEN_FOR  # the pinned mujoco-mjx
-    assert upstream._update_gradient is mjx_solver.update_gradient  # mjx_backend installed it
+    env = MjxEnv("reach-v3", 1)
+    assert upstream._update_gradient is mjx_solver.update_gradient and env.batched_elliptic_hessian
     monkeypatch.setenv("DM_JAX_MJX_DENSE_ELLIPTIC", "1")
     try:
         assert mjx_solver.install() is False

@@ -136,12 +136,12 @@ def test_a_dataset_keeps_one_renderer(tmp_path):
 
 @pytest.mark.skipif(WARP_MISSING is None, reason="the route is installed here")
 def test_warp_env_says_what_is_missing():
-    from envs.metaworld.warp_backend import WarpEnv
+    from envs.metaworld import make
 
     with pytest.raises(RuntimeError, match="Warp route needs mujoco"):
-        WarpEnv("reach-v3", 2)
+        make("reach-v3", 2, backend="warp")
     with pytest.raises(ValueError, match="contacts_per_env must be >= 1"):
-        WarpEnv("reach-v3", 2, contacts_per_env=0)
+        make("reach-v3", 2, backend="warp", contacts_per_env=0)
 
 
 # --- WarpEnv against NativeEnv (mujoco >= 3.17 with warp-lang) ------------------------------
@@ -152,12 +152,13 @@ def _closed_loop(name, steps, n=2):
     |reward| differences and both success traces."""
     import jax
 
-    from envs.metaworld.native import NativeEnv
+    from envs.metaworld import make
     from envs.metaworld.variations import eval_variations
     from envs.metaworld.warp_backend import WarpEnv, overflow
 
     rv = eval_variations(name, range(n))
-    we, ne = WarpEnv(name, n, stop_on_success=False), NativeEnv(name, n, threads=1, stop_on_success=False)
+    we, ne = make(name, n, "warp", stop_on_success=False), make(name, n, threads=1, stop_on_success=False)
+    assert isinstance(we, WarpEnv)
     ws, ns = we.reset(rv), ne.reset(rv)
     obs_d = [np.abs(np.asarray(ws.obs) - ns.obs).max()]
     rew_d, ws_succ, ns_succ = [], [], []
@@ -201,10 +202,10 @@ def test_warp_env_done_envs_stay_frozen():
     import jax
 
     needs_warp()
+    from envs.metaworld import make
     from envs.metaworld.variations import eval_variations
-    from envs.metaworld.warp_backend import WarpEnv
 
-    env = WarpEnv("reach-v3", 2, max_steps=3)
+    env = make("reach-v3", 2, backend="warp", max_steps=3)
     s = env.reset(eval_variations("reach-v3", range(2)))
     acts = np.ones((2, 4), np.float32)
     for _ in range(3):
@@ -249,14 +250,20 @@ def test_eval_on_warp_matches_native_and_renders(tmp_path):
     seen = [np.asarray(f) for f in seen]
     assert len(seen) == 3 and seen[0].shape == (2, 224, 224, 3) and seen[0].dtype == np.uint8
     assert seen[0].std() > 10 and not np.array_equal(seen[0], seen[-1])   # a scene, and it moves
-    from envs.metaworld.native import NativeEnv
-    from envs.metaworld.render import Renderer
+    from envs.metaworld import make
     from envs.metaworld.variations import eval_variations
 
-    env = NativeEnv("reach-v3", 2)
-    env.reset(eval_variations("reach-v3", [0, 1]))
-    gl = Renderer(env).render(env)
+    env = make("reach-v3", 2)
+    gl, _ = env.render(env.reset(eval_variations("reach-v3", [0, 1])))
+    env.close()
     assert np.abs(gl.astype(int) - seen[0].astype(int)).mean() < 25
+    # the Warp env's own render: the ray caster's frames of its state, and the state back
+    wenv = make("reach-v3", 2, backend="warp")
+    frames, state = wenv.render(wenv.reset(eval_variations("reach-v3", [0, 1])))
+    assert isinstance(frames, jax.Array) and frames.shape == (2, 224, 224, 3) and frames.dtype == jax.numpy.uint8
+    assert np.abs(np.asarray(frames).astype(int) - seen[0].astype(int)).mean() < 2  # the same states' frames
+    assert int(state.steps.sum()) == 0
+    wenv.close()
 
     gif = tmp_path / "warp.gif"
     assert E.main(["--reference", "expert", "--tasks", "reach", "--seeds", "2", "--backend", "warp",
