@@ -223,7 +223,7 @@ class WarpEnv(MjxEnv):
             raise ValueError(f"unknown camera {camera!r} for {self.name}; cameras: {', '.join(sorted(cameras))}")
         self.render_size, self.camera = int(render_size), camera
         self._renderer = None
-        # read by _sim, so only once reset or step is traced (the jits above are lazy)
+        # read by _sim, which runs when reset or step is first traced (MjxEnv's jits are lazy)
         self.static = StaticGeoms(self.model)
 
     def _physics_model(self) -> mujoco.MjModel:
