@@ -342,8 +342,11 @@ class EnvBatch:
             self.first_success[i] = np.where(first, h["steps"], self.first_success[i])
 
     def close(self) -> None:
+        """The renderer, then every task's env (a native env's physics threads)."""
         if self.renderers:
             self.renderers.close()
+        for env in self.envs:
+            env.close()
 
 
 def merge_results(batches: list[EnvBatch]) -> dict[str, dict]:

@@ -28,8 +28,8 @@ from experiments.runner import STAGES, Dataset, Evaluation, Experiment, Runner, 
 # The budget of every method: Phase I and Phase II steps of DualMind; a single-phase
 # baseline runs PHASE1 + PHASE2 steps. Shared optimiser settings (not tuned per method).
 SCALES = {
-    "cpu": dict(tasks=("ML45",), episodes=1000, full_return_episodes=100, preset="cpu", phase1_steps=3000,
-                phase2_steps=3000, batch=128, lr=1e-3, warmup=200, eval_seeds=10, ckpt_every=250, log_every=25),
+    "cpu": dict(tasks=("ML45",), episodes=1000, full_return_episodes=100, preset="cpu", phase1_steps=4000,
+                phase2_steps=4000, batch=128, lr=1e-3, warmup=200, eval_seeds=10, ckpt_every=250, log_every=25),
     "tiny": dict(tasks=("reach-v3", "push-v3"), episodes=3, full_return_episodes=1, preset="tiny",
                  phase1_steps=4, phase2_steps=4, batch=8, lr=1e-3, warmup=0, eval_seeds=1, ckpt_every=4,
                  log_every=2),
