@@ -34,9 +34,13 @@ def hlo_instructions(path: str) -> dict[str, dict]:
             name, shape, kind, rest = m.groups()
             op = _OP_NAME.search(rest)
             target = re.search(r'custom_call_target="([^"]*)"', rest)
-            out[norm(name)] = dict(name=name, shape=shape[:80], kind=kind,
-                                   target=target.group(1) if target else None,
-                                   op_name=op.group(1) if op else "")
+            out[norm(name)] = dict(
+                name=name,
+                shape=shape[:80],
+                kind=kind,
+                target=target.group(1) if target else None,
+                op_name=op.group(1) if op else "",
+            )
     return out
 
 
@@ -57,9 +61,11 @@ def main(argv=None):
     prof = row["profile"]
     instrs = hlo_instructions(args.hlo)
     steps = prof.get("steps", 1)
-    print(f"{row['preset']} phase {row['phase']} batch {row['batch']}: {row['step_ms']:.1f} ms a step, "
-          f"{len(instrs)} fusion/custom-call instructions in the HLO")
-    for k in prof["top"][:args.top]:
+    print(
+        f"{row['preset']} phase {row['phase']} batch {row['batch']}: {row['step_ms']:.1f} ms a step, "
+        f"{len(instrs)} fusion/custom-call instructions in the HLO"
+    )
+    for k in prof["top"][: args.top]:
         hlo_op = (k.get("args") or {}).get("hlo_op") or k["name"]
         ins = instrs.get(norm(hlo_op)) or instrs.get(norm(k["name"]))
         where = f"{ins['shape']:40s} {short(ins['op_name'])}" if ins else "(not in the HLO)"

@@ -48,15 +48,18 @@ def _gpu_host() -> bool:
 if not _gpu_host() and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
 
-_JEMALLOC_PATHS = ("/usr/lib/x86_64-linux-gnu/libjemalloc.so.2", "/usr/lib/aarch64-linux-gnu/libjemalloc.so.2",
-                   "/usr/lib64/libjemalloc.so.2", "/usr/lib/libjemalloc.so.2")
+_JEMALLOC_PATHS = (
+    "/usr/lib/x86_64-linux-gnu/libjemalloc.so.2",
+    "/usr/lib/aarch64-linux-gnu/libjemalloc.so.2",
+    "/usr/lib64/libjemalloc.so.2",
+    "/usr/lib/libjemalloc.so.2",
+)
 _MALLOC_CONF = "dirty_decay_ms:-1,muzzy_decay_ms:-1,retain:true"
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
 from envs.maze import MazeEnv, scene_names  # noqa: E402
 
@@ -73,8 +76,9 @@ def _maybe_reexec_with_jemalloc() -> None:
         return
     lib = next((p for p in _JEMALLOC_PATHS if os.path.exists(p)), None)
     if lib is None:
-        print("--jemalloc: no libjemalloc.so.2 found (apt-get install libjemalloc2); running without it",
-              file=sys.stderr)
+        print(
+            "--jemalloc: no libjemalloc.so.2 found (apt-get install libjemalloc2); running without it", file=sys.stderr
+        )
         return
     env = dict(os.environ, LD_PRELOAD=lib, MALLOC_CONF=_MALLOC_CONF)
     os.execve(sys.executable, [sys.executable] + sys.argv, env)
@@ -154,8 +158,10 @@ def main() -> None:
     render = jax.jit(jax.vmap(env.render))
     rows = []
     load_before = os.getloadavg()
-    print(f"device: {device.device_kind} ({device.platform}); XLA_FLAGS={os.environ.get('XLA_FLAGS')!r}; "
-          f"LD_PRELOAD={os.environ.get('LD_PRELOAD', '')!r}; load average {load_before[0]:.2f}")
+    print(
+        f"device: {device.device_kind} ({device.platform}); XLA_FLAGS={os.environ.get('XLA_FLAGS')!r}; "
+        f"LD_PRELOAD={os.environ.get('LD_PRELOAD', '')!r}; load average {load_before[0]:.2f}"
+    )
     print(f"reset: {r} envs in {reset_s:.3f} s = {reset_s / r * 1e3:.2f} ms/env (compile {reset_compile_s:.1f} s)")
     header = f"{'batch':>7} {'step frames/s':>14} {'render frames/s':>16} {'ms/step':>9} {'peak RSS GB':>12} {'device peak GB':>15}"
     print(header)
@@ -170,7 +176,9 @@ def main() -> None:
         try:
             idx = jnp.arange(b) % r
             state = jax.tree.map(lambda x: x[idx], base)
-            actions = jax.random.choice(jax.random.key(b), 4, (64, b), p=jnp.array([0.0, 0.7, 0.15, 0.15])).astype(jnp.int32)
+            actions = jax.random.choice(jax.random.key(b), 4, (64, b), p=jnp.array([0.0, 0.7, 0.15, 0.15])).astype(
+                jnp.int32
+            )
             t0 = time.perf_counter()
             state = jax.block_until_ready(step(state, actions[0]))
             row["step_compile_s"] = time.perf_counter() - t0
@@ -188,10 +196,15 @@ def main() -> None:
             jax.block_until_ready(render(sc, pos, yaw))
             render_s = timed(lambda: render(sc, pos, yaw), calls, args.repeats, True)
             row.update(
-                step_fps=b / statistics.median(step_s), step_fps_best=b / min(step_s),
-                render_fps=b / statistics.median(render_s), render_fps_best=b / min(render_s),
-                ms_per_step=statistics.median(step_s) * 1e3, calls_per_round=calls,
-                peak_rss_bytes=peak_rss_bytes(), device_memory=device_memory())
+                step_fps=b / statistics.median(step_s),
+                step_fps_best=b / min(step_s),
+                render_fps=b / statistics.median(render_s),
+                render_fps_best=b / min(render_s),
+                ms_per_step=statistics.median(step_s) * 1e3,
+                calls_per_round=calls,
+                peak_rss_bytes=peak_rss_bytes(),
+                device_memory=device_memory(),
+            )
             del state
         except Exception as e:  # an allocation failure skips the size, anything else is a bug
             if "RESOURCE_EXHAUSTED" not in str(e) and "out of memory" not in str(e).lower():
@@ -202,10 +215,12 @@ def main() -> None:
             continue
         rows.append(row)
         dev = row["device_memory"]
-        dev_gb = (f"{dev['peak_bytes_in_use'] / 2**30:15.2f}" if dev and "peak_bytes_in_use" in dev
-                  else f"{'-':>15}")
-        print(f"{b:>7} {row['step_fps']:>14.0f} {row['render_fps']:>16.0f} {row['ms_per_step']:>9.2f} "
-              f"{row['peak_rss_bytes'] / 2**30:>12.2f} {dev_gb}", flush=True)
+        dev_gb = f"{dev['peak_bytes_in_use'] / 2**30:15.2f}" if dev and "peak_bytes_in_use" in dev else f"{'-':>15}"
+        print(
+            f"{b:>7} {row['step_fps']:>14.0f} {row['render_fps']:>16.0f} {row['ms_per_step']:>9.2f} "
+            f"{row['peak_rss_bytes'] / 2**30:>12.2f} {dev_gb}",
+            flush=True,
+        )
 
     result = {
         "benchmark": "maze_render",

@@ -65,7 +65,7 @@ def descendants(root: int) -> list[int]:
         except OSError:
             continue
         # the command name (field 2) is in parentheses and may hold spaces: ppid follows the last ')'
-        ppid = int(stat[stat.rindex(")") + 2:].split()[1])
+        ppid = int(stat[stat.rindex(")") + 2 :].split()[1])
         children.setdefault(ppid, []).append(int(entry))
     out, todo = [], [root]
     while todo:
@@ -110,7 +110,7 @@ class TreeMemory:
         while not self._stop.wait(self.interval):
             self.sample()
 
-    def __enter__(self) -> "TreeMemory":
+    def __enter__(self) -> TreeMemory:
         self.sample()
         self._thread = threading.Thread(target=self._run, name="tree-memory", daemon=True)
         self._thread.start()
@@ -125,5 +125,8 @@ class TreeMemory:
     def summary(self) -> dict:
         if not self.available:
             return dict(tree_rss_peak_mb=None, tree_hwm_sum_mb=None, tree_max_procs=None)
-        return dict(tree_rss_peak_mb=self.rss_peak_kb / 1024, tree_hwm_sum_mb=sum(self.hwm_kb.values()) / 1024,
-                    tree_max_procs=self.max_procs)
+        return dict(
+            tree_rss_peak_mb=self.rss_peak_kb / 1024,
+            tree_hwm_sum_mb=sum(self.hwm_kb.values()) / 1024,
+            tree_max_procs=self.max_procs,
+        )

@@ -69,12 +69,21 @@ def main(argv=None):
     for name in registry.resolve(args.tasks):
         ours, t_ours = ours_success(name, seeds, args.backend)
         up, t_up = (None, None) if args.no_upstream else upstream_success(name, eval_variations(name, seeds))
-        rows.append(dict(task=name, ours=float(np.mean(ours)), upstream=None if up is None else float(np.mean(up)),
-                         same_episodes=None if up is None else int(sum(a == b for a, b in zip(ours, up))),
-                         ours_seconds=t_ours, upstream_seconds=t_up, backend=args.backend))
+        rows.append(
+            dict(
+                task=name,
+                ours=float(np.mean(ours)),
+                upstream=None if up is None else float(np.mean(up)),
+                same_episodes=None if up is None else int(sum(a == b for a, b in zip(ours, up))),
+                ours_seconds=t_ours,
+                upstream_seconds=t_up,
+                backend=args.backend,
+            )
+        )
         r = rows[-1]
-        print(f"{name:30s} {r['ours']:6.2f} {_fmt(r['upstream'], '.2f'):>8s} {t_ours:7.1f} {t_up or 0:7.1f}",
-              flush=True)
+        print(
+            f"{name:30s} {r['ours']:6.2f} {_fmt(r['upstream'], '.2f'):>8s} {t_ours:7.1f} {t_up or 0:7.1f}", flush=True
+        )
     mean_ours = float(np.mean([r["ours"] for r in rows]))
     mean_up = None if args.no_upstream else float(np.mean([r["upstream"] for r in rows]))
     print(f"mean: ours {mean_ours:.3f}" + ("" if mean_up is None else f", upstream {mean_up:.3f}"))

@@ -54,7 +54,9 @@ def native_episodes(name, rvs, steps):
     obs, rew, suc = [], [], []
     for _ in range(steps):
         s = env.step(s, np.clip(np.asarray(expert(s.obs)), -1, 1))
-        obs.append(np.asarray(s.obs)); rew.append(np.asarray(s.reward)); suc.append(np.asarray(s.success))
+        obs.append(np.asarray(s.obs))
+        rew.append(np.asarray(s.reward))
+        suc.append(np.asarray(s.success))
     env.close()
     return np.stack(obs), np.stack(rew), np.stack(suc)
 
@@ -85,11 +87,14 @@ def load_native_ref(path, names, meta: dict) -> dict:
         raise SystemExit(f"--native-ref {path}: not a readable native reference file ({type(e).__name__}: {e})")
     for k, want in meta.items():
         got = arrays.get(f"meta/{k}")
-        ok = got is not None and (int(got) >= int(want) if k == "compare_steps"
-                                  else got.tolist() == np.asarray(want).tolist())
+        ok = got is not None and (
+            int(got) >= int(want) if k == "compare_steps" else got.tolist() == np.asarray(want).tolist()
+        )
         if not ok:
-            raise SystemExit(f"--native-ref {path}: made with {k}={None if got is None else got.tolist()}, "
-                             f"this run has {k}={np.asarray(want).tolist()}")
+            raise SystemExit(
+                f"--native-ref {path}: made with {k}={None if got is None else got.tolist()}, "
+                f"this run has {k}={np.asarray(want).tolist()}"
+            )
     missing = [n for n in names if f"{n}/success" not in arrays]
     if missing:
         raise SystemExit(f"--native-ref {path}: no native episodes for {', '.join(missing)}")
@@ -97,8 +102,8 @@ def load_native_ref(path, names, meta: dict) -> dict:
 
 
 def main(argv=None):
-    from envs.metaworld import registry
     from bench.metaworld_step import compile_fast
+    from envs.metaworld import registry
     from envs.metaworld.mjx_backend import MjxEnv, expert_chunk_fn
     from envs.metaworld.variations import eval_variations
 
@@ -108,19 +113,36 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--compare-steps", type=int, default=50)
     ap.add_argument("--compile-threads", type=int, default=os.cpu_count())
-    ap.add_argument("--budget-s", type=float, default=None,
-                    help="start no compile and run no new task after this many seconds")
-    ap.add_argument("--chunk", type=int, default=25,
-                    help="MJX env steps per compiled chunk; the episodes stop at the first chunk after which every "
-                         "one has succeeded (success is 'ever within --steps', so stopping early changes no outcome)")
+    ap.add_argument(
+        "--budget-s", type=float, default=None, help="start no compile and run no new task after this many seconds"
+    )
+    ap.add_argument(
+        "--chunk",
+        type=int,
+        default=25,
+        help="MJX env steps per compiled chunk; the episodes stop at the first chunk after which every "
+        "one has succeeded (success is 'ever within --steps', so stopping early changes no outcome)",
+    )
     ap.add_argument("--caps", default=None, metavar="I/L", help="MJX solver caps, e.g. 10/10 (default: as shipped)")
-    ap.add_argument("--impl", default="jax", choices=["jax", "warp"],
-                    help="MJX route: 'jax' (MjxEnv, adapted models) or 'warp' (WarpEnv, MuJoCo Warp, shipped models)")
+    ap.add_argument(
+        "--impl",
+        default="jax",
+        choices=["jax", "warp"],
+        help="MJX route: 'jax' (MjxEnv, adapted models) or 'warp' (WarpEnv, MuJoCo Warp, shipped models)",
+    )
     ap.add_argument("--no-native", action="store_true")
-    ap.add_argument("--native-only", default=None, metavar="NPZ",
-                    help="run only the native episodes and save them here (for --native-ref on another machine)")
-    ap.add_argument("--native-ref", default=None, metavar="NPZ",
-                    help="compare against the native episodes saved by --native-only instead of running them")
+    ap.add_argument(
+        "--native-only",
+        default=None,
+        metavar="NPZ",
+        help="run only the native episodes and save them here (for --native-ref on another machine)",
+    )
+    ap.add_argument(
+        "--native-ref",
+        default=None,
+        metavar="NPZ",
+        help="compare against the native episodes saved by --native-only instead of running them",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     names = registry.resolve(args.tasks)
@@ -138,8 +160,9 @@ def main(argv=None):
             t = time.perf_counter()
             refs[name] = native_reference(name, seeds, args.steps, args.compare_steps)
             save_native_ref(args.native_only, refs, ref_meta)
-            print(f"{name:30s} native SR {refs[name]['success'].mean():.2f} ({time.perf_counter() - t:.1f} s)",
-                  flush=True)
+            print(
+                f"{name:30s} native SR {refs[name]['success'].mean():.2f} ({time.perf_counter() - t:.1f} s)", flush=True
+            )
         print(f"{len(refs)} tasks in {time.perf_counter() - t0:.0f} s -> {args.native_only}")
         return
     native_refs = load_native_ref(args.native_ref, names, ref_meta) if args.native_ref else None
@@ -147,10 +170,17 @@ def main(argv=None):
     rows, compile_s, not_compiled = [], {}, {}
 
     def summary(complete=False):
-        out = dict(impl=args.impl, rows=rows, complete=complete, compile_s=compile_s, not_compiled=not_compiled,
-                   total_s=time.perf_counter() - t_start, device=jax.devices()[0].device_kind,
-                   rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                   mean_mjx_sr=float(np.mean([r["mjx_sr"] for r in rows])) if rows else None)
+        out = dict(
+            impl=args.impl,
+            rows=rows,
+            complete=complete,
+            compile_s=compile_s,
+            not_compiled=not_compiled,
+            total_s=time.perf_counter() - t_start,
+            device=jax.devices()[0].device_kind,
+            rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            mean_mjx_sr=float(np.mean([r["mjx_sr"] for r in rows])) if rows else None,
+        )
         try:
             out["device_peak_bytes"] = (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use")
         except Exception:  # noqa: BLE001
@@ -183,7 +213,7 @@ def main(argv=None):
     write_json(args.out, summary())
     first = []
     if args.impl == "warp" and names:  # the first Warp build alone: Warp's runtime and its FFI targets
-        first = [names[0]]             # are set up on first use, which is not thread-safe
+        first = [names[0]]  # are set up on first use, which is not thread-safe
     with ThreadPoolExecutor(max(1, args.compile_threads)) as pool:
         futures = [pool.submit(build_or_error, n) for n in first]
         for f in futures:
@@ -206,7 +236,9 @@ def main(argv=None):
         ref = json.load(open(ref_path))
         if ref.get("seeds") == args.seeds:
             upstream = {r["task"]: r["upstream"] for r in ref["rows"]}
-    print(f"{'task':30s} {'mjx':>5s} {'native':>6s} {'upstr':>5s} {'same':>5s} {'obs diff':>9s} {'rew diff':>9s} {'run s':>6s}")
+    print(
+        f"{'task':30s} {'mjx':>5s} {'native':>6s} {'upstr':>5s} {'same':>5s} {'obs diff':>9s} {'rew diff':>9s} {'run s':>6s}"
+    )
     for name in names:
         if args.budget_s and time.perf_counter() - t_start > args.budget_s:
             print(f"budget reached; not run: {name}", flush=True)
@@ -223,25 +255,40 @@ def main(argv=None):
             ever |= parts[-1]["success"].any(0)
             if ever.all():
                 break
-        traj = {k: np.concatenate([p[k] for p in parts])[:args.steps] for k in parts[0]}
+        traj = {k: np.concatenate([p[k] for p in parts])[: args.steps] for k in parts[0]}
         dt_run = time.perf_counter() - t
         mjx_ok = traj["success"].any(0)
         ran = len(traj["success"])
-        row = dict(task=name, seeds=args.seeds, mjx_sr=float(mjx_ok.mean()), compile_s=dt_compile, run_s=dt_run,
-                   mjx_steps_run=ran, caps=args.caps, mjx_env_steps_per_s=args.seeds * ran / dt_run, upstream_sr=upstream.get(name))
+        row = dict(
+            task=name,
+            seeds=args.seeds,
+            mjx_sr=float(mjx_ok.mean()),
+            compile_s=dt_compile,
+            run_s=dt_run,
+            mjx_steps_run=ran,
+            caps=args.caps,
+            mjx_env_steps_per_s=args.seeds * ran / dt_run,
+            upstream_sr=upstream.get(name),
+        )
         if not args.no_native:
             nat = native_refs[name] if native_refs else native_reference(name, seeds, args.steps, args.compare_steps)
             nat_ok = nat["success"]
             k = min(args.compare_steps, ran)
-            row.update(native_sr=float(nat_ok.mean()), same_outcome=int((nat_ok == mjx_ok).sum()),
-                       obs_diff=float(np.abs(nat["obs"][:k] - traj["obs"][:k]).max()),
-                       reward_diff=float(np.abs(nat["reward"][:k] - traj["reward"][:k]).max()),
-                       native_from=args.native_ref or "this run")
+            row.update(
+                native_sr=float(nat_ok.mean()),
+                same_outcome=int((nat_ok == mjx_ok).sum()),
+                obs_diff=float(np.abs(nat["obs"][:k] - traj["obs"][:k]).max()),
+                reward_diff=float(np.abs(nat["reward"][:k] - traj["reward"][:k]).max()),
+                native_from=args.native_ref or "this run",
+            )
         rows.append(row)
-        print(f"{name:30s} {row['mjx_sr']:5.2f} {row.get('native_sr', float('nan')):6.2f} "
-              f"{row['upstream_sr'] if row['upstream_sr'] is not None else float('nan'):5.2f} "
-              f"{row.get('same_outcome', -1):5d} {row.get('obs_diff', float('nan')):9.2e} "
-              f"{row.get('reward_diff', float('nan')):9.2e} {dt_run:6.1f}", flush=True)
+        print(
+            f"{name:30s} {row['mjx_sr']:5.2f} {row.get('native_sr', float('nan')):6.2f} "
+            f"{row['upstream_sr'] if row['upstream_sr'] is not None else float('nan'):5.2f} "
+            f"{row.get('same_outcome', -1):5d} {row.get('obs_diff', float('nan')):9.2e} "
+            f"{row.get('reward_diff', float('nan')):9.2e} {dt_run:6.1f}",
+            flush=True,
+        )
         write_json(args.out, dict(summary(), compile_wall_s=t_compiled))
     out = dict(summary(complete=True), compile_wall_s=t_compiled)
     write_json(args.out, out)

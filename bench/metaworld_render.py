@@ -52,7 +52,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench.jsonout import write_json  # noqa: E402
 from bench.memory import process_peak_rss_mb  # noqa: E402
-from envs.metaworld.gl_info import describe as _describe, failure, gl_setup  # noqa: E402
+from envs.metaworld.gl_info import describe as _describe  # noqa: E402
+from envs.metaworld.gl_info import failure, gl_setup
 
 
 def _gl_renderer() -> str | None:
@@ -86,8 +87,18 @@ def timed_loop(env, expert, render, state, steps: int, seed: int, k: int, size: 
     return time.perf_counter() - t0, t_render
 
 
-def _worker(task: str, batch: int, steps: int, size: int, seed: int, barrier, out_q, threads: int = 1,
-            worker_jax: str = "cpu", tiled: bool = True):
+def _worker(
+    task: str,
+    batch: int,
+    steps: int,
+    size: int,
+    seed: int,
+    barrier,
+    out_q,
+    threads: int = 1,
+    worker_jax: str = "cpu",
+    tiled: bool = True,
+):
     # Before JAX is imported: its per-step programs run on the CPU (see the module docstring).
     if worker_jax == "cpu":
         os.environ["JAX_PLATFORMS"] = "cpu"
@@ -141,23 +152,45 @@ def _worker(task: str, batch: int, steps: int, size: int, seed: int, barrier, ou
     except BaseException as e:  # noqa: BLE001
         out_q.put(dict(worker=seed, stage=stage, error=f"worker {seed}: {stage} failed: {_describe(e)}"))
         return
-    out_q.put(dict(worker=seed, seconds=dt, steps=steps * batch, render_seconds=t_render, gl_renderer=gl_renderer,
-                   jax_backend=jax.default_backend(),
-                   rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+    out_q.put(
+        dict(
+            worker=seed,
+            seconds=dt,
+            steps=steps * batch,
+            render_seconds=t_render,
+            gl_renderer=gl_renderer,
+            jax_backend=jax.default_backend(),
+            rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        )
+    )
     renderer.close()
 
 
 def gpu_memory_mb():
     try:
-        out = subprocess.run(["nvidia-smi", "--query-gpu=memory.used", "--format=csv,noheader,nounits"],
-                             capture_output=True, text=True, timeout=10).stdout
+        out = subprocess.run(
+            ["nvidia-smi", "--query-gpu=memory.used", "--format=csv,noheader,nounits"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout
         return float(out.split()[0])
     except Exception:
         return None
 
 
-def _farm_main(task: str, batch: int, steps: int, size: int, procs: int, threads: int | None, out_q,
-               worker_jax: str = "cpu", tiled: bool = True, setup_timeout: float = 300.0):
+def _farm_main(
+    task: str,
+    batch: int,
+    steps: int,
+    size: int,
+    procs: int,
+    threads: int | None,
+    out_q,
+    worker_jax: str = "cpu",
+    tiled: bool = True,
+    setup_timeout: float = 300.0,
+):
     """The farm design's main process: a NativeEnv of `batch` envs stepping with the expert,
     its frames drawn by a ProcessRenderFarm of `procs` processes."""
     if worker_jax == "cpu":
@@ -196,10 +229,20 @@ def _farm_main(task: str, batch: int, steps: int, size: int, procs: int, threads
         stage = "timed steps"
         dt, t_render = timed_loop(env, expert, farm.render, state, steps, 0, k, size)
         rss = [process_peak_rss_mb()] + [process_peak_rss_mb(pid) for pid in farm.pids]
-        out_q.put(dict(seconds=dt, steps=steps * batch, render_seconds=t_render, setup_s=setup,
-                       gl_renderer=farm.gl_renderers[0], jax_backend=jax.default_backend(),
-                       physics_threads=env.threads, rss_mb=None if None in rss else sum(rss),
-                       main_rss_mb=rss[0], gpu_mem_used_mb=gpu_memory_mb()))
+        out_q.put(
+            dict(
+                seconds=dt,
+                steps=steps * batch,
+                render_seconds=t_render,
+                setup_s=setup,
+                gl_renderer=farm.gl_renderers[0],
+                jax_backend=jax.default_backend(),
+                physics_threads=env.threads,
+                rss_mb=None if None in rss else sum(rss),
+                main_rss_mb=rss[0],
+                gpu_mem_used_mb=gpu_memory_mb(),
+            )
+        )
     except BaseException as e:  # noqa: BLE001 (one line to the parent)
         out_q.put(dict(error=f"farm main: {stage} failed: {_describe(e)}"))
     finally:
@@ -207,14 +250,32 @@ def _farm_main(task: str, batch: int, steps: int, size: int, procs: int, threads
             farm.close()
 
 
-def run_farm(task: str, procs: int, batch: int, steps: int, size: int, threads: int | None = None,
-             worker_jax: str = "cpu", setup_timeout: float = 300.0, tiled: bool = True) -> dict:
+def run_farm(
+    task: str,
+    procs: int,
+    batch: int,
+    steps: int,
+    size: int,
+    threads: int | None = None,
+    worker_jax: str = "cpu",
+    setup_timeout: float = 300.0,
+    tiled: bool = True,
+) -> dict:
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=_farm_main, args=(task, batch, steps, size, procs, threads, q, worker_jax, tiled,
-                                             setup_timeout))
-    row = dict(design="farm", task=task, procs=procs, threads=1, tiled=tiled, batch=batch, size=size,
-               steps_per_proc=steps * batch)
+    p = ctx.Process(
+        target=_farm_main, args=(task, batch, steps, size, procs, threads, q, worker_jax, tiled, setup_timeout)
+    )
+    row = dict(
+        design="farm",
+        task=task,
+        procs=procs,
+        threads=1,
+        tiled=tiled,
+        batch=batch,
+        size=size,
+        steps_per_proc=steps * batch,
+    )
     p.start()
     t0 = time.perf_counter()
     r = None
@@ -226,8 +287,10 @@ def run_farm(task: str, procs: int, batch: int, steps: int, size: int, threads: 
                 try:
                     r = q.get(timeout=2.0)
                 except queue.Empty:
-                    r = dict(error=f"farm main exited with code {p.exitcode} and no result "
-                                   "(a native crash: its stack is on stderr above)")
+                    r = dict(
+                        error=f"farm main exited with code {p.exitcode} and no result "
+                        "(a native crash: its stack is on stderr above)"
+                    )
             elif time.perf_counter() - t0 > setup_timeout + 60 + 10 * steps:
                 p.terminate()
                 r = dict(error=f"farm main gave no result within {setup_timeout + 60 + 10 * steps:.0f} s")
@@ -238,23 +301,50 @@ def run_farm(task: str, procs: int, batch: int, steps: int, size: int, threads: 
     if "error" in r:
         row.update(error=r["error"], worker_errors=[r["error"]])
         return row
-    row.update(rendered_steps_per_s=r["steps"] / r["seconds"], per_proc_steps_per_s=r["steps"] / r["seconds"] / procs,
-               render_share=r["render_seconds"] / r["seconds"], host_rss_mb_sum=r["rss_mb"],
-               main_rss_mb=r["main_rss_mb"], gpu_mem_used_mb=r["gpu_mem_used_mb"], gl_renderer=r["gl_renderer"],
-               worker_jax_backend=r["jax_backend"], physics_threads=r["physics_threads"], setup_s=r["setup_s"])
+    row.update(
+        rendered_steps_per_s=r["steps"] / r["seconds"],
+        per_proc_steps_per_s=r["steps"] / r["seconds"] / procs,
+        render_share=r["render_seconds"] / r["seconds"],
+        host_rss_mb_sum=r["rss_mb"],
+        main_rss_mb=r["main_rss_mb"],
+        gpu_mem_used_mb=r["gpu_mem_used_mb"],
+        gl_renderer=r["gl_renderer"],
+        worker_jax_backend=r["jax_backend"],
+        physics_threads=r["physics_threads"],
+        setup_s=r["setup_s"],
+    )
     return row
 
 
-def run(task: str, procs: int, batch: int, steps: int, size: int, threads: int = 1, worker_jax: str = "cpu",
-        setup_timeout: float = 300.0, tiled: bool = True) -> dict:
+def run(
+    task: str,
+    procs: int,
+    batch: int,
+    steps: int,
+    size: int,
+    threads: int = 1,
+    worker_jax: str = "cpu",
+    setup_timeout: float = 300.0,
+    tiled: bool = True,
+) -> dict:
     ctx = mp.get_context("spawn")  # never fork: no CUDA/JAX/GL state of this process in the workers
     barrier, q = ctx.Barrier(procs + 1), ctx.Queue()
-    ps = [ctx.Process(target=_worker, args=(task, batch, steps, size, i, barrier, q, threads, worker_jax, tiled))
-          for i in range(procs)]
+    ps = [
+        ctx.Process(target=_worker, args=(task, batch, steps, size, i, barrier, q, threads, worker_jax, tiled))
+        for i in range(procs)
+    ]
     for p in ps:
         p.start()
-    row = dict(design="procs", task=task, procs=procs, threads=threads, tiled=tiled, batch=batch, size=size,
-               steps_per_proc=steps * batch)
+    row = dict(
+        design="procs",
+        task=task,
+        procs=procs,
+        threads=threads,
+        tiled=tiled,
+        batch=batch,
+        size=size,
+        steps_per_proc=steps * batch,
+    )
     # Wait at the barrier on a helper thread, watching for a worker that died without a word
     # (a native crash) or a setup that hangs: either breaks the barrier.
     passed = threading.Event()
@@ -271,8 +361,9 @@ def run(task: str, procs: int, batch: int, steps: int, size: int, threads: int =
     t_setup = time.perf_counter()
     while waiter.is_alive():
         waiter.join(0.5)
-        if waiter.is_alive() and (any(p.exitcode is not None for p in ps)
-                                  or time.perf_counter() - t_setup > setup_timeout):
+        if waiter.is_alive() and (
+            any(p.exitcode is not None for p in ps) or time.perf_counter() - t_setup > setup_timeout
+        ):
             barrier.abort()
     t0 = time.perf_counter()
     row["setup_s"] = t0 - t_setup
@@ -297,9 +388,15 @@ def run(task: str, procs: int, batch: int, steps: int, size: int, threads: int =
             p.terminate()
             p.join(5)
     heard = {r["worker"] for r in results + errors}
-    errors += [dict(worker=i, error=f"worker {i} exited with code {p.exitcode} and no result "
-                                   "(a native crash: its stack is on stderr above)")
-               for i, p in enumerate(ps) if i not in heard and p.exitcode not in (0, None)]
+    errors += [
+        dict(
+            worker=i,
+            error=f"worker {i} exited with code {p.exitcode} and no result "
+            "(a native crash: its stack is on stderr above)",
+        )
+        for i, p in enumerate(ps)
+        if i not in heard and p.exitcode not in (0, None)
+    ]
     if not passed.is_set() and not errors:
         errors.append(dict(worker=None, error=f"the workers were not ready after {setup_timeout:.0f} s"))
     if errors or len(results) < procs:
@@ -307,36 +404,69 @@ def run(task: str, procs: int, batch: int, steps: int, size: int, threads: int =
         row["worker_errors"] = [e["error"] for e in errors]
         return row
     total = sum(r["steps"] for r in results)
-    row.update(rendered_steps_per_s=total / wall,
-               per_proc_steps_per_s=sum(r["steps"] / r["seconds"] for r in results) / procs,
-               render_share=sum(r["render_seconds"] for r in results) / sum(r["seconds"] for r in results),
-               host_rss_mb_sum=sum(r["rss_mb"] for r in results), gpu_mem_used_mb=mem,
-               gl_renderer=results[0]["gl_renderer"], worker_jax_backend=results[0]["jax_backend"])
+    row.update(
+        rendered_steps_per_s=total / wall,
+        per_proc_steps_per_s=sum(r["steps"] / r["seconds"] for r in results) / procs,
+        render_share=sum(r["render_seconds"] for r in results) / sum(r["seconds"] for r in results),
+        host_rss_mb_sum=sum(r["rss_mb"] for r in results),
+        gpu_mem_used_mb=mem,
+        gl_renderer=results[0]["gl_renderer"],
+        worker_jax_backend=results[0]["jax_backend"],
+    )
     return row
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--tasks", nargs="+", default=["pick-place-v3"])
-    ap.add_argument("--procs", type=int, nargs="*", default=[1],
-                    help="procs design rows: P processes each stepping and drawing its own batch (none: no rows)")
-    ap.add_argument("--farm-procs", type=int, nargs="*", default=[],
-                    help="farm design rows: one main process, frames from a ProcessRenderFarm of P processes")
+    ap.add_argument(
+        "--procs",
+        type=int,
+        nargs="*",
+        default=[1],
+        help="procs design rows: P processes each stepping and drawing its own batch (none: no rows)",
+    )
+    ap.add_argument(
+        "--farm-procs",
+        type=int,
+        nargs="*",
+        default=[],
+        help="farm design rows: one main process, frames from a ProcessRenderFarm of P processes",
+    )
     ap.add_argument("--farm-batch", type=int, default=None, help="the farm main's envs (default: --batch)")
-    ap.add_argument("--farm-threads", type=int, default=None,
-                    help="the farm main's physics threads (default: all cores)")
+    ap.add_argument(
+        "--farm-threads", type=int, default=None, help="the farm main's physics threads (default: all cores)"
+    )
     ap.add_argument("--batch", type=int, default=8, help="envs per process")
     ap.add_argument("--steps", type=int, default=20, help="timed env steps per process")
     ap.add_argument("--size", type=int, default=224)
-    ap.add_argument("--threads", type=int, nargs="+", default=[1],
-                    help="render threads per process (each its own GL context); rows for every procs x threads")
-    ap.add_argument("--tiled", nargs="+", choices=["on", "off"], default=["on"],
-                    help="on: tiled rendering (one readback per batch), off: one frame at a time; rows for each")
-    ap.add_argument("--worker-jax", choices=["cpu", "default"], default="cpu",
-                    help="JAX backend of the workers: cpu (JAX_PLATFORMS=cpu), or JAX's default (the GPU "
-                         "where there is one; no memory preallocation)")
-    ap.add_argument("--setup-timeout", type=float, default=300.0,
-                    help="seconds the workers may take to get ready (imports, env, renderer, first frames)")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        nargs="+",
+        default=[1],
+        help="render threads per process (each its own GL context); rows for every procs x threads",
+    )
+    ap.add_argument(
+        "--tiled",
+        nargs="+",
+        choices=["on", "off"],
+        default=["on"],
+        help="on: tiled rendering (one readback per batch), off: one frame at a time; rows for each",
+    )
+    ap.add_argument(
+        "--worker-jax",
+        choices=["cpu", "default"],
+        default="cpu",
+        help="JAX backend of the workers: cpu (JAX_PLATFORMS=cpu), or JAX's default (the GPU "
+        "where there is one; no memory preallocation)",
+    )
+    ap.add_argument(
+        "--setup-timeout",
+        type=float,
+        default=300.0,
+        help="seconds the workers may take to get ready (imports, env, renderer, first frames)",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -347,8 +477,11 @@ def main(argv=None):
         write_json(args.out, dict(rows=rows, complete=complete, **info))
 
     print(f"MUJOCO_GL={info['gl']['MUJOCO_GL']}, workers' JAX: {args.worker_jax}", flush=True)
-    print(f"{'design':6s} {'task':18s} {'procs':>5s} {'thr':>4s} {'tiled':>5s} {'batch':>5s} {'steps/s':>9s} "
-          f"{'per proc':>9s} {'render%':>8s} {'RSS MB':>8s} {'GPU MB':>8s}  GL renderer", flush=True)
+    print(
+        f"{'design':6s} {'task':18s} {'procs':>5s} {'thr':>4s} {'tiled':>5s} {'batch':>5s} {'steps/s':>9s} "
+        f"{'per proc':>9s} {'render%':>8s} {'RSS MB':>8s} {'GPU MB':>8s}  GL renderer",
+        flush=True,
+    )
     save()
     farm_batch = args.farm_batch or args.batch
     for task in args.tasks:
@@ -356,11 +489,21 @@ def main(argv=None):
         configs += [("farm", n, 1, tl, farm_batch) for n in args.farm_procs for tl in args.tiled]
         for design, n, th, tl, batch in configs:
             if design == "procs":
-                r = run(task, n, batch, args.steps, args.size, th, args.worker_jax, args.setup_timeout,
-                        tiled=tl == "on")
+                r = run(
+                    task, n, batch, args.steps, args.size, th, args.worker_jax, args.setup_timeout, tiled=tl == "on"
+                )
             else:
-                r = run_farm(task, n, batch, args.steps, args.size, args.farm_threads, args.worker_jax,
-                             args.setup_timeout, tiled=tl == "on")
+                r = run_farm(
+                    task,
+                    n,
+                    batch,
+                    args.steps,
+                    args.size,
+                    args.farm_threads,
+                    args.worker_jax,
+                    args.setup_timeout,
+                    tiled=tl == "on",
+                )
             rows.append(r)
             save()
             head = f"{design:6s} {task:18s} {n:5d} {th:4d} {tl:>5s} {batch:5d}"
@@ -369,9 +512,12 @@ def main(argv=None):
                 for e in r["worker_errors"][1:4]:
                     print(f"{'':25s}   also: {e}", flush=True)
                 continue
-            print(f"{head} {r['rendered_steps_per_s']:9.0f} {r['per_proc_steps_per_s']:9.0f} "
-                  f"{100 * r['render_share']:7.0f}% {r['host_rss_mb_sum'] or 0:8.0f} "
-                  f"{r['gpu_mem_used_mb'] or 0:8.0f}  {r['gl_renderer']}", flush=True)
+            print(
+                f"{head} {r['rendered_steps_per_s']:9.0f} {r['per_proc_steps_per_s']:9.0f} "
+                f"{100 * r['render_share']:7.0f}% {r['host_rss_mb_sum'] or 0:8.0f} "
+                f"{r['gpu_mem_used_mb'] or 0:8.0f}  {r['gl_renderer']}",
+                flush=True,
+            )
     save(complete=True)
     failed = sum("error" in r for r in rows)
     if failed:

@@ -64,8 +64,12 @@ def expert_run(name: str, rvs, steps: int, model=None, compare_steps: int = 100)
         if k < compare_steps:
             obs.append(np.asarray(s.obs))
     env.close()
-    return dict(success=np.asarray(s.ever_success).astype(bool), obs=np.stack(obs),
-                steps_per_s=n_steps / t if t else float("nan"), wall_s=t)
+    return dict(
+        success=np.asarray(s.ever_success).astype(bool),
+        obs=np.stack(obs),
+        steps_per_s=n_steps / t if t else float("nan"),
+        wall_s=t,
+    )
 
 
 def main(argv=None):
@@ -96,8 +100,13 @@ def main(argv=None):
         ref = runs.get("shipped")
         cells = []
         for setting, r in runs.items():
-            row = dict(task=name, setting=setting, seeds=args.seeds, sr=float(r["success"].mean()),
-                       steps_per_s=r["steps_per_s"])
+            row = dict(
+                task=name,
+                setting=setting,
+                seeds=args.seeds,
+                sr=float(r["success"].mean()),
+                steps_per_s=r["steps_per_s"],
+            )
             if ref is not None:
                 k = min(len(ref["obs"]), len(r["obs"]))
                 row["outcome_changed"] = int((ref["success"] != r["success"]).sum())
@@ -108,15 +117,21 @@ def main(argv=None):
     summary = {}
     for setting in args.settings:
         rs = [r for r in rows if r["setting"] == setting]
-        summary[setting] = dict(sr=float(np.mean([r["sr"] for r in rs])),
-                                outcome_changed=int(sum(r.get("outcome_changed", 0) for r in rs)),
-                                worst_pos_drift=float(max(r.get("pos_drift", 0.0) for r in rs)),
-                                median_pos_drift=float(np.median([r.get("pos_drift", 0.0) for r in rs])),
-                                steps_per_s=float(np.mean([r["steps_per_s"] for r in rs])))
-    print(f"\n{'setting':18s} {'expert SR':>9s} {'changed':>8s} {'median drift':>12s} {'worst drift':>11s} {'steps/s':>8s}")
+        summary[setting] = dict(
+            sr=float(np.mean([r["sr"] for r in rs])),
+            outcome_changed=int(sum(r.get("outcome_changed", 0) for r in rs)),
+            worst_pos_drift=float(max(r.get("pos_drift", 0.0) for r in rs)),
+            median_pos_drift=float(np.median([r.get("pos_drift", 0.0) for r in rs])),
+            steps_per_s=float(np.mean([r["steps_per_s"] for r in rs])),
+        )
+    print(
+        f"\n{'setting':18s} {'expert SR':>9s} {'changed':>8s} {'median drift':>12s} {'worst drift':>11s} {'steps/s':>8s}"
+    )
     for setting, v in summary.items():
-        print(f"{setting:18s} {v['sr']:9.3f} {v['outcome_changed']:8d} {v['median_pos_drift']:12.2e} "
-              f"{v['worst_pos_drift']:11.2e} {v['steps_per_s']:8.0f}")
+        print(
+            f"{setting:18s} {v['sr']:9.3f} {v['outcome_changed']:8d} {v['median_pos_drift']:12.2e} "
+            f"{v['worst_pos_drift']:11.2e} {v['steps_per_s']:8.0f}"
+        )
     if args.out:
         with open(args.out, "w") as f:
             json.dump(dict(rows=rows, summary=summary, seeds=args.seeds, tasks=names), f, indent=1)

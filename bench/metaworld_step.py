@@ -91,8 +91,9 @@ def bench_metaworld(name: str, steps: int) -> dict:
         ref.step(acts[k])
     dt = time.perf_counter() - t
     ref.close()
-    return dict(backend="metaworld", task=name, batch=1, threads=1, steps=steps,
-                steps_per_s=steps / dt, rss_mb=rss_mb())
+    return dict(
+        backend="metaworld", task=name, batch=1, threads=1, steps=steps, steps_per_s=steps / dt, rss_mb=rss_mb()
+    )
 
 
 def bench_native(name: str, batch: int, threads: int, steps: int) -> dict:
@@ -104,14 +105,20 @@ def bench_native(name: str, batch: int, threads: int, steps: int) -> dict:
     acts = rng.uniform(-1, 1, (steps + 1, batch, 4)).astype(np.float32)
     state, dt = timed_steps(env.step, state, acts)
     env.close()
-    return dict(backend="native", task=name, batch=batch, threads=env.threads, steps=steps,
-                steps_per_s=batch * steps / dt, rss_mb=rss_mb())
+    return dict(
+        backend="native",
+        task=name,
+        batch=batch,
+        threads=env.threads,
+        steps=steps,
+        steps_per_s=batch * steps / dt,
+        rss_mb=rss_mb(),
+    )
 
 
 # XLA options for programs whose speed does not matter (a row's reset runs once): LLVM at -O0
 # without its expensive passes and no GPU autotuning; reset compiles ~1.4x faster on the CPU
-FAST_COMPILE = dict(xla_backend_optimization_level=0, xla_llvm_disable_expensive_passes=True,
-                    xla_gpu_autotune_level=0)
+FAST_COMPILE = dict(xla_backend_optimization_level=0, xla_llvm_disable_expensive_passes=True, xla_gpu_autotune_level=0)
 
 
 def compile_fast(lowered):
@@ -171,8 +178,9 @@ class MjxRow:
         self.reset_c = pending.result()
         self.reset_compile_s = time.perf_counter() - t if mine else 0.0
         t_step = time.perf_counter()
-        state = jax.eval_shape(self.env.batch_reset, jax.ShapeDtypeStruct(
-            (self.batch, len(self.env.task.reset_low)), jax.numpy.float32))
+        state = jax.eval_shape(
+            self.env.batch_reset, jax.ShapeDtypeStruct((self.batch, len(self.env.task.reset_low)), jax.numpy.float32)
+        )
         act = jax.ShapeDtypeStruct((self.batch, 4), jax.numpy.float32)
         self.step_c = self.step.lower(state, act).compile()
         self.step_compile_s = time.perf_counter() - t_step
@@ -181,10 +189,10 @@ class MjxRow:
 
     def run(self, steps: int, profile_dir: str | None = None) -> dict:
         rv = jax.numpy.asarray(variations(self.name, self.batch), jax.numpy.float32)
-        parts = [self.reset_c(rv[i:i + self.chunk]) for i in range(0, self.batch - self.chunk + 1, self.chunk)]
+        parts = [self.reset_c(rv[i : i + self.chunk]) for i in range(0, self.batch - self.chunk + 1, self.chunk)]
         rest = self.batch % self.chunk
         if rest:  # the last, short chunk: the first `rest` envs of a full one
-            parts.append(jax.tree.map(lambda x: x[:rest], self.reset_c(rv[-self.chunk:])))
+            parts.append(jax.tree.map(lambda x: x[:rest], self.reset_c(rv[-self.chunk :])))
         state = jax.tree.map(lambda *xs: jax.numpy.concatenate(xs), *parts) if len(parts) > 1 else parts[0]
         del parts
         rng = np.random.default_rng(0)
@@ -201,14 +209,28 @@ class MjxRow:
                 jax.block_until_ready(state.obs)
             profile = scope_table(trace, self.step_c.as_text(), steps=2)
         opts = self.env.options
-        row = dict(backend="mjx", impl=self.impl, task=self.name, batch=self.batch, threads=None, steps=steps,
-                   iterations=opts.iterations if opts else None, ls_iterations=opts.ls_iterations if opts else None,
-                   steps_per_s=self.batch * steps / dt, step_ms=1e3 * dt / steps, seconds=dt,
-                   compile_s=self.compile_s, reset_compile_s=self.reset_compile_s,
-                   step_compile_s=self.step_compile_s, build_s=self.build_s,
-                   contacts=(self.env.naconmax // self.batch if self.impl == "warp"
-                             else int(self.env._data0.contact.dist.shape[0])),
-                   rss_mb=rss_mb(), device_peak_bytes=device_peak())
+        row = dict(
+            backend="mjx",
+            impl=self.impl,
+            task=self.name,
+            batch=self.batch,
+            threads=None,
+            steps=steps,
+            iterations=opts.iterations if opts else None,
+            ls_iterations=opts.ls_iterations if opts else None,
+            steps_per_s=self.batch * steps / dt,
+            step_ms=1e3 * dt / steps,
+            seconds=dt,
+            compile_s=self.compile_s,
+            reset_compile_s=self.reset_compile_s,
+            step_compile_s=self.step_compile_s,
+            build_s=self.build_s,
+            contacts=(
+                self.env.naconmax // self.batch if self.impl == "warp" else int(self.env._data0.contact.dist.shape[0])
+            ),
+            rss_mb=rss_mb(),
+            device_peak_bytes=device_peak(),
+        )
         if self.impl == "warp":  # how full the shared contact pool and the constraint rows got
             from envs.metaworld.warp_backend import overflow
 
@@ -248,7 +270,7 @@ def compile_wave(specs, options, threads: int, may_start, started, finished, imp
             # set up on first use, which is not thread-safe (the H200 mix lost its first 5 rows to it)
             futures.append(pool.submit(one, specs[0]))
             futures[0].result()
-        futures += [pool.submit(one, spec) for spec in specs[len(futures):]]
+        futures += [pool.submit(one, spec) for spec in specs[len(futures) :]]
         for fut in as_completed(futures):
             yield fut.result()
 
@@ -263,29 +285,61 @@ def main(argv=None):
     p.add_argument("--skip", nargs="*", default=[], choices=["metaworld", "native", "mjx"])
     p.add_argument("--iterations", type=int, default=None, help="MJX solver iterations (model: 50)")
     p.add_argument("--ls-iterations", type=int, default=None, help="MJX line-search iterations (model: 50)")
-    p.add_argument("--caps", nargs="+", default=None, metavar="I/L",
-                   help="MJX rows for each solver cap, e.g. 50/50 10/10 ('model': as shipped); overrides "
-                        "--iterations/--ls-iterations")
-    p.add_argument("--quick", action="store_true",
-                   help="GPU: all ported tasks, MJX at batch 4096 only, native 1 thread + all at 64, "
-                        "10 timed steps (about 6 min on one H100)")
-    p.add_argument("--budget-s", type=float, default=None,
-                   help="start no new row or MJX compile after this many seconds, nor a compile that would "
-                        "end past it going by the slowest so far (--quick: 330); skipped rows are listed")
-    p.add_argument("--mix", type=int, default=None, metavar="N",
-                   help="also one MJX row for the whole task set: N envs split evenly over the tasks, "
-                        "each task's batch stepped in turn (steps/s = all env steps / all step time)")
-    p.add_argument("--compile-threads", type=int, default=os.cpu_count() or 1,
-                   help="MJX rows compiled in parallel (default: all cores)")
-    p.add_argument("--compile-all-first", action="store_true",
-                   help="MJX: compile every row before timing any (one wave) instead of wave by batch size")
-    p.add_argument("--impl", default="jax", choices=["jax", "warp"],
-                   help="MJX rows: 'jax' (MjxEnv, adapted models) or 'warp' (WarpEnv: MuJoCo Warp, shipped models; "
-                        "needs mujoco-mjx[warp] >= 3.17, compiles its kernels itself: use --compile-threads 1)")
+    p.add_argument(
+        "--caps",
+        nargs="+",
+        default=None,
+        metavar="I/L",
+        help="MJX rows for each solver cap, e.g. 50/50 10/10 ('model': as shipped); overrides "
+        "--iterations/--ls-iterations",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="GPU: all ported tasks, MJX at batch 4096 only, native 1 thread + all at 64, "
+        "10 timed steps (about 6 min on one H100)",
+    )
+    p.add_argument(
+        "--budget-s",
+        type=float,
+        default=None,
+        help="start no new row or MJX compile after this many seconds, nor a compile that would "
+        "end past it going by the slowest so far (--quick: 330); skipped rows are listed",
+    )
+    p.add_argument(
+        "--mix",
+        type=int,
+        default=None,
+        metavar="N",
+        help="also one MJX row for the whole task set: N envs split evenly over the tasks, "
+        "each task's batch stepped in turn (steps/s = all env steps / all step time)",
+    )
+    p.add_argument(
+        "--compile-threads",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="MJX rows compiled in parallel (default: all cores)",
+    )
+    p.add_argument(
+        "--compile-all-first",
+        action="store_true",
+        help="MJX: compile every row before timing any (one wave) instead of wave by batch size",
+    )
+    p.add_argument(
+        "--impl",
+        default="jax",
+        choices=["jax", "warp"],
+        help="MJX rows: 'jax' (MjxEnv, adapted models) or 'warp' (WarpEnv: MuJoCo Warp, shipped models; "
+        "needs mujoco-mjx[warp] >= 3.17, compiles its kernels itself: use --compile-threads 1)",
+    )
     p.add_argument("--solver", default=None, choices=["newton", "cg"], help="MJX solver (model: newton)")
-    p.add_argument("--profile", default=None, metavar="DIR",
-                   help="MJX: after timing a row, trace 2 steps with jax.profiler into DIR and record the kernel "
-                        "launches and GPU kernel time per step by JAX scope (collision, solver, line search...)")
+    p.add_argument(
+        "--profile",
+        default=None,
+        metavar="DIR",
+        help="MJX: after timing a row, trace 2 steps with jax.profiler into DIR and record the kernel "
+        "launches and GPU kernel time per step by JAX scope (collision, solver, line search...)",
+    )
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
 
@@ -310,11 +364,22 @@ def main(argv=None):
         return time.perf_counter() - t_start
 
     def save(complete: bool = False):
-        write_json(args.out, dict(
-            jax=jax.__version__, device=jax.devices()[0].device_kind, cpu_cores=cores, argv=sys.argv[1:],
-            complete=complete, elapsed_s=round(elapsed(), 1), rows=rows,
-            compiling=[dict(task=k[0], batch=k[1], mix=k[2], caps=k[3], started_at_s=round(t - t_start, 1))
-                       for k, t in list(compiling.items())]))
+        write_json(
+            args.out,
+            dict(
+                jax=jax.__version__,
+                device=jax.devices()[0].device_kind,
+                cpu_cores=cores,
+                argv=sys.argv[1:],
+                complete=complete,
+                elapsed_s=round(elapsed(), 1),
+                rows=rows,
+                compiling=[
+                    dict(task=k[0], batch=k[1], mix=k[2], caps=k[3], started_at_s=round(t - t_start, 1))
+                    for k, t in list(compiling.items())
+                ],
+            ),
+        )
 
     def skip(what: str, why: str, **extra):
         print(f"skipped ({why}): {what}", flush=True)
@@ -334,8 +399,10 @@ def main(argv=None):
         if el > args.budget_s:
             return f"over --budget-s {args.budget_s:.0f} at {el:.0f} s"
         if slowest["compile"] and el + est > args.budget_s:
-            return (f"would end past --budget-s {args.budget_s:.0f}: at {el:.0f} s, slowest compile + timing "
-                    f"so far {est:.0f} s")
+            return (
+                f"would end past --budget-s {args.budget_s:.0f}: at {el:.0f} s, slowest compile + timing "
+                f"so far {est:.0f} s"
+            )
         return None
 
     def label(spec) -> str:
@@ -349,12 +416,17 @@ def main(argv=None):
     def finished(spec, r, dt):
         compiling.pop(spec, None)
         if isinstance(r, tuple):
-            print(f"{label(spec):26s} mjx       batch {spec[1]:6d} compile FAILED after {dt:.0f} s: {r[1][:300]}",
-                  flush=True)
+            print(
+                f"{label(spec):26s} mjx       batch {spec[1]:6d} compile FAILED after {dt:.0f} s: {r[1][:300]}",
+                flush=True,
+            )
         else:
             slowest["compile"] = max(slowest["compile"], dt)
-            print(f"{label(spec):26s} mjx       batch {spec[1]:6d} compiled in {dt:.1f} s (build {r.build_s:.1f} s, "
-                  f"reset {r.reset_compile_s:.1f} s, step {r.step_compile_s:.1f} s; at {elapsed():.0f} s)", flush=True)
+            print(
+                f"{label(spec):26s} mjx       batch {spec[1]:6d} compiled in {dt:.1f} s (build {r.build_s:.1f} s, "
+                f"reset {r.reset_compile_s:.1f} s, step {r.step_compile_s:.1f} s; at {elapsed():.0f} s)",
+                flush=True,
+            )
         save()
 
     def emit(r):
@@ -365,21 +437,30 @@ def main(argv=None):
         if r["backend"] == "mjx":
             extra = f" compile {r['compile_s']:.0f}s step {r['step_ms']:.1f}ms contacts {r['contacts']}"
             if "warp_fill" in r:
-                extra += (f" (warp: {r['warp_fill']['nacon']} of {r['warp_fill']['naconmax']} contact slots, "
-                          f"nefc max {r['warp_fill']['nefc_max']} of {r['warp_fill']['njmax']})")
+                extra += (
+                    f" (warp: {r['warp_fill']['nacon']} of {r['warp_fill']['naconmax']} contact slots, "
+                    f"nefc max {r['warp_fill']['nefc_max']} of {r['warp_fill']['njmax']})"
+                )
             prof = r.get("profile") or {}
             if "by_scope" in prof:
-                extra += (f"\n    profile: {prof['launches_per_step']:.0f} kernel launches, "
-                          f"{prof['kernel_us_per_step'] / 1e3:.1f} ms of kernels a step; by scope:")
+                extra += (
+                    f"\n    profile: {prof['launches_per_step']:.0f} kernel launches, "
+                    f"{prof['kernel_us_per_step'] / 1e3:.1f} ms of kernels a step; by scope:"
+                )
                 for e in prof["by_scope"][:12]:
-                    extra += f"\n    {e['us_per_step'] / 1e3:8.2f} ms {e['launches_per_step']:7.0f} launches  {e['scope']}"
+                    extra += (
+                        f"\n    {e['us_per_step'] / 1e3:8.2f} ms {e['launches_per_step']:7.0f} launches  {e['scope']}"
+                    )
             elif prof:
                 extra += f"\n    profile: {prof.get('error')}"
         caps = f" {r['iterations']}/{r['ls_iterations']}" if r.get("iterations") else ""
         backend = r["backend"] + ("-warp" if r.get("impl") == "warp" else "")
-        print(f"{r['task'] + caps:26s} {backend:9s} batch {r['batch']:6d} threads {str(r['threads']):4s} "
-              f"{r['steps_per_s']:12.1f} steps/s  rss {r['rss_mb']:.0f}MB  device peak "
-              f"{'-' if peak is None else f'{peak / 2**30:.2f}GiB'}{extra}", flush=True)
+        print(
+            f"{r['task'] + caps:26s} {backend:9s} batch {r['batch']:6d} threads {str(r['threads']):4s} "
+            f"{r['steps_per_s']:12.1f} steps/s  rss {r['rss_mb']:.0f}MB  device peak "
+            f"{'-' if peak is None else f'{peak / 2**30:.2f}GiB'}{extra}",
+            flush=True,
+        )
 
     save()
     for name in names:
@@ -391,8 +472,9 @@ def main(argv=None):
                     if not over_budget(f"{name} native batch {b} threads {th}"):
                         emit(bench_native(name, b, th, args.steps))
     if "mjx" not in args.skip:
-        caps = [None if c == "model" else tuple(int(x) for x in c.split("/")) for c in args.caps] if args.caps \
-            else [None]
+        caps = (
+            [None if c == "model" else tuple(int(x) for x in c.split("/")) for c in args.caps] if args.caps else [None]
+        )
         sweep = sorted(((n, b, False, c) for c in caps for n in names for b in args.batch), key=lambda s: s[1])
         waves = [list(g) for _, g in itertools.groupby(sweep, key=lambda s: s[1])]
         if args.mix:  # the whole task set at once: args.mix envs split evenly over the tasks
@@ -402,8 +484,7 @@ def main(argv=None):
         mix_rows = []
         for wave in waves:
             t, n_ok = time.perf_counter(), 0
-            results = compile_wave(wave, options, args.compile_threads, may_start,
-                                   started, finished, impl=args.impl)
+            results = compile_wave(wave, options, args.compile_threads, may_start, started, finished, impl=args.impl)
             if args.impl == "warp":  # MuJoCo Warp captures CUDA graphs: another thread's device work (a
                 # model upload, a compile) during a capture invalidates it, so build all, then time
                 results = list(results)
@@ -419,17 +500,32 @@ def main(argv=None):
                     continue
                 n_ok += 1
                 if args.budget_s is not None and elapsed() > args.budget_s:
-                    skip(what, f"compiled, but over --budget-s {args.budget_s:.0f} at {elapsed():.0f} s",
-                         backend="mjx", task=spec[0], batch=spec[1], compile_s=r.compile_s)
+                    skip(
+                        what,
+                        f"compiled, but over --budget-s {args.budget_s:.0f} at {elapsed():.0f} s",
+                        backend="mjx",
+                        task=spec[0],
+                        batch=spec[1],
+                        compile_s=r.compile_s,
+                    )
                     continue
                 t_run, in_flight = time.perf_counter(), len(compiling)
                 try:
                     row = r.run(args.steps, args.profile if spec[1] == min(args.batch or [spec[1]]) else None)
                 except Exception as e:  # noqa: BLE001 (out of memory at a batch: report, go on)
-                    print(f"{label(spec):26s} mjx       batch {spec[1]:6d} FAILED: {type(e).__name__}: {str(e)[:300]}",
-                          flush=True)
-                    rows.append(dict(backend="mjx", task=spec[0], batch=spec[1], compile_s=r.compile_s,
-                                     error=f"{type(e).__name__}: {str(e)[:2000]}"))
+                    print(
+                        f"{label(spec):26s} mjx       batch {spec[1]:6d} FAILED: {type(e).__name__}: {str(e)[:300]}",
+                        flush=True,
+                    )
+                    rows.append(
+                        dict(
+                            backend="mjx",
+                            task=spec[0],
+                            batch=spec[1],
+                            compile_s=r.compile_s,
+                            error=f"{type(e).__name__}: {str(e)[:2000]}",
+                        )
+                    )
                     save()
                     continue
                 finally:
@@ -440,17 +536,30 @@ def main(argv=None):
                     row["mix"] = True
                     mix_rows.append(row)
                 emit(row)
-            print(f"compiled {n_ok} of {len(wave)} MJX rows (batch {', '.join(sorted({str(s[1]) for s in wave}))}) "
-                  f"in {time.perf_counter() - t:.0f} s ({args.compile_threads} threads; at {elapsed():.0f} s)",
-                  flush=True)
+            print(
+                f"compiled {n_ok} of {len(wave)} MJX rows (batch {', '.join(sorted({str(s[1]) for s in wave}))}) "
+                f"in {time.perf_counter() - t:.0f} s ({args.compile_threads} threads; at {elapsed():.0f} s)",
+                flush=True,
+            )
         if mix_rows:  # every task stepped once per env step of the set: total steps / total time
             steps = sum(r["batch"] * r["steps"] for r in mix_rows)
             secs = sum(r["seconds"] for r in mix_rows)
-            agg = dict(backend="mjx", impl=args.impl, task=f"mix of {len(mix_rows)} tasks", batch=sum(r["batch"] for r in mix_rows),
-                       threads=None, steps=mix_rows[0]["steps"], steps_per_s=steps / secs, tasks=len(mix_rows),
-                       missing=[n for n in names if n not in {r["task"] for r in mix_rows}],
-                       rss_mb=rss_mb(), device_peak_bytes=device_peak(), step_ms=1e3 * secs / mix_rows[0]["steps"],
-                       compile_s=max(r["compile_s"] for r in mix_rows), contacts=-1)
+            agg = dict(
+                backend="mjx",
+                impl=args.impl,
+                task=f"mix of {len(mix_rows)} tasks",
+                batch=sum(r["batch"] for r in mix_rows),
+                threads=None,
+                steps=mix_rows[0]["steps"],
+                steps_per_s=steps / secs,
+                tasks=len(mix_rows),
+                missing=[n for n in names if n not in {r["task"] for r in mix_rows}],
+                rss_mb=rss_mb(),
+                device_peak_bytes=device_peak(),
+                step_ms=1e3 * secs / mix_rows[0]["steps"],
+                compile_s=max(r["compile_s"] for r in mix_rows),
+                contacts=-1,
+            )
             emit(agg)
     save(complete=True)
     if args.out:

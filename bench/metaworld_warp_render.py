@@ -63,8 +63,8 @@ def opengl_frame(env, state, k: int = 0):
 
 
 def bench_row(name: str, batch: int, steps: int, png_dir: str | None) -> dict:
-    from envs.metaworld.render_warp import WarpRenderer
     from bench.metaworld_step import variations
+    from envs.metaworld.render_warp import WarpRenderer
     from envs.metaworld.warp_backend import WarpEnv, overflow
 
     t0 = time.perf_counter()
@@ -119,8 +119,12 @@ def bench_row(name: str, batch: int, steps: int, png_dir: str | None) -> dict:
         frames, state = render(state)
     jax.block_until_ready(frames)
     dt = time.perf_counter() - t
-    row.update(frames_per_s_render_only=batch * steps / dt, warp_fill=overflow(state), rss_mb=rss_mb(),
-               device_peak_bytes=device_peak())
+    row.update(
+        frames_per_s_render_only=batch * steps / dt,
+        warp_fill=overflow(state),
+        rss_mb=rss_mb(),
+        device_peak_bytes=device_peak(),
+    )
     return row
 
 
@@ -150,17 +154,29 @@ def main(argv=None):
                 print(f"{name} batch {b}: FAILED {r['error'][:300]}", flush=True)
             else:
                 peak = r["device_peak_bytes"]
-                print(f"{name:22s} batch {b:6d}  step+render {r['steps_per_s_device']:10.0f}/s (device) "
-                      f"{r['steps_per_s_host']:10.0f}/s (to host, {r['host_mb_per_s']:.0f} MB/s)  render only "
-                      f"{r['frames_per_s_render_only']:10.0f} frames/s  setup {r['setup_s']:.0f}s  rss "
-                      f"{r['rss_mb']:.0f}MB  device peak {'-' if peak is None else f'{peak / 2**30:.2f}GiB'}"
-                      + (f"  |warp-opengl| {r['mean_abs_diff_vs_opengl']:.1f}" if "mean_abs_diff_vs_opengl" in r
-                         else ""), flush=True)
+                print(
+                    f"{name:22s} batch {b:6d}  step+render {r['steps_per_s_device']:10.0f}/s (device) "
+                    f"{r['steps_per_s_host']:10.0f}/s (to host, {r['host_mb_per_s']:.0f} MB/s)  render only "
+                    f"{r['frames_per_s_render_only']:10.0f} frames/s  setup {r['setup_s']:.0f}s  rss "
+                    f"{r['rss_mb']:.0f}MB  device peak {'-' if peak is None else f'{peak / 2**30:.2f}GiB'}"
+                    + (f"  |warp-opengl| {r['mean_abs_diff_vs_opengl']:.1f}" if "mean_abs_diff_vs_opengl" in r else ""),
+                    flush=True,
+                )
             rows.append(r)
-            write_json(args.out, dict(device=jax.devices()[0].device_kind, jax=jax.__version__,
-                                      argv=sys.argv[1:], rows=rows, complete=False))
-    write_json(args.out, dict(device=jax.devices()[0].device_kind, jax=jax.__version__, argv=sys.argv[1:],
-                              rows=rows, complete=True))
+            write_json(
+                args.out,
+                dict(
+                    device=jax.devices()[0].device_kind,
+                    jax=jax.__version__,
+                    argv=sys.argv[1:],
+                    rows=rows,
+                    complete=False,
+                ),
+            )
+    write_json(
+        args.out,
+        dict(device=jax.devices()[0].device_kind, jax=jax.__version__, argv=sys.argv[1:], rows=rows, complete=True),
+    )
 
 
 if __name__ == "__main__":

@@ -26,10 +26,16 @@ def gpu_events(trace_dir: str):
     if not paths:
         raise FileNotFoundError(f"no trace under {trace_dir}")
     events = json.load(gzip.open(paths[-1])).get("traceEvents", [])
-    pname = {e["pid"]: e.get("args", {}).get("name", "") for e in events
-             if e.get("ph") == "M" and e.get("name") == "process_name"}
-    tname = {(e["pid"], e["tid"]): e.get("args", {}).get("name", "") for e in events
-             if e.get("ph") == "M" and e.get("name") == "thread_name"}
+    pname = {
+        e["pid"]: e.get("args", {}).get("name", "")
+        for e in events
+        if e.get("ph") == "M" and e.get("name") == "process_name"
+    }
+    tname = {
+        (e["pid"], e["tid"]): e.get("args", {}).get("name", "")
+        for e in events
+        if e.get("ph") == "M" and e.get("name") == "thread_name"
+    }
     gpu_pids = {pid for pid, n in pname.items() if "gpu" in n.lower() or "/device:" in n.lower()}
     out = []
     for e in events:
@@ -38,10 +44,17 @@ def gpu_events(trace_dir: str):
             line = "ops" if "op" in t.lower() else "modules" if "module" in t.lower() else "kernels"
             out.append((line, e["name"], float(e["dur"]), e.get("args") or {}))
     if not gpu_pids:  # the CPU backend: XLA's runtime events, one per executed HLO op
-        out = [("kernels", e["name"], float(e["dur"]), e["args"]) for e in events
-               if e.get("ph") == "X" and "dur" in e and "hlo_op" in (e.get("args") or {})]
-    meta = dict(trace=paths[-1], process_names=sorted(set(pname.values())), device="gpu" if gpu_pids else "cpu",
-                thread_names=sorted({t for (pid, _), t in tname.items() if pid in gpu_pids}))
+        out = [
+            ("kernels", e["name"], float(e["dur"]), e["args"])
+            for e in events
+            if e.get("ph") == "X" and "dur" in e and "hlo_op" in (e.get("args") or {})
+        ]
+    meta = dict(
+        trace=paths[-1],
+        process_names=sorted(set(pname.values())),
+        device="gpu" if gpu_pids else "cpu",
+        thread_names=sorted({t for (pid, _), t in tname.items() if pid in gpu_pids}),
+    )
     return out, meta
 
 
@@ -75,10 +88,13 @@ def kernel_table(trace_dir: str, top: int = 40) -> dict:
         by_kind[kernel_kind(n)] = by_kind.get(kernel_kind(n), 0.0) + d
     ranked = sorted(by_name.items(), key=lambda kv: -kv[1])[:top]
     ops = sorted(lines.get("ops", {}).items(), key=lambda kv: -kv[1])[:top]
-    return {**meta, "total_us": sum(by_name.values()), "by_kind_us": by_kind,
-            "top": [{"name": n[:160], "us": d, "kind": kernel_kind(n), "args": args_of.get(n, {})}
-                    for n, d in ranked],
-            "top_ops": [{"name": n[:160], "us": d} for n, d in ops]}
+    return {
+        **meta,
+        "total_us": sum(by_name.values()),
+        "by_kind_us": by_kind,
+        "top": [{"name": n[:160], "us": d, "kind": kernel_kind(n), "args": args_of.get(n, {})} for n, d in ranked],
+        "top_ops": [{"name": n[:160], "us": d} for n, d in ops],
+    }
 
 
 _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%([\w.\-]+) = .*?op_name=\"([^\"]*)\"")
@@ -98,8 +114,9 @@ def scope_of(op_name: str, depth: int) -> str:
     """The first `depth` JAX scopes of an op_name below the jit/vmap wrappers, without the
     primitive at its end: 'jit(step_one)/vmap()/while/body/step/forward/solve/while/body/dot_general'
     -> 'while/body/step/forward/solve' at depth 5."""
-    parts = [p for p in op_name.split("/") if not p.startswith(("jit(", "vmap(", "jvp(", "transpose("))
-             and p != "eval_jaxpr"]
+    parts = [
+        p for p in op_name.split("/") if not p.startswith(("jit(", "vmap(", "jvp(", "transpose(")) and p != "eval_jaxpr"
+    ]
     return "/".join(parts[:-1][:depth]) or "(top)"
 
 
@@ -127,6 +144,10 @@ def scope_table(trace_dir: str, hlo_text: str, steps: int, depth: int = 8, top: 
         n, d = by_scope.get(scope, (0, 0.0))
         by_scope[scope] = (n + 1, d + dur)
     ranked = sorted(by_scope.items(), key=lambda kv: -kv[1][1])[:top]
-    return {**meta, "steps": steps, "launches_per_step": launches / steps, "kernel_us_per_step": total / steps,
-            "by_scope": [{"scope": s, "launches_per_step": n / steps, "us_per_step": d / steps}
-                         for s, (n, d) in ranked]}
+    return {
+        **meta,
+        "steps": steps,
+        "launches_per_step": launches / steps,
+        "kernel_us_per_step": total / steps,
+        "by_scope": [{"scope": s, "launches_per_step": n / steps, "us_per_step": d / steps} for s, (n, d) in ranked],
+    }

@@ -13,7 +13,6 @@ the device's peak bytes in use are reported beside every speed figure.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import resource
 import sys
@@ -24,14 +23,15 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P  # noqa: E402
+from jax.sharding import Mesh, NamedSharding  # noqa: E402
+from jax.sharding import PartitionSpec as P
 
-from dm_jax.config import get_config  # noqa: E402
-from dm_jax.model import DualMind, init_params  # noqa: E402
-from dm_jax.objectives import get_objective, init_target, trainable_labels  # noqa: E402
 from bench.flops import count_flops  # noqa: E402
 from bench.jsonout import write_json  # noqa: E402
 from bench.profiling import kernel_table  # noqa: E402
+from dm_jax.config import get_config  # noqa: E402
+from dm_jax.model import DualMind, init_params  # noqa: E402
+from dm_jax.objectives import get_objective, init_target, trainable_labels  # noqa: E402
 from dm_jax.vit import resolve_attention  # noqa: E402
 from train.loop import TrainConfig, TrainState, describe_params, make_optimizer, make_update_fn  # noqa: E402
 
@@ -82,8 +82,9 @@ def count_flops_with_xla_attention(fn, *args) -> float:
         return count_flops(fn, *args)
 
 
-def setup(preset: str, phase: int, batch: int, bf16: bool, devices: list, tokenization: str, gelu: str,
-          schedule_steps: int):
+def setup(
+    preset: str, phase: int, batch: int, bf16: bool, devices: list, tokenization: str, gelu: str, schedule_steps: int
+):
     """The model, the sharded train state and synthetic batch, and the jitted update, data-parallel
     over `devices` (state replicated, batch split along its first axis). The same arguments give
     the same parameters and batch whatever the device count."""
@@ -97,18 +98,29 @@ def setup(preset: str, phase: int, batch: int, bf16: bool, devices: list, tokeni
     tcfg = TrainConfig(workdir="", data=(), phase=phase, lr=5e-5 if phase == 1 else 1e-4)
     tx = make_optimizer(tcfg, labels, schedule_steps)
     target = init_target(params) if obj.needs_target else None
-    state = jax.device_put(TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), target,
-                                      jax.random.PRNGKey(1)), repl)
+    state = jax.device_put(
+        TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), target, jax.random.PRNGKey(1)), repl
+    )
     host_batch = synthetic_batch(cfg, batch, phase, np.random.default_rng(0))
     dev_batch = {k: jax.device_put(v, data) for k, v in host_batch.items()}
     update_fn = make_update_fn(model, obj, tx, labels, 0.005)
     update = jax.jit(update_fn, out_shardings=(repl, repl), donate_argnums=0)
-    return dict(cfg=cfg, model=model, labels=labels, tx=tx, state=state, batch=dev_batch, update_fn=update_fn,
-                update=update, keys=(jnp.int32(2), jnp.int32(1)))
+    return dict(
+        cfg=cfg,
+        model=model,
+        labels=labels,
+        tx=tx,
+        state=state,
+        batch=dev_batch,
+        update_fn=update_fn,
+        update=update,
+        keys=(jnp.int32(2), jnp.int32(1)),
+    )
 
 
-def loss_curve(preset: str, phase: int, batch: int, bf16: bool, steps: int, devices: list, tokenization: str,
-               gelu: str = "exact") -> list[float]:
+def loss_curve(
+    preset: str, phase: int, batch: int, bf16: bool, steps: int, devices: list, tokenization: str, gelu: str = "exact"
+) -> list[float]:
     """The loss of `steps` updates from the same start on the same global batch, over `devices`:
     run on 1 and on N devices, the curves should agree (data parallelism changes only where the
     batch's gradient is summed)."""
@@ -120,11 +132,21 @@ def loss_curve(preset: str, phase: int, batch: int, bf16: bool, steps: int, devi
     return [float(x) for x in jax.device_get(losses)]
 
 
-def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devices: list, tokenization: str,
-              profile_dir: str | None = None, gelu: str = "exact"):
+def bench_one(
+    preset: str,
+    phase: int,
+    batch: int,
+    bf16: bool,
+    steps: int,
+    devices: list,
+    tokenization: str,
+    profile_dir: str | None = None,
+    gelu: str = "exact",
+):
     s = setup(preset, phase, batch, bf16, devices, tokenization, gelu, steps + 10)
-    cfg, model, labels, state, dev_batch, update = (s[k] for k in ("cfg", "model", "labels", "state", "batch",
-                                                                   "update"))
+    cfg, model, labels, state, dev_batch, update = (
+        s[k] for k in ("cfg", "model", "labels", "state", "batch", "update")
+    )
     k_act, k_obs = s["keys"]
 
     t0 = time.perf_counter()
@@ -151,8 +173,11 @@ def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devic
     dt = (time.perf_counter() - t0) / steps
     profile = None
     if profile_dir:
-        run_dir = os.path.join(profile_dir, f"{preset}_p{phase}_b{batch}_{os.environ.get('DM_JAX_ATTENTION', 'auto')}"
-                                            + ("" if gelu == "exact" else f"_{gelu}"))
+        run_dir = os.path.join(
+            profile_dir,
+            f"{preset}_p{phase}_b{batch}_{os.environ.get('DM_JAX_ATTENTION', 'auto')}"
+            + ("" if gelu == "exact" else f"_{gelu}"),
+        )
         state, profile = profile_steps(compiled, state, dev_batch, k_act, k_obs, run_dir)
         # the optimised HLO, to map the profile's fusion names to what they compute
         import gzip
@@ -167,18 +192,28 @@ def bench_one(preset: str, phase: int, batch: int, bf16: bool, steps: int, devic
     total_flops = flops
     counts = describe_params(state.params, labels)
     return {
-        "preset": preset, "phase": phase, "tokenization": tokenization, "batch": batch, "bf16": bf16,
-        "devices": len(devices), "device_kind": devices[0].device_kind,
-        "attention": resolve_attention(model.dtype, cfg.encoder.width // cfg.encoder.heads), "gelu": gelu,
-        "step_ms": dt * 1e3, "samples_per_s": batch / dt, "compile_s": compile_s,
-        "flops_per_step": total_flops, "xla_cost_analysis_flops": xla_flops,
+        "preset": preset,
+        "phase": phase,
+        "tokenization": tokenization,
+        "batch": batch,
+        "bf16": bf16,
+        "devices": len(devices),
+        "device_kind": devices[0].device_kind,
+        "attention": resolve_attention(model.dtype, cfg.encoder.width // cfg.encoder.heads),
+        "gelu": gelu,
+        "step_ms": dt * 1e3,
+        "samples_per_s": batch / dt,
+        "compile_s": compile_s,
+        "flops_per_step": total_flops,
+        "xla_cost_analysis_flops": xla_flops,
         "tflops_per_s": total_flops / dt / 1e12,
         "mfu": (total_flops / dt / (peak * len(devices))) if peak else None,
         "final_loss": float(losses[-1]),
         "peak_host_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "device_peak_mb": stats.get("peak_bytes_in_use", 0) / 2**20 if stats else None,
         "device_in_use_mb": stats.get("bytes_in_use", 0) / 2**20 if stats else None,
-        "trainable_params": counts["trainable"], "total_params": counts["total"],
+        "trainable_params": counts["trainable"],
+        "total_params": counts["total"],
         "profile": profile,
     }
 
@@ -191,9 +226,17 @@ def scaling(rows: list[dict]) -> list[dict]:
     for r in rows:
         base = one.get((r["phase"], r["batch"] // r["devices"]))
         if r["devices"] > 1 and base is not None:
-            out.append(dict(phase=r["phase"], devices=r["devices"], batch_per_device=base["batch"],
-                            samples_per_s=r["samples_per_s"], one_device_samples_per_s=base["samples_per_s"],
-                            efficiency=r["samples_per_s"] / (r["devices"] * base["samples_per_s"]), mfu=r["mfu"]))
+            out.append(
+                dict(
+                    phase=r["phase"],
+                    devices=r["devices"],
+                    batch_per_device=base["batch"],
+                    samples_per_s=r["samples_per_s"],
+                    one_device_samples_per_s=base["samples_per_s"],
+                    efficiency=r["samples_per_s"] / (r["devices"] * base["samples_per_s"]),
+                    mfu=r["mfu"],
+                )
+            )
     return out
 
 
@@ -201,10 +244,17 @@ def compare_losses(curves: dict[int, list[float]], rtol: float) -> dict:
     """Each device count's loss curve against the 1-device curve: the largest relative gap over the
     steps, and whether every curve stays within `rtol` of it."""
     ref = np.asarray(curves[1])
-    gaps = {n: float(np.max(np.abs(np.asarray(c) - ref) / np.maximum(np.abs(ref), 1e-12)))
-            for n, c in curves.items() if n != 1}
-    return dict(curves={str(n): c for n, c in curves.items()}, max_rel_gap={str(n): g for n, g in gaps.items()},
-                rtol=rtol, match=all(g <= rtol for g in gaps.values()))
+    gaps = {
+        n: float(np.max(np.abs(np.asarray(c) - ref) / np.maximum(np.abs(ref), 1e-12)))
+        for n, c in curves.items()
+        if n != 1
+    }
+    return dict(
+        curves={str(n): c for n, c in curves.items()},
+        max_rel_gap={str(n): g for n, g in gaps.items()},
+        rtol=rtol,
+        match=all(g <= rtol for g in gaps.values()),
+    )
 
 
 def main(argv=None):
@@ -214,22 +264,45 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, nargs="+", default=[4])
     ap.add_argument("--bf16", action="store_true")
     ap.add_argument("--steps", type=int, default=10)
-    ap.add_argument("--devices", type=int, nargs="+", default=None,
-                    help="device counts to run on (default: all local devices)")
+    ap.add_argument(
+        "--devices", type=int, nargs="+", default=None, help="device counts to run on (default: all local devices)"
+    )
     ap.add_argument("--tokenization", default="multi")
-    ap.add_argument("--loss-steps", type=int, default=0,
-                    help="also run this many updates at the global batch --loss-batch on every device count and "
-                         "check that the loss curves match the 1-device curve")
-    ap.add_argument("--loss-batch", type=int, default=None, help="the loss check's global batch (default: --batch's first)")
-    ap.add_argument("--loss-rtol", type=float, default=None,
-                    help="the loss check's tolerance, relative (default: 2e-2 with --bf16, 1e-4 in float32)")
+    ap.add_argument(
+        "--loss-steps",
+        type=int,
+        default=0,
+        help="also run this many updates at the global batch --loss-batch on every device count and "
+        "check that the loss curves match the 1-device curve",
+    )
+    ap.add_argument(
+        "--loss-batch", type=int, default=None, help="the loss check's global batch (default: --batch's first)"
+    )
+    ap.add_argument(
+        "--loss-rtol",
+        type=float,
+        default=None,
+        help="the loss check's tolerance, relative (default: 2e-2 with --bf16, 1e-4 in float32)",
+    )
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
-    ap.add_argument("--attention", choices=["auto", "xla", "cudnn", "pallas", "lean"], default="auto",
-                    help="the encoder's attention backend (DM_JAX_ATTENTION; cudnn, pallas: fused attention, NVIDIA only; lean: XLA with bf16 score tensors)")
-    ap.add_argument("--gelu", choices=["exact", "tanh"], default="exact",
-                    help="the encoder MLP's GELU (tanh: the approximation XLA can fuse into the GEMM)")
-    ap.add_argument("--profile", default=None, metavar="DIR",
-                    help="also trace 3 steps with jax.profiler into DIR and report GPU time by kernel")
+    ap.add_argument(
+        "--attention",
+        choices=["auto", "xla", "cudnn", "pallas", "lean"],
+        default="auto",
+        help="the encoder's attention backend (DM_JAX_ATTENTION; cudnn, pallas: fused attention, NVIDIA only; lean: XLA with bf16 score tensors)",
+    )
+    ap.add_argument(
+        "--gelu",
+        choices=["exact", "tanh"],
+        default="exact",
+        help="the encoder MLP's GELU (tanh: the approximation XLA can fuse into the GEMM)",
+    )
+    ap.add_argument(
+        "--profile",
+        default=None,
+        metavar="DIR",
+        help="also trace 3 steps with jax.profiler into DIR and report GPU time by kernel",
+    )
     args = ap.parse_args(argv)
     if args.attention != "auto":
         os.environ["DM_JAX_ATTENTION"] = args.attention
@@ -245,27 +318,46 @@ def main(argv=None):
             ap.error(f"--loss-batch {loss_batch} does not split evenly over {bad} devices")
     rows = []
     result = {"rows": rows, "jax": jax.__version__, "backend": jax.default_backend()}
-    print(f"{'preset':7} {'ph':>2} {'dev':>3} {'batch':>5} {'step ms':>9} {'samples/s':>10} {'TFLOP/s':>8} "
-          f"{'MFU':>6} {'host MB':>8} {'dev MB':>8} {'loss':>7}", flush=True)
+    print(
+        f"{'preset':7} {'ph':>2} {'dev':>3} {'batch':>5} {'step ms':>9} {'samples/s':>10} {'TFLOP/s':>8} "
+        f"{'MFU':>6} {'host MB':>8} {'dev MB':>8} {'loss':>7}",
+        flush=True,
+    )
     for n in counts:
         for phase in phases:
             for b in args.batch:
-                r = bench_one(args.preset, phase, b * n if len(counts) > 1 else b, args.bf16, args.steps,
-                              jax.local_devices()[:n], args.tokenization, args.profile, args.gelu)
+                r = bench_one(
+                    args.preset,
+                    phase,
+                    b * n if len(counts) > 1 else b,
+                    args.bf16,
+                    args.steps,
+                    jax.local_devices()[:n],
+                    args.tokenization,
+                    args.profile,
+                    args.gelu,
+                )
                 rows.append(r)
                 mfu = f"{100 * r['mfu']:.1f}%" if r["mfu"] is not None else "-"
                 dev = f"{r['device_peak_mb']:.0f}" if r["device_peak_mb"] else "-"
-                print(f"{r['preset']:7} {phase:>2} {n:>3} {r['batch']:>5} {r['step_ms']:9.2f} "
-                      f"{r['samples_per_s']:10.1f} {r['tflops_per_s']:8.2f} {mfu:>6} "
-                      f"{r['peak_host_rss_mb']:8.0f} {dev:>8} {r['final_loss']:7.3f}", flush=True)
+                print(
+                    f"{r['preset']:7} {phase:>2} {n:>3} {r['batch']:>5} {r['step_ms']:9.2f} "
+                    f"{r['samples_per_s']:10.1f} {r['tflops_per_s']:8.2f} {mfu:>6} "
+                    f"{r['peak_host_rss_mb']:8.0f} {dev:>8} {r['final_loss']:7.3f}",
+                    flush=True,
+                )
                 prof = r.get("profile") or {}
                 if prof.get("top"):
                     tot = prof["total_us"] / prof["steps"] / 1e3
-                    kinds = ", ".join(f"{k} {v / prof['steps'] / 1e3:.1f}" for k, v in
-                                      sorted(prof["by_kind_us"].items(), key=lambda kv: -kv[1]))
+                    kinds = ", ".join(
+                        f"{k} {v / prof['steps'] / 1e3:.1f}"
+                        for k, v in sorted(prof["by_kind_us"].items(), key=lambda kv: -kv[1])
+                    )
                     print(f"  device ms/step {tot:.1f}: {kinds}", flush=True)
                     for k in prof["top"][:12]:
-                        print(f"    {k['us'] / prof['steps'] / 1e3:7.2f} ms {k['kind']:9s} {k['name'][:90]}", flush=True)
+                        print(
+                            f"    {k['us'] / prof['steps'] / 1e3:7.2f} ms {k['kind']:9s} {k['name'][:90]}", flush=True
+                        )
                     for k in prof["top_ops"][:10]:
                         print(f"    op {k['us'] / prof['steps'] / 1e3:7.2f} ms {k['name'][:90]}", flush=True)
                 elif prof:
@@ -274,24 +366,38 @@ def main(argv=None):
                 result["scaling"] = scaling(rows)
                 write_json(args.out, result)
     for r in result.get("scaling", []):
-        print(f"phase {r['phase']} on {r['devices']} devices, {r['batch_per_device']} samples each: "
-              f"{r['samples_per_s']:.1f} samples/s, {100 * r['efficiency']:.1f}% of {r['devices']} x "
-              f"{r['one_device_samples_per_s']:.1f} (1 device)", flush=True)
+        print(
+            f"phase {r['phase']} on {r['devices']} devices, {r['batch_per_device']} samples each: "
+            f"{r['samples_per_s']:.1f} samples/s, {100 * r['efficiency']:.1f}% of {r['devices']} x "
+            f"{r['one_device_samples_per_s']:.1f} (1 device)",
+            flush=True,
+        )
     if args.loss_steps:
         rtol = args.loss_rtol if args.loss_rtol is not None else (2e-2 if args.bf16 else 1e-4)
         result["loss_check"] = {}
         for phase in phases:
             curves = {}
             for n in sorted(counts):
-                curves[n] = loss_curve(args.preset, phase, loss_batch, args.bf16, args.loss_steps,
-                                       jax.local_devices()[:n], args.tokenization, args.gelu)
+                curves[n] = loss_curve(
+                    args.preset,
+                    phase,
+                    loss_batch,
+                    args.bf16,
+                    args.loss_steps,
+                    jax.local_devices()[:n],
+                    args.tokenization,
+                    args.gelu,
+                )
                 check = dict(compare_losses(curves, rtol), global_batch=loss_batch, steps=args.loss_steps)
                 result["loss_check"][str(phase)] = check
                 write_json(args.out, result)
             gaps = ", ".join(f"{n} devices {g:.2e}" for n, g in check["max_rel_gap"].items())
-            print(f"phase {phase} loss over {args.loss_steps} steps at global batch {loss_batch}: "
-                  f"1 device {curves[1][0]:.4f} -> {curves[1][-1]:.4f}; largest relative gap to it: {gaps} "
-                  f"({'within' if check['match'] else 'OUTSIDE'} {rtol:g})", flush=True)
+            print(
+                f"phase {phase} loss over {args.loss_steps} steps at global batch {loss_batch}: "
+                f"1 device {curves[1][0]:.4f} -> {curves[1][-1]:.4f}; largest relative gap to it: {gaps} "
+                f"({'within' if check['match'] else 'OUTSIDE'} {rtol:g})",
+                flush=True,
+            )
     return result
 
 

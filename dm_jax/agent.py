@@ -41,8 +41,17 @@ class Agent:
     Built directly (an untrained model, a test) it records its config and objective, and
     `encoder`, if given, as its prompt encoder for texts and goal images alike."""
 
-    def __init__(self, cfg: ModelConfig, params, objective: Objective, meta: dict | None = None, *,
-                 encoder: PromptEncoder | None = None, dtype=jnp.float32, path: str | None = None):
+    def __init__(
+        self,
+        cfg: ModelConfig,
+        params,
+        objective: Objective,
+        meta: dict | None = None,
+        *,
+        encoder: PromptEncoder | None = None,
+        dtype=jnp.float32,
+        path: str | None = None,
+    ):
         self.cfg, self.params, self.objective = cfg, params, objective
         self.meta = dict(meta) if meta else {"model_config": cfg.to_dict(), "objective": dataclasses.asdict(objective)}
         if encoder is not None:
@@ -55,8 +64,15 @@ class Agent:
         self._programs: dict[tuple[str, bool], object] = {}
 
     @classmethod
-    def load(cls, path: str, *, prompt_encoder: str | None = None, clip_weights: str | None = None,
-             prompt_cache: str | None = None, dtype=jnp.float32) -> "Agent":
+    def load(
+        cls,
+        path: str,
+        *,
+        prompt_encoder: str | None = None,
+        clip_weights: str | None = None,
+        prompt_cache: str | None = None,
+        dtype=jnp.float32,
+    ) -> Agent:
         """The latest step under a workdir (or the given step folder). `prompt_encoder`: the text
         encoder you expect (checked against the record); `clip_weights`: where the recorded
         CLIP file lies now (its SHA-256 must match); `prompt_cache`: a feature cache folder."""
@@ -70,8 +86,10 @@ class Agent:
         `--init-from` (training's own checkpoints also hold the optimiser state for --resume)."""
         mgr = ckpt_lib.manager(path)
         if mgr.latest_step() is not None:
-            raise CheckpointError(f"{os.path.abspath(path)} already holds a checkpoint (step {mgr.latest_step()}): "
-                                  f"save the agent to a new directory")
+            raise CheckpointError(
+                f"{os.path.abspath(path)} already holds a checkpoint (step {mgr.latest_step()}): "
+                f"save the agent to a new directory"
+            )
         ckpt_lib.save(mgr, int(self.meta.get("step", 0)), self.params, None, self.meta)
 
     # ---------------------------------------------------------------- what it is
@@ -100,7 +118,8 @@ class Agent:
                 f"{self.where} is a Phase I checkpoint (objective {self.objective.variant}, phase "
                 f"{self.objective.phase}, losses {', '.join(self.objective.losses)}): its BC head was never trained, "
                 f"so it cannot act; make a policy from it with python -m train.phase2 --init-from "
-                f"{self.path or 'PATH'} ...")
+                f"{self.path or 'PATH'} ..."
+            )
 
     def prompt_encoder(self, kind: str) -> PromptEncoder | None:
         """The frozen encoder of `kind` ("text" or "image") prompts, built and checked against the
@@ -112,8 +131,9 @@ class Agent:
         if self._encoder is not None:
             return self._encoder
         if kind not in self._encoders:
-            self._encoders[kind] = encoder_for_checkpoint(self.meta, parts=(kind,), where=self.where,
-                                                          **self._encoder_options)
+            self._encoders[kind] = encoder_for_checkpoint(
+                self.meta, parts=(kind,), where=self.where, **self._encoder_options
+            )
         return self._encoders[kind]
 
     # ---------------------------------------------------------------- acting
@@ -133,8 +153,9 @@ class Agent:
         distinct = list(dict.fromkeys(texts))
         feats, mask = encoder.encode_texts(distinct)
         row = np.asarray([distinct.index(t) for t in texts], int)
-        return policy.make_prompt(self.model, self.params, {"prompt_features": jnp.asarray(feats[row]),
-                                                            "prompt_mask": jnp.asarray(mask[row])})
+        return policy.make_prompt(
+            self.model, self.params, {"prompt_features": jnp.asarray(feats[row]), "prompt_mask": jnp.asarray(mask[row])}
+        )
 
     def prompt_for_goal_images(self, images) -> policy.Prompt | None:
         """Goal images uint8 [N, H, W, 3] -> their prompt, pure (usable inside a jitted
@@ -152,15 +173,24 @@ class Agent:
         encoder.note_goal_images()
         return policy.make_prompt(self.model, self.params, {"prompt_image": images})
 
-    def act(self, context: policy.Context, inputs: dict, prompt: policy.Prompt | None, rng, *,
-            domain: str = "metaworld", greedy: bool = True):
+    def act(
+        self,
+        context: policy.Context,
+        inputs: dict,
+        prompt: policy.Prompt | None,
+        rng,
+        *,
+        domain: str = "metaworld",
+        greedy: bool = True,
+    ):
         """One step for N envs: inputs dict(image uint8 [N,H,W,3] (image models), state [N, <=44],
         timestep int [N]) -> (env actions, new context). Meta-World's actions are float32 [N, 4],
         the maze's int32 [N]. `greedy`: argmax decoding, else sampled with `rng`."""
         self.require_policy()
         key = (domain, greedy)
         if key not in self._programs:
-            self._programs[key] = jax.jit(functools.partial(policy.act, model=self.model, obj=self.objective,
-                                                            domain=domain, greedy=greedy))
+            self._programs[key] = jax.jit(
+                functools.partial(policy.act, model=self.model, obj=self.objective, domain=domain, greedy=greedy)
+            )
         env_action, _, context = self._programs[key](self.params, context, inputs, prompt, rng)
         return env_action, context

@@ -33,8 +33,7 @@ def manager(workdir: str, max_to_keep: int = 3) -> ocp.CheckpointManager:
     return ocp.CheckpointManager(
         os.path.abspath(os.path.join(workdir, "checkpoints")),
         item_names=ITEMS,
-        options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
-                                             enable_async_checkpointing=False),
+        options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True, enable_async_checkpointing=False),
     )
 
 
@@ -76,8 +75,10 @@ def check_config(expected: ModelConfig, meta: dict, *, ignore: tuple[str, ...] =
     found = ModelConfig.from_dict(meta["model_config"])
     diffs = [d for d in diff_configs(expected, found) if d.split(":")[0] not in ignore]
     if diffs:
-        raise CheckpointError(f"checkpoint {path} does not match the requested model config; "
-                              f"differing fields (requested != checkpoint): {'; '.join(diffs)}")
+        raise CheckpointError(
+            f"checkpoint {path} does not match the requested model config; "
+            f"differing fields (requested != checkpoint): {'; '.join(diffs)}"
+        )
 
 
 def check_prompt_encoder(expected: dict, meta: dict, *, path: str = "") -> None:
@@ -103,8 +104,10 @@ def load_params(path: str, expected: ModelConfig | None = None) -> tuple[ModelCo
         params = mgr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))["params"]
     except Exception as e:
         msg = str(e)
-        raise CheckpointError(f"cannot restore parameters from {ckpt_dir}/{step} (written by an incompatible "
-                              f"version or config?): {msg[:400]}{' …' if len(msg) > 400 else ''}") from e
+        raise CheckpointError(
+            f"cannot restore parameters from {ckpt_dir}/{step} (written by an incompatible "
+            f"version or config?): {msg[:400]}{' …' if len(msg) > 400 else ''}"
+        ) from e
     return cfg, params, meta
 
 
@@ -116,4 +119,3 @@ def objective_from_meta(meta: dict, *, path: str = "") -> Objective:
         return Objective(**d)
     except (KeyError, TypeError) as e:
         raise CheckpointError(f"checkpoint {path or '(metadata)'} records no readable objective: {e}") from None
-

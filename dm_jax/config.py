@@ -69,13 +69,13 @@ class ModelConfig:
 
     def __post_init__(self):
         if self.tokenization not in ("multi", "single", "state_only"):
-            raise ValueError(
-                f"tokenization must be one of multi, single, state_only; got {self.tokenization!r}")
+            raise ValueError(f"tokenization must be one of multi, single, state_only; got {self.tokenization!r}")
         if self.d_model % self.heads:
             raise ValueError(f"d_model={self.d_model} is not divisible by heads={self.heads}")
         if self.encoder.width % self.encoder.heads:
             raise ValueError(
-                f"encoder.width={self.encoder.width} is not divisible by encoder.heads={self.encoder.heads}")
+                f"encoder.width={self.encoder.width} is not divisible by encoder.heads={self.encoder.heads}"
+            )
         if self.encoder.image_size % self.encoder.patch_size:
             raise ValueError("encoder.image_size must be a multiple of encoder.patch_size")
         if self.encoder.gelu not in ("exact", "tanh"):
@@ -107,7 +107,7 @@ class ModelConfig:
     def seq_len(self) -> int:
         return self.context * self.tokens_per_step
 
-    def replace(self, **changes: Any) -> "ModelConfig":
+    def replace(self, **changes: Any) -> ModelConfig:
         if "encoder" in changes and isinstance(changes["encoder"], dict):
             changes["encoder"] = dataclasses.replace(self.encoder, **changes["encoder"])
         return dataclasses.replace(self, **changes)
@@ -119,7 +119,7 @@ class ModelConfig:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict) -> ModelConfig:
         d = dict(d)
         enc = EncoderConfig(**d.pop("encoder"))
         if "prompt_dim" in d:  # checkpoints written before text/image prompt widths were split
@@ -135,18 +135,35 @@ PRESETS: dict[str, ModelConfig] = {
     # A ViT-S/16-like encoder and a 4-layer CT: a single GPU trains it in hours.
     "small": ModelConfig(
         encoder=EncoderConfig(image_size=224, patch_size=16, width=384, depth=6, heads=6),
-        d_model=256, layers=4, heads=4, text_prompt_dim=384, image_prompt_dim=384),
+        d_model=256,
+        layers=4,
+        heads=4,
+        text_prompt_dim=384,
+        image_prompt_dim=384,
+    ),
     # State tokens only (no image encoder in use), D = 128, 4 causal layers: a 2-core CPU trains
     # it on ML45's 3.4M state steps (experiments/metaworld_state.py); chosen by measurement
     # (bench/train_step.py, docs/performance.md).
     "cpu": ModelConfig(
         encoder=EncoderConfig(image_size=64, patch_size=8, width=64, depth=2, heads=2),
-        tokenization="state_only", image_tokens=4, d_model=128, layers=4, heads=4, text_prompt_dim=384,
-        image_prompt_dim=64),
+        tokenization="state_only",
+        image_tokens=4,
+        d_model=128,
+        layers=4,
+        heads=4,
+        text_prompt_dim=384,
+        image_prompt_dim=64,
+    ),
     # Small enough for CPU tests and the quick-start demo: 64x64 frames, 8x8 patches.
     "tiny": ModelConfig(
         encoder=EncoderConfig(image_size=64, patch_size=8, width=64, depth=2, heads=2),
-        image_tokens=4, d_model=64, layers=2, heads=2, text_prompt_dim=384, image_prompt_dim=64),
+        image_tokens=4,
+        d_model=64,
+        layers=2,
+        heads=2,
+        text_prompt_dim=384,
+        image_prompt_dim=64,
+    ),
 }
 
 

@@ -26,7 +26,7 @@ def _layout(context: int, tokens_per_step: int):
     return step, is_action
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def main_mask(context: int, tokens_per_step: int) -> np.ndarray:
     step, is_action = _layout(context, tokens_per_step)
     sq, sk = step[:, None], step[None, :]
@@ -36,7 +36,7 @@ def main_mask(context: int, tokens_per_step: int) -> np.ndarray:
     return mask
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def inverse_mask(context: int, tokens_per_step: int) -> np.ndarray:
     step, is_action = _layout(context, tokens_per_step)
     sq, sk = step[:, None], step[None, :]
@@ -46,7 +46,7 @@ def inverse_mask(context: int, tokens_per_step: int) -> np.ndarray:
     return mask
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def bidirectional_mask(context: int, tokens_per_step: int) -> np.ndarray:
     mask = np.ones((context * tokens_per_step,) * 2, bool)
     mask.setflags(write=False)

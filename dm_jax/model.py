@@ -46,8 +46,10 @@ class ActionEmbed(nn.Module):
 
     @nn.compact
     def __call__(self, tokens):  # int32 [..., dims]
-        embs = [jnp.tanh(nn.Embed(self.bins, self.d_model, dtype=self.dtype, name=f"embed_{i}")(tokens[..., i]))
-                for i in range(self.dims)]
+        embs = [
+            jnp.tanh(nn.Embed(self.bins, self.d_model, dtype=self.dtype, name=f"embed_{i}")(tokens[..., i]))
+            for i in range(self.dims)
+        ]
         return nn.Dense(self.d_model, dtype=self.dtype, name="proj")(jnp.concatenate(embs, axis=-1))
 
 
@@ -65,8 +67,9 @@ class DualMind(nn.Module):
                 self.image_tokenizer = SingleTokenPool(c.d_model, self.dtype)
         self.state_proj = nn.Dense(c.d_model, use_bias=False, dtype=self.dtype)
         self.action_embed = ActionEmbed(c.d_model, c.action_dims, c.action_bins, self.dtype)
-        self.timestep_embed = nn.Embed(c.max_timestep, c.d_model, embedding_init=nn.initializers.zeros,
-                                       dtype=self.dtype)
+        self.timestep_embed = nn.Embed(
+            c.max_timestep, c.d_model, embedding_init=nn.initializers.zeros, dtype=self.dtype
+        )
         self.mask_embed = self.param("mask_embed", nn.initializers.normal(0.02), (c.d_model,))
         self.prompt_proj = nn.Dense(c.d_model, dtype=self.dtype)  # text features (text_prompt_dim)
         self.goal_proj = nn.Dense(c.d_model, dtype=self.dtype)  # goal-image features (image_prompt_dim)
@@ -102,15 +105,19 @@ class DualMind(nn.Module):
     def project_prompt(self, features):
         """Text prompt feature sequence [B, P, text_prompt_dim] -> [B, P, D]."""
         if features.shape[-1] != self.cfg.text_prompt_dim:
-            raise ValueError(f"text prompt features have width {features.shape[-1]}, the model's text_prompt_dim is "
-                             f"{self.cfg.text_prompt_dim} (was the model trained with another prompt encoder?)")
+            raise ValueError(
+                f"text prompt features have width {features.shape[-1]}, the model's text_prompt_dim is "
+                f"{self.cfg.text_prompt_dim} (was the model trained with another prompt encoder?)"
+            )
         return self.prompt_proj(features.astype(self.dtype))
 
     def project_goal(self, features):
         """Goal-image feature sequence [B, P, image_prompt_dim] -> [B, P, D]."""
         if features.shape[-1] != self.cfg.image_prompt_dim:
-            raise ValueError(f"goal-image features have width {features.shape[-1]}, the model's image_prompt_dim "
-                             f"is {self.cfg.image_prompt_dim} (CLIP image features vs the model's own encoder?)")
+            raise ValueError(
+                f"goal-image features have width {features.shape[-1]}, the model's image_prompt_dim "
+                f"is {self.cfg.image_prompt_dim} (CLIP image features vs the model's own encoder?)"
+            )
         return self.goal_proj(features.astype(self.dtype))
 
     # ---------------------------------------------------------------- sequence + trunk
@@ -122,8 +129,9 @@ class DualMind(nn.Module):
         b, steps, k, d = tokens.shape
         return tokens.reshape(b, steps * k, d)
 
-    def run_trunk(self, tokens, mask_kind, step_mask, prompt=None, prompt_mask=None,
-                  prompt_mode="none", deterministic=True):
+    def run_trunk(
+        self, tokens, mask_kind, step_mask, prompt=None, prompt_mask=None, prompt_mode="none", deterministic=True
+    ):
         """Runs the Control Transformer over [B, T*K, D] tokens.
 
         `step_mask` [B, T] marks real (not left-padding) steps; padded keys are hidden, and every
@@ -148,7 +156,7 @@ class DualMind(nn.Module):
             out = self.trunk(tokens, mask, deterministic=deterministic)
         else:
             raise ValueError(f"unknown prompt_mode {prompt_mode!r}; valid: none, xattn, prefix")
-        return out[:, n - length:]
+        return out[:, n - length :]
 
     # ---------------------------------------------------------------- heads
     def _logits(self, head, h):

@@ -13,7 +13,7 @@ Objective (`trainable_labels`), applied by the optimiser through an optax mask.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -70,8 +70,10 @@ def get_objective(variant: str, phase: int, *, train_blocks: bool = False) -> Ob
     phases = VARIANT_PHASES[variant]
     if phase not in phases:
         have = ", ".join(f"phase {p}" for p in phases)
-        raise ValueError(f"variant {variant!r} has no phase {phase} (it has {have}); single-phase "
-                         f"prompt-conditioned variants run in train.phase2")
+        raise ValueError(
+            f"variant {variant!r} has no phase {phase} (it has {have}); single-phase "
+            f"prompt-conditioned variants run in train.phase2"
+        )
     obj = phases[phase]
     if train_blocks:
         if obj.trainable != "phase2":
@@ -105,7 +107,11 @@ def trainable_labels(params, cfg: ModelConfig, obj: Objective):
         if top == "image_encoder" and sub == "pos_embed":
             return "freeze"  # a fixed position code (docs/design.md, Image encoder)
         if obj.trainable in ("phase2", "phase2+blocks"):
-            train = is_xattn or top in ("prompt_proj", "goal_proj", "bc_head") or (obj.trainable == "phase2+blocks" and is_block)
+            train = (
+                is_xattn
+                or top in ("prompt_proj", "goal_proj", "bc_head")
+                or (obj.trainable == "phase2+blocks" and is_block)
+            )
         else:
             if top == "trunk":
                 train = is_block or (is_xattn and obj.prompt_mode == "xattn")
@@ -169,7 +175,8 @@ def prompt_inputs(model: DualMind, params, batch):
             raise ValueError(
                 f"goal images would be encoded by the model's own image encoder (width {cfg.encoder.width}), but "
                 f"the model's image_prompt_dim is {cfg.image_prompt_dim}: it was built for CLIP goal-image "
-                f"features; pass prompt_image_features (--clip-weights) instead of prompt_image")
+                f"features; pass prompt_image_features (--clip-weights) instead of prompt_image"
+            )
         img = apply(DualMind.image_features, batch["prompt_image"])
         img = jax.lax.stop_gradient(img.astype(jnp.float32))
     if img is not None:
@@ -177,8 +184,10 @@ def prompt_inputs(model: DualMind, params, batch):
         toks.append(apply(DualMind.project_goal, img))
         masks.append(jnp.broadcast_to(has.astype(bool)[:, None], img.shape[:2]))
     if not toks:
-        raise ValueError("this objective is prompt-conditioned but the batch has no prompt "
-                         "(prompt_features/prompt_mask, prompt_image_features or prompt_image)")
+        raise ValueError(
+            "this objective is prompt-conditioned but the batch has no prompt "
+            "(prompt_features/prompt_mask, prompt_image_features or prompt_image)"
+        )
     tokens = jnp.concatenate(toks, axis=1)
     mask = jnp.concatenate(masks, axis=1)
     # A sample with no valid prompt token would give an empty softmax: keep token 0 as a key.
@@ -186,8 +195,9 @@ def prompt_inputs(model: DualMind, params, batch):
     return tokens, mask
 
 
-def loss_fn(params, batch, rng, *, model: DualMind, obj: Objective, target_obs=None,
-            k_act=1, k_obs=1, train: bool = True):
+def loss_fn(
+    params, batch, rng, *, model: DualMind, obj: Objective, target_obs=None, k_act=1, k_obs=1, train: bool = True
+):
     """Returns (loss, metrics). `batch`: frames/image [B,T,S,S,3] uint8 (absent for
     state-only), state [B,T,44], action [B,T,5], timestep [B,T], step_mask [B,T], and the
     prompt inputs of `prompt_inputs`. `target_obs`: the EMA observation encoders."""
@@ -202,10 +212,19 @@ def loss_fn(params, batch, rng, *, model: DualMind, obj: Objective, target_obs=N
     obs = apply(DualMind.encode_obs, frames, state)
     act = apply(DualMind.embed_actions, action)
     act_tokens = tokenize.encode_action(action)
-    prompt, prompt_mask = (prompt_inputs(model, params, batch) if obj.uses_prompt else (None, None))
+    prompt, prompt_mask = prompt_inputs(model, params, batch) if obj.uses_prompt else (None, None)
     trunk = lambda tokens, kind, drop_rng: model.apply(
-        {"params": params}, tokens, kind, step_mask, prompt, prompt_mask, obj.prompt_mode, det,
-        method=DualMind.run_trunk, rngs={"dropout": drop_rng} if train else None)
+        {"params": params},
+        tokens,
+        kind,
+        step_mask,
+        prompt,
+        prompt_mask,
+        obj.prompt_mode,
+        det,
+        method=DualMind.run_trunk,
+        rngs={"dropout": drop_rng} if train else None,
+    )
     drop_rngs = jax.random.split(rng_drop, 3)
 
     terms, metrics = {}, {}
@@ -221,8 +240,12 @@ def loss_fn(params, batch, rng, *, model: DualMind, obj: Objective, target_obs=N
             raise ValueError("the forward-dynamics loss needs the EMA target encoder (target_obs)")
         # the targets are the next steps' embeddings: step 0's frame is never a target, so
         # the EMA encoder sees steps 1..T-1 only (a sixth less encoder work than all T)
-        tgt = model.apply({"params": {**params, **target_obs}}, None if frames is None else frames[:, 1:],
-                          state[:, 1:], method=DualMind.encode_obs)
+        tgt = model.apply(
+            {"params": {**params, **target_obs}},
+            None if frames is None else frames[:, 1:],
+            state[:, 1:],
+            method=DualMind.encode_obs,
+        )
         tgt = jax.lax.stop_gradient(tgt.astype(jnp.float32))
         pred = apply(DualMind.forward_prediction, h)[:, :-1]
         mse = ((pred - tgt) ** 2).mean((-1, -2))
@@ -250,8 +273,9 @@ def make_loss(model: DualMind, obj: Objective) -> Callable:
     """Binds the static parts: (params, batch, rng, target_obs, k_act, k_obs) -> (loss, metrics)."""
 
     def fn(params, batch, rng, target_obs=None, k_act=1, k_obs=1, train=True):
-        return loss_fn(params, batch, rng, model=model, obj=obj, target_obs=target_obs,
-                       k_act=k_act, k_obs=k_obs, train=train)
+        return loss_fn(
+            params, batch, rng, model=model, obj=obj, target_obs=target_obs, k_act=k_act, k_obs=k_obs, train=train
+        )
 
     return fn
 

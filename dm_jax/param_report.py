@@ -21,8 +21,13 @@ from dm_jax.objectives import get_objective, trainable_labels
 
 
 def _trainable(params, labels) -> int:
-    return int(sum(np.prod(x.shape) for x, l in zip(jax.tree_util.tree_leaves(params),
-                                                      jax.tree_util.tree_leaves(labels)) if l == "train"))
+    return int(
+        sum(
+            np.prod(x.shape)
+            for x, l in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(labels))
+            if l == "train"
+        )
+    )
 
 
 def param_report(preset: str, **overrides) -> dict:
@@ -35,8 +40,10 @@ def param_report(preset: str, **overrides) -> dict:
     components["trunk.cross_attention"] = param_count({k: v for k, v in trunk.items() if k.startswith("xattn_")})
     phases = {}
     for name, (variant, phase, blocks) in {
-        "phase1": ("dualmind", 1, False), "phase2": ("dualmind", 2, False),
-        "phase2+blocks": ("dualmind", 2, True), "il_only": ("il_only", 2, False),
+        "phase1": ("dualmind", 1, False),
+        "phase2": ("dualmind", 2, False),
+        "phase2+blocks": ("dualmind", 2, True),
+        "il_only": ("il_only", 2, False),
         "gato_ct": ("gato_ct", 2, False),
     }.items():
         obj = get_objective(variant, phase, train_blocks=blocks)

@@ -54,7 +54,8 @@ def reset_context(ctx: Context, done) -> Context:
     """Clears the context of the envs where `done` [N] is True (a new episode starts)."""
     keep = ~done
     return jax.tree_util.tree_map(
-        lambda x: jnp.where(keep.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.zeros_like(x)), ctx)
+        lambda x: jnp.where(keep.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.zeros_like(x)), ctx
+    )
 
 
 def make_prompt(model: DualMind, params, prompt_batch) -> Prompt:
@@ -78,8 +79,18 @@ def _push(ctx: Context, obs_emb, timestep) -> Context:
     )
 
 
-def act(params, ctx: Context, obs, prompt: Prompt | None, rng, *, model: DualMind, obj: Objective,
-        domain: str = "metaworld", greedy: bool = True):
+def act(
+    params,
+    ctx: Context,
+    obs,
+    prompt: Prompt | None,
+    rng,
+    *,
+    model: DualMind,
+    obj: Objective,
+    domain: str = "metaworld",
+    greedy: bool = True,
+):
     """One step for N envs.
 
     obs: dict(image uint8 [N,H,W,3] (any size; resized to the model's), state [N, <=44],

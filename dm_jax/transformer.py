@@ -61,8 +61,11 @@ class CausalBlock(nn.Module):
     def __call__(self, x, mask, *, deterministic: bool = True):
         drop = lambda h: nn.Dropout(self.dropout)(h, deterministic=deterministic) if self.dropout else h
         h = nn.LayerNorm(dtype=self.dtype, name="ln1")(x)
-        x = x + drop(MultiHeadAttention(self.d_model, self.heads, self.dropout, self.dtype, name="attn")(
-            h, h, mask, deterministic=deterministic))
+        x = x + drop(
+            MultiHeadAttention(self.d_model, self.heads, self.dropout, self.dtype, name="attn")(
+                h, h, mask, deterministic=deterministic
+            )
+        )
         h = nn.LayerNorm(dtype=self.dtype, name="ln2")(x)
         return x + drop(FeedForward(self.d_model, self.mlp_ratio, self.dtype, name="mlp")(h))
 
@@ -79,9 +82,11 @@ class CrossAttention(nn.Module):
     def __call__(self, x, prompt, prompt_mask):
         mask = prompt_mask[:, None, None, :]  # [B, 1, 1, P]: every query sees the valid prompt
         x = x + MultiHeadAttention(self.d_model, self.heads, 0.0, self.dtype, name="attn")(
-            nn.LayerNorm(dtype=self.dtype, name="ln1")(x), prompt, mask)
+            nn.LayerNorm(dtype=self.dtype, name="ln1")(x), prompt, mask
+        )
         return x + FeedForward(self.d_model, self.mlp_ratio, self.dtype, name="mlp")(
-            nn.LayerNorm(dtype=self.dtype, name="ln2")(x))
+            nn.LayerNorm(dtype=self.dtype, name="ln2")(x)
+        )
 
 
 class ControlTransformer(nn.Module):
@@ -100,7 +105,9 @@ class ControlTransformer(nn.Module):
         for i in range(self.layers):
             if prompt is not None:
                 x = CrossAttention(self.d_model, self.heads, self.mlp_ratio, self.dtype, name=f"xattn_{i}")(
-                    x, prompt, prompt_mask)
-            x = CausalBlock(self.d_model, self.heads, self.mlp_ratio, self.dropout, self.dtype,
-                            name=f"block_{i}")(x, mask, deterministic=deterministic)
+                    x, prompt, prompt_mask
+                )
+            x = CausalBlock(self.d_model, self.heads, self.mlp_ratio, self.dropout, self.dtype, name=f"block_{i}")(
+                x, mask, deterministic=deterministic
+            )
         return nn.LayerNorm(dtype=self.dtype, name="ln_f")(x)

@@ -103,8 +103,9 @@ def cudnn_attention(q, k, v, valid_tokens: int):
     attended to, and the padded queries come back as zeros. A module-level function so a
     CPU test can stand XLA in for cuDNN."""
     lens = jnp.full((q.shape[0],), valid_tokens, jnp.int32)
-    return jax.nn.dot_product_attention(q, k, v, implementation="cudnn", query_seq_lengths=lens,
-                                        key_value_seq_lengths=lens)
+    return jax.nn.dot_product_attention(
+        q, k, v, implementation="cudnn", query_seq_lengths=lens, key_value_seq_lengths=lens
+    )
 
 
 def pallas_attention(q, k, v, block: int = 128):
@@ -120,7 +121,7 @@ def pallas_attention(q, k, v, block: int = 128):
     pad = -n % block
     q, k, v = (jnp.pad(t, ((0, 0), (0, pad), (0, 0), (0, 0))) for t in (q, k, v))
     segments = jnp.broadcast_to((jnp.arange(n + pad) < n).astype(jnp.int32), (b, n + pad))
-    out = mha(q, k, v, segments, sm_scale=hd ** -0.5, interpret=jax.default_backend() != "gpu")
+    out = mha(q, k, v, segments, sm_scale=hd**-0.5, interpret=jax.default_backend() != "gpu")
     return out[:, :n]
 
 
@@ -194,8 +195,9 @@ class ViTAttention(nn.Module):
                 # chosen automatically (resolve_attention): XLA's attention on the same tokens
                 logging.getLogger(__name__).warning("cuDNN attention refused (%s); using XLA's", err)
                 lens = jnp.full((b,), valid, jnp.int32)
-                out = jax.nn.dot_product_attention(q, k, v, implementation="xla", query_seq_lengths=lens,
-                                                   key_value_seq_lengths=lens)
+                out = jax.nn.dot_product_attention(
+                    q, k, v, implementation="xla", query_seq_lengths=lens, key_value_seq_lengths=lens
+                )
             out = out.astype(x.dtype)
         else:
             out = jax.nn.dot_product_attention(q, k, v, implementation="xla").astype(x.dtype)
@@ -215,7 +217,8 @@ class ViTBlock(nn.Module):
     @nn.compact
     def __call__(self, x):
         x = x + ViTAttention(self.width, self.heads, self.dtype, self.valid_tokens, self.attention, name="attn")(
-            nn.LayerNorm(self.eps, dtype=self.dtype, name="norm1")(x))
+            nn.LayerNorm(self.eps, dtype=self.dtype, name="norm1")(x)
+        )
         h = nn.LayerNorm(self.eps, dtype=self.dtype, name="norm2")(x)
         h = nn.Dense(self.mlp_ratio * self.width, dtype=self.dtype, name="fc1")(h)
         h = nn.gelu(h, approximate=self.approximate_gelu)
@@ -254,8 +257,7 @@ class ViTEncoder(nn.Module):
     def __call__(self, frames):
         cfg = self.cfg
         if frames.shape[-3:] != (cfg.image_size, cfg.image_size, 3):
-            raise ValueError(
-                f"encoder expects frames [..., {cfg.image_size}, {cfg.image_size}, 3], got {frames.shape}")
+            raise ValueError(f"encoder expects frames [..., {cfg.image_size}, {cfg.image_size}, 3], got {frames.shape}")
         x = normalize_frames(frames).astype(self.dtype)
         x = PatchEmbed(cfg.width, cfg.patch_size, self.dtype, name="patch_embed")(x)
         n = x.shape[0]
@@ -275,7 +277,15 @@ class ViTEncoder(nn.Module):
         pad = -tokens % attention_pad_multiple() if attention == "cudnn" else 0
         x = jnp.pad(x, ((0, 0), (0, pad), (0, 0)))
         for i in range(cfg.depth):
-            x = ViTBlock(cfg.width, cfg.heads, cfg.mlp_ratio, cfg.layernorm_eps, self.dtype,
-                         approximate_gelu=cfg.gelu == "tanh", valid_tokens=tokens if attention == "cudnn" else None,
-                         attention=attention, name=f"blocks_{i}")(x)
+            x = ViTBlock(
+                cfg.width,
+                cfg.heads,
+                cfg.mlp_ratio,
+                cfg.layernorm_eps,
+                self.dtype,
+                approximate_gelu=cfg.gelu == "tanh",
+                valid_tokens=tokens if attention == "cudnn" else None,
+                attention=attention,
+                name=f"blocks_{i}",
+            )(x)
         return x[:, :tokens]

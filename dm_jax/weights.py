@@ -20,7 +20,8 @@ downloads anything.
 from __future__ import annotations
 
 import os
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -89,9 +90,11 @@ def _blocks(sd: Mapping[str, np.ndarray], prefix: str, cfg: EncoderConfig) -> di
     for i in range(cfg.depth):
         p = f"{prefix}{i}"
         out[f"blocks_{i}"] = {
-            "norm1": ln(f"{p}.norm1"), "norm2": ln(f"{p}.norm2"),
+            "norm1": ln(f"{p}.norm1"),
+            "norm2": ln(f"{p}.norm2"),
             "attn": {"qkv": lin(f"{p}.attn.qkv"), "proj": lin(f"{p}.attn.proj")},
-            "fc1": lin(f"{p}.mlp.fc1"), "fc2": lin(f"{p}.mlp.fc2"),
+            "fc1": lin(f"{p}.mlp.fc1"),
+            "fc2": lin(f"{p}.mlp.fc2"),
         }
     return out
 
@@ -104,8 +107,9 @@ def _patch(sd, name) -> dict[str, np.ndarray]:
 def _check(sd: Mapping[str, np.ndarray], required: list[str], cfg: EncoderConfig, what: str, width: int) -> None:
     missing = [k for k in required if k not in sd]
     if missing:
-        raise WeightError(f"not a {what} state dict: missing {', '.join(missing[:5])}"
-                          f"{' …' if len(missing) > 5 else ''}")
+        raise WeightError(
+            f"not a {what} state dict: missing {', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}"
+        )
     if width != cfg.width:
         raise WeightError(f"{what} checkpoint has width {width}, the encoder config has width {cfg.width}")
 
@@ -117,9 +121,11 @@ def from_timm(sd: Mapping[str, Any], cfg: EncoderConfig) -> dict[str, Any]:
     if f"blocks.{cfg.depth}.attn.qkv.weight" in sd:
         raise WeightError(f"timm ViT checkpoint has more than the config's {cfg.depth} blocks")
     pos = sd["pos_embed"][0]
-    params = {"patch_embed": _patch(sd, "patch_embed.proj"),
-              "pos_embed": resize_pos_embed(pos[1:], cfg.grid)[None],
-              "global_token": (sd["cls_token"][0, 0] + pos[0])[None, None]}
+    params = {
+        "patch_embed": _patch(sd, "patch_embed.proj"),
+        "pos_embed": resize_pos_embed(pos[1:], cfg.grid)[None],
+        "global_token": (sd["cls_token"][0, 0] + pos[0])[None, None],
+    }
     params.update(_blocks(sd, "blocks.", cfg))
     return params
 
@@ -132,13 +138,13 @@ def from_multimae(sd: Mapping[str, Any], cfg: EncoderConfig) -> dict[str, Any]:
         raise WeightError(f"MultiMAE checkpoint has more than the config's {cfg.depth} blocks")
     if sd["global_tokens"].shape[1] != 1:
         raise WeightError(f"MultiMAE checkpoint has {sd['global_tokens'].shape[1]} global tokens; the model uses one")
-    params = {"patch_embed": _patch(sd, "input_adapters.rgb.proj"),
-              "global_token": sd["global_tokens"][:, :1]}
+    params = {"patch_embed": _patch(sd, "input_adapters.rgb.proj"), "global_token": sd["global_tokens"][:, :1]}
     if "input_adapters.rgb.pos_emb" in sd:
         pe = sd["input_adapters.rgb.pos_emb"][0]  # [C, g, g]
         params["pos_embed"] = resize_pos_embed(pe.reshape(pe.shape[0], -1).T, cfg.grid)[None]
     else:
         from dm_jax.vit import sincos_2d
+
         params["pos_embed"] = sincos_2d(cfg.grid, cfg.width)[None]
     params.update(_blocks(sd, "encoder.", cfg))
     return params
@@ -149,8 +155,10 @@ def detect_layout(sd: Mapping[str, Any]) -> str:
         return "multimae"
     if "patch_embed.proj.weight" in sd and "cls_token" in sd:
         return "timm"
-    raise WeightError("unrecognised ViT checkpoint: expected MultiMAE (input_adapters.rgb.*) or "
-                      "timm (patch_embed.*, cls_token) parameter names")
+    raise WeightError(
+        "unrecognised ViT checkpoint: expected MultiMAE (input_adapters.rgb.*) or "
+        "timm (patch_embed.*, cls_token) parameter names"
+    )
 
 
 def convert_encoder(sd: Mapping[str, Any], cfg: EncoderConfig) -> dict[str, Any]:
@@ -173,6 +181,8 @@ def load_encoder_into(params: dict, path: str, cfg: EncoderConfig) -> dict:
         raise WeightError(f"{path}: converted encoder does not match the model (missing {miss[:3]}, extra {extra[:3]})")
     for k, v in flat_new.items():
         if tuple(v.shape) != tuple(flat_cur[k].shape):
-            raise WeightError(f"{path}: {jax.tree_util.keystr(k)} has shape {tuple(v.shape)}, the model "
-                              f"expects {tuple(flat_cur[k].shape)}")
+            raise WeightError(
+                f"{path}: {jax.tree_util.keystr(k)} has shape {tuple(v.shape)}, the model "
+                f"expects {tuple(flat_cur[k].shape)}"
+            )
     return dict(params, image_encoder=jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), new))

@@ -78,11 +78,9 @@ class BatchEnv(Env, Protocol):
 
     num_envs: int
 
-    def render(self, state: State) -> tuple[Any, State]:
-        ...
+    def render(self, state: State) -> tuple[Any, State]: ...
 
-    def close(self) -> None:
-        ...
+    def close(self) -> None: ...
 
 
 def zero_proprio() -> jax.Array:
@@ -97,6 +95,5 @@ def keep_if_done(old: State, new: State, fields: tuple[str, ...]) -> State:
     per-episode distance field, say) are passed through instead of copied.
     """
     done = old.done
-    updates = {f: jax.tree.map(lambda a, b: jnp.where(done, a, b), getattr(old, f), getattr(new, f))
-               for f in fields}
+    updates = {f: jax.tree.map(lambda a, b: jnp.where(done, a, b), getattr(old, f), getattr(new, f)) for f in fields}
     return new.replace(**updates)

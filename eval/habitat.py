@@ -28,7 +28,7 @@ import numpy as np
 
 from dm_jax.agent import Agent
 from dm_jax.prompts.args import add_prompt_args
-from envs.maze import DIFFICULTIES, MazeEnv, NUM_ACTIONS, episode_metrics, expert_action
+from envs.maze import DIFFICULTIES, NUM_ACTIONS, MazeEnv, episode_metrics, expert_action
 from envs.maze.splits import EVAL_SCENES
 from eval import report
 from eval.rollout import expert_policy, model_policy, random_policy, record_episodes, run_episodes, write_gif
@@ -39,16 +39,22 @@ METRICS = ("success", "spl", "distance_to_goal")
 
 
 def episode_keys(seed: int, scene: str, difficulty: int, n: int) -> jax.Array:
-    base = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(10_000 + seed), zlib.crc32(scene.encode())),
-                              difficulty)
+    base = jax.random.fold_in(
+        jax.random.fold_in(jax.random.PRNGKey(10_000 + seed), zlib.crc32(scene.encode())), difficulty
+    )
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
 
 
-def evaluate(env: MazeEnv, policies, *, episodes: int, seeds: int, difficulties=EVAL_DIFFICULTIES,
-             batch: int = 512) -> list[dict]:
+def evaluate(
+    env: MazeEnv, policies, *, episodes: int, seeds: int, difficulties=EVAL_DIFFICULTIES, batch: int = 512
+) -> list[dict]:
     """Per-episode records for every policy on the same episodes."""
-    jobs = [(seed, s, d) for seed in range(seeds) for s in range(len(env.names))
-            for d in (DIFFICULTIES.index(x) for x in difficulties)]
+    jobs = [
+        (seed, s, d)
+        for seed in range(seeds)
+        for s in range(len(env.names))
+        for d in (DIFFICULTIES.index(x) for x in difficulties)
+    ]
     keys = jnp.concatenate([episode_keys(seed, env.names[s], d, episodes) for seed, s, d in jobs])
     scenes = jnp.repeat(jnp.asarray([s for _, s, _ in jobs], jnp.int32), episodes)
     diffs = jnp.repeat(jnp.asarray([d for _, _, d in jobs], jnp.int32), episodes)
@@ -56,17 +62,24 @@ def evaluate(env: MazeEnv, policies, *, episodes: int, seeds: int, difficulties=
     reset = jax.jit(jax.vmap(env.reset))
     records = []
     for pol in policies:
-        rollout = jax.jit(lambda st, key, pol=pol: episode_metrics(run_episodes(env, pol, st, key),
-                                                                    env.config.success_distance))
+        rollout = jax.jit(
+            lambda st, key, pol=pol: episode_metrics(run_episodes(env, pol, st, key), env.config.success_distance)
+        )
         for lo in range(0, len(keys), batch):
             sl = slice(lo, lo + batch)
             states = reset(keys[sl], scenes[sl], diffs[sl])
             m = jax.device_get(rollout(states, jax.random.PRNGKey(lo)))
             for i in range(len(m["success"])):
                 j = lo + i
-                records.append(dict(policy=pol.name, scene=env.names[int(scenes[j])],
-                                    difficulty=DIFFICULTIES[int(diffs[j])], seed=int(seeds_of[j]),
-                                    **{k: float(m[k][i]) for k in METRICS}))
+                records.append(
+                    dict(
+                        policy=pol.name,
+                        scene=env.names[int(scenes[j])],
+                        difficulty=DIFFICULTIES[int(diffs[j])],
+                        seed=int(seeds_of[j]),
+                        **{k: float(m[k][i]) for k in METRICS},
+                    )
+                )
     return records
 
 
@@ -104,8 +117,12 @@ def main(argv=None):
         policies = []
         agent = None
         if args.checkpoint:
-            agent = Agent.load(args.checkpoint, prompt_encoder=args.prompt_encoder, clip_weights=args.clip_weights,
-                               prompt_cache=args.prompt_cache)
+            agent = Agent.load(
+                args.checkpoint,
+                prompt_encoder=args.prompt_encoder,
+                clip_weights=args.clip_weights,
+                prompt_cache=args.prompt_cache,
+            )
             policies.append(model_policy(agent, env, domain="maze", greedy=not args.sample))
     except ValueError as e:  # CheckpointError and PromptEncoderError included: one line naming the cause
         sys.exit(f"error: {e}")
@@ -117,8 +134,9 @@ def main(argv=None):
         sys.exit("error: nothing to evaluate: give --checkpoint and/or --reference")
 
     t0 = time.perf_counter()
-    records = evaluate(env, policies, episodes=args.episodes, seeds=args.seeds,
-                       difficulties=args.difficulties, batch=args.batch)
+    records = evaluate(
+        env, policies, episodes=args.episodes, seeds=args.seeds, difficulties=args.difficulties, batch=args.batch
+    )
     dt = time.perf_counter() - t0
     if args.video:
         write_video(env, policies[0], args.video, args.video_episodes, args.difficulties[0])
@@ -126,9 +144,20 @@ def main(argv=None):
     title = f"ImageNav (maze): {args.episodes} episodes x {args.seeds} seeds per scene and difficulty"
     print(report.markdown(rows, GROUP, METRICS, title))
     print(f"{len(records)} episodes in {dt:.1f} s")
-    report.write(rows, json_path=args.json, markdown_path=args.markdown, group_keys=GROUP, metrics=METRICS,
-                 extra={"seconds": dt, "checkpoint": args.checkpoint,
-                        "greedy": not args.sample, "step": agent.meta.get("step") if agent else None}, title=title)
+    report.write(
+        rows,
+        json_path=args.json,
+        markdown_path=args.markdown,
+        group_keys=GROUP,
+        metrics=METRICS,
+        extra={
+            "seconds": dt,
+            "checkpoint": args.checkpoint,
+            "greedy": not args.sample,
+            "step": agent.meta.get("step") if agent else None,
+        },
+        title=title,
+    )
     return rows
 
 

@@ -29,15 +29,28 @@ def check_lanes(lanes, backend: str, video: bool = False) -> None:
     if not isinstance(lanes, int) or lanes < 1:
         raise ValueError(f"lanes must be an int >= 1, got {lanes!r}")
     if lanes > 1 and backend != "native":
-        raise ValueError(f"lanes > 1 overlaps OpenGL drawing with the policy and the physics: it needs "
-                         f"backend native, got {backend!r} (the Warp route's calls are already asynchronous)")
+        raise ValueError(
+            f"lanes > 1 overlaps OpenGL drawing with the policy and the physics: it needs "
+            f"backend native, got {backend!r} (the Warp route's calls are already asynchronous)"
+        )
     if lanes > 1 and video:
         raise ValueError("video records one lane's frames: use lanes=1")
 
 
-def run_tasks_in_lanes(names, policy: mw.HostPolicy, seeds, *, lanes: int, backend: str = "native", rng=None,
-                       render_threads: int | None = None, max_steps: int | None = None, render_procs: int = 0,
-                       env_threads: int | None = None, timings: dict | None = None) -> dict[str, dict]:
+def run_tasks_in_lanes(
+    names,
+    policy: mw.HostPolicy,
+    seeds,
+    *,
+    lanes: int,
+    backend: str = "native",
+    rng=None,
+    render_threads: int | None = None,
+    max_steps: int | None = None,
+    render_procs: int = 0,
+    env_threads: int | None = None,
+    timings: dict | None = None,
+) -> dict[str, dict]:
     """eval.metaworld.run_tasks' results (see there for the arguments) with the seeds in
     `lanes` lanes (at most one a seed). `timings`' render is the wait for frames drawn ahead."""
     check_lanes(lanes, backend)
@@ -50,9 +63,18 @@ def run_tasks_in_lanes(names, policy: mw.HostPolicy, seeds, *, lanes: int, backe
     with mw.TaskPool(names, backend, env_threads) as pool:
         try:
             for group in groups:
-                batches.append(mw.build_batch(names, group, backend, pool, frames=policy.needs_frames,
-                                              max_steps=max_steps, render_procs=render_procs,
-                                              render_threads=render_threads))
+                batches.append(
+                    mw.build_batch(
+                        names,
+                        group,
+                        backend,
+                        pool,
+                        frames=policy.needs_frames,
+                        max_steps=max_steps,
+                        render_procs=render_procs,
+                        render_threads=render_threads,
+                    )
+                )
             clock.lap("build")
             for batch in batches:
                 batch.reset(pool)

@@ -37,8 +37,9 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -51,8 +52,9 @@ DEFAULT_WINDOW = 100
 # The trained model shipped with the repository (experiments/metaworld_state.py, `--ship`):
 # DualMind on ML45 with state observations, evaluated when no --checkpoint is given, with the
 # full-horizon expert returns of its training data beside it as the expert score's reference.
-SHIPPED_CHECKPOINT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "checkpoints",
-                                  "metaworld_ml45_state")
+SHIPPED_CHECKPOINT = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "checkpoints", "metaworld_ml45_state"
+)
 SHIPPED_EXPERT_RETURNS = "expert_returns.json"
 
 
@@ -103,6 +105,7 @@ def _task_slices(task_of_env):
 
 def expert_policy() -> HostPolicy:
     """The scripted experts (each task's jnp expert on its own envs' observations)."""
+
     def init(task_of_env):
         from envs.metaworld import tasks
         from envs.metaworld.native import on_cpu
@@ -156,8 +159,14 @@ def model_policy(agent, *, greedy: bool = True, goal_hidden: bool = False) -> Ho
     return HostPolicy("model", init, act, needs_frames=agent.uses_images)
 
 
-def make_env(name: str, n: int, backend: str, max_steps: int | None = None, threads: int | None = None,
-             stop_on_success: bool = True):
+def make_env(
+    name: str,
+    n: int,
+    backend: str,
+    max_steps: int | None = None,
+    threads: int | None = None,
+    stop_on_success: bool = True,
+):
     """envs.metaworld.make for run_tasks: max_steps, the episode horizon (None: Meta-World's
     500); threads, NativeEnv's physics threads (None: its default, the CPUs; only the native
     backend takes it); stop_on_success: end an episode at its first success (the evaluation
@@ -168,14 +177,27 @@ def make_env(name: str, n: int, backend: str, max_steps: int | None = None, thre
     return make(name, n, backend, stop_on_success=stop_on_success, **options)
 
 
-FRAMES_NEED = ("frames come from the native backend's OpenGL renderer or MuJoCo Warp's ray caster: image "
-               "models and --video need --backend native or warp")
+FRAMES_NEED = (
+    "frames come from the native backend's OpenGL renderer or MuJoCo Warp's ray caster: image "
+    "models and --video need --backend native or warp"
+)
 
 
-def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=None,
-              video: bool = False, render_threads: int | None = None,
-              max_steps: int | None = None, render_procs: int = 0, env_threads: int | None = None,
-              lanes: int = 1, timings: dict | None = None) -> dict[str, dict]:
+def run_tasks(
+    names,
+    policy: HostPolicy,
+    seeds,
+    *,
+    backend: str = "native",
+    rng=None,
+    video: bool = False,
+    render_threads: int | None = None,
+    max_steps: int | None = None,
+    render_procs: int = 0,
+    env_threads: int | None = None,
+    lanes: int = 1,
+    timings: dict | None = None,
+) -> dict[str, dict]:
     """One full-horizon episode per (task, seed), every task's seeds in one env batch and all
     of them stepped together, so the policy runs once per step over every env. Returns per
     task the per-seed success (at any step), return (every step's reward), length (steps
@@ -194,9 +216,19 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
         from eval.lanes import check_lanes, run_tasks_in_lanes
 
         check_lanes(lanes, backend, video)
-        return run_tasks_in_lanes(names, policy, seeds, lanes=lanes, backend=backend, rng=rng,
-                                  render_threads=render_threads, max_steps=max_steps, render_procs=render_procs,
-                                  env_threads=env_threads, timings=timings)
+        return run_tasks_in_lanes(
+            names,
+            policy,
+            seeds,
+            lanes=lanes,
+            backend=backend,
+            rng=rng,
+            render_threads=render_threads,
+            max_steps=max_steps,
+            render_procs=render_procs,
+            env_threads=env_threads,
+            timings=timings,
+        )
     names, seeds = list(names), list(seeds)
     frames_needed = policy.needs_frames or video
     if backend == "mjx" and frames_needed:
@@ -205,8 +237,16 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     clock = Stopwatch(timings)
     recorded = []
     with TaskPool(names, backend, env_threads) as pool:
-        batch = build_batch(names, seeds, backend, pool, frames=frames_needed, max_steps=max_steps,
-                            render_procs=render_procs, render_threads=render_threads)
+        batch = build_batch(
+            names,
+            seeds,
+            backend,
+            pool,
+            frames=frames_needed,
+            max_steps=max_steps,
+            render_procs=render_procs,
+            render_threads=render_threads,
+        )
         try:  # (a ProcessRenderFarm's processes and shared memory: freed on errors too)
             clock.lap("build")
             batch.reset(pool)
@@ -233,7 +273,7 @@ def run_tasks(names, policy: HostPolicy, seeds, *, backend: str = "native", rng=
     if video:
         n = len(seeds)
         for i, name in enumerate(names):
-            out[name]["frames"] = np.stack([f[i * n:(i + 1) * n] for f in recorded])
+            out[name]["frames"] = np.stack([f[i * n : (i + 1) * n] for f in recorded])
     return out
 
 
@@ -254,7 +294,7 @@ class TaskPool:
     def map(self, fn, xs) -> list:
         return list(self._executor.map(fn, xs)) if self._executor else [fn(x) for x in xs]
 
-    def __enter__(self) -> "TaskPool":
+    def __enter__(self) -> TaskPool:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -262,15 +302,28 @@ class TaskPool:
             self._executor.shutdown()
 
 
-def build_batch(names, seeds, backend: str, pool: TaskPool, *, frames: bool, max_steps: int | None = None,
-                render_procs: int = 0, render_threads: int | None = None) -> "EnvBatch":
+def build_batch(
+    names,
+    seeds,
+    backend: str,
+    pool: TaskPool,
+    *,
+    frames: bool,
+    max_steps: int | None = None,
+    render_procs: int = 0,
+    render_threads: int | None = None,
+) -> EnvBatch:
     """Every task's envs for `seeds` (one env batch a task, full horizon), with a renderer
     when `frames`."""
     if backend == "warp":  # on the GPU, each task's batch in one call; frames from the states themselves
         envs, renderers = _warp_envs(names, len(seeds), max_steps, frames)
     else:
-        envs = pool.map(lambda name: make_env(name, len(seeds), backend, max_steps, threads=pool.physics_threads,
-                                              stop_on_success=False), names)
+        envs = pool.map(
+            lambda name: make_env(
+                name, len(seeds), backend, max_steps, threads=pool.physics_threads, stop_on_success=False
+            ),
+            names,
+        )
         renderers = None
         if frames and render_procs > 0:
             from envs.metaworld.render_procs import ProcessRenderFarm
@@ -304,8 +357,9 @@ class EnvBatch:
     def reset(self, pool: TaskPool) -> None:
         from envs.metaworld.variations import eval_variations
 
-        self.states = pool.map(lambda i: self.envs[i].reset(eval_variations(self.names[i], self.seeds)),
-                               range(len(self.names)))
+        self.states = pool.map(
+            lambda i: self.envs[i].reset(eval_variations(self.names[i], self.seeds)), range(len(self.names))
+        )
         self.host = _on_host(self.states)
         self.returns = np.zeros((len(self.names), len(self.seeds)))
         self.first_success = np.full((len(self.names), len(self.seeds)), -1)
@@ -330,7 +384,7 @@ class EnvBatch:
         was_done = [h["done"] for h in self.host]  # (numpy already: _on_host)
 
         def step(i):
-            return None if was_done[i].all() else self.envs[i].step(self.states[i], actions[i * n:(i + 1) * n])
+            return None if was_done[i].all() else self.envs[i].step(self.states[i], actions[i * n : (i + 1) * n])
 
         for i, new in enumerate(pool.map(step, range(len(self.envs)))):
             if new is not None:
@@ -354,10 +408,12 @@ def merge_results(batches: list[EnvBatch]) -> dict[str, dict]:
     out = {}
     for i, name in enumerate(batches[0].names):
         states = [b.states[i] for b in batches]
-        out[name] = dict(success=np.concatenate([np.asarray(s.ever_success) for s in states]).astype(float),
-                         ret=np.concatenate([b.returns[i] for b in batches]),
-                         length=np.concatenate([np.asarray(s.steps) for s in states]),
-                         first_success=np.concatenate([b.first_success[i] for b in batches]))
+        out[name] = dict(
+            success=np.concatenate([np.asarray(s.ever_success) for s in states]).astype(float),
+            ret=np.concatenate([b.returns[i] for b in batches]),
+            length=np.concatenate([np.asarray(s.steps) for s in states]),
+            first_success=np.concatenate([b.first_success[i] for b in batches]),
+        )
     return out
 
 
@@ -396,6 +452,7 @@ def _warp_envs(names, n: int, max_steps, frames: bool, threads: int = 8):
     threads before any runs (WarpEnv.precompile): ML45's 45 programs compile in parallel
     instead of one after another at their first step. The first is built alone: Warp's runtime
     and its FFI targets are set up on first use, which is not thread-safe."""
+
     def build(name):
         env = make_env(name, n, "warp", max_steps, stop_on_success=False).precompile()
         if frames:  # the env's WarpRenderer, made and compiled now too
@@ -456,15 +513,27 @@ def expert_returns_from_data(path: str) -> dict[str, list[float]]:
     progress = load_progress(path)
     missing = [task for task, p in progress.items() if "full_returns" not in p]
     if missing:
-        raise ValueError(f"{path}: its {PROGRESS_FILE} has no full-horizon expert returns (full_returns) for "
-                         f"{', '.join(missing)}, so its returns are not comparable with the evaluation's "
-                         f"500-step ones: recollect the dataset with python -m envs.metaworld.collect")
+        raise ValueError(
+            f"{path}: its {PROGRESS_FILE} has no full-horizon expert returns (full_returns) for "
+            f"{', '.join(missing)}, so its returns are not comparable with the evaluation's "
+            f"500-step ones: recollect the dataset with python -m envs.metaworld.collect"
+        )
     return {task: p["full_returns"] for task, p in progress.items()}
 
 
-def evaluate(tasks, policies: list[HostPolicy], seeds, *, backend="native", window=DEFAULT_WINDOW,
-             expert_data: dict | None = None, tasks_per_batch: int | None = None, log=print,
-             render_procs: int = 0, lanes: int = 1) -> list[dict]:
+def evaluate(
+    tasks,
+    policies: list[HostPolicy],
+    seeds,
+    *,
+    backend="native",
+    window=DEFAULT_WINDOW,
+    expert_data: dict | None = None,
+    tasks_per_batch: int | None = None,
+    log=print,
+    render_procs: int = 0,
+    lanes: int = 1,
+) -> list[dict]:
     """Rows (task, policy, sr, ret, expert_score, ...) for every task and policy. Tasks run
     `tasks_per_batch` at a time (default: all at once). `expert_data`: per task the expert's
     full-horizon returns (expert_returns_from_data); a task without them gets a fresh expert
@@ -478,9 +547,16 @@ def evaluate(tasks, policies: list[HostPolicy], seeds, *, backend="native", wind
     for p in runs:
         results.setdefault(p.name, {})
         for i in range(0, len(tasks), k):
-            results[p.name].update(run_tasks(tasks[i:i + k], p, seeds, backend=backend,
-                                             render_procs=render_procs,
-                                             lanes=lanes if p.needs_frames else 1))
+            results[p.name].update(
+                run_tasks(
+                    tasks[i : i + k],
+                    p,
+                    seeds,
+                    backend=backend,
+                    render_procs=render_procs,
+                    lanes=lanes if p.needs_frames else 1,
+                )
+            )
         log(f"{p.name}: mean SR {np.mean([results[p.name][t]['success'].mean() for t in tasks]):.3f}")
     rows = []
     for name in tasks:
@@ -490,12 +566,23 @@ def evaluate(tasks, policies: list[HostPolicy], seeds, *, backend="native", wind
             ref = expert_return(results["expert"][name]["ret"], window)
         for p in policies:
             r = results[p.name][name]
-            rows.append(dict(task=name, policy=p.name, sr=float(r["success"].mean()),
-                             ret=float(r["ret"].mean()), expert_score=expert_score(float(r["ret"].mean()), ref),
-                             expert_return=ref, episodes=len(seeds),
-                             per_seed=dict(success=r["success"].tolist(), ret=r["ret"].tolist(),
-                                           length=r["length"].tolist(),
-                                           first_success=r["first_success"].tolist())))
+            rows.append(
+                dict(
+                    task=name,
+                    policy=p.name,
+                    sr=float(r["success"].mean()),
+                    ret=float(r["ret"].mean()),
+                    expert_score=expert_score(float(r["ret"].mean()), ref),
+                    expert_return=ref,
+                    episodes=len(seeds),
+                    per_seed=dict(
+                        success=r["success"].tolist(),
+                        ret=r["ret"].tolist(),
+                        length=r["length"].tolist(),
+                        first_success=r["first_success"].tolist(),
+                    ),
+                )
+            )
     return rows
 
 
@@ -503,8 +590,11 @@ def means(rows: list[dict]) -> dict[str, dict]:
     out = {}
     for pol in dict.fromkeys(r["policy"] for r in rows):
         rs = [r for r in rows if r["policy"] == pol]
-        out[pol] = dict(sr=float(np.mean([r["sr"] for r in rs])),
-                        expert_score=float(np.nanmean([r["expert_score"] for r in rs])), tasks=len(rs))
+        out[pol] = dict(
+            sr=float(np.mean([r["sr"] for r in rs])),
+            expert_score=float(np.nanmean([r["expert_score"] for r in rs])),
+            tasks=len(rs),
+        )
     return out
 
 
@@ -530,38 +620,70 @@ def markdown(rows: list[dict], title: str = "") -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m eval.metaworld", description=__doc__.split("\n\n")[0],
-                                 epilog="example: python -m eval.metaworld --seeds 10 --tasks reach-v3 push-v3 "
-                                        "--json eval.json")
-    ap.add_argument("--checkpoint", default=None,
-                    help="a Phase II (or single-phase) checkpoint directory (default: the shipped ML45 state model, "
-                         "checkpoints/metaworld_ml45_state; 'none': reference policies only)")
+    ap = argparse.ArgumentParser(
+        prog="python -m eval.metaworld",
+        description=__doc__.split("\n\n")[0],
+        epilog="example: python -m eval.metaworld --seeds 10 --tasks reach-v3 push-v3 --json eval.json",
+    )
+    ap.add_argument(
+        "--checkpoint",
+        default=None,
+        help="a Phase II (or single-phase) checkpoint directory (default: the shipped ML45 state model, "
+        "checkpoints/metaworld_ml45_state; 'none': reference policies only)",
+    )
     ap.add_argument("--tasks", nargs="+", default=["ML45"], help="task or set names: ML45, ML45-test, ML10, MT10, MT50")
     ap.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 per task (at most 50)")
-    ap.add_argument("--backend", choices=BACKENDS, default="native",
-                    help="native: MuJoCo C on the CPU (frames: OpenGL); mjx: MJX's JAX route (state only); warp: "
-                         "MJX's Warp route on the GPU, frames from its ray caster (needs mujoco-mjx[warp] >= 3.17)")
-    ap.add_argument("--obs", choices=("state", "image"), default=None,
-                    help="what the model sees (default: image if the model has an image encoder)")
-    ap.add_argument("--reference", nargs="*", default=[], choices=("expert", "random"),
-                    help="reference policies to evaluate beside the model")
+    ap.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="native",
+        help="native: MuJoCo C on the CPU (frames: OpenGL); mjx: MJX's JAX route (state only); warp: "
+        "MJX's Warp route on the GPU, frames from its ray caster (needs mujoco-mjx[warp] >= 3.17)",
+    )
+    ap.add_argument(
+        "--obs",
+        choices=("state", "image"),
+        default=None,
+        help="what the model sees (default: image if the model has an image encoder)",
+    )
+    ap.add_argument(
+        "--reference",
+        nargs="*",
+        default=[],
+        choices=("expert", "random"),
+        help="reference policies to evaluate beside the model",
+    )
     ap.add_argument("--window", type=int, default=DEFAULT_WINDOW, help="expert-return window W (docs/design.md)")
-    ap.add_argument("--expert-data", default=None, metavar="DIR",
-                    help="a collected dataset (or an expert_returns.json) whose full-horizon expert returns define "
-                         "the expert score (default with the shipped model: its expert_returns.json)")
+    ap.add_argument(
+        "--expert-data",
+        default=None,
+        metavar="DIR",
+        help="a collected dataset (or an expert_returns.json) whose full-horizon expert returns define "
+        "the expert score (default with the shipped model: its expert_returns.json)",
+    )
     ap.add_argument("--sample", action="store_true", help="sample actions instead of greedy decoding")
-    ap.add_argument("--goal-hidden", action="store_true",
-                    help="the model sees the goal coordinates as zeros (partially observable)")
-    ap.add_argument("--tasks-per-batch", type=int, default=None,
-                    help="tasks stepped together (default: all; fewer bounds memory)")
-    ap.add_argument("--any-renderer", action="store_true",
-                    help="evaluate an image model on frames from a renderer its training data did not use")
-    ap.add_argument("--render-procs", type=int, default=0,
-                    help="draw frames in N worker processes (0: in this process, on threads)")
-    ap.add_argument("--lanes", type=int, default=1,
-                    help="image models, native backend: split the seeds into N lanes whose frames are drawn "
-                         "while the lane before acts and steps (2 overlaps OpenGL drawing with the policy and "
-                         "the physics; each lane has its own renderer)")
+    ap.add_argument(
+        "--goal-hidden", action="store_true", help="the model sees the goal coordinates as zeros (partially observable)"
+    )
+    ap.add_argument(
+        "--tasks-per-batch", type=int, default=None, help="tasks stepped together (default: all; fewer bounds memory)"
+    )
+    ap.add_argument(
+        "--any-renderer",
+        action="store_true",
+        help="evaluate an image model on frames from a renderer its training data did not use",
+    )
+    ap.add_argument(
+        "--render-procs", type=int, default=0, help="draw frames in N worker processes (0: in this process, on threads)"
+    )
+    ap.add_argument(
+        "--lanes",
+        type=int,
+        default=1,
+        help="image models, native backend: split the seeds into N lanes whose frames are drawn "
+        "while the lane before acts and steps (2 overlaps OpenGL drawing with the policy and "
+        "the physics; each lane has its own renderer)",
+    )
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None)
     ap.add_argument("--video", default=None, help="write a GIF of the first policy's episodes of the first task")
@@ -602,12 +724,22 @@ def main(argv=None) -> int:
         return 2
 
     t0 = time.perf_counter()
-    rows = evaluate(names, policies, range(args.seeds), backend=args.backend, window=args.window,
-                    expert_data=expert_data, tasks_per_batch=args.tasks_per_batch,
-                    render_procs=args.render_procs, lanes=args.lanes)
+    rows = evaluate(
+        names,
+        policies,
+        range(args.seeds),
+        backend=args.backend,
+        window=args.window,
+        expert_data=expert_data,
+        tasks_per_batch=args.tasks_per_batch,
+        render_procs=args.render_procs,
+        lanes=args.lanes,
+    )
     dt = time.perf_counter() - t0
-    title = (f"Meta-World: {len(names)} tasks x {args.seeds} seeds, full-horizon returns (500 steps), "
-             f"{args.backend} backend, expert window W={args.window}")
+    title = (
+        f"Meta-World: {len(names)} tasks x {args.seeds} seeds, full-horizon returns (500 steps), "
+        f"{args.backend} backend, expert window W={args.window}"
+    )
     text = markdown(rows, title)
     print(text)
     print(f"wall time {dt:.1f} s")
@@ -616,8 +748,20 @@ def main(argv=None) -> int:
             f.write(text)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(dict(rows=rows, means=means(rows), seconds=dt, window=args.window, backend=args.backend,
-                           checkpoint=args.checkpoint, tasks=list(names), seeds=args.seeds), f, indent=1)
+            json.dump(
+                dict(
+                    rows=rows,
+                    means=means(rows),
+                    seconds=dt,
+                    window=args.window,
+                    backend=args.backend,
+                    checkpoint=args.checkpoint,
+                    tasks=list(names),
+                    seeds=args.seeds,
+                ),
+                f,
+                indent=1,
+            )
     if args.video:
         _write_video(args.video, names[0], policies[0], min(args.seeds, 4), args.backend, args.render_procs)
     return 0
@@ -633,21 +777,29 @@ def check_frame_renderer(meta: dict, backend: str, where: str = "the checkpoint"
     mine = RENDERER_OF_BACKEND.get(backend)
     if trained and mine not in trained:
         other = [b for b, r in RENDERER_OF_BACKEND.items() if r in trained]
-        raise ValueError(f"{where} was trained on frames from {', '.join(trained)}; --backend {backend} renders "
-                         f"with {mine}: use --backend {' or '.join(other)} (or --any-renderer to evaluate anyway)")
+        raise ValueError(
+            f"{where} was trained on frames from {', '.join(trained)}; --backend {backend} renders "
+            f"with {mine}: use --backend {' or '.join(other)} (or --any-renderer to evaluate anyway)"
+        )
 
 
 def _model_policy_from_args(args) -> HostPolicy:
     from dm_jax.agent import Agent
 
-    agent = Agent.load(args.checkpoint, prompt_encoder=args.prompt_encoder, clip_weights=args.clip_weights,
-                       prompt_cache=args.prompt_cache)
+    agent = Agent.load(
+        args.checkpoint,
+        prompt_encoder=args.prompt_encoder,
+        clip_weights=args.clip_weights,
+        prompt_cache=args.prompt_cache,
+    )
     cfg = agent.cfg
     want_images = cfg.uses_images if args.obs is None else args.obs == "image"
     if want_images != cfg.uses_images:
-        raise ValueError(f"--obs {args.obs}: the checkpoint's model "
-                         f"{'has' if cfg.uses_images else 'has no'} image encoder "
-                         f"(tokenization {cfg.tokenization!r})")
+        raise ValueError(
+            f"--obs {args.obs}: the checkpoint's model "
+            f"{'has' if cfg.uses_images else 'has no'} image encoder "
+            f"(tokenization {cfg.tokenization!r})"
+        )
     if cfg.uses_images and not args.any_renderer:
         check_frame_renderer(agent.meta, args.backend, where=f"checkpoint {args.checkpoint}")
     return model_policy(agent, greedy=not args.sample, goal_hidden=args.goal_hidden)

@@ -53,8 +53,16 @@ def markdown(rows: list[dict], group_keys: tuple[str, ...], metrics: tuple[str, 
     return "\n".join(lines) + "\n"
 
 
-def write(rows: list[dict], *, json_path: str | None, markdown_path: str | None, group_keys, metrics,
-          extra: dict | None = None, title: str = "") -> None:
+def write(
+    rows: list[dict],
+    *,
+    json_path: str | None,
+    markdown_path: str | None,
+    group_keys,
+    metrics,
+    extra: dict | None = None,
+    title: str = "",
+) -> None:
     if json_path:
         with open(json_path, "w") as f:
             json.dump({"rows": rows, **(extra or {})}, f, indent=1)

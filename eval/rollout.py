@@ -9,7 +9,8 @@ one call evaluates a whole batch of episodes with no Python in the loop.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp

@@ -28,11 +28,34 @@ from experiments.runner import STAGES, Dataset, Evaluation, Experiment, Runner, 
 # The budget of every method: Phase I and Phase II steps of DualMind; a single-phase
 # baseline runs PHASE1 + PHASE2 steps. Shared optimiser settings (not tuned per method).
 SCALES = {
-    "cpu": dict(tasks=("ML45",), episodes=1000, full_return_episodes=100, preset="cpu", phase1_steps=4000,
-                phase2_steps=4000, batch=128, lr=1e-3, warmup=200, eval_seeds=10, ckpt_every=250, log_every=25),
-    "tiny": dict(tasks=("reach-v3", "push-v3"), episodes=3, full_return_episodes=1, preset="tiny",
-                 phase1_steps=4, phase2_steps=4, batch=8, lr=1e-3, warmup=0, eval_seeds=1, ckpt_every=4,
-                 log_every=2),
+    "cpu": dict(
+        tasks=("ML45",),
+        episodes=1000,
+        full_return_episodes=100,
+        preset="cpu",
+        phase1_steps=4000,
+        phase2_steps=4000,
+        batch=128,
+        lr=1e-3,
+        warmup=200,
+        eval_seeds=10,
+        ckpt_every=250,
+        log_every=25,
+    ),
+    "tiny": dict(
+        tasks=("reach-v3", "push-v3"),
+        episodes=3,
+        full_return_episodes=1,
+        preset="tiny",
+        phase1_steps=4,
+        phase2_steps=4,
+        batch=8,
+        lr=1e-3,
+        warmup=0,
+        eval_seeds=1,
+        ckpt_every=4,
+        log_every=2,
+    ),
 }
 
 
@@ -41,9 +64,17 @@ def experiment(scale: str = "cpu") -> Experiment:
         raise StageError(f"unknown scale {scale!r}; valid: {', '.join(SCALES)}")
     s = SCALES[scale]
     data = Dataset("ml45", tuple(s["tasks"]), s["episodes"], full_return_episodes=s["full_return_episodes"])
-    shared = dict(data=("ml45",), batch_size=s["batch"], lr=s["lr"], preset=s["preset"],
-                  warmup_steps=s["warmup"], schedule="cosine", ckpt_every=s["ckpt_every"], log_every=s["log_every"],
-                  model_overrides=(("tokenization", "state_only"),) if s["preset"] != "cpu" else ())
+    shared = dict(
+        data=("ml45",),
+        batch_size=s["batch"],
+        lr=s["lr"],
+        preset=s["preset"],
+        warmup_steps=s["warmup"],
+        schedule="cosine",
+        ckpt_every=s["ckpt_every"],
+        log_every=s["log_every"],
+        model_overrides=(("tokenization", "state_only"),) if s["preset"] != "cpu" else (),
+    )
     p1, p2 = s["phase1_steps"], s["phase2_steps"]
     trainings = [
         Training("dualmind_p1", "dualmind", 1, steps=p1, **shared),
@@ -51,15 +82,23 @@ def experiment(scale: str = "cpu") -> Experiment:
         Training("dualmind_blocks", "dualmind", 2, steps=p2, init_from="dualmind_p1", train_blocks=True, **shared),
     ]
     trainings += [Training(v, v, 2, steps=p1 + p2, **shared) for v in ("il_only", "smart_only", "jointly", "gato_ct")]
-    evaluations = [Evaluation(f"{t.name}_eval", t.name, tuple(s["tasks"]), s["eval_seeds"], "ml45")
-                   for t in trainings if t.phase == 2]
+    evaluations = [
+        Evaluation(f"{t.name}_eval", t.name, tuple(s["tasks"]), s["eval_seeds"], "ml45")
+        for t in trainings
+        if t.phase == 2
+    ]
     return Experiment(
-        name=f"metaworld_state ({scale})", datasets=(data,), trainings=tuple(trainings),
+        name=f"metaworld_state ({scale})",
+        datasets=(data,),
+        trainings=tuple(trainings),
         evaluations=tuple(evaluations),
-        description=(f"ML45 state observations, {s['episodes']} expert episodes per task; preset {s['preset']}; "
-                     f"batch {s['batch']}, AdamW lr {s['lr']} (warmup {s['warmup']}, cosine); DualMind "
-                     f"{p1} Phase I + {p2} Phase II steps, single-phase baselines {p1 + p2} steps; "
-                     f"{s['eval_seeds']} seeds per task, full-horizon returns."))
+        description=(
+            f"ML45 state observations, {s['episodes']} expert episodes per task; preset {s['preset']}; "
+            f"batch {s['batch']}, AdamW lr {s['lr']} (warmup {s['warmup']}, cosine); DualMind "
+            f"{p1} Phase I + {p2} Phase II steps, single-phase baselines {p1 + p2} steps; "
+            f"{s['eval_seeds']} seeds per task, full-horizon returns."
+        ),
+    )
 
 
 def ship(runner: Runner, training: str, out: str) -> str:
@@ -87,23 +126,40 @@ def ship(runner: Runner, training: str, out: str) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.metaworld_state", description=__doc__.split("\n\n")[0],
-                                 epilog="example: python -m experiments.metaworld_state --stage all --workdir runs/mw",
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.metaworld_state",
+        description=__doc__.split("\n\n")[0],
+        epilog="example: python -m experiments.metaworld_state --stage all --workdir runs/mw",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("--stage", default="all", choices=("all",) + STAGES)
     ap.add_argument("--workdir", required=True, help="data, runs, evaluations and stage markers go here")
     ap.add_argument("--scale", default="cpu", choices=sorted(SCALES), help="cpu: the reproduction; tiny: CI")
-    ap.add_argument("--only", nargs="+", default=(), metavar="ITEM",
-                    help="limit the stages to these datasets, trainings and evaluations")
+    ap.add_argument(
+        "--only",
+        nargs="+",
+        default=(),
+        metavar="ITEM",
+        help="limit the stages to these datasets, trainings and evaluations",
+    )
     ap.add_argument("--results", default=None, help="where the report stage writes (default <workdir>/results)")
-    ap.add_argument("--ship", default=None, metavar="RUN",
-                    help="instead of a stage: write finished training RUN as the shipped checkpoint (--ship-to)")
+    ap.add_argument(
+        "--ship",
+        default=None,
+        metavar="RUN",
+        help="instead of a stage: write finished training RUN as the shipped checkpoint (--ship-to)",
+    )
     ap.add_argument("--ship-to", default=None, help="default: the checkpoint eval.metaworld evaluates by default")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     try:
-        runner = Runner(experiment(args.scale), args.workdir, results=args.results, only=tuple(args.only),
-                        progress=not args.no_progress)
+        runner = Runner(
+            experiment(args.scale),
+            args.workdir,
+            results=args.results,
+            only=tuple(args.only),
+            progress=not args.no_progress,
+        )
         if args.ship:
             from eval.metaworld import SHIPPED_CHECKPOINT
 

@@ -36,14 +36,23 @@ def budget(runner, training_name: str) -> dict:
     runs it started from (a Phase II run's Phase I) added to its totals."""
     t = runner.exp.training(training_name)
     mark = _marker(runner, f"phase{t.phase}", t.name) or {}
-    own = dict(run=t.name, steps=t.steps, batch_size=t.batch_size, samples=t.steps * t.batch_size,
-               seconds=mark.get("seconds"), hardware=mark.get("hardware"))
+    own = dict(
+        run=t.name,
+        steps=t.steps,
+        batch_size=t.batch_size,
+        samples=t.steps * t.batch_size,
+        seconds=mark.get("seconds"),
+        hardware=mark.get("hardware"),
+    )
     chain = [own]
     if t.init_from:
         chain += budget(runner, t.init_from)["chain"]
-    return dict(chain=chain, total_steps=sum(c["steps"] for c in chain),
-                total_samples=sum(c["samples"] for c in chain),
-                total_seconds=sum(c["seconds"] or 0.0 for c in chain))
+    return dict(
+        chain=chain,
+        total_steps=sum(c["steps"] for c in chain),
+        total_samples=sum(c["samples"] for c in chain),
+        total_seconds=sum(c["seconds"] or 0.0 for c in chain),
+    )
 
 
 def history(path: str) -> list[dict]:
@@ -54,18 +63,26 @@ def history(path: str) -> list[dict]:
 
 
 def summary_markdown(exp, evals: dict[str, dict], budgets: dict[str, dict]) -> str:
-    lines = [f"# {exp.name}", "", exp.description, "",
-             "| evaluation | run | mean SR | tasks with SR >= 0.9 | expert score | steps (all phases) | "
-             "samples | train wall | hardware |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# {exp.name}",
+        "",
+        exp.description,
+        "",
+        "| evaluation | run | mean SR | tasks with SR >= 0.9 | expert score | steps (all phases) | "
+        "samples | train wall | hardware |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, ev in evals.items():
         rows = [r for r in ev["rows"] if r["policy"] == "model"]
         sr = np.mean([r["sr"] for r in rows])
         score = np.nanmean([r["expert_score"] for r in rows])
         b = budgets[name]
         hw = b["chain"][0]["hardware"] or "?"
-        lines.append(f"| {name} | {ev['training']} | {sr:.3f} | {sum(r['sr'] >= 0.9 for r in rows)}/{len(rows)} | "
-                     f"{score:.2f} | {b['total_steps']} | {b['total_samples']} | {b['total_seconds'] / 60:.1f} min | "
-                     f"{hw} |")
+        lines.append(
+            f"| {name} | {ev['training']} | {sr:.3f} | {sum(r['sr'] >= 0.9 for r in rows)}/{len(rows)} | "
+            f"{score:.2f} | {b['total_steps']} | {b['total_samples']} | {b['total_seconds'] / 60:.1f} min | "
+            f"{hw} |"
+        )
     tasks = list(dict.fromkeys(r["task"] for ev in evals.values() for r in ev["rows"]))
     names = list(evals)
     lines += ["", "## SR per task", "", "| task | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
@@ -90,8 +107,9 @@ def plot_sr_per_task(evals: dict[str, dict], path: str) -> None:
     for i, n in enumerate(names):
         by = {r["task"]: r["sr"] for r in evals[n]["rows"] if r["policy"] == "model"}
         mean = np.mean(list(by.values())) if by else float("nan")
-        ax.bar(x + i * width - 0.4 + width / 2, [by.get(t, np.nan) for t in tasks], width,
-               label=f"{n} (mean {mean:.2f})")
+        ax.bar(
+            x + i * width - 0.4 + width / 2, [by.get(t, np.nan) for t in tasks], width, label=f"{n} (mean {mean:.2f})"
+        )
     ax.set_xticks(x, [t.removesuffix("-v3") for t in tasks], rotation=90, fontsize=7)
     ax.set_ylabel("success rate (10 seeds)" if evals else "success rate")
     ax.set_ylim(0, 1.05)
@@ -125,7 +143,7 @@ def plot_learning_curves(runs: dict[str, list[dict]], path: str) -> None:
         if key != "lr":
             ax.set_yscale("log")
         ax.tick_params(labelsize=7)
-    for ax in list(axes.flat)[len(panels):]:
+    for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7)
     fig.tight_layout()
@@ -143,9 +161,13 @@ def write_report(runner, out: str) -> list[str]:
             continue
         ev = _read_json(runner.eval_path(e.name))
         b = budget(runner, e.training)
-        record = dict(evaluation=e.name, training=e.training, config=exp.training(e.training).__dict__,
-                      budget=b, **{k: ev[k] for k in ("rows", "means", "seeds", "tasks", "window", "backend")
-                                   if k in ev})
+        record = dict(
+            evaluation=e.name,
+            training=e.training,
+            config=exp.training(e.training).__dict__,
+            budget=b,
+            **{k: ev[k] for k in ("rows", "means", "seeds", "tasks", "window", "backend") if k in ev},
+        )
         evals[e.name], budgets[e.name] = record, b
         path = os.path.join(out, f"{e.name}.json")
         _write_atomic(path, json.dumps(record, indent=1, default=str))
@@ -162,8 +184,10 @@ def write_report(runner, out: str) -> list[str]:
         path = os.path.join(out, "sr_per_task.png")
         plot_sr_per_task(evals, path)
         written.append(path)
-    runs = {t.name: history(os.path.join(runner.train_dir(t.name), "history.jsonl"))
-            for t in runner._selected(exp.trainings)}
+    runs = {
+        t.name: history(os.path.join(runner.train_dir(t.name), "history.jsonl"))
+        for t in runner._selected(exp.trainings)
+    }
     runs = {k: v for k, v in runs.items() if v}
     if runs:
         path = os.path.join(out, "learning_curves.png")

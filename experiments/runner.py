@@ -24,7 +24,7 @@ import json
 import os
 import platform
 import time
-from typing import Callable
+from collections.abc import Callable
 
 STAGES = ("collect", "phase1", "phase2", "eval", "report")
 
@@ -134,11 +134,18 @@ class Runner:
     """Runs an experiment's stages over `workdir`; `only` limits every stage to the named
     items (datasets, trainings or evaluations), e.g. one training and its evaluation."""
 
-    def __init__(self, exp: Experiment, workdir: str, *, results: str | None = None,
-                 only: tuple[str, ...] = (), log: Callable[[str], None] = print, progress: bool = True):
+    def __init__(
+        self,
+        exp: Experiment,
+        workdir: str,
+        *,
+        results: str | None = None,
+        only: tuple[str, ...] = (),
+        log: Callable[[str], None] = print,
+        progress: bool = True,
+    ):
         self.exp, self.workdir, self.results, self.log, self.progress = exp, workdir, results, log, progress
-        known = ({d.name for d in exp.datasets} | {t.name for t in exp.trainings}
-                 | {e.name for e in exp.evaluations})
+        known = {d.name for d in exp.datasets} | {t.name for t in exp.trainings} | {e.name for e in exp.evaluations}
         unknown = [n for n in only if n not in known]
         if unknown:
             raise StageError(f"unknown item(s) {unknown} in experiment {exp.name!r}; known: {', '.join(sorted(known))}")
@@ -166,16 +173,25 @@ class Runner:
         with open(path) as f:
             mark = json.load(f)
         if mark["fingerprint"] != fingerprint(item):
-            raise StageError(f"{stage} {item.name!r} in {self.workdir} finished with another config "
-                             f"(fingerprint {mark['fingerprint']}, asked {fingerprint(item)}): use a new --workdir "
-                             f"or delete {path} and the item's outputs")
+            raise StageError(
+                f"{stage} {item.name!r} in {self.workdir} finished with another config "
+                f"(fingerprint {mark['fingerprint']}, asked {fingerprint(item)}): use a new --workdir "
+                f"or delete {path} and the item's outputs"
+            )
         return True
 
     def _finish(self, stage: str, item, seconds: float, **extra) -> None:
         os.makedirs(os.path.dirname(self._marker(stage, item.name)), exist_ok=True)
-        mark = dict(stage=stage, item=item.name, fingerprint=fingerprint(item), seconds=round(seconds, 1),
-                    hardware=hardware(), finished=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
-                    config=dataclasses.asdict(item), **extra)
+        mark = dict(
+            stage=stage,
+            item=item.name,
+            fingerprint=fingerprint(item),
+            seconds=round(seconds, 1),
+            hardware=hardware(),
+            finished=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+            config=dataclasses.asdict(item),
+            **extra,
+        )
         path = self._marker(stage, item.name)
         with open(path + ".tmp", "w") as f:
             json.dump(mark, f, indent=1, default=str)
@@ -211,8 +227,16 @@ class Runner:
         from envs.metaworld.collect import collect
 
         def one(d: Dataset):
-            rows = collect(list(d.tasks), self.data_dir(d.name), d.episodes, obs=d.obs, batch=d.batch,
-                           full_return_episodes=d.full_return_episodes, progress_bar=self.progress, log=self.log)
+            rows = collect(
+                list(d.tasks),
+                self.data_dir(d.name),
+                d.episodes,
+                obs=d.obs,
+                batch=d.batch,
+                full_return_episodes=d.full_return_episodes,
+                progress_bar=self.progress,
+                log=self.log,
+            )
             return dict(episodes=sum(r["episodes"] for r in rows), steps=sum(r["steps"] for r in rows))
 
         self._each("collect", self.exp.datasets, one)
@@ -226,17 +250,37 @@ class Runner:
             if not self.done(f"phase{self.exp.training(t.init_from).phase}", self.exp.training(t.init_from)):
                 raise StageError(f"training {t.name!r} starts from {t.init_from!r}, which has not finished")
         tcfg = TrainConfig(
-            workdir=self.train_dir(t.name), data=tuple(self.data_dir(d) for d in t.data), phase=t.phase,
-            variant=t.variant, preset=t.preset, model_overrides=dict(t.model_overrides), steps=t.steps,
-            batch_size=t.batch_size, lr=t.lr, weight_decay=t.weight_decay, warmup_steps=t.warmup_steps,
-            schedule=t.schedule, clip_norm=t.clip_norm, seed=t.seed, ckpt_every=t.ckpt_every,
-            log_every=t.log_every, init_from=init, train_blocks=t.train_blocks, prompt_encoder=t.prompt_encoder,
-            resume=True, progress=self.progress)
+            workdir=self.train_dir(t.name),
+            data=tuple(self.data_dir(d) for d in t.data),
+            phase=t.phase,
+            variant=t.variant,
+            preset=t.preset,
+            model_overrides=dict(t.model_overrides),
+            steps=t.steps,
+            batch_size=t.batch_size,
+            lr=t.lr,
+            weight_decay=t.weight_decay,
+            warmup_steps=t.warmup_steps,
+            schedule=t.schedule,
+            clip_norm=t.clip_norm,
+            seed=t.seed,
+            ckpt_every=t.ckpt_every,
+            log_every=t.log_every,
+            init_from=init,
+            train_blocks=t.train_blocks,
+            prompt_encoder=t.prompt_encoder,
+            resume=True,
+            progress=self.progress,
+        )
         t0 = time.perf_counter()
         summary = run(tcfg)
         last = summary["history"][-1] if summary["history"] else {}
-        return dict(final={k: v for k, v in last.items()}, train_seconds=round(time.perf_counter() - t0, 1),
-                    checkpoint_step=summary["last_checkpoint"], params=summary["param_counts"])
+        return dict(
+            final={k: v for k, v in last.items()},
+            train_seconds=round(time.perf_counter() - t0, 1),
+            checkpoint_step=summary["last_checkpoint"],
+            params=summary["param_counts"],
+        )
 
     def stage_phase1(self) -> None:
         self._each("phase1", [t for t in self.exp.trainings if t.phase == 1], self._train)
@@ -252,9 +296,20 @@ class Runner:
             if not self.done(f"phase{t.phase}", t):
                 raise StageError(f"evaluation {e.name!r} needs training {t.name!r}, which has not finished")
             os.makedirs(os.path.dirname(self.eval_path(e.name)), exist_ok=True)
-            argv = ["--checkpoint", self.train_dir(t.name), "--tasks", *e.tasks, "--seeds", str(e.seeds),
-                    "--expert-data", self.data_dir(e.expert_data),
-                    "--json", self.eval_path(e.name) + ".tmp", "--markdown", self.eval_path(e.name, "md")]
+            argv = [
+                "--checkpoint",
+                self.train_dir(t.name),
+                "--tasks",
+                *e.tasks,
+                "--seeds",
+                str(e.seeds),
+                "--expert-data",
+                self.data_dir(e.expert_data),
+                "--json",
+                self.eval_path(e.name) + ".tmp",
+                "--markdown",
+                self.eval_path(e.name, "md"),
+            ]
             rc = mw_eval.main(argv)
             if rc:
                 raise StageError(f"evaluation {e.name!r} failed (eval.metaworld exit code {rc})")

@@ -32,8 +32,14 @@ def test_all_stages_run_and_report(tiny_run):
     tasks = {r["task"] for r in ev["rows"] if r["policy"] == "model"}
     assert tasks == {"reach-v3", "push-v3"}
     out = os.path.join(work, "results")
-    for name in ("dualmind_eval.json", "dualmind_eval.md", "il_only_eval.json", "summary.md", "sr_per_task.png",
-                 "learning_curves.png"):
+    for name in (
+        "dualmind_eval.json",
+        "dualmind_eval.md",
+        "il_only_eval.json",
+        "summary.md",
+        "sr_per_task.png",
+        "learning_curves.png",
+    ):
         assert os.path.getsize(os.path.join(out, name)) > 0, name
     record = json.load(open(os.path.join(out, "dualmind_eval.json")))
     # DualMind's budget counts its Phase I too: both phases' steps, as the baselines' single run
@@ -80,8 +86,12 @@ def test_a_killed_training_continues_from_its_checkpoint(tiny_run, tmp_path, mon
 
     work2 = str(tmp_path / "mw")
     shutil.copytree(os.path.join(work, "data"), os.path.join(work2, "data"))
-    exp = dataclasses.replace(runner.exp, trainings=tuple(
-        dataclasses.replace(t, ckpt_every=2) if t.name == "il_only" else t for t in runner.exp.trainings))
+    exp = dataclasses.replace(
+        runner.exp,
+        trainings=tuple(
+            dataclasses.replace(t, ckpt_every=2) if t.name == "il_only" else t for t in runner.exp.trainings
+        ),
+    )
     real_run = loop.run
 
     def killed(tcfg, **kw):
@@ -124,8 +134,23 @@ def test_a_shipped_checkpoint_is_what_eval_metaworld_evaluates(tiny_run, tmp_pat
         returns = json.load(f)
     assert set(returns) == {"reach-v3", "push-v3"} and all(len(v) == 1 for v in returns.values())
     js = tmp_path / "e.json"
-    assert E.main(["--checkpoint", out, "--tasks", "reach", "--seeds", "1",
-                   "--expert-data", os.path.join(out, "expert_returns.json"), "--json", str(js)]) == 0
+    assert (
+        E.main(
+            [
+                "--checkpoint",
+                out,
+                "--tasks",
+                "reach",
+                "--seeds",
+                "1",
+                "--expert-data",
+                os.path.join(out, "expert_returns.json"),
+                "--json",
+                str(js),
+            ]
+        )
+        == 0
+    )
     rows = json.loads(js.read_text())["rows"]
     assert rows[0]["expert_return"] == pytest.approx(returns["reach-v3"][0])
     with pytest.raises(StageError, match="exists"):

@@ -124,8 +124,10 @@ def compile_modules(cache_dir: str, arch: int, threads: int, log=print) -> dict:
         for f in files:
             if not (f.endswith(".cubin") or f.endswith(".ptx") or f.endswith(".meta")):
                 os.remove(os.path.join(root, f))
-    log(f"{len(done)} of {len(done) + len(refused)} module variants ({len(modules)} modules) compiled for "
-        f"sm_{arch} in {time.perf_counter() - t:.0f} s")
+    log(
+        f"{len(done)} of {len(done) + len(refused)} module variants ({len(modules)} modules) compiled for "
+        f"sm_{arch} in {time.perf_counter() - t:.0f} s"
+    )
     return dict(compiled=len(done), refused=[i for i, _ in refused], modules=len(modules))
 
 
@@ -146,7 +148,7 @@ def pack(cache_dir: str, out: str) -> list[str]:
     for k in range(0, max(len(data), 1), PART_BYTES):
         path = os.path.join(out, f"warp_kcache.tar.xz.{k // PART_BYTES:02d}")
         with open(path + ".tmp", "wb") as f:
-            f.write(data[k:k + PART_BYTES])
+            f.write(data[k : k + PART_BYTES])
         os.replace(path + ".tmp", path)
         parts.append(path)
     with open(os.path.join(out, "warp_kcache.sha256.tmp"), "w") as f:
@@ -161,8 +163,12 @@ def main(argv=None) -> int:
     ap.add_argument("--arch", type=int, default=90, help="CUDA compute capability (90: H100 / H200)")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="modules compiled at once")
     ap.add_argument("--out", default=".wkc", help="folder for warp_kcache.tar.xz.NN and warp_kcache.sha256")
-    ap.add_argument("--pack", default=None, metavar="DIR",
-                    help="pack this existing Warp kernel cache instead of compiling one (no warp-lang needed)")
+    ap.add_argument(
+        "--pack",
+        default=None,
+        metavar="DIR",
+        help="pack this existing Warp kernel cache instead of compiling one (no warp-lang needed)",
+    )
     args = ap.parse_args(argv)
     if args.pack:
         if not os.path.isdir(args.pack):
@@ -184,8 +190,10 @@ def main(argv=None) -> int:
         stats = compile_modules(cache, args.arch, args.threads)
         parts = pack(cache, args.out)
     size = sum(os.path.getsize(p) for p in parts)
-    print(f"{stats['compiled']} modules for sm_{args.arch} ({len(names)} tasks) -> {len(parts)} part(s), "
-          f"{size / 2**20:.1f} MB in {args.out}/ ({time.perf_counter() - t0:.0f} s)")
+    print(
+        f"{stats['compiled']} modules for sm_{args.arch} ({len(names)} tasks) -> {len(parts)} part(s), "
+        f"{size / 2**20:.1f} MB in {args.out}/ ({time.perf_counter() - t0:.0f} s)"
+    )
     return 0
 
 

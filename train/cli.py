@@ -21,19 +21,30 @@ PHASE_DEFAULTS = {1: dict(lr=5e-5, batch_size=16), 2: dict(lr=1e-4, batch_size=1
 def build_parser(phase: int) -> argparse.ArgumentParser:
     variants = [v for v, phases in VARIANT_PHASES.items() if phase in phases]
     d = PHASE_DEFAULTS[phase]
-    what = ("Phase I: self-supervised forward dynamics, inverse dynamics and random masked hindsight "
-            "control (docs/design.md, Phase I)" if phase == 1 else
-            "Phase II: prompt-conditioned imitation (docs/design.md, Phase II), and the single-phase baselines")
+    what = (
+        "Phase I: self-supervised forward dynamics, inverse dynamics and random masked hindsight "
+        "control (docs/design.md, Phase I)"
+        if phase == 1
+        else "Phase II: prompt-conditioned imitation (docs/design.md, Phase II), and the single-phase baselines"
+    )
     ap = argparse.ArgumentParser(prog=f"python -m train.phase{phase}", description=what)
     ap.add_argument("--workdir", required=True, help="checkpoints, TensorBoard logs and history.jsonl go here")
     ap.add_argument("--data", nargs="+", required=True, help="episode dataset directories")
     ap.add_argument("--data-weights", type=float, nargs="+", default=None, help="mixing weight per dataset")
     ap.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
-    ap.add_argument("--tokenization", choices=["multi", "single", "state_only"], default=None,
-                    help="multi (TokenLearner, the paper), single (the /single ablation), state_only")
+    ap.add_argument(
+        "--tokenization",
+        choices=["multi", "single", "state_only"],
+        default=None,
+        help="multi (TokenLearner, the paper), single (the /single ablation), state_only",
+    )
     ap.add_argument("--context", type=int, default=None, help="context length in steps (default: the preset's 6)")
-    ap.add_argument("--gelu", choices=["exact", "tanh"], default=None,
-                    help="the ViT MLP's GELU (default exact, as the pretrained encoders; tanh: the approximation)")
+    ap.add_argument(
+        "--gelu",
+        choices=["exact", "tanh"],
+        default=None,
+        help="the ViT MLP's GELU (default exact, as the pretrained encoders; tanh: the approximation)",
+    )
     ap.add_argument("--variant", choices=variants, default="dualmind")
     length = ap.add_mutually_exclusive_group(required=True)
     length.add_argument("--steps", type=int)
@@ -54,13 +65,22 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
     ap.add_argument("--no-progress", action="store_true")
     if phase == 1:
         ap.add_argument("--ema-tau", type=float, default=0.005)
-        ap.add_argument("--init-encoder", default=None,
-                        help="MultiMAE-B or timm ViT checkpoint (.pth/.pt/.npz/.safetensors) for the image encoder")
+        ap.add_argument(
+            "--init-encoder",
+            default=None,
+            help="MultiMAE-B or timm ViT checkpoint (.pth/.pt/.npz/.safetensors) for the image encoder",
+        )
     else:
-        ap.add_argument("--init-from", default=None,
-                        help="Phase I checkpoint (workdir or step folder); required for --variant dualmind")
-        ap.add_argument("--train-blocks", action="store_true",
-                        help="also train the causal blocks in Phase II (what the paper's 51.1M counts)")
+        ap.add_argument(
+            "--init-from",
+            default=None,
+            help="Phase I checkpoint (workdir or step folder); required for --variant dualmind",
+        )
+        ap.add_argument(
+            "--train-blocks",
+            action="store_true",
+            help="also train the causal blocks in Phase II (what the paper's 51.1M counts)",
+        )
         add_prompt_args(ap)
     return ap
 
@@ -73,25 +93,51 @@ def main(phase: int, argv=None) -> dict:
     if phase == 2 and args.variant == "dualmind" and not args.init_from:
         sys.exit("error: --variant dualmind in Phase II needs --init-from <Phase I workdir>")
     tcfg = TrainConfig(
-        workdir=args.workdir, data=tuple(args.data), phase=phase, variant=args.variant, preset=args.preset,
-        model_overrides=overrides, data_weights=tuple(args.data_weights) if args.data_weights else None,
-        steps=args.steps, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-        weight_decay=args.weight_decay, warmup_steps=args.warmup_steps, schedule=args.schedule,
-        clip_norm=args.clip_norm, bf16=args.bf16, seed=args.seed, ckpt_every=args.ckpt_every,
-        log_every=args.log_every, num_workers=args.num_workers, augment=not args.no_augment,
-        resume=args.resume, progress=not args.no_progress,
-        ema_tau=getattr(args, "ema_tau", 0.005), init_from=getattr(args, "init_from", None),
+        workdir=args.workdir,
+        data=tuple(args.data),
+        phase=phase,
+        variant=args.variant,
+        preset=args.preset,
+        model_overrides=overrides,
+        data_weights=tuple(args.data_weights) if args.data_weights else None,
+        steps=args.steps,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        weight_decay=args.weight_decay,
+        warmup_steps=args.warmup_steps,
+        schedule=args.schedule,
+        clip_norm=args.clip_norm,
+        bf16=args.bf16,
+        seed=args.seed,
+        ckpt_every=args.ckpt_every,
+        log_every=args.log_every,
+        num_workers=args.num_workers,
+        augment=not args.no_augment,
+        resume=args.resume,
+        progress=not args.no_progress,
+        ema_tau=getattr(args, "ema_tau", 0.005),
+        init_from=getattr(args, "init_from", None),
         init_encoder=getattr(args, "init_encoder", None),
         train_blocks=getattr(args, "train_blocks", False),
         prompt_encoder=getattr(args, "prompt_encoder", DEFAULT_TEXT_ENCODER),
-        clip_weights=getattr(args, "clip_weights", None), clip_act=getattr(args, "clip_act", "quick_gelu"),
-        prompt_pooled=getattr(args, "prompt_pooled", False), prompt_cache=getattr(args, "prompt_cache", None),
+        clip_weights=getattr(args, "clip_weights", None),
+        clip_act=getattr(args, "clip_act", "quick_gelu"),
+        prompt_pooled=getattr(args, "prompt_pooled", False),
+        prompt_cache=getattr(args, "prompt_cache", None),
     )
     try:
         summary = run(tcfg)
     except (NonFiniteLoss, DatasetError, CheckpointError, WeightError, PromptEncoderError) as e:
         sys.exit(f"error: {e}")
     last = summary["history"][-1] if summary["history"] else {}
-    print(json.dumps({"final": {k: round(v, 5) for k, v in last.items()},
-                      "checkpoint_step": summary["last_checkpoint"], "params": summary["param_counts"]}))
+    print(
+        json.dumps(
+            {
+                "final": {k: round(v, 5) for k, v in last.items()},
+                "checkpoint_step": summary["last_checkpoint"],
+                "params": summary["param_counts"],
+            }
+        )
+    )
     return summary

@@ -29,8 +29,9 @@ def main(argv=None):
     ap.add_argument("--steps2", type=int, default=2000, help="Phase II gradient steps")
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--eval-episodes", type=int, default=8, help="per scene and difficulty")
-    ap.add_argument("--greedy", action="store_true",
-                    help="greedy decoding (default: sample the 4-way softmax, as the release does)")
+    ap.add_argument(
+        "--greedy", action="store_true", help="greedy decoding (default: sample the 4-way softmax, as the release does)"
+    )
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
 
@@ -41,10 +42,20 @@ def main(argv=None):
     common = dict(data=(data,), preset="tiny", batch_size=args.batch_size, lr=1e-3, log_every=20)
     p1, p2 = os.path.join(args.workdir, "phase1"), os.path.join(args.workdir, "phase2")
     # Checkpoints a few times per phase, so a killed demo resumes mid-phase.
-    s1 = run(TrainConfig(workdir=p1, phase=1, steps=args.steps1, ckpt_every=max(1, args.steps1 // 3),
-                         resume=True, **common))
-    s2 = run(TrainConfig(workdir=p2, phase=2, steps=args.steps2, ckpt_every=max(1, args.steps2 // 4),
-                         resume=True, init_from=p1, **common))
+    s1 = run(
+        TrainConfig(workdir=p1, phase=1, steps=args.steps1, ckpt_every=max(1, args.steps1 // 3), resume=True, **common)
+    )
+    s2 = run(
+        TrainConfig(
+            workdir=p2,
+            phase=2,
+            steps=args.steps2,
+            ckpt_every=max(1, args.steps2 // 4),
+            resume=True,
+            init_from=p1,
+            **common,
+        )
+    )
     for name, s in (("Phase I", s1), ("Phase II", s2)):
         if s["history"]:
             h = s["history"]
@@ -53,9 +64,18 @@ def main(argv=None):
 
     from eval.habitat import main as eval_main
 
-    eval_args = ["--checkpoint", p2, "--episodes", str(args.eval_episodes), "--seeds", "1",
-                 "--json", os.path.join(args.workdir, "eval.json"),
-                 "--markdown", os.path.join(args.workdir, "eval.md")]
+    eval_args = [
+        "--checkpoint",
+        p2,
+        "--episodes",
+        str(args.eval_episodes),
+        "--seeds",
+        "1",
+        "--json",
+        os.path.join(args.workdir, "eval.json"),
+        "--markdown",
+        os.path.join(args.workdir, "eval.md"),
+    ]
     eval_main(eval_args + ([] if args.greedy else ["--sample"]))
     print(f"[demo] total {time.perf_counter() - t0:.0f} s; results in {args.workdir}/eval.md")
 

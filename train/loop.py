@@ -20,13 +20,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from dm_jax import checkpoint as ckpt_lib
 from dm_jax.config import ModelConfig, get_config
-from dm_jax.model import DualMind, XATTN_PREFIX, init_params, param_count
-from dm_jax.objectives import (Objective, ema_update, get_objective, hindsight_curriculum, make_loss,
-                               init_target, trainable_labels)
+from dm_jax.model import XATTN_PREFIX, DualMind, init_params, param_count
+from dm_jax.objectives import (
+    Objective,
+    ema_update,
+    get_objective,
+    hindsight_curriculum,
+    init_target,
+    make_loss,
+    trainable_labels,
+)
 from dm_jax.prompts import DEFAULT_TEXT_ENCODER, PromptEncoder, TextPromptTable, build_prompt_encoder
 from dm_jax.weights import load_encoder_into
 
@@ -97,8 +105,9 @@ def make_schedule(tcfg: TrainConfig, total_steps: int) -> optax.Schedule:
         raise ValueError(f"unknown schedule {tcfg.schedule!r}; valid: constant, cosine")
     if not tcfg.warmup_steps:
         return optax.constant_schedule(tcfg.lr)
-    return optax.join_schedules([optax.linear_schedule(0.0, tcfg.lr, tcfg.warmup_steps),
-                                 optax.constant_schedule(tcfg.lr)], [tcfg.warmup_steps])
+    return optax.join_schedules(
+        [optax.linear_schedule(0.0, tcfg.lr, tcfg.warmup_steps), optax.constant_schedule(tcfg.lr)], [tcfg.warmup_steps]
+    )
 
 
 def make_optimizer(tcfg: TrainConfig, labels, total_steps: int) -> optax.GradientTransformation:
@@ -123,7 +132,8 @@ def make_update_fn(model: DualMind, obj: Objective, tx, labels, ema_tau: float):
     def update(state: TrainState, batch, k_act, k_obs):
         rng = jax.random.fold_in(state.rng, state.step)
         (value, metrics), grads = jax.value_and_grad(loss, has_aux=True)(
-            state.params, batch, rng, state.target_obs, k_act, k_obs)
+            state.params, batch, rng, state.target_obs, k_act, k_obs
+        )
         trained = jax.tree_util.tree_map(lambda g, t: g if t else jnp.zeros((), g.dtype), grads, is_train)
         grad_norm = _tree_norm(trained)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
@@ -132,8 +142,13 @@ def make_update_fn(model: DualMind, obj: Objective, tx, labels, ema_tau: float):
         finite = jnp.isfinite(value) & jnp.isfinite(grad_norm)
         # A non-finite step leaves the state as it was; the host stops the run at the next log.
         keep = lambda new, old: jax.tree_util.tree_map(lambda n, o: jnp.where(finite, n, o), new, old)
-        new = TrainState(state.step + 1, keep(params, state.params), keep(opt_state, state.opt_state),
-                         keep(target, state.target_obs), state.rng)
+        new = TrainState(
+            state.step + 1,
+            keep(params, state.params),
+            keep(opt_state, state.opt_state),
+            keep(target, state.target_obs),
+            state.rng,
+        )
         metrics = dict(metrics, grad_norm=grad_norm, finite=finite)
         return new, metrics
 
@@ -151,12 +166,27 @@ def shard_batch(mesh: Mesh, batch: dict) -> dict:
     return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in batch.items()}
 
 
-MODEL_KEYS = ("image", "state", "action", "timestep", "step_mask", "prompt_image", "prompt_image_mask",
-              "prompt_image_features", "prompt_features", "prompt_mask")
+MODEL_KEYS = (
+    "image",
+    "state",
+    "action",
+    "timestep",
+    "step_mask",
+    "prompt_image",
+    "prompt_image_mask",
+    "prompt_image_features",
+    "prompt_features",
+    "prompt_mask",
+)
 
 
-def prepare_batch(batch: dict, obj: Objective, cfg: ModelConfig, text_table: TextPromptTable | None,
-                  encoder: PromptEncoder | None = None) -> dict:
+def prepare_batch(
+    batch: dict,
+    obj: Objective,
+    cfg: ModelConfig,
+    text_table: TextPromptTable | None,
+    encoder: PromptEncoder | None = None,
+) -> dict:
     """Loader batch -> the arrays the loss reads: text prompts looked up on the host; goal
     images replaced by their cached CLIP features when `encoder` has CLIP weights (else left
     for the model's own frozen encoder, announced once by a warning)."""
@@ -183,8 +213,14 @@ def prepare_batch(batch: dict, obj: Objective, cfg: ModelConfig, text_table: Tex
 def make_prompt_encoder(tcfg: TrainConfig, cfg: ModelConfig) -> tuple[PromptEncoder, ModelConfig]:
     """The run's frozen prompt encoder, and `cfg` with its prompt widths set from it."""
     cache = tcfg.prompt_cache or (os.path.join(tcfg.data[0], "prompt_cache") if tcfg.data else None)
-    enc = build_prompt_encoder(tcfg.prompt_encoder, tcfg.clip_weights, clip_act=tcfg.clip_act,
-                               pooled=tcfg.prompt_pooled, hashed_dim=cfg.text_prompt_dim, cache_dir=cache)
+    enc = build_prompt_encoder(
+        tcfg.prompt_encoder,
+        tcfg.clip_weights,
+        clip_act=tcfg.clip_act,
+        pooled=tcfg.prompt_pooled,
+        hashed_dim=cfg.text_prompt_dim,
+        cache_dir=cache,
+    )
     return enc, cfg.replace(text_prompt_dim=enc.text_dim, image_prompt_dim=enc.image_dim or cfg.encoder.width)
 
 
@@ -242,9 +278,15 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         if len(weights) != len(tcfg.data):
             raise ValueError(f"{len(tcfg.data)} datasets but {len(weights)} mixing weights")
         sources = [(EpisodeDataset(p), w) for p, w in zip(tcfg.data, weights)]
-        loader = make_loader(sources, context=cfg.context, image_size=cfg.encoder.image_size if cfg.uses_images else 0,
-                             batch_size=tcfg.batch_size // jax.process_count(), seed=tcfg.seed + jax.process_index(),
-                             num_workers=tcfg.num_workers, augment=tcfg.augment)
+        loader = make_loader(
+            sources,
+            context=cfg.context,
+            image_size=cfg.encoder.image_size if cfg.uses_images else 0,
+            batch_size=tcfg.batch_size // jax.process_count(),
+            seed=tcfg.seed + jax.process_index(),
+            num_workers=tcfg.num_workers,
+            augment=tcfg.augment,
+        )
     else:
         loader = loader_factory(tcfg.seed)
     steps_per_epoch = max(1, int(loader.steps_per_epoch))
@@ -264,7 +306,9 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         params = load_encoder_into(params, tcfg.init_encoder, cfg.encoder)
     if tcfg.init_from:
         p1_cfg, p1_params, init_meta = ckpt_lib.load_params(tcfg.init_from)
-        ckpt_lib.check_config(cfg, init_meta, ignore=("text_prompt_dim", "image_prompt_dim", "dropout"), path=tcfg.init_from)
+        ckpt_lib.check_config(
+            cfg, init_meta, ignore=("text_prompt_dim", "image_prompt_dim", "dropout"), path=tcfg.init_from
+        )
         params = merge_phase1(params, p1_params)
     labels = trainable_labels(params, cfg, obj)
     tx = make_optimizer(tcfg, labels, total_steps)
@@ -281,13 +325,20 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
             ckpt_lib.check_prompt_encoder(encoder.identity, meta, path=f"{tcfg.workdir}/checkpoints/{step}")
         ckpt_lib.check_config(cfg, meta, path=f"{tcfg.workdir}/checkpoints/{step}")
         if meta["objective"] != json.loads(json.dumps(dataclasses.asdict(obj))):
-            raise ckpt_lib.CheckpointError(f"--resume: the checkpoint in {tcfg.workdir} was trained with "
-                                           f"{meta['objective']}, this run asks for {dataclasses.asdict(obj)}")
-        abstract_train = jax.eval_shape(lambda: {"opt_state": state.opt_state, "target_obs": state.target_obs,
-                                                 "rng": state.rng, "step": state.step})
-        restored = mgr.restore(step, args=ckpt_lib.ocp.args.Composite(
-            params=ckpt_lib.ocp.args.StandardRestore(jax.eval_shape(lambda: state.params)),
-            train=ckpt_lib.ocp.args.StandardRestore(abstract_train)))
+            raise ckpt_lib.CheckpointError(
+                f"--resume: the checkpoint in {tcfg.workdir} was trained with "
+                f"{meta['objective']}, this run asks for {dataclasses.asdict(obj)}"
+            )
+        abstract_train = jax.eval_shape(
+            lambda: {"opt_state": state.opt_state, "target_obs": state.target_obs, "rng": state.rng, "step": state.step}
+        )
+        restored = mgr.restore(
+            step,
+            args=ckpt_lib.ocp.args.Composite(
+                params=ckpt_lib.ocp.args.StandardRestore(jax.eval_shape(lambda: state.params)),
+                train=ckpt_lib.ocp.args.StandardRestore(abstract_train),
+            ),
+        )
         tr = restored["train"]
         state = TrainState(tr["step"], restored["params"], tr["opt_state"], tr["target_obs"], tr["rng"])
         loader.set_state(meta["loader_state"])
@@ -295,18 +346,22 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
 
     repl = NamedSharding(mesh, P())
     state = jax.device_put(state, repl)
-    update = jax.jit(make_update_fn(model, obj, tx, labels, tcfg.ema_tau),
-                     out_shardings=(repl, repl), donate_argnums=0)
+    update = jax.jit(make_update_fn(model, obj, tx, labels, tcfg.ema_tau), out_shardings=(repl, repl), donate_argnums=0)
 
     counts = describe_params(params, labels)
     run_meta = {
-        "model_config": cfg.to_dict(), "preset": tcfg.preset, "objective": dataclasses.asdict(obj),
+        "model_config": cfg.to_dict(),
+        "preset": tcfg.preset,
+        "objective": dataclasses.asdict(obj),
         "train_config": {k: v for k, v in dataclasses.asdict(tcfg).items() if k not in ("progress", "stop_after")},
-        "prompt_texts": list(getattr(loader, "prompt_texts", [])), "tasks": list(getattr(loader, "tasks", [])),
-        "prompt_encoder": encoder.identity if encoder is not None else None, "param_counts": counts,
+        "prompt_texts": list(getattr(loader, "prompt_texts", [])),
+        "tasks": list(getattr(loader, "tasks", [])),
+        "prompt_encoder": encoder.identity if encoder is not None else None,
+        "param_counts": counts,
         # which renderer drew each dataset's frames (eval.metaworld checks an image model against it)
-        "frame_renderers": sorted({r for r in (dataset_renderer(p) for p in (tcfg.data or ()) if loader_factory is None)
-                                   if r}),
+        "frame_renderers": sorted(
+            {r for r in (dataset_renderer(p) for p in (tcfg.data or ()) if loader_factory is None) if r}
+        ),
     }
     os.makedirs(tcfg.workdir, exist_ok=True)
     writer = _summary_writer(tcfg.workdir)
@@ -314,7 +369,9 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
 
     def save(step_now: int, st: TrainState):
         train_part = {"opt_state": st.opt_state, "target_obs": st.target_obs, "rng": st.rng, "step": st.step}
-        ckpt_lib.save(mgr, step_now, st.params, train_part, dict(run_meta, step=step_now, loader_state=loader.get_state()))
+        ckpt_lib.save(
+            mgr, step_now, st.params, train_part, dict(run_meta, step=step_now, loader_state=loader.get_state())
+        )
 
     history: list[dict] = []
     pending: list[tuple[int, dict]] = []
@@ -340,7 +397,8 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
                         raise NonFiniteLoss(
                             f"loss became non-finite at step {s} (loss={m['loss']}); the run stopped and the "
                             f"last good checkpoint is {'step ' + str(last_good) if last_good else 'none'} "
-                            f"in {os.path.abspath(tcfg.workdir)}/checkpoints")
+                            f"in {os.path.abspath(tcfg.workdir)}/checkpoints"
+                        )
                     m.update(step=s, epoch=(s - 1) // steps_per_epoch, lr=float(schedule(s - 1)))
                     history.append(m)
                     history_file.write(json.dumps(m) + "\n")
@@ -362,22 +420,35 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         history_file.close()
         if hasattr(loader, "close"):  # stops Grain's worker processes
             loader.close()
-    return {"history": history, "last_checkpoint": last_good, "param_counts": counts,
-            "total_steps": total_steps, "steps_per_epoch": steps_per_epoch}
+    return {
+        "history": history,
+        "last_checkpoint": last_good,
+        "param_counts": counts,
+        "total_steps": total_steps,
+        "steps_per_epoch": steps_per_epoch,
+    }
 
 
 def _summary_writer(workdir: str):
     try:
         from tensorboardX import SummaryWriter
     except ImportError:  # the GPU image has no tensorboardX; scalars still go to history.jsonl
+
         class _Null:
             def add_scalar(self, *a, **k): ...
             def close(self): ...
+
         return _Null()
     return SummaryWriter(os.path.join(workdir, "tb"))
 
 
 def _progress(tcfg: TrainConfig, start: int, total: int):
     from tqdm import tqdm
-    return tqdm(total=total, initial=start, disable=not tcfg.progress, desc=f"phase {tcfg.phase} {tcfg.variant}",
-                dynamic_ncols=True)
+
+    return tqdm(
+        total=total,
+        initial=start,
+        disable=not tcfg.progress,
+        desc=f"phase {tcfg.phase} {tcfg.variant}",
+        dynamic_ncols=True,
+    )

@@ -20,6 +20,7 @@ def __getattr__(name):  # the loader (and Grain) only when asked for: writers ne
         return getattr(loader, name)
     raise AttributeError(f"module 'dm_jax.data' has no attribute {name!r}")
 
+
 __all__ = [
     "DOMAINS",
     "DatasetError",

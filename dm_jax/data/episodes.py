@@ -32,8 +32,9 @@ import struct
 import threading
 import zipfile
 import zlib
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import cv2
 import numpy as np
@@ -168,9 +169,7 @@ def _npy_bytes(a: np.ndarray) -> bytes:
 def _encode_frame(frame: np.ndarray, image_format: str, quality: int) -> bytes:
     if image_format == "raw":
         return frame.tobytes()
-    ok, buf = cv2.imencode(
-        ".jpg", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
-    )
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
         raise ValueError("OpenCV failed to encode a frame as JPEG")
     return buf.tobytes()
@@ -196,8 +195,7 @@ def _episode_meta(ep: Episode, image_format: str, quality: int) -> dict:
     }
 
 
-def _write_episode_file(path: Path, ep: Episode, meta: dict, image_format: str, quality: int,
-                        fsync: bool) -> None:
+def _write_episode_file(path: Path, ep: Episode, meta: dict, image_format: str, quality: int, fsync: bool) -> None:
     def add(zf, name, data):
         zf.writestr(zipfile.ZipInfo(name, _ZIP_EPOCH), data, compress_type=zipfile.ZIP_STORED)
 
@@ -212,8 +210,8 @@ def _write_episode_file(path: Path, ep: Episode, meta: dict, image_format: str, 
                 blobs = [_encode_frame(fr, image_format, quality) for fr in ep.frames]
                 sizes = np.array([len(b) for b in blobs], np.int64)
                 table = np.stack(
-                    [np.cumsum(sizes) - sizes, sizes,
-                     np.array([zlib.crc32(b) for b in blobs], np.int64)], axis=1)
+                    [np.cumsum(sizes) - sizes, sizes, np.array([zlib.crc32(b) for b in blobs], np.int64)], axis=1
+                )
                 add(zf, _FRAME_INDEX, _npy_bytes(table))
                 add(zf, _FRAMES, b"".join(blobs))
         f.flush()
@@ -239,10 +237,24 @@ class _reading:
     def __exit__(self, typ, exc, tb):
         if exc is None or isinstance(exc, DatasetError):
             return False
-        if isinstance(exc, (zipfile.BadZipFile, zlib.error, KeyError, ValueError, OSError,
-                            EOFError, struct.error, TypeError, AttributeError)):
-            raise DatasetError(f"{self.path}: unreadable episode file ({type(exc).__name__}: "
-                               f"{exc}); delete it or restore it from a copy") from exc
+        if isinstance(
+            exc,
+            (
+                zipfile.BadZipFile,
+                zlib.error,
+                KeyError,
+                ValueError,
+                OSError,
+                EOFError,
+                struct.error,
+                TypeError,
+                AttributeError,
+            ),
+        ):
+            raise DatasetError(
+                f"{self.path}: unreadable episode file ({type(exc).__name__}: "
+                f"{exc}); delete it or restore it from a copy"
+            ) from exc
         return False
 
 
@@ -291,13 +303,13 @@ def _read_header(path: Path) -> dict:
     with _reading(path), zipfile.ZipFile(path) as zf:
         meta = json.loads(zf.read(_META))
         if meta.get("version") != FORMAT_VERSION:
-            raise DatasetError(f"{path}: episode format version {meta.get('version')!r}, "
-                               f"this code reads {FORMAT_VERSION}")
+            raise DatasetError(
+                f"{path}: episode format version {meta.get('version')!r}, this code reads {FORMAT_VERSION}"
+            )
         for name, (shape, dtype) in _expected_shapes(meta).items():
             got = _npy_header(zf, name)
             if got != (shape, dtype):
-                raise DatasetError(f"{path}: {name} is {got[1]} {list(got[0])}, "
-                                   f"expected {dtype} {list(shape)}")
+                raise DatasetError(f"{path}: {name} is {got[1]} {list(got[0])}, expected {dtype} {list(shape)}")
         if meta["frames"] is not None:
             fr = meta["frames"]
             blob = zf.getinfo(_FRAMES)
@@ -305,8 +317,10 @@ def _read_header(path: Path) -> dict:
                 raise DatasetError(f"{path}: {_FRAMES} must be stored uncompressed")
             raw_size = meta["length"] * fr["height"] * fr["width"] * 3
             if fr["format"] == "raw" and blob.file_size != raw_size:
-                raise DatasetError(f"{path}: {_FRAMES} has {blob.file_size} bytes, not "
-                                   f"{meta['length']} raw {fr['height']}x{fr['width']}x3 frames")
+                raise DatasetError(
+                    f"{path}: {_FRAMES} has {blob.file_size} bytes, not "
+                    f"{meta['length']} raw {fr['height']}x{fr['width']}x3 frames"
+                )
         return meta
 
 
@@ -315,12 +329,10 @@ def _check_against_info(ep_dir: Path, name: str, meta: dict, info: dict) -> None
     want = info["frames"]
     got = meta["frames"]
     if meta["domain"] != info["domain"]:
-        raise DatasetError(f"{ep_dir / name}: domain {meta['domain']!r}, "
-                           f"the dataset is {info['domain']!r}")
+        raise DatasetError(f"{ep_dir / name}: domain {meta['domain']!r}, the dataset is {info['domain']!r}")
     if (want is None) != (got is None) or (
         want is not None
-        and (got["format"], got["height"], got["width"])
-        != (want["format"], want["height"], want["width"])
+        and (got["format"], got["height"], got["width"]) != (want["format"], want["height"], want["width"])
     ):
         raise DatasetError(f"{ep_dir / name}: frames {got}, dataset.json says {want}")
 
@@ -328,8 +340,9 @@ def _check_against_info(ep_dir: Path, name: str, meta: dict, info: dict) -> None
 def _read_info(root: Path) -> dict:
     path = root / INFO_FILE
     if not path.is_file():
-        raise DatasetError(f"{path}: missing; {root} is not an episode dataset "
-                           f"(a dataset gets its {INFO_FILE} with its first episode)")
+        raise DatasetError(
+            f"{path}: missing; {root} is not an episode dataset (a dataset gets its {INFO_FILE} with its first episode)"
+        )
     try:
         info = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -339,8 +352,10 @@ def _read_info(root: Path) -> dict:
     if missing:
         raise DatasetError(f"{path}: not a valid {INFO_FILE} (missing {sorted(missing)})")
     if info["format"] != FORMAT_NAME or info["version"] != FORMAT_VERSION:
-        raise DatasetError(f"{path}: format {info['format']!r} version {info['version']!r}, "
-                           f"this code reads {FORMAT_NAME!r} version {FORMAT_VERSION}")
+        raise DatasetError(
+            f"{path}: format {info['format']!r} version {info['version']!r}, "
+            f"this code reads {FORMAT_NAME!r} version {FORMAT_VERSION}"
+        )
     return info
 
 
@@ -360,8 +375,7 @@ def _read_index(root: Path) -> dict[str, dict]:
                 entries.append(json.loads(line))
             except ValueError:
                 continue
-    return {e["file"]: e for e in entries
-            if isinstance(e, dict) and isinstance(e.get("file"), str)}
+    return {e["file"]: e for e in entries if isinstance(e, dict) and isinstance(e.get("file"), str)}
 
 
 def _scan(root: Path, info: dict | None) -> list[dict]:
@@ -414,8 +428,7 @@ class _EpisodeFile:
         with _reading(self.path):
             a = _read_npy(self.zip, name)
         if a.shape != shape or a.dtype != dtype:
-            raise DatasetError(f"{self.path}: {name} is {a.dtype} {list(a.shape)}, "
-                               f"expected {dtype} {list(shape)}")
+            raise DatasetError(f"{self.path}: {name} is {a.dtype} {list(a.shape)}, expected {dtype} {list(shape)}")
         return a
 
     def _locate_frames(self) -> tuple[np.ndarray, int]:
@@ -594,10 +607,15 @@ class EpisodeDataset:
         arrays = self.arrays(i)
         with_frames = frames and m["frames"] is not None
         return Episode(
-            task=m["task"], domain=m["domain"], **arrays,
+            task=m["task"],
+            domain=m["domain"],
+            **arrays,
             frames=self.frames(i, range(m["length"])) if with_frames else None,
-            prompt_text=m["prompt_text"], prompt_image=self.prompt_image(i),
-            seed=m["seed"], return_=m["return"], extra=copy.deepcopy(m["extra"]),
+            prompt_text=m["prompt_text"],
+            prompt_image=self.prompt_image(i),
+            seed=m["seed"],
+            return_=m["return"],
+            extra=copy.deepcopy(m["extra"]),
         )
 
 
@@ -635,8 +653,7 @@ class DatasetWriter:
     flock on .writer.lock enforces it; a crashed writer's lock dies with its process).
     """
 
-    def __init__(self, root, image_format: str = "jpeg", jpeg_quality: int = 95, *,
-                 fsync: bool = True):
+    def __init__(self, root, image_format: str = "jpeg", jpeg_quality: int = 95, *, fsync: bool = True):
         if image_format not in IMAGE_FORMATS:
             raise ValueError(f"image_format must be one of {IMAGE_FORMATS}, got {image_format!r}")
         if not 1 <= int(jpeg_quality) <= 100:
@@ -653,8 +670,7 @@ class DatasetWriter:
             fcntl.flock(self._lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             self._lock_file.close()
-            raise DatasetError(f"{self.root / LOCK_FILE}: another DatasetWriter has this "
-                               f"dataset open") from None
+            raise DatasetError(f"{self.root / LOCK_FILE}: another DatasetWriter has this dataset open") from None
         try:
             self._open_existing()
         except BaseException:
@@ -668,13 +684,17 @@ class DatasetWriter:
                 if p.name.startswith(".") and _TEMP_MARK in p.name:
                     p.unlink()
         self.info = _read_info(self.root) if (self.root / INFO_FILE).exists() else None
-        if self.info is not None and self.info["frames"] is not None \
-                and self.info["frames"]["format"] != self.image_format:
-            raise ValueError(f"{self.root} stores frames as {self.info['frames']['format']!r}; "
-                             f"open its writer with image_format={self.info['frames']['format']!r}")
+        if (
+            self.info is not None
+            and self.info["frames"] is not None
+            and self.info["frames"]["format"] != self.image_format
+        ):
+            raise ValueError(
+                f"{self.root} stores frames as {self.info['frames']['format']!r}; "
+                f"open its writer with image_format={self.info['frames']['format']!r}"
+            )
         entries = _scan(self.root, self.info)
-        _atomic_write_text(self.root / INDEX_FILE,
-                           "".join(_dumps(e) + "\n" for e in entries), self._fsync)
+        _atomic_write_text(self.root / INDEX_FILE, "".join(_dumps(e) + "\n" for e in entries), self._fsync)
         self._counts = collections.Counter(e["meta"]["task"] for e in entries)
         self._num = len(entries)
         ids = [int(_EPISODE_NAME.match(e["file"]).group(1)) for e in entries]
@@ -691,20 +711,17 @@ class DatasetWriter:
     def _ensure_info(self, ep: Episode) -> None:
         frames = None
         if ep.frames is not None:
-            frames = {"format": self.image_format,
-                      "height": ep.frames.shape[1], "width": ep.frames.shape[2]}
+            frames = {"format": self.image_format, "height": ep.frames.shape[1], "width": ep.frames.shape[2]}
         if self.info is None:
-            self.info = {"format": FORMAT_NAME, "version": FORMAT_VERSION,
-                         "domain": ep.domain, "frames": frames}
-            _atomic_write_text(self.root / INFO_FILE, json.dumps(self.info, indent=2) + "\n",
-                               self._fsync)
+            self.info = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "domain": ep.domain, "frames": frames}
+            _atomic_write_text(self.root / INFO_FILE, json.dumps(self.info, indent=2) + "\n", self._fsync)
             return
         want = self.info["frames"]
         if ep.domain != self.info["domain"]:
-            raise ValueError(f"episode domain {ep.domain!r}; {self.root} is a "
-                             f"{self.info['domain']!r} dataset")
-        if (want is None) != (frames is None) or (want is not None and frames != {
-                k: want[k] for k in ("format", "height", "width")}):
+            raise ValueError(f"episode domain {ep.domain!r}; {self.root} is a {self.info['domain']!r} dataset")
+        if (want is None) != (frames is None) or (
+            want is not None and frames != {k: want[k] for k in ("format", "height", "width")}
+        ):
             raise ValueError(f"episode frames {frames}; {self.root} stores {want}")
 
     def append(self, episode: Episode) -> int:
@@ -724,8 +741,7 @@ class DatasetWriter:
         final = self._ep_dir / name
         tmp = self._ep_dir / f".{name}{_TEMP_MARK}{os.getpid()}"
         try:
-            _write_episode_file(tmp, episode, meta, self.image_format, self.jpeg_quality,
-                                self._fsync)
+            _write_episode_file(tmp, episode, meta, self.image_format, self.jpeg_quality, self._fsync)
             os.replace(tmp, final)
         finally:
             if tmp.exists():

@@ -23,7 +23,8 @@ import dataclasses
 import hashlib
 import json
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import cv2
 import grain
@@ -105,7 +106,7 @@ def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
 
 def apply_augmentation(frames: np.ndarray, aug: Augmentation, size: int) -> np.ndarray:
     """Crop, resize to size x size, then scale brightness (clipped to 0..255)."""
-    crop = frames[:, aug.top:aug.top + aug.height, aug.left:aug.left + aug.width]
+    crop = frames[:, aug.top : aug.top + aug.height, aug.left : aug.left + aug.width]
     out = resize_frames(crop, size)
     for j in range(len(out)):  # saturating uint8 multiply, several times faster than numpy
         cv2.convertScaleAbs(out[j], dst=out[j], alpha=aug.brightness)
@@ -140,8 +141,9 @@ class _Source:
 class _MakeWindow(grain.transforms.MapWithIndex):
     """(source, window) at stream position `index` -> one sample dict."""
 
-    def __init__(self, sources: list[_Source], context: int, image_size: int,
-                 with_images: bool, augment: bool, seed: int):
+    def __init__(
+        self, sources: list[_Source], context: int, image_size: int, with_images: bool, augment: bool, seed: int
+    ):
         self.sources = sources
         self.context = context
         self.image_size = image_size
@@ -162,7 +164,7 @@ class _MakeWindow(grain.transforms.MapWithIndex):
 
         def window(a, shape, dtype):
             out = np.zeros((c, *shape), dtype)
-            out[pad:] = a[lo:end + 1]
+            out[pad:] = a[lo : end + 1]
             return out
 
         sample = {
@@ -190,8 +192,7 @@ class _MakeWindow(grain.transforms.MapWithIndex):
             image[pad:] = frames
             sample["image"] = image
             prompt = ds.prompt_image(e)
-            sample["prompt_image"] = (np.zeros((s, s, 3), np.uint8) if prompt is None
-                                      else _resize(prompt, s))
+            sample["prompt_image"] = np.zeros((s, s, 3), np.uint8) if prompt is None else _resize(prompt, s)
         return sample
 
 
@@ -215,9 +216,18 @@ class WindowLoader:
     continues the same stream; `close()` stops the worker processes.
     """
 
-    def __init__(self, batches: grain.MapDataset, *, num_workers: int, read_threads: int,
-                 fingerprint: str, steps_per_epoch: int, num_batches: int | None,
-                 tasks: list[str], prompt_texts: list[str]):
+    def __init__(
+        self,
+        batches: grain.MapDataset,
+        *,
+        num_workers: int,
+        read_threads: int,
+        fingerprint: str,
+        steps_per_epoch: int,
+        num_batches: int | None,
+        tasks: list[str],
+        prompt_texts: list[str],
+    ):
         self._batches = batches
         self._num_workers = num_workers
         self._read_threads = read_threads
@@ -230,17 +240,17 @@ class WindowLoader:
         self._iter = None
 
     def _start(self):
-        ds = self._batches[self._next_batch:]
+        ds = self._batches[self._next_batch :]
         # Few threads and a short buffer: an element is a whole batch of frames.
-        ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=self._read_threads,
-                                                  prefetch_buffer_size=max(1, self._read_threads)))
+        ds = ds.to_iter_dataset(
+            grain.ReadOptions(num_threads=self._read_threads, prefetch_buffer_size=max(1, self._read_threads))
+        )
         if self._num_workers > 0:
             # Grain 0.2.18 reads an absl flag in mp_prefetch and fails in programs that never
             # parsed flags (google/grain#1355, fixed upstream by reading the default).
             if not absl_flags.FLAGS.is_parsed():
                 absl_flags.FLAGS.mark_as_parsed()
-            ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=self._num_workers,
-                                                             per_worker_buffer_size=2))
+            ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=self._num_workers, per_worker_buffer_size=2))
         self._iter = iter(ds)
 
     def __iter__(self) -> WindowLoader:
@@ -254,18 +264,18 @@ class WindowLoader:
         return batch
 
     def get_state(self) -> dict[str, Any]:
-        return {"version": _STATE_VERSION, "next_batch": self._next_batch,
-                "fingerprint": self._fingerprint}
+        return {"version": _STATE_VERSION, "next_batch": self._next_batch, "fingerprint": self._fingerprint}
 
     def set_state(self, state: dict[str, Any] | str | bytes) -> None:
         if isinstance(state, (str, bytes)):
             state = json.loads(state)
         if state.get("version") != _STATE_VERSION:
-            raise ValueError(f"loader state version {state.get('version')!r}, "
-                             f"expected {_STATE_VERSION}")
+            raise ValueError(f"loader state version {state.get('version')!r}, expected {_STATE_VERSION}")
         if state.get("fingerprint") != self._fingerprint:
-            raise ValueError("loader state was saved for different data or settings "
-                             "(datasets, weights, seed, context, batch or image size, flags)")
+            raise ValueError(
+                "loader state was saved for different data or settings "
+                "(datasets, weights, seed, context, batch or image size, flags)"
+            )
         self.close()
         self._next_batch = int(state["next_batch"])
 
@@ -320,8 +330,9 @@ def make_loader(
     if not sources:
         raise ValueError("make_loader needs at least one (dataset, weight) source")
     if context < 1 or batch_size < 1 or image_size < 0 or seed < 0:
-        raise ValueError(f"bad loader sizes: context={context}, batch_size={batch_size}, "
-                         f"image_size={image_size}, seed={seed}")
+        raise ValueError(
+            f"bad loader sizes: context={context}, batch_size={batch_size}, image_size={image_size}, seed={seed}"
+        )
     if num_epochs is not None and num_epochs < 1:
         raise ValueError(f"num_epochs must be >= 1 or None, got {num_epochs}")
     datasets = [ds for ds, _ in sources]
@@ -334,8 +345,7 @@ def make_loader(
     with_frames = [ds.has_frames for ds in datasets]
     with_images = image_size > 0 and all(with_frames)
     if image_size > 0 and any(with_frames) and not all(with_frames):
-        raise ValueError("some sources have frames and some do not; pass image_size=0 to "
-                         "train on states only")
+        raise ValueError("some sources have frames and some do not; pass image_size=0 to train on states only")
 
     tasks = sorted(set().union(*(ds.tasks for ds in datasets)))
     prompt_texts = sorted(set().union(*(ds.prompt_texts for ds in datasets)))
@@ -343,14 +353,15 @@ def make_loader(
     prompt_ids = {p: i for i, p in enumerate(prompt_texts)}
     tables = []
     for ds in datasets:
-        tables.append(_Source(
-            dataset=ds,
-            offsets=np.concatenate([[0], np.cumsum(ds.lengths)]).astype(np.int64),
-            task_id=np.array([task_ids[t] for t in ds.column("task")], np.int32),
-            prompt_id=np.array([prompt_ids.get(p, -1) for p in ds.column("prompt_text")],
-                               np.int32),
-            domain_id=DOMAINS.index(ds.domain),
-        ))
+        tables.append(
+            _Source(
+                dataset=ds,
+                offsets=np.concatenate([[0], np.cumsum(ds.lengths)]).astype(np.int64),
+                task_id=np.array([task_ids[t] for t in ds.column("task")], np.int32),
+                prompt_id=np.array([prompt_ids.get(p, -1) for p in ds.column("prompt_text")], np.int32),
+                domain_id=DOMAINS.index(ds.domain),
+            )
+        )
     num_windows = [int(ds.lengths.sum()) for ds in datasets]
     total = sum(num_windows)
 
@@ -367,8 +378,9 @@ def make_loader(
     num_samples = None if num_epochs is None else num_epochs * total
     if num_samples is not None:
         stream = stream[:num_samples]
-    stream = stream.map_with_index(_MakeWindow(
-        tables, context, image_size, with_images, augment, _derive_seed(seed, 1)))
+    stream = stream.map_with_index(
+        _MakeWindow(tables, context, image_size, with_images, augment, _derive_seed(seed, 1))
+    )
     batches = stream.batch(batch_size, drop_remainder=drop_remainder)
 
     per_epoch = total // batch_size if drop_remainder else -(-total // batch_size)
@@ -376,15 +388,34 @@ def make_loader(
     if num_samples is not None:
         num_batches = num_samples // batch_size if drop_remainder else -(-num_samples // batch_size)
         if num_batches == 0:
-            raise ValueError(f"{num_samples} windows make no batch of {batch_size} "
-                             f"with drop_remainder=True")
-    fingerprint = hashlib.sha256(json.dumps({
-        "windows": num_windows, "episodes": [len(ds) for ds in datasets], "weights": weights,
-        "tasks": tasks, "prompt_texts": prompt_texts, "context": context,
-        "image_size": image_size if with_images else 0, "batch_size": batch_size,
-        "seed": seed, "augment": augment, "shuffle": shuffle, "num_epochs": num_epochs,
-        "drop_remainder": drop_remainder,
-    }, sort_keys=True).encode()).hexdigest()[:16]
-    return WindowLoader(batches, num_workers=num_workers, read_threads=read_threads,
-                        fingerprint=fingerprint, steps_per_epoch=per_epoch,
-                        num_batches=num_batches, tasks=tasks, prompt_texts=prompt_texts)
+            raise ValueError(f"{num_samples} windows make no batch of {batch_size} with drop_remainder=True")
+    fingerprint = hashlib.sha256(
+        json.dumps(
+            {
+                "windows": num_windows,
+                "episodes": [len(ds) for ds in datasets],
+                "weights": weights,
+                "tasks": tasks,
+                "prompt_texts": prompt_texts,
+                "context": context,
+                "image_size": image_size if with_images else 0,
+                "batch_size": batch_size,
+                "seed": seed,
+                "augment": augment,
+                "shuffle": shuffle,
+                "num_epochs": num_epochs,
+                "drop_remainder": drop_remainder,
+            },
+            sort_keys=True,
+        ).encode()
+    ).hexdigest()[:16]
+    return WindowLoader(
+        batches,
+        num_workers=num_workers,
+        read_threads=read_threads,
+        fingerprint=fingerprint,
+        steps_per_epoch=per_epoch,
+        num_batches=num_batches,
+        tasks=tasks,
+        prompt_texts=prompt_texts,
+    )

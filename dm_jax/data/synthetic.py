@@ -42,9 +42,15 @@ def render(pos: np.ndarray, frame_size: int) -> np.ndarray:
     centre = margin + (np.asarray(pos) + 1.0) / 2.0 * (frame_size - 1 - 2 * margin)
     radius = max(1.5, 0.06 * frame_size)
     shift = 4  # cv2 draws in 1/16 pixel units, so a sub-pixel move still changes the frame
-    cv2.circle(img, tuple(int(round(c * (1 << shift))) for c in centre),
-               int(round(radius * (1 << shift))), DOT, thickness=-1, lineType=cv2.LINE_AA,
-               shift=shift)
+    cv2.circle(
+        img,
+        tuple(int(round(c * (1 << shift))) for c in centre),
+        int(round(radius * (1 << shift))),
+        DOT,
+        thickness=-1,
+        lineType=cv2.LINE_AA,
+        shift=shift,
+    )
     return img
 
 
@@ -84,11 +90,16 @@ def make_episode(episode_seed: int, *, frame_size: int = 64, max_len: int = 20) 
         frames = np.stack([render(p, frame_size) for p in positions])
         prompt_image = render(goal, frame_size)
     return Episode(
-        task=task, domain="metaworld",
+        task=task,
+        domain="metaworld",
         state=pad_state(np.array(positions, np.float32)),
         action=metaworld_action(a4.astype(np.float32)),
-        reward=np.array(rewards, np.float32), success=np.array(successes),
-        frames=frames, prompt_text=text, prompt_image=prompt_image, seed=episode_seed,
+        reward=np.array(rewards, np.float32),
+        success=np.array(successes),
+        frames=frames,
+        prompt_text=text,
+        prompt_image=prompt_image,
+        seed=episode_seed,
         extra={"goal": goal.tolist(), "start": start.tolist()},
     )
 
@@ -97,13 +108,13 @@ def episode_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
 
 
-def write_synthetic_dataset(root, num_episodes: int, *, seed: int, frame_size: int = 64,
-                            max_len: int = 20, image_format: str = "jpeg") -> EpisodeDataset:
+def write_synthetic_dataset(
+    root, num_episodes: int, *, seed: int, frame_size: int = 64, max_len: int = 20, image_format: str = "jpeg"
+) -> EpisodeDataset:
     """Writes episodes 0..num_episodes-1 (episode i from episode_seed(seed, i)) and returns
     the reader. Resumable: episodes already in `root` are kept and not regenerated, so a
     crashed or shorter earlier call just continues. frame_size=0 writes state-only data."""
     with DatasetWriter(Path(root), image_format=image_format) as writer:
         for i in range(writer.num_episodes, num_episodes):
-            writer.append(make_episode(episode_seed(seed, i), frame_size=frame_size,
-                                       max_len=max_len))
+            writer.append(make_episode(episode_seed(seed, i), frame_size=frame_size, max_len=max_len))
     return EpisodeDataset(root)

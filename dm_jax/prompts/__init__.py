@@ -16,18 +16,28 @@ from __future__ import annotations
 import numpy as np
 
 from dm_jax.prompts.cache import PromptCache
-from dm_jax.prompts.encoders import (DEFAULT_TEXT_ENCODER, TEXT_ENCODERS, GoalImageFallbackWarning, PromptEncoder,
-                                     PromptEncoderError, build_prompt_encoder, check_identity, encoder_for_checkpoint,
-                                     encoder_from_identity,
-                                     identity_diffs)
+from dm_jax.prompts.encoders import (
+    DEFAULT_TEXT_ENCODER,
+    TEXT_ENCODERS,
+    GoalImageFallbackWarning,
+    PromptEncoder,
+    PromptEncoderError,
+    build_prompt_encoder,
+    check_identity,
+    encoder_for_checkpoint,
+    encoder_from_identity,
+    identity_diffs,
+)
 from dm_jax.prompts.hashed import tokenize_words
 
 
 def encode_texts(texts, dim: int, *, encoder: str = "hashed-words", max_len: int = 32):
     """hashed-words only (the old helper): texts -> (features [N, L, dim], mask [N, L])."""
     if encoder != "hashed-words":
-        raise PromptEncoderError(f"encode_texts(dim=...) is the hashed-words helper; for {encoder!r} use "
-                                 f"build_prompt_encoder({encoder!r}).encode_texts")
+        raise PromptEncoderError(
+            f"encode_texts(dim=...) is the hashed-words helper; for {encoder!r} use "
+            f"build_prompt_encoder({encoder!r}).encode_texts"
+        )
     return build_prompt_encoder("hashed-words", hashed_dim=dim).encode_texts(texts)
 
 
@@ -70,6 +80,20 @@ class GoalImageTable:
         return self.encoder.encode_images(np.asarray(images))
 
 
-__all__ = ["TEXT_ENCODERS", "DEFAULT_TEXT_ENCODER", "GoalImageFallbackWarning", "GoalImageTable", "PromptCache",
-           "PromptEncoder", "PromptEncoderError", "TextPromptTable", "build_prompt_encoder", "check_identity",
-           "encode_texts", "encoder_for_checkpoint", "encoder_from_identity", "identity_diffs", "tokenize_words"]
+__all__ = [
+    "TEXT_ENCODERS",
+    "DEFAULT_TEXT_ENCODER",
+    "GoalImageFallbackWarning",
+    "GoalImageTable",
+    "PromptCache",
+    "PromptEncoder",
+    "PromptEncoderError",
+    "TextPromptTable",
+    "build_prompt_encoder",
+    "check_identity",
+    "encode_texts",
+    "encoder_for_checkpoint",
+    "encoder_from_identity",
+    "identity_diffs",
+    "tokenize_words",
+]

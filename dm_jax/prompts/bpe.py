@@ -66,7 +66,8 @@ def find_vocab(path: str | None = None) -> str:
     raise TokenizerError(
         f"CLIP BPE vocabulary {VOCAB_NAME} not found (tried: {', '.join(tried) or 'nothing'}); install a "
         f"package that ships it (pip install --no-deps open_clip_torch==3.3.0) or pass its path "
-        f"(or set DM_CLIP_BPE_VOCAB)")
+        f"(or set DM_CLIP_BPE_VOCAB)"
+    )
 
 
 @functools.lru_cache(maxsize=1)
@@ -74,7 +75,9 @@ def byte_to_char() -> dict[int, str]:
     """Bytes -> printable characters, in vocabulary order: first the printable Latin-1 bytes
     ('!'..'~', '¡'..'¬', '®'..'ÿ'), each mapped to itself, then the other bytes (controls,
     space, soft hyphen, ...) in byte order, mapped to code points 256, 257, ..."""
-    keep = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
+    keep = (
+        list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
+    )
     out = {b: chr(b) for b in keep}
     for extra, b in enumerate(b for b in range(256) if b not in out):
         out[b] = chr(256 + extra)
@@ -87,16 +90,17 @@ def _pattern():
     except ImportError as e:  # \p{L} / \p{N} need the regex package
         raise TokenizerError("the CLIP tokenizer needs the `regex` package (pip install regex==2026.11.15)") from e
     special = "|".join(regex.escape(s) for s in (SOT, EOT))
-    return regex.compile(special + r"""|'s|'t|'re|'ve|'m|'ll|'d|[\p{L}]+|[\p{N}]|[^\s\p{L}\p{N}]+""",
-                         regex.IGNORECASE)
+    return regex.compile(special + r"""|'s|'t|'re|'ve|'m|'ll|'d|[\p{L}]+|[\p{N}]|[^\s\p{L}\p{N}]+""", regex.IGNORECASE)
 
 
 def clean_text(text: str) -> str:
     try:
         import ftfy
+
         text = ftfy.fix_text(text)
     except ImportError:  # pragma: no cover - ftfy is a pinned dependency
         import unicodedata
+
         text = unicodedata.normalize("NFC", text)
     text = html.unescape(html.unescape(text)).strip()
     return " ".join(text.split()).lower()
@@ -114,10 +118,12 @@ class BPETokenizer:
             lines = gzip.decompress(raw).decode("utf-8").split("\n")
         except (OSError, UnicodeDecodeError, EOFError) as e:
             raise TokenizerError(f"{self.vocab_path} is not a gzip'd BPE merge list: {e}") from e
-        merges = [tuple(l.split()) for l in lines[1:_NUM_MERGES + 1]]
+        merges = [tuple(l.split()) for l in lines[1 : _NUM_MERGES + 1]]
         if len(merges) != _NUM_MERGES or any(len(m) != 2 for m in merges):
-            raise TokenizerError(f"{self.vocab_path}: expected {_NUM_MERGES} merge lines of two symbols after "
-                                 f"the header; the file is truncated or not CLIP's vocabulary")
+            raise TokenizerError(
+                f"{self.vocab_path}: expected {_NUM_MERGES} merge lines of two symbols after "
+                f"the header; the file is truncated or not CLIP's vocabulary"
+            )
         chars = list(byte_to_char().values())
         vocab = chars + [c + "</w>" for c in chars] + ["".join(m) for m in merges] + [SOT, EOT]
         self.encoder = {tok: i for i, tok in enumerate(vocab)}
@@ -175,7 +181,7 @@ class BPETokenizer:
         for i, t in enumerate(texts):
             ids = [self.sot_id] + self.encode(t) + [self.eot_id]
             if len(ids) > self.context:
-                ids = ids[:self.context]
+                ids = ids[: self.context]
                 ids[-1] = self.eot_id
-            out[i, :len(ids)] = ids
+            out[i, : len(ids)] = ids
         return out

@@ -18,7 +18,7 @@ import logging
 import os
 import tempfile
 import warnings
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -94,9 +94,13 @@ class PromptCache:
             fd, tmp = tempfile.mkstemp(prefix=f".{h[:16]}.", suffix=".tmp", dir=folder)
             try:
                 with os.fdopen(fd, "wb") as f:
-                    np.savez(f, tokens=np.asarray(entry["tokens"], np.float32),
-                             pooled=np.asarray(entry["pooled"], np.float32),
-                             encoder_key=np.array(key), input_sha256=np.array(h))
+                    np.savez(
+                        f,
+                        tokens=np.asarray(entry["tokens"], np.float32),
+                        pooled=np.asarray(entry["pooled"], np.float32),
+                        encoder_key=np.array(key),
+                        input_sha256=np.array(h),
+                    )
                 os.replace(tmp, self.path(key, h))
             except BaseException:
                 if os.path.exists(tmp):
@@ -128,8 +132,10 @@ class PromptCache:
             if len(computed) != len(first):
                 raise RuntimeError(f"prompt encoder returned {len(computed)} entries for {len(first)} inputs")
             for (h, idx), entry in zip(todo.items(), computed):
-                entry = {"tokens": np.asarray(entry["tokens"], np.float32),
-                         "pooled": np.asarray(entry["pooled"], np.float32)}
+                entry = {
+                    "tokens": np.asarray(entry["tokens"], np.float32),
+                    "pooled": np.asarray(entry["pooled"], np.float32),
+                }
                 self._store(key, h, entry)
                 self._mem[(key, h)] = entry
                 self.misses += 1

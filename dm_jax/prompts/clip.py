@@ -26,7 +26,8 @@ import functools
 import os
 import re
 import zipfile
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -105,8 +106,14 @@ class VisionTower(nn.Module):
     @nn.compact
     def __call__(self, pixels):  # float32 [N, S, S, 3], CLIP-normalised
         c = self.cfg
-        x = nn.Conv(c.vision_width, (c.patch_size, c.patch_size), (c.patch_size, c.patch_size), padding="VALID",
-                    use_bias=False, name="conv1")(pixels)
+        x = nn.Conv(
+            c.vision_width,
+            (c.patch_size, c.patch_size),
+            (c.patch_size, c.patch_size),
+            padding="VALID",
+            use_bias=False,
+            name="conv1",
+        )(pixels)
         n = x.shape[0]
         x = x.reshape(n, -1, c.vision_width)
         cls = self.param("class_embedding", nn.initializers.normal(0.02), (c.vision_width,))
@@ -185,7 +192,7 @@ def _strip_prefix(sd: Mapping[str, Any]) -> dict:
         changed = False
         for p in ("module.", "model.", "clip."):
             if all(k.startswith(p) for k in sd):
-                sd = {k[len(p):]: v for k, v in sd.items()}
+                sd = {k[len(p) :]: v for k, v in sd.items()}
                 changed = True
     return sd
 
@@ -202,8 +209,16 @@ def _count_blocks(sd, prefix: str) -> int:
 def infer_config(sd: Mapping[str, Any], act: str = "quick_gelu", heads: tuple[int, int] | None = None) -> CLIPConfig:
     """The architecture from the shapes. Head counts are not in a state dict: `heads`
     (vision, text), else width / 64 (OpenAI's and open_clip's convention)."""
-    need = ["visual.conv1.weight", "visual.class_embedding", "visual.positional_embedding", "visual.proj",
-            "token_embedding.weight", "positional_embedding", "text_projection", "ln_final.weight"]
+    need = [
+        "visual.conv1.weight",
+        "visual.class_embedding",
+        "visual.positional_embedding",
+        "visual.proj",
+        "token_embedding.weight",
+        "positional_embedding",
+        "text_projection",
+        "ln_final.weight",
+    ]
     missing = [k for k in need if k not in sd]
     if missing:
         hint = ""
@@ -211,21 +226,32 @@ def infer_config(sd: Mapping[str, Any], act: str = "quick_gelu", heads: tuple[in
             hint = " (this looks like a Hugging Face transformers CLIPModel; convert it to the OpenAI/open_clip layout)"
         elif any(k.startswith("visual.trunk.") for k in sd):
             hint = " (a timm-trunk open_clip model; only the OpenAI ViT layout is supported)"
-        raise WeightError(f"not an OpenAI CLIP / open_clip ViT state dict: missing {', '.join(missing[:4])}"
-                          f"{' …' if len(missing) > 4 else ''}{hint}")
+        raise WeightError(
+            f"not an OpenAI CLIP / open_clip ViT state dict: missing {', '.join(missing[:4])}"
+            f"{' …' if len(missing) > 4 else ''}{hint}"
+        )
     conv = sd["visual.conv1.weight"]
     vw, patch = int(conv.shape[0]), int(conv.shape[-1])
     n_pos = int(sd["visual.positional_embedding"].shape[0]) - 1
-    grid = int(round(n_pos ** 0.5))
+    grid = int(round(n_pos**0.5))
     if grid * grid != n_pos:
         raise WeightError(f"CLIP visual.positional_embedding has {n_pos + 1} rows: not 1 + a square grid")
     tw = int(sd["ln_final.weight"].shape[0])
     vh, th = heads if heads is not None else (max(1, vw // 64), max(1, tw // 64))
     return CLIPConfig(
-        embed_dim=int(sd["text_projection"].shape[1]), image_size=grid * patch, patch_size=patch,
-        vision_width=vw, vision_layers=_count_blocks(sd, "visual.transformer.resblocks."), vision_heads=vh,
-        context=int(sd["positional_embedding"].shape[0]), vocab_size=int(sd["token_embedding.weight"].shape[0]),
-        text_width=tw, text_heads=th, text_layers=_count_blocks(sd, "transformer.resblocks."), act=act)
+        embed_dim=int(sd["text_projection"].shape[1]),
+        image_size=grid * patch,
+        patch_size=patch,
+        vision_width=vw,
+        vision_layers=_count_blocks(sd, "visual.transformer.resblocks."),
+        vision_heads=vh,
+        context=int(sd["positional_embedding"].shape[0]),
+        vocab_size=int(sd["token_embedding.weight"].shape[0]),
+        text_width=tw,
+        text_heads=th,
+        text_layers=_count_blocks(sd, "transformer.resblocks."),
+        act=act,
+    )
 
 
 def _convert_blocks(sd, prefix: str, n: int) -> dict:
@@ -240,10 +266,12 @@ def _convert_blocks(sd, prefix: str, n: int) -> dict:
         p = f"{prefix}{i}"
         try:
             out[f"resblocks_{i}"] = {
-                "ln_1": ln(f"{p}.ln_1"), "ln_2": ln(f"{p}.ln_2"),
+                "ln_1": ln(f"{p}.ln_1"),
+                "ln_2": ln(f"{p}.ln_2"),
                 "in_proj": {"kernel": sd[f"{p}.attn.in_proj_weight"].T, "bias": sd[f"{p}.attn.in_proj_bias"]},
                 "out_proj": lin(f"{p}.attn.out_proj"),
-                "c_fc": lin(f"{p}.mlp.c_fc"), "c_proj": lin(f"{p}.mlp.c_proj"),
+                "c_fc": lin(f"{p}.mlp.c_fc"),
+                "c_proj": lin(f"{p}.mlp.c_proj"),
             }
         except KeyError as e:
             raise WeightError(f"CLIP state dict: block {p} is missing {e.args[0]}") from None
@@ -254,15 +282,23 @@ def convert_clip(sd: Mapping[str, Any], cfg: CLIPConfig | None = None, *, act: s
     """OpenAI / open_clip state dict -> (CLIPConfig, {"visual": ..., "text": ...}) float32.
     `cfg`, when given, must match the architecture read off the shapes."""
     sd = _strip_prefix(sd)
-    found = infer_config(sd, act if cfg is None else cfg.act,
-                         None if cfg is None else (cfg.vision_heads, cfg.text_heads))
+    found = infer_config(
+        sd, act if cfg is None else cfg.act, None if cfg is None else (cfg.vision_heads, cfg.text_heads)
+    )
     if cfg is not None and cfg != found:
-        diffs = [f"{f.name}: {getattr(cfg, f.name)!r} != {getattr(found, f.name)!r}"
-                 for f in dataclasses.fields(cfg) if getattr(cfg, f.name) != getattr(found, f.name)]
-        raise WeightError(f"CLIP checkpoint does not match the requested config (requested != file): {'; '.join(diffs)}")
+        diffs = [
+            f"{f.name}: {getattr(cfg, f.name)!r} != {getattr(found, f.name)!r}"
+            for f in dataclasses.fields(cfg)
+            if getattr(cfg, f.name) != getattr(found, f.name)
+        ]
+        raise WeightError(
+            f"CLIP checkpoint does not match the requested config (requested != file): {'; '.join(diffs)}"
+        )
     cfg = found
     if cfg.vision_layers == 0 or cfg.text_layers == 0:
-        raise WeightError("CLIP state dict has no transformer blocks (visual.transformer.resblocks.* / transformer.resblocks.*)")
+        raise WeightError(
+            "CLIP state dict has no transformer blocks (visual.transformer.resblocks.* / transformer.resblocks.*)"
+        )
     sd = {k: _np(v) for k, v in sd.items() if hasattr(v, "shape") and np.ndim(v) > 0 or k == "logit_scale"}
     ln = lambda name: {"scale": sd[f"{name}.weight"], "bias": sd[f"{name}.bias"]}
     try:
@@ -270,12 +306,15 @@ def convert_clip(sd: Mapping[str, Any], cfg: CLIPConfig | None = None, *, act: s
             "conv1": {"kernel": sd["visual.conv1.weight"].transpose(2, 3, 1, 0)},
             "class_embedding": sd["visual.class_embedding"],
             "positional_embedding": sd["visual.positional_embedding"],
-            "ln_pre": ln("visual.ln_pre"), "ln_post": ln("visual.ln_post"), "proj": sd["visual.proj"],
+            "ln_pre": ln("visual.ln_pre"),
+            "ln_post": ln("visual.ln_post"),
+            "proj": sd["visual.proj"],
         }
         text = {
             "token_embedding": {"embedding": sd["token_embedding.weight"]},
             "positional_embedding": sd["positional_embedding"],
-            "ln_final": ln("ln_final"), "text_projection": sd["text_projection"],
+            "ln_final": ln("ln_final"),
+            "text_projection": sd["text_projection"],
         }
     except KeyError as e:
         raise WeightError(f"CLIP state dict is missing {e.args[0]}") from None
@@ -294,8 +333,10 @@ def _check_shapes(cfg: CLIPConfig, params) -> None:
         if path not in got_flat:
             raise WeightError(f"converted CLIP parameters lack {key}")
         if tuple(got_flat[path].shape) != tuple(leaf.shape):
-            raise WeightError(f"CLIP parameter {key} has shape {tuple(got_flat[path].shape)}, the architecture "
-                              f"read from the file expects {tuple(leaf.shape)}")
+            raise WeightError(
+                f"CLIP parameter {key} has shape {tuple(got_flat[path].shape)}, the architecture "
+                f"read from the file expects {tuple(leaf.shape)}"
+            )
 
 
 def _is_torchscript(path: str) -> bool:
@@ -314,7 +355,9 @@ def load_clip_state_dict(path: str) -> dict[str, np.ndarray]:
         try:
             import torch
         except ImportError as e:
-            raise WeightError(f"{path} is a TorchScript archive; reading it needs torch (pip install torch==2.13.0)") from e
+            raise WeightError(
+                f"{path} is a TorchScript archive; reading it needs torch (pip install torch==2.13.0)"
+            ) from e
         try:
             sd = torch.jit.load(path, map_location="cpu").state_dict()
         except Exception as e:

@@ -100,16 +100,22 @@ class MiniLMText:
         settings = minilm.pipeline_settings(self.model_dir)
         self.tokenizer = WordPieceTokenizer(files["vocab"], max_len=min(settings["max_len"], self.cfg.max_positions))
         self.dim = self.pooled_dim = self.cfg.hidden
-        self.identity = {"name": self.name, "weights_sha256": file_sha256(files["weights"]),
-                         "vocab_sha256": self.tokenizer.sha256, "config_sha256": file_sha256(files["config"]),
-                         "max_len": self.tokenizer.max_len, "pooling": "mean+l2",
-                         "code_version": CODE_VERSION}
+        self.identity = {
+            "name": self.name,
+            "weights_sha256": file_sha256(files["weights"]),
+            "vocab_sha256": self.tokenizer.sha256,
+            "config_sha256": file_sha256(files["config"]),
+            "max_len": self.tokenizer.max_len,
+            "pooling": "mean+l2",
+            "code_version": CODE_VERSION,
+        }
         self._params = None
 
     @property
     def params(self):
         if self._params is None:
             from dm_jax.prompts import minilm
+
             _, self._params = minilm.load_minilm(self.model_dir)
         return self._params
 
@@ -118,7 +124,7 @@ class MiniLMText:
 
         out = []
         for lo in range(0, len(texts), _TEXT_BATCH):
-            chunk = list(texts[lo:lo + _TEXT_BATCH])
+            chunk = list(texts[lo : lo + _TEXT_BATCH])
             ids, mask = self.tokenizer(chunk, pad_to_multiple=16)
             n = len(chunk)
             pad = _bucket(n, 8) - n  # few distinct shapes -> few compilations
@@ -128,7 +134,7 @@ class MiniLMText:
             res = minilm.encode(self.cfg, self.params, ids, mask)
             tok, pooled = np.asarray(res["tokens"]), np.asarray(res["pooled"])
             for i in range(n):
-                out.append({"tokens": tok[i, :mask[i].sum()], "pooled": pooled[i]})
+                out.append({"tokens": tok[i, : mask[i].sum()], "pooled": pooled[i]})
         return out
 
 
@@ -148,8 +154,14 @@ class CLIPWeights:
 
     def record(self) -> dict:
         import dataclasses
-        return {"weights_sha256": self.sha256, "weights_path": self.path, "weights_size": self.size,
-                "arch": dataclasses.asdict(self.cfg), "code_version": CODE_VERSION}
+
+        return {
+            "weights_sha256": self.sha256,
+            "weights_path": self.path,
+            "weights_size": self.size,
+            "arch": dataclasses.asdict(self.cfg),
+            "code_version": CODE_VERSION,
+        }
 
 
 class CLIPText:
@@ -161,8 +173,9 @@ class CLIPText:
         self.w = weights
         self.tokenizer = BPETokenizer(bpe_vocab, context=weights.cfg.context)
         if self.tokenizer.vocab_size != weights.cfg.vocab_size:
-            raise PromptEncoderError(f"the BPE vocabulary has {self.tokenizer.vocab_size} tokens, the CLIP weights "
-                                     f"{weights.cfg.vocab_size}")
+            raise PromptEncoderError(
+                f"the BPE vocabulary has {self.tokenizer.vocab_size} tokens, the CLIP weights {weights.cfg.vocab_size}"
+            )
         self.dim, self.pooled_dim = weights.cfg.text_width, weights.cfg.embed_dim
         self.identity = {"name": self.name, **weights.record(), "vocab_sha256": self.tokenizer.sha256}
 
@@ -171,14 +184,14 @@ class CLIPText:
 
         out = []
         for lo in range(0, len(texts), _TEXT_BATCH):
-            chunk = list(texts[lo:lo + _TEXT_BATCH])
+            chunk = list(texts[lo : lo + _TEXT_BATCH])
             ids = self.tokenizer(chunk)
             n = len(chunk)
             ids = np.pad(ids, ((0, _bucket(n, 8) - n), (0, 0)))
             res = clip.encode_text(self.w.cfg, self.w.params["text"], ids)
             tok, mask, pooled = (np.asarray(res[k]) for k in ("tokens", "mask", "pooled"))
             for i in range(n):
-                out.append({"tokens": tok[i, :mask[i].sum()], "pooled": pooled[i]})
+                out.append({"tokens": tok[i, : mask[i].sum()], "pooled": pooled[i]})
         return out
 
 
@@ -196,7 +209,7 @@ class CLIPImage:
         images = np.stack(images)
         out = []
         for lo in range(0, len(images), _IMAGE_BATCH):
-            chunk = images[lo:lo + _IMAGE_BATCH]
+            chunk = images[lo : lo + _IMAGE_BATCH]
             n = len(chunk)
             chunk = np.pad(chunk, ((0, _bucket(n, 8) - n),) + ((0, 0),) * 3)
             res = clip.encode_image(self.w.cfg, self.w.params["visual"], chunk)
@@ -248,8 +261,11 @@ class PromptEncoder:
 
     @property
     def identity(self) -> dict:
-        return {"text": self.text.identity, "image": self.image.identity if self.image else dict(PHASE1_IMAGE),
-                "pooled": self.pooled}
+        return {
+            "text": self.text.identity,
+            "image": self.image.identity if self.image else dict(PHASE1_IMAGE),
+            "pooled": self.pooled,
+        }
 
     @property
     def text_key(self) -> str:
@@ -259,7 +275,7 @@ class PromptEncoder:
     def image_key(self) -> str | None:
         return encoder_key(dict(self.image.identity)) if self.image is not None else None
 
-    def with_cache(self, root: str | None) -> "PromptEncoder":
+    def with_cache(self, root: str | None) -> PromptEncoder:
         self.cache = PromptCache(root)
         return self
 
@@ -280,8 +296,11 @@ class PromptEncoder:
 
     def embed_texts(self, texts) -> np.ndarray:
         """texts -> the pooled embeddings [N, pooled_dim]."""
-        return np.stack([e["pooled"] for e in self._text_entries(texts)]) if len(texts) else \
-            np.zeros((0, self.text.pooled_dim), np.float32)
+        return (
+            np.stack([e["pooled"] for e in self._text_entries(texts)])
+            if len(texts)
+            else np.zeros((0, self.text.pooled_dim), np.float32)
+        )
 
     # ---------------------------------------------------------------- images
     def note_goal_images(self) -> None:
@@ -289,8 +308,10 @@ class PromptEncoder:
         that the model's frozen Phase I image encoder encodes them."""
         if self.image is None and not self._warned:
             self._warned = True
-            msg = ("no CLIP weights given (--clip-weights PATH): goal-image prompts are encoded by the "
-                   "model's own frozen Phase I image encoder (its patch + global token features)")
+            msg = (
+                "no CLIP weights given (--clip-weights PATH): goal-image prompts are encoded by the "
+                "model's own frozen Phase I image encoder (its patch + global token features)"
+            )
             log.warning(msg)
             warnings.warn(msg, GoalImageFallbackWarning, stacklevel=2)
 
@@ -298,15 +319,17 @@ class PromptEncoder:
         if self.image is None:
             raise PromptEncoderError(
                 "this prompt encoder has no image tower (no --clip-weights): goal images are encoded inside "
-                "the model by its frozen Phase I encoder; pass them as `prompt_image`")
+                "the model by its frozen Phase I encoder; pass them as `prompt_image`"
+            )
 
     def _image_entries(self, images):
         self._need_image()
         images = np.asarray(images)
         if images.dtype != np.uint8 or images.ndim != 4 or images.shape[-1] != 3:
             raise PromptEncoderError(f"goal images must be uint8 [N, H, W, 3], got {images.dtype} {list(images.shape)}")
-        return self.cache.get_or_compute(self.image_key, [image_hash(im) for im in images], list(images),
-                                         self.image.compute)
+        return self.cache.get_or_compute(
+            self.image_key, [image_hash(im) for im in images], list(images), self.image.compute
+        )
 
     def encode_images(self, images):
         """uint8 [N, H, W, 3] (resized to 224 inside) -> (features [N, P, image_dim], mask [N, P])."""
@@ -328,23 +351,32 @@ class PromptEncoder:
         feats = np.zeros((len(seqs), length, dim), np.float32)
         mask = np.zeros((len(seqs), length), bool)
         for i, s in enumerate(seqs):
-            feats[i, :len(s)] = s
-            mask[i, :len(s)] = True
+            feats[i, : len(s)] = s
+            mask[i, : len(s)] = True
         return feats, mask
 
 
-def build_prompt_encoder(name: str = DEFAULT_TEXT_ENCODER, clip_weights: str | None = None, *,
-                         clip_act: str = "quick_gelu", pooled: bool = False, hashed_dim: int = 64,
-                         cache_dir: str | None = None, minilm_dir: str | None = None,
-                         bpe_vocab: str | None = None) -> PromptEncoder:
+def build_prompt_encoder(
+    name: str = DEFAULT_TEXT_ENCODER,
+    clip_weights: str | None = None,
+    *,
+    clip_act: str = "quick_gelu",
+    pooled: bool = False,
+    hashed_dim: int = 64,
+    cache_dir: str | None = None,
+    minilm_dir: str | None = None,
+    bpe_vocab: str | None = None,
+) -> PromptEncoder:
     """The frozen prompt encoder `name` (one of TEXT_ENCODERS); goal images through CLIP when
     `clip_weights` (an OpenAI CLIP / open_clip ViT checkpoint file) is given. `cache_dir`:
     where features are cached (None: in memory only)."""
     if name not in TEXT_ENCODERS:
         raise PromptEncoderError(f"unknown prompt encoder {name!r}; valid: {', '.join(TEXT_ENCODERS)}")
     if name == "clip" and not clip_weights:
-        raise PromptEncoderError("--prompt-encoder clip needs --clip-weights PATH (an OpenAI CLIP or open_clip "
-                                 "ViT-B/16 .pt/.pth/.safetensors file you have; nothing is downloaded)")
+        raise PromptEncoderError(
+            "--prompt-encoder clip needs --clip-weights PATH (an OpenAI CLIP or open_clip "
+            "ViT-B/16 .pt/.pth/.safetensors file you have; nothing is downloaded)"
+        )
     try:
         weights = CLIPWeights(clip_weights, clip_act) if clip_weights else None
         if name == "minilm":
@@ -383,15 +415,22 @@ def identity_diffs(expected: dict, found: dict, prefix: str = "") -> list[str]:
 def check_identity(expected: dict, found: dict | None, *, where: str = "") -> None:
     """Raises PromptEncoderError naming every differing field of the prompt-encoder record."""
     if found is None:
-        raise PromptEncoderError(f"{where or 'the checkpoint'} records no prompt encoder (trained before "
-                                 f"prompt-encoder records existed?)")
+        raise PromptEncoderError(
+            f"{where or 'the checkpoint'} records no prompt encoder (trained before prompt-encoder records existed?)"
+        )
     diffs = identity_diffs(expected, found)
     if diffs:
         raise PromptEncoderError(f"prompt encoder mismatch with {where or 'the checkpoint'}: {'; '.join(diffs)}")
 
 
-def encoder_from_identity(identity: dict, *, clip_weights: str | None = None, cache_dir: str | None = None,
-                          minilm_dir: str | None = None, bpe_vocab: str | None = None) -> PromptEncoder:
+def encoder_from_identity(
+    identity: dict,
+    *,
+    clip_weights: str | None = None,
+    cache_dir: str | None = None,
+    minilm_dir: str | None = None,
+    bpe_vocab: str | None = None,
+) -> PromptEncoder:
     """Rebuilds the encoder a checkpoint records and checks it is the same (weights hashes,
     vocabularies, settings). CLIP weights: `clip_weights`, else the recorded path."""
     text_id, image_id = identity.get("text", {}), identity.get("image", PHASE1_IMAGE)
@@ -405,17 +444,32 @@ def encoder_from_identity(identity: dict, *, clip_weights: str | None = None, ca
         if not path or not os.path.isfile(path):
             raise PromptEncoderError(
                 f"the checkpoint was trained with CLIP weights {clip_rec.get('weights_path')} (sha256 "
-                f"{clip_rec.get('weights_sha256', '?')[:16]}…), not found here: pass --clip-weights PATH")
+                f"{clip_rec.get('weights_sha256', '?')[:16]}…), not found here: pass --clip-weights PATH"
+            )
     act = (clip_rec or {}).get("arch", {}).get("act", "quick_gelu")
-    enc = build_prompt_encoder(name, path, clip_act=act, pooled=bool(identity.get("pooled", False)),
-                               hashed_dim=int(text_id.get("dim", 64)), cache_dir=cache_dir,
-                               minilm_dir=minilm_dir, bpe_vocab=bpe_vocab)
+    enc = build_prompt_encoder(
+        name,
+        path,
+        clip_act=act,
+        pooled=bool(identity.get("pooled", False)),
+        hashed_dim=int(text_id.get("dim", 64)),
+        cache_dir=cache_dir,
+        minilm_dir=minilm_dir,
+        bpe_vocab=bpe_vocab,
+    )
     check_identity(enc.identity, identity)
     return enc
 
 
-def encoder_for_checkpoint(meta: dict, *, prompt_encoder: str | None = None, clip_weights: str | None = None,
-                           cache_dir: str | None = None, parts=("text", "image"), where: str = "") -> PromptEncoder:
+def encoder_for_checkpoint(
+    meta: dict,
+    *,
+    prompt_encoder: str | None = None,
+    clip_weights: str | None = None,
+    cache_dir: str | None = None,
+    parts=("text", "image"),
+    where: str = "",
+) -> PromptEncoder:
     """The prompt encoder a checkpoint's metadata records, rebuilt and verified: what an
     evaluator calls. `prompt_encoder`, when given, must be the recorded text encoder;
     `clip_weights` overrides the recorded CLIP path (the file's hash must match).
@@ -423,12 +477,16 @@ def encoder_for_checkpoint(meta: dict, *, prompt_encoder: str | None = None, cli
     ident = meta.get("prompt_encoder")
     where = where or "the checkpoint"
     if not isinstance(ident, dict):
-        raise PromptEncoderError(f"{where} records no prompt encoder (written before prompt-encoder records "
-                                 f"existed, or not a prompt-conditioned phase); retrain Phase II")
+        raise PromptEncoderError(
+            f"{where} records no prompt encoder (written before prompt-encoder records "
+            f"existed, or not a prompt-conditioned phase); retrain Phase II"
+        )
     name = ident.get("text", {}).get("name")
     if prompt_encoder is not None and prompt_encoder != name:
-        raise PromptEncoderError(f"prompt encoder mismatch with {where}: text.name: {name!r} (checkpoint) != "
-                                 f"{prompt_encoder!r} (--prompt-encoder)")
+        raise PromptEncoderError(
+            f"prompt encoder mismatch with {where}: text.name: {name!r} (checkpoint) != "
+            f"{prompt_encoder!r} (--prompt-encoder)"
+        )
     if "text" not in parts:
         ident = dict(ident, text={"name": "hashed-words", "dim": 2, "code_version": hashed.CODE_VERSION})
     try:

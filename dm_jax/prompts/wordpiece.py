@@ -41,8 +41,16 @@ def _is_punctuation(ch: str) -> bool:
     return unicodedata.category(ch).startswith("P")
 
 
-_CJK = ((0x4E00, 0x9FFF), (0x3400, 0x4DBF), (0x20000, 0x2A6DF), (0x2A700, 0x2B73F), (0x2B740, 0x2B81F),
-        (0x2B820, 0x2CEAF), (0xF900, 0xFAFF), (0x2F800, 0x2FA1F))
+_CJK = (
+    (0x4E00, 0x9FFF),
+    (0x3400, 0x4DBF),
+    (0x20000, 0x2A6DF),
+    (0x2A700, 0x2B73F),
+    (0x2B740, 0x2B81F),
+    (0x2B820, 0x2CEAF),
+    (0xF900, 0xFAFF),
+    (0x2F800, 0x2FA1F),
+)
 
 
 def _is_cjk(cp: int) -> bool:
@@ -131,6 +139,6 @@ class WordPieceTokenizer:
         ids = np.full((len(enc), length), self.pad_id, np.int32)
         mask = np.zeros((len(enc), length), bool)
         for i, e in enumerate(enc):
-            ids[i, :len(e)] = e
-            mask[i, :len(e)] = True
+            ids[i, : len(e)] = e
+            mask[i, : len(e)] = True
         return ids, mask

@@ -32,8 +32,7 @@ def _map(name: str) -> str:
         row = ""
         for x in range(scene.walls.shape[1]):
             if scene.walls[y, x]:
-                poster = ((scene.face_tex[y, x] >= textures.POSTER_BASE)
-                          & (scene.face_tex[y, x] < textures.DOOR)).any()
+                poster = ((scene.face_tex[y, x] >= textures.POSTER_BASE) & (scene.face_tex[y, x] < textures.DOOR)).any()
                 row += "P" if poster else "#"
             else:
                 row += {"room": ".", "corridor": ",", "door": "D"}[lay.kinds[scene.region[y, x]]]
@@ -51,10 +50,14 @@ def _expert(episodes: int, split: str, out: str | None) -> None:
     env = MazeEnv.from_split(split, MazeConfig(render_obs=False))
     table = evaluate(env, episodes)
     print(f"expert on {split} ({', '.join(env.names)}), {episodes} episodes per scene x difficulty")
-    print(f"{'difficulty':<10} {'episodes':>8} {'SR':>6} {'SPL':>6} {'steps':>6} {'l (m)':>6} {'p (m)':>6} {'p/covered':>9}")
+    print(
+        f"{'difficulty':<10} {'episodes':>8} {'SR':>6} {'SPL':>6} {'steps':>6} {'l (m)':>6} {'p (m)':>6} {'p/covered':>9}"
+    )
     for d, r in table.items():
-        print(f"{d:<10} {r['episodes']:>8} {r['success_rate']:>6.3f} {r['spl']:>6.3f} {r['mean_steps']:>6.1f} "
-              f"{r['mean_geodesic_m']:>6.2f} {r['mean_path_m']:>6.2f} {r['path_ratio']:>9.3f}")
+        print(
+            f"{d:<10} {r['episodes']:>8} {r['success_rate']:>6.3f} {r['spl']:>6.3f} {r['mean_steps']:>6.1f} "
+            f"{r['mean_geodesic_m']:>6.2f} {r['mean_path_m']:>6.2f} {r['path_ratio']:>9.3f}"
+        )
     if out:
         with open(out, "w") as f:
             json.dump({"split": split, "scenes": list(env.names), "seed": 0, "table": table}, f, indent=2)

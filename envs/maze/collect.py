@@ -105,14 +105,31 @@ def collect_wave(env: MazeEnv, keys, scenes, difficulty, chunk: int = 50):
     out = []
     for i in range(len(scenes)):
         n = int(real[:, i].sum())
-        out.append(dict(frames=obs[:n, i], action=act[:n, i], reward=rew[:n, i], success=ok[:n, i],
-                        goal=goal[i], valid=bool(valid[i]),
-                        metrics={k: float(v[i]) for k, v in metrics.items()}))
+        out.append(
+            dict(
+                frames=obs[:n, i],
+                action=act[:n, i],
+                reward=rew[:n, i],
+                success=ok[:n, i],
+                goal=goal[i],
+                valid=bool(valid[i]),
+                metrics={k: float(v[i]) for k, v in metrics.items()},
+            )
+        )
     return out
 
 
-def collect(out: str, scenes: tuple[str, ...], episodes: int, *, seed: int = 0, batch: int = 64,
-            difficulty: str = "any", chunk: int = 50, progress: bool = True) -> dict:
+def collect(
+    out: str,
+    scenes: tuple[str, ...],
+    episodes: int,
+    *,
+    seed: int = 0,
+    batch: int = 64,
+    difficulty: str = "any",
+    chunk: int = 50,
+    progress: bool = True,
+) -> dict:
     """Collects `episodes` successful expert episodes per scene (resuming) into `out`."""
     from tqdm import tqdm
 
@@ -138,7 +155,7 @@ def collect(out: str, scenes: tuple[str, ...], episodes: int, *, seed: int = 0, 
     # group's stacked scene table has the same shapes and the jitted rollout compiles once.
     size = min(len(scenes), SCENE_GROUP)
     for g in range(0, len(scenes), size):
-        group = scenes[g:g + size]
+        group = scenes[g : g + size]
         if not any(need[s] for s in group):
             continue
         padded = tuple(group) + tuple(group[: size - len(group)]) * (size // max(len(group), 1) + 1)
@@ -161,12 +178,23 @@ def collect(out: str, scenes: tuple[str, ...], episodes: int, *, seed: int = 0, 
                 if need[s] == 0:
                     continue
                 n = len(ep["action"])
-                writer.append(Episode(
-                    task=s, domain="maze", frames=ep["frames"], state=np.zeros((n, 44), np.float32),
-                    action=habitat_action(ep["action"].astype(np.int64)), reward=ep["reward"],
-                    success=ep["success"], timestep=np.arange(n, dtype=np.int32), prompt_image=ep["goal"],
-                    seed=k, extra=dict(difficulty=difficulty, **{m: ep["metrics"][m] for m in
-                                                                 ("geodesic", "spl", "path_length")})))
+                writer.append(
+                    Episode(
+                        task=s,
+                        domain="maze",
+                        frames=ep["frames"],
+                        state=np.zeros((n, 44), np.float32),
+                        action=habitat_action(ep["action"].astype(np.int64)),
+                        reward=ep["reward"],
+                        success=ep["success"],
+                        timestep=np.arange(n, dtype=np.int32),
+                        prompt_image=ep["goal"],
+                        seed=k,
+                        extra=dict(
+                            difficulty=difficulty, **{m: ep["metrics"][m] for m in ("geodesic", "spl", "path_length")}
+                        ),
+                    )
+                )
                 need[s] -= 1
                 summary[s]["episodes"] += 1
                 summary[s]["steps"] += n
@@ -179,8 +207,7 @@ def collect(out: str, scenes: tuple[str, ...], episodes: int, *, seed: int = 0, 
         attempts = v["episodes"] - have.get(s, 0) + v["failed"]
         v["expert_sr"] = (v["episodes"] - have.get(s, 0)) / attempts if attempts else None
         v["mean_return"] = float(np.mean(v.pop("returns"))) if v["returns"] else None
-    return {"scenes": summary, "seconds": dt, "frames_written": frames,
-            "frames_per_s": frames / dt if dt > 0 else None}
+    return {"scenes": summary, "seconds": dt, "frames_written": frames, "frames_per_s": frames / dt if dt > 0 else None}
 
 
 def main(argv=None):
@@ -199,8 +226,15 @@ def main(argv=None):
         if args.scenes:
             MazeEnv.from_names(scenes)  # unknown names: a clear error before any work
         episodes = args.episodes or PRESETS[args.preset]["episodes"]
-        res = collect(args.out, scenes, episodes, seed=args.seed, batch=args.batch,
-                      difficulty=args.difficulty, progress=not args.no_progress)
+        res = collect(
+            args.out,
+            scenes,
+            episodes,
+            seed=args.seed,
+            batch=args.batch,
+            difficulty=args.difficulty,
+            progress=not args.no_progress,
+        )
     except ValueError as e:
         sys.exit(f"error: {e}")
     print(f"{'scene':24} {'episodes':>8} {'steps':>7} {'failed':>6} {'expert SR':>9} {'mean return':>11}")

@@ -16,7 +16,7 @@ in lock step until every one is done.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -70,8 +70,7 @@ class MazeState(core.State):
 # The frame is not among them: it is rendered after the selection, from the kept pose, so
 # a done episode re-renders its last frame exactly (selecting 150 KB frames instead, XLA
 # fuses the select into the renderer's byte conversion and the step runs at half speed).
-_STEP_FIELDS = ("done", "steps", "pos", "yaw", "distance_to_goal", "path_length",
-                "called_stop", "collided")
+_STEP_FIELDS = ("done", "steps", "pos", "yaw", "distance_to_goal", "path_length", "called_stop", "collided")
 
 
 @struct.dataclass
@@ -80,19 +79,19 @@ class MazeEnv:
     config: MazeConfig = struct.field(pytree_node=False, default=MazeConfig())
 
     @classmethod
-    def from_names(cls, names: Sequence[str], config: MazeConfig = MazeConfig()) -> "MazeEnv":
+    def from_names(cls, names: Sequence[str], config: MazeConfig = MazeConfig()) -> MazeEnv:
         """An env over the named scenes (see `python -m envs.maze`), in that order."""
         if isinstance(names, str):
             raise TypeError("from_names takes a sequence of scene names, not one string")
         return cls(table=SceneTable.stack([build(n, config) for n in names]), config=config)
 
     @classmethod
-    def from_scenes(cls, scenes: Sequence[Scene], config: MazeConfig = MazeConfig()) -> "MazeEnv":
+    def from_scenes(cls, scenes: Sequence[Scene], config: MazeConfig = MazeConfig()) -> MazeEnv:
         """An env over scenes built by hand (scene.from_layout), e.g. for tests."""
         return cls(table=SceneTable.stack(list(scenes)), config=config)
 
     @classmethod
-    def from_split(cls, split: str, config: MazeConfig = MazeConfig()) -> "MazeEnv":
+    def from_split(cls, split: str, config: MazeConfig = MazeConfig()) -> MazeEnv:
         return cls.from_names(splits.scene_names(split), config)
 
     @property
@@ -135,8 +134,15 @@ class MazeEnv:
         ep = episodes.sample(self.table, scene, jnp.asarray(difficulty, jnp.int32), rng, self.config)
         return self._begin(scene, difficulty, ep)
 
-    def reset_to(self, scene: jax.Array, start_pos: jax.Array, start_yaw: jax.Array,
-                 goal_pos: jax.Array, goal_yaw: jax.Array, difficulty: jax.Array = -1) -> MazeState:
+    def reset_to(
+        self,
+        scene: jax.Array,
+        start_pos: jax.Array,
+        start_yaw: jax.Array,
+        goal_pos: jax.Array,
+        goal_yaw: jax.Array,
+        difficulty: jax.Array = -1,
+    ) -> MazeState:
         """An episode with given start and goal poses, for fixed episode lists and
         hand-built tests. The distance field grows from the fine cell holding the goal;
         `valid` is False if the start cannot reach it (or either pose is not free)."""
@@ -150,10 +156,14 @@ class MazeEnv:
         field = geodesic.field_to_cm(units, cfg)
         l = geodesic.lookup(field, start_pos, cfg)
         ep = episodes.Episode(
-            start_pos=start_pos, start_yaw=jnp.asarray(start_yaw, jnp.float32),
-            goal_pos=goal_pos, goal_yaw=jnp.asarray(goal_yaw, jnp.float32),
-            field=field, geodesic=l,
-            valid=jnp.isfinite(l) & free[cell[1], cell[0]])
+            start_pos=start_pos,
+            start_yaw=jnp.asarray(start_yaw, jnp.float32),
+            goal_pos=goal_pos,
+            goal_yaw=jnp.asarray(goal_yaw, jnp.float32),
+            field=field,
+            geodesic=l,
+            valid=jnp.isfinite(l) & free[cell[1], cell[0]],
+        )
         return self._begin(scene, difficulty, ep)
 
     def _begin(self, scene, difficulty, ep: episodes.Episode) -> MazeState:
@@ -202,5 +212,7 @@ class MazeEnv:
             collided=is_forward & collided,
         )
         new = core.keep_if_done(state, new, _STEP_FIELDS)
-        return new.replace(obs=self._observe(new.scene, new.pos, new.yaw),
-                           reward=jnp.where(state.done, 0.0, reward).astype(jnp.float32))
+        return new.replace(
+            obs=self._observe(new.scene, new.pos, new.yaw),
+            reward=jnp.where(state.done, 0.0, reward).astype(jnp.float32),
+        )

@@ -40,13 +40,13 @@ def difficulty_index(name: str) -> int:
 
 @struct.dataclass
 class Episode:
-    start_pos: jax.Array   # float32 [2], metres (x, y)
-    start_yaw: jax.Array   # float32 []
-    goal_pos: jax.Array    # float32 [2]
-    goal_yaw: jax.Array    # float32 []
-    field: jax.Array       # uint16 [F, F], geodesic centimetres to the goal
-    geodesic: jax.Array    # float32 [], start-goal geodesic metres (l of SPL)
-    valid: jax.Array       # bool [], a start in the band was found
+    start_pos: jax.Array  # float32 [2], metres (x, y)
+    start_yaw: jax.Array  # float32 []
+    goal_pos: jax.Array  # float32 [2]
+    goal_yaw: jax.Array  # float32 []
+    field: jax.Array  # uint16 [F, F], geodesic centimetres to the goal
+    geodesic: jax.Array  # float32 [], start-goal geodesic metres (l of SPL)
+    valid: jax.Array  # bool [], a start in the band was found
 
 
 def cell_centre(flat_index: jax.Array, config: MazeConfig) -> jax.Array:
@@ -54,8 +54,7 @@ def cell_centre(flat_index: jax.Array, config: MazeConfig) -> jax.Array:
     return jnp.stack([(flat_index % n + 0.5) * h, (flat_index // n + 0.5) * h]).astype(jnp.float32)
 
 
-def sample(table: SceneTable, scene: jax.Array, difficulty: jax.Array, rng: jax.Array,
-           config: MazeConfig) -> Episode:
+def sample(table: SceneTable, scene: jax.Array, difficulty: jax.Array, rng: jax.Array, config: MazeConfig) -> Episode:
     free = table.free[scene]
     flat_free = free.reshape(-1)
     band = jnp.asarray(BANDS, jnp.float32)[difficulty]
@@ -77,8 +76,7 @@ def sample(table: SceneTable, scene: jax.Array, difficulty: jax.Array, rng: jax.
         return (i,) + attempt(i)
 
     first = (jnp.int32(0),) + attempt(0)
-    _, goal, start, field, found = lax.while_loop(
-        lambda c: ~c[4] & (c[0] < MAX_ATTEMPTS - 1), retry, first)
+    _, goal, start, field, found = lax.while_loop(lambda c: ~c[4] & (c[0] < MAX_ATTEMPTS - 1), retry, first)
 
     goal_pos = cell_centre(goal, config)
     k_yaw, k_goal_yaw = jax.random.split(jax.random.fold_in(rng, MAX_ATTEMPTS))

@@ -28,8 +28,7 @@ STOP_RADIUS = 0.5
 FORWARD_RATIO = 0.9
 
 
-def expert_action(env, state, stop_radius: float = STOP_RADIUS,
-                  forward_ratio: float = FORWARD_RATIO) -> jax.Array:
+def expert_action(env, state, stop_radius: float = STOP_RADIUS, forward_ratio: float = FORWARD_RATIO) -> jax.Array:
     """int32 []: the expert's action for one MazeState (vmap it for a batch)."""
     cfg = env.config
     headings = round(2 * math.pi / cfg.turn)
@@ -70,7 +69,7 @@ def evaluate(env, episodes_per_cell: int, seed: int = 0, chunk: int = 600) -> di
     run = jax.jit(lambda k, s, d: episode_metrics(rollout(env, jax.vmap(env.reset)(k, s, d))))
     parts = []
     for i in range(0, len(scene), chunk):
-        parts.append(jax.tree.map(np.asarray, run(keys[i:i + chunk], scene[i:i + chunk], diff[i:i + chunk])))
+        parts.append(jax.tree.map(np.asarray, run(keys[i : i + chunk], scene[i : i + chunk], diff[i : i + chunk])))
     m = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     out = {}
     for d in range(3):
@@ -84,8 +83,8 @@ def evaluate(env, episodes_per_cell: int, seed: int = 0, chunk: int = 600) -> di
             "mean_path_m": float(m["path_length"][sel].mean()),
             # Walked length per metre of geodesic distance actually covered (1 = the
             # shortest path); SPL cannot show this, as the early stop makes p < l.
-            "path_ratio": float(np.mean(m["path_length"][sel] /
-                                        np.maximum(m["geodesic"][sel] - m["distance_to_goal"][sel], 1e-6))),
+            "path_ratio": float(
+                np.mean(m["path_length"][sel] / np.maximum(m["geodesic"][sel] - m["distance_to_goal"][sel], 1e-6))
+            ),
         }
     return out
-

@@ -11,7 +11,6 @@ import argparse
 import os
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from . import textures
@@ -48,8 +47,10 @@ def _draw_map(ax, env, scene, pos, yaw, state):
     g = env.config.grid * env.config.cell_size
     ax.imshow(_map_image(env, scene), origin="lower", extent=(0, g, 0, g), interpolation="nearest")
     ax.plot(pos[:, 0], pos[:, 1], "-", color="tab:blue", lw=1.5)
-    for p, y, c, label in ((pos[0], yaw[0], "tab:green", "start"),
-                           (np.asarray(state.goal_pos), float(state.goal_yaw), "tab:orange", "goal")):
+    for p, y, c, label in (
+        (pos[0], yaw[0], "tab:green", "start"),
+        (np.asarray(state.goal_pos), float(state.goal_yaw), "tab:orange", "goal"),
+    ):
         ax.plot(*p, "o", color=c, ms=6, label=label)
         ax.arrow(p[0], p[1], 0.6 * np.cos(y), 0.6 * np.sin(y), color=c, width=0.06, length_includes_head=True)
     ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
@@ -59,6 +60,7 @@ def _draw_map(ax, env, scene, pos, yaw, state):
 
 def examples(env: MazeEnv, path: str, difficulty: int = 2) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -80,6 +82,7 @@ def examples(env: MazeEnv, path: str, difficulty: int = 2) -> None:
 
 def expert_frames(env: MazeEnv, path: str, scene: int = 0, frames: int = 6) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

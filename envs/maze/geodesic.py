@@ -35,7 +35,7 @@ from scipy import ndimage
 
 from .config import MazeConfig
 
-UNITS_PER_FINE = 1000        # integer distance units per fine cell
+UNITS_PER_FINE = 1000  # integer distance units per fine cell
 UNREACHABLE_CM = 65535
 _INF = 1 << 30
 _KINGS = ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1))
@@ -72,7 +72,7 @@ def _shift(a: jax.Array, dy: int, dx: int, fill) -> jax.Array:
     """out[y, x] = a[y + dy, x + dx], `fill` outside."""
     n = a.shape[0]
     p = jnp.pad(a, _PAD, constant_values=fill)
-    return p[_PAD + dy:_PAD + dy + n, _PAD + dx:_PAD + dx + n]
+    return p[_PAD + dy : _PAD + dy + n, _PAD + dx : _PAD + dx + n]
 
 
 def _stencil(free: jax.Array):
@@ -97,8 +97,7 @@ def _stencil(free: jax.Array):
     for dy, dx in _KNIGHTS:
         # The straight segment to a knight's target crosses the two cells beside it.
         sy, sx = (dy // 2, 0) if abs(dy) == 2 else (0, dx // 2)
-        ok = (free & _shift(free, dy, dx, False) & _shift(free, sy, sx, False)
-              & _shift(free, dy - sy, dx - sx, False))
+        ok = free & _shift(free, dy, dx, False) & _shift(free, sy, sx, False) & _shift(free, dy - sy, dx - sx, False)
         moves.append((dy, dx, int(round(UNITS_PER_FINE * math.sqrt(5.0)))))
         masks.append(ok)
     bits = sum(m.astype(jnp.uint32) << i for i, m in enumerate(masks))
@@ -116,7 +115,7 @@ def distance_field(free: jax.Array, goal: jax.Array) -> jax.Array:
         padded = jnp.pad(d, _PAD, constant_values=_INF)
         best = d
         for i, (dy, dx, cost) in enumerate(moves):
-            neighbour = padded[_PAD + dy:_PAD + dy + n, _PAD + dx:_PAD + dx + n]
+            neighbour = padded[_PAD + dy : _PAD + dy + n, _PAD + dx : _PAD + dx + n]
             allowed = ((bits >> i) & 1).astype(bool)
             best = jnp.minimum(best, jnp.where(allowed, neighbour + cost, _INF))
         return best
@@ -139,8 +138,7 @@ def field_to_cm(units: jax.Array, config: MazeConfig) -> jax.Array:
     """int32 field in units -> uint16 centimetres, UNREACHABLE_CM where unreachable."""
     cm_per_unit = config.fine_size * 100.0 / UNITS_PER_FINE
     cm = jnp.round(units.astype(jnp.float32) * cm_per_unit)
-    return jnp.where(units >= _INF, UNREACHABLE_CM,
-                     jnp.minimum(cm, UNREACHABLE_CM - 1)).astype(jnp.uint16)
+    return jnp.where(units >= _INF, UNREACHABLE_CM, jnp.minimum(cm, UNREACHABLE_CM - 1)).astype(jnp.uint16)
 
 
 def unit_distance(field_units: jax.Array, flat_index: jax.Array, config: MazeConfig) -> jax.Array:

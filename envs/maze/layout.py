@@ -26,10 +26,10 @@ WALL = -1
 class Style:
     """What differs between the dataset families: house size, room sizes, loopiness."""
 
-    sizes: tuple[int, ...]       # candidate (odd) extents in cells, per axis, walls included
+    sizes: tuple[int, ...]  # candidate (odd) extents in cells, per axis, walls included
     room_sizes: tuple[int, ...]  # candidate (odd) room sides in cells
     room_attempts: int
-    extra_door_prob: float       # chance that a non-tree door is opened (a loop)
+    extra_door_prob: float  # chance that a non-tree door is opened (a loop)
 
 
 STYLES = {
@@ -66,8 +66,8 @@ def generate(seed: int, family: str) -> Layout:
             continue
         y = 1 + 2 * int(rng.integers(0, (h - rh - 1) // 2 + 1))
         x = 1 + 2 * int(rng.integers(0, (w - rw - 1) // 2 + 1))
-        if (region[y - 1:y + rh + 1, x - 1:x + rw + 1] == WALL).all():
-            region[y:y + rh, x:x + rw] = len(kinds)
+        if (region[y - 1 : y + rh + 1, x - 1 : x + rw + 1] == WALL).all():
+            region[y : y + rh, x : x + rw] = len(kinds)
             kinds.append("room")
 
     # 2. Corridors: a randomised depth-first maze grown from every untouched odd cell.
@@ -81,9 +81,11 @@ def generate(seed: int, family: str) -> Layout:
             stack = [(y0, x0)]
             while stack:
                 y, x = stack[-1]
-                options = [(dy, dx) for dy, dx in ((-2, 0), (2, 0), (0, -2), (0, 2))
-                           if 0 < y + dy < h - 1 and 0 < x + dx < w - 1
-                           and region[y + dy, x + dx] == WALL]
+                options = [
+                    (dy, dx)
+                    for dy, dx in ((-2, 0), (2, 0), (0, -2), (0, 2))
+                    if 0 < y + dy < h - 1 and 0 < x + dx < w - 1 and region[y + dy, x + dx] == WALL
+                ]
                 if not options:
                     stack.pop()
                     continue
@@ -115,7 +117,7 @@ def generate(seed: int, family: str) -> Layout:
     for i in rng.permutation(len(connectors)):
         y, x, a, b = connectors[i]
         ra, rb = find(a), find(b)
-        near_door = (region[y - 1:y + 2, x - 1:x + 2] == door).any()
+        near_door = (region[y - 1 : y + 2, x - 1 : x + 2] == door).any()
         if ra != rb:
             parent[ra] = rb
             region[y, x] = door
@@ -128,7 +130,7 @@ def generate(seed: int, family: str) -> Layout:
     while changed:
         free = region != WALL
         n = np.zeros_like(region)
-        n[1:-1, 1:-1] = (free[:-2, 1:-1].astype(int) + free[2:, 1:-1] + free[1:-1, :-2] + free[1:-1, 2:])
+        n[1:-1, 1:-1] = free[:-2, 1:-1].astype(int) + free[2:, 1:-1] + free[1:-1, :-2] + free[1:-1, 2:]
         dead = carvable & free & (n <= 1)
         changed = bool(dead.any())
         region[dead] = WALL

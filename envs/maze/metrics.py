@@ -15,8 +15,7 @@ import jax
 import jax.numpy as jnp
 
 
-def success(called_stop: jax.Array, euclidean_to_goal: jax.Array,
-            success_distance: float = 1.0) -> jax.Array:
+def success(called_stop: jax.Array, euclidean_to_goal: jax.Array, success_distance: float = 1.0) -> jax.Array:
     return called_stop & (euclidean_to_goal <= success_distance)
 
 

@@ -22,8 +22,9 @@ from dm_jax.tokenize import HABITAT_ACTIONS
 
 from .config import MazeConfig
 
-STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = (HABITAT_ACTIONS.index(a) for a in
-                                             ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"))
+STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = (
+    HABITAT_ACTIONS.index(a) for a in ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
+)
 NUM_ACTIONS = len(HABITAT_ACTIONS)
 
 _NEIGHBOURS = ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (1, -1), (-1, 1), (1, 1))
@@ -76,8 +77,9 @@ def clearance(walls_flat, scene_base, p, config: MazeConfig) -> jax.Array:
     return best
 
 
-def forward(walls: jax.Array, scene: jax.Array, pos: jax.Array, yaw: jax.Array,
-            config: MazeConfig) -> tuple[jax.Array, jax.Array]:
+def forward(
+    walls: jax.Array, scene: jax.Array, pos: jax.Array, yaw: jax.Array, config: MazeConfig
+) -> tuple[jax.Array, jax.Array]:
     """One MOVE_FORWARD from `pos` along `yaw` with sliding. `walls` is the table's
     bool [S, G, G]. Returns (new position, collided)."""
     g = config.grid

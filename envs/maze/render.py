@@ -29,12 +29,11 @@ from . import textures
 from .config import MazeConfig
 from .scene import SceneTable
 
-_FOG = 0.12            # shade = side / (1 + _FOG * distance)
-_SIDE_SHADE = (0.78, 0.78, 1.0, 1.0)   # per face: x-facing faces darker, a depth cue
+_FOG = 0.12  # shade = side / (1 + _FOG * distance)
+_SIDE_SHADE = (0.78, 0.78, 1.0, 1.0)  # per face: x-facing faces darker, a depth cue
 
 
-def cast_rays(table: SceneTable, scene: jax.Array, pos: jax.Array, dirs: jax.Array,
-              config: MazeConfig):
+def cast_rays(table: SceneTable, scene: jax.Array, pos: jax.Array, dirs: jax.Array, config: MazeConfig):
     """DDA for rays [N, 2] from `pos`, both in CELL units. Returns (t, face, cell_x,
     cell_y): the ray parameter at the hit in cells (the distance along the ray for unit
     directions, the perpendicular distance for camera rays whose forward component is 1),
@@ -92,8 +91,7 @@ def _shade(texel: jax.Array, s: jax.Array) -> jax.Array:
     return rb | g
 
 
-def render(table: SceneTable, scene: jax.Array, pos: jax.Array, yaw: jax.Array,
-           config: MazeConfig) -> jax.Array:
+def render(table: SceneTable, scene: jax.Array, pos: jax.Array, yaw: jax.Array, config: MazeConfig) -> jax.Array:
     """uint8 [H, W, 3]: the view from `pos` (x, y metres) with heading `yaw` (radians)."""
     h = w = config.image_size
     tv, tu = textures.TEX_V, textures.TEX_U
@@ -126,8 +124,7 @@ def render(table: SceneTable, scene: jax.Array, pos: jax.Array, yaw: jax.Array,
     rows = jnp.asarray(_row_shades(config))
     upper = jnp.arange(h) < h / 2
     background = _shade(jnp.where(upper, table.ceiling[scene], table.floor[scene]), rows)
-    base, shade, a_fix, b_fix, background = lax.optimization_barrier(
-        (base, shade, a_fix, b_fix, background))
+    base, shade, a_fix, b_fix, background = lax.optimization_barrier((base, shade, a_fix, b_fix, background))
 
     y = jnp.arange(h, dtype=jnp.int32)[:, None]
     v = (y * a_fix[None] + b_fix[None]) >> 16
@@ -140,8 +137,7 @@ def render(table: SceneTable, scene: jax.Array, pos: jax.Array, yaw: jax.Array,
     return lax.bitcast_convert_type(pixels, jnp.uint8)[..., :3]
 
 
-def view_depth(table: SceneTable, scene: jax.Array, pos: jax.Array, yaw: jax.Array,
-               config: MazeConfig) -> jax.Array:
+def view_depth(table: SceneTable, scene: jax.Array, pos: jax.Array, yaw: jax.Array, config: MazeConfig) -> jax.Array:
     """Distance to the wall straight ahead, for each yaw of a vector [K]."""
     dirs = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
     return cast_rays(table, scene, pos / config.cell_size, dirs, config)[0] * config.cell_size

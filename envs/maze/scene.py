@@ -29,20 +29,28 @@ from .geodesic import free_space
 # in +x hits face 0 of the wall cell it enters, and so on (render.py).
 FACE_NORMALS = ((-1, 0), (1, 0), (0, -1), (0, 1))
 
-_FLOORS = ((150, 110, 75), (120, 120, 125), (170, 150, 120), (95, 80, 70), (140, 60, 50),
-           (70, 90, 110), (180, 175, 165), (110, 130, 90))
+_FLOORS = (
+    (150, 110, 75),
+    (120, 120, 125),
+    (170, 150, 120),
+    (95, 80, 70),
+    (140, 60, 50),
+    (70, 90, 110),
+    (180, 175, 165),
+    (110, 130, 90),
+)
 _CEILINGS = ((235, 235, 230), (220, 215, 200), (200, 210, 220), (245, 240, 225))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Scene:
     name: str
-    walls: np.ndarray      # bool [G, G], indexed [y, x]
-    face_tex: np.ndarray   # int32 [G, G, 4], texture of each face of each wall cell
-    floor: np.ndarray      # uint8 [3]
-    ceiling: np.ndarray    # uint8 [3]
-    free: np.ndarray       # bool [F, F], fine free space of the agent's centre
-    region: np.ndarray     # int32 [G, G], region of each free cell (layout.WALL on walls)
+    walls: np.ndarray  # bool [G, G], indexed [y, x]
+    face_tex: np.ndarray  # int32 [G, G, 4], texture of each face of each wall cell
+    floor: np.ndarray  # uint8 [3]
+    ceiling: np.ndarray  # uint8 [3]
+    free: np.ndarray  # bool [F, F], fine free space of the agent's centre
+    region: np.ndarray  # int32 [G, G], region of each free cell (layout.WALL on walls)
 
 
 def _pad(a: np.ndarray, g: int, fill) -> np.ndarray:
@@ -63,8 +71,10 @@ def from_layout(name: str, lay: layout_lib.Layout, seed: int, config: MazeConfig
 
     # A distinct finish per room or corridor; every door gets the wooden frame.
     finishes = rng.permutation(textures.NUM_WALL)
-    region_tex = np.array([textures.DOOR if kind == "door" else finishes[i % textures.NUM_WALL]
-                           for i, kind in enumerate(lay.kinds)], np.int32)
+    region_tex = np.array(
+        [textures.DOOR if kind == "door" else finishes[i % textures.NUM_WALL] for i, kind in enumerate(lay.kinds)],
+        np.int32,
+    )
     face_tex = np.zeros((g, g, 4), np.int32)
     faces_of_region: dict[int, list[tuple[int, int, int]]] = {}
     for y, x in np.argwhere(walls):
@@ -101,7 +111,7 @@ def from_layout(name: str, lay: layout_lib.Layout, seed: int, config: MazeConfig
     )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def build(name: str, config: MazeConfig = MazeConfig()) -> Scene:
     """The scene of a registered name (splits.py); ValueError for an unknown name."""
     seed = splits.scene_seed(name)
@@ -112,16 +122,16 @@ def build(name: str, config: MazeConfig = MazeConfig()) -> Scene:
 class SceneTable:
     """Scenes stacked along a leading axis S, plus the shared texture atlas."""
 
-    walls: jax.Array      # bool [S, G, G]
-    face_tex: jax.Array   # int32 [S, G, G, 4]
-    floor: jax.Array      # uint32 [S], packed 0x00BBGGRR
-    ceiling: jax.Array    # uint32 [S]
-    free: jax.Array       # bool [S, F, F]
-    atlas: jax.Array      # uint32 [NUM_TEXTURES * TEX_V * TEX_U], flat
+    walls: jax.Array  # bool [S, G, G]
+    face_tex: jax.Array  # int32 [S, G, G, 4]
+    floor: jax.Array  # uint32 [S], packed 0x00BBGGRR
+    ceiling: jax.Array  # uint32 [S]
+    free: jax.Array  # bool [S, F, F]
+    atlas: jax.Array  # uint32 [NUM_TEXTURES * TEX_V * TEX_U], flat
     names: tuple[str, ...] = struct.field(pytree_node=False)
 
     @classmethod
-    def stack(cls, scenes: list[Scene] | tuple[Scene, ...]) -> "SceneTable":
+    def stack(cls, scenes: list[Scene] | tuple[Scene, ...]) -> SceneTable:
         if not scenes:
             raise ValueError("a scene table needs at least one scene")
         return cls(

@@ -37,8 +37,7 @@ _SPLIT_OF = {name: split for split, names in SPLITS.items() for name in names}
 
 def _valid_names_text() -> str:
     ranges = ", ".join(f"train-{f}-000..{n - 1:03d}" for f, n in TRAIN_COUNTS.items())
-    return (f"eval: {', '.join(EVAL_SCENES)}; heldout: {', '.join(HELDOUT_SCENES)}; "
-            f"train: {ranges}")
+    return f"eval: {', '.join(EVAL_SCENES)}; heldout: {', '.join(HELDOUT_SCENES)}; train: {ranges}"
 
 
 def scene_names(split: str) -> tuple[str, ...]:

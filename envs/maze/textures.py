@@ -19,11 +19,22 @@ import numpy as np
 
 TEX_V, TEX_U = 64, 32  # TEX_V must be a power of two: render.py masks texel rows with it
 
-PATTERNS = ("plaster", "bricks", "planks", "stripes", "checker", "tiles", "diagonal",
-            "dots", "waves", "wainscot", "diamonds", "pillars")
+PATTERNS = (
+    "plaster",
+    "bricks",
+    "planks",
+    "stripes",
+    "checker",
+    "tiles",
+    "diagonal",
+    "dots",
+    "waves",
+    "wainscot",
+    "diamonds",
+    "pillars",
+)
 HUES = 12
-GLYPHS = ("disc", "ring", "square", "diamond", "cross", "x", "triangle", "bars",
-          "columns", "arrow", "half", "target")
+GLYPHS = ("disc", "ring", "square", "diamond", "cross", "x", "triangle", "bars", "columns", "arrow", "half", "target")
 POSTER_COLOURS = 8
 
 NUM_WALL = len(PATTERNS) * HUES

@@ -41,8 +41,11 @@ if "MUJOCO_GL" not in _os.environ and not _os.environ.get("DISPLAY"):
 
 BACKENDS = ("native", "mjx", "warp")
 # backend -> (module, env class); imported on first use: the MJX routes load JAX's MJX
-_ENV_CLASSES = {"native": ("native", "NativeEnv"), "mjx": ("mjx_backend", "MjxEnv"),
-                "warp": ("warp_backend", "WarpEnv")}
+_ENV_CLASSES = {
+    "native": ("native", "NativeEnv"),
+    "mjx": ("mjx_backend", "MjxEnv"),
+    "warp": ("warp_backend", "WarpEnv"),
+}
 
 
 def env_class(backend: str) -> type:
@@ -71,6 +74,5 @@ def make(task: str, num_envs: int, backend: str = "native", **options):
     valid = backend_options(backend)
     for name in options:
         if name not in valid:
-            raise ValueError(f"Meta-World backend {backend!r} has no option {name!r}; its options: "
-                             f"{', '.join(valid)}")
+            raise ValueError(f"Meta-World backend {backend!r} has no option {name!r}; its options: {', '.join(valid)}")
     return env_class(backend)(task, num_envs, **options)

@@ -100,8 +100,10 @@ def check_renderer(out: str, renderer: str) -> None:
     if os.path.exists(path):
         have = dataset_renderer(out)
         if have != renderer:
-            raise ValueError(f"{out} holds frames rendered by {have!r}; this collection would add {renderer!r} "
-                             f"frames (the two renderers' pixels differ): use a new --out or the same --backend")
+            raise ValueError(
+                f"{out} holds frames rendered by {have!r}; this collection would add {renderer!r} "
+                f"frames (the two renderers' pixels differ): use a new --out or the same --backend"
+            )
     else:
         _write_json_atomic(path, dict(renderer=renderer))
 
@@ -125,7 +127,7 @@ def run_wave(env, expert, rand_vecs, renderer=None):
         if renderer is None or not stored.any():
             frames = None
         elif getattr(renderer, "renders_state", False):  # WarpRenderer: the frames of the state itself
-            frames, state = renderer.render(state)          # (and the state, with MJX's render token)
+            frames, state = renderer.render(state)  # (and the state, with MJX's render token)
             frames.copy_to_host_async()  # the copy to the host runs while the card steps (below)
         else:
             frames = renderer.render(env)
@@ -145,10 +147,26 @@ def run_wave(env, expert, rand_vecs, renderer=None):
     return steps, np.asarray(state.ever_success), returns
 
 
-def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, obs: str,
-                 progress: dict, writer: DatasetWriter, threads: int | None, written: set,
-                 bar=None, goal_hidden: bool = False, render_procs: int = 0, backend: str = "native",
-                 lock=None, stop=None, full_return_episodes: int = 0) -> dict:
+def collect_task(
+    name: str,
+    out: str,
+    episodes: int,
+    *,
+    seed: int,
+    batch: int,
+    obs: str,
+    progress: dict,
+    writer: DatasetWriter,
+    threads: int | None,
+    written: set,
+    bar=None,
+    goal_hidden: bool = False,
+    render_procs: int = 0,
+    backend: str = "native",
+    lock=None,
+    stop=None,
+    full_return_episodes: int = 0,
+) -> dict:
     """Episodes [next, episodes) of one task. `written`: the (task, k) already in the
     dataset, which a wave interrupted before its progress update would otherwise repeat.
     `render_procs` > 0: frames from a ProcessRenderFarm of that many processes. `lock`
@@ -159,8 +177,9 @@ def collect_task(name: str, out: str, episodes: int, *, seed: int, batch: int, o
     `full_returns`, the expert score's reference; a wave never mixes the two kinds."""
     lock = lock or contextlib.nullcontext()
     with lock:
-        task_progress = progress.setdefault(name, dict(next=0, successes=0, failures=0, returns=[],
-                                                       full_returns=[], steps=0, seconds=0.0))
+        task_progress = progress.setdefault(
+            name, dict(next=0, successes=0, failures=0, returns=[], full_returns=[], steps=0, seconds=0.0)
+        )
         task_progress.setdefault("full_returns", [])
         if task_progress["next"] == 0:  # no progress file: continue after what the dataset holds
             task_progress["next"] = max([k + 1 for t, k in written if t == name], default=0)
@@ -225,32 +244,60 @@ def _store_wave(name, ks, rvs, steps, ok, task_progress, writer, written, text, 
         state = np.stack(s["state"])
         if goal_hidden:  # stored partially observable; the expert acted on the full obs
             state[:, GOAL_SLICE] = 0.0
-        writer.append(Episode(
-            task=name, domain="metaworld", state=state,
-            action=metaworld_action(np.stack(s["action"])), reward=np.asarray(s["reward"]),
-            success=np.asarray(s["success"]),
-            frames=np.stack(s["frames"]) if s["frames"] else None,
-            prompt_text=text, seed=k, return_=ret,
-            extra=dict(rand_vec=rv.tolist(), goal_hidden=goal_hidden)))
+        writer.append(
+            Episode(
+                task=name,
+                domain="metaworld",
+                state=state,
+                action=metaworld_action(np.stack(s["action"])),
+                reward=np.asarray(s["reward"]),
+                success=np.asarray(s["success"]),
+                frames=np.stack(s["frames"]) if s["frames"] else None,
+                prompt_text=text,
+                seed=k,
+                return_=ret,
+                extra=dict(rand_vec=rv.tolist(), goal_hidden=goal_hidden),
+            )
+        )
 
 
 def summary(progress: dict) -> list[dict]:
     rows = []
     for name, p in progress.items():
         n = p["successes"] + p["failures"]
-        rows.append(dict(task=name, episodes=n, written=p["successes"], steps=p["steps"],
-                         expert_sr=p["successes"] / max(n, 1),
-                         mean_return=float(np.mean(p["returns"])) if p["returns"] else 0.0,
-                         full_return_episodes=len(p.get("full_returns", [])),
-                         mean_full_return=float(np.mean(p["full_returns"])) if p.get("full_returns") else None,
-                         seconds=round(p["seconds"], 2)))
+        rows.append(
+            dict(
+                task=name,
+                episodes=n,
+                written=p["successes"],
+                steps=p["steps"],
+                expert_sr=p["successes"] / max(n, 1),
+                mean_return=float(np.mean(p["returns"])) if p["returns"] else 0.0,
+                full_return_episodes=len(p.get("full_returns", [])),
+                mean_full_return=float(np.mean(p["full_returns"])) if p.get("full_returns") else None,
+                seconds=round(p["seconds"], 2),
+            )
+        )
     return rows
 
 
-def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, obs: str = "image",
-            threads: int | None = None, log=print, progress_bar: bool = True,
-            goal_hidden: bool = False, render_procs: int = 0, backend: str = "native",
-            tasks_at_once: int = 1, full_return_episodes: int = FULL_RETURN_EPISODES) -> list[dict]:
+def collect(
+    tasks,
+    out: str,
+    episodes: int,
+    *,
+    seed: int = 0,
+    batch: int = 32,
+    obs: str = "image",
+    threads: int | None = None,
+    log=print,
+    progress_bar: bool = True,
+    goal_hidden: bool = False,
+    render_procs: int = 0,
+    backend: str = "native",
+    tasks_at_once: int = 1,
+    full_return_episodes: int = FULL_RETURN_EPISODES,
+) -> list[dict]:
     """`render_procs`: 0 draws frames in this process (render.Renderer), N > 0 in N worker
     processes (render_procs.ProcessRenderFarm); the same frames. `backend`: 'native'
     (MuJoCo C, OpenGL frames) or 'warp' (MuJoCo Warp physics and ray-cast frames).
@@ -301,18 +348,35 @@ def collect(tasks, out: str, episodes: int, *, seed: int = 0, batch: int = 32, o
 
         def one(name):
             try:
-                p = collect_task(name, out, episodes, seed=seed, batch=batch, obs=obs, progress=progress,
-                                 writer=writer, threads=threads, written=written, bar=bar,
-                                 goal_hidden=goal_hidden, render_procs=render_procs, backend=backend,
-                                 lock=lock, stop=stop, full_return_episodes=full_return_episodes)
+                p = collect_task(
+                    name,
+                    out,
+                    episodes,
+                    seed=seed,
+                    batch=batch,
+                    obs=obs,
+                    progress=progress,
+                    writer=writer,
+                    threads=threads,
+                    written=written,
+                    bar=bar,
+                    goal_hidden=goal_hidden,
+                    render_procs=render_procs,
+                    backend=backend,
+                    lock=lock,
+                    stop=stop,
+                    full_return_episodes=full_return_episodes,
+                )
             except BaseException:
                 stop.set()  # the other tasks end after their current wave
                 raise
             with lock:
                 finished.append(name)
                 n = p["successes"] + p["failures"]
-                log(f"[{len(finished)}/{len(names)}] {name}: {n} episodes, {p['successes']} successful, "
-                    f"expert SR {p['successes'] / max(n, 1):.3f}, {p['steps']} steps")
+                log(
+                    f"[{len(finished)}/{len(names)}] {name}: {n} episodes, {p['successes']} successful, "
+                    f"expert SR {p['successes'] / max(n, 1):.3f}, {p['steps']} steps"
+                )
 
         with tqdm(total=todo, desc="Meta-World expert episodes", disable=not progress_bar) as bar:
             if at_once == 1:
@@ -338,33 +402,62 @@ def main(argv=None) -> int:
     ap.add_argument("--obs", choices=("image", "state"), default="image", help="state: no rendering")
     ap.add_argument("--batch", type=int, default=32, help="envs stepped together")
     ap.add_argument("--threads", type=int, default=None, help="physics threads (default: all cores)")
-    ap.add_argument("--render-procs", type=int, default=0,
-                    help="draw frames in N worker processes (0: in this process, on the physics threads)")
-    ap.add_argument("--backend", choices=("native", "warp"), default="native",
-                    help="native: MuJoCo C + OpenGL frames; warp: MuJoCo Warp physics + ray-cast frames (GPU)")
-    ap.add_argument("--tasks-at-once", type=int, default=1,
-                    help="native: collect N tasks side by side on threads, each with its share of the "
-                         "physics threads and of --render-procs")
+    ap.add_argument(
+        "--render-procs",
+        type=int,
+        default=0,
+        help="draw frames in N worker processes (0: in this process, on the physics threads)",
+    )
+    ap.add_argument(
+        "--backend",
+        choices=("native", "warp"),
+        default="native",
+        help="native: MuJoCo C + OpenGL frames; warp: MuJoCo Warp physics + ray-cast frames (GPU)",
+    )
+    ap.add_argument(
+        "--tasks-at-once",
+        type=int,
+        default=1,
+        help="native: collect N tasks side by side on threads, each with its share of the "
+        "physics threads and of --render-procs",
+    )
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--full-return-episodes", type=int, default=FULL_RETURN_EPISODES,
-                    help="the first N episodes of each task run the whole horizon and record their full-horizon "
-                         "returns (the expert score's reference)")
-    ap.add_argument("--goal-hidden", action="store_true",
-                    help="store the goal coordinates as zeros (the expert still sees them)")
+    ap.add_argument(
+        "--full-return-episodes",
+        type=int,
+        default=FULL_RETURN_EPISODES,
+        help="the first N episodes of each task run the whole horizon and record their full-horizon "
+        "returns (the expert score's reference)",
+    )
+    ap.add_argument(
+        "--goal-hidden", action="store_true", help="store the goal coordinates as zeros (the expert still sees them)"
+    )
     args = ap.parse_args(argv)
     preset = PRESETS[args.preset]
     try:
-        rows = collect(args.tasks or preset["tasks"], args.out, args.episodes or preset["episodes"],
-                       seed=args.seed, batch=args.batch, obs=args.obs, threads=args.threads,
-                       goal_hidden=args.goal_hidden, render_procs=args.render_procs, backend=args.backend,
-                       tasks_at_once=args.tasks_at_once, full_return_episodes=args.full_return_episodes)
+        rows = collect(
+            args.tasks or preset["tasks"],
+            args.out,
+            args.episodes or preset["episodes"],
+            seed=args.seed,
+            batch=args.batch,
+            obs=args.obs,
+            threads=args.threads,
+            goal_hidden=args.goal_hidden,
+            render_procs=args.render_procs,
+            backend=args.backend,
+            tasks_at_once=args.tasks_at_once,
+            full_return_episodes=args.full_return_episodes,
+        )
     except (ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"{'task':32s} {'episodes':>8s} {'written':>8s} {'steps':>8s} {'expert SR':>9s} {'return':>8s}")
     for r in rows:
-        print(f"{r['task']:32s} {r['episodes']:8d} {r['written']:8d} {r['steps']:8d} {r['expert_sr']:9.3f} "
-              f"{r['mean_return']:8.1f}")
+        print(
+            f"{r['task']:32s} {r['episodes']:8d} {r['written']:8d} {r['steps']:8d} {r['expert_sr']:9.3f} "
+            f"{r['mean_return']:8.1f}"
+        )
     print(f"dataset: {args.out} ({len(EpisodeDataset(args.out))} episodes)")
     return 0
 

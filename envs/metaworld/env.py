@@ -19,8 +19,15 @@ from .. import core
 from .sim import Phys, View
 from .task import MAX_PATH_LENGTH, Task
 
-INFO_KEYS = ("success", "near_object", "grasp_success", "grasp_reward", "in_place_reward",
-             "obj_to_target", "unscaled_reward")
+INFO_KEYS = (
+    "success",
+    "near_object",
+    "grasp_success",
+    "grasp_reward",
+    "in_place_reward",
+    "obj_to_target",
+    "unscaled_reward",
+)
 
 
 @struct.dataclass
@@ -58,14 +65,30 @@ def initial_state(task: Task, phys: Phys, consts: dict, *, goal_observable: bool
     consts = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), consts)
     curr = task.curr_obs(v)
     obs = task.full_obs(curr, curr, task.goal(v, consts), goal_observable, clip=False)
-    return MetaWorldState(obs=obs, proprio=pad_state(obs), reward=jnp.zeros((), jnp.float32),
-                          done=jnp.zeros((), bool), steps=jnp.zeros((), jnp.int32),
-                          success=jnp.zeros((), bool), ever_success=jnp.zeros((), bool),
-                          prev=curr, consts=consts, info=_zero_info())
+    return MetaWorldState(
+        obs=obs,
+        proprio=pad_state(obs),
+        reward=jnp.zeros((), jnp.float32),
+        done=jnp.zeros((), bool),
+        steps=jnp.zeros((), jnp.int32),
+        success=jnp.zeros((), bool),
+        ever_success=jnp.zeros((), bool),
+        prev=curr,
+        consts=consts,
+        info=_zero_info(),
+    )
 
 
-def transition(task: Task, phys: Phys, state: MetaWorldState, action, *, goal_observable: bool,
-               stop_on_success: bool, max_steps: int = MAX_PATH_LENGTH) -> MetaWorldState:
+def transition(
+    task: Task,
+    phys: Phys,
+    state: MetaWorldState,
+    action,
+    *,
+    goal_observable: bool,
+    stop_on_success: bool,
+    max_steps: int = MAX_PATH_LENGTH,
+) -> MetaWorldState:
     """Observation, reward and success after one env step (SawyerXYZEnv.step), given the
     physics after it. A state that was already done is returned unchanged."""
     v = View(phys, task.index)
@@ -81,7 +104,16 @@ def transition(task: Task, phys: Phys, state: MetaWorldState, action, *, goal_ob
     done = steps >= max_steps
     if stop_on_success:
         done = done | ever
-    new = MetaWorldState(obs=obs, proprio=pad_state(obs), reward=jnp.asarray(reward, jnp.float32),
-                         done=done, steps=steps, success=success, ever_success=ever, prev=curr,
-                         consts=consts, info=info)
+    new = MetaWorldState(
+        obs=obs,
+        proprio=pad_state(obs),
+        reward=jnp.asarray(reward, jnp.float32),
+        done=done,
+        steps=steps,
+        success=success,
+        ever_success=ever,
+        prev=curr,
+        consts=consts,
+        info=info,
+    )
     return jax.tree.map(lambda old, nw: jnp.where(state.done, old, nw), state, new)

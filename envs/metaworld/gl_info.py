@@ -15,13 +15,20 @@ def gl_setup() -> dict:
     import glob
     import platform
 
-    vendors = sorted(os.path.basename(f) for d in ("/usr/share/glvnd/egl_vendor.d", "/etc/glvnd/egl_vendor.d")
-                     for f in glob.glob(os.path.join(d, "*.json")))
-    return dict(MUJOCO_GL=os.environ.get("MUJOCO_GL", "<unset>"),
-                PYOPENGL_PLATFORM=os.environ.get("PYOPENGL_PLATFORM", "<unset>"),
-                MUJOCO_EGL_DEVICE_ID=os.environ.get("MUJOCO_EGL_DEVICE_ID"),
-                platform=platform.platform(), libEGL=ctypes.util.find_library("EGL"),
-                libOSMesa=ctypes.util.find_library("OSMesa"), egl_vendors=vendors)
+    vendors = sorted(
+        os.path.basename(f)
+        for d in ("/usr/share/glvnd/egl_vendor.d", "/etc/glvnd/egl_vendor.d")
+        for f in glob.glob(os.path.join(d, "*.json"))
+    )
+    return dict(
+        MUJOCO_GL=os.environ.get("MUJOCO_GL", "<unset>"),
+        PYOPENGL_PLATFORM=os.environ.get("PYOPENGL_PLATFORM", "<unset>"),
+        MUJOCO_EGL_DEVICE_ID=os.environ.get("MUJOCO_EGL_DEVICE_ID"),
+        platform=platform.platform(),
+        libEGL=ctypes.util.find_library("EGL"),
+        libOSMesa=ctypes.util.find_library("OSMesa"),
+        egl_vendors=vendors,
+    )
 
 
 def describe(e: BaseException) -> str:
@@ -38,7 +45,9 @@ def failure(who: str, stage: str, e: BaseException, gl_stages=GL_STAGES) -> str:
     if stage not in gl_stages:
         return f"{who}: {stage} failed: {describe(e)}"
     g = gl_setup()
-    return (f"{who}: {stage} failed: no MuJoCo renderer with MUJOCO_GL={g['MUJOCO_GL']} "
-            f"(PYOPENGL_PLATFORM={g['PYOPENGL_PLATFORM']}, MUJOCO_EGL_DEVICE_ID={g['MUJOCO_EGL_DEVICE_ID']}, "
-            f"platform {g['platform']}, libEGL {g['libEGL']}, EGL vendors {g['egl_vendors']}, "
-            f"libOSMesa {g['libOSMesa']}): {describe(e)}")
+    return (
+        f"{who}: {stage} failed: no MuJoCo renderer with MUJOCO_GL={g['MUJOCO_GL']} "
+        f"(PYOPENGL_PLATFORM={g['PYOPENGL_PLATFORM']}, MUJOCO_EGL_DEVICE_ID={g['MUJOCO_EGL_DEVICE_ID']}, "
+        f"platform {g['platform']}, libEGL {g['libEGL']}, EGL vendors {g['egl_vendors']}, "
+        f"libOSMesa {g['libOSMesa']}): {describe(e)}"
+    )

@@ -57,28 +57,37 @@ def touch_forces_mjx(d: mjx.Data, index: Index):
     if g1.shape[0] == 0:
         return jnp.zeros((2, len(geoms)), jnp.float32)
     force = d.efc_force[d.contact.efc_address]
-    has_pad = (g1[None] == pads[:, None]) | (g2[None] == pads[:, None])              # [2, C]
-    has_geom = (g1[None] == geoms[:, None]) | (g2[None] == geoms[:, None])           # [T, C]
-    sel = has_pad[:, None, :] & has_geom[None, :, :]                                  # [2, T, C]
+    has_pad = (g1[None] == pads[:, None]) | (g2[None] == pads[:, None])  # [2, C]
+    has_geom = (g1[None] == geoms[:, None]) | (g2[None] == geoms[:, None])  # [T, C]
+    sel = has_pad[:, None, :] & has_geom[None, :, :]  # [2, T, C]
     return jnp.sum(jnp.where(sel, force[None, None, :], 0.0), axis=-1)
 
 
 def phys_mjx(d: mjx.Data, index: Index) -> Phys:
     nb, ns, ng = d.xpos.shape[0], d.site_xpos.shape[0], d.geom_xpos.shape[0]
-    return Phys(qpos=d.qpos, qvel=d.qvel, xpos=d.xpos, xquat=d.xquat, xmat=d.xmat.reshape(nb, 9),
-                site_xpos=d.site_xpos, site_xmat=d.site_xmat.reshape(ns, 9), geom_xpos=d.geom_xpos,
-                geom_xmat=d.geom_xmat.reshape(ng, 9), mocap_pos=d.mocap_pos,
-                touch=touch_forces_mjx(d, index))
+    return Phys(
+        qpos=d.qpos,
+        qvel=d.qvel,
+        xpos=d.xpos,
+        xquat=d.xquat,
+        xmat=d.xmat.reshape(nb, 9),
+        site_xpos=d.site_xpos,
+        site_xmat=d.site_xmat.reshape(ns, 9),
+        geom_xpos=d.geom_xpos,
+        geom_xmat=d.geom_xmat.reshape(ng, 9),
+        mocap_pos=d.mocap_pos,
+        touch=touch_forces_mjx(d, index),
+    )
 
 
 @struct.dataclass
 class MjxSim:
     """The Sim ops (sim.py) on one env's mjx.Data; functional: `sim = sim.op(...)`."""
 
-    model: Any        # mjx.Model (shared by all envs; closed over, not batched)
-    data: Any         # mjx.Data
-    body_pos: Any     # [nbody, 3] this env's model.body_pos
-    site_pos: Any     # [nsite, 3] this env's model.site_pos
+    model: Any  # mjx.Model (shared by all envs; closed over, not batched)
+    data: Any  # mjx.Data
+    body_pos: Any  # [nbody, 3] this env's model.body_pos
+    site_pos: Any  # [nsite, 3] this env's model.site_pos
     index: Index = struct.field(pytree_node=False)
 
     xp = jnp
@@ -102,8 +111,9 @@ class MjxSim:
         return self.site_pos[self.index.site[name]]
 
     def set_state(self, qpos, qvel):
-        d = self.data.replace(qpos=jnp.asarray(qpos, self.data.qpos.dtype),
-                              qvel=jnp.asarray(qvel, self.data.qvel.dtype))
+        d = self.data.replace(
+            qpos=jnp.asarray(qpos, self.data.qpos.dtype), qvel=jnp.asarray(qvel, self.data.qvel.dtype)
+        )
         return self.replace(data=mjx.forward(self._m(), d))
 
     def forward(self):
@@ -121,8 +131,12 @@ class MjxSim:
 
     def set_mocap(self, pos, quat=MOCAP_QUAT):
         d = self.data
-        return self.replace(data=d.replace(mocap_pos=d.mocap_pos.at[0].set(jnp.asarray(pos, d.mocap_pos.dtype)),
-                                           mocap_quat=d.mocap_quat.at[0].set(jnp.asarray(quat, d.mocap_quat.dtype))))
+        return self.replace(
+            data=d.replace(
+                mocap_pos=d.mocap_pos.at[0].set(jnp.asarray(pos, d.mocap_pos.dtype)),
+                mocap_quat=d.mocap_quat.at[0].set(jnp.asarray(quat, d.mocap_quat.dtype)),
+            )
+        )
 
     def reset_hand(self, hand_init_pos, steps: int = HAND_RESET_STEPS):
         """SawyerXYZEnv._reset_hand: hold the mocap at the start pose, gripper open."""
@@ -150,9 +164,10 @@ class MjxState(MetaWorldState):
         return MetaWorldState(**{f: getattr(self, f) for f in _BASE_FIELDS})
 
     @classmethod
-    def wrap(cls, st: MetaWorldState, sim: MjxSim) -> "MjxState":
-        return cls(**{f: getattr(st, f) for f in _BASE_FIELDS}, data=sim.data, body_pos=sim.body_pos,
-                   site_pos=sim.site_pos)
+    def wrap(cls, st: MetaWorldState, sim: MjxSim) -> MjxState:
+        return cls(
+            **{f: getattr(st, f) for f in _BASE_FIELDS}, data=sim.data, body_pos=sim.body_pos, site_pos=sim.site_pos
+        )
 
 
 _BASE_FIELDS = tuple(f.name for f in MetaWorldState.__dataclass_fields__.values())
@@ -170,16 +185,26 @@ class MjxEnv:
     backend = "mjx"
     ADAPT_OPTIONS = ADAPT_OPTIONS  # the keywords taken as `adapt_options` (envs.metaworld.backend_options)
 
-    def __init__(self, task_name: str, num_envs: int, *, goal_observable: bool = True,
-                 stop_on_success: bool = True, max_steps: int = MAX_PATH_LENGTH,
-                 options: MjxOptions | None = MjxOptions(), **adapt_options):
+    def __init__(
+        self,
+        task_name: str,
+        num_envs: int,
+        *,
+        goal_observable: bool = True,
+        stop_on_success: bool = True,
+        max_steps: int = MAX_PATH_LENGTH,
+        options: MjxOptions | None = MjxOptions(),
+        **adapt_options,
+    ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         if adapt_options:
             unknown = sorted(set(adapt_options) - set(ADAPT_OPTIONS))
             if unknown:
-                raise ValueError(f"{type(self).__name__}: unknown option {unknown[0]!r}; the adaptation's options: "
-                                 f"{', '.join(ADAPT_OPTIONS)}")
+                raise ValueError(
+                    f"{type(self).__name__}: unknown option {unknown[0]!r}; the adaptation's options: "
+                    f"{', '.join(ADAPT_OPTIONS)}"
+                )
             options = dataclasses.replace(options or MjxOptions(), **adapt_options)
         self.task = task_lib.make(task_name)
         self.name = self.task.name
@@ -192,8 +217,9 @@ class MjxEnv:
         mpos, mquat = np.zeros((self.model.nmocap, 3)), np.zeros((self.model.nmocap, 4))
         mpos[order], mquat[order] = self.model.body_pos[mocap_body], self.model.body_quat[mocap_body]
         # mj_resetData puts the mocap bodies at their model pose; mjx.make_data leaves zeros
-        self._data0 = d0.replace(mocap_pos=jnp.asarray(mpos, d0.mocap_pos.dtype),
-                                 mocap_quat=jnp.asarray(mquat, d0.mocap_quat.dtype))
+        self._data0 = d0.replace(
+            mocap_pos=jnp.asarray(mpos, d0.mocap_pos.dtype), mocap_quat=jnp.asarray(mquat, d0.mocap_quat.dtype)
+        )
         self.num_envs = num_envs
         self.goal_observable, self.stop_on_success, self.max_steps = goal_observable, stop_on_success, max_steps
         low, high = self.task.mocap_bounds
@@ -222,8 +248,7 @@ class MjxEnv:
     def reset_one(self, rand_vec) -> MjxState:
         sim = self._sim(self._data0, self.mx.body_pos, self.mx.site_pos)
         sim, consts = self.task.reset(sim, jnp.asarray(rand_vec, jnp.float32))
-        st = initial_state(self.task, phys_mjx(sim.data, self.task.index), consts,
-                           goal_observable=self.goal_observable)
+        st = initial_state(self.task, phys_mjx(sim.data, self.task.index), consts, goal_observable=self.goal_observable)
         return MjxState.wrap(st, sim)
 
     def step_one(self, state: MjxState, action) -> MjxState:
@@ -236,9 +261,15 @@ class MjxEnv:
         pos = pos.at[0].set(jnp.clip(pos[0], self._low, self._high))
         sim = sim.set_mocap(pos[0], MOCAP_QUAT)
         sim = sim.simulate(jnp.stack([a[3], -a[3]]), FRAME_SKIP).forward()
-        new = transition(self.task, phys_mjx(sim.data, self.task.index), state.base(), a,
-                         goal_observable=self.goal_observable, stop_on_success=self.stop_on_success,
-                         max_steps=self.max_steps)
+        new = transition(
+            self.task,
+            phys_mjx(sim.data, self.task.index),
+            state.base(),
+            a,
+            goal_observable=self.goal_observable,
+            stop_on_success=self.stop_on_success,
+            max_steps=self.max_steps,
+        )
         new = MjxState.wrap(new, sim)
         # a done env is not stepped: its physics stays too (transition kept the rest)
         return jax.tree.map(lambda old, nw: jnp.where(state.done, old, nw), state, new)
@@ -261,13 +292,14 @@ class MjxEnv:
     def step(self, state: MjxState, actions) -> MjxState:
         actions = jnp.asarray(actions, jnp.float32)
         if actions.shape != (self.num_envs, ACTION_DIM):
-            raise ValueError(f"{self.name}: actions must have shape {(self.num_envs, ACTION_DIM)}, "
-                             f"got {actions.shape}")
+            raise ValueError(f"{self.name}: actions must have shape {(self.num_envs, ACTION_DIM)}, got {actions.shape}")
         return self.step_batch(state, actions)
 
     def renderer(self):
-        raise NotImplementedError(f"{self.name}: backend {self.backend!r} (MJX's JAX route) has no renderer; frames "
-                                  "come from backend 'native' (OpenGL) or 'warp' (MuJoCo Warp's ray caster)")
+        raise NotImplementedError(
+            f"{self.name}: backend {self.backend!r} (MJX's JAX route) has no renderer; frames "
+            "come from backend 'native' (OpenGL) or 'warp' (MuJoCo Warp's ray caster)"
+        )
 
     def render(self, state: MjxState):
         """(frames, state) of the batch from the backend's renderer (the Warp route's); this

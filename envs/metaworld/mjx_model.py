@@ -34,7 +34,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-from typing import Iterable
+from collections.abc import Iterable
 
 import mujoco
 import numpy as np
@@ -42,7 +42,7 @@ import numpy as np
 from .sim import WELD_DATA
 
 _T = mujoco.mjtGeom
-ROBOT_ROOT = "base"          # the Sawyer's root body in every Meta-World model
+ROBOT_ROOT = "base"  # the Sawyer's root body in every Meta-World model
 GRIPPER_ROOT = "right_hand"  # hand mesh, claws and finger pads below it
 
 
@@ -51,29 +51,29 @@ class MjxOptions:
     """How a model is adapted. Defaults: every change MJX needs, nothing more, solver as
     shipped."""
 
-    prism_sides: int = 16                  # cylinder -> N-sided prism
-    hand_hull_vertices: int | None = 64    # maxhullvert of the gripper meshes (None: as shipped)
-    arm_collisions: bool = False           # True keeps the arm links' collisions (costly)
-    inflate_margins: bool = True           # False: just zero the refused margins
-    iterations: int | None = None          # solver iterations (None: the model's, 50)
-    ls_iterations: int | None = None       # line-search iterations (None: the model's, 50)
-    solver: str | None = None              # "newton" | "cg" (None: the model's, Newton)
-    cone: str | None = None                # "elliptic" | "pyramidal" friction cones (None: the model's, elliptic)
-    max_geom_pairs: int | None = None      # MJX broad-phase cap per collision group
+    prism_sides: int = 16  # cylinder -> N-sided prism
+    hand_hull_vertices: int | None = 64  # maxhullvert of the gripper meshes (None: as shipped)
+    arm_collisions: bool = False  # True keeps the arm links' collisions (costly)
+    inflate_margins: bool = True  # False: just zero the refused margins
+    iterations: int | None = None  # solver iterations (None: the model's, 50)
+    ls_iterations: int | None = None  # line-search iterations (None: the model's, 50)
+    solver: str | None = None  # "newton" | "cg" (None: the model's, Newton)
+    cone: str | None = None  # "elliptic" | "pyramidal" friction cones (None: the model's, elliptic)
+    max_geom_pairs: int | None = None  # MJX broad-phase cap per collision group
     max_contact_points: int | None = None  # MJX cap on contacts per condim group
-    prune_distance: float | None = 0.01    # exclude body pairs that never come this close (None: off)
-    prune_samples: int = 256               # joint configurations swept for that
+    prune_distance: float | None = 0.01  # exclude body pairs that never come this close (None: off)
+    prune_samples: int = 256  # joint configurations swept for that
 
 
 @dataclasses.dataclass
 class AdaptReport:
     """What adapt_for_mjx changed (for docs, tests and the benchmark)."""
 
-    disabled: list = dataclasses.field(default_factory=list)   # geom names: arm links
-    prisms: list = dataclasses.field(default_factory=list)     # cylinders -> prisms
-    margins: list = dataclasses.field(default_factory=list)    # (geom, margin removed, inflated)
-    hulls: list = dataclasses.field(default_factory=list)      # (mesh, hull verts before, after)
-    excluded: list = dataclasses.field(default_factory=list)   # body pairs that never touch
+    disabled: list = dataclasses.field(default_factory=list)  # geom names: arm links
+    prisms: list = dataclasses.field(default_factory=list)  # cylinders -> prisms
+    margins: list = dataclasses.field(default_factory=list)  # (geom, margin removed, inflated)
+    hulls: list = dataclasses.field(default_factory=list)  # (mesh, hull verts before, after)
+    excluded: list = dataclasses.field(default_factory=list)  # body pairs that never touch
     pairs_before: int = 0
     pairs_after: int = 0
     contacts_before: int | None = None  # MJX contact slots; None: MJX cannot load the model
@@ -132,8 +132,9 @@ def _supported(t1, t2) -> bool:
     return collision_driver.has_collision_fn(_T(t1), _T(t2))
 
 
-def adapt_for_mjx(model_or_xml_path, task=None, options: MjxOptions = MjxOptions(),
-                  *, report: AdaptReport | None = None) -> mujoco.MjModel:
+def adapt_for_mjx(
+    model_or_xml_path, task=None, options: MjxOptions = MjxOptions(), *, report: AdaptReport | None = None
+) -> mujoco.MjModel:
     """The task model with the edits of the module docstring, as a mujoco.MjModel that both
     `mjx.put_model` and MuJoCo C accept.
 
@@ -146,8 +147,10 @@ def adapt_for_mjx(model_or_xml_path, task=None, options: MjxOptions = MjxOptions
         task = task or model_or_xml_path
         model_or_xml_path = model_or_xml_path.xml_path
     if isinstance(model_or_xml_path, mujoco.MjModel):
-        raise TypeError("adapt_for_mjx needs the model's XML path (MjSpec cannot be rebuilt "
-                        "from a compiled MjModel in mujoco 3.3.0)")
+        raise TypeError(
+            "adapt_for_mjx needs the model's XML path (MjSpec cannot be rebuilt "
+            "from a compiled MjModel in mujoco 3.3.0)"
+        )
     rep = report if report is not None else AdaptReport()
     spec = mujoco.MjSpec.from_file(str(model_or_xml_path))
     m0 = spec.compile()
@@ -155,8 +158,10 @@ def adapt_for_mjx(model_or_xml_path, task=None, options: MjxOptions = MjxOptions
         raise RuntimeError("spec geoms do not map 1:1 to compiled geoms")
     sgeom = list(spec.geoms)
     for g in range(m0.ngeom):  # spec order is compile order; check it
-        if (sgeom[g].parent.name != (mujoco.mj_id2name(m0, mujoco.mjtObj.mjOBJ_BODY, m0.geom_bodyid[g]) or "")
-                or sgeom[g].type != m0.geom_type[g]):
+        if (
+            sgeom[g].parent.name != (mujoco.mj_id2name(m0, mujoco.mjtObj.mjOBJ_BODY, m0.geom_bodyid[g]) or "")
+            or sgeom[g].type != m0.geom_type[g]
+        ):
             raise RuntimeError(f"spec geom {g} is not compiled geom {g}")
 
     rep.pairs_before = len(_pairs(m0))
@@ -177,8 +182,11 @@ def adapt_for_mjx(model_or_xml_path, task=None, options: MjxOptions = MjxOptions
 
     # 2. coarser hulls for the gripper's meshes
     if options.hand_hull_vertices is not None:
-        meshes = {int(m0.geom_dataid[g]) for g in range(m0.ngeom)
-                  if colliding(m0, g) and m0.geom_type[g] == _T.mjGEOM_MESH and m0.geom_bodyid[g] in gripper}
+        meshes = {
+            int(m0.geom_dataid[g])
+            for g in range(m0.ngeom)
+            if colliding(m0, g) and m0.geom_type[g] == _T.mjGEOM_MESH and m0.geom_bodyid[g] in gripper
+        }
         smeshes = list(spec.meshes)
         for i in sorted(meshes):
             before = int(m0.mesh_graph[m0.mesh_graphadr[i]])
@@ -202,8 +210,10 @@ def adapt_for_mjx(model_or_xml_path, task=None, options: MjxOptions = MjxOptions
                         prism.add(g)
                         changed = True
                 if not _supported(types[g1], types[g2]):
-                    raise NotImplementedError(f"no MJX collision for {geom_name(m0, g1)} / {geom_name(m0, g2)}: "
-                                              f"{_T(types[g1])}, {_T(types[g2])}")
+                    raise NotImplementedError(
+                        f"no MJX collision for {geom_name(m0, g1)} / {geom_name(m0, g2)}: "
+                        f"{_T(types[g1])}, {_T(types[g2])}"
+                    )
 
     # 4. margins MJX refuses (mesh pairs): zero them, inflate primitives by what they lose
     loses = set()
@@ -250,8 +260,7 @@ def adapt_for_mjx(model_or_xml_path, task=None, options: MjxOptions = MjxOptions
     # 1b. body pairs that can never touch (fixtures' parts apart over their joint ranges,
     # scene parts out of the gripper's reach)
     if options.prune_distance is not None:
-        for b1, b2 in _unreachable_body_pairs(scratch, robot, gripper, options.prune_distance,
-                                              options.prune_samples):
+        for b1, b2 in _unreachable_body_pairs(scratch, robot, gripper, options.prune_distance, options.prune_samples):
             ex = spec.add_exclude()
             ex.bodyname1, ex.bodyname2 = _body_name(sgeom, m0, b1), _body_name(sgeom, m0, b2)
             rep.excluded.append((ex.bodyname1, ex.bodyname2))
@@ -262,8 +271,9 @@ def adapt_for_mjx(model_or_xml_path, task=None, options: MjxOptions = MjxOptions
     if options.ls_iterations is not None:
         spec.option.ls_iterations = int(options.ls_iterations)
     if options.solver is not None:
-        spec.option.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON,
-                              "cg": mujoco.mjtSolver.mjSOL_CG}[options.solver.lower()]
+        spec.option.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}[
+            options.solver.lower()
+        ]
     if options.cone is not None:  # MJX's Newton builds a dense nefc x nefc matrix for elliptic cones
         cones = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}
         if options.cone.lower() not in cones:
@@ -289,7 +299,7 @@ def adapt_for_mjx(model_or_xml_path, task=None, options: MjxOptions = MjxOptions
     # 5. Meta-World's mocap weld
     for i in range(m.neq):
         if m.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
-            m.eq_data[i, :WELD_DATA.size] = WELD_DATA
+            m.eq_data[i, : WELD_DATA.size] = WELD_DATA
     d = mujoco.MjData(m)
     mujoco.mj_setConst(m, d)
 
@@ -332,8 +342,10 @@ def _unreachable_body_pairs(m: mujoco.MjModel, robot: set, gripper: set, dist: f
 
     def weld_free(b):
         w = m.body_weldid[b]
-        return w != 0 and any(m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE
-                              for j in range(m.body_jntadr[w], m.body_jntadr[w] + m.body_jntnum[w]))
+        return w != 0 and any(
+            m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE
+            for j in range(m.body_jntadr[w], m.body_jntadr[w] + m.body_jntnum[w])
+        )
 
     def top(b):  # the child of the world a body hangs from
         while m.body_parentid[b] != 0:
@@ -341,8 +353,11 @@ def _unreachable_body_pairs(m: mujoco.MjModel, robot: set, gripper: set, dist: f
         return b
 
     # the scene's own joints (not the arm's or the gripper's, not free)
-    scene_j = [j for j in range(m.njnt) if m.jnt_bodyid[j] not in robot
-               and m.jnt_type[j] in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)]
+    scene_j = [
+        j
+        for j in range(m.njnt)
+        if m.jnt_bodyid[j] not in robot and m.jnt_type[j] in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
+    ]
     if any(not m.jnt_limited[j] and m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE for j in scene_j):
         return []  # an unlimited slide: no sweep bounds this model
     lo = np.array([m.jnt_range[j][0] if m.jnt_limited[j] else -np.pi for j in scene_j])
@@ -358,8 +373,7 @@ def _unreachable_body_pairs(m: mujoco.MjModel, robot: set, gripper: set, dist: f
             b1, b2 = sorted((int(m.geom_bodyid[g1]), int(m.geom_bodyid[g2])))
             by_body.setdefault((b1, b2), []).append((g1, g2))
     scene = lambda b: b not in robot and not weld_free(b)  # noqa: E731
-    mind = {(b1, b2): np.inf for b1, b2 in by_body
-            if b1 != 0 and scene(b1) and scene(b2) and top(b1) == top(b2)}
+    mind = {(b1, b2): np.inf for b1, b2 in by_body if b1 != 0 and scene(b1) and scene(b2) and top(b1) == top(b2)}
     fromto = np.zeros(6)
     for q in confs:
         for j, v in zip(scene_j, q):
@@ -385,21 +399,23 @@ def _keep_geom_frame(m: mujoco.MjModel, m0: mujoco.MjModel, g: int) -> None:
     r1, r0 = r1.reshape(3, 3), r0.reshape(3, 3)
     i = m.geom_dataid[g]
     a, n = m.mesh_vertadr[i], m.mesh_vertnum[i]
-    v = m.mesh_vert[a:a + n].astype(np.float64)
+    v = m.mesh_vert[a : a + n].astype(np.float64)
     # body-frame point: p1 + r1 v = p0 + r0 v'  =>  v' = r0^T (p1 - p0 + r1 v)
-    m.mesh_vert[a:a + n] = ((p1 - p0)[None] + v @ r1.T) @ r0
+    m.mesh_vert[a : a + n] = ((p1 - p0)[None] + v @ r1.T) @ r0
     m.geom_pos[g], m.geom_quat[g] = p0, q0
 
 
-def hull_deviation(m_full: mujoco.MjModel, m_coarse: mujoco.MjModel, mesh: str, n_dirs: int = 4000,
-                   seed: int = 0) -> float:
+def hull_deviation(
+    m_full: mujoco.MjModel, m_coarse: mujoco.MjModel, mesh: str, n_dirs: int = 4000, seed: int = 0
+) -> float:
     """Max over directions of the support-function gap between two hulls of a mesh (m): how
     far the coarse hull falls inside the full one."""
+
     def hull_verts(mm):
         i = mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_MESH, mesh)
         a, gadr = mm.mesh_vertadr[i], mm.mesh_graphadr[i]
         nv = mm.mesh_graph[gadr]
-        ids = mm.mesh_graph[gadr + 2 + nv: gadr + 2 + 2 * nv]
+        ids = mm.mesh_graph[gadr + 2 + nv : gadr + 2 + 2 * nv]
         return mm.mesh_vert[a + ids].astype(np.float64)
 
     d = np.random.default_rng(seed).normal(size=(n_dirs, 3))
@@ -428,10 +444,20 @@ def describe(names: Iterable[str] | None = None, options: MjxOptions = MjxOption
         rep = AdaptReport()
         m = adapt_for_mjx(path, options=options, report=rep)
         mjx.put_model(m)
-        rows.append(dict(task=name, shipped=ok0, pairs_before=rep.pairs_before, pairs_after=rep.pairs_after,
-                         contacts_before=rep.contacts_before, contacts_after=rep.contacts_after,
-                         prisms=rep.prisms, margins=[x[0] for x in rep.margins],
-                         hulls=rep.hulls, disabled=rep.disabled))
+        rows.append(
+            dict(
+                task=name,
+                shipped=ok0,
+                pairs_before=rep.pairs_before,
+                pairs_after=rep.pairs_after,
+                contacts_before=rep.contacts_before,
+                contacts_after=rep.contacts_after,
+                prisms=rep.prisms,
+                margins=[x[0] for x in rep.margins],
+                hulls=rep.hulls,
+                disabled=rep.disabled,
+            )
+        )
     return rows
 
 

@@ -54,10 +54,10 @@ def cone_hessian_sum(d, ctx) -> jax.Array:
     dim = np.asarray(d.contact.dim)[mask]
     addr = np.asarray(d.contact.efc_address)[mask]
     for k in np.unique(dim).tolist():
-        sel = np.flatnonzero(dim == k)                 # which cone contacts (ctx.h's rows)
-        rows = addr[sel][:, None] + np.arange(k)       # [n, k] their rows of J
-        jc = j[rows]                                   # [n, k, nv]
-        hc = ctx.h[sel, :k, :k]                        # [n, k, k]
+        sel = np.flatnonzero(dim == k)  # which cone contacts (ctx.h's rows)
+        rows = addr[sel][:, None] + np.arange(k)  # [n, k] their rows of J
+        jc = j[rows]  # [n, k, nv]
+        hc = ctx.h[sel, :k, :k]  # [n, k, k]
         h = h + jnp.einsum("cin,cim->nm", jc, jnp.einsum("cij,cjm->cim", hc, jc))
     return h
 
@@ -81,8 +81,11 @@ def install() -> bool:
         return False
     if mujoco.__version__ != WRITTEN_FOR:
         if not _warned_version:
-            _log.warning("mujoco %s: MJX's dense elliptic-cone Hessian kept (the batched one mirrors %s)",
-                         mujoco.__version__, WRITTEN_FOR)
+            _log.warning(
+                "mujoco %s: MJX's dense elliptic-cone Hessian kept (the batched one mirrors %s)",
+                mujoco.__version__,
+                WRITTEN_FOR,
+            )
             _warned_version = True
         return False
     _solver._update_gradient = update_gradient

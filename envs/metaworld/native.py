@@ -34,11 +34,11 @@ import numpy as np
 from . import tasks as task_lib
 from .env import MetaWorldState, initial_state, transition
 from .render import CAMERA, FRAME_SIZE
-from .sim import FRAME_SKIP, MOCAP_QUAT, Index, NativeSim, Phys, load_model, phys_native, touch_forces_native
+from .sim import FRAME_SKIP, MOCAP_QUAT, Index, NativeSim, Phys, load_model, touch_forces_native
 from .task import ACTION_DIM, ACTION_SCALE, MAX_PATH_LENGTH
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _loaded(task_name: str):
     """The task object and its model, shared by every env of the task (so the jitted
     functions below, which close over the task, compile once per task and batch size)."""
@@ -55,10 +55,12 @@ def on_cpu(fn):
     functions would otherwise compile for the card and, on every step of every task's small
     batch, copy the snapshot in, launch a few dozen tiny kernels and wait to copy the state
     out (eval.metaworld over ML45 does that 45 times a step)."""
+
     @functools.wraps(fn)
     def run(*args):
         with jax.default_device(_host_cpu()):
             return fn(*args)
+
     return run
 
 
@@ -67,12 +69,17 @@ def _host_cpu():
     return jax.devices("cpu")[0]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _jitted(task_name: str, goal_observable: bool, stop_on_success: bool, max_steps: int):
     task, _ = _loaded(task_name)
     init = jax.jit(jax.vmap(functools.partial(initial_state, task, goal_observable=goal_observable)))
-    step = jax.jit(jax.vmap(functools.partial(transition, task, goal_observable=goal_observable,
-                                              stop_on_success=stop_on_success, max_steps=max_steps)))
+    step = jax.jit(
+        jax.vmap(
+            functools.partial(
+                transition, task, goal_observable=goal_observable, stop_on_success=stop_on_success, max_steps=max_steps
+            )
+        )
+    )
     return on_cpu(init), on_cpu(step)
 
 
@@ -85,8 +92,9 @@ def _check_same_layout(name: str, a: Index, model: mujoco.MjModel) -> None:
         raise ValueError(f"{name}: the given model does not fit the task: {e}") from e
     for field in ("nq", "nv"):
         if getattr(a, field) != getattr(b, field):
-            raise ValueError(f"{name}: the given model's {field} is {getattr(b, field)}, the task's is "
-                             f"{getattr(a, field)}")
+            raise ValueError(
+                f"{name}: the given model's {field} is {getattr(b, field)}, the task's is {getattr(a, field)}"
+            )
     for field in ("body", "site", "geom", "joint_qpos", "joint_dof"):
         ta, tb = getattr(a, field), getattr(b, field)
         moved = [k for k, v in ta.items() if tb.get(k) != v]
@@ -96,8 +104,7 @@ def _check_same_layout(name: str, a: Index, model: mujoco.MjModel) -> None:
 
 # The physics snapshot the jitted obs/reward functions read, copied per env from its MjData
 # after every step or reset (touch, the pad forces, is computed apart: _touch).
-_FIELDS = ("qpos", "qvel", "xpos", "xquat", "xmat", "site_xpos", "site_xmat", "geom_xpos",
-           "geom_xmat", "mocap_pos")
+_FIELDS = ("qpos", "qvel", "xpos", "xquat", "xmat", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat", "mocap_pos")
 _BASE = -1  # a model-content key: the base model's body and site positions (see NativeEnv._key)
 
 
@@ -112,11 +119,21 @@ def _cpus() -> int:
 class NativeEnv:
     backend = "native"
 
-    def __init__(self, task_name: str, num_envs: int, *, goal_observable: bool = True,
-                 stop_on_success: bool = True, threads: int | None = None,
-                 max_steps: int = MAX_PATH_LENGTH, model: mujoco.MjModel | None = None,
-                 render_size: int = FRAME_SIZE, camera: str = CAMERA, render_threads: int | None = None,
-                 render_procs: int = 0):
+    def __init__(
+        self,
+        task_name: str,
+        num_envs: int,
+        *,
+        goal_observable: bool = True,
+        stop_on_success: bool = True,
+        threads: int | None = None,
+        max_steps: int = MAX_PATH_LENGTH,
+        model: mujoco.MjModel | None = None,
+        render_size: int = FRAME_SIZE,
+        camera: str = CAMERA,
+        render_threads: int | None = None,
+        render_procs: int = 0,
+    ):
         """`model`: step this MjModel instead of the task's shipped one, e.g. the MJX-adapted
         geometry (mjx_model.adapt_for_mjx) or other solver settings; it must keep the shipped
         model's bodies, sites, geoms and joints at the same ids.
@@ -169,8 +186,9 @@ class NativeEnv:
         self._holds: list[int | None] = [_BASE] * self.threads
         self.datas = [mujoco.MjData(base) for _ in range(num_envs)]
         touch = self.task.touch_geoms
-        self._pad_ids = np.array([self.task.index.geom[g] for g in ("leftpad_geom", "rightpad_geom")]
-                                 if touch else [], int)
+        self._pad_ids = np.array(
+            [self.task.index.geom[g] for g in ("leftpad_geom", "rightpad_geom")] if touch else [], int
+        )
         self._touch_ids = np.array([self.task.index.geom[g] for g in touch], int)
         self._buf = self._alloc(base)
         self._init, self._transition = _jitted(name, goal_observable, stop_on_success, max_steps)
@@ -180,10 +198,19 @@ class NativeEnv:
     # handed to the jitted functions (Phys) are never changed afterwards and need no copy.
     def _alloc(self, m) -> dict[str, np.ndarray]:
         n = self.num_envs
-        shapes = dict(qpos=(m.nq,), qvel=(m.nv,), xpos=(m.nbody, 3), xquat=(m.nbody, 4),
-                      xmat=(m.nbody, 9), site_xpos=(m.nsite, 3), site_xmat=(m.nsite, 9),
-                      geom_xpos=(m.ngeom, 3), geom_xmat=(m.ngeom, 9), mocap_pos=(m.nmocap, 3),
-                      touch=(2, len(self.task.touch_geoms)))
+        shapes = dict(
+            qpos=(m.nq,),
+            qvel=(m.nv,),
+            xpos=(m.nbody, 3),
+            xquat=(m.nbody, 4),
+            xmat=(m.nbody, 9),
+            site_xpos=(m.nsite, 3),
+            site_xmat=(m.nsite, 9),
+            geom_xpos=(m.ngeom, 3),
+            geom_xmat=(m.ngeom, 9),
+            mocap_pos=(m.nmocap, 3),
+            touch=(2, len(self.task.touch_geoms)),
+        )
         return {k: np.zeros((n, *s)) for k, s in shapes.items()}
 
     def _gather(self, idx: np.ndarray):
@@ -214,7 +241,7 @@ class NativeEnv:
         some = np.flatnonzero(ncon)
         if not len(some):
             return out
-        geom = np.concatenate([ds[j].contact.geom[:ncon[j]] for j in some])  # [contacts, 2]
+        geom = np.concatenate([ds[j].contact.geom[: ncon[j]] for j in some])  # [contacts, 2]
         pair = np.isin(geom, self._pad_ids).any(1) & np.isin(geom, self._touch_ids).any(1)
         for j in np.unique(np.repeat(some, ncon[some])[pair]):
             out[j] = touch_forces_native(None, ds[j], self.task.index)
@@ -262,8 +289,9 @@ class NativeEnv:
                 _, consts[i] = self.task.reset(NativeSim(m, d, self.task.index), rand_vecs[i])
                 self._body_pos[i] = m.body_pos
                 self._site_pos[i] = m.site_pos
-                same = (np.array_equal(m.body_pos, self.base_model.body_pos)
-                        and np.array_equal(m.site_pos, self.base_model.site_pos))
+                same = np.array_equal(m.body_pos, self.base_model.body_pos) and np.array_equal(
+                    m.site_pos, self.base_model.site_pos
+                )
                 self._key[i] = self._holds[t] = _BASE if same else i
 
         self._map(chunk, self._chunks)
@@ -274,8 +302,7 @@ class NativeEnv:
     def step(self, state: MetaWorldState, actions) -> MetaWorldState:
         actions = np.asarray(actions, np.float32)
         if actions.shape != (self.num_envs, ACTION_DIM):
-            raise ValueError(f"{self.name}: actions must have shape {(self.num_envs, ACTION_DIM)}, "
-                             f"got {actions.shape}")
+            raise ValueError(f"{self.name}: actions must have shape {(self.num_envs, ACTION_DIM)}, got {actions.shape}")
         done = np.asarray(state.done)
         # SawyerXYZEnv.set_xyz_action for every env at once: the float32 delta (as upstream
         # computes it) added to the float64 mocap position, clipped to the mocap box. The

@@ -33,8 +33,9 @@ def env_class(name: str):
 def make_task(name: str, rand_vec, goal_observable: bool = True):
     import metaworld
 
-    data = dict(env_cls=env_class(name), rand_vec=np.asarray(rand_vec, np.float64),
-                partially_observable=not goal_observable)
+    data = dict(
+        env_cls=env_class(name), rand_vec=np.asarray(rand_vec, np.float64), partially_observable=not goal_observable
+    )
     return metaworld.Task(env_name=name, data=pickle.dumps(data))
 
 
@@ -119,8 +120,15 @@ def compare_rollout(env, rand_vec, steps: int, *, goal_observable: bool = True) 
     expert = jax.jit(env.task.expert)
     obs_ref = ref.reset()
     state = env.reset(np.asarray(rand_vec)[None])
-    out = dict(reset_obs=float(np.abs(obs_ref - np.asarray(state.obs[0])).max()), obs=0.0, reward=0.0,
-               success_mismatch=0, reference_successes=0, expert_action=0.0, info={})
+    out = dict(
+        reset_obs=float(np.abs(obs_ref - np.asarray(state.obs[0])).max()),
+        obs=0.0,
+        reward=0.0,
+        success_mismatch=0,
+        reference_successes=0,
+        expert_action=0.0,
+        info={},
+    )
     for _ in range(steps):
         ours = np.asarray(state.obs[0], np.float64)
         a = policy.get_action(obs_ref).astype(np.float32)

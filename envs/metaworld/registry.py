@@ -10,33 +10,89 @@ spelled out here so that a reader finds every task in one file.
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 ALL_TASKS = (
-    "assembly-v3", "basketball-v3", "bin-picking-v3", "box-close-v3",
-    "button-press-topdown-v3", "button-press-topdown-wall-v3", "button-press-v3",
-    "button-press-wall-v3", "coffee-button-v3", "coffee-pull-v3", "coffee-push-v3",
-    "dial-turn-v3", "disassemble-v3", "door-close-v3", "door-lock-v3", "door-open-v3",
-    "door-unlock-v3", "hand-insert-v3", "drawer-close-v3", "drawer-open-v3", "faucet-open-v3",
-    "faucet-close-v3", "hammer-v3", "handle-press-side-v3", "handle-press-v3",
-    "handle-pull-side-v3", "handle-pull-v3", "lever-pull-v3", "pick-place-wall-v3",
-    "pick-out-of-hole-v3", "pick-place-v3", "plate-slide-v3", "plate-slide-side-v3",
-    "plate-slide-back-v3", "plate-slide-back-side-v3", "peg-insert-side-v3",
-    "peg-unplug-side-v3", "soccer-v3", "stick-push-v3", "stick-pull-v3", "push-v3",
-    "push-wall-v3", "push-back-v3", "reach-v3", "reach-wall-v3", "shelf-place-v3",
-    "sweep-into-v3", "sweep-v3", "window-open-v3", "window-close-v3",
+    "assembly-v3",
+    "basketball-v3",
+    "bin-picking-v3",
+    "box-close-v3",
+    "button-press-topdown-v3",
+    "button-press-topdown-wall-v3",
+    "button-press-v3",
+    "button-press-wall-v3",
+    "coffee-button-v3",
+    "coffee-pull-v3",
+    "coffee-push-v3",
+    "dial-turn-v3",
+    "disassemble-v3",
+    "door-close-v3",
+    "door-lock-v3",
+    "door-open-v3",
+    "door-unlock-v3",
+    "hand-insert-v3",
+    "drawer-close-v3",
+    "drawer-open-v3",
+    "faucet-open-v3",
+    "faucet-close-v3",
+    "hammer-v3",
+    "handle-press-side-v3",
+    "handle-press-v3",
+    "handle-pull-side-v3",
+    "handle-pull-v3",
+    "lever-pull-v3",
+    "pick-place-wall-v3",
+    "pick-out-of-hole-v3",
+    "pick-place-v3",
+    "plate-slide-v3",
+    "plate-slide-side-v3",
+    "plate-slide-back-v3",
+    "plate-slide-back-side-v3",
+    "peg-insert-side-v3",
+    "peg-unplug-side-v3",
+    "soccer-v3",
+    "stick-push-v3",
+    "stick-pull-v3",
+    "push-v3",
+    "push-wall-v3",
+    "push-back-v3",
+    "reach-v3",
+    "reach-wall-v3",
+    "shelf-place-v3",
+    "sweep-into-v3",
+    "sweep-v3",
+    "window-open-v3",
+    "window-close-v3",
 )
 
 # The 5 held-out tasks of ML45 (DualMind's few-shot tasks: docs/design.md, Data protocol).
 ML45_TEST = ("bin-picking-v3", "box-close-v3", "hand-insert-v3", "door-lock-v3", "door-unlock-v3")
 ML45_TRAIN = tuple(t for t in ALL_TASKS if t not in ML45_TEST)
-ML10_TRAIN = ("reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-close-v3",
-              "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "sweep-v3",
-              "basketball-v3")
+ML10_TRAIN = (
+    "reach-v3",
+    "push-v3",
+    "pick-place-v3",
+    "door-open-v3",
+    "drawer-close-v3",
+    "button-press-topdown-v3",
+    "peg-insert-side-v3",
+    "window-open-v3",
+    "sweep-v3",
+    "basketball-v3",
+)
 ML10_TEST = ("drawer-open-v3", "door-close-v3", "shelf-place-v3", "sweep-into-v3", "lever-pull-v3")
-MT10 = ("reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3",
-        "drawer-close-v3", "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3",
-        "window-close-v3")
+MT10 = (
+    "reach-v3",
+    "push-v3",
+    "pick-place-v3",
+    "door-open-v3",
+    "drawer-open-v3",
+    "drawer-close-v3",
+    "button-press-topdown-v3",
+    "peg-insert-side-v3",
+    "window-open-v3",
+    "window-close-v3",
+)
 
 SETS = {
     "ML45": ML45_TRAIN,
@@ -125,8 +181,8 @@ def resolve(names: Iterable[str] | str) -> tuple[str, ...]:
             tasks = (f"{name}-v3",)
         else:
             raise UnknownTaskError(
-                f"unknown Meta-World task or set {name!r}. Sets: {', '.join(SETS)}. "
-                f"Tasks: {', '.join(ALL_TASKS)}")
+                f"unknown Meta-World task or set {name!r}. Sets: {', '.join(SETS)}. Tasks: {', '.join(ALL_TASKS)}"
+            )
         out.extend(t for t in tasks if t not in out)
     if not out:
         raise UnknownTaskError("no Meta-World task given")

@@ -53,14 +53,15 @@ import numpy as np
 CAMERA = "corner2"
 FRAME_SIZE = 224
 MAX_BUFFER = 4096  # a tile buffer's largest side, pixels (a GL's own maximum may be lower)
-_EFFECTS = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
-            mujoco.mjtRndFlag.mjRND_SKYBOX)
+_EFFECTS = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX)
 
 
 def _no_context(e) -> RuntimeError:
-    return RuntimeError(f"MuJoCo could not open an OpenGL context ({e}); on a machine without a "
-                        "display set MUJOCO_GL=egl or MUJOCO_GL=osmesa and install the Mesa "
-                        "EGL/OSMesa libraries")
+    return RuntimeError(
+        f"MuJoCo could not open an OpenGL context ({e}); on a machine without a "
+        "display set MUJOCO_GL=egl or MUJOCO_GL=osmesa and install the Mesa "
+        "EGL/OSMesa libraries"
+    )
 
 
 def _open(model, size: int):
@@ -163,8 +164,9 @@ class _Tiles:
 
     def _draw(self, data, row: int, col: int):
         S, con = self.size, self._con
-        mujoco.mjv_updateScene(self._model, data, self._opt, None, self._cam,
-                               mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
+        mujoco.mjv_updateScene(
+            self._model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value, self._scene
+        )
         if not self._resolve:
             mujoco.mjr_render(mujoco.MjrRect(col * S, row * S, S, S), self._scene, con)
             return
@@ -195,7 +197,7 @@ class _Tiles:
         out = np.empty((n, S, S, 3), np.uint8)
         self._gl.make_current()
         for start in range(0, n, per_pass):  # a pass: up to per_pass tiles, one readback
-            part = datas[start:start + per_pass]
+            part = datas[start : start + per_pass]
             for k, d in enumerate(part):
                 self._draw(d, *divmod(k, self.cols))  # tile k: row k // cols (from the bottom)
             rows = -(-len(part) // self.cols)
@@ -204,7 +206,7 @@ class _Tiles:
             tiles = raw.reshape(rows, S, cols, S, 3).swapaxes(1, 2).reshape(rows * cols, S, S, 3)
             # mujoco.Renderer's frame is the tile with its rows flipped; turned by 180 degrees,
             # the tile as read with its columns reversed
-            out[start:start + len(part)] = tiles[:len(part), :, ::-1]
+            out[start : start + len(part)] = tiles[: len(part), :, ::-1]
         return out
 
     def close(self):
@@ -263,9 +265,17 @@ class Renderer:
     `max_buffer` px a side), else mujoco.Renderer frame by frame; the same frames either way.
     `threads`: see the module docstring. Close it on the thread that made it."""
 
-    def __init__(self, env, size: int = FRAME_SIZE, camera: str = CAMERA, effects: bool = False,
-                 threads: int = 1, tiled: bool = True, max_tiles: int | None = None,
-                 max_buffer: int = MAX_BUFFER):
+    def __init__(
+        self,
+        env,
+        size: int = FRAME_SIZE,
+        camera: str = CAMERA,
+        effects: bool = False,
+        threads: int = 1,
+        tiled: bool = True,
+        max_tiles: int | None = None,
+        max_buffer: int = MAX_BUFFER,
+    ):
         self.size, self.camera, self.effects, self.tiled = size, camera, effects, tiled
         self._cam_id = mujoco.mj_name2id(env.base_model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         if self._cam_id < 0:

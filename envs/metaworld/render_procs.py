@@ -71,8 +71,7 @@ from .gl_info import failure
 # The positions mjv_updateScene reads from an MjData with the Renderer's options (a default
 # mjvOption: no frames, joints, contacts or labels; Meta-World models have no tendons, flexes
 # or skins), and the state that determines them.
-DRAWN_FIELDS = ("geom_xpos", "geom_xmat", "site_xpos", "site_xmat", "cam_xpos", "cam_xmat",
-                "light_xpos", "light_xdir")
+DRAWN_FIELDS = ("geom_xpos", "geom_xmat", "site_xpos", "site_xmat", "cam_xpos", "cam_xmat", "light_xpos", "light_xdir")
 _GL_STAGES = ("import mujoco", "renderer", "first frames", "render")
 _ENV_LOCK = threading.Lock()
 _OPEN = weakref.WeakSet()  # farms not closed yet: closed at interpreter exit
@@ -120,8 +119,20 @@ def _exit_text(code) -> str:
 
 # --- the worker -------------------------------------------------------------------------------
 
-def _worker(w: int, jobs: list, in_name: str, out_name: str, n_total: int, size: int, camera: str,
-            effects: bool, tiled: bool, conn, env: dict):
+
+def _worker(
+    w: int,
+    jobs: list,
+    in_name: str,
+    out_name: str,
+    n_total: int,
+    size: int,
+    camera: str,
+    effects: bool,
+    tiled: bool,
+    conn,
+    env: dict,
+):
     _set_environ(env)  # already inherited; again in case the platform did not pass it
     if "jax" in sys.modules:  # the caller's __main__ imported it: keep it off the accelerator
         try:
@@ -163,9 +174,12 @@ def _worker(w: int, jobs: list, in_name: str, out_name: str, n_total: int, size:
                 model = load_model(job["xml_path"])
             n = job["i1"] - job["i0"]
             datas = [mujoco.MjData(model) for _ in range(n)]
-            rows = {f: np.ndarray((job["num_envs"], *shape), np.float64, buffer=blocks[0].buf,
-                                  offset=off)[job["i0"]:job["i1"]]
-                    for f, (off, shape) in job["layout"].items()}
+            rows = {
+                f: np.ndarray((job["num_envs"], *shape), np.float64, buffer=blocks[0].buf, offset=off)[
+                    job["i0"] : job["i1"]
+                ]
+                for f, (off, shape) in job["layout"].items()
+            }
             parts.append((model, datas, rows, job["g0"], job["name"]))
         enter("renderer")
         from envs.metaworld.render import DataBatch, Renderer
@@ -236,6 +250,7 @@ def _worker(w: int, jobs: list, in_name: str, out_name: str, n_total: int, size:
 
 # --- the caller's side ------------------------------------------------------------------------
 
+
 def _as_envs(envs) -> list:
     return [envs] if hasattr(envs, "datas") else list(envs)
 
@@ -250,9 +265,18 @@ class ProcessRenderFarm:
     [start, stop) of the flat env list), pids, gl_renderers (each worker's GL_RENDERER),
     worker_seconds (each worker's time in the last render)."""
 
-    def __init__(self, envs, procs: int, size: int = 224, camera: str = "corner2", effects: bool = False,
-                 tiled: bool = True, *, timeout: float = 300.0,
-                 mujoco_gl: str | None = None):
+    def __init__(
+        self,
+        envs,
+        procs: int,
+        size: int = 224,
+        camera: str = "corner2",
+        effects: bool = False,
+        tiled: bool = True,
+        *,
+        timeout: float = 300.0,
+        mujoco_gl: str | None = None,
+    ):
         self._closed, self._lock, self._seq = True, threading.Lock(), 0
         self._procs, self._conns, self._blocks, self._in, self._out = [], [], [], None, None
         import mujoco
@@ -294,10 +318,17 @@ class ProcessRenderFarm:
         self._closed = False
         _OPEN.add(self)
         try:
-            self._blocks = [shared_memory.SharedMemory(create=True, size=max(off, 8)),
-                            shared_memory.SharedMemory(create=True, size=total * size * size * 3)]
-            self._in = [{f: np.ndarray((e.num_envs, *shape), np.float64, buffer=self._blocks[0].buf, offset=o)
-                         for f, (o, shape) in lay.items()} for e, lay in zip(envs, layouts)]
+            self._blocks = [
+                shared_memory.SharedMemory(create=True, size=max(off, 8)),
+                shared_memory.SharedMemory(create=True, size=total * size * size * 3),
+            ]
+            self._in = [
+                {
+                    f: np.ndarray((e.num_envs, *shape), np.float64, buffer=self._blocks[0].buf, offset=o)
+                    for f, (o, shape) in lay.items()
+                }
+                for e, lay in zip(envs, layouts)
+            ]
             self._out = np.ndarray((total, size, size, 3), np.uint8, buffer=self._blocks[1].buf)
             ctx = get_context("spawn")
             env = {"JAX_PLATFORMS": "cpu"}
@@ -318,13 +349,37 @@ class ProcessRenderFarm:
 
                             pickled[k] = pickle.dumps(e.base_model)
                         model = pickled[k]
-                    jobs.append(dict(name=e.name, xml_path=task.xml_path, model=model, num_envs=e.num_envs,
-                                     i0=int(lo - starts[k]), i1=int(hi - starts[k]), g0=int(lo),
-                                     layout=layouts[k]))
+                    jobs.append(
+                        dict(
+                            name=e.name,
+                            xml_path=task.xml_path,
+                            model=model,
+                            num_envs=e.num_envs,
+                            i0=int(lo - starts[k]),
+                            i1=int(hi - starts[k]),
+                            g0=int(lo),
+                            layout=layouts[k],
+                        )
+                    )
                 mine, theirs = ctx.Pipe()
-                p = ctx.Process(target=_worker, name=f"render-worker-{w}", daemon=True,
-                                args=(w, jobs, self._blocks[0].name, self._blocks[1].name, total, size, camera,
-                                      effects, tiled, theirs, env))
+                p = ctx.Process(
+                    target=_worker,
+                    name=f"render-worker-{w}",
+                    daemon=True,
+                    args=(
+                        w,
+                        jobs,
+                        self._blocks[0].name,
+                        self._blocks[1].name,
+                        total,
+                        size,
+                        camera,
+                        effects,
+                        tiled,
+                        theirs,
+                        env,
+                    ),
+                )
                 with _environ(env):
                     p.start()
                 theirs.close()
@@ -353,8 +408,10 @@ class ProcessRenderFarm:
             if left <= 0:
                 ws = sorted(pending)
                 stages = sorted({self._stage[w] for w in ws})
-                self._fail(f"render worker(s) {ws} gave no answer within {timeout:g} s (stage: "
-                           f"{'/'.join(stages)}; MUJOCO_GL={self.mujoco_gl})")
+                self._fail(
+                    f"render worker(s) {ws} gave no answer within {timeout:g} s (stage: "
+                    f"{'/'.join(stages)}; MUJOCO_GL={self.mujoco_gl})"
+                )
             objs = [self._conns[w] for w in pending] + [self._procs[w].sentinel for w in pending]
             mp_connection.wait(objs, timeout=min(left, 1.0))
             for w in sorted(pending):
@@ -377,12 +434,18 @@ class ProcessRenderFarm:
                 if w in pending and (dead or self._procs[w].exitcode is not None):
                     self._procs[w].join(1.0)
                     stage = self._stage[w]
-                    hint = ("; it stopped before its first message: while Python started or re-imported "
-                            "this program's __main__ module (as 'spawn' does), where an `import mujoco` fails "
-                            "if MUJOCO_GL is invalid or its GL library is missing" if stage == "start" else "")
-                    self._fail(f"render worker {w} (pid {self._procs[w].pid}) {_exit_text(self._procs[w].exitcode)} "
-                               f"(stage: {stage}; MUJOCO_GL={self.mujoco_gl}){hint}; its stderr above has the "
-                               "traceback or native stack")
+                    hint = (
+                        "; it stopped before its first message: while Python started or re-imported "
+                        "this program's __main__ module (as 'spawn' does), where an `import mujoco` fails "
+                        "if MUJOCO_GL is invalid or its GL library is missing"
+                        if stage == "start"
+                        else ""
+                    )
+                    self._fail(
+                        f"render worker {w} (pid {self._procs[w].pid}) {_exit_text(self._procs[w].exitcode)} "
+                        f"(stage: {stage}; MUJOCO_GL={self.mujoco_gl}){hint}; its stderr above has the "
+                        "traceback or native stack"
+                    )
         return got
 
     # --- the API ------------------------------------------------------------------------------
@@ -393,8 +456,10 @@ class ProcessRenderFarm:
             if self._closed:
                 raise RuntimeError("this ProcessRenderFarm is closed (close() was called or a worker failed)")
             if [e.name for e in envs] != self.names or [e.num_envs for e in envs] != self.sizes:
-                raise ValueError(f"the farm draws {list(zip(self.names, self.sizes))} (task, envs), got "
-                                 f"{[(e.name, e.num_envs) for e in envs]}")
+                raise ValueError(
+                    f"the farm draws {list(zip(self.names, self.sizes))} (task, envs), got "
+                    f"{[(e.name, e.num_envs) for e in envs]}"
+                )
             for e, m in zip(envs, self._models):
                 if e.base_model is not m:
                     raise ValueError(f"{e.name}: the env's model is not the one the farm was built for")

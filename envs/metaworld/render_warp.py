@@ -49,12 +49,20 @@ class WarpRenderer:
         # the context holds warp arrays sized for num_envs worlds (not visible to JAX): keep it alive
         with WARP_SETUP_LOCK:  # not while another thread's put_model has Warp's default device on the CPU
             self._context = mjx.create_render_context(
-                mjm=env.model, nworld=env.num_envs, cam_res=(size, size), render_rgb=True, render_depth=False,
-                cam_active=[camera], use_textures=True, use_shadows=shadows, render_skybox=False)
+                mjm=env.model,
+                nworld=env.num_envs,
+                cam_res=(size, size),
+                render_rgb=True,
+                render_depth=False,
+                cam_active=[camera],
+                use_textures=True,
+                use_shadows=shadows,
+                render_skybox=False,
+            )
         self.ctx = self._context.pytree()
         self.render = jax.jit(self.render_fn)
 
-    def precompile(self, state_shape) -> "WarpRenderer":
+    def precompile(self, state_shape) -> WarpRenderer:
         """Compile render for a batched state of this shape now (WarpEnv.precompile's twin)."""
         self.render = jax.jit(self.render_fn).lower(state_shape).compile()
         return self

@@ -32,14 +32,13 @@ def _sigmoid(x, value_at_1: float, kind: str):
         return jnp.where(jnp.abs(sx) < 1, 1 - sx, 0.0)
     if kind == "quadratic":
         sx = x * np.sqrt(1 - value_at_1)
-        return jnp.where(jnp.abs(sx) < 1, 1 - sx ** 2, 0.0)
+        return jnp.where(jnp.abs(sx) < 1, 1 - sx**2, 0.0)
     if kind == "tanh_squared":
         return 1 - jnp.tanh(x * np.arctanh(np.sqrt(1 - value_at_1))) ** 2
     raise ValueError(f"unknown sigmoid {kind!r}")
 
 
-def tolerance(x, bounds=(0.0, 0.0), margin=0.0, sigmoid="gaussian",
-              value_at_margin=DEFAULT_VALUE_AT_MARGIN):
+def tolerance(x, bounds=(0.0, 0.0), margin=0.0, sigmoid="gaussian", value_at_margin=DEFAULT_VALUE_AT_MARGIN):
     """1 inside [lower, upper], falling off with the distance outside it scaled by margin."""
     lower, upper = bounds
     in_bounds = (lower <= x) & (x <= upper)
@@ -64,9 +63,19 @@ def hamacher_product(a, b):
     return jnp.where(denom > 0, a * b / jnp.where(denom > 0, denom, 1.0), 0.0)
 
 
-def gripper_caging_reward(v, c, action, obj_pos, obj_radius, pad_success_thresh,
-                          object_reach_radius, xz_thresh, desired_gripper_effort=1.0,
-                          high_density=False, medium_density=False):
+def gripper_caging_reward(
+    v,
+    c,
+    action,
+    obj_pos,
+    obj_radius,
+    pad_success_thresh,
+    object_reach_radius,
+    xz_thresh,
+    desired_gripper_effort=1.0,
+    high_density=False,
+    medium_density=False,
+):
     """SawyerXYZEnv._gripper_caging_reward: the pads straddle the object in y, the tool
     centre is near it in x-z, and the gripper closes once caged.
 
@@ -79,15 +88,18 @@ def gripper_caging_reward(v, c, action, obj_pos, obj_radius, pad_success_thresh,
     pad_to_obj = jnp.abs(pad_y - obj_pos[1])
     pad_to_objinit = jnp.abs(pad_y - obj_init[1])
     caging_margin = jnp.abs(pad_to_objinit - pad_success_thresh)
-    caging_lr = [tolerance(pad_to_obj[i], bounds=(obj_radius, pad_success_thresh),
-                           margin=caging_margin[i], sigmoid="long_tail") for i in range(2)]
+    caging_lr = [
+        tolerance(pad_to_obj[i], bounds=(obj_radius, pad_success_thresh), margin=caging_margin[i], sigmoid="long_tail")
+        for i in range(2)
+    ]
     caging_y = hamacher_product(*caging_lr)
 
     tcp = v.tcp_center
     xz = jnp.array([0, 2])
     xz_margin = jnp.linalg.norm(obj_init[xz] - c["init_tcp"][xz]) - xz_thresh
-    caging_xz = tolerance(jnp.linalg.norm(tcp[xz] - obj_pos[xz]), bounds=(0, xz_thresh),
-                          margin=xz_margin, sigmoid="long_tail")
+    caging_xz = tolerance(
+        jnp.linalg.norm(tcp[xz] - obj_pos[xz]), bounds=(0, xz_thresh), margin=xz_margin, sigmoid="long_tail"
+    )
 
     gripper_closed = jnp.minimum(jnp.maximum(0, action[-1]), desired_gripper_effort) / desired_gripper_effort
     caging = hamacher_product(caging_y, caging_xz)
@@ -99,8 +111,7 @@ def gripper_caging_reward(v, c, action, obj_pos, obj_radius, pad_success_thresh,
         tcp_to_obj = jnp.linalg.norm(obj_pos - tcp)
         tcp_to_obj_init = jnp.linalg.norm(obj_init - c["init_tcp"])
         reach_margin = jnp.abs(tcp_to_obj_init - object_reach_radius)
-        reach = tolerance(tcp_to_obj, bounds=(0, object_reach_radius), margin=reach_margin,
-                          sigmoid="long_tail")
+        reach = tolerance(tcp_to_obj, bounds=(0, object_reach_radius), margin=reach_margin, sigmoid="long_tail")
         out = (out + reach) / 2
     return out
 
@@ -123,6 +134,5 @@ def quat_from_xmat(m):
         return jnp.stack(q)
 
     on_trace = jnp.stack([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1], 1 + tr])
-    q = jnp.select([choice == 0, choice == 1, choice == 2], [off_axis(0), off_axis(1), off_axis(2)],
-                   on_trace)
+    q = jnp.select([choice == 0, choice == 1, choice == 2], [off_axis(0), off_axis(1), off_axis(2)], on_trace)
     return q / jnp.linalg.norm(q)

@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -51,7 +50,7 @@ class Index:
     touch_geoms: tuple[str, ...]  # geoms whose contact with the finger pads a task checks
 
     @classmethod
-    def from_model(cls, model: mujoco.MjModel, touch_geoms: tuple[str, ...] = ()) -> "Index":
+    def from_model(cls, model: mujoco.MjModel, touch_geoms: tuple[str, ...] = ()) -> Index:
         def names(kind, n):
             out = {}
             for i in range(n):
@@ -67,7 +66,10 @@ class Index:
             geom=names(mujoco.mjtObj.mjOBJ_GEOM, model.ngeom),
             joint_qpos={n: int(model.jnt_qposadr[i]) for n, i in joints.items()},
             joint_dof={n: int(model.jnt_dofadr[i]) for n, i in joints.items()},
-            nq=model.nq, nv=model.nv, touch_geoms=tuple(touch_geoms))
+            nq=model.nq,
+            nv=model.nv,
+            touch_geoms=tuple(touch_geoms),
+        )
         for g in ("leftpad_geom", "rightpad_geom", *touch_geoms):
             if g not in idx.geom:
                 raise ValueError(f"model has no geom {g!r}")
@@ -168,7 +170,7 @@ def load_model(xml_path: str) -> mujoco.MjModel:
     model = mujoco.MjModel.from_xml_path(xml_path)
     for i in range(model.neq):
         if model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
-            model.eq_data[i, :WELD_DATA.size] = WELD_DATA
+            model.eq_data[i, : WELD_DATA.size] = WELD_DATA
     return model
 
 
@@ -192,11 +194,19 @@ def touch_forces_native(model, data, index: Index) -> np.ndarray:
 
 
 def phys_native(model, data, index: Index) -> Phys:
-    return Phys(qpos=data.qpos.copy(), qvel=data.qvel.copy(), xpos=data.xpos.copy(),
-                xquat=data.xquat.copy(), xmat=data.xmat.copy(), site_xpos=data.site_xpos.copy(),
-                site_xmat=data.site_xmat.copy(), geom_xpos=data.geom_xpos.copy(),
-                geom_xmat=data.geom_xmat.copy(), mocap_pos=data.mocap_pos.copy(),
-                touch=touch_forces_native(model, data, index))
+    return Phys(
+        qpos=data.qpos.copy(),
+        qvel=data.qvel.copy(),
+        xpos=data.xpos.copy(),
+        xquat=data.xquat.copy(),
+        xmat=data.xmat.copy(),
+        site_xpos=data.site_xpos.copy(),
+        site_xmat=data.site_xmat.copy(),
+        geom_xpos=data.geom_xpos.copy(),
+        geom_xmat=data.geom_xmat.copy(),
+        mocap_pos=data.mocap_pos.copy(),
+        touch=touch_forces_native(model, data, index),
+    )
 
 
 class NativeSim:

@@ -22,7 +22,8 @@ clipped to the observation space.
 from __future__ import annotations
 
 import os
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
@@ -54,17 +55,17 @@ class Task:
     that loads the model."""
 
     name: str = ""
-    xml: str = ""                      # relative to metaworld/assets
+    xml: str = ""  # relative to metaworld/assets
     hand_init_pos: tuple = (0.0, 0.6, 0.2)
     hand_low: tuple = (-0.2, 0.55, 0.05)
     hand_high: tuple = (0.2, 0.75, 0.3)
-    mocap_low: tuple | None = None     # default: hand_low / hand_high
+    mocap_low: tuple | None = None  # default: hand_low / hand_high
     mocap_high: tuple | None = None
-    reset_low: tuple = ()              # the task variation space (_random_reset_space)
+    reset_low: tuple = ()  # the task variation space (_random_reset_space)
     reset_high: tuple = ()
-    goal_low: tuple = ()               # goal_space: clips the goal in a goal-observable obs
+    goal_low: tuple = ()  # goal_space: clips the goal in a goal-observable obs
     goal_high: tuple = ()
-    touch_geoms: tuple = ()            # geoms `view.touching(...)` is asked about
+    touch_geoms: tuple = ()  # geoms `view.touching(...)` is asked about
     index: Index | None = None
 
     # --- the task's own functions -------------------------------------------------------
@@ -113,7 +114,7 @@ class Task:
         pos, quat = self.objects(v)
         pos, quat = jnp.asarray(pos), jnp.asarray(quat)
         k = pos.shape[0] // 3
-        parts = [jnp.concatenate([pos[3 * i:3 * i + 3], quat[4 * i:4 * i + 4]]) for i in range(k)]
+        parts = [jnp.concatenate([pos[3 * i : 3 * i + 3], quat[4 * i : 4 * i + 4]]) for i in range(k)]
         obj = jnp.concatenate(parts) if parts else jnp.zeros((0,))
         obj = jnp.pad(obj, (0, OBS_OBJ_MAX_LEN - obj.shape[0]))
         return jnp.concatenate([v.hand_pos, gripper[None], obj]).astype(jnp.float32)

@@ -55,8 +55,10 @@ def sample_variations(task: Task, seed: int, episodes) -> np.ndarray:
     rvs = np.asarray(jax.jit(jax.vmap(lambda k: sample_variation(task, k)))(keys), np.float64)
     ok = np.array([bool(task.valid_rand_vec(rv, np)) for rv in rvs])
     if not ok.all():
-        raise RuntimeError(f"{task.name}: no valid variation in {MAX_DRAWS} draws for episodes "
-                           f"{np.asarray(list(episodes))[~ok].tolist()}")
+        raise RuntimeError(
+            f"{task.name}: no valid variation in {MAX_DRAWS} draws for episodes "
+            f"{np.asarray(list(episodes))[~ok].tolist()}"
+        )
     return rvs
 
 

@@ -76,8 +76,10 @@ def warp_available() -> str | None:
     """None when MJX's Warp route can run here, else the reason it cannot."""
     major_minor = tuple(int(x) for x in mujoco.__version__.split(".")[:2])
     if major_minor < (3, 17):
-        return (f"the Warp route needs mujoco and mujoco-mjx >= 3.17 with warp-lang "
-                f"(pip install 'mujoco-mjx[warp]>=3.17'); this is mujoco {mujoco.__version__}")
+        return (
+            f"the Warp route needs mujoco and mujoco-mjx >= 3.17 with warp-lang "
+            f"(pip install 'mujoco-mjx[warp]>=3.17'); this is mujoco {mujoco.__version__}"
+        )
     try:
         import mujoco.mjx.warp as mjxw
     except ImportError as e:  # pragma: no cover (3.17 ships the module)
@@ -90,9 +92,19 @@ def warp_available() -> str | None:
 def phys_warp(d, index: Index, touch) -> Phys:
     """Phys of one world's Data (inside vmap), with its touch forces given."""
     nb, ns, ng = d.xpos.shape[0], d.site_xpos.shape[0], d.geom_xpos.shape[0]
-    return Phys(qpos=d.qpos, qvel=d.qvel, xpos=d.xpos, xquat=d.xquat, xmat=d.xmat.reshape(nb, 9),
-                site_xpos=d.site_xpos, site_xmat=d.site_xmat.reshape(ns, 9), geom_xpos=d.geom_xpos,
-                geom_xmat=d.geom_xmat.reshape(ng, 9), mocap_pos=d.mocap_pos, touch=touch)
+    return Phys(
+        qpos=d.qpos,
+        qvel=d.qvel,
+        xpos=d.xpos,
+        xquat=d.xquat,
+        xmat=d.xmat.reshape(nb, 9),
+        site_xpos=d.site_xpos,
+        site_xmat=d.site_xmat.reshape(ns, 9),
+        geom_xpos=d.geom_xpos,
+        geom_xmat=d.geom_xmat.reshape(ng, 9),
+        mocap_pos=d.mocap_pos,
+        touch=touch,
+    )
 
 
 def touch_forces_warp(data, index: Index, num_envs: int):
@@ -104,9 +116,9 @@ def touch_forces_warp(data, index: Index, num_envs: int):
     if T == 0:
         return jnp.zeros((num_envs, 2, 0), jnp.float32)
     impl = data._impl
-    geom = impl.contact__geom                                                   # [C, 2]
-    world = impl.contact__worldid                                               # [C]
-    row = impl.contact__efc_address[:, 0]                                       # [C]
+    geom = impl.contact__geom  # [C, 2]
+    world = impl.contact__worldid  # [C]
+    row = impl.contact__efc_address[:, 0]  # [C]
     C = geom.shape[0]
     valid = (jnp.arange(C) < impl.nacon.reshape(-1)[0]) & (row >= 0)
     force = impl.efc__force[jnp.clip(world, 0, num_envs - 1), jnp.clip(row, 0, None)]
@@ -114,8 +126,8 @@ def touch_forces_warp(data, index: Index, num_envs: int):
     pads = jnp.array([index.geom["leftpad_geom"], index.geom["rightpad_geom"]])
     geoms = jnp.array([index.geom[g] for g in index.touch_geoms])
     g1, g2 = geom[:, 0], geom[:, 1]
-    has_pad = (g1[None] == pads[:, None]) | (g2[None] == pads[:, None])          # [2, C]
-    has_geom = (g1[None] == geoms[:, None]) | (g2[None] == geoms[:, None])       # [T, C]
+    has_pad = (g1[None] == pads[:, None]) | (g2[None] == pads[:, None])  # [2, C]
+    has_geom = (g1[None] == geoms[:, None]) | (g2[None] == geoms[:, None])  # [T, C]
     per_contact = jnp.where(has_pad[:, None, :] & has_geom[None, :, :], force[None, None, :], 0.0)
     out = jnp.zeros((num_envs, 2, T), jnp.float32)
     return out.at[jnp.clip(world, 0, num_envs - 1)].add(jnp.moveaxis(per_contact, -1, 0))
@@ -124,15 +136,25 @@ def touch_forces_warp(data, index: Index, num_envs: int):
 def _qmul(a, b):
     w1, x1, y1, z1 = a[0], a[1], a[2], a[3]
     w2, x2, y2, z2 = b[0], b[1], b[2], b[3]
-    return jnp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    return jnp.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
 
 
 def _qmat(q):
     w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return jnp.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 class StaticGeoms:
@@ -146,9 +168,8 @@ class StaticGeoms:
     body_pos; WarpSim.set_body_pos writes them into the env's Data."""
 
     def __init__(self, m: mujoco.MjModel):
-        static = [b for b in range(1, m.nbody)
-                  if m.body_weldid[b] == 0 and m.body_mocapid[m.body_rootid[b]] == -1]
-        self.bodies = static                                           # parents come first (ids ascend)
+        static = [b for b in range(1, m.nbody) if m.body_weldid[b] == 0 and m.body_mocapid[m.body_rootid[b]] == -1]
+        self.bodies = static  # parents come first (ids ascend)
         self.parent = {b: int(m.body_parentid[b]) for b in static}
         self.body_quat = np.asarray(m.body_quat, np.float32)
         ok = set(static)
@@ -190,8 +211,10 @@ class WarpSim(MjxSim):
         gpos, gmat = st.poses(sim.body_pos)
         d = sim.data
         xmat = d.geom_xmat.reshape(-1, 3, 3).at[st.geoms].set(gmat.astype(d.geom_xmat.dtype))
-        d = d.replace(geom_xpos=d.geom_xpos.at[st.geoms].set(gpos.astype(d.geom_xpos.dtype)),
-                      geom_xmat=xmat.reshape(d.geom_xmat.shape))
+        d = d.replace(
+            geom_xpos=d.geom_xpos.at[st.geoms].set(gpos.astype(d.geom_xpos.dtype)),
+            geom_xmat=xmat.reshape(d.geom_xmat.shape),
+        )
         return sim.replace(data=d)
 
 
@@ -202,12 +225,27 @@ class WarpEnv(MjxEnv):
 
     backend = "warp"
 
-    def __init__(self, task_name: str, num_envs: int, *, goal_observable: bool = True,
-                 stop_on_success: bool = True, max_steps: int = MAX_PATH_LENGTH,
-                 contacts_per_env: int = CONTACTS_PER_ENV, njmax: int = NJMAX,
-                 ccd_per_env: int = CCD_PER_ENV, render_size: int = FRAME_SIZE, camera: str = CAMERA):
-        for what, v in (("num_envs", num_envs), ("contacts_per_env", contacts_per_env), ("njmax", njmax),
-                        ("ccd_per_env", ccd_per_env), ("render_size", render_size)):
+    def __init__(
+        self,
+        task_name: str,
+        num_envs: int,
+        *,
+        goal_observable: bool = True,
+        stop_on_success: bool = True,
+        max_steps: int = MAX_PATH_LENGTH,
+        contacts_per_env: int = CONTACTS_PER_ENV,
+        njmax: int = NJMAX,
+        ccd_per_env: int = CCD_PER_ENV,
+        render_size: int = FRAME_SIZE,
+        camera: str = CAMERA,
+    ):
+        for what, v in (
+            ("num_envs", num_envs),
+            ("contacts_per_env", contacts_per_env),
+            ("njmax", njmax),
+            ("ccd_per_env", ccd_per_env),
+            ("render_size", render_size),
+        ):
             if int(v) < 1:
                 raise ValueError(f"{what} must be >= 1, got {v}")
         why = warp_available()
@@ -216,8 +254,14 @@ class WarpEnv(MjxEnv):
         # the contact pool and constraint rows that _device_model allocates
         self.naconmax, self.njmax = int(contacts_per_env) * num_envs, int(njmax)
         self.naccdmax = min(int(ccd_per_env) * num_envs, self.naconmax)
-        super().__init__(task_name, num_envs, goal_observable=goal_observable, stop_on_success=stop_on_success,
-                         max_steps=max_steps, options=None)  # the shipped model: nothing adapted
+        super().__init__(
+            task_name,
+            num_envs,
+            goal_observable=goal_observable,
+            stop_on_success=stop_on_success,
+            max_steps=max_steps,
+            options=None,
+        )  # the shipped model: nothing adapted
         cameras = [self.model.camera(i).name for i in range(self.model.ncam)]
         if camera not in cameras:
             raise ValueError(f"unknown camera {camera!r} for {self.name}; cameras: {', '.join(sorted(cameras))}")
@@ -232,8 +276,9 @@ class WarpEnv(MjxEnv):
     def _device_model(self, num_envs: int):
         with WARP_SETUP_LOCK:
             mx = mjx.put_model(self.model, impl="warp")
-            d0 = mjx.make_data(self.model, impl="warp", naconmax=self.naconmax, njmax=self.njmax,
-                               naccdmax=self.naccdmax)
+            d0 = mjx.make_data(
+                self.model, impl="warp", naconmax=self.naconmax, njmax=self.njmax, naccdmax=self.naccdmax
+            )
         return mx, d0
 
     def renderer(self):
@@ -251,7 +296,7 @@ class WarpEnv(MjxEnv):
             self._renderer.close()
         self._renderer = None
 
-    def precompile(self) -> "WarpEnv":
+    def precompile(self) -> WarpEnv:
         """Compile reset and step for this batch now (ahead of time) instead of at their first
         call, so that many envs can be compiled in parallel threads before any runs: MuJoCo Warp
         captures CUDA graphs when a program runs, and device work from another thread during a
@@ -265,8 +310,9 @@ class WarpEnv(MjxEnv):
         return self
 
     def _sim(self, data, body_pos, site_pos) -> WarpSim:
-        return WarpSim(model=self.mx, data=data, body_pos=body_pos, site_pos=site_pos, index=self.task.index,
-                       static=self.static)
+        return WarpSim(
+            model=self.mx, data=data, body_pos=body_pos, site_pos=site_pos, index=self.task.index, static=self.static
+        )
 
     # --- the pure functions (batched: the touch forces need the whole batch) ----------------
     def reset_one(self, rand_vec) -> MjxState:
@@ -288,9 +334,15 @@ class WarpEnv(MjxEnv):
 
     def _transition_one(self, old: MjxState, stepped: MjxState, touch, action) -> MjxState:
         phys = phys_warp(stepped.data, self.task.index, touch)
-        new = transition(self.task, phys, old.base(), jnp.asarray(action, jnp.float32),
-                         goal_observable=self.goal_observable, stop_on_success=self.stop_on_success,
-                         max_steps=self.max_steps)
+        new = transition(
+            self.task,
+            phys,
+            old.base(),
+            jnp.asarray(action, jnp.float32),
+            goal_observable=self.goal_observable,
+            stop_on_success=self.stop_on_success,
+            max_steps=self.max_steps,
+        )
         return stepped.replace(**{f: getattr(new, f) for f in new.__dataclass_fields__})
 
     def batch_step(self, state: MjxState, actions) -> MjxState:
@@ -299,8 +351,10 @@ class WarpEnv(MjxEnv):
         return jax.vmap(self._transition_one)(state, stepped, touch, actions)
 
     def step_one(self, state, action):
-        raise NotImplementedError("WarpEnv steps whole batches (batch_step): a world's touch "
-                                  "forces are read from the batch's shared contact pool")
+        raise NotImplementedError(
+            "WarpEnv steps whole batches (batch_step): a world's touch "
+            "forces are read from the batch's shared contact pool"
+        )
 
 
 def overflow(state: MjxState) -> dict:
@@ -316,7 +370,17 @@ def overflow(state: MjxState) -> dict:
     nefc = int(np.asarray(impl.nefc).max())
     njmax = int(impl.efc__force.shape[-1])
     flags = np.asarray(impl.overflow).reshape(-1).astype(np.int64)
-    hit = {t.name: int(((flags & int(t.value)) != 0).sum()) for t in OverflowType
-           if t.name not in ("NONE", "ALL") and ((flags & int(t.value)) != 0).any()}
-    return dict(nacon=nacon, naconmax=naconmax, contact_fill=nacon / max(naconmax, 1),
-                nefc_max=nefc, njmax=njmax, efc_fill=nefc / max(njmax, 1), flags=hit)
+    hit = {
+        t.name: int(((flags & int(t.value)) != 0).sum())
+        for t in OverflowType
+        if t.name not in ("NONE", "ALL") and ((flags & int(t.value)) != 0).any()
+    }
+    return dict(
+        nacon=nacon,
+        naconmax=naconmax,
+        contact_fill=nacon / max(naconmax, 1),
+        nefc_max=nefc,
+        njmax=njmax,
+        efc_fill=nefc / max(njmax, 1),
+        flags=hit,
+    )

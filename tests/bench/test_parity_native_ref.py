@@ -12,8 +12,11 @@ META = dict(seeds=[0, 1], steps=500, compare_steps=50, mujoco="3.17.0")
 
 def _ref(seed):
     r = np.random.default_rng(seed)
-    return dict(success=r.random(2) > 0.5, obs=r.normal(size=(50, 2, 39)).astype(np.float32),
-                reward=r.normal(size=(50, 2)).astype(np.float32))
+    return dict(
+        success=r.random(2) > 0.5,
+        obs=r.normal(size=(50, 2, 39)).astype(np.float32),
+        reward=r.normal(size=(50, 2)).astype(np.float32),
+    )
 
 
 def test_round_trip(tmp_path):
@@ -27,8 +30,9 @@ def test_round_trip(tmp_path):
     assert not list(tmp_path.glob("*.tmp*"))  # the temporary file was moved over the target
 
 
-@pytest.mark.parametrize("field,value", [("seeds", [0, 1, 2]), ("steps", 300), ("mujoco", "3.3.0"),
-                                         ("compare_steps", 80)])
+@pytest.mark.parametrize(
+    "field,value", [("seeds", [0, 1, 2]), ("steps", 300), ("mujoco", "3.3.0"), ("compare_steps", 80)]
+)
 def test_other_settings_refused(tmp_path, field, value):
     path = str(tmp_path / "ref.npz")
     save_native_ref(path, {"reach-v3": _ref(0)}, META)

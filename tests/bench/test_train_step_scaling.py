@@ -18,8 +18,15 @@ def _row(phase, devices, batch, sps):
 
 
 def test_scaling_divides_by_n_times_the_one_device_row_of_the_same_per_device_batch():
-    rows = [_row(1, 1, 16, 100.0), _row(1, 1, 128, 120.0), _row(1, 2, 32, 190.0), _row(1, 8, 1024, 864.0),
-            _row(2, 1, 16, 500.0), _row(2, 2, 32, 1000.0), _row(2, 4, 8, 50.0)]  # (2, 4, 8): no 1-device b2 row
+    rows = [
+        _row(1, 1, 16, 100.0),
+        _row(1, 1, 128, 120.0),
+        _row(1, 2, 32, 190.0),
+        _row(1, 8, 1024, 864.0),
+        _row(2, 1, 16, 500.0),
+        _row(2, 2, 32, 1000.0),
+        _row(2, 4, 8, 50.0),
+    ]  # (2, 4, 8): no 1-device b2 row
     out = {(r["phase"], r["devices"], r["batch_per_device"]): r["efficiency"] for r in scaling(rows)}
     assert out == pytest.approx({(1, 2, 16): 0.95, (1, 8, 128): 0.9, (2, 2, 16): 1.0})
 
@@ -33,18 +40,28 @@ def test_compare_losses_flags_a_curve_that_drifts():
 
 
 def _bench(tmp_path, *args):
-    env = dict(os.environ, PYTHONPATH=REPO,
-               XLA_FLAGS="--xla_force_host_platform_device_count=2 --xla_cpu_use_fusion_emitters=false")
+    env = dict(
+        os.environ,
+        PYTHONPATH=REPO,
+        XLA_FLAGS="--xla_force_host_platform_device_count=2 --xla_cpu_use_fusion_emitters=false",
+    )
     out = tmp_path / "rows.json"
-    res = subprocess.run([sys.executable, "bench/train_step.py", "--preset", "tiny", "--phase", "2", "--out", str(out),
-                          *args], env=env, cwd=REPO, capture_output=True, text=True, timeout=900)
+    res = subprocess.run(
+        [sys.executable, "bench/train_step.py", "--preset", "tiny", "--phase", "2", "--out", str(out), *args],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     return res, out
 
 
 @pytest.mark.slow
 def test_two_host_devices_follow_the_one_device_loss_curve(tmp_path):
-    res, out = _bench(tmp_path, "--batch", "2", "--steps", "1", "--devices", "1", "2", "--loss-steps", "2",
-                      "--loss-batch", "2")
+    res, out = _bench(
+        tmp_path, "--batch", "2", "--steps", "1", "--devices", "1", "2", "--loss-steps", "2", "--loss-batch", "2"
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     got = json.loads(out.read_text())
     assert [(r["devices"], r["batch"]) for r in got["rows"]] == [(1, 2), (2, 4)]

@@ -5,7 +5,6 @@ import importlib.util
 import os
 from collections import OrderedDict
 
-import jax
 import numpy as np
 import pytest
 
@@ -15,8 +14,19 @@ nn = torch.nn
 from dm_jax.prompts import bpe, clip  # noqa: E402
 from dm_jax.weights import WeightError  # noqa: E402
 
-TINY = clip.CLIPConfig(embed_dim=24, image_size=32, patch_size=8, vision_width=32, vision_layers=2, vision_heads=2,
-                       context=77, vocab_size=49408, text_width=32, text_heads=2, text_layers=2)
+TINY = clip.CLIPConfig(
+    embed_dim=24,
+    image_size=32,
+    patch_size=8,
+    vision_width=32,
+    vision_layers=2,
+    vision_heads=2,
+    context=77,
+    vocab_size=49408,
+    text_width=32,
+    text_heads=2,
+    text_layers=2,
+)
 
 
 # ------------------------------------------------------------------ PyTorch reference (OpenAI layout)
@@ -55,7 +65,7 @@ class RefVisual(nn.Module):
         w = c.vision_width
         self.conv1 = nn.Conv2d(3, w, c.patch_size, c.patch_size, bias=False)
         self.class_embedding = nn.Parameter(torch.randn(w))
-        self.positional_embedding = nn.Parameter(torch.randn(c.grid ** 2 + 1, w))
+        self.positional_embedding = nn.Parameter(torch.randn(c.grid**2 + 1, w))
         self.ln_pre, self.ln_post = nn.LayerNorm(w), nn.LayerNorm(w)
         self.transformer = RefTransformer(w, c.vision_layers, c.vision_heads, act)
         self.proj = nn.Parameter(torch.randn(w, c.embed_dim))
@@ -116,7 +126,7 @@ def _ids(batch, cfg, seed=1):
     ids = np.zeros((batch, cfg.context), np.int64)
     for i, n in enumerate(r.integers(3, 20, batch)):
         ids[i, 0] = 49406
-        ids[i, 1:n - 1] = r.integers(1, 49405, n - 2)
+        ids[i, 1 : n - 1] = r.integers(1, 49405, n - 2)
         ids[i, n - 1] = 49407
     return ids
 
@@ -130,15 +140,18 @@ def check_parity(ref, cfg, sd, n_img=2, n_txt=3, tol=1e-4):
         (vp, vt), (tp, tt) = ref(_torch_pixels(images, cfg), torch.from_numpy(ids))
     im = clip.encode_image(cfg, params["visual"], images)
     tx = clip.encode_text(cfg, params["text"], ids.astype(np.int32))
-    errs = {"image_pooled": np.abs(np.asarray(im["pooled"]) - vp.numpy()).max(),
-            "image_tokens": np.abs(np.asarray(im["tokens"]) - vt.numpy()).max()}
+    errs = {
+        "image_pooled": np.abs(np.asarray(im["pooled"]) - vp.numpy()).max(),
+        "image_tokens": np.abs(np.asarray(im["tokens"]) - vt.numpy()).max(),
+    }
     mask = np.asarray(tx["mask"])
     eot = ids.argmax(-1)
     assert mask.sum(1).tolist() == (eot + 1).tolist()
     errs["text_pooled"] = np.abs(np.asarray(tx["pooled"]) - tp.numpy()).max()
-    errs["text_tokens"] = max(np.abs(np.asarray(tx["tokens"])[i, :eot[i] + 1] - tt.numpy()[i, :eot[i] + 1]).max()
-                              for i in range(n_txt))
-    assert np.asarray(im["tokens"]).shape == (n_img, cfg.grid ** 2, cfg.vision_width)
+    errs["text_tokens"] = max(
+        np.abs(np.asarray(tx["tokens"])[i, : eot[i] + 1] - tt.numpy()[i, : eot[i] + 1]).max() for i in range(n_txt)
+    )
+    assert np.asarray(im["tokens"]).shape == (n_img, cfg.grid**2, cfg.vision_width)
     assert np.asarray(tx["tokens"]).shape == (n_txt, cfg.context, cfg.text_width)
     print({k: float(v) for k, v in errs.items()})
     for k, v in errs.items():
@@ -173,6 +186,7 @@ def test_checkpoint_files_and_errors(tmp_path):
     assert cfg == TINY
     # safetensors
     from safetensors.torch import save_file
+
     save_file({k: v.contiguous() for k, v in sd.items()}, str(tmp_path / "clip.safetensors"))
     cfg2, params2 = clip.load_clip(str(tmp_path / "clip.safetensors"), cfg=TINY)
     np.testing.assert_array_equal(params["text"]["text_projection"], params2["text"]["text_projection"])
@@ -203,9 +217,18 @@ def test_checkpoint_files_and_errors(tmp_path):
 
 
 # ------------------------------------------------------------------ tokenizer
-TEXTS = ["a photo of a cat", "Pick up the PUCK and place it at the goal!", "  spaced \n\t out   ",
-         "it's what we'd've done, isn't it?", "naïve café — 3.14159 costs $42", "reach-v3: push the button 12x",
-         "emoji 🤖 and CJK 机器人", "&amp; html &lt;b&gt; entities", "", "x" * 300]
+TEXTS = [
+    "a photo of a cat",
+    "Pick up the PUCK and place it at the goal!",
+    "  spaced \n\t out   ",
+    "it's what we'd've done, isn't it?",
+    "naïve café — 3.14159 costs $42",
+    "reach-v3: push the button 12x",
+    "emoji 🤖 and CJK 机器人",
+    "&amp; html &lt;b&gt; entities",
+    "",
+    "x" * 300,
+]
 
 
 @pytest.fixture(scope="module")
@@ -269,6 +292,7 @@ def test_vocab_file_errors(tmp_path, monkeypatch):
     with pytest.raises(bpe.TokenizerError, match="not a gzip"):
         bpe.BPETokenizer(str(bad))
     import gzip
+
     short = tmp_path / "short.txt.gz"
     short.write_bytes(gzip.compress(b"#version\na b\n"))
     with pytest.raises(bpe.TokenizerError, match="truncated"):
@@ -276,5 +300,10 @@ def test_vocab_file_errors(tmp_path, monkeypatch):
 
 
 def _metaworld_like_texts():
-    return ["Open a drawer by its handle.", "Press a button from the top.", "Insert the peg into the hole's side!",
-            "Sweep a puck off the table; don't miss.", "Rotate the faucet counter-clockwise (90°)."]
+    return [
+        "Open a drawer by its handle.",
+        "Press a button from the top.",
+        "Insert the peg into the hole's side!",
+        "Sweep a puck off the table; don't miss.",
+        "Rotate the faucet counter-clockwise (90°).",
+    ]

@@ -19,34 +19,47 @@ from dm_jax.data import (
     DatasetWriter,
     Episode,
     EpisodeDataset,
+    episodes,
     make_loader,
+    synthetic,
     write_synthetic_dataset,
 )
-from dm_jax.data import episodes
 from dm_jax.data import loader as loader_lib
-from dm_jax.data import synthetic
 
 # --------------------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------------------
 
 
-def _episode(n=7, *, task="pick", domain="metaworld", frames=True, size=16, seed=0,
-             prompt_text="pick it up", prompt_image=True, marker=0.0):
+def _episode(
+    n=7,
+    *,
+    task="pick",
+    domain="metaworld",
+    frames=True,
+    size=16,
+    seed=0,
+    prompt_text="pick it up",
+    prompt_image=True,
+    marker=0.0,
+):
     """An episode whose state encodes (marker, step) so windows can be checked exactly."""
     rng = np.random.default_rng(seed)
     state = np.zeros((n, 39), np.float32)
     state[:, 0] = marker
     state[:, 1] = np.arange(n) + 1
     return Episode(
-        task=task, domain=domain, state=state,
+        task=task,
+        domain=domain,
+        state=state,
         action=rng.uniform(-1, 1, (n, 5)).astype(np.float32),
         reward=rng.normal(size=n).astype(np.float32),
         success=np.arange(n) == n - 1,
         frames=rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8) if frames else None,
         prompt_text=prompt_text,
         prompt_image=rng.integers(0, 256, (10, 12, 3), dtype=np.uint8) if prompt_image else None,
-        seed=seed, extra={"difficulty": "easy", "geodesic": np.float32(2.5)},
+        seed=seed,
+        extra={"difficulty": "easy", "geodesic": np.float32(2.5)},
     )
 
 
@@ -89,7 +102,11 @@ def test_round_trip_raw_is_exact(tmp_path):
             assert getattr(got, f).dtype == getattr(want, f).dtype
         assert got.state.shape == (len(want), 44)
         assert (got.task, got.domain, got.prompt_text, got.seed) == (
-            want.task, want.domain, want.prompt_text, want.seed)
+            want.task,
+            want.domain,
+            want.prompt_text,
+            want.seed,
+        )
         assert got.return_ == pytest.approx(want.reward.sum())
         assert got.extra == {"difficulty": "easy", "geodesic": 2.5}
     np.testing.assert_array_equal(ds.episode(0).prompt_image, eps[0].prompt_image)
@@ -122,13 +139,26 @@ def test_round_trip_jpeg_is_close(tmp_path):
 def test_episode_validation(tmp_path):
     assert _episode(4).state.shape == (4, 44)  # 39-d padded
     with pytest.raises(ValueError, match="action"):
-        Episode(task="t", domain="metaworld", state=np.zeros((3, 44)), action=np.zeros((3, 4)),
-                reward=np.zeros(3), success=np.zeros(3))
+        Episode(
+            task="t",
+            domain="metaworld",
+            state=np.zeros((3, 44)),
+            action=np.zeros((3, 4)),
+            reward=np.zeros(3),
+            success=np.zeros(3),
+        )
     with pytest.raises(ValueError, match="domain"):
         _episode(domain="habitat")
     with pytest.raises(ValueError, match="uint8"):
-        Episode(task="t", domain="maze", state=np.zeros((2, 44)), action=np.zeros((2, 5)),
-                reward=np.zeros(2), success=np.zeros(2), frames=np.zeros((2, 8, 8, 3)))
+        Episode(
+            task="t",
+            domain="maze",
+            state=np.zeros((2, 44)),
+            action=np.zeros((2, 5)),
+            reward=np.zeros(2),
+            success=np.zeros(2),
+            frames=np.zeros((2, 8, 8, 3)),
+        )
     _write(tmp_path, [_episode(3)])
     with DatasetWriter(tmp_path, fsync=False) as w:  # the dataset is fixed by its first episode
         with pytest.raises(ValueError, match="domain"):
@@ -226,8 +256,7 @@ def test_stale_index_entries_are_not_trusted(tmp_path):
     (tmp_path / "episodes" / "000000001.npz").unlink()
     with DatasetWriter(tmp_path / "other", fsync=False) as w:
         w.append(_episode(4, seed=9, task="other"))
-    (tmp_path / "other" / "episodes" / "000000000.npz").rename(
-        tmp_path / "episodes" / "000000001.npz")
+    (tmp_path / "other" / "episodes" / "000000000.npz").rename(tmp_path / "episodes" / "000000001.npz")
     ds = EpisodeDataset(tmp_path)
     assert ds.lengths.tolist() == [4] and ds.tasks == ["other"]
 
@@ -258,8 +287,8 @@ def _member_offset(path, name):
     """Where a stored member's data starts: after its 30-byte local header, name and extra."""
     with zipfile.ZipFile(path) as zf:
         start = zf.getinfo(name).header_offset
-    head = path.read_bytes()[start:start + 30]
-    name_len, extra_len = (int.from_bytes(head[i:i + 2], "little") for i in (26, 28))
+    head = path.read_bytes()[start : start + 30]
+    name_len, extra_len = (int.from_bytes(head[i : i + 2], "little") for i in (26, 28))
     return start + 30 + name_len + extra_len
 
 
@@ -269,7 +298,7 @@ def test_corrupted_bytes_are_a_dataset_error_naming_the_file(tmp_path, member):
     path = tmp_path / "episodes" / "000000001.npz"
     data = bytearray(path.read_bytes())
     off = _member_offset(path, member) + 200  # same size: only the content is damaged
-    data[off:off + 8] = bytes(255 - b for b in data[off:off + 8])
+    data[off : off + 8] = bytes(255 - b for b in data[off : off + 8])
     path.write_bytes(bytes(data))
     ds = EpisodeDataset(tmp_path)  # structure intact: opens; the CRC check fires on read
     with pytest.raises(DatasetError, match="000000001.npz"):
@@ -304,18 +333,26 @@ def marked(tmp_path_factory):
     root = tmp_path_factory.mktemp("marked")
     eps = []
     for e, n in enumerate([1, 8, 3, 6, 2, 5, 7, 4]):
-        ep = _episode(n, seed=e, marker=e, size=16, task=f"task{e % 3}",
-                      prompt_text=None if e % 4 == 0 else f"text{e % 2}")
-        ep.frames = np.broadcast_to((10 * e + np.arange(n))[:, None, None, None],
-                                    (n, 16, 16, 3)).astype(np.uint8)
+        ep = _episode(
+            n, seed=e, marker=e, size=16, task=f"task{e % 3}", prompt_text=None if e % 4 == 0 else f"text{e % 2}"
+        )
+        ep.frames = np.broadcast_to((10 * e + np.arange(n))[:, None, None, None], (n, 16, 16, 3)).astype(np.uint8)
         eps.append(ep)
     _write(root, eps, image_format="raw")
     return EpisodeDataset(root)
 
 
 def test_windows_are_left_padded_with_a_step_mask(marked):
-    loader = make_loader([(marked, 1.0)], context=6, image_size=8, batch_size=4, seed=0,
-                         augment=False, num_epochs=1, drop_remainder=False)
+    loader = make_loader(
+        [(marked, 1.0)],
+        context=6,
+        image_size=8,
+        batch_size=4,
+        seed=0,
+        augment=False,
+        num_epochs=1,
+        drop_remainder=False,
+    )
     seen = 0
     for b in loader:
         for j in range(len(b["episode"])):
@@ -344,8 +381,7 @@ def test_windows_are_left_padded_with_a_step_mask(marked):
 
 def test_every_step_ends_one_window_per_epoch(marked):
     n = int(marked.lengths.sum())
-    loader = make_loader([(marked, 1.0)], image_size=0, batch_size=5, seed=1, num_epochs=2,
-                         drop_remainder=False)
+    loader = make_loader([(marked, 1.0)], image_size=0, batch_size=5, seed=1, num_epochs=2, drop_remainder=False)
     assert loader.steps_per_epoch == -(-n // 5) and loader.num_batches == -(-2 * n // 5)
     batches = list(loader)
     assert len(batches) == loader.num_batches
@@ -367,8 +403,7 @@ def test_same_seed_same_batches(synth):
 
 def test_worker_processes_give_the_same_batches(synth):
     def run(workers):
-        with make_loader([(synth, 1.0)], image_size=24, batch_size=8, seed=2,
-                         num_workers=workers) as loader:
+        with make_loader([(synth, 1.0)], image_size=24, batch_size=8, seed=2, num_workers=workers) as loader:
             return _batches(loader, 5)
 
     _assert_same_batches(run(0), run(2))
@@ -445,8 +480,7 @@ def test_augmentation_is_shared_by_the_frames_of_a_window(tmp_path):
 
 
 def _digest(root):
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted((root / "episodes").glob("*.npz"))}
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted((root / "episodes").glob("*.npz"))}
 
 
 def test_synthetic_dataset_is_deterministic_and_resumable(tmp_path):
@@ -463,11 +497,9 @@ def test_synthetic_episodes_are_learnable(synth):
         pos, a = ep.state[:, :2], ep.action
         assert (ep.state[:, 2:] == 0).all() and (a[:, 0] == 0).all() and (a[:, 3:] == 0).all()
         # The action moves the dot: o_{t+1} = clip(o_t + STEP * a_t) ...
-        np.testing.assert_allclose(pos[1:], np.clip(pos[:-1] + synthetic.STEP * a[:-1, 1:3], -1, 1),
-                                   atol=1e-6)
+        np.testing.assert_allclose(pos[1:], np.clip(pos[:-1] + synthetic.STEP * a[:-1, 1:3], -1, 1), atol=1e-6)
         # ... and so changes the frame.
-        assert all(np.abs(ep.frames[t + 1].astype(int) - ep.frames[t]).sum() > 0
-                   for t in range(len(ep) - 1))
+        assert all(np.abs(ep.frames[t + 1].astype(int) - ep.frames[t]).sum() > 0 for t in range(len(ep) - 1))
         # Episodes end at first success; the goal is only in the prompt.
         assert not ep.success[:-1].any()
         assert ep.success[-1] or len(ep) == 20
@@ -488,7 +520,9 @@ def test_writers_import_without_the_loader():
     import subprocess
     import sys
 
-    code = ("import sys; import dm_jax.data as d; assert 'grain' not in sys.modules, 'grain imported'; "
-            "assert 'dm_jax.data.loader' not in sys.modules; d.make_loader; assert 'grain' in sys.modules; "
-            "from dm_jax.data import WindowLoader")
+    code = (
+        "import sys; import dm_jax.data as d; assert 'grain' not in sys.modules, 'grain imported'; "
+        "assert 'dm_jax.data.loader' not in sys.modules; d.make_loader; assert 'grain' in sys.modules; "
+        "from dm_jax.data import WindowLoader"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

@@ -12,13 +12,26 @@ from dm_jax.weights import WeightError
 
 try:
     from envs.metaworld.registry import DESCRIPTIONS
+
     TASK_TEXTS = list(DESCRIPTIONS.values())
 except Exception:  # the Meta-World registry is optional here
-    TASK_TEXTS = ["pick up the nut and place it onto the peg", "dunk the basketball into the basket",
-                  "open a drawer", "press a button from the top", "reach a goal position"]
-EXTRA = ["Pick up the PUCK, and place it at the goal!", "naïve café déjà-vu", "  spaced\t\nout  ",
-         "emoji 🤖 and 机器人 CJK", "unaffable supercalifragilistic words", "don't stop—it's 3.14159 ($42)", "",
-         "word " * 300]
+    TASK_TEXTS = [
+        "pick up the nut and place it onto the peg",
+        "dunk the basketball into the basket",
+        "open a drawer",
+        "press a button from the top",
+        "reach a goal position",
+    ]
+EXTRA = [
+    "Pick up the PUCK, and place it at the goal!",
+    "naïve café déjà-vu",
+    "  spaced\t\nout  ",
+    "emoji 🤖 and 机器人 CJK",
+    "unaffable supercalifragilistic words",
+    "don't stop—it's 3.14159 ($42)",
+    "",
+    "word " * 300,
+]
 
 
 @pytest.fixture(scope="module")
@@ -41,6 +54,7 @@ def reference(model_dir):
 @pytest.fixture(scope="module")
 def ours(model_dir):
     from dm_jax.prompts import build_prompt_encoder
+
     return build_prompt_encoder("minilm", minilm_dir=model_dir)
 
 
@@ -62,7 +76,7 @@ def test_pooled_and_token_features_match_sentence_transformers(ours, reference):
     got_pooled = ours.embed_texts(texts)
     feats, mask = ours.encode_texts(texts)
     err_pooled = np.abs(got_pooled - want_pooled).max()
-    err_tokens = max(np.abs(feats[i, :mask[i].sum()] - want_tokens[i].numpy()).max() for i in range(len(texts)))
+    err_tokens = max(np.abs(feats[i, : mask[i].sum()] - want_tokens[i].numpy()).max() for i in range(len(texts)))
     print(f"MiniLM max abs error: pooled {err_pooled:.2e}, tokens {err_tokens:.2e} over {len(texts)} texts")
     assert err_pooled <= 1e-4 and err_tokens <= 1e-4
     assert [int(m.sum()) for m in mask] == [len(t) for t in want_tokens]

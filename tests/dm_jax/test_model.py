@@ -47,8 +47,9 @@ def passes(model, params, batch, prompt_mode="none"):
         prompt, pmask = O.prompt_inputs(model, params, batch)
     h = ap(DualMind.run_trunk, tokens, "main", batch["step_mask"], prompt, pmask, prompt_mode)
     h_inv = ap(DualMind.run_trunk, tokens, "inverse", batch["step_mask"], prompt, pmask, prompt_mode)
-    return dict(bc=ap(DualMind.bc_logits, h), inv=ap(DualMind.inverse_logits, h, h_inv),
-                fwd=ap(DualMind.forward_prediction, h))
+    return dict(
+        bc=ap(DualMind.bc_logits, h), inv=ap(DualMind.inverse_logits, h, h_inv), fwd=ap(DualMind.forward_prediction, h)
+    )
 
 
 @pytest.mark.parametrize("tok,n_obs", [("multi", CFG.image_tokens + 1), ("single", 2), ("state_only", 1)])
@@ -119,8 +120,11 @@ def test_left_padding_is_invisible(setup):
     b["step_mask"] = jnp.array([[False, False] + [True] * (T - 2)] * 2)
     base = passes(model, params, b, "xattn")
     r = np.random.default_rng(9)
-    b2 = dict(b, image=b["image"].at[:, :2].set(jnp.asarray(r.integers(0, 256, (2, 2, S, S, 3)), jnp.uint8)),
-              action=b["action"].at[:, :2].set(0.3))
+    b2 = dict(
+        b,
+        image=b["image"].at[:, :2].set(jnp.asarray(r.integers(0, 256, (2, 2, S, S, 3)), jnp.uint8)),
+        action=b["action"].at[:, :2].set(0.3),
+    )
     out = passes(model, params, b2, "xattn")
     np.testing.assert_allclose(out["bc"][:, 2:], base["bc"][:, 2:], atol=1e-5)
 
@@ -165,8 +169,12 @@ def test_policy_maze_and_hindsight_heads(setup):
         obj = O.get_objective(variant, 2)
         act = policy_lib.make_act(model, obj, "maze", greedy=False)
         ctx = policy_lib.init_context(model, 4)
-        prompt = policy_lib.make_prompt(model, params, {"prompt_image": jnp.zeros((4, 224, 224, 3), jnp.uint8)[:, :S, :S]})
-        obs = dict(image=jnp.zeros((4, 224, 224, 3), jnp.uint8), state=jnp.zeros((4, 44)), timestep=jnp.zeros(4, jnp.int32))
+        prompt = policy_lib.make_prompt(
+            model, params, {"prompt_image": jnp.zeros((4, 224, 224, 3), jnp.uint8)[:, :S, :S]}
+        )
+        obs = dict(
+            image=jnp.zeros((4, 224, 224, 3), jnp.uint8), state=jnp.zeros((4, 44)), timestep=jnp.zeros(4, jnp.int32)
+        )
         a, vec, ctx = act(params, ctx, obs, prompt, jax.random.PRNGKey(0))
         assert a.dtype == jnp.int32 and a.shape == (4,) and ((a >= 0) & (a < 4)).all()
         assert np.allclose(vec[:, 0], a / 5.0)
@@ -182,6 +190,7 @@ def test_resize_numpy_and_jax_agree():
     assert a.shape == (2, 64, 64, 3) and np.abs(a.astype(int) - b.astype(int)).max() <= 1
     # The loader's OpenCV resize is the same map (train/eval preprocessing parity).
     from dm_jax.data.loader import resize_frames
+
     for size in (64, 112, 160):
         c = resize_frames(img, size)
         d = np.asarray(resize_jnp(jnp.asarray(img), size))
@@ -240,7 +249,7 @@ def test_forward_dynamics_loss_is_mse_to_the_ema_encoding_of_the_next_step(setup
     valid = batch["step_mask"][:, :-1] & batch["step_mask"][:, 1:]
     want = (mse * valid).sum() / valid.sum()
     np.testing.assert_allclose(float(loss), float(want), rtol=1e-5)
-    assert abs(float(want) - float(((mse * 1.0).mean()))) > 1e-6  # the mask matters here
+    assert abs(float(want) - float((mse * 1.0).mean())) > 1e-6  # the mask matters here
 
 
 def test_param_report_phase_counts():
@@ -248,8 +257,7 @@ def test_param_report_phase_counts():
 
     rep = param_report("paper")
     c, ph = rep["components"], rep["phases"]
-    assert ph["phase2"]["trainable"] == (c["trunk.cross_attention"] + c["prompt_proj"] + c["goal_proj"]
-                                         + c["bc_head"])
+    assert ph["phase2"]["trainable"] == (c["trunk.cross_attention"] + c["prompt_proj"] + c["goal_proj"] + c["bc_head"])
     assert ph["phase2+blocks"]["trainable"] == ph["phase2"]["trainable"] + c["trunk.causal_blocks"]
     # Phase I trains everything but cross-attention, the prompt projection, the BC head and
     # the fixed position table.
@@ -281,7 +289,7 @@ def test_encoder_pads_once_for_cudnn(setup, monkeypatch, multiple):
     monkeypatch.setenv("DM_JAX_ATTENTION_PAD", str(multiple))
     out = enc()
     cfg = model.cfg.encoder
-    tokens = cfg.grid ** 2 + 1
+    tokens = cfg.grid**2 + 1
     assert seen and set(seen) == {(tokens + (-tokens % multiple), tokens)} and len(seen) == cfg.depth
     assert tokens % multiple, "the tiny preset's token count must need padding for this test"
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-2, rtol=1e-2)  # q, k, v in bf16
@@ -293,8 +301,9 @@ def fake_cuda_device(monkeypatch):
 
     from dm_jax import vit
 
-    device = types.SimpleNamespace(compute_capability="9.0",
-                                   client=types.SimpleNamespace(platform_version="PJRT C API\ncuda 12080"))
+    device = types.SimpleNamespace(
+        compute_capability="9.0", client=types.SimpleNamespace(platform_version="PJRT C API\ncuda 12080")
+    )
     monkeypatch.setattr(vit.jax, "default_backend", lambda: "gpu")
     monkeypatch.setattr(vit.jax, "local_devices", lambda: [device])
     return device
@@ -385,7 +394,7 @@ def test_pallas_attention_matches_plain_attention_and_its_gradient():
     ref = jax.nn.dot_product_attention(q, k, v)
     out = pallas_attention(q, k, v, block=32)
     assert out.shape == ref.shape and float(jnp.abs(out - ref).max()) < 1e-5
-    loss = lambda fn: (lambda *a: (fn(*a) * ref).sum())
+    loss = lambda fn: lambda *a: (fn(*a) * ref).sum()
     g_ref = jax.grad(loss(jax.nn.dot_product_attention), argnums=(0, 1, 2))(q, k, v)
     g = jax.grad(loss(lambda *a: pallas_attention(*a, block=32)), argnums=(0, 1, 2))(q, k, v)
     for a, b in zip(g, g_ref):
@@ -399,7 +408,7 @@ def test_lean_attention_matches_plain_attention_and_its_gradient():
 
     q, k, v = (jax.random.normal(jax.random.PRNGKey(i), (2, 37, 3, 16)) for i in range(3))
     w = jax.random.normal(jax.random.PRNGKey(9), q.shape)
-    loss = lambda fn: (lambda *a: (fn(*a).astype(jnp.float32) * w).sum())
+    loss = lambda fn: lambda *a: (fn(*a).astype(jnp.float32) * w).sum()
     ref = jax.nn.dot_product_attention(q, k, v)
     g_ref = jax.grad(loss(jax.nn.dot_product_attention), argnums=(0, 1, 2))(q, k, v)
     np.testing.assert_allclose(lean_attention(q, k, v), ref, atol=1e-5)

@@ -66,8 +66,11 @@ def test_readme_headline_counts_match_param_report(report):
 
 def test_readme_component_counts_match_param_report(report):
     components = readme_tables()[1]
-    named = {COMPONENT_ROWS[label_key(label, COMPONENT_ROWS)]: ours for label, ours in components
-             if not label.startswith(OTHER_COMPONENTS)}
+    named = {
+        COMPONENT_ROWS[label_key(label, COMPONENT_ROWS)]: ours
+        for label, ours in components
+        if not label.startswith(OTHER_COMPONENTS)
+    }
     assert set(named) == set(COMPONENT_ROWS.values())
     for key, ours in named.items():
         assert ours == millions(report["components"][key]), f"README component {key}: {ours}"
@@ -78,6 +81,10 @@ def test_readme_component_counts_match_param_report(report):
 
 def test_design_doc_quotes_the_same_counts(report):
     text = open(os.path.join(ROOT, "docs", "design.md"), encoding="utf-8").read()
-    for count in (report["total"], report["phases"]["phase1"]["trainable"],
-                  report["phases"]["phase2"]["trainable"], report["phases"]["phase2+blocks"]["trainable"]):
+    for count in (
+        report["total"],
+        report["phases"]["phase1"]["trainable"],
+        report["phases"]["phase2"]["trainable"],
+        report["phases"]["phase2+blocks"]["trainable"],
+    ):
         assert millions(count) in text, f"docs/design.md does not state {millions(count)}"

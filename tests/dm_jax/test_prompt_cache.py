@@ -4,19 +4,34 @@ warning, the encoder records in checkpoints, and the Phase II / evaluator integr
 import logging
 import os
 
-import jax
 import numpy as np
 import pytest
 
 from dm_jax import prompts
-from dm_jax.prompts import (GoalImageFallbackWarning, PromptEncoderError, build_prompt_encoder, check_identity,
-                            encoder_for_checkpoint)
+from dm_jax.prompts import (
+    GoalImageFallbackWarning,
+    PromptEncoderError,
+    build_prompt_encoder,
+    check_identity,
+    encoder_for_checkpoint,
+)
 from dm_jax.prompts import clip as clip_lib
-from dm_jax.prompts.cache import CacheWarning, PromptCache
+from dm_jax.prompts.cache import CacheWarning
 
 # Widths below 64 imply one head (a file does not record head counts: width / 64, at least 1).
-TINY = clip_lib.CLIPConfig(embed_dim=16, image_size=32, patch_size=16, vision_width=32, vision_layers=1,
-                           vision_heads=1, context=77, vocab_size=49408, text_width=32, text_heads=1, text_layers=1)
+TINY = clip_lib.CLIPConfig(
+    embed_dim=16,
+    image_size=32,
+    patch_size=16,
+    vision_width=32,
+    vision_layers=1,
+    vision_heads=1,
+    context=77,
+    vocab_size=49408,
+    text_width=32,
+    text_heads=1,
+    text_layers=1,
+)
 TEXTS = ["pick up the puck", "open the drawer", "pick up the puck"]
 
 
@@ -24,23 +39,44 @@ def openai_state_dict(cfg, seed):
     """A random state dict in the OpenAI CLIP layout (numpy, no torch needed)."""
     r = np.random.default_rng(seed)
     n = lambda *s: (r.standard_normal(s) * 0.05).astype(np.float32)
-    sd = {"visual.conv1.weight": n(cfg.vision_width, 3, cfg.patch_size, cfg.patch_size),
-          "visual.class_embedding": n(cfg.vision_width),
-          "visual.positional_embedding": n(cfg.grid ** 2 + 1, cfg.vision_width),
-          "visual.proj": n(cfg.vision_width, cfg.embed_dim), "token_embedding.weight": n(cfg.vocab_size, cfg.text_width),
-          "positional_embedding": n(cfg.context, cfg.text_width), "text_projection": n(cfg.text_width, cfg.embed_dim),
-          "logit_scale": np.float32(4.6)}
-    for ln, w in (("visual.ln_pre", cfg.vision_width), ("visual.ln_post", cfg.vision_width), ("ln_final", cfg.text_width)):
+    sd = {
+        "visual.conv1.weight": n(cfg.vision_width, 3, cfg.patch_size, cfg.patch_size),
+        "visual.class_embedding": n(cfg.vision_width),
+        "visual.positional_embedding": n(cfg.grid**2 + 1, cfg.vision_width),
+        "visual.proj": n(cfg.vision_width, cfg.embed_dim),
+        "token_embedding.weight": n(cfg.vocab_size, cfg.text_width),
+        "positional_embedding": n(cfg.context, cfg.text_width),
+        "text_projection": n(cfg.text_width, cfg.embed_dim),
+        "logit_scale": np.float32(4.6),
+    }
+    for ln, w in (
+        ("visual.ln_pre", cfg.vision_width),
+        ("visual.ln_post", cfg.vision_width),
+        ("ln_final", cfg.text_width),
+    ):
         sd[f"{ln}.weight"], sd[f"{ln}.bias"] = 1 + n(w), n(w)
-    for prefix, w, layers in (("visual.transformer", cfg.vision_width, cfg.vision_layers),
-                              ("transformer", cfg.text_width, cfg.text_layers)):
+    for prefix, w, layers in (
+        ("visual.transformer", cfg.vision_width, cfg.vision_layers),
+        ("transformer", cfg.text_width, cfg.text_layers),
+    ):
         for i in range(layers):
             p = f"{prefix}.resblocks.{i}"
-            sd.update({f"{p}.attn.in_proj_weight": n(3 * w, w), f"{p}.attn.in_proj_bias": n(3 * w),
-                       f"{p}.attn.out_proj.weight": n(w, w), f"{p}.attn.out_proj.bias": n(w),
-                       f"{p}.ln_1.weight": 1 + n(w), f"{p}.ln_1.bias": n(w), f"{p}.ln_2.weight": 1 + n(w),
-                       f"{p}.ln_2.bias": n(w), f"{p}.mlp.c_fc.weight": n(4 * w, w), f"{p}.mlp.c_fc.bias": n(4 * w),
-                       f"{p}.mlp.c_proj.weight": n(w, 4 * w), f"{p}.mlp.c_proj.bias": n(w)})
+            sd.update(
+                {
+                    f"{p}.attn.in_proj_weight": n(3 * w, w),
+                    f"{p}.attn.in_proj_bias": n(3 * w),
+                    f"{p}.attn.out_proj.weight": n(w, w),
+                    f"{p}.attn.out_proj.bias": n(w),
+                    f"{p}.ln_1.weight": 1 + n(w),
+                    f"{p}.ln_1.bias": n(w),
+                    f"{p}.ln_2.weight": 1 + n(w),
+                    f"{p}.ln_2.bias": n(w),
+                    f"{p}.mlp.c_fc.weight": n(4 * w, w),
+                    f"{p}.mlp.c_fc.bias": n(4 * w),
+                    f"{p}.mlp.c_proj.weight": n(w, 4 * w),
+                    f"{p}.mlp.c_proj.bias": n(w),
+                }
+            )
     return sd
 
 
@@ -152,8 +188,9 @@ def test_clip_encoder_cache_is_keyed_by_weights(tmp_path, clip_files):
     assert tb == [2] and ib == [2] and b.text_key != a.text_key and b.image_key != a.image_key
     assert np.abs(fb - fa).max() > 1e-3 and np.abs(gb - ga).max() > 1e-3
     diffs = prompts.identity_diffs(a.identity, b.identity)
-    assert any(d.startswith("text.weights_sha256") for d in diffs) and any(d.startswith("image.weights_sha256")
-                                                                         for d in diffs)
+    assert any(d.startswith("text.weights_sha256") for d in diffs) and any(
+        d.startswith("image.weights_sha256") for d in diffs
+    )
     # Pooled: 16-d CLIP embeddings, one token.
     p = build_prompt_encoder("clip", clip_files[0], pooled=True, cache_dir=str(tmp_path))
     assert p.encode_images(images)[0].shape == (3, 1, 16) and p.encode_texts(TEXTS)[0].shape == (3, 1, 16)
@@ -161,6 +198,7 @@ def test_clip_encoder_cache_is_keyed_by_weights(tmp_path, clip_files):
 
 def _have_bpe():
     from dm_jax.prompts import bpe
+
     try:
         bpe.find_vocab()
         return True
@@ -202,6 +240,7 @@ def test_identity_check_names_the_field():
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     from dm_jax.data import write_synthetic_dataset
+
     root = tmp_path_factory.mktemp("data") / "synthetic"
     write_synthetic_dataset(root, 12, seed=0, frame_size=64, max_len=10)
     return str(root)
@@ -209,8 +248,20 @@ def dataset(tmp_path_factory):
 
 def _tcfg(workdir, data, **kw):
     from train.loop import TrainConfig
-    base = dict(workdir=str(workdir), data=(data,), batch_size=4, steps=2, ckpt_every=2, log_every=1, progress=False,
-                model_overrides={"layers": 1, "encoder": {"depth": 1}}, lr=1e-3, phase=2, variant="il_only")
+
+    base = dict(
+        workdir=str(workdir),
+        data=(data,),
+        batch_size=4,
+        steps=2,
+        ckpt_every=2,
+        log_every=1,
+        progress=False,
+        model_overrides={"layers": 1, "encoder": {"depth": 1}},
+        lr=1e-3,
+        phase=2,
+        variant="il_only",
+    )
     base.update(kw)
     return TrainConfig(**base)
 
@@ -235,8 +286,7 @@ def test_phase2_with_clip_caches_records_and_checks(tmp_path, dataset, clip_file
         assert [f for f in os.listdir(os.path.join(cache, key)) if f.endswith(".npz")], key
     # Resuming with other weights is refused, naming the field.
     with pytest.raises(ckpt_lib.CheckpointError, match="text.weights_sha256"):
-        run(_tcfg(tmp_path / "clip", dataset, prompt_encoder="clip", clip_weights=clip_files[1], steps=4,
-                  resume=True))
+        run(_tcfg(tmp_path / "clip", dataset, prompt_encoder="clip", clip_weights=clip_files[1], steps=4, resume=True))
     # Evaluators rebuild the recorded encoder; other weights are refused.
     with pytest.raises(PromptEncoderError, match="image.weights_sha256"):
         encoder_for_checkpoint(meta, clip_weights=clip_files[1], parts=("image",))
@@ -245,6 +295,7 @@ def test_phase2_with_clip_caches_records_and_checks(tmp_path, dataset, clip_file
     from envs.maze import MazeConfig, MazeEnv
     from eval.habitat import evaluate
     from eval.rollout import model_policy
+
     env = MazeEnv.from_names(("Convoy",), MazeConfig(max_steps=4))
     pol = model_policy(Agent.load(str(tmp_path / "clip")), env)
     recs = evaluate(env, [pol], episodes=2, seeds=1, difficulties=("easy",))
@@ -262,9 +313,23 @@ def test_phase2_default_text_encoder_and_fallback_warning(tmp_path, dataset):
     with pytest.raises(ckpt_lib.CheckpointError, match="text.name"):
         run(_tcfg(tmp_path / "hw", dataset, prompt_encoder="minilm", steps=4, resume=True))
     from train.cli import main
+
     with pytest.raises(SystemExit, match="needs --clip-weights"):
-        main(2, ["--workdir", str(tmp_path / "x"), "--data", dataset, "--steps", "1", "--variant", "il_only",
-                 "--prompt-encoder", "clip"])
+        main(
+            2,
+            [
+                "--workdir",
+                str(tmp_path / "x"),
+                "--data",
+                dataset,
+                "--steps",
+                "1",
+                "--variant",
+                "il_only",
+                "--prompt-encoder",
+                "clip",
+            ],
+        )
     assert prompts.DEFAULT_TEXT_ENCODER == "minilm"
 
 
@@ -275,8 +340,12 @@ def test_prepare_batch_goal_images_clip_or_fallback(clip_files):
 
     cfg, obj = get_config("tiny"), get_objective("il_only", 2)
     r = np.random.default_rng(0)
-    batch = {"state": np.zeros((2, 6, 44), np.float32), "prompt_image": r.integers(0, 256, (2, 64, 64, 3), np.uint8),
-             "domain": np.array([1, 0], np.int32), "prompt_id": np.array([0, -1], np.int32)}
+    batch = {
+        "state": np.zeros((2, 6, 44), np.float32),
+        "prompt_image": r.integers(0, 256, (2, 64, 64, 3), np.uint8),
+        "domain": np.array([1, 0], np.int32),
+        "prompt_id": np.array([0, -1], np.int32),
+    }
     enc = build_prompt_encoder("hashed-words", hashed_dim=8)
     table = prompts.TextPromptTable(["go left"], enc)
     with pytest.warns(GoalImageFallbackWarning, match="Phase I image encoder"):

@@ -62,14 +62,17 @@ def test_step_layout():
 
 
 # Two steps of K=3 tokens: [o0 o0' a0 | o1 o1' a1]; rows are queries.
-MAIN_2x3 = np.array([
-    [1, 1, 0, 0, 0, 0],
-    [1, 1, 0, 0, 0, 0],
-    [1, 1, 1, 0, 0, 0],
-    [1, 1, 1, 1, 1, 0],
-    [1, 1, 1, 1, 1, 0],
-    [1, 1, 1, 1, 1, 1],
-], bool)
+MAIN_2x3 = np.array(
+    [
+        [1, 1, 0, 0, 0, 0],
+        [1, 1, 0, 0, 0, 0],
+        [1, 1, 1, 0, 0, 0],
+        [1, 1, 1, 1, 1, 0],
+        [1, 1, 1, 1, 1, 0],
+        [1, 1, 1, 1, 1, 1],
+    ],
+    bool,
+)
 # Inverse: step-1 observation tokens also lose a0.
 INVERSE_2x3 = MAIN_2x3.copy()
 INVERSE_2x3[3:5, 2] = False

@@ -9,9 +9,9 @@ import pytest
 torch = pytest.importorskip("torch")
 nn = torch.nn
 
+from dm_jax import weights  # noqa: E402
 from dm_jax.config import EncoderConfig  # noqa: E402
 from dm_jax.vit import IMAGENET_MEAN, IMAGENET_STD, ViTEncoder, sincos_2d  # noqa: E402
-from dm_jax import weights  # noqa: E402
 
 CFG = EncoderConfig(image_size=32, patch_size=8, width=64, depth=2, heads=4)
 
@@ -133,8 +133,9 @@ def test_load_encoder_into_model_from_files(tmp_path):
     path = tmp_path / "multimae.pth"
     torch.save({"model": ref.state_dict()}, path)
     new = weights.load_encoder_into(params, str(path), cfg.encoder)
-    np.testing.assert_allclose(new["image_encoder"]["blocks_1"]["fc2"]["kernel"],
-                               ref.encoder[1].mlp.fc2.weight.detach().numpy().T)
+    np.testing.assert_allclose(
+        new["image_encoder"]["blocks_1"]["fc2"]["kernel"], ref.encoder[1].mlp.fc2.weight.detach().numpy().T
+    )
     assert new["trunk"] is params["trunk"]
     np.savez(tmp_path / "w.npz", **{k: v.numpy() for k, v in ref.state_dict().items()})
     assert weights.load_state_dict(str(tmp_path / "w.npz")).keys() == ref.state_dict().keys()

@@ -11,7 +11,7 @@ from dm_jax.data import EpisodeDataset
 from dm_jax.model import init_params
 from dm_jax.objectives import get_objective
 from dm_jax.prompts import build_prompt_encoder
-from envs.maze import MazeConfig, MazeEnv, NUM_ACTIONS, expert_action
+from envs.maze import NUM_ACTIONS, MazeConfig, MazeEnv, expert_action
 from envs.maze.collect import collect, preset_scenes
 from eval import report
 from eval.habitat import evaluate
@@ -41,10 +41,14 @@ def test_collect_writes_resumes_and_is_deterministic(tmp_path):
     # The same episodes as an uninterrupted collection of 3 per scene.
     fresh = tmp_path / "fresh"
     collect(str(fresh), SCENES, 3, seed=0, batch=8, progress=False)
-    a = sorted((m["task"], m["seed"], len(EpisodeDataset(out).episode(i).action))
-               for i, m in enumerate(EpisodeDataset(out).meta(i) for i in range(6)))
-    b = sorted((m["task"], m["seed"], len(EpisodeDataset(fresh).episode(i).action))
-               for i, m in enumerate(EpisodeDataset(fresh).meta(i) for i in range(6)))
+    a = sorted(
+        (m["task"], m["seed"], len(EpisodeDataset(out).episode(i).action))
+        for i, m in enumerate(EpisodeDataset(out).meta(i) for i in range(6))
+    )
+    b = sorted(
+        (m["task"], m["seed"], len(EpisodeDataset(fresh).episode(i).action))
+        for i, m in enumerate(EpisodeDataset(fresh).meta(i) for i in range(6))
+    )
     assert a == b
 
 
@@ -58,8 +62,13 @@ def test_collect_presets_and_errors():
 
 def test_evaluate_expert_beats_random_on_the_same_episodes():
     env = MazeEnv.from_names(SCENES)
-    recs = evaluate(env, [expert_policy(env, expert_action), random_policy(NUM_ACTIONS)],
-                    episodes=3, seeds=2, difficulties=("easy", "hard"))
+    recs = evaluate(
+        env,
+        [expert_policy(env, expert_action), random_policy(NUM_ACTIONS)],
+        episodes=3,
+        seeds=2,
+        difficulties=("easy", "hard"),
+    )
     assert len(recs) == 2 * 2 * 2 * 3 * 2
     exp = [r for r in recs if r["policy"] == "expert"]
     rnd = [r for r in recs if r["policy"] == "random"]
@@ -74,8 +83,12 @@ def test_model_policy_runs_in_the_maze():
     """An Agent in the jitted maze rollout, its goal images encoded by the model's own encoder
     (no CLIP weights), greedy and sampled."""
     cfg = get_config("tiny", layers=1, encoder={"depth": 1})
-    agent = Agent(cfg, init_params(cfg, jax.random.PRNGKey(0)), get_objective("il_only", 2),
-                  encoder=build_prompt_encoder("hashed-words", hashed_dim=cfg.text_prompt_dim))
+    agent = Agent(
+        cfg,
+        init_params(cfg, jax.random.PRNGKey(0)),
+        get_objective("il_only", 2),
+        encoder=build_prompt_encoder("hashed-words", hashed_dim=cfg.text_prompt_dim),
+    )
     env = MazeEnv.from_names(SCENES, MazeConfig(max_steps=8))
     for greedy in (True, False):
         recs = evaluate(env, [model_policy(agent, env, greedy=greedy)], episodes=2, seeds=1, difficulties=("easy",))
@@ -83,8 +96,11 @@ def test_model_policy_runs_in_the_maze():
 
 
 def test_report_mean_and_std_over_seeds():
-    recs = [dict(policy="p", scene="A", difficulty="easy", seed=s, success=v, spl=v / 2)
-            for s, vals in ((0, (1, 1, 0, 0)), (1, (1, 1, 1, 1))) for v in vals]
+    recs = [
+        dict(policy="p", scene="A", difficulty="easy", seed=s, success=v, spl=v / 2)
+        for s, vals in ((0, (1, 1, 0, 0)), (1, (1, 1, 1, 1)))
+        for v in vals
+    ]
     rows = report.aggregate(recs, ("policy", "scene", "difficulty"), ("success", "spl"))
     assert rows[0]["success"] == pytest.approx(0.75) and rows[0]["success_std"] == pytest.approx(0.25)
     assert rows[0]["spl"] == pytest.approx(0.375) and rows[-1]["scene"] == "overall"
@@ -99,9 +115,26 @@ def test_cli_outputs_and_errors(tmp_path, capsys):
 
     from eval.habitat import main as eval_main
 
-    rows = eval_main(["--scenes", "Convoy", "--episodes", "2", "--seeds", "2", "--difficulties", "easy",
-                      "--json", str(tmp_path / "r.json"), "--markdown", str(tmp_path / "r.md"),
-                      "--video", str(tmp_path / "v.gif"), "--video-episodes", "2"])
+    rows = eval_main(
+        [
+            "--scenes",
+            "Convoy",
+            "--episodes",
+            "2",
+            "--seeds",
+            "2",
+            "--difficulties",
+            "easy",
+            "--json",
+            str(tmp_path / "r.json"),
+            "--markdown",
+            str(tmp_path / "r.md"),
+            "--video",
+            str(tmp_path / "v.gif"),
+            "--video-episodes",
+            "2",
+        ]
+    )
     from PIL import Image
 
     gif = Image.open(tmp_path / "v.gif")
@@ -110,9 +143,11 @@ def test_cli_outputs_and_errors(tmp_path, capsys):
     data = json.load(open(tmp_path / "r.json"))
     assert data["rows"][0]["episodes"] == 4 and data["greedy"] is True
     assert "| expert | Convoy | easy |" in open(tmp_path / "r.md").read()
-    for cmd in (["-m", "eval.habitat", "--scenes", "Atlantis", "--episodes", "1"],
-                ["-m", "envs.maze.collect", "--out", str(tmp_path / "x"), "--scenes", "Atlantis"],
-                ["-m", "eval.habitat", "--checkpoint", str(tmp_path / "none")]):
+    for cmd in (
+        ["-m", "eval.habitat", "--scenes", "Atlantis", "--episodes", "1"],
+        ["-m", "envs.maze.collect", "--out", str(tmp_path / "x"), "--scenes", "Atlantis"],
+        ["-m", "eval.habitat", "--checkpoint", str(tmp_path / "none")],
+    ):
         res = subprocess.run([sys.executable, *cmd], capture_output=True, text=True)
         assert res.returncode != 0 and "Traceback" not in res.stderr, res.stderr[-2000:]
         assert "Atlantis" in res.stderr or "does not exist" in res.stderr

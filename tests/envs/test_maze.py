@@ -14,10 +14,26 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs.maze import (BANDS, DIFFICULTIES, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT,
-                       MazeConfig, MazeEnv, episode_metrics, expert_action, rollout,
-                       scene_names, spl, success)
-from envs.maze import geodesic, layout, motion, scene as scene_lib
+from envs.maze import (
+    BANDS,
+    DIFFICULTIES,
+    MOVE_FORWARD,
+    STOP,
+    TURN_LEFT,
+    TURN_RIGHT,
+    MazeConfig,
+    MazeEnv,
+    episode_metrics,
+    expert_action,
+    geodesic,
+    layout,
+    motion,
+    rollout,
+    scene_names,
+    spl,
+    success,
+)
+from envs.maze import scene as scene_lib
 
 CFG = MazeConfig()
 NO_RENDER = MazeConfig(render_obs=False)
@@ -30,15 +46,9 @@ def hand_scene(rows, name="hand", config=CFG):
     return scene_lib.from_layout(name, layout.from_ascii(rows), seed=0, config=config)
 
 
-CORRIDOR = ["#######",
-            "#.....#",
-            "#######"]
+CORRIDOR = ["#######", "#.....#", "#######"]
 ROOM = ["#######"] + ["#.....#"] * 5 + ["#######"]
-ELL = ["#####",
-       "#...#",
-       "###.#",
-       "###.#",
-       "#####"]
+ELL = ["#####", "#...#", "###.#", "###.#", "#####"]
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +77,7 @@ def walk(fns, state, actions):
 
 # --- scenes ------------------------------------------------------------------------
 
+
 def _fingerprint(s) -> str:
     return hashlib.sha256(s.walls.tobytes() + s.face_tex.tobytes() + s.free.tobytes()).hexdigest()
 
@@ -91,16 +102,25 @@ def test_scene_is_a_function_of_its_name_across_processes():
     assert _fingerprint(a) == _fingerprint(b)
     assert _fingerprint(a) != _fingerprint(scene_lib.build("Beach"))
     # Another interpreter (another hash() salt) builds the very same maze.
-    code = ("import hashlib; from envs.maze.scene import build; s = build('Convoy'); "
-            "print(hashlib.sha256(s.walls.tobytes() + s.face_tex.tobytes() + s.free.tobytes()).hexdigest())")
+    code = (
+        "import hashlib; from envs.maze.scene import build; s = build('Convoy'); "
+        "print(hashlib.sha256(s.walls.tobytes() + s.face_tex.tobytes() + s.free.tobytes()).hexdigest())"
+    )
     env = dict(os.environ, PYTHONHASHSEED="12345", JAX_PLATFORMS="cpu")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))), env=env)
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))),
+        env=env,
+    )
     assert out.stdout.strip() == _fingerprint(a)
 
 
 def test_scenes_have_rooms_posters_and_connected_free_space():
     from envs.maze import textures
+
     for name in EVAL + ("train-mp3d-000", "train-hm3d-799"):
         s = scene_lib.build(name)
         assert s.walls[0].all() and s.walls[:, 0].all() and s.walls[-1].all() and s.walls[:, -1].all()
@@ -120,13 +140,19 @@ def test_unknown_scene_names_raise_with_the_valid_ones():
 
 
 def test_cli_lists_the_splits():
-    out = subprocess.run([sys.executable, "-m", "envs.maze"], capture_output=True, text=True, check=True,
-                         cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
+    out = subprocess.run(
+        [sys.executable, "-m", "envs.maze"],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))),
+    )
     assert "Convoy, Beach, Cooperstown, Eagerville" in out.stdout
     assert "train (933 scenes)" in out.stdout
 
 
 # --- reset / step under jit and vmap ------------------------------------------------
+
 
 def test_reset_is_a_function_of_the_key(eval_env):
     reset = jax.jit(eval_env.reset)
@@ -154,8 +180,7 @@ def test_jit_vmap_over_mixed_scenes(eval_env):
         # Each env lives in its own scene: on its free space, seen through its walls.
         fine = np.floor(np.asarray(state.pos[i]) / CFG.fine_size).astype(int)
         assert scene_lib.build(EVAL[s]).free[fine[1], fine[0]]
-        np.testing.assert_array_equal(np.asarray(state.obs[i]),
-                                      np.asarray(render_one(s, state.pos[i], state.yaw[i])))
+        np.testing.assert_array_equal(np.asarray(state.obs[i]), np.asarray(render_one(s, state.pos[i], state.yaw[i])))
     assert bool(state.done[7]) and int(state.steps[7]) == 1
 
 
@@ -179,6 +204,7 @@ def test_episode_ends_after_max_steps():
 
 
 # --- motion --------------------------------------------------------------------------
+
 
 def test_cannot_walk_through_a_wall(hand_fns):
     reset_to, step = hand_fns
@@ -209,6 +235,7 @@ def test_random_walk_stays_in_free_space():
     env = MazeEnv.from_names(EVAL[:1], NO_RENDER)
     s = env.reset(jax.random.key(3), 0, 3)
     actions = jax.random.choice(jax.random.key(4), 4, (400,), p=jnp.array([0.0, 0.7, 0.15, 0.15]))
+
     def body(st, a):
         st = env.step(st, a)
         return st, st.pos
@@ -242,6 +269,7 @@ def test_turning_geometry(hand_fns):
 
 # --- rendering -----------------------------------------------------------------------
 
+
 def test_render_shape_and_pose_dependence(eval_env):
     render = jax.jit(eval_env.render)
     s = jax.jit(eval_env.reset)(jax.random.key(1), 0, 3)
@@ -268,6 +296,7 @@ def test_goal_image_is_the_view_from_the_goal_pose(eval_env):
 
 # --- geodesic distance and episodes ----------------------------------------------------
 
+
 def _field_units(scene, goal_xy):
     free = jnp.asarray(scene.free)
     cell = np.floor(np.asarray(goal_xy) / CFG.fine_size).astype(int)
@@ -285,12 +314,13 @@ def _around_corner(s, g, c, r):
     # The path wraps the side of the disk away from the wall: the reflex angle here.
     phi = 2 * math.pi - math.acos(np.dot(s - c, g - c) / (ds * dg))
     arc = phi - math.acos(r / ds) - math.acos(r / dg)
-    return math.sqrt(ds ** 2 - r ** 2) + math.sqrt(dg ** 2 - r ** 2) + r * arc
+    return math.sqrt(ds**2 - r**2) + math.sqrt(dg**2 - r**2) + r * arc
 
 
 def _dijkstra(free, goal_yx):
     """Reference: plain Dijkstra on the same 16-neighbour lattice (metres)."""
     import heapq
+
     n = free.shape[0]
     moves = []
     for dy in (-2, -1, 0, 1, 2):
@@ -375,6 +405,7 @@ def test_difficulty_bands_are_respected():
 
 # --- metrics -----------------------------------------------------------------------
 
+
 def test_spl_and_success_formulas():
     s = success(jnp.array([True, True, False, True]), jnp.array([0.5, 1.0, 0.2, 1.01]))
     np.testing.assert_array_equal(np.asarray(s), [True, True, False, False])
@@ -416,6 +447,7 @@ def test_spl_on_hand_built_episodes(hand_fns):
 
 
 # --- expert ----------------------------------------------------------------------------
+
 
 def test_expert_succeeds_in_every_band():
     env = MazeEnv.from_names(["Convoy"], NO_RENDER)

@@ -29,8 +29,11 @@ def runs(tmp_path_factory, dataset):  # noqa: F811
 
 def _inputs(n: int, step: int, size: int):
     r = np.random.default_rng(step)
-    return dict(image=r.integers(0, 256, (n, size, size, 3), dtype=np.uint8),
-                state=r.normal(size=(n, 44)).astype(np.float32), timestep=np.full(n, step, np.int32))
+    return dict(
+        image=r.integers(0, 256, (n, size, size, 3), dtype=np.uint8),
+        state=r.normal(size=(n, 44)).astype(np.float32),
+        timestep=np.full(n, step, np.int32),
+    )
 
 
 def _two_steps(act, ctx, prompt, size):
@@ -48,8 +51,9 @@ def test_agent_acts_as_the_policy_functions_on_its_checkpoint(runs):
     cfg, params, meta = load_params(p2)
     model = DualMind(cfg)
     feats, mask = encoder_for_checkpoint(meta, parts=("text",)).encode_texts(TEXTS)
-    prompt = policy.make_prompt(model, params, {"prompt_features": jnp.asarray(feats),
-                                                "prompt_mask": jnp.asarray(mask)})
+    prompt = policy.make_prompt(
+        model, params, {"prompt_features": jnp.asarray(feats), "prompt_mask": jnp.asarray(mask)}
+    )
     step = policy.make_act(model, objective_from_meta(meta), "metaworld", greedy=True)
 
     def by_hand(ctx, inputs, prompt, rng):
@@ -101,8 +105,11 @@ def test_a_phase1_checkpoint_loads_but_refuses_to_act(runs, capsys):
     agent = Agent.load(p1)
     assert agent.objective.phase == 1 and not agent.can_act
     fix = rf"cannot act; make a policy from it with python -m train\.phase2 --init-from {p1}"
-    for call in (lambda: agent.init_context(2), lambda: agent.prompt_for_texts(TEXTS),
-                 lambda: agent.act(None, {}, None, jax.random.PRNGKey(0))):
+    for call in (
+        lambda: agent.init_context(2),
+        lambda: agent.prompt_for_texts(TEXTS),
+        lambda: agent.act(None, {}, None, jax.random.PRNGKey(0)),
+    ):
         with pytest.raises(CheckpointError, match=fix):
             call()
     assert E.main(["--checkpoint", p1, "--tasks", "reach", "--seeds", "1"]) == 2

@@ -29,8 +29,17 @@ def dataset(tmp_path_factory):
 
 
 def tcfg(workdir, data, **kw):
-    base = dict(workdir=str(workdir), data=(data,), batch_size=4, steps=6, ckpt_every=3, log_every=1,
-                progress=False, model_overrides=MICRO, lr=1e-3)
+    base = dict(
+        workdir=str(workdir),
+        data=(data,),
+        batch_size=4,
+        steps=6,
+        ckpt_every=3,
+        log_every=1,
+        progress=False,
+        model_overrides=MICRO,
+        lr=1e-3,
+    )
     base.update(kw)
     return TrainConfig(**base)
 
@@ -57,12 +66,22 @@ def test_phase2_freezes_all_but_xattn_prompt_and_bc(tmp_path, dataset):
     run(tcfg(tmp_path / "p2", dataset, phase=2, steps=3, init_from=str(tmp_path / "p1")))
     _, params2, meta = ckpt_lib.load_params(str(tmp_path / "p2"))
     assert meta["objective"]["trainable"] == "phase2"
-    for key in ("image_encoder", "image_tokenizer", "state_proj", "action_embed", "timestep_embed",
-                "inverse_head", "forward_head", "hindsight_head", "mask_embed"):
+    for key in (
+        "image_encoder",
+        "image_tokenizer",
+        "state_proj",
+        "action_embed",
+        "timestep_embed",
+        "inverse_head",
+        "forward_head",
+        "hindsight_head",
+        "mask_embed",
+    ):
         for a, b in zip(jax.tree_util.tree_leaves(params1[key]), jax.tree_util.tree_leaves(params2[key])):
             np.testing.assert_array_equal(a, b, err_msg=key)
-    for a, b in zip(jax.tree_util.tree_leaves(params1["trunk"]["block_0"]),
-                    jax.tree_util.tree_leaves(params2["trunk"]["block_0"])):
+    for a, b in zip(
+        jax.tree_util.tree_leaves(params1["trunk"]["block_0"]), jax.tree_util.tree_leaves(params2["trunk"]["block_0"])
+    ):
         np.testing.assert_array_equal(a, b)
     # The trainable parts moved (so the test above can fail if freezing broke the other way).
     assert not np.allclose(params1["bc_head"]["kernel"], params2["bc_head"]["kernel"])
@@ -98,8 +117,9 @@ def test_non_finite_loss_stops_and_keeps_last_good(tmp_path, dataset):
         """The real loader, with NaN states from the 5th batch on."""
 
         def __init__(self, seed):
-            self.inner = make_loader([(EpisodeDataset(dataset), 1.0)], context=6, image_size=64,
-                                     batch_size=4, seed=seed)
+            self.inner = make_loader(
+                [(EpisodeDataset(dataset), 1.0)], context=6, image_size=64, batch_size=4, seed=seed
+            )
             self.steps_per_epoch, self.n = self.inner.steps_per_epoch, 0
 
         def __iter__(self):
@@ -140,8 +160,24 @@ def test_cli_gelu_option_reaches_the_checkpoint(tmp_path, dataset):
     """--gelu tanh is recorded in the checkpoint's config, and a mismatch names encoder.gelu."""
     from train.cli import main
 
-    main(1, ["--workdir", str(tmp_path / "g"), "--data", dataset, "--steps", "1", "--batch-size", "2",
-             "--gelu", "tanh", "--no-progress", "--ckpt-every", "1"])
+    main(
+        1,
+        [
+            "--workdir",
+            str(tmp_path / "g"),
+            "--data",
+            dataset,
+            "--steps",
+            "1",
+            "--batch-size",
+            "2",
+            "--gelu",
+            "tanh",
+            "--no-progress",
+            "--ckpt-every",
+            "1",
+        ],
+    )
     meta, _, _ = ckpt_lib.read_meta(str(tmp_path / "g"))
     assert meta["model_config"]["encoder"]["gelu"] == "tanh"
     with pytest.raises(ckpt_lib.CheckpointError, match="encoder.gelu"):
@@ -164,13 +200,21 @@ DP_SCRIPT = textwrap.dedent("""
 def test_data_parallel_on_4_host_devices_matches_1(tmp_path, dataset):
     out = {}
     for n in (1, 4):
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n} "
-                   "--xla_cpu_use_fusion_emitters=false", PYTHONPATH=REPO)
-        res = subprocess.run([sys.executable, "-c", DP_SCRIPT, str(tmp_path / f"dp{n}"), dataset],
-                             env=env, capture_output=True, text=True, timeout=600)
+        env = dict(
+            os.environ,
+            XLA_FLAGS=f"--xla_force_host_platform_device_count={n} --xla_cpu_use_fusion_emitters=false",
+            PYTHONPATH=REPO,
+        )
+        res = subprocess.run(
+            [sys.executable, "-c", DP_SCRIPT, str(tmp_path / f"dp{n}"), dataset],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         assert res.returncode == 0, res.stderr[-3000:]
         line = [l for l in res.stdout.splitlines() if l.startswith("RESULT")][-1]
-        out[n] = json.loads(line[len("RESULT"):])
+        out[n] = json.loads(line[len("RESULT") :])
     assert out[1]["devices"] == 1 and out[4]["devices"] == 4
     np.testing.assert_allclose(out[4]["losses"], out[1]["losses"], rtol=2e-4)
 
@@ -178,14 +222,35 @@ def test_data_parallel_on_4_host_devices_matches_1(tmp_path, dataset):
 def test_cli_help_and_bad_args(tmp_path, dataset):
     env = dict(os.environ, PYTHONPATH=REPO)
     for phase in (1, 2):
-        res = subprocess.run([sys.executable, "-m", f"train.phase{phase}", "--help"], env=env,
-                             capture_output=True, text=True, cwd=REPO)
+        res = subprocess.run(
+            [sys.executable, "-m", f"train.phase{phase}", "--help"], env=env, capture_output=True, text=True, cwd=REPO
+        )
         assert res.returncode == 0 and "--workdir" in res.stdout and "--variant" in res.stdout
-    res = subprocess.run([sys.executable, "-m", "train.phase2", "--workdir", str(tmp_path / "x"), "--data", dataset,
-                          "--steps", "1"], env=env, capture_output=True, text=True, cwd=REPO)
+    res = subprocess.run(
+        [sys.executable, "-m", "train.phase2", "--workdir", str(tmp_path / "x"), "--data", dataset, "--steps", "1"],
+        env=env,
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+    )
     assert res.returncode != 0 and "--init-from" in res.stderr
-    res = subprocess.run([sys.executable, "-m", "train.phase1", "--workdir", str(tmp_path / "y"), "--data",
-                          str(tmp_path / "missing"), "--steps", "1"], env=env, capture_output=True, text=True, cwd=REPO)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "train.phase1",
+            "--workdir",
+            str(tmp_path / "y"),
+            "--data",
+            str(tmp_path / "missing"),
+            "--steps",
+            "1",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+    )
     assert res.returncode != 0 and "missing" in res.stderr and "Traceback" not in res.stderr[-400:]
 
 
@@ -196,13 +261,28 @@ def test_sigkilled_cli_run_resumes_to_the_same_losses(tmp_path, dataset):
     import time
 
     env = dict(os.environ, PYTHONPATH=REPO)
-    args = ["--data", dataset, "--steps", "40", "--batch-size", "4", "--ckpt-every", "4", "--log-every", "1",
-            "--lr", "1e-3", "--no-progress", "--no-augment"]
+    args = [
+        "--data",
+        dataset,
+        "--steps",
+        "40",
+        "--batch-size",
+        "4",
+        "--ckpt-every",
+        "4",
+        "--log-every",
+        "1",
+        "--lr",
+        "1e-3",
+        "--no-progress",
+        "--no-augment",
+    ]
     cmd = lambda wd, *extra: [sys.executable, "-m", "train.phase1", "--workdir", str(wd), *args, *extra]
     full = subprocess.run(cmd(tmp_path / "full"), env=env, capture_output=True, text=True, cwd=REPO, timeout=600)
     assert full.returncode == 0, full.stderr[-2000:]
-    proc = subprocess.Popen(cmd(tmp_path / "killed"), env=env, cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        cmd(tmp_path / "killed"), env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     ckpts = tmp_path / "killed" / "checkpoints"
     # (waits for the step-8 checkpoint for as long as the run lives: no deadline a loaded machine could miss)
     while proc.poll() is None and not (ckpts.exists() and any(p.name == "8" for p in ckpts.iterdir())):
@@ -210,8 +290,9 @@ def test_sigkilled_cli_run_resumes_to_the_same_losses(tmp_path, dataset):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert (ckpts / "8").exists() and not (ckpts / "40").exists()
-    res = subprocess.run(cmd(tmp_path / "killed", "--resume"), env=env, capture_output=True, text=True, cwd=REPO,
-                         timeout=600)
+    res = subprocess.run(
+        cmd(tmp_path / "killed", "--resume"), env=env, capture_output=True, text=True, cwd=REPO, timeout=600
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     read = lambda wd: {h["step"]: h["loss"] for h in map(json.loads, open(wd / "history.jsonl"))}
     a, b = read(tmp_path / "full"), read(tmp_path / "killed")

@@ -58,8 +58,15 @@ class _NutTask(Task):
 
     @staticmethod
     def _info(reward, grab, quat, in_place, success):
-        return dict(success=success, near_object=quat, grasp_success=grab >= 0.5, grasp_reward=grab,
-                    in_place_reward=in_place, obj_to_target=0.0, unscaled_reward=reward)
+        return dict(
+            success=success,
+            near_object=quat,
+            grasp_success=grab >= 0.5,
+            grasp_reward=grab,
+            in_place_reward=in_place,
+            obj_to_target=0.0,
+            unscaled_reward=reward,
+        )
 
 
 @register
@@ -77,11 +84,11 @@ class Assembly(_NutTask):
 
     def reset(self, sim, rv):
         obj, target = rv[:3], rv[-3:]
-        sim = self._edits(sim, target)          # the first reset_model call's edits
+        sim = self._edits(sim, target)  # the first reset_model call's edits
         sim = sim.reset_hand(self.hand_init_pos)
         init_tcp = sim.view().tcp_center
         sim = set_obj_xyz(sim, obj)
-        sim = self._edits(sim, target)          # (no mj_forward after: the data keeps the old peg)
+        sim = self._edits(sim, target)  # (no mj_forward after: the data keeps the old peg)
         return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=init_tcp)
 
     @staticmethod
@@ -97,15 +104,24 @@ class Assembly(_NutTask):
         pos_error = pos_error.at[2].set(target_height - wrench_center[2])
         scale = jnp.array([1.0, 1.0, 3.0])
         lifted = (wrench_center[2] > 0.02) | (radius < threshold)
-        in_place = 0.1 * lifted + 0.9 * R.tolerance(jnp.linalg.norm(pos_error * scale), bounds=(0, 0.02),
-                                                    margin=0.4, sigmoid="long_tail")
+        in_place = 0.1 * lifted + 0.9 * R.tolerance(
+            jnp.linalg.norm(pos_error * scale), bounds=(0, 0.02), margin=0.4, sigmoid="long_tail"
+        )
         return in_place, success
 
     def evaluate(self, v, c, obs, act):
         quat = self._reward_quat(obs)
-        grab = R.gripper_caging_reward(v, c, act, self._wrench_threshed(obs), object_reach_radius=0.01,
-                                       obj_radius=0.015, pad_success_thresh=0.02, xz_thresh=0.01,
-                                       medium_density=True)
+        grab = R.gripper_caging_reward(
+            v,
+            c,
+            act,
+            self._wrench_threshed(obs),
+            object_reach_radius=0.01,
+            obj_radius=0.015,
+            pad_success_thresh=0.02,
+            xz_thresh=0.01,
+            medium_density=True,
+        )
         in_place, success = self._reward_pos(v.site_pos("RoundNut"), c["target_pos"])
         reward = jnp.where(success, 10.0, (2.0 * grab + 6.0 * in_place) * quat)
         return reward, self._info(reward, grab, quat, in_place, success)
@@ -113,12 +129,21 @@ class Assembly(_NutTask):
     def expert(self, obs):
         hand, wrench, peg = obs[:3], obs[4:7] + jnp.array([-0.02, 0.0, 0.0]), obs[-3:] + jnp.array([0.12, 0.0, 0.14])
         xy_far = jnp.linalg.norm(hand[:2] - wrench[:2]) > 0.02
-        to = first([xy_far,
-                    jnp.linalg.norm(hand[:2] - peg[:2]) <= 0.02,   # over the peg: drop onto it
-                    jnp.abs(hand[2] - wrench[2]) > 0.05,
-                    jnp.abs(hand[2] - peg[2]) > 0.04],
-                   [wrench + jnp.array([0.0, 0.0, 0.1]), peg + jnp.array([0.0, 0.0, -0.2]),
-                    wrench + jnp.array([0.0, 0.0, 0.03]), jnp.stack([hand[0], hand[1], peg[2]])], peg)
+        to = first(
+            [
+                xy_far,
+                jnp.linalg.norm(hand[:2] - peg[:2]) <= 0.02,  # over the peg: drop onto it
+                jnp.abs(hand[2] - wrench[2]) > 0.05,
+                jnp.abs(hand[2] - peg[2]) > 0.04,
+            ],
+            [
+                wrench + jnp.array([0.0, 0.0, 0.1]),
+                peg + jnp.array([0.0, 0.0, -0.2]),
+                wrench + jnp.array([0.0, 0.0, 0.03]),
+                jnp.stack([hand[0], hand[1], peg[2]]),
+            ],
+            peg,
+        )
         grab = jnp.where(xy_far | (jnp.abs(hand[2] - wrench[2]) > 0.12), 0.0, 0.6)
         return action(move(hand, to, p=10.0), grab)
 
@@ -138,8 +163,8 @@ class Disassemble(_NutTask):
 
     def reset(self, sim, rv):
         obj = rv[:3]
-        target = obj + np.array([0.0, 0.0, 0.15])   # the goal half of rv is unused
-        sim = self._edits(sim, obj)             # the first reset_model call's edits
+        target = obj + np.array([0.0, 0.0, 0.15])  # the goal half of rv is unused
+        sim = self._edits(sim, obj)  # the first reset_model call's edits
         sim = sim.reset_hand(self.hand_init_pos)
         init_tcp = sim.view().tcp_center
         sim = self._edits(sim, obj).forward()
@@ -149,13 +174,22 @@ class Disassemble(_NutTask):
     def evaluate(self, v, c, obs, act):
         target = c["target_pos"]
         quat = self._reward_quat(obs)
-        grab = R.gripper_caging_reward(v, c, act, self._wrench_threshed(obs), object_reach_radius=0.01,
-                                       obj_radius=0.015, pad_success_thresh=0.02, xz_thresh=0.01,
-                                       high_density=True)
+        grab = R.gripper_caging_reward(
+            v,
+            c,
+            act,
+            self._wrench_threshed(obs),
+            object_reach_radius=0.01,
+            obj_radius=0.015,
+            pad_success_thresh=0.02,
+            xz_thresh=0.01,
+            high_density=True,
+        )
         wrench_center = v.site_pos("RoundNut")
         pos_error = target + jnp.array([0.0, 0.0, 0.1]) - wrench_center
         in_place = 0.1 * (wrench_center[2] > 0.02) + 0.9 * R.tolerance(
-            jnp.linalg.norm(pos_error), bounds=(0, 0.02), margin=0.2, sigmoid="long_tail")
+            jnp.linalg.norm(pos_error), bounds=(0, 0.02), margin=0.2, sigmoid="long_tail"
+        )
         success = obs[6] > target[2]
         reward = jnp.where(success, 10.0, (2.0 * grab + 6.0 * in_place) * quat)
         return reward, self._info(reward, grab, quat, in_place, success)
@@ -163,7 +197,10 @@ class Disassemble(_NutTask):
     def expert(self, obs):
         hand, wrench = obs[:3], obs[4:7] + jnp.array([-0.02, 0.0, 0.01])
         xy_far = jnp.linalg.norm(hand[:2] - wrench[:2]) > 0.02
-        to = first([xy_far, jnp.abs(hand[2] - wrench[2]) > 0.03],
-                   [wrench + jnp.array([0.0, 0.0, 0.1]), wrench], hand + jnp.array([0.0, 0.0, 0.1]))
+        to = first(
+            [xy_far, jnp.abs(hand[2] - wrench[2]) > 0.03],
+            [wrench + jnp.array([0.0, 0.0, 0.1]), wrench],
+            hand + jnp.array([0.0, 0.0, 0.1]),
+        )
         grab = jnp.where(xy_far | (jnp.abs(hand[2] - wrench[2]) > 0.07), 0.0, 0.8)
         return action(move(hand, to, p=10.0), grab)

@@ -4,14 +4,13 @@ scripted policy)."""
 from __future__ import annotations
 
 import jax.numpy as jnp
-import numpy as np
 
 from .. import rewards as R
 from ..task import Task, register
 from .common import action, first, move, set_obj_xyz
 from .doors import _floor_funnel, f32
 
-LID_Z = f32(0.02)[0]   # init_config["obj_init_pos"][-1], a float32 0.02
+LID_Z = f32(0.02)[0]  # init_config["obj_init_pos"][-1], a float32 0.02
 
 
 @register
@@ -21,7 +20,7 @@ class BoxClose(Task):
     hand_init_pos = f32(0.0, 0.6, 0.2)
     hand_low = (-0.5, 0.40, 0.05)
     hand_high = (0.5, 1.0, 0.5)
-    reset_low = (-0.05, 0.5, 0.02, -0.1, 0.7, 0.133)    # lid x-y-z, box (goal) x-y-z
+    reset_low = (-0.05, 0.5, 0.02, -0.1, 0.7, 0.133)  # lid x-y-z, box (goal) x-y-z
     reset_high = (0.05, 0.55, 0.02, 0.1, 0.8, 0.133)
     goal_low = (-0.1, 0.7, 0.133)
     goal_high = (0.1, 0.8, 0.133)
@@ -60,26 +59,36 @@ class BoxClose(Task):
         above_floor = _floor_funnel(hand, lid, 0.02)
         in_place = R.tolerance(jnp.linalg.norm(hand - lid), bounds=(0, 0.02), margin=0.5, sigmoid="long_tail")
         ready = R.hamacher_product(above_floor, in_place)
-        pos_error = (target - lid) * jnp.array([1.0, 1.0, 3.0])   # z error weighted up
-        lifted = 0.2 * (lid[2] > 0.04) + 0.8 * R.tolerance(jnp.linalg.norm(pos_error), bounds=(0, 0.05),
-                                                            margin=0.25, sigmoid="long_tail")
+        pos_error = (target - lid) * jnp.array([1.0, 1.0, 3.0])  # z error weighted up
+        lifted = 0.2 * (lid[2] > 0.04) + 0.8 * R.tolerance(
+            jnp.linalg.norm(pos_error), bounds=(0, 0.05), margin=0.25, sigmoid="long_tail"
+        )
         reward = 2.0 * R.hamacher_product(grab, ready) + 8.0 * lifted
         success = jnp.linalg.norm(obs[4:7] - target) < 0.08
         reward = jnp.where(success, 10.0, reward) * reward_quat
-        return reward, dict(success=success, near_object=ready, grasp_success=grab >= 0.5,
-                            grasp_reward=grab, in_place_reward=lifted, obj_to_target=0.0,
-                            unscaled_reward=reward)
+        return reward, dict(
+            success=success,
+            near_object=ready,
+            grasp_success=grab >= 0.5,
+            grasp_reward=grab,
+            in_place_reward=lifted,
+            obj_to_target=0.0,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand = obs[:3]
         lid = obs[4:7] + jnp.array([0.0, 0.0, 0.02])
         box = jnp.stack([obs[-3], obs[-2], jnp.asarray(0.15, obs.dtype)])
         far_xy = jnp.linalg.norm(hand[:2] - lid[:2]) > 0.01
-        to = first([far_xy,                                   # above the lid
-                    jnp.abs(hand[2] - lid[2]) > 0.05,         # down onto its handle
-                    jnp.abs(hand[2] - box[2]) > 0.04],        # up to the box's height
-                   [jnp.stack([lid[0], lid[1], jnp.asarray(0.2, obs.dtype)]), lid,
-                    jnp.stack([hand[0], hand[1], box[2]])],
-                   box)                                       # over to the box
+        to = first(
+            [
+                far_xy,  # above the lid
+                jnp.abs(hand[2] - lid[2]) > 0.05,  # down onto its handle
+                jnp.abs(hand[2] - box[2]) > 0.04,
+            ],  # up to the box's height
+            [jnp.stack([lid[0], lid[1], jnp.asarray(0.2, obs.dtype)]), lid, jnp.stack([hand[0], hand[1], box[2]])],
+            box,
+        )  # over to the box
         grab = jnp.where(far_xy | (jnp.abs(hand[2] - lid[2]) > 0.13), 0.5, 1.0)
         return action(move(hand, to, p=25.0), grab)

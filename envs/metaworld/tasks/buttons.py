@@ -24,9 +24,9 @@ class _ButtonTask(Task):
     hand_init_pos = _HAND_INIT
     hand_low = (-0.5, 0.40, 0.05)
     hand_high = (0.5, 1.0, 0.5)
-    goal_low = hand_low          # goal_space is the hand box
+    goal_low = hand_low  # goal_space is the hand box
     goal_high = hand_high
-    axis = 2                     # the axis the button travels along
+    axis = 2  # the axis the button travels along
     button_offset = (0.0, 0.0, 0.193)  # _get_pos_objects: button body + this
     success_dist = 0.0
 
@@ -50,14 +50,19 @@ class _ButtonTask(Task):
         tcp_to_obj_init = jnp.linalg.norm(obj - c["init_tcp"])
         obj_to_target = jnp.abs(c["target_pos"][self.axis] - obj[self.axis])
         near = R.tolerance(tcp_to_obj, bounds=(0, near_bound), margin=tcp_to_obj_init, sigmoid="long_tail")
-        pressed = R.tolerance(obj_to_target, bounds=(0, 0.005), margin=c["obj_to_target_init"],
-                              sigmoid="long_tail")
+        pressed = R.tolerance(obj_to_target, bounds=(0, 0.005), margin=c["obj_to_target_init"], sigmoid="long_tail")
         return tcp_to_obj, obj_to_target, near, pressed
 
     def _info(self, obs, reward, tcp_to_obj, obj_to_target, near, pressed):
-        return reward, dict(success=obj_to_target <= self.success_dist, near_object=tcp_to_obj <= 0.05,
-                            grasp_success=obs[3] > 0, grasp_reward=near, in_place_reward=pressed,
-                            obj_to_target=obj_to_target, unscaled_reward=reward)
+        return reward, dict(
+            success=obj_to_target <= self.success_dist,
+            near_object=tcp_to_obj <= 0.05,
+            grasp_success=obs[3] > 0,
+            grasp_reward=near,
+            in_place_reward=pressed,
+            obj_to_target=obj_to_target,
+            unscaled_reward=reward,
+        )
 
 
 class _Topdown(_ButtonTask):
@@ -97,7 +102,7 @@ class ButtonPressTopdown(_Topdown):
     xml = "sawyer_xyz/sawyer_button_press_topdown.xml"
 
     def _closed(self, obs):
-        return 1 - obs[3]   # called tcp_closed upstream, though obs[3] is the opening
+        return 1 - obs[3]  # called tcp_closed upstream, though obs[3] is the opening
 
 
 @register
@@ -120,7 +125,7 @@ class _Side(_ButtonTask):
         sim = sim.reset_hand(self.hand_init_pos)
         init_tcp = sim.view().tcp_center
         sim = sim.set_body_pos("box", rv)
-        sim = set_obj_xyz(sim, 0.0, 9, 9)   # the button joint at rest, then mj_forward
+        sim = set_obj_xyz(sim, 0.0, 9, 9)  # the button joint at rest, then mj_forward
         return sim, self._consts(sim, rv, init_tcp)
 
 
@@ -158,17 +163,22 @@ class ButtonPressWall(_Side):
     def evaluate(self, v, c, obs, act):
         tcp_to_obj, obj_to_target, near, pressed = self._terms(v, c, obs, 0.01)
         far = 2 * R.hamacher_product((1 - obs[3]) / 2.0, near)
-        close = 2 + 2 * (1 + obs[3]) + 4 * pressed ** 2
+        close = 2 + 2 * (1 + obs[3]) + 4 * pressed**2
         reward = jnp.where(tcp_to_obj > 0.07, far, close)
         return self._info(obs, reward, tcp_to_obj, obj_to_target, near, pressed)
 
     def expert(self, obs):
         hand = obs[:3]
         button = obs[4:7] + jnp.array([0.0, 0.0, 0.04])
-        conds = [jnp.abs(hand[0] - button[0]) > 0.02, button[1] - hand[1] > 0.09,
-                 jnp.abs(hand[2] - button[2]) > 0.02]
-        to = first(conds, [jnp.stack([button[0], hand[1], 0.3]), jnp.stack([button[0], button[1], 0.3]),
-                           button + jnp.array([0.0, -0.05, 0.0])],
-                   button + jnp.array([0.0, -0.02, 0.0]))
+        conds = [jnp.abs(hand[0] - button[0]) > 0.02, button[1] - hand[1] > 0.09, jnp.abs(hand[2] - button[2]) > 0.02]
+        to = first(
+            conds,
+            [
+                jnp.stack([button[0], hand[1], 0.3]),
+                jnp.stack([button[0], button[1], 0.3]),
+                button + jnp.array([0.0, -0.05, 0.0]),
+            ],
+            button + jnp.array([0.0, -0.02, 0.0]),
+        )
         grab = jnp.where(conds[0] | conds[1] | conds[2], 1.0, -1.0)
         return action(move(hand, to, p=15.0), grab)

@@ -31,8 +31,7 @@ def move(from_xyz, to_xyz, p):
 
 def action(delta_pos, grab_effort):
     """The 4-d action [dx, dy, dz, grab] as the scripted policies emit it (float32)."""
-    return jnp.concatenate([jnp.asarray(delta_pos, jnp.float32),
-                            jnp.asarray(grab_effort, jnp.float32)[None]])
+    return jnp.concatenate([jnp.asarray(delta_pos, jnp.float32), jnp.asarray(grab_effort, jnp.float32)[None]])
 
 
 def first(conditions, values, default):

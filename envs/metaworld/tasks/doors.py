@@ -46,8 +46,8 @@ class _DoorPull(Task):
     hand_high = (0.5, 1.0, 0.5)
     reset_low = (0.0, 0.85, 0.15)
     reset_high = (0.1, 0.95, 0.15)
-    goal_offset = (0.0, 0.0, 0.0)   # _target_pos = rand_vec + goal_offset
-    door_angle = 0.0                # the hinge angle the reset leaves the door at
+    goal_offset = (0.0, 0.0, 0.0)  # _target_pos = rand_vec + goal_offset
+    door_angle = 0.0  # the hinge angle the reset leaves the door at
 
     def objects(self, v):
         return v.geom_pos("handle"), self.geom_quat(v, "handle")
@@ -79,23 +79,37 @@ class DoorOpen(_DoorPull):
         hand, door = obs[:3], obs[4:7] + jnp.array([-0.05, 0.0, 0.0])
         threshold = 0.12
         above_floor = _floor_funnel(hand, door, threshold)
-        in_place = R.tolerance(jnp.linalg.norm(hand - door - jnp.array([0.05, 0.03, -0.01])),
-                               bounds=(0, threshold / 2.0), margin=0.5, sigmoid="long_tail")
+        in_place = R.tolerance(
+            jnp.linalg.norm(hand - door - jnp.array([0.05, 0.03, -0.01])),
+            bounds=(0, threshold / 2.0),
+            margin=0.5,
+            sigmoid="long_tail",
+        )
         ready = R.hamacher_product(above_floor, in_place)
         # door_angle = -theta; 0.2 for trying at all, 0.8 for opening it fully
         opened = 0.2 * (theta < -np.pi / 90.0) + 0.8 * R.tolerance(
-            np.pi / 2.0 + np.pi / 6 - (-theta), bounds=(0, 0.5), margin=np.pi / 3.0, sigmoid="long_tail")
+            np.pi / 2.0 + np.pi / 6 - (-theta), bounds=(0, 0.5), margin=np.pi / 3.0, sigmoid="long_tail"
+        )
         reward = 2.0 * R.hamacher_product(ready, grab) + 8.0 * opened
         success = jnp.abs(obs[4] - c["target_pos"][0]) <= 0.08
         reward = jnp.where(success, 10.0, reward)
-        return reward, dict(success=success, near_object=ready, grasp_success=grab >= 0.5,
-                            grasp_reward=grab, in_place_reward=opened, obj_to_target=0.0,
-                            unscaled_reward=reward)
+        return reward, dict(
+            success=success,
+            near_object=ready,
+            grasp_success=grab >= 0.5,
+            grasp_reward=grab,
+            in_place_reward=opened,
+            obj_to_target=0.0,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand, door = obs[:3], obs[4:7] - jnp.array([0.05, 0.0, 0.0])
-        to = first([jnp.linalg.norm(hand[:2] - door[:2]) > 0.12, jnp.abs(hand[2] - door[2]) > 0.04],
-                   [door + jnp.array([0.06, 0.02, 0.2]), door + jnp.array([0.06, 0.02, 0.0])], door)
+        to = first(
+            [jnp.linalg.norm(hand[:2] - door[:2]) > 0.12, jnp.abs(hand[2] - door[2]) > 0.04],
+            [door + jnp.array([0.06, 0.02, 0.2]), door + jnp.array([0.06, 0.02, 0.0])],
+            door,
+        )
         return action(move(hand, to, p=25.0), 1.0)
 
 
@@ -112,28 +126,45 @@ class DoorClose(_DoorPull):
         target, obj = c["target_pos"], obs[4:7]
         tcp_to_target = jnp.linalg.norm(v.tcp_center - target)
         obj_to_target = jnp.linalg.norm(obj - target)
-        in_place = R.tolerance(obj_to_target, bounds=(0, TARGET_RADIUS),
-                               margin=jnp.linalg.norm(c["obj_init_pos"] - target), sigmoid="gaussian")
+        in_place = R.tolerance(
+            obj_to_target,
+            bounds=(0, TARGET_RADIUS),
+            margin=jnp.linalg.norm(c["obj_init_pos"] - target),
+            sigmoid="gaussian",
+        )
         hand_margin = jnp.linalg.norm(jnp.asarray(self.hand_init_pos) - obj) + 0.1
-        hand_in_place = R.tolerance(tcp_to_target, bounds=(0, 0.25 * TARGET_RADIUS), margin=hand_margin,
-                                    sigmoid="gaussian")
+        hand_in_place = R.tolerance(
+            tcp_to_target, bounds=(0, 0.25 * TARGET_RADIUS), margin=hand_margin, sigmoid="gaussian"
+        )
         reward = 3 * hand_in_place + 6 * in_place
         reward = jnp.where(obj_to_target < TARGET_RADIUS, 10.0, reward)
-        return reward, dict(success=obj_to_target <= 0.08, near_object=0.0, grasp_success=1.0,
-                            grasp_reward=1.0, in_place_reward=hand_in_place, obj_to_target=obj_to_target,
-                            unscaled_reward=reward)
+        return reward, dict(
+            success=obj_to_target <= 0.08,
+            near_object=0.0,
+            grasp_success=1.0,
+            grasp_reward=1.0,
+            in_place_reward=hand_in_place,
+            obj_to_target=obj_to_target,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand, goal = obs[:3], obs[-3:]
         door = obs[4:7] + jnp.array([0.05, 0.12, 0.1])
         right_of = hand[0] > door[0]
-        to = first([right_of & (hand[2] < door[2] + 0.2),            # rise above the handle
-                    right_of,                                          # then over it in x-y
-                    jnp.abs(hand[2] - door[2]) > 0.04],               # onto its outer edge
-                   [jnp.stack([hand[0], hand[1], door[2] + 0.25]),
-                    jnp.stack([door[0] - 0.02, door[1], hand[2]]),
-                    door + jnp.array([-0.02, 0.0, 0.0])],
-                   goal)                                               # push it shut
+        to = first(
+            [
+                right_of & (hand[2] < door[2] + 0.2),  # rise above the handle
+                right_of,  # then over it in x-y
+                jnp.abs(hand[2] - door[2]) > 0.04,
+            ],  # onto its outer edge
+            [
+                jnp.stack([hand[0], hand[1], door[2] + 0.25]),
+                jnp.stack([door[0] - 0.02, door[1], hand[2]]),
+                door + jnp.array([-0.02, 0.0, 0.0]),
+            ],
+            goal,
+        )  # push it shut
         return action(move(hand, to, p=25.0), 1.0)
 
 
@@ -180,20 +211,27 @@ class DoorLock(_DoorLockBase):
         obj_to_target = jnp.abs(c["target_pos"][2] - obj[2])
         tcp_opened = jnp.maximum(obs[3], 0.0)
         near_lock = R.tolerance(tcp_to_obj, bounds=(0, 0.01), margin=tcp_to_obj_init, sigmoid="long_tail")
-        lock_pressed = R.tolerance(obj_to_target, bounds=(0, 0.005), margin=self.lock_length,
-                                   sigmoid="long_tail")
+        lock_pressed = R.tolerance(obj_to_target, bounds=(0, 0.005), margin=self.lock_length, sigmoid="long_tail")
         reward = 2 * R.hamacher_product(tcp_opened, near_lock) + 8 * lock_pressed
-        return reward, dict(success=obj_to_target <= 0.02, near_object=tcp_to_obj <= 0.05,
-                            grasp_success=obs[3] > 0, grasp_reward=near_lock, in_place_reward=lock_pressed,
-                            obj_to_target=obj_to_target, unscaled_reward=reward)
+        return reward, dict(
+            success=obj_to_target <= 0.02,
+            near_object=tcp_to_obj <= 0.05,
+            grasp_success=obs[3] > 0,
+            grasp_reward=near_lock,
+            in_place_reward=lock_pressed,
+            obj_to_target=obj_to_target,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand = obs[:3]
         lock = obs[4:7] + jnp.array([-0.02, -0.02, 0.0])
         far = jnp.linalg.norm(hand[:2] - lock[:2]) > 0.02
-        to = first([far & (hand[2] < 0.25), far, jnp.abs(hand[2] - lock[2]) > 0.02],
-                   [hand + jnp.array([0.0, -0.1, 0.1]), lock + jnp.array([0.0, 0.0, 0.3]), lock],
-                   lock + jnp.array([-0.1, 0.0, -0.1]))
+        to = first(
+            [far & (hand[2] < 0.25), far, jnp.abs(hand[2] - lock[2]) > 0.02],
+            [hand + jnp.array([0.0, -0.1, 0.1]), lock + jnp.array([0.0, 0.0, 0.3]), lock],
+            lock + jnp.array([-0.1, 0.0, -0.1]),
+        )
         return action(move(hand, to, p=25.0), -1.0)
 
 
@@ -216,25 +254,35 @@ class DoorUnlock(_DoorLockBase):
 
     def evaluate(self, v, c, obs, act):
         gripper, lock = obs[:3], obs[4:7]
-        offset = jnp.array([0.0, 0.055, 0.07])   # track the gripper's shoulder, not the fingers
+        offset = jnp.array([0.0, 0.055, 0.07])  # track the gripper's shoulder, not the fingers
         scale = jnp.array([0.25, 1.0, 0.5])
         shoulder_to_lock = jnp.linalg.norm((gripper + offset - lock) * scale)
         # upstream's obj_init_pos is data.body("lock_link").xpos, a live view: the current
         # lock position, not the one at reset
         shoulder_to_lock_init = (c["init_tcp"] + offset - v.body_pos("lock_link")) * scale
-        ready = R.tolerance(shoulder_to_lock, bounds=(0, 0.02), margin=jnp.linalg.norm(shoulder_to_lock_init),
-                            sigmoid="long_tail")
+        ready = R.tolerance(
+            shoulder_to_lock, bounds=(0, 0.02), margin=jnp.linalg.norm(shoulder_to_lock_init), sigmoid="long_tail"
+        )
         obj_to_target = jnp.abs(c["target_pos"][0] - lock[0])
         pushed = R.tolerance(obj_to_target, bounds=(0, 0.005), margin=self.lock_length, sigmoid="long_tail")
         reward = 2 * ready + 8 * pushed
-        return reward, dict(success=obj_to_target <= 0.02, near_object=shoulder_to_lock <= 0.05,
-                            grasp_success=obs[3] > 0, grasp_reward=ready, in_place_reward=pushed,
-                            obj_to_target=obj_to_target, unscaled_reward=reward)
+        return reward, dict(
+            success=obj_to_target <= 0.02,
+            near_object=shoulder_to_lock <= 0.05,
+            grasp_success=obs[3] > 0,
+            grasp_reward=ready,
+            in_place_reward=pushed,
+            obj_to_target=obj_to_target,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand = obs[:3]
         lock = obs[4:7] + jnp.array([-0.04, -0.02, -0.03])
         far = jnp.linalg.norm(hand[:2] - lock[:2]) > 0.02
-        to = first([far & (hand[2] > 0.15), far], [hand + jnp.array([0.0, -0.1, -0.1]), lock],
-                   lock + jnp.array([0.1, 0.0, 0.01]))
+        to = first(
+            [far & (hand[2] > 0.15), far],
+            [hand + jnp.array([0.0, -0.1, -0.1]), lock],
+            lock + jnp.array([0.1, 0.0, 0.01]),
+        )
         return action(move(hand, to, p=25.0), 1.0)

@@ -41,7 +41,7 @@ class DrawerClose(_Drawer):
 
     def reset(self, sim, rv):
         xp = sim.xp
-        target = rv + xp.array([0.0, -0.16, 0.09])   # the closed drawer's handle
+        target = rv + xp.array([0.0, -0.16, 0.09])  # the closed drawer's handle
         sim = sim.set_body_pos("drawer", rv).set_site_pos("goal", target)  # first-run edits
         sim = sim.reset_hand(self.hand_init_pos)
         init_tcp = sim.view().tcp_center
@@ -56,30 +56,45 @@ class DrawerClose(_Drawer):
         obj, target = obs[4:7], c["target_pos"]
         target_to_obj = jnp.linalg.norm(obj - target)
         target_to_obj_init = jnp.linalg.norm(c["obj_init_pos"] - target)
-        in_place = R.tolerance(target_to_obj, bounds=(0, TARGET_RADIUS),
-                               margin=jnp.abs(target_to_obj_init - TARGET_RADIUS), sigmoid="long_tail")
+        in_place = R.tolerance(
+            target_to_obj,
+            bounds=(0, TARGET_RADIUS),
+            margin=jnp.abs(target_to_obj_init - TARGET_RADIUS),
+            sigmoid="long_tail",
+        )
         reach_radius = 0.005
         tcp_to_obj = jnp.linalg.norm(obj - v.tcp_center)
         tcp_to_obj_init = jnp.linalg.norm(c["obj_init_pos"] - c["init_tcp"])
-        reach = R.tolerance(tcp_to_obj, bounds=(0, reach_radius), margin=jnp.abs(tcp_to_obj_init - reach_radius),
-                            sigmoid="gaussian")
+        reach = R.tolerance(
+            tcp_to_obj, bounds=(0, reach_radius), margin=jnp.abs(tcp_to_obj_init - reach_radius), sigmoid="gaussian"
+        )
         gripper_closed = jnp.minimum(jnp.maximum(0, act[-1]), 1)
         reach = R.hamacher_product(reach, gripper_closed)
         success = target_to_obj <= TARGET_RADIUS + 0.015
         reward = 10 * jnp.where(success, 1.0, R.hamacher_product(reach, in_place))
-        return reward, dict(success=success, near_object=tcp_to_obj <= 0.01, grasp_success=1.0,
-                            grasp_reward=reach, in_place_reward=in_place, obj_to_target=target_to_obj,
-                            unscaled_reward=reward)
+        return reward, dict(
+            success=success,
+            near_object=tcp_to_obj <= 0.01,
+            grasp_success=1.0,
+            grasp_reward=reach,
+            in_place_reward=in_place,
+            obj_to_target=target_to_obj,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand = obs[:3]
         drawer = obs[4:7] + jnp.array([0.0, 0.0, -0.02])
-        beyond = hand[1] > drawer[1]   # further forward than the drawer
-        to = first([beyond & (hand[2] < drawer[2] + 0.23), beyond, jnp.abs(hand[2] - drawer[2]) > 0.04],
-                   [jnp.stack([hand[0], hand[1], drawer[2] + 0.5]),     # rise up quickly
-                    drawer + jnp.array([0.0, -0.075, 0.23]),            # over the handle's front edge
-                    drawer + jnp.array([0.0, -0.075, 0.0])],            # drop down to it
-                   drawer)                                              # push it in
+        beyond = hand[1] > drawer[1]  # further forward than the drawer
+        to = first(
+            [beyond & (hand[2] < drawer[2] + 0.23), beyond, jnp.abs(hand[2] - drawer[2]) > 0.04],
+            [
+                jnp.stack([hand[0], hand[1], drawer[2] + 0.5]),  # rise up quickly
+                drawer + jnp.array([0.0, -0.075, 0.23]),  # over the handle's front edge
+                drawer + jnp.array([0.0, -0.075, 0.0]),
+            ],  # drop down to it
+            drawer,
+        )  # push it in
         return action(move(hand, to, p=25.0), 1.0)
 
 
@@ -110,20 +125,30 @@ class DrawerOpen(_Drawer):
         scale = jnp.array([3.0, 3.0, 1.0])
         gripper_error = (handle - gripper) * scale
         gripper_error_init = (handle_pos_init - c["init_tcp"]) * scale
-        caging = R.tolerance(jnp.linalg.norm(gripper_error), bounds=(0, 0.01),
-                             margin=jnp.linalg.norm(gripper_error_init), sigmoid="long_tail")
+        caging = R.tolerance(
+            jnp.linalg.norm(gripper_error),
+            bounds=(0, 0.01),
+            margin=jnp.linalg.norm(gripper_error_init),
+            sigmoid="long_tail",
+        )
         reward = (caging + opening) * 5.0
-        return reward, dict(success=handle_error <= 0.03,
-                            near_object=jnp.linalg.norm(handle - gripper) <= 0.03,
-                            grasp_success=obs[3] > 0, grasp_reward=caging, in_place_reward=opening,
-                            obj_to_target=handle_error, unscaled_reward=reward)
+        return reward, dict(
+            success=handle_error <= 0.03,
+            near_object=jnp.linalg.norm(handle - gripper) <= 0.03,
+            grasp_success=obs[3] > 0,
+            grasp_reward=caging,
+            in_place_reward=opening,
+            obj_to_target=handle_error,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand = obs[:3]
         drawer = obs[4:7] + jnp.array([0.0, 0.0, -0.02])
         far_xy = jnp.linalg.norm(hand[:2] - drawer[:2]) > 0.06
         far_z = jnp.abs(hand[2] - drawer[2]) > 0.04
-        to = first([far_xy, far_z], [drawer + jnp.array([0.0, 0.0, 0.3]), drawer],
-                   drawer + jnp.array([0.0, -0.06, 0.0]))   # pull from just behind the handle
-        p = jnp.where(far_xy | far_z, 4.0, 50.0)           # more force for the pull
+        to = first(
+            [far_xy, far_z], [drawer + jnp.array([0.0, 0.0, 0.3]), drawer], drawer + jnp.array([0.0, -0.06, 0.0])
+        )  # pull from just behind the handle
+        p = jnp.where(far_xy | far_z, 4.0, 50.0)  # more force for the pull
         return action(move(hand, to, p=p), -1.0)

@@ -28,7 +28,7 @@ class _Faucet(Task):
     hand_high = (0.5, 1.0, 0.5)
     goal_low = (-0.5, 0.40, -0.15)
     goal_high = (0.5, 1.0, 0.5)
-    side = 1.0          # +1: the handle turns towards +x (open), -1: towards -x (close)
+    side = 1.0  # +1: the handle turns towards +x (open), -1: towards -x (close)
     goal_site = ""
     handle_site = ""
     obj_offset = (0.0, 0.0, 0.0)  # added to obs[4:7] in the reward
@@ -54,25 +54,38 @@ class _Faucet(Task):
         target, obj_init = c["target_pos"], c["obj_init_pos"]
         target_to_obj = jnp.linalg.norm(obj - target)
         target_to_obj_init = jnp.linalg.norm(obj_init - target)
-        in_place = R.tolerance(target_to_obj, bounds=(0, TARGET_RADIUS),
-                               margin=jnp.abs(target_to_obj_init - TARGET_RADIUS), sigmoid="long_tail")
+        in_place = R.tolerance(
+            target_to_obj,
+            bounds=(0, TARGET_RADIUS),
+            margin=jnp.abs(target_to_obj_init - TARGET_RADIUS),
+            sigmoid="long_tail",
+        )
         tcp_to_obj = jnp.linalg.norm(obj - v.tcp_center)
         tcp_to_obj_init = jnp.linalg.norm(obj_init - c["init_tcp"])
-        reach = R.tolerance(tcp_to_obj, bounds=(0, REACH_RADIUS), margin=jnp.abs(tcp_to_obj_init - REACH_RADIUS),
-                            sigmoid="gaussian")
+        reach = R.tolerance(
+            tcp_to_obj, bounds=(0, REACH_RADIUS), margin=jnp.abs(tcp_to_obj_init - REACH_RADIUS), sigmoid="gaussian"
+        )
         reward = (2 * reach + 3 * in_place) * 2
         success = target_to_obj <= TARGET_RADIUS
         reward = jnp.where(success, 10.0, reward)
-        return reward, dict(success=success, near_object=tcp_to_obj <= 0.01, grasp_success=1.0,
-                            grasp_reward=reach, in_place_reward=in_place, obj_to_target=target_to_obj,
-                            unscaled_reward=reward)
+        return reward, dict(
+            success=success,
+            near_object=tcp_to_obj <= 0.01,
+            grasp_success=1.0,
+            grasp_reward=reach,
+            in_place_reward=in_place,
+            obj_to_target=target_to_obj,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand = obs[:3]
         faucet = obs[4:7] + jnp.array([-self.side * 0.04, 0.0, 0.03])
-        to = first([jnp.linalg.norm(hand[:2] - faucet[:2]) > 0.04, jnp.abs(hand[2] - faucet[2]) > 0.04],
-                   [faucet + jnp.array([0.0, 0.0, 0.1]), faucet],
-                   faucet + jnp.array([self.side * 0.1, 0.05, 0.0]))
+        to = first(
+            [jnp.linalg.norm(hand[:2] - faucet[:2]) > 0.04, jnp.abs(hand[2] - faucet[2]) > 0.04],
+            [faucet + jnp.array([0.0, 0.0, 0.1]), faucet],
+            faucet + jnp.array([self.side * 0.1, 0.05, 0.0]),
+        )
         return action(move(hand, to, p=25.0), 1.0)
 
 
@@ -97,4 +110,4 @@ class FaucetClose(_Faucet):
     goal_site = "goal_close"
     handle_site = "handleStartClose"
     obj_offset = (0.0, 0.0, 0.0)
-    forward_after_edit = True   # this reset calls mj_forward after moving the faucet
+    forward_after_edit = True  # this reset calls mj_forward after moving the faucet

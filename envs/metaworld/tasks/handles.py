@@ -20,13 +20,13 @@ class _HandleTask(Task):
     hand_init_pos = (0.0, 0.6, 0.2)
     hand_low = (-0.5, 0.40, 0.05)
     hand_high = (0.5, 1.0, 0.5)
-    handle_qpos = 0.0   # where reset puts the handle joint (qpos[9])
+    handle_qpos = 0.0  # where reset puts the handle joint (qpos[9])
 
     def objects(self, v):
         return v.site_pos(self.handle_site), jnp.zeros(4)
 
     def _reset(self, sim, rv):
-        sim = sim.set_body_pos("box", rv)   # the first reset_model pass's edit
+        sim = sim.set_body_pos("box", rv)  # the first reset_model pass's edit
         sim = sim.reset_hand(self.hand_init_pos)
         init_tcp = sim.view().tcp_center
         sim = sim.set_body_pos("box", rv)
@@ -45,31 +45,49 @@ class _Press(_HandleTask):
 
     def reset(self, sim, rv):
         sim, v, init_tcp = self._reset(sim, rv)
-        return sim, dict(target_pos=v.site_pos("goalPress"), obj_init_pos=rv, init_tcp=init_tcp,
-                         handle_init_pos=v.site_pos("handleStart"))
+        return sim, dict(
+            target_pos=v.site_pos("goalPress"),
+            obj_init_pos=rv,
+            init_tcp=init_tcp,
+            handle_init_pos=v.site_pos("handleStart"),
+        )
 
     def evaluate(self, v, c, obs, act):
         obj, tcp, target = v.site_pos("handleStart"), v.tcp_center, c["target_pos"]
         handle_init = c["handle_init_pos"]
         target_to_obj = jnp.abs(obj[2] - target[2])
         target_to_obj_init = jnp.abs(handle_init[2] - target[2])
-        in_place = R.tolerance(target_to_obj, bounds=(0, self.radius),
-                               margin=jnp.abs(target_to_obj_init - self.radius), sigmoid="long_tail")
+        in_place = R.tolerance(
+            target_to_obj,
+            bounds=(0, self.radius),
+            margin=jnp.abs(target_to_obj_init - self.radius),
+            sigmoid="long_tail",
+        )
         handle_radius = 0.02
         tcp_to_obj = jnp.linalg.norm(obj - tcp)
         tcp_to_obj_init = jnp.linalg.norm(handle_init - c["init_tcp"])
-        reach = R.tolerance(tcp_to_obj, bounds=(0, handle_radius),
-                            margin=jnp.abs(tcp_to_obj_init - handle_radius), sigmoid="long_tail")
+        reach = R.tolerance(
+            tcp_to_obj, bounds=(0, handle_radius), margin=jnp.abs(tcp_to_obj_init - handle_radius), sigmoid="long_tail"
+        )
         reward = jnp.where(target_to_obj <= self.radius, 1.0, R.hamacher_product(reach, in_place)) * 10
-        return reward, dict(success=target_to_obj <= self.radius, near_object=tcp_to_obj <= 0.05,
-                            grasp_success=1.0, grasp_reward=reach, in_place_reward=in_place,
-                            obj_to_target=target_to_obj, unscaled_reward=reward)
+        return reward, dict(
+            success=target_to_obj <= self.radius,
+            near_object=tcp_to_obj <= 0.05,
+            grasp_success=1.0,
+            grasp_reward=reach,
+            in_place_reward=in_place,
+            obj_to_target=target_to_obj,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand = obs[:3]
         handle = obs[4:7] + jnp.asarray(self.approach_offset)
-        to = jnp.where(jnp.linalg.norm(hand[:2] - handle[:2]) > 0.02,
-                       handle + jnp.array([0.0, 0.0, 0.2]), handle + jnp.array([0.0, 0.0, -0.5]))
+        to = jnp.where(
+            jnp.linalg.norm(hand[:2] - handle[:2]) > 0.02,
+            handle + jnp.array([0.0, 0.0, 0.2]),
+            handle + jnp.array([0.0, 0.0, -0.5]),
+        )
         return action(move(hand, to, p=25.0), self.grab)
 
 
@@ -103,10 +121,10 @@ class _Pull(_HandleTask):
 
     def _evaluate(self, v, c, obs, act, target_to_obj, target_to_obj_init, lift_axis, caging, success):
         obj, obj_init = obs[4:7], c["obj_init_pos"]
-        in_place = R.tolerance(target_to_obj, bounds=(0, self.radius), margin=target_to_obj_init,
-                               sigmoid="long_tail")
-        grasped = R.gripper_caging_reward(v, c, act, obj, object_reach_radius=0.01, xz_thresh=0.01,
-                                          high_density=True, **caging)
+        in_place = R.tolerance(target_to_obj, bounds=(0, self.radius), margin=target_to_obj_init, sigmoid="long_tail")
+        grasped = R.gripper_caging_reward(
+            v, c, act, obj, object_reach_radius=0.01, xz_thresh=0.01, high_density=True, **caging
+        )
         reward = R.hamacher_product(grasped, in_place)
         tcp_opened = obs[3]
         tcp_to_obj = jnp.linalg.norm(obj - v.tcp_center)
@@ -114,10 +132,15 @@ class _Pull(_HandleTask):
         lifted = (tcp_to_obj < 0.035) & (tcp_opened > 0) & (obj[lift_axis] - 0.01 > obj_init[2])
         reward = jnp.where(lifted, reward + 1.0 + 5.0 * in_place, reward)
         reward = jnp.where(target_to_obj < self.radius, 10.0, reward)
-        return reward, dict(success=target_to_obj <= success, near_object=tcp_to_obj <= 0.05,
-                            grasp_success=(tcp_opened > 0) & (obj[2] - 0.03 > obj_init[2]),
-                            grasp_reward=grasped, in_place_reward=in_place, obj_to_target=target_to_obj,
-                            unscaled_reward=reward)
+        return reward, dict(
+            success=target_to_obj <= success,
+            near_object=tcp_to_obj <= 0.05,
+            grasp_success=(tcp_opened > 0) & (obj[2] - 0.03 > obj_init[2]),
+            grasp_reward=grasped,
+            in_place_reward=in_place,
+            obj_to_target=target_to_obj,
+            unscaled_reward=reward,
+        )
 
 
 @register
@@ -133,20 +156,30 @@ class HandlePullSide(_Pull):
     def reset(self, sim, rv):
         sim, v, init_tcp = self._reset(sim, rv)
         # obj_init_pos ends up as the handle's centre after the reset, not the box position
-        return sim, dict(target_pos=v.site_pos("goalPull"), obj_init_pos=v.site_pos("handleCenter"),
-                         init_tcp=init_tcp)
+        return sim, dict(target_pos=v.site_pos("goalPull"), obj_init_pos=v.site_pos("handleCenter"), init_tcp=init_tcp)
 
     def evaluate(self, v, c, obs, act):
         obj, target = obs[4:7], c["target_pos"]
-        return self._evaluate(v, c, obs, act, jnp.linalg.norm(obj - target),
-                              jnp.linalg.norm(c["obj_init_pos"] - target), lift_axis=2,
-                              caging=dict(pad_success_thresh=0.06, obj_radius=0.032), success=0.08)
+        return self._evaluate(
+            v,
+            c,
+            obs,
+            act,
+            jnp.linalg.norm(obj - target),
+            jnp.linalg.norm(c["obj_init_pos"] - target),
+            lift_axis=2,
+            caging=dict(pad_success_thresh=0.06, obj_radius=0.032),
+            success=0.08,
+        )
 
     def expert(self, obs):
         hand, handle = obs[:3], obs[4:7]
         xy_far = jnp.linalg.norm(hand[:2] - handle[:2]) > 0.04
-        to = first([xy_far, jnp.abs(hand[2] - handle[2]) > 0.03],
-                   [handle + jnp.array([0.0, 0.0, 0.1]), handle], handle + jnp.array([0.0, 0.0, 1.0]))
+        to = first(
+            [xy_far, jnp.abs(hand[2] - handle[2]) > 0.03],
+            [handle + jnp.array([0.0, 0.0, 0.1]), handle],
+            handle + jnp.array([0.0, 0.0, 1.0]),
+        )
         grab = jnp.where(xy_far | (jnp.abs(hand[2] - handle[2]) > 0.04), 0.0, 0.6)
         return action(move(hand, to, p=25.0), grab)
 
@@ -167,14 +200,25 @@ class HandlePull(_Pull):
 
     def evaluate(self, v, c, obs, act):
         obj, target = obs[4:7], c["target_pos"]
-        return self._evaluate(v, c, obs, act, jnp.abs(target[2] - obj[2]),
-                              jnp.abs(target[2] - c["obj_init_pos"][2]), lift_axis=1,
-                              caging=dict(pad_success_thresh=0.05, obj_radius=0.022), success=self.radius)
+        return self._evaluate(
+            v,
+            c,
+            obs,
+            act,
+            jnp.abs(target[2] - obj[2]),
+            jnp.abs(target[2] - c["obj_init_pos"][2]),
+            lift_axis=1,
+            caging=dict(pad_success_thresh=0.05, obj_radius=0.022),
+            success=self.radius,
+        )
 
     def expert(self, obs):
         hand = obs[:3]
         handle = obs[4:7] + jnp.array([0.0, -0.04, 0.0])
         # the middle branch returns the scalar handle z, which move() broadcasts to x, y, z
-        to = first([jnp.linalg.norm(hand[:2] - handle[:2]) > 0.02, jnp.abs(hand[2] - handle[2]) > 0.02],
-                   [handle, jnp.full(3, handle[2])], handle + jnp.array([0.0, 0.0, 0.1]))
+        to = first(
+            [jnp.linalg.norm(hand[:2] - handle[:2]) > 0.02, jnp.abs(hand[2] - handle[2]) > 0.02],
+            [handle, jnp.full(3, handle[2])],
+            handle + jnp.array([0.0, 0.0, 0.1]),
+        )
         return action(move(hand, to, p=25.0), 1.0)

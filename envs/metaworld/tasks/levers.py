@@ -57,24 +57,37 @@ class LeverPull(Task):
         offset = jnp.array([0.0, 0.055, 0.07])
         shoulder_to_lever = jnp.linalg.norm((gripper + offset - lever) * scale)
         shoulder_to_lever_init = jnp.linalg.norm((c["init_tcp"] + offset - c["lever_pos_init"]) * scale)
-        ready = R.tolerance(shoulder_to_lever, bounds=(0, 0.02), margin=shoulder_to_lever_init,
-                            sigmoid="long_tail")
+        ready = R.tolerance(shoulder_to_lever, bounds=(0, 0.02), margin=shoulder_to_lever_init, sigmoid="long_tail")
         lever_error = jnp.abs(-v.joint_qpos("LeverAxis") - np.pi / 2.0)
-        engagement = R.tolerance(lever_error, bounds=(0, np.pi / 48.0), margin=(np.pi / 2.0) - (np.pi / 12.0),
-                                 sigmoid="long_tail")
+        engagement = R.tolerance(
+            lever_error, bounds=(0, np.pi / 48.0), margin=(np.pi / 2.0) - (np.pi / 12.0), sigmoid="long_tail"
+        )
         target = c["target_pos"]
-        in_place = R.tolerance(jnp.linalg.norm(lever - target), bounds=(0, 0.04),
-                               margin=jnp.linalg.norm(c["lever_pos_init"] - target), sigmoid="long_tail")
+        in_place = R.tolerance(
+            jnp.linalg.norm(lever - target),
+            bounds=(0, 0.04),
+            margin=jnp.linalg.norm(c["lever_pos_init"] - target),
+            sigmoid="long_tail",
+        )
         reward = 10.0 * R.hamacher_product(ready, in_place)
-        return reward, dict(success=lever_error <= np.pi / 24, near_object=shoulder_to_lever < 0.03,
-                            grasp_success=ready > 0.9, grasp_reward=ready, in_place_reward=engagement,
-                            obj_to_target=shoulder_to_lever, unscaled_reward=reward)
+        return reward, dict(
+            success=lever_error <= np.pi / 24,
+            near_object=shoulder_to_lever < 0.03,
+            grasp_success=ready > 0.9,
+            grasp_reward=ready,
+            in_place_reward=engagement,
+            obj_to_target=shoulder_to_lever,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand = obs[:3]
         lever = obs[4:7] + jnp.array([0.0, -0.055, 0.0])
-        to = first([jnp.linalg.norm(hand[:2] - lever[:2]) > 0.02, jnp.abs(hand[2] - lever[2]) > 0.02],
-                   [lever + jnp.array([0.0, 0.0, -0.1]), lever], lever + jnp.array([0.0, 0.08, 0.02]))
+        to = first(
+            [jnp.linalg.norm(hand[:2] - lever[:2]) > 0.02, jnp.abs(hand[2] - lever[2]) > 0.02],
+            [lever + jnp.array([0.0, 0.0, -0.1]), lever],
+            lever + jnp.array([0.0, 0.08, 0.02]),
+        )
         return action(move(hand, to, p=25.0), 1.0)
 
 
@@ -89,7 +102,7 @@ class DialTurn(Task):
     reset_high = (0.1, 0.8, 0.0)
     goal_low = (-0.1, 0.73, 0.0299)
     goal_high = (0.1, 0.83, 0.0301)
-    radius = 0.07   # TARGET_RADIUS
+    radius = 0.07  # TARGET_RADIUS
     push_offset = (0.05, 0.02, 0.09)
 
     @staticmethod
@@ -103,7 +116,7 @@ class DialTurn(Task):
     def reset(self, sim, rv):
         obj_init = rv[:3]
         target = rv.copy() + np.array([0, 0.03, 0.03])
-        sim = sim.set_body_pos("dial", obj_init).set_site_pos("goal", target)   # first pass's edits
+        sim = sim.set_body_pos("dial", obj_init).set_site_pos("goal", target)  # first pass's edits
         sim = sim.reset_hand(self.hand_init_pos)
         init_tcp = sim.view().tcp_center
         sim = sim.set_body_pos("dial", obj_init)
@@ -121,23 +134,37 @@ class DialTurn(Task):
         target = c["target_pos"]
         target_to_obj = jnp.linalg.norm(obj - target)
         target_to_obj_init = jnp.linalg.norm(c["dial_push_position"] - target)
-        in_place = R.tolerance(target_to_obj, bounds=(0, self.radius),
-                               margin=jnp.abs(target_to_obj_init - self.radius), sigmoid="long_tail")
+        in_place = R.tolerance(
+            target_to_obj,
+            bounds=(0, self.radius),
+            margin=jnp.abs(target_to_obj_init - self.radius),
+            sigmoid="long_tail",
+        )
         reach_radius = 0.005
         tcp_to_obj = jnp.linalg.norm(push - v.tcp_center)
         tcp_to_obj_init = jnp.linalg.norm(c["dial_push_position"] - c["init_tcp"])
-        reach = R.tolerance(tcp_to_obj, bounds=(0, reach_radius), margin=jnp.abs(tcp_to_obj_init - reach_radius),
-                            sigmoid="gaussian")
+        reach = R.tolerance(
+            tcp_to_obj, bounds=(0, reach_radius), margin=jnp.abs(tcp_to_obj_init - reach_radius), sigmoid="gaussian"
+        )
         closed = jnp.minimum(jnp.maximum(0, act[-1]), 1)
         reach = R.hamacher_product(reach, closed)
         reward = 10 * R.hamacher_product(reach, in_place)
-        return reward, dict(success=target_to_obj <= self.radius, near_object=tcp_to_obj <= 0.01,
-                            grasp_success=1.0, grasp_reward=reach, in_place_reward=in_place,
-                            obj_to_target=target_to_obj, unscaled_reward=reward)
+        return reward, dict(
+            success=target_to_obj <= self.radius,
+            near_object=tcp_to_obj <= 0.01,
+            grasp_success=1.0,
+            grasp_reward=reach,
+            in_place_reward=in_place,
+            obj_to_target=target_to_obj,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand = obs[:3]
         dial = obs[4:7] + jnp.array(self.push_offset)
-        to = first([jnp.linalg.norm(hand[:2] - dial[:2]) > 0.02, jnp.abs(hand[2] - dial[2]) > 0.02],
-                   [jnp.stack([dial[0], dial[1], 0.2]), dial], dial + jnp.array([-0.05, 0.005, 0.0]))
+        to = first(
+            [jnp.linalg.norm(hand[:2] - dial[:2]) > 0.02, jnp.abs(hand[2] - dial[2]) > 0.02],
+            [jnp.stack([dial[0], dial[1], 0.2]), dial],
+            dial + jnp.array([-0.05, 0.005, 0.0]),
+        )
         return action(move(hand, to, p=10.0), 1.0)

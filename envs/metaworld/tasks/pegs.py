@@ -52,7 +52,7 @@ class PegInsertSide(_SideTask):
     def reset(self, sim, rv):
         peg, box = rv[:3], rv[3:]
         target = box + np.array([0.03, 0.0, 0.13])
-        sim = self._edits(sim, box, target)      # the first reset_model call's edits
+        sim = self._edits(sim, box, target)  # the first reset_model call's edits
         sim = sim.reset_hand(self.hand_init_pos)
         v = sim.view()
         # the peg head where the settled peg left it, before the peg is moved (a copy)
@@ -68,36 +68,63 @@ class PegInsertSide(_SideTask):
         obj, tcp_opened, target, obj_init = obs[4:7], obs[3], c["target_pos"], c["obj_init_pos"]
         head = v.site_pos("pegHead")
         tcp_to_obj = jnp.linalg.norm(obj - v.tcp_center)
-        scale = jnp.array([1.0, 2.0, 2.0])   # force a pick-up before the insertion
+        scale = jnp.array([1.0, 2.0, 2.0])  # force a pick-up before the insertion
         obj_to_target = jnp.linalg.norm((head - target) * scale)
-        in_place = R.tolerance(obj_to_target, bounds=(0, self.TARGET_RADIUS),
-                               margin=jnp.linalg.norm((c["peg_head_init"] - target) * scale),
-                               sigmoid="long_tail")
+        in_place = R.tolerance(
+            obj_to_target,
+            bounds=(0, self.TARGET_RADIUS),
+            margin=jnp.linalg.norm((c["peg_head_init"] - target) * scale),
+            sigmoid="long_tail",
+        )
         # two boxes in front of the hole (below and above it) that scale the in-place reward
         # down towards their near corner, so that the head comes in level with the hole
-        box1 = rect_prism_tolerance(head, zero=v.site_pos("bottom_right_corner_collision_box_1"),
-                                    one=v.site_pos("top_left_corner_collision_box_1"))
-        box2 = rect_prism_tolerance(head, zero=v.site_pos("bottom_right_corner_collision_box_2"),
-                                    one=v.site_pos("top_left_corner_collision_box_2"))
+        box1 = rect_prism_tolerance(
+            head,
+            zero=v.site_pos("bottom_right_corner_collision_box_1"),
+            one=v.site_pos("top_left_corner_collision_box_1"),
+        )
+        box2 = rect_prism_tolerance(
+            head,
+            zero=v.site_pos("bottom_right_corner_collision_box_2"),
+            one=v.site_pos("top_left_corner_collision_box_2"),
+        )
         in_place = R.hamacher_product(in_place, R.hamacher_product(box2, box1))
-        grasped = R.gripper_caging_reward(v, c, act, obj, object_reach_radius=0.01, obj_radius=0.0075,
-                                          pad_success_thresh=0.03, xz_thresh=0.005, high_density=True)
+        grasped = R.gripper_caging_reward(
+            v,
+            c,
+            act,
+            obj,
+            object_reach_radius=0.01,
+            obj_radius=0.0075,
+            pad_success_thresh=0.03,
+            xz_thresh=0.005,
+            high_density=True,
+        )
         lifted = (tcp_to_obj < 0.08) & (tcp_opened > 0) & (obj[2] - 0.01 > obj_init[2])
         grasped = jnp.where(lifted, 1.0, grasped)
         reward = R.hamacher_product(grasped, in_place)
         reward = jnp.where(lifted, reward + 1.0 + 5 * in_place, reward)
         reward = jnp.where(obj_to_target <= 0.07, 10.0, reward)
         grasp_success = (tcp_to_obj < 0.02) & (tcp_opened > 0) & (obj[2] - 0.01 > obj_init[2])
-        return reward, dict(success=obj_to_target <= 0.07, near_object=tcp_to_obj <= 0.03,
-                            grasp_success=grasp_success, grasp_reward=grasped, in_place_reward=in_place,
-                            obj_to_target=obj_to_target, unscaled_reward=reward)
+        return reward, dict(
+            success=obj_to_target <= 0.07,
+            near_object=tcp_to_obj <= 0.03,
+            grasp_success=grasp_success,
+            grasp_reward=grasped,
+            in_place_reward=in_place,
+            obj_to_target=obj_to_target,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand, peg = obs[:3], obs[4:7]
         hole = jnp.stack([jnp.float32(-0.35), obs[-2], jnp.float32(0.16)])  # x: overshoot is harmless
         xy_far = jnp.linalg.norm(hand[:2] - peg[:2]) > 0.04
-        to = first([xy_far, jnp.abs(hand[2] - peg[2]) > 0.025, jnp.linalg.norm(peg[1:] - hole[1:]) > 0.03],
-                   [peg + jnp.array([0.0, 0.0, 0.3]), peg, hole + jnp.array([0.4, 0.0, 0.0])], hole)
+        to = first(
+            [xy_far, jnp.abs(hand[2] - peg[2]) > 0.025, jnp.linalg.norm(peg[1:] - hole[1:]) > 0.03],
+            [peg + jnp.array([0.0, 0.0, 0.3]), peg, hole + jnp.array([0.4, 0.0, 0.0])],
+            hole,
+        )
         grab = jnp.where(xy_far | (jnp.abs(hand[2] - peg[2]) > 0.15), -1.0, 0.6)
         return action(move(hand, to, p=25.0), grab)
 
@@ -133,24 +160,42 @@ class PegUnplugSide(_SideTask):
         obj, tcp_opened, target, obj_init = obs[4:7], obs[3], c["target_pos"], c["obj_init_pos"]
         tcp_to_obj = jnp.linalg.norm(obj - v.tcp_center)
         obj_to_target = jnp.linalg.norm(obj - target)
-        grasped = R.gripper_caging_reward(v, c, act, obj, object_reach_radius=0.01, obj_radius=0.025,
-                                          pad_success_thresh=0.05, xz_thresh=0.005,
-                                          desired_gripper_effort=0.8, high_density=True)
-        in_place = R.tolerance(obj_to_target, bounds=(0, 0.05), margin=jnp.linalg.norm(obj_init - target),
-                               sigmoid="long_tail")
+        grasped = R.gripper_caging_reward(
+            v,
+            c,
+            act,
+            obj,
+            object_reach_radius=0.01,
+            obj_radius=0.025,
+            pad_success_thresh=0.05,
+            xz_thresh=0.005,
+            desired_gripper_effort=0.8,
+            high_density=True,
+        )
+        in_place = R.tolerance(
+            obj_to_target, bounds=(0, 0.05), margin=jnp.linalg.norm(obj_init - target), sigmoid="long_tail"
+        )
         grasp_success = (tcp_opened > 0.5) & (obj[0] - obj_init[0] > 0.015)
         reward = 2 * grasped
         reward = jnp.where(grasp_success & (tcp_to_obj < 0.035), 1 + 2 * grasped + 5 * in_place, reward)
         reward = jnp.where(obj_to_target <= 0.05, 10.0, reward)
-        return reward, dict(success=obj_to_target <= 0.07, near_object=tcp_to_obj <= 0.03,
-                            grasp_success=grasp_success, grasp_reward=grasped, in_place_reward=in_place,
-                            obj_to_target=obj_to_target, unscaled_reward=reward)
+        return reward, dict(
+            success=obj_to_target <= 0.07,
+            near_object=tcp_to_obj <= 0.03,
+            grasp_success=grasp_success,
+            grasp_reward=grasped,
+            in_place_reward=in_place,
+            obj_to_target=obj_to_target,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand, peg = obs[:3], obs[4:7] + jnp.array([-0.02, 0.0, 0.035])
         xy_far = jnp.linalg.norm(hand[:2] - peg[:2]) > 0.04
-        to = first([xy_far, jnp.abs(hand[2] - 0.15) > 0.02],
-                   [peg + jnp.array([0.0, 0.0, 0.2]), jnp.stack([peg[0], peg[1], jnp.float32(0.15)])],
-                   hand + jnp.array([0.01, 0.0, 0.0]))
+        to = first(
+            [xy_far, jnp.abs(hand[2] - 0.15) > 0.02],
+            [peg + jnp.array([0.0, 0.0, 0.2]), jnp.stack([peg[0], peg[1], jnp.float32(0.15)])],
+            hand + jnp.array([0.01, 0.0, 0.0]),
+        )
         grab = jnp.where(xy_far | (jnp.abs(hand[2] - peg[2]) > 0.15), -1.0, 0.1)
         return action(move(hand, to, p=25.0), grab)

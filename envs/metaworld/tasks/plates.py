@@ -36,7 +36,7 @@ class _Plate(Task):
     def reset(self, sim, rv):
         xp = sim.xp
         box = self._box_pos(rv)
-        if box is not None:   # a model edit in place from the first reset_model call
+        if box is not None:  # a model edit in place from the first reset_model call
             sim = sim.set_body_pos("puck_goal", box)
         sim = sim.reset_hand(self.hand_init_pos)
         init_tcp = sim.view().tcp_center
@@ -53,18 +53,31 @@ class _Plate(Task):
         obj, target = obs[4:7], c["target_pos"]
         tcp = v.tcp_center
         obj_to_target = jnp.linalg.norm(obj - target)
-        in_place = R.tolerance(obj_to_target, bounds=(0, TARGET_RADIUS),
-                               margin=jnp.linalg.norm(c["obj_init_pos"] - target) - shrink, sigmoid="long_tail")
+        in_place = R.tolerance(
+            obj_to_target,
+            bounds=(0, TARGET_RADIUS),
+            margin=jnp.linalg.norm(c["obj_init_pos"] - target) - shrink,
+            sigmoid="long_tail",
+        )
         tcp_to_obj = jnp.linalg.norm(tcp - obj)
-        grasped = R.tolerance(tcp_to_obj, bounds=(0, TARGET_RADIUS),
-                              margin=jnp.linalg.norm(c["init_tcp"] - c["obj_init_pos"]) - shrink,
-                              sigmoid="long_tail")
+        grasped = R.tolerance(
+            tcp_to_obj,
+            bounds=(0, TARGET_RADIUS),
+            margin=jnp.linalg.norm(c["init_tcp"] - c["obj_init_pos"]) - shrink,
+            sigmoid="long_tail",
+        )
         return tcp, obj_to_target, tcp_to_obj, in_place, grasped
 
     def _info(self, reward, obj_to_target, tcp_to_obj, grasped, in_place):
-        return dict(success=obj_to_target <= 0.07, near_object=tcp_to_obj <= 0.03, grasp_success=0.0,
-                    grasp_reward=grasped, in_place_reward=in_place, obj_to_target=obj_to_target,
-                    unscaled_reward=reward)
+        return dict(
+            success=obj_to_target <= 0.07,
+            near_object=tcp_to_obj <= 0.03,
+            grasp_success=0.0,
+            grasp_reward=grasped,
+            in_place_reward=in_place,
+            obj_to_target=obj_to_target,
+            unscaled_reward=reward,
+        )
 
     def evaluate(self, v, c, obs, act):
         # side, back and back-side: a pushing bonus once the tool is low beside the puck
@@ -96,8 +109,11 @@ class PlateSlide(_Plate):
         hand, shelf_x = obs[:3], obs[-3]
         puck = obs[4:7] + jnp.array([0.0, -0.055, 0.03])
         aligned = jnp.linalg.norm(hand[:2] - puck[:2]) <= 0.03
-        to = first([~aligned, jnp.abs(hand[2] - puck[2]) > 0.04],
-                   [puck + jnp.array([0.0, 0.0, 0.1]), puck], jnp.stack([shelf_x, 0.9, puck[2]]))
+        to = first(
+            [~aligned, jnp.abs(hand[2] - puck[2]) > 0.04],
+            [puck + jnp.array([0.0, 0.0, 0.1]), puck],
+            jnp.stack([shelf_x, 0.9, puck[2]]),
+        )
         return action(move(hand, to, p=10.0), -1.0)
 
 
@@ -113,10 +129,11 @@ class PlateSlideSide(_Plate):
     def expert(self, obs):
         hand = obs[:3]
         puck = obs[4:7] + jnp.array([0.07, 0.0, -0.005])
-        to = first([jnp.linalg.norm(hand[:2] - puck[:2]) > 0.04, jnp.abs(hand[2] - puck[2]) > 0.04,
-                    hand[0] > -0.2],
-                   [puck + jnp.array([0.0, 0.0, 0.1]), puck, jnp.stack([hand[0] - 0.1, 0.6, hand[2]])],
-                   puck + jnp.array([-0.1, 0.0, 0.0]))
+        to = first(
+            [jnp.linalg.norm(hand[:2] - puck[:2]) > 0.04, jnp.abs(hand[2] - puck[2]) > 0.04, hand[0] > -0.2],
+            [puck + jnp.array([0.0, 0.0, 0.1]), puck, jnp.stack([hand[0] - 0.1, 0.6, hand[2]])],
+            puck + jnp.array([-0.1, 0.0, 0.0]),
+        )
         return action(move(hand, to, p=25.0), 1.0)
 
 
@@ -133,10 +150,21 @@ class PlateSlideBack(_Plate):
     def expert(self, obs):
         hand = obs[:3]
         puck = obs[4:7] + jnp.array([0.0, -0.065, 0.025])
-        to = first([jnp.linalg.norm(hand[:2] - puck[:2]) > 0.01, jnp.abs(hand[2] - puck[2]) > 0.04,
-                    hand[1] > 0.7, hand[1] > 0.6],
-                   [puck + jnp.array([0.0, 0.0, 0.1]), puck, hand + jnp.array([0.0, -0.1, 0.0]),
-                    jnp.stack([0.15, 0.55, hand[2]])], jnp.stack([hand[0] - 0.1, 0.55, hand[2]]))
+        to = first(
+            [
+                jnp.linalg.norm(hand[:2] - puck[:2]) > 0.01,
+                jnp.abs(hand[2] - puck[2]) > 0.04,
+                hand[1] > 0.7,
+                hand[1] > 0.6,
+            ],
+            [
+                puck + jnp.array([0.0, 0.0, 0.1]),
+                puck,
+                hand + jnp.array([0.0, -0.1, 0.0]),
+                jnp.stack([0.15, 0.55, hand[2]]),
+            ],
+            jnp.stack([hand[0] - 0.1, 0.55, hand[2]]),
+        )
         return action(move(hand, to, p=10.0), -1.0)
 
 
@@ -151,11 +179,14 @@ class PlateSlideBackSide(_Plate):
     PUCK_QPOS = (-0.15, 0.0)
 
     def _box_pos(self, rv):
-        return rv[:3]   # upstream puts the goal box at the puck's start, not at the goal
+        return rv[:3]  # upstream puts the goal box at the puck's start, not at the goal
 
     def expert(self, obs):
         hand = obs[:3]
         puck = obs[4:7] + jnp.array([0.023, 0.0, 0.025])
-        to = first([jnp.linalg.norm(hand[:2] - puck[:2]) > 0.01, jnp.abs(hand[2] - puck[2]) > 0.04],
-                   [puck + jnp.array([0.0, 0.0, 0.07]), puck], jnp.stack([hand[0] + 0.1, 0.6, hand[2]]))
+        to = first(
+            [jnp.linalg.norm(hand[:2] - puck[:2]) > 0.01, jnp.abs(hand[2] - puck[2]) > 0.04],
+            [puck + jnp.array([0.0, 0.0, 0.07]), puck],
+            jnp.stack([hand[0] + 0.1, 0.6, hand[2]]),
+        )
         return action(move(hand, to, p=10.0), 1.0)

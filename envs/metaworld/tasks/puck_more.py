@@ -55,13 +55,23 @@ def _sweep_reward(v, c, obs, target, grasped):
     obj, tcp_opened = obs[4:7], obs[3]
     obj_to_target = jnp.linalg.norm(obj - target)
     tcp_to_obj = jnp.linalg.norm(obj - v.tcp_center)
-    in_place = R.tolerance(obj_to_target, bounds=(0, TARGET_RADIUS),
-                           margin=jnp.linalg.norm(c["obj_init_pos"] - target), sigmoid="long_tail")
+    in_place = R.tolerance(
+        obj_to_target,
+        bounds=(0, TARGET_RADIUS),
+        margin=jnp.linalg.norm(c["obj_init_pos"] - target),
+        sigmoid="long_tail",
+    )
     reward = 2 * grasped + 6 * R.hamacher_product(grasped, in_place)
     reward = jnp.where(obj_to_target < TARGET_RADIUS, 10.0, reward)
-    return reward, dict(success=obj_to_target <= 0.05, near_object=tcp_to_obj <= 0.03,
-                        grasp_success=v.touching("objGeom") & (tcp_opened > 0), grasp_reward=grasped,
-                        in_place_reward=in_place, obj_to_target=obj_to_target, unscaled_reward=reward)
+    return reward, dict(
+        success=obj_to_target <= 0.05,
+        near_object=tcp_to_obj <= 0.03,
+        grasp_success=v.touching("objGeom") & (tcp_opened > 0),
+        grasp_reward=grasped,
+        in_place_reward=in_place,
+        obj_to_target=obj_to_target,
+        unscaled_reward=reward,
+    )
 
 
 def _floor_ok(tcp_z, floor, margin):
@@ -114,22 +124,31 @@ class PushBack(_OneObject):
         tcp_to_obj = jnp.linalg.norm(obj - v.tcp_center)
         target_to_obj = jnp.linalg.norm(obj - target)
         target_to_obj_init = jnp.linalg.norm(obj_init - target)
-        in_place = R.tolerance(target_to_obj, bounds=(0, TARGET_RADIUS), margin=target_to_obj_init,
-                               sigmoid="long_tail")
+        in_place = R.tolerance(target_to_obj, bounds=(0, TARGET_RADIUS), margin=target_to_obj_init, sigmoid="long_tail")
         grasped = _pad_caging(v, c, obj, self.OBJ_RADIUS, self.OBJ_RADIUS + 0.003, 0.01)
         reward = R.hamacher_product(grasped, in_place)
-        pushing = (tcp_to_obj < 0.01) & (0 < tcp_opened) & (tcp_opened < 0.55) \
-            & (target_to_obj_init - target_to_obj > 0.01)
+        pushing = (
+            (tcp_to_obj < 0.01) & (0 < tcp_opened) & (tcp_opened < 0.55) & (target_to_obj_init - target_to_obj > 0.01)
+        )
         reward = jnp.where(pushing, reward + 1.0 + 5.0 * in_place, reward)
         reward = jnp.where(target_to_obj < TARGET_RADIUS, 10.0, reward)
-        return reward, dict(success=target_to_obj <= 0.07, near_object=tcp_to_obj <= 0.03,
-                            grasp_success=self._grasp_success(v, c, obj, tcp_opened), grasp_reward=grasped,
-                            in_place_reward=in_place, obj_to_target=target_to_obj, unscaled_reward=reward)
+        return reward, dict(
+            success=target_to_obj <= 0.07,
+            near_object=tcp_to_obj <= 0.03,
+            grasp_success=self._grasp_success(v, c, obj, tcp_opened),
+            grasp_reward=grasped,
+            in_place_reward=in_place,
+            obj_to_target=target_to_obj,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand, puck, goal = obs[:3], obs[4:7], obs[-3:]
-        to = first([_far_xy(hand, puck, 0.04), jnp.abs(hand[2] - puck[2]) > 0.055],
-                   [puck + jnp.array([0.0, 0.0, 0.3]), puck], goal + jnp.stack([0.0, 0.0, hand[2]]))
+        to = first(
+            [_far_xy(hand, puck, 0.04), jnp.abs(hand[2] - puck[2]) > 0.055],
+            [puck + jnp.array([0.0, 0.0, 0.3]), puck],
+            goal + jnp.stack([0.0, 0.0, hand[2]]),
+        )
         grab = jnp.where(_far_xy(hand, puck, 0.04) | (jnp.abs(hand[2] - puck[2]) > 0.05), 0.0, 0.9)
         return action(move(hand, to, p=10.0), grab)
 
@@ -160,25 +179,43 @@ class PickOutOfHole(_OneObject):
         # the hand must clear the hole's rim on the way out: a floor rising with the distance
         floor = _log_floor(jnp.linalg.norm(tcp[:2] - obj_init[:2]), 0.015, 0.15)
         above_floor = _floor_ok(tcp[2], floor, 0.02)
-        grasped = R.gripper_caging_reward(v, c, act, obj, object_reach_radius=0.01, obj_radius=0.015,
-                                          pad_success_thresh=0.02, xz_thresh=0.03,
-                                          desired_gripper_effort=0.1, high_density=True)
-        in_place = R.tolerance(obj_to_target, bounds=(0, 0.02), margin=jnp.linalg.norm(obj_init - target),
-                               sigmoid="long_tail")
+        grasped = R.gripper_caging_reward(
+            v,
+            c,
+            act,
+            obj,
+            object_reach_radius=0.01,
+            obj_radius=0.015,
+            pad_success_thresh=0.02,
+            xz_thresh=0.03,
+            desired_gripper_effort=0.1,
+            high_density=True,
+        )
+        in_place = R.tolerance(
+            obj_to_target, bounds=(0, 0.02), margin=jnp.linalg.norm(obj_init - target), sigmoid="long_tail"
+        )
         reward = R.hamacher_product(grasped, in_place)
         grasp_success = (tcp_to_obj < 0.04) & (obj[2] - 0.02 > obj_init[2]) & ~(obs[3] < 0.33)
         reward = jnp.where(grasp_success, reward + 1.0 + 5.0 * R.hamacher_product(in_place, above_floor), reward)
         reward = jnp.where(obj_to_target < TARGET_RADIUS, 10.0, reward)  # self.TARGET_RADIUS: 0.05
-        return reward, dict(success=obj_to_target <= 0.07, near_object=tcp_to_obj <= 0.03,
-                            grasp_success=grasp_success, grasp_reward=grasped, in_place_reward=in_place,
-                            obj_to_target=obj_to_target, unscaled_reward=reward)
+        return reward, dict(
+            success=obj_to_target <= 0.07,
+            near_object=tcp_to_obj <= 0.03,
+            grasp_success=grasp_success,
+            grasp_reward=grasped,
+            in_place_reward=in_place,
+            obj_to_target=obj_to_target,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand, goal = obs[:3], obs[-3:]
         puck = obs[4:7] + jnp.array([0.0, 0.0, 0.02])
-        to = first([_far_xy(hand, puck, 0.02), jnp.abs(hand[2] - puck[2]) > 0.01,
-                    jnp.abs(hand[2] - goal[2]) > 0.04],
-                   [puck + jnp.array([0.0, 0.0, 0.15]), puck, jnp.stack([hand[0], hand[1], goal[2]])], goal)
+        to = first(
+            [_far_xy(hand, puck, 0.02), jnp.abs(hand[2] - puck[2]) > 0.01, jnp.abs(hand[2] - goal[2]) > 0.04],
+            [puck + jnp.array([0.0, 0.0, 0.15]), puck, jnp.stack([hand[0], hand[1], goal[2]])],
+            goal,
+        )
         grab = jnp.where(_far_xy(hand, puck, 0.02) | (jnp.abs(hand[2] - puck[2]) > 0.15), 0.0, 0.1)
         return action(move(hand, to, p=25.0), grab)
 
@@ -202,11 +239,11 @@ class ShelfPlace(_OneObject):
     def reset(self, sim, rv):
         xp = sim.xp
         shelf = rv[3:] - xp.array([0.0, 0.0, 0.3])
-        sim = sim.set_body_pos("shelf", shelf)   # in place from the first reset_model call
+        sim = sim.set_body_pos("shelf", shelf)  # in place from the first reset_model call
         sim = sim.reset_hand(self.hand_init_pos)
         v = sim.view()
         init_tcp = v.tcp_center
-        obj = xp.concatenate([rv[:2], v.body_pos("obj")[2:3]])   # adjust_initObjPos: body z
+        obj = xp.concatenate([rv[:2], v.body_pos("obj")[2:3]])  # adjust_initObjPos: body z
         sim = sim.set_body_pos("shelf", shelf)
         sim = sim.forward()
         target = sim.site_pos_model("goal") + sim.body_pos_model("shelf")
@@ -218,11 +255,13 @@ class ShelfPlace(_OneObject):
         target, obj_init = c["target_pos"], c["obj_init_pos"]
         obj_to_target = jnp.linalg.norm(obj - target)
         tcp_to_obj = jnp.linalg.norm(obj - v.tcp_center)
-        in_place = R.tolerance(obj_to_target, bounds=(0, TARGET_RADIUS), margin=jnp.linalg.norm(obj_init - target),
-                               sigmoid="long_tail")
-        grasped = R.gripper_caging_reward(v, c, act, obj, obj_radius=0.02, pad_success_thresh=0.05,
-                                          object_reach_radius=0.01, xz_thresh=0.01)
-        reward = R.hamacher_product(grasped, in_place)   # before in_place is cut below
+        in_place = R.tolerance(
+            obj_to_target, bounds=(0, TARGET_RADIUS), margin=jnp.linalg.norm(obj_init - target), sigmoid="long_tail"
+        )
+        grasped = R.gripper_caging_reward(
+            v, c, act, obj, obj_radius=0.02, pad_success_thresh=0.05, object_reach_radius=0.01, xz_thresh=0.01
+        )
+        reward = R.hamacher_product(grasped, in_place)  # before in_place is cut below
         # under the shelf (in front of it, or past its front edge) in_place is cut
         low_in_x = (0.0 < obj[2]) & (obj[2] < 0.24) & (target[0] - 0.15 < obj[0]) & (obj[0] < target[0] + 0.15)
         y_lo = target[1] - 3 * TARGET_RADIUS
@@ -233,18 +272,35 @@ class ShelfPlace(_OneObject):
         lifted = (tcp_to_obj < 0.025) & (tcp_opened > 0) & (obj[2] - 0.01 > obj_init[2])
         reward = jnp.where(lifted, reward + 1.0 + 5.0 * in_place, reward)
         reward = jnp.where(obj_to_target < TARGET_RADIUS, 10.0, reward)
-        return reward, dict(success=obj_to_target <= 0.07, near_object=tcp_to_obj <= 0.03,
-                            grasp_success=self._grasp_success(v, c, obj, tcp_opened), grasp_reward=grasped,
-                            in_place_reward=in_place, obj_to_target=obj_to_target, unscaled_reward=reward)
+        return reward, dict(
+            success=obj_to_target <= 0.07,
+            near_object=tcp_to_obj <= 0.03,
+            grasp_success=self._grasp_success(v, c, obj, tcp_opened),
+            grasp_reward=grasped,
+            in_place_reward=in_place,
+            obj_to_target=obj_to_target,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand, shelf_x = obs[:3], obs[-3]
         raw = obs[4:7]
         block = raw + jnp.array([-0.005, 0.0, 0.015])
-        to = first([_far_xy(hand, block, 0.04), jnp.abs(hand[2] - block[2]) > 0.04,
-                    jnp.abs(hand[0] - shelf_x) > 0.02, hand[2] < 0.30],
-                   [block + jnp.array([0.0, 0.0, 0.3]), block, jnp.stack([shelf_x, hand[1], 0.3]),
-                    hand + jnp.array([0.0, 0.0, 0.30])], hand + jnp.array([0.0, 0.05, 0.0]))
+        to = first(
+            [
+                _far_xy(hand, block, 0.04),
+                jnp.abs(hand[2] - block[2]) > 0.04,
+                jnp.abs(hand[0] - shelf_x) > 0.02,
+                hand[2] < 0.30,
+            ],
+            [
+                block + jnp.array([0.0, 0.0, 0.3]),
+                block,
+                jnp.stack([shelf_x, hand[1], 0.3]),
+                hand + jnp.array([0.0, 0.0, 0.30]),
+            ],
+            hand + jnp.array([0.0, 0.05, 0.0]),
+        )
         grab = jnp.where(_far_xy(hand, raw, 0.04) | (jnp.abs(hand[2] - raw[2]) > 0.15), -1.0, 0.7)
         return action(move(hand, to, p=25.0), grab)
 
@@ -273,10 +329,9 @@ class BinPicking(_OneObject):
         init_tcp = v.tcp_center
         obj = xp.concatenate([rv[:2], v.body_pos("obj")[2:3]])
         sim = set_obj_xyz(sim, obj)
-        target = sim.view().body_pos("bin_goal")   # a static body: its live view never moves
+        target = sim.view().body_pos("bin_goal")  # a static body: its live view never moves
         # upstream fixes the in-place margin at the first step (`_target_to_obj_init is None`)
-        return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=init_tcp,
-                         target_to_obj_init=xp.zeros(()))
+        return sim, dict(target_pos=target, obj_init_pos=obj, init_tcp=init_tcp, target_to_obj_init=xp.zeros(()))
 
     def step_consts(self, v, c, obs, first_step):
         d = jnp.linalg.norm(obs[4:7] - c["target_pos"])
@@ -286,23 +341,41 @@ class BinPicking(_OneObject):
         hand, obj = obs[:3], obs[4:7]
         target, obj_init = c["target_pos"], c["obj_init_pos"]
         target_to_obj = jnp.linalg.norm(obj - target)
-        in_place = R.tolerance(target_to_obj, bounds=(0, TARGET_RADIUS), margin=c["target_to_obj_init"],
-                               sigmoid="long_tail")
+        in_place = R.tolerance(
+            target_to_obj, bounds=(0, TARGET_RADIUS), margin=c["target_to_obj_init"], sigmoid="long_tail"
+        )
         # floors rising around the start and the bin: lift before carrying
-        floor = jnp.minimum(_log_floor(jnp.linalg.norm(hand[:2] - obj_init[:2]), 0.02, 0.2),
-                            _log_floor(jnp.linalg.norm(hand[:2] - target[:2]), 0.02, 0.2))
+        floor = jnp.minimum(
+            _log_floor(jnp.linalg.norm(hand[:2] - obj_init[:2]), 0.02, 0.2),
+            _log_floor(jnp.linalg.norm(hand[:2] - target[:2]), 0.02, 0.2),
+        )
         above_floor = _floor_ok(hand[2], floor, 0.05)
-        grasped = R.gripper_caging_reward(v, c, act, obj, obj_radius=0.015, pad_success_thresh=0.05,
-                                          object_reach_radius=0.01, xz_thresh=0.01,
-                                          desired_gripper_effort=0.7, high_density=True)
+        grasped = R.gripper_caging_reward(
+            v,
+            c,
+            act,
+            obj,
+            obj_radius=0.015,
+            pad_success_thresh=0.05,
+            object_reach_radius=0.01,
+            xz_thresh=0.01,
+            desired_gripper_effort=0.7,
+            high_density=True,
+        )
         reward = R.hamacher_product(grasped, in_place)
         near_object = jnp.linalg.norm(obj - hand) < 0.04
         grasp_success = near_object & (obj[2] - 0.02 > obj_init[2]) & ~(obs[3] < 0.43)
         reward = jnp.where(grasp_success, reward + 1.0 + 5.0 * R.hamacher_product(above_floor, in_place), reward)
         reward = jnp.where(target_to_obj < TARGET_RADIUS, 10.0, reward)
-        return reward, dict(success=target_to_obj <= 0.05, near_object=near_object, grasp_success=grasp_success,
-                            grasp_reward=grasped, in_place_reward=in_place, obj_to_target=target_to_obj,
-                            unscaled_reward=reward)
+        return reward, dict(
+            success=target_to_obj <= 0.05,
+            near_object=near_object,
+            grasp_success=grasp_success,
+            grasp_reward=grasped,
+            in_place_reward=in_place,
+            obj_to_target=target_to_obj,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand, raw = obs[:3], obs[4:7]
@@ -310,8 +383,11 @@ class BinPicking(_OneObject):
         cube = cube.at[1].set(jnp.maximum(0.675, jnp.minimum(cube[1], 0.725)))
         bin_ = jnp.array([0.12, 0.7, 0.02])
         to_bin = jnp.where(hand[2] < 0.15, hand + jnp.array([0.0, 0.0, 0.1]), jnp.array([0.12, 0.7, 0.18]))
-        to = first([_far_xy(hand, cube, 0.02), jnp.abs(hand[2] - cube[2]) > 0.01, _far_xy(hand, bin_, 0.02)],
-                   [cube + jnp.array([0.0, 0.0, 0.15]), cube, to_bin], bin_)
+        to = first(
+            [_far_xy(hand, cube, 0.02), jnp.abs(hand[2] - cube[2]) > 0.01, _far_xy(hand, bin_, 0.02)],
+            [cube + jnp.array([0.0, 0.0, 0.15]), cube, to_bin],
+            bin_,
+        )
         grab = jnp.where(_far_xy(hand, cube, 0.02) | (jnp.abs(hand[2] - cube[2]) > 0.02), -1.0, 0.6)
         return action(move(hand, to, p=25.0), grab)
 
@@ -339,23 +415,45 @@ class HandInsert(_OneObject):
         obj, tcp_opened = obs[4:7], obs[3]
         target, obj_init = c["target_pos"], c["obj_init_pos"]
         target_to_obj = jnp.linalg.norm(obj - target)
-        in_place = R.tolerance(target_to_obj, bounds=(0, TARGET_RADIUS), margin=jnp.linalg.norm(obj_init - target),
-                               sigmoid="long_tail")
-        grasped = R.gripper_caging_reward(v, c, act, obj, object_reach_radius=0.01, obj_radius=0.015,
-                                          pad_success_thresh=0.05, xz_thresh=0.005, high_density=True)
+        in_place = R.tolerance(
+            target_to_obj, bounds=(0, TARGET_RADIUS), margin=jnp.linalg.norm(obj_init - target), sigmoid="long_tail"
+        )
+        grasped = R.gripper_caging_reward(
+            v,
+            c,
+            act,
+            obj,
+            object_reach_radius=0.01,
+            obj_radius=0.015,
+            pad_success_thresh=0.05,
+            xz_thresh=0.005,
+            high_density=True,
+        )
         reward = R.hamacher_product(grasped, in_place)
         tcp_to_obj = jnp.linalg.norm(obj - v.tcp_center)
         reward = jnp.where((tcp_to_obj < 0.02) & (tcp_opened > 0), reward + 1.0 + 7.0 * in_place, reward)
         reward = jnp.where(target_to_obj < TARGET_RADIUS, 10.0, reward)
-        return reward, dict(success=target_to_obj <= 0.05, near_object=tcp_to_obj <= 0.03,
-                            grasp_success=self._grasp_success(v, c, obj, tcp_opened), grasp_reward=grasped,
-                            in_place_reward=in_place, obj_to_target=target_to_obj, unscaled_reward=reward)
+        return reward, dict(
+            success=target_to_obj <= 0.05,
+            near_object=tcp_to_obj <= 0.03,
+            grasp_success=self._grasp_success(v, c, obj, tcp_opened),
+            grasp_reward=grasped,
+            in_place_reward=in_place,
+            obj_to_target=target_to_obj,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand, obj, goal = obs[:3], obs[4:7], obs[-3:]
-        to = first([_far_xy(hand, obj, 0.02), jnp.abs(hand[2] - obj[2]) > 0.05, _far_xy(hand, goal, 0.04)],
-                   [obj + jnp.array([0.0, 0.0, 0.1]), obj + jnp.array([0.0, 0.0, 0.03]),
-                    jnp.stack([goal[0], goal[1], hand[2]])], goal)
+        to = first(
+            [_far_xy(hand, obj, 0.02), jnp.abs(hand[2] - obj[2]) > 0.05, _far_xy(hand, goal, 0.04)],
+            [
+                obj + jnp.array([0.0, 0.0, 0.1]),
+                obj + jnp.array([0.0, 0.0, 0.03]),
+                jnp.stack([goal[0], goal[1], hand[2]]),
+            ],
+            goal,
+        )
         grab = jnp.where(_far_xy(hand, obj, 0.02) | (jnp.abs(hand[2] - obj[2]) > 0.1), 0.0, 0.65)
         return action(move(hand, to, p=10.0), grab)
 
@@ -379,7 +477,7 @@ class Sweep(_OneObject):
     def reset(self, sim, rv):
         xp = sim.xp
         obj = xp.concatenate([rv[:2], xp.array([0.02])])
-        target = xp.stack([xp.asarray(0.5), rv[1], xp.asarray(0.01)])   # off the table edge, level with the puck
+        target = xp.stack([xp.asarray(0.5), rv[1], xp.asarray(0.01)])  # off the table edge, level with the puck
         return place_object(sim, self.hand_init_pos, lambda v: (obj, target))
 
     def evaluate(self, v, c, obs, act):
@@ -390,11 +488,13 @@ class Sweep(_OneObject):
     def expert(self, obs):
         hand, raw, goal = obs[:3], obs[4:7], obs[-3:]
         cube = raw + jnp.array([0.0, 0.0, 0.015])
-        left = hand[0] < 0.2   # the grab-and-descend steps only apply left of x = 0.2
-        to = first([left & _far_xy(hand, cube, 0.04), left & (jnp.abs(hand[2] - cube[2]) > 0.04)],
-                   [cube + jnp.array([0.0, 0.0, 0.3]), cube], goal + jnp.array([0.0, 0.0, 0.1]))
-        grab = first([_far_xy(hand, raw, 0.04) | (jnp.abs(hand[2] - raw[2]) > 0.15), raw[0] < 0.4],
-                     [-1.0, 0.7], -1.0)
+        left = hand[0] < 0.2  # the grab-and-descend steps only apply left of x = 0.2
+        to = first(
+            [left & _far_xy(hand, cube, 0.04), left & (jnp.abs(hand[2] - cube[2]) > 0.04)],
+            [cube + jnp.array([0.0, 0.0, 0.3]), cube],
+            goal + jnp.array([0.0, 0.0, 0.1]),
+        )
+        grab = first([_far_xy(hand, raw, 0.04) | (jnp.abs(hand[2] - raw[2]) > 0.15), raw[0] < 0.4], [-1.0, 0.7], -1.0)
         return action(move(hand, to, p=25.0), grab)
 
 
@@ -407,7 +507,7 @@ class SweepInto(_OneObject):
     goal_low = (-0.001, 0.8399, 0.0199)
     goal_high = (0.001, 0.8401, 0.0201)
     OBJ_RADIUS = 0.02
-    GOAL = (0.0, 0.84, 0.02)   # the variation's goal part is unused: the hole is fixed
+    GOAL = (0.0, 0.84, 0.02)  # the variation's goal part is unused: the hole is fixed
 
     def valid_rand_vec(self, rv, xp=jnp):
         return xp.linalg.norm(rv[:2] - xp.asarray(self.GOAL[:2])) >= 0.15
@@ -417,8 +517,9 @@ class SweepInto(_OneObject):
 
     def reset(self, sim, rv):
         xp = sim.xp
-        return place_object(sim, self.hand_init_pos,
-                            lambda v: (xp.concatenate([rv[:2], v.body_pos("obj")[2:3]]), xp.asarray(self.GOAL)))
+        return place_object(
+            sim, self.hand_init_pos, lambda v: (xp.concatenate([rv[:2], v.body_pos("obj")[2:3]]), xp.asarray(self.GOAL))
+        )
 
     def evaluate(self, v, c, obs, act):
         obj = obs[4:7]
@@ -429,8 +530,11 @@ class SweepInto(_OneObject):
     def expert(self, obs):
         hand, raw, goal = obs[:3], obs[4:7], obs[-3:]
         cube = raw + jnp.array([-0.005, 0.0, 0.01])
-        to = first([_far_xy(hand, cube, 0.04), jnp.abs(hand[2] - cube[2]) > 0.04],
-                   [cube + jnp.array([0.0, 0.0, 0.3]), cube], goal)
+        to = first(
+            [_far_xy(hand, cube, 0.04), jnp.abs(hand[2] - cube[2]) > 0.04],
+            [cube + jnp.array([0.0, 0.0, 0.3]), cube],
+            goal,
+        )
         grab = jnp.where(_far_xy(hand, raw, 0.04) | (jnp.abs(hand[2] - raw[2]) > 0.15), -1.0, 0.7)
         return action(move(hand, to, p=25.0), grab)
 
@@ -452,10 +556,10 @@ class Soccer(_OneObject):
     def reset(self, sim, rv):
         xp = sim.xp
         target = rv[3:]
-        sim = sim.set_body_pos("goal_whole", target)   # in place from the first reset_model call
+        sim = sim.set_body_pos("goal_whole", target)  # in place from the first reset_model call
         sim = sim.reset_hand(self.hand_init_pos)
         init_tcp = sim.view().tcp_center
-        obj = xp.concatenate([rv[:2], xp.array([0.03])])   # init_config's ball height
+        obj = xp.concatenate([rv[:2], xp.array([0.03])])  # init_config's ball height
         sim = sim.set_body_pos("goal_whole", target)
         sim = set_obj_xyz(sim, obj)
         sim = sim.set_site_pos("goal", target)
@@ -472,24 +576,33 @@ class Soccer(_OneObject):
         in_place = R.tolerance(target_to_obj, bounds=(0, self.TARGET_RADIUS), margin=margin, sigmoid="long_tail")
         goal_line = target[1] - 0.1
         wide = (obj[1] > goal_line) & (jnp.abs(obj[0] - target[0]) > 0.10)
-        in_place = jnp.where(wide, jnp.clip(in_place - 2 * ((obj[1] - goal_line) / (1 - goal_line)), 0.0, 1.0),
-                             in_place)
+        in_place = jnp.where(
+            wide, jnp.clip(in_place - 2 * ((obj[1] - goal_line) / (1 - goal_line)), 0.0, 1.0), in_place
+        )
         grasped = _pad_caging(v, c, obj, self.OBJ_RADIUS, self.OBJ_RADIUS + 0.01, 0.005)
         reward = 3 * grasped + 6.5 * in_place
         reward = jnp.where(target_to_obj < self.TARGET_RADIUS, 10.0, reward)
         obj_to_target = jnp.linalg.norm(obj - target)
-        return reward, dict(success=obj_to_target <= 0.07, near_object=tcp_to_obj <= 0.03,
-                            grasp_success=self._grasp_success(v, c, obj, tcp_opened), grasp_reward=grasped,
-                            in_place_reward=in_place, obj_to_target=obj_to_target, unscaled_reward=reward)
+        return reward, dict(
+            success=obj_to_target <= 0.07,
+            near_object=tcp_to_obj <= 0.03,
+            grasp_success=self._grasp_success(v, c, obj, tcp_opened),
+            grasp_reward=grasped,
+            in_place_reward=in_place,
+            obj_to_target=obj_to_target,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand, goal = obs[:3], obs[-3:]
         ball = obs[4:7] + jnp.array([0.0, 0.0, 0.03])
         desired_z = jnp.where(jnp.linalg.norm(hand[:2] - ball[:2]) < 0.02, 0.1, 0.03)
         offset = 0.03
-        push = first([ball[0] - goal[0] < -0.05, ball[0] - goal[0] > 0.05],
-                     [ball + jnp.array([-offset, 0.0, 0.0]), ball + jnp.array([offset, 0.0, 0.0])],
-                     ball + jnp.array([0.0, -offset, 0.0]))
+        push = first(
+            [ball[0] - goal[0] < -0.05, ball[0] - goal[0] > 0.05],
+            [ball + jnp.array([-offset, 0.0, 0.0]), ball + jnp.array([offset, 0.0, 0.0])],
+            ball + jnp.array([0.0, -offset, 0.0]),
+        )
         push = push.at[2].set(desired_z)
         to = jnp.where(jnp.linalg.norm(hand - push) > 0.01, push, ball)
         return action(move(hand, to, p=25.0), 1.0)

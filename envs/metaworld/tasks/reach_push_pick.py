@@ -51,9 +51,15 @@ class Reach(_PuckTask):
 
     def evaluate(self, v, c, obs, act):
         reward, tcp_to_target, in_place = reach_reward(v, c, self.hand_init_pos)
-        return reward, dict(success=tcp_to_target <= 0.05, near_object=tcp_to_target, grasp_success=1.0,
-                            grasp_reward=tcp_to_target, in_place_reward=in_place,
-                            obj_to_target=tcp_to_target, unscaled_reward=reward)
+        return reward, dict(
+            success=tcp_to_target <= 0.05,
+            near_object=tcp_to_target,
+            grasp_success=1.0,
+            grasp_reward=tcp_to_target,
+            in_place_reward=in_place,
+            obj_to_target=tcp_to_target,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         return action(move(obs[:3], obs[-3:], p=5.0), 0.0)
@@ -77,26 +83,46 @@ class Push(_PuckTask):
         target, obj_init = c["target_pos"], c["obj_init_pos"]
         tcp_to_obj = jnp.linalg.norm(obj - v.tcp_center)
         target_to_obj = jnp.linalg.norm(obj - target)
-        in_place = R.tolerance(target_to_obj, bounds=(0, TARGET_RADIUS),
-                               margin=jnp.linalg.norm(obj_init - target), sigmoid="long_tail")
-        grasped = R.gripper_caging_reward(v, c, act, obj, object_reach_radius=0.01, obj_radius=0.015,
-                                          pad_success_thresh=0.05, xz_thresh=0.005, high_density=True)
+        in_place = R.tolerance(
+            target_to_obj, bounds=(0, TARGET_RADIUS), margin=jnp.linalg.norm(obj_init - target), sigmoid="long_tail"
+        )
+        grasped = R.gripper_caging_reward(
+            v,
+            c,
+            act,
+            obj,
+            object_reach_radius=0.01,
+            obj_radius=0.015,
+            pad_success_thresh=0.05,
+            xz_thresh=0.005,
+            high_density=True,
+        )
         reward = 2 * grasped
         reward = jnp.where((tcp_to_obj < 0.02) & (tcp_opened > 0), reward + 1.0 + reward + 5.0 * in_place, reward)
         reward = jnp.where(target_to_obj < TARGET_RADIUS, 10.0, reward)
         grasp_success = v.touching("objGeom") & (tcp_opened > 0) & (obj[2] - 0.02 > obj_init[2])
-        return reward, dict(success=target_to_obj <= TARGET_RADIUS, near_object=tcp_to_obj <= 0.03,
-                            grasp_success=grasp_success, grasp_reward=grasped, in_place_reward=in_place,
-                            obj_to_target=target_to_obj, unscaled_reward=reward)
+        return reward, dict(
+            success=target_to_obj <= TARGET_RADIUS,
+            near_object=tcp_to_obj <= 0.03,
+            grasp_success=grasp_success,
+            grasp_reward=grasped,
+            in_place_reward=in_place,
+            obj_to_target=target_to_obj,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand, puck, goal = obs[:3], obs[4:7] + jnp.array([-0.005, 0, 0]), obs[-3:]
         xy_far = jnp.linalg.norm(hand[:2] - puck[:2]) > 0.02
-        to = first([xy_far, jnp.abs(hand[2] - puck[2]) > 0.04],
-                   [puck + jnp.array([0.0, 0.0, 0.2]), puck + jnp.array([0.0, 0.0, 0.03])], goal)
+        to = first(
+            [xy_far, jnp.abs(hand[2] - puck[2]) > 0.04],
+            [puck + jnp.array([0.0, 0.0, 0.2]), puck + jnp.array([0.0, 0.0, 0.03])],
+            goal,
+        )
         raw_puck = obs[4:7]
-        grab = jnp.where((jnp.linalg.norm(hand[:2] - raw_puck[:2]) > 0.02)
-                         | (jnp.abs(hand[2] - raw_puck[2]) > 0.10), 0.0, 0.6)
+        grab = jnp.where(
+            (jnp.linalg.norm(hand[:2] - raw_puck[:2]) > 0.02) | (jnp.abs(hand[2] - raw_puck[2]) > 0.10), 0.0, 0.6
+        )
         return action(move(hand, to, p=10.0), grab)
 
 
@@ -121,10 +147,12 @@ class PickPlace(_PuckTask):
         left, right = v.body_pos("leftpad"), v.body_pos("rightpad")
         right_margin = jnp.abs(jnp.abs(obj[1] - right[1]) - pad_margin)
         left_margin = jnp.abs(jnp.abs(obj[1] - left[1]) - pad_margin)
-        right_caging = R.tolerance(obj[1] - right[1], bounds=(obj_radius, pad_margin), margin=right_margin,
-                                   sigmoid="long_tail")
-        left_caging = R.tolerance(left[1] - obj[1], bounds=(obj_radius, pad_margin), margin=left_margin,
-                                  sigmoid="long_tail")
+        right_caging = R.tolerance(
+            obj[1] - right[1], bounds=(obj_radius, pad_margin), margin=right_margin, sigmoid="long_tail"
+        )
+        left_caging = R.tolerance(
+            left[1] - obj[1], bounds=(obj_radius, pad_margin), margin=left_margin, sigmoid="long_tail"
+        )
         y_caging = R.hamacher_product(left_caging, right_caging)
         xz = jnp.array([0, 2])
         tcp_obj_xz = jnp.linalg.norm(tcp[xz] - obj[xz])
@@ -140,24 +168,36 @@ class PickPlace(_PuckTask):
         target, obj_init = c["target_pos"], c["obj_init_pos"]
         obj_to_target = jnp.linalg.norm(obj - target)
         tcp_to_obj = jnp.linalg.norm(obj - v.tcp_center)
-        in_place = R.tolerance(obj_to_target, bounds=(0, TARGET_RADIUS),
-                               margin=jnp.linalg.norm(obj_init - target), sigmoid="long_tail")
+        in_place = R.tolerance(
+            obj_to_target, bounds=(0, TARGET_RADIUS), margin=jnp.linalg.norm(obj_init - target), sigmoid="long_tail"
+        )
         grasped = self._caging(v, c, act, obj)
         reward = R.hamacher_product(grasped, in_place)
         lifted = (tcp_to_obj < 0.02) & (tcp_opened > 0) & (obj[2] - 0.01 > obj_init[2])
         reward = jnp.where(lifted, reward + 1.0 + 5.0 * in_place, reward)
         reward = jnp.where(obj_to_target < TARGET_RADIUS, 10.0, reward)
         grasp_success = v.touching("objGeom") & (tcp_opened > 0) & (obj[2] - 0.02 > obj_init[2])
-        return reward, dict(success=obj_to_target <= 0.07, near_object=tcp_to_obj <= 0.03,
-                            grasp_success=grasp_success, grasp_reward=grasped, in_place_reward=in_place,
-                            obj_to_target=obj_to_target, unscaled_reward=reward)
+        return reward, dict(
+            success=obj_to_target <= 0.07,
+            near_object=tcp_to_obj <= 0.03,
+            grasp_success=grasp_success,
+            grasp_reward=grasped,
+            in_place_reward=in_place,
+            obj_to_target=obj_to_target,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand, gripper, goal = obs[:3], obs[3], obs[-3:]
         puck = obs[4:7] + jnp.array([-0.005, 0, 0])
-        to = first([jnp.linalg.norm(hand[:2] - puck[:2]) > 0.02,
-                    (jnp.abs(hand[2] - puck[2]) > 0.05) & (puck[-1] < 0.04),
-                    gripper > 0.73],
-                   [puck + jnp.array([0.0, 0.0, 0.1]), puck + jnp.array([0.0, 0.0, 0.03]), hand], goal)
+        to = first(
+            [
+                jnp.linalg.norm(hand[:2] - puck[:2]) > 0.02,
+                (jnp.abs(hand[2] - puck[2]) > 0.05) & (puck[-1] < 0.04),
+                gripper > 0.73,
+            ],
+            [puck + jnp.array([0.0, 0.0, 0.1]), puck + jnp.array([0.0, 0.0, 0.03]), hand],
+            goal,
+        )
         grab = jnp.where(jnp.linalg.norm(hand - obs[4:7]) < 0.07, 1.0, 0.0)
         return action(move(hand, to, p=10.0), grab)

@@ -24,7 +24,7 @@ class _StickTask(Task):
     xml = "sawyer_xyz/sawyer_stick_obj.xml"
     hand_init_pos = (0.0, 0.6, 0.2)
     hand_high = (0.5, 1.0, 0.5)
-    touch_geoms = ("objGeom",)   # the stick
+    touch_geoms = ("objGeom",)  # the stick
     container_qpos = (0.0, 0.0)  # obj_init_qpos: the container's slide positions
 
     def valid_rand_vec(self, rv, xp=jnp):
@@ -39,8 +39,7 @@ class _StickTask(Task):
 
     def objects(self, v):
         stick_quat = R.quat_from_xmat(v.body_xmat("stick"))
-        return (jnp.concatenate([v.body_pos("stick"), self._container(v)]),
-                jnp.concatenate([stick_quat, jnp.zeros(4)]))
+        return (jnp.concatenate([v.body_pos("stick"), self._container(v)]), jnp.concatenate([stick_quat, jnp.zeros(4)]))
 
 
 @register
@@ -73,39 +72,73 @@ class StickPush(_StickTask):
         tr, target, stick_init = self.TARGET_RADIUS, c["target_pos"], c["stick_init_pos"]
         stick, container, tcp_opened = obs[4:7] + jnp.array([0.015, 0.0, 0.0]), obs[11:14], obs[3]
         tcp_to_stick = jnp.linalg.norm(stick - v.tcp_center)
-        stick_in_place = R.tolerance(jnp.linalg.norm(stick - target), bounds=(0, tr),
-                                     margin=jnp.linalg.norm(stick_init - target) - tr, sigmoid="long_tail")
+        stick_in_place = R.tolerance(
+            jnp.linalg.norm(stick - target),
+            bounds=(0, tr),
+            margin=jnp.linalg.norm(stick_init - target) - tr,
+            sigmoid="long_tail",
+        )
         container_to_target = jnp.linalg.norm(container - target)
-        container_in_place = R.tolerance(container_to_target, bounds=(0, tr),
-                                         margin=jnp.linalg.norm(c["obj_init_pos"] - target) - tr,
-                                         sigmoid="long_tail")
+        container_in_place = R.tolerance(
+            container_to_target,
+            bounds=(0, tr),
+            margin=jnp.linalg.norm(c["obj_init_pos"] - target) - tr,
+            sigmoid="long_tail",
+        )
         # the task's own caging reward: the base one about the stick's start, not the container's
-        grasped = R.gripper_caging_reward(v, dict(c, obj_init_pos=stick_init), act, stick,
-                                          obj_radius=0.04, pad_success_thresh=0.05,
-                                          object_reach_radius=0.01, xz_thresh=0.01, high_density=True)
+        grasped = R.gripper_caging_reward(
+            v,
+            dict(c, obj_init_pos=stick_init),
+            act,
+            stick,
+            obj_radius=0.04,
+            pad_success_thresh=0.05,
+            object_reach_radius=0.01,
+            xz_thresh=0.01,
+            high_density=True,
+        )
         lifted = (tcp_to_stick < 0.02) & (tcp_opened > 0) & (stick[2] - 0.01 > stick_init[2])
         grasped = jnp.where(lifted, 1.0, grasped)
-        reward = first([lifted & (container_to_target <= tr), lifted],
-                       [10.0, 2.0 + 5.0 * stick_in_place + 3.0 * container_in_place], grasped)
+        reward = first(
+            [lifted & (container_to_target <= tr), lifted],
+            [10.0, 2.0 + 5.0 * stick_in_place + 3.0 * container_in_place],
+            grasped,
+        )
         grasp_success = v.touching("objGeom") & (tcp_opened > 0) & (obs[6] - 0.01 > stick_init[2])
         success = jnp.linalg.norm(container - target) <= 0.12
-        return reward, dict(success=grasp_success & success, near_object=tcp_to_stick <= 0.03,
-                            grasp_success=grasp_success, grasp_reward=grasped, in_place_reward=stick_in_place,
-                            obj_to_target=container_to_target, unscaled_reward=reward)
+        return reward, dict(
+            success=grasp_success & success,
+            near_object=tcp_to_stick <= 0.03,
+            grasp_success=grasp_success,
+            grasp_reward=grasped,
+            in_place_reward=stick_in_place,
+            obj_to_target=container_to_target,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand, stick, thermos = obs[:3], obs[4:7] + jnp.array([0.015, 0.0, 0.03]), obs[11:14]
         goal = obs[-3:] + jnp.array([0.0, 0.0, 0.132])
-        to = first([jnp.abs(stick[0] - thermos[0]) <= 0.04,   # stick at the container: push it
-                    jnp.linalg.norm(hand[:2] - stick[:2]) > 0.02,
-                    jnp.abs(hand[2] - stick[2]) > 0.02,
-                    jnp.abs(stick[1] - thermos[1]) > 0.02,
-                    jnp.abs(stick[2] - thermos[2]) > 0.02],
-                   [goal, stick + jnp.array([0.0, 0.0, 0.1]), stick,
-                    jnp.stack([stick[0], thermos[1], stick[2]]),
-                    jnp.stack([stick[0], thermos[1], thermos[2]])], thermos)
-        grab = jnp.where((jnp.linalg.norm(hand[:2] - stick[:2]) > 0.02) | (jnp.abs(hand[2] - stick[2]) > 0.1),
-                         -1.0, 0.7)
+        to = first(
+            [
+                jnp.abs(stick[0] - thermos[0]) <= 0.04,  # stick at the container: push it
+                jnp.linalg.norm(hand[:2] - stick[:2]) > 0.02,
+                jnp.abs(hand[2] - stick[2]) > 0.02,
+                jnp.abs(stick[1] - thermos[1]) > 0.02,
+                jnp.abs(stick[2] - thermos[2]) > 0.02,
+            ],
+            [
+                goal,
+                stick + jnp.array([0.0, 0.0, 0.1]),
+                stick,
+                jnp.stack([stick[0], thermos[1], stick[2]]),
+                jnp.stack([stick[0], thermos[1], thermos[2]]),
+            ],
+            thermos,
+        )
+        grab = jnp.where(
+            (jnp.linalg.norm(hand[:2] - stick[:2]) > 0.02) | (jnp.abs(hand[2] - stick[2]) > 0.1), -1.0, 0.7
+        )
         return action(move(hand, to, p=10.0), grab)
 
 
@@ -136,8 +169,11 @@ class StickPull(_StickTask):
 
     @staticmethod
     def _inserted(handle, end_of_stick):
-        return ((end_of_stick[0] >= handle[0]) & (jnp.abs(end_of_stick[1] - handle[1]) <= 0.040)
-                & (jnp.abs(end_of_stick[2] - handle[2]) <= 0.060))
+        return (
+            (end_of_stick[0] >= handle[0])
+            & (jnp.abs(end_of_stick[1] - handle[1]) <= 0.040)
+            & (jnp.abs(end_of_stick[2] - handle[2]) <= 0.060)
+        )
 
     def evaluate(self, v, c, obs, act):
         tr, target, stick_init, obj_init = self.TARGET_RADIUS, c["target_pos"], c["stick_init_pos"], c["obj_init_pos"]
@@ -148,41 +184,83 @@ class StickPull(_StickTask):
         tcp_to_stick = jnp.linalg.norm(stick - v.tcp_center)
         handle_to_target = jnp.linalg.norm(handle - target)
         yz = jnp.array([1.0, 1.0, 2.0])
-        stick_in_place = R.tolerance(jnp.linalg.norm((stick - container) * yz), bounds=(0, tr),
-                                     margin=jnp.linalg.norm((stick_init - container_init) * yz),
-                                     sigmoid="long_tail")
-        stick_in_place_2 = R.tolerance(jnp.linalg.norm(stick - target), bounds=(0, tr),
-                                       margin=jnp.linalg.norm(stick_init - target), sigmoid="long_tail")
-        container_in_place = R.tolerance(jnp.linalg.norm(container - target), bounds=(0, tr),
-                                         margin=jnp.linalg.norm(obj_init - target), sigmoid="long_tail")
+        stick_in_place = R.tolerance(
+            jnp.linalg.norm((stick - container) * yz),
+            bounds=(0, tr),
+            margin=jnp.linalg.norm((stick_init - container_init) * yz),
+            sigmoid="long_tail",
+        )
+        stick_in_place_2 = R.tolerance(
+            jnp.linalg.norm(stick - target),
+            bounds=(0, tr),
+            margin=jnp.linalg.norm(stick_init - target),
+            sigmoid="long_tail",
+        )
+        container_in_place = R.tolerance(
+            jnp.linalg.norm(container - target),
+            bounds=(0, tr),
+            margin=jnp.linalg.norm(obj_init - target),
+            sigmoid="long_tail",
+        )
         # the base caging reward (about obj_init_pos, the container's start)
-        grasped = R.gripper_caging_reward(v, c, act, stick, obj_radius=0.014, pad_success_thresh=0.05,
-                                          object_reach_radius=0.01, xz_thresh=0.01, high_density=True)
+        grasped = R.gripper_caging_reward(
+            v,
+            c,
+            act,
+            stick,
+            obj_radius=0.014,
+            pad_success_thresh=0.05,
+            object_reach_radius=0.01,
+            xz_thresh=0.01,
+            high_density=True,
+        )
         lifted = (tcp_to_stick < 0.02) & (tcp_opened > 0) & (stick[2] - 0.01 > stick_init[2])
         grasped = jnp.where(lifted, 1.0, grasped)
         both = R.hamacher_product(grasped, stick_in_place)
         inserted = self._inserted(handle, end_of_stick)
-        reward = first([lifted & inserted & (handle_to_target <= 0.12), lifted & inserted, lifted],
-                       [10.0, 1.0 + both + 5.0 + 2.0 * stick_in_place_2 + 1.0 * container_in_place,
-                        1.0 + both + 5.0 * stick_in_place], both)
+        reward = first(
+            [lifted & inserted & (handle_to_target <= 0.12), lifted & inserted, lifted],
+            [
+                10.0,
+                1.0 + both + 5.0 + 2.0 * stick_in_place_2 + 1.0 * container_in_place,
+                1.0 + both + 5.0 * stick_in_place,
+            ],
+            both,
+        )
         grasp_success = v.touching("objGeom") & (tcp_opened > 0) & (stick[2] - 0.02 > obj_init[2])
-        return reward, dict(success=(handle_to_target <= 0.12) & inserted, near_object=tcp_to_stick <= 0.03,
-                            grasp_success=grasp_success, grasp_reward=grasped, in_place_reward=stick_in_place,
-                            obj_to_target=handle_to_target, unscaled_reward=reward)
+        return reward, dict(
+            success=(handle_to_target <= 0.12) & inserted,
+            near_object=tcp_to_stick <= 0.03,
+            grasp_success=grasp_success,
+            grasp_reward=grasped,
+            in_place_reward=stick_in_place,
+            obj_to_target=handle_to_target,
+            unscaled_reward=reward,
+        )
 
     def expert(self, obs):
         hand = obs[:3]
         stick = obs[4:7] + jnp.array([-0.015, 0.0, 0.03])
         thermos = obs[11:14] + jnp.array([-0.015, 0.0, 0.03])
         goal = obs[-3:] + jnp.array([-0.05, 0.0, 0.0])
-        to = first([jnp.abs(stick[0] - thermos[0]) <= 0.04,   # stick in the handle: pull
-                    jnp.linalg.norm(hand[:2] - stick[:2]) > 0.02,
-                    jnp.abs(hand[2] - stick[2]) > 0.02,
-                    jnp.abs(stick[1] - thermos[1]) > 0.02,
-                    jnp.abs(stick[2] - thermos[2]) > 0.02],
-                   [goal, stick + jnp.array([0.0, 0.0, 0.1]), stick,
-                    jnp.stack([stick[0], thermos[1], stick[2]]),
-                    jnp.stack([stick[0], thermos[1], thermos[2]])], thermos)
-        grab = jnp.where((jnp.linalg.norm(hand[:2] - stick[:2]) > 0.02) | (jnp.abs(hand[2] - stick[2]) > 0.1),
-                         -1.0, 0.7)
+        to = first(
+            [
+                jnp.abs(stick[0] - thermos[0]) <= 0.04,  # stick in the handle: pull
+                jnp.linalg.norm(hand[:2] - stick[:2]) > 0.02,
+                jnp.abs(hand[2] - stick[2]) > 0.02,
+                jnp.abs(stick[1] - thermos[1]) > 0.02,
+                jnp.abs(stick[2] - thermos[2]) > 0.02,
+            ],
+            [
+                goal,
+                stick + jnp.array([0.0, 0.0, 0.1]),
+                stick,
+                jnp.stack([stick[0], thermos[1], stick[2]]),
+                jnp.stack([stick[0], thermos[1], thermos[2]]),
+            ],
+            thermos,
+        )
+        grab = jnp.where(
+            (jnp.linalg.norm(hand[:2] - stick[:2]) > 0.02) | (jnp.abs(hand[2] - stick[2]) > 0.1), -1.0, 0.7
+        )
         return action(move(hand, to, p=25.0), grab)

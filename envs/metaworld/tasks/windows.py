@@ -52,22 +52,39 @@ class _Window(Task):
         obj, tcp, target = v.site_pos(self.handle_site), v.tcp_center, c["target_pos"]
         target_to_obj = jnp.abs(obj[0] - target[0])
         target_to_obj_init = jnp.abs(obj_init_x - target[0])
-        in_place = R.tolerance(target_to_obj, bounds=(0, TARGET_RADIUS),
-                               margin=jnp.abs(target_to_obj_init - TARGET_RADIUS), sigmoid="long_tail")
+        in_place = R.tolerance(
+            target_to_obj,
+            bounds=(0, TARGET_RADIUS),
+            margin=jnp.abs(target_to_obj_init - TARGET_RADIUS),
+            sigmoid="long_tail",
+        )
         tcp_to_obj = jnp.linalg.norm(obj - tcp)
         tcp_to_obj_init = jnp.linalg.norm(c["handle_init"] - c["init_tcp"])
-        reach = R.tolerance(tcp_to_obj, bounds=(0, HANDLE_RADIUS), margin=jnp.abs(tcp_to_obj_init - HANDLE_RADIUS),
-                            sigmoid=self.reach_sigmoid)
+        reach = R.tolerance(
+            tcp_to_obj,
+            bounds=(0, HANDLE_RADIUS),
+            margin=jnp.abs(tcp_to_obj_init - HANDLE_RADIUS),
+            sigmoid=self.reach_sigmoid,
+        )
         reward = 10 * R.hamacher_product(reach, in_place)
-        return reward, dict(success=target_to_obj <= TARGET_RADIUS, near_object=tcp_to_obj <= 0.05,
-                            grasp_success=1.0, grasp_reward=reach, in_place_reward=in_place,
-                            obj_to_target=target_to_obj, unscaled_reward=reward)
+        return reward, dict(
+            success=target_to_obj <= TARGET_RADIUS,
+            near_object=tcp_to_obj <= 0.05,
+            grasp_success=1.0,
+            grasp_reward=reach,
+            in_place_reward=in_place,
+            obj_to_target=target_to_obj,
+            unscaled_reward=reward,
+        )
 
     def _expert(self, obs, offset, above, push):
         hand = obs[:3]
         window = obs[4:7] + jnp.array(offset)
-        to = first([jnp.linalg.norm(hand[:2] - window[:2]) > 0.04, jnp.abs(hand[2] - window[2]) > 0.02],
-                   [window + jnp.array([0.0, 0.0, above]), window], window + jnp.array([push, 0.0, 0.0]))
+        to = first(
+            [jnp.linalg.norm(hand[:2] - window[:2]) > 0.04, jnp.abs(hand[2] - window[2]) > 0.02],
+            [window + jnp.array([0.0, 0.0, above]), window],
+            window + jnp.array([push, 0.0, 0.0]),
+        )
         return action(move(hand, to, p=25.0), 1.0)
 
 

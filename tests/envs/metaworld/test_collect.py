@@ -52,8 +52,9 @@ def test_state_collection_pairs_obs_with_actions_and_resumes(tmp_path):
 def test_failed_expert_episodes_are_counted_not_written(tmp_path, monkeypatch):
     # A policy that never moves cannot succeed: every episode is counted as a failure.
     env = NativeEnv("push-v3", 2, max_steps=20)
-    steps, ok, returns = C.run_wave(env, lambda obs: np.zeros((obs.shape[0], 4), np.float32),
-                                    sample_variations(env.task, 0, [0, 1]))
+    steps, ok, returns = C.run_wave(
+        env, lambda obs: np.zeros((obs.shape[0], 4), np.float32), sample_variations(env.task, 0, [0, 1])
+    )
     assert not ok.any() and all(len(s["action"]) == 20 for s in steps)
     np.testing.assert_allclose(returns, [np.sum(s["reward"]) for s in steps], rtol=1e-6)
 
@@ -108,8 +109,9 @@ def test_image_collection_with_render_procs_stores_the_same_frames(tmp_path):
     # frames drawn by worker processes (ProcessRenderFarm) are the in-process renderer's
     here, there = str(tmp_path / "here"), str(tmp_path / "there")
     for out, procs in ((here, 0), (there, 1)):
-        C.collect(["reach-v3"], out, 2, obs="image", batch=2, render_procs=procs, progress_bar=False,
-                  log=lambda *a: None)
+        C.collect(
+            ["reach-v3"], out, 2, obs="image", batch=2, render_procs=procs, progress_bar=False, log=lambda *a: None
+        )
     a, b = _episodes(here), _episodes(there)
     assert set(a) == set(b) == {("reach-v3", 0), ("reach-v3", 1)}
     for key in a:
@@ -178,8 +180,7 @@ def test_tasks_collected_at_once_store_the_same_episodes(tmp_path):
     one, three = str(tmp_path / "one"), str(tmp_path / "three")
     rows1 = C.collect(names, one, 2, obs="image", batch=2, progress_bar=False, log=lambda *a: None)
     lines = []
-    rows3 = C.collect(names, three, 2, obs="image", batch=2, progress_bar=False, log=lines.append,
-                      tasks_at_once=3)
+    rows3 = C.collect(names, three, 2, obs="image", batch=2, progress_bar=False, log=lines.append, tasks_at_once=3)
     a, b = _episodes(one), _episodes(three)
     assert set(a) == set(b) == {(t, k) for t in names for k in range(2)}
     for key in a:
@@ -215,7 +216,7 @@ def test_a_failing_task_stops_the_others_and_the_collection_resumes(tmp_path, mo
     with pytest.raises(RuntimeError, match="push broke"):
         C.collect(names, out, 4, obs="state", batch=2, progress_bar=False, log=lambda *a: None, tasks_at_once=2)
     progress = json.load(open(os.path.join(out, C.PROGRESS_FILE)))
-    assert progress["reach-v3"]["next"] == 2 and progress["push-v3"]["next"] == 0   # stopped after its wave
+    assert progress["reach-v3"]["next"] == 2 and progress["push-v3"]["next"] == 0  # stopped after its wave
     monkeypatch.setattr(C, "run_wave", run_wave)
     C.collect(names, out, 4, obs="state", batch=2, progress_bar=False, log=lambda *a: None, tasks_at_once=2)
     a, b = _episodes(ref), _episodes(out)
@@ -228,5 +229,6 @@ def test_tasks_at_once_rejects_bad_settings(tmp_path):
     with pytest.raises(ValueError, match="tasks_at_once must be an int >= 1"):
         C.collect(["reach-v3"], str(tmp_path / "a"), 1, obs="state", tasks_at_once=0, progress_bar=False)
     with pytest.raises(ValueError, match="needs backend native"):
-        C.collect(["reach-v3"], str(tmp_path / "b"), 1, obs="state", tasks_at_once=2, backend="warp",
-                  progress_bar=False)
+        C.collect(
+            ["reach-v3"], str(tmp_path / "b"), 1, obs="state", tasks_at_once=2, backend="warp", progress_bar=False
+        )

@@ -24,12 +24,28 @@ def test_collect_train_evaluate(tmp_path):
     hist = [json.loads(line) for line in open(f"{p2}/history.jsonl")]
     assert hist[-1]["loss"] < hist[0]["loss"]
     out = tmp_path / "eval.json"
-    assert E.main(["--checkpoint", p2, "--tasks", "reach", "push", "--seeds", "2", "--reference", "expert",
-                   "--json", str(out)]) == 0
+    assert (
+        E.main(
+            [
+                "--checkpoint",
+                p2,
+                "--tasks",
+                "reach",
+                "push",
+                "--seeds",
+                "2",
+                "--reference",
+                "expert",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     rows = json.loads(out.read_text())["rows"]
     model = [r for r in rows if r["policy"] == "model"]
     assert [r["task"] for r in model] == ["reach-v3", "push-v3"]
-    assert all(n == 500 for r in model for n in r["per_seed"]["length"])   # the full horizon
+    assert all(n == 500 for r in model for n in r["per_seed"]["length"])  # the full horizon
     assert all(r["expert_return"] > 0 for r in model)
     # a state-only model cannot be asked to look at images
     assert E.main(["--checkpoint", p2, "--tasks", "reach", "--seeds", "1", "--obs", "image"]) == 2

@@ -12,9 +12,9 @@ from eval import metaworld as E
 
 def test_expert_return_is_the_best_window_mean():
     r = [1.0, 5.0, 3.0, 9.0, 0.0]
-    assert E.expert_return(r, 2) == pytest.approx(6.0)      # (3 + 9) / 2
-    assert E.expert_return(r, 3) == pytest.approx(17 / 3)   # (5 + 3 + 9) / 3
-    assert E.expert_return(r, 100) == pytest.approx(3.6)    # fewer than W: the mean of all
+    assert E.expert_return(r, 2) == pytest.approx(6.0)  # (3 + 9) / 2
+    assert E.expert_return(r, 3) == pytest.approx(17 / 3)  # (5 + 3 + 9) / 3
+    assert E.expert_return(r, 100) == pytest.approx(3.6)  # fewer than W: the mean of all
     assert E.expert_return(r, 1) == 9.0
     with pytest.raises(ValueError):
         E.expert_return([], 5)
@@ -22,22 +22,26 @@ def test_expert_return_is_the_best_window_mean():
 
 
 def _zero_policy():
-    return E.HostPolicy("zero", lambda task_of_env: None,
-                        lambda carry, obs, frames, rng: (np.zeros((obs["obs"].shape[0], 4), np.float32), carry))
+    return E.HostPolicy(
+        "zero",
+        lambda task_of_env: None,
+        lambda carry, obs, frames, rng: (np.zeros((obs["obs"].shape[0], 4), np.float32), carry),
+    )
 
 
 def test_reference_policies_batched_over_seeds():
     """Every episode runs the full 500 steps, the expert's too (the reference of the score
     here is a fresh expert run on the same seeds), so a policy that never succeeds collects
     rewards over as many steps as the expert: it cannot outscore it."""
-    rows = E.evaluate(["reach-v3"], [E.expert_policy(), E.random_policy(), _zero_policy()], range(3),
-                      log=lambda *a: None)
+    rows = E.evaluate(
+        ["reach-v3"], [E.expert_policy(), E.random_policy(), _zero_policy()], range(3), log=lambda *a: None
+    )
     by = {r["policy"]: r for r in rows}
     assert by["expert"]["sr"] == 1.0 and by["expert"]["expert_score"] == pytest.approx(1.0)
     for failing in ("random", "zero"):
         assert by[failing]["sr"] == 0.0 and by[failing]["per_seed"]["first_success"] == [-1] * 3
         assert by[failing]["expert_score"] < 1.0 and by[failing]["expert_score"] < by["expert"]["expert_score"]
-    assert all(r["per_seed"]["length"] == [500] * 3 for r in rows)   # past the first success too
+    assert all(r["per_seed"]["length"] == [500] * 3 for r in rows)  # past the first success too
     assert all(0 < n < 500 for n in by["expert"]["per_seed"]["first_success"])
     # seeds are upstream's variations: the same seed gives the same episode
     again = E.evaluate(["reach-v3"], [E.expert_policy()], [2], log=lambda *a: None)
@@ -46,8 +50,25 @@ def test_reference_policies_batched_over_seeds():
 
 def test_cli_writes_tables_and_rejects_bad_input(tmp_path, capsys):
     js, md = tmp_path / "r.json", tmp_path / "r.md"
-    assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "push", "--seeds", "2",
-                   "--json", str(js), "--markdown", str(md)]) == 0
+    assert (
+        E.main(
+            [
+                "--checkpoint",
+                "none",
+                "--reference",
+                "expert",
+                "--tasks",
+                "push",
+                "--seeds",
+                "2",
+                "--json",
+                str(js),
+                "--markdown",
+                str(md),
+            ]
+        )
+        == 0
+    )
     out = json.loads(js.read_text())
     assert out["rows"][0]["task"] == "push-v3" and out["means"]["expert"]["sr"] == 1.0
     assert "| push-v3 |" in md.read_text()
@@ -55,19 +76,30 @@ def test_cli_writes_tables_and_rejects_bad_input(tmp_path, capsys):
     assert "unknown Meta-World task" in capsys.readouterr().err
     assert E.main(["--reference", "expert", "--tasks", "push", "--seeds", "51"]) == 2
     assert E.main(["--checkpoint", "none", "--tasks", "push"]) == 2  # nothing to evaluate
-    assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "push",
-                   "--expert-data", str(tmp_path)]) == 2
-    assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "push", "--backend", "mjx",
-                   "--video", "x.gif"]) == 2
+    assert (
+        E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "push", "--expert-data", str(tmp_path)])
+        == 2
+    )
+    assert (
+        E.main(
+            ["--checkpoint", "none", "--reference", "expert", "--tasks", "push", "--backend", "mjx", "--video", "x.gif"]
+        )
+        == 2
+    )
 
 
 def test_video_of_expert_episodes(tmp_path):
     from PIL import Image
 
     gif = tmp_path / "ep.gif"
-    assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "reach", "--seeds", "2", "--video", str(gif)]) == 0
+    assert (
+        E.main(
+            ["--checkpoint", "none", "--reference", "expert", "--tasks", "reach", "--seeds", "2", "--video", str(gif)]
+        )
+        == 0
+    )
     im = Image.open(gif)
-    assert im.size == (2 * 224, 224) and im.n_frames > 5   # two episodes side by side
+    assert im.size == (2 * 224, 224) and im.n_frames > 5  # two episodes side by side
 
 
 def _progress_file(root, **tasks):
@@ -86,13 +118,22 @@ def test_expert_score_from_collected_data(tmp_path):
     data = _progress_file(tmp_path / "d", **{"reach-v3": dict(stats, full_returns=[4500.0, 4300.0, 4700.0])})
     returns = E.expert_returns_from_data(data)["reach-v3"]
     assert returns == [4500.0, 4300.0, 4700.0]
-    rows = E.evaluate(["reach-v3"], [_zero_policy()], range(2), window=2, expert_data=E.expert_returns_from_data(data),
-                      log=lambda *a: None)
-    assert rows[0]["expert_return"] == pytest.approx(4500.0)      # (4300 + 4700) / 2
+    rows = E.evaluate(
+        ["reach-v3"],
+        [_zero_policy()],
+        range(2),
+        window=2,
+        expert_data=E.expert_returns_from_data(data),
+        log=lambda *a: None,
+    )
+    assert rows[0]["expert_return"] == pytest.approx(4500.0)  # (4300 + 4700) / 2
     assert rows[0]["expert_score"] == pytest.approx(rows[0]["ret"] / 4500.0)
     old = _progress_file(tmp_path / "old", **{"reach-v3": stats})
-    with pytest.raises(ValueError, match=rf"{old}: .* no full-horizon expert returns \(full_returns\) for reach-v3.*"
-                                         "recollect"):
+    with pytest.raises(
+        ValueError,
+        match=rf"{old}: .* no full-horizon expert returns \(full_returns\) for reach-v3.*"
+        "recollect",
+    ):
         E.expert_returns_from_data(old)
     assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "reach", "--expert-data", old]) == 2
 
@@ -156,7 +197,7 @@ def test_tasks_stepped_on_threads_give_the_same_episodes():
     for name in names:
         for k in ("success", "ret", "length"):
             np.testing.assert_array_equal(one[name][k], three[name][k])
-    assert one["reach-v3"]["success"].all()   # episodes that succeed are among them
+    assert one["reach-v3"]["success"].all()  # episodes that succeed are among them
 
 
 def test_run_tasks_wall_time_breakdown(monkeypatch):
@@ -184,11 +225,12 @@ def test_run_tasks_wall_time_breakdown(monkeypatch):
 def test_an_image_model_keeps_its_training_renderer():
     meta = {"frame_renderers": ["opengl"]}
     E.check_frame_renderer(meta, "native")
-    with pytest.raises(ValueError, match="trained on frames from opengl; --backend warp renders with warp: "
-                                         "use --backend native"):
+    with pytest.raises(
+        ValueError, match="trained on frames from opengl; --backend warp renders with warp: use --backend native"
+    ):
         E.check_frame_renderer(meta, "warp")
     E.check_frame_renderer({"frame_renderers": ["opengl", "warp"]}, "warp")
-    E.check_frame_renderer({}, "warp")                       # nothing recorded: not checked
+    E.check_frame_renderer({}, "warp")  # nothing recorded: not checked
 
 
 def _there_and_away():
@@ -224,7 +266,7 @@ def test_returns_cover_the_full_horizon_and_success_counts_at_any_step():
         s = env.step(s, a)
         total += np.asarray(s.reward)
         first = np.where((first < 0) & np.asarray(s.success), t + 1, first)
-    assert np.all(s.done) and not np.asarray(s.success).any()   # the horizon ended it, away from the goal
+    assert np.all(s.done) and not np.asarray(s.success).any()  # the horizon ended it, away from the goal
     assert np.all((0 < first) & (first < 70))
     np.testing.assert_array_equal(out["length"], [horizon] * 2)
     np.testing.assert_array_equal(out["first_success"], first)
@@ -319,7 +361,12 @@ def test_lanes_reject_bad_settings():
     with pytest.raises(ValueError, match="video"):
         E.run_tasks(["reach-v3"], E.random_policy(), range(2), max_steps=2, lanes=2, video=True)
     assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "reach", "--lanes", "0"]) == 2
-    assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "reach", "--lanes", "2", "--backend", "mjx"]) == 2
+    assert (
+        E.main(
+            ["--checkpoint", "none", "--reference", "expert", "--tasks", "reach", "--lanes", "2", "--backend", "mjx"]
+        )
+        == 2
+    )
     # more lanes than seeds: one lane a seed
     out = E.run_tasks(["reach-v3"], _frame_steered_expert(), range(2), max_steps=3, lanes=5)
     assert list(out["reach-v3"]["length"]) == [3, 3]

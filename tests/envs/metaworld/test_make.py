@@ -54,7 +54,7 @@ def test_native_and_mjx_through_make_agree_for_a_few_steps():
         sn, sm = native.step(sn, a), mjx.step(sm, a)
         assert np.abs(np.asarray(sm.obs) - sn.obs).max() < OBS_TOL
         assert np.abs(np.asarray(sm.reward) - sn.reward).max() < REWARD_TOL
-        assert np.abs(sn.reward).min() > 0   # rewards, not zeros on both
+        assert np.abs(sn.reward).min() > 0  # rewards, not zeros on both
     np.testing.assert_array_equal(np.asarray(sm.steps), sn.steps)
     native.close()
     mjx.close()
@@ -143,6 +143,7 @@ def test_mjx_solver_is_patched_by_an_env_not_by_an_import():
     """In a fresh interpreter (this one's earlier tests built MJX envs)."""
     env = {k: v for k, v in os.environ.items() if k != "DM_JAX_MJX_DENSE_ELLIPTIC"}
     env.setdefault("JAX_PLATFORMS", "cpu")
-    out = subprocess.run([sys.executable, "-c", _SOLVER_PROBE], cwd=ROOT, env=env, capture_output=True,
-                         text=True, timeout=300)
+    out = subprocess.run(
+        [sys.executable, "-c", _SOLVER_PROBE], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
+    )
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]

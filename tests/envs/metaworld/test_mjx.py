@@ -22,15 +22,15 @@ from envs.metaworld.reference import eval_rand_vecs
 from envs.metaworld.registry import ALL_TASKS
 
 MJX_TASK = "pick-place-v3"
-STEPS = 60            # the expert's pads touch the puck at steps 29-31 and hold it after
-APPROACH = 25         # steps before any contact with the puck
+STEPS = 60  # the expert's pads touch the puck at steps 29-31 and hold it after
+APPROACH = 25  # steps before any contact with the puck
 # measured (docs/metaworld_mjx.md), with ~2.5x headroom:
 RESET_OBS_TOL = 3e-3  # MJX reset obs vs native: 1.2e-3 (the resting puck's quaternion)
-OBS_TOL = 3e-3        # approach steps: 1.2e-3
-REWARD_TOL = 5e-3     # approach steps: 5e-4
-OBJ_TOL = 1e-2        # puck position while grasped: 2.9e-3 after 100 steps
-NATIVE_RESET_TOL = 2e-3   # adapted vs shipped model, both MuJoCo C: 5.4e-4 (puck quaternion)
-NATIVE_POS_TOL = 3e-2     # hand/gripper/puck position over 150 scripted steps: 1.0e-2 (pick-place)
+OBS_TOL = 3e-3  # approach steps: 1.2e-3
+REWARD_TOL = 5e-3  # approach steps: 5e-4
+OBJ_TOL = 1e-2  # puck position while grasped: 2.9e-3 after 100 steps
+NATIVE_RESET_TOL = 2e-3  # adapted vs shipped model, both MuJoCo C: 5.4e-4 (puck quaternion)
+NATIVE_POS_TOL = 3e-2  # hand/gripper/puck position over 150 scripted steps: 1.0e-2 (pick-place)
 
 
 def test_adapted_models_load_in_mjx():
@@ -119,9 +119,9 @@ def test_mjx_matches_native(mjx_pair):
 
     fn = nat._buf["touch"]  # the last step's [B, 2, 1] pad forces on the puck
     fm = np.asarray(jax.vmap(lambda d: touch_forces_mjx(d, mj.task.index))(sm.data))
-    assert (fn > 0).all(), fn          # both pads push on the puck natively ...
-    assert (fm > 0).all(), fm          # ... and in MJX,
-    np.testing.assert_allclose(fm, fn, rtol=0.5)   # with forces of the same size (measured ~6% apart)
+    assert (fn > 0).all(), fn  # both pads push on the puck natively ...
+    assert (fm > 0).all(), fm  # ... and in MJX,
+    np.testing.assert_allclose(fm, fn, rtol=0.5)  # with forces of the same size (measured ~6% apart)
     assert (np.asarray(sn.success) == np.asarray(sm.success)).all()
 
 
@@ -152,8 +152,7 @@ def test_task_reset_and_step_trace_on_mjx(name):
     assert st.obs.shape == (39,) and st.proprio.shape == (44,)
     st2 = jax.eval_shape(env.step_one, st, jnp.zeros(4))
     assert jax.tree.structure(st2) == jax.tree.structure(st)
-    assert all(a.shape == b.shape and a.dtype == b.dtype
-               for a, b in zip(jax.tree.leaves(st), jax.tree.leaves(st2)))
+    assert all(a.shape == b.shape and a.dtype == b.dtype for a, b in zip(jax.tree.leaves(st), jax.tree.leaves(st2)))
 
 
 def test_native_env_refuses_a_model_of_another_layout():

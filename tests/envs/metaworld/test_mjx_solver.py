@@ -68,7 +68,7 @@ def test_same_step_with_every_cone_block_live(pick_place):
     j, dim, adr = np.asarray(d.efc_J, np.float64), np.asarray(d.contact.dim), np.asarray(d.contact.efc_address)
     cm = np.diag(np.asarray(d.efc_D, np.float64) * active)
     for i, (k, a0) in enumerate(zip(dim[dim > 1], adr[dim > 1])):
-        cm[a0:a0 + k, a0:a0 + k] += h[i, :k, :k]
+        cm[a0 : a0 + k, a0 : a0 + k] += h[i, :k, :k]
     want = j.T @ cm @ j
     got_h = np.asarray(jax.jit(mjx_solver.cone_hessian_sum)(d, ctx), np.float64)
     np.testing.assert_allclose(got_h, want, rtol=1e-4, atol=1e-4 * np.abs(want).max())

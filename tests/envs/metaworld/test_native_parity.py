@@ -32,7 +32,9 @@ def test_native_matches_metaworld(name, variations):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name,seeds", [("peg-insert-side-v3", [8, 9]), ("soccer-v3", [0, 1]), ("box-close-v3", [2, 3])])
+@pytest.mark.parametrize(
+    "name,seeds", [("peg-insert-side-v3", [8, 9]), ("soccer-v3", [0, 1]), ("box-close-v3", [2, 3])]
+)
 def test_expert_outcomes_match_metaworld(name, seeds):
     """Whole episodes (to the first success or 500 steps): our jnp expert in our env
     succeeds exactly where metaworld's policy in metaworld's env does (these seeds include
@@ -62,7 +64,7 @@ def test_threads_and_batching_do_not_change_episodes(name, variations):
     for _ in range(30):
         a = np.asarray(expert(s.obs))
         s = batch.step(s, a)
-        ss = [e.step(x, a[i:i + 1]) for i, (e, x) in enumerate(zip(singles, ss))]
+        ss = [e.step(x, a[i : i + 1]) for i, (e, x) in enumerate(zip(singles, ss))]
     for i in range(4):
         np.testing.assert_array_equal(np.asarray(s.obs[i]), np.asarray(ss[i].obs[0]))
         assert float(s.reward[i]) == pytest.approx(float(ss[i].reward[0]), rel=1e-6)
@@ -122,8 +124,12 @@ def test_native_runs_its_jitted_functions_on_the_cpu_device():
     import sys
 
     repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
-    env = dict(os.environ, PYTHONPATH=repo, JAX_PLATFORMS="cpu",
-               XLA_FLAGS="--xla_force_host_platform_device_count=2 --xla_cpu_use_fusion_emitters=false")
+    env = dict(
+        os.environ,
+        PYTHONPATH=repo,
+        JAX_PLATFORMS="cpu",
+        XLA_FLAGS="--xla_force_host_platform_device_count=2 --xla_cpu_use_fusion_emitters=false",
+    )
     res = subprocess.run([sys.executable, "-c", PIN_SCRIPT], env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     line = [l for l in res.stdout.splitlines() if l.startswith("DEVICES")][-1]

@@ -8,7 +8,7 @@ import pytest
 
 from envs.metaworld import render as R
 from envs.metaworld.native import NativeEnv
-from envs.metaworld.render import RenderFarm, Renderer
+from envs.metaworld.render import Renderer, RenderFarm
 from envs.metaworld.variations import sample_variations
 
 
@@ -63,7 +63,7 @@ def test_a_moved_object_changes_only_its_own_tile():
         before = r.render(env)
         assert all(np.array_equal(before[0], f) for f in before[1:])
         adr = env.base_model.jnt_qposadr[mujoco.mj_name2id(env.base_model, mujoco.mjtObj.mjOBJ_JOINT, "objjoint")]
-        env.datas[1].qpos[adr:adr + 2] += (0.08, 0.05)  # the object, 8 cm and 5 cm across the table
+        env.datas[1].qpos[adr : adr + 2] += (0.08, 0.05)  # the object, 8 cm and 5 cm across the table
         mujoco.mj_forward(env.model(1), env.datas[1])
         after = r.render(env)
         np.testing.assert_array_equal(after[[0, 2]], before[[0, 2]])
@@ -77,10 +77,12 @@ def test_several_passes_and_threads_give_the_same_frames():
     env = NativeEnv("pick-place-v3", 5, threads=1)
     env.reset(sample_variations(env.task, 1, range(5)))
     ref = _per_frame(env)
-    cases = [(dict(max_tiles=2), (2, 1, 2)),       # passes of 2, 2, 1 tiles
-             (dict(max_buffer=500), (2, 2, 4)),    # 500 px: 2x2 tiles of 224, passes of 4, 1
-             (dict(threads=2, max_tiles=2), (2, 1, 2)),  # each thread 2 or 3 envs, 2 passes
-             (dict(threads=2), (2, 2, 3))]
+    cases = [
+        (dict(max_tiles=2), (2, 1, 2)),  # passes of 2, 2, 1 tiles
+        (dict(max_buffer=500), (2, 2, 4)),  # 500 px: 2x2 tiles of 224, passes of 4, 1
+        (dict(threads=2, max_tiles=2), (2, 1, 2)),  # each thread 2 or 3 envs, 2 passes
+        (dict(threads=2), (2, 2, 3)),
+    ]
     for kw, grid in cases:
         r = Renderer(env, **kw)
         try:

@@ -38,6 +38,7 @@ def needs_warp():
 
 # --- pure pieces (no warp needed) ---------------------------------------------------------
 
+
 def _pick_place_index():
     task = task_lib.make("pick-place-v3")
     return Index.from_model(load_model(task.xml_path), task.touch_geoms)
@@ -53,16 +54,20 @@ def test_touch_forces_warp_matches_a_per_world_sum():
     world = rng.integers(0, n_worlds, C)
     a = rng.choice(pads + [other], C)
     b = rng.choice(touch + [other], C)
-    swap = rng.random(C) < 0.5                        # geom order within a pair does not matter
+    swap = rng.random(C) < 0.5  # geom order within a pair does not matter
     geom = np.stack([np.where(swap, b, a), np.where(swap, a, b)], 1)
-    row = rng.integers(-1, njmax, C)                  # -1: a contact with no constraint row
+    row = rng.integers(-1, njmax, C)  # -1: a contact with no constraint row
     efc = rng.uniform(0, 5, (n_worlds, njmax)).astype(np.float32)
-    impl = types.SimpleNamespace(contact__geom=jnp.asarray(geom), contact__worldid=jnp.asarray(world),
-                                 contact__efc_address=jnp.asarray(np.stack([row] * 3, 1)),
-                                 nacon=jnp.asarray([nacon]), efc__force=jnp.asarray(efc))
+    impl = types.SimpleNamespace(
+        contact__geom=jnp.asarray(geom),
+        contact__worldid=jnp.asarray(world),
+        contact__efc_address=jnp.asarray(np.stack([row] * 3, 1)),
+        nacon=jnp.asarray([nacon]),
+        efc__force=jnp.asarray(efc),
+    )
     got = np.asarray(touch_forces_warp(types.SimpleNamespace(_impl=impl), index, n_worlds))
     want = np.zeros((n_worlds, 2, len(touch)))
-    for c in range(nacon):                            # slots past nacon are stale
+    for c in range(nacon):  # slots past nacon are stale
         if row[c] < 0:
             continue
         for side, pad in enumerate(pads):
@@ -79,8 +84,9 @@ def test_touch_forces_warp_without_touch_geoms_is_empty():
     assert touch_forces_warp(None, index, 5).shape == (5, 2, 0)
 
 
-@pytest.mark.parametrize("name,body", [("window-close-v3", "window"), ("drawer-open-v3", "drawer"),
-                                       ("button-press-topdown-v3", "box")])
+@pytest.mark.parametrize(
+    "name,body", [("window-close-v3", "window"), ("drawer-open-v3", "drawer"), ("button-press-topdown-v3", "box")]
+)
 def test_static_geom_poses_follow_a_moved_fixture(name, body):
     """The poses StaticGeoms computes from body_pos are MuJoCo C's geom_xpos/xmat after the
     same body_pos edit and mj_forward."""
@@ -114,7 +120,7 @@ def test_unpack_rgb_channels_and_orientation():
     packed = (0xFF << 24) | (r << 16) | (g << 8) | bl
     img = np.asarray(unpack_rgb(jnp.asarray(packed.reshape(1, 9), jnp.uint32), size))
     assert img.shape == (1, 3, 3, 3) and img.dtype == np.uint8
-    want = np.stack([r, g, bl], -1)[::-1, ::-1]       # turned by 180 degrees, as render.py's frames
+    want = np.stack([r, g, bl], -1)[::-1, ::-1]  # turned by 180 degrees, as render.py's frames
     np.testing.assert_array_equal(img[0], want)
 
 
@@ -123,7 +129,7 @@ def test_a_dataset_keeps_one_renderer(tmp_path):
 
     check_renderer(str(tmp_path), "opengl")
     assert (tmp_path / RENDERER_FILE).exists()
-    check_renderer(str(tmp_path), "opengl")                       # the same renderer: fine
+    check_renderer(str(tmp_path), "opengl")  # the same renderer: fine
     with pytest.raises(ValueError, match="rendered by 'opengl'"):
         check_renderer(str(tmp_path), "warp")
     from dm_jax.data import DatasetError, dataset_renderer
@@ -145,6 +151,7 @@ def test_warp_env_says_what_is_missing():
 
 
 # --- WarpEnv against NativeEnv (mujoco >= 3.17 with warp-lang) ------------------------------
+
 
 def _closed_loop(name, steps, n=2):
     """The task's expert on NativeEnv; the same actions replayed on WarpEnv (open loop, so a
@@ -221,6 +228,7 @@ def test_warp_env_done_envs_stay_frozen():
 
 # --- eval.metaworld on the Warp route (physics and frames) --------------------------------
 
+
 @pytest.mark.slow
 def test_eval_on_warp_matches_native_and_renders(tmp_path):
     """`eval.metaworld --backend warp`: the expert's outcomes are native's, and an image
@@ -231,12 +239,13 @@ def test_eval_on_warp_matches_native_and_renders(tmp_path):
     needs_warp()
     from eval import metaworld as E
 
-    rows = {b: E.evaluate(["reach-v3", "window-close-v3"], [E.expert_policy()], range(2), backend=b,
-                          log=lambda *a: None) for b in ("native", "warp")}
+    rows = {
+        b: E.evaluate(["reach-v3", "window-close-v3"], [E.expert_policy()], range(2), backend=b, log=lambda *a: None)
+        for b in ("native", "warp")
+    }
     for nat, wrp in zip(rows["native"], rows["warp"]):
         assert nat["task"] == wrp["task"] and nat["sr"] == wrp["sr"] == 1.0
-        assert max(abs(a - b) for a, b in zip(nat["per_seed"]["first_success"],
-                                              wrp["per_seed"]["first_success"])) <= 2
+        assert max(abs(a - b) for a, b in zip(nat["per_seed"]["first_success"], wrp["per_seed"]["first_success"])) <= 2
 
     seen = []
     expert = E.expert_policy()
@@ -250,7 +259,7 @@ def test_eval_on_warp_matches_native_and_renders(tmp_path):
     assert all(isinstance(f, jax.Array) for f in seen), "Warp frames should reach the policy on the device"
     seen = [np.asarray(f) for f in seen]
     assert len(seen) == 3 and seen[0].shape == (2, 224, 224, 3) and seen[0].dtype == np.uint8
-    assert seen[0].std() > 10 and not np.array_equal(seen[0], seen[-1])   # a scene, and it moves
+    assert seen[0].std() > 10 and not np.array_equal(seen[0], seen[-1])  # a scene, and it moves
     from envs.metaworld import make
     from envs.metaworld.variations import eval_variations
 
@@ -267,8 +276,25 @@ def test_eval_on_warp_matches_native_and_renders(tmp_path):
     wenv.close()
 
     gif = tmp_path / "warp.gif"
-    assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "reach", "--seeds", "2", "--backend", "warp",
-                   "--video", str(gif)]) == 0
+    assert (
+        E.main(
+            [
+                "--checkpoint",
+                "none",
+                "--reference",
+                "expert",
+                "--tasks",
+                "reach",
+                "--seeds",
+                "2",
+                "--backend",
+                "warp",
+                "--video",
+                str(gif),
+            ]
+        )
+        == 0
+    )
     from PIL import Image
 
     assert Image.open(gif).size == (2 * 224, 224)
@@ -303,6 +329,7 @@ def test_threaded_warp_setup_never_overlaps(monkeypatch):
             finally:
                 with count:
                     active[0] -= 1
+
         return wrapper
 
     for name in ("put_model", "make_data", "create_render_context"):
