@@ -88,7 +88,8 @@ def setup(
     """The model, the sharded train state and synthetic batch, and the jitted update, data-parallel
     over `devices` (state replicated, batch split along its first axis). The same arguments give
     the same parameters and batch whatever the device count."""
-    cfg = get_config(preset, tokenization=tokenization).replace(encoder={"gelu": gelu})
+    overrides = {} if tokenization is None else dict(tokenization=tokenization)
+    cfg = get_config(preset, **overrides).replace(encoder={"gelu": gelu})
     obj = get_objective("dualmind", phase)
     model = DualMind(cfg, jnp.bfloat16 if bf16 else jnp.float32)
     mesh = Mesh(np.asarray(devices), ("data",))
@@ -194,7 +195,7 @@ def bench_one(
     return {
         "preset": preset,
         "phase": phase,
-        "tokenization": tokenization,
+        "tokenization": cfg.tokenization,
         "batch": batch,
         "bf16": bf16,
         "devices": len(devices),
@@ -216,6 +217,19 @@ def bench_one(
         "total_params": counts["total"],
         "profile": profile,
     }
+
+
+def matmul_rate(n: int, repeats: int = 10) -> dict:
+    """The device's own dense float32 matmul rate: the best of `repeats` jitted N x N products."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    mm = jax.jit(lambda x: x @ x)
+    mm(a).block_until_ready()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        mm(a).block_until_ready()
+        best = min(best, time.perf_counter() - t0)
+    return dict(n=n, seconds=best, gflops_per_s=2 * n**3 / best / 1e9)
 
 
 def scaling(rows: list[dict]) -> list[dict]:
@@ -267,7 +281,15 @@ def main(argv=None):
     ap.add_argument(
         "--devices", type=int, nargs="+", default=None, help="device counts to run on (default: all local devices)"
     )
-    ap.add_argument("--tokenization", default="multi")
+    ap.add_argument("--tokenization", default=None, help="multi, single or state_only (default: the preset's)")
+    ap.add_argument(
+        "--matmul",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also time an N x N float32 matmul under XLA: the device's own matmul rate, beside which the "
+        "train step's FLOP/s is read (the cpu preset's target: half of it)",
+    )
     ap.add_argument(
         "--loss-steps",
         type=int,
@@ -289,7 +311,8 @@ def main(argv=None):
         "--attention",
         choices=["auto", "xla", "cudnn", "pallas", "lean"],
         default="auto",
-        help="the encoder's attention backend (DM_JAX_ATTENTION; cudnn, pallas: fused attention, NVIDIA only; lean: XLA with bf16 score tensors)",
+        help="the encoder's attention backend (DM_JAX_ATTENTION; cudnn, pallas: fused attention, NVIDIA only; "
+        "lean: XLA with bf16 score tensors)",
     )
     ap.add_argument(
         "--gelu",
@@ -317,7 +340,10 @@ def main(argv=None):
         if bad := [n for n in counts if loss_batch % n]:
             ap.error(f"--loss-batch {loss_batch} does not split evenly over {bad} devices")
     rows = []
-    result = {"rows": rows, "jax": jax.__version__, "backend": jax.default_backend()}
+    result = {"rows": rows, "jax": jax.__version__, "backend": jax.default_backend(), "cpu_count": os.cpu_count()}
+    if args.matmul:
+        result["matmul"] = matmul_rate(args.matmul)
+        print(f"{args.matmul}x{args.matmul} float32 matmul: {result['matmul']['gflops_per_s']:.1f} GFLOP/s", flush=True)
     print(
         f"{'preset':7} {'ph':>2} {'dev':>3} {'batch':>5} {'step ms':>9} {'samples/s':>10} {'TFLOP/s':>8} "
         f"{'MFU':>6} {'host MB':>8} {'dev MB':>8} {'loss':>7}",
@@ -337,6 +363,8 @@ def main(argv=None):
                     args.profile,
                     args.gelu,
                 )
+                if "matmul" in result:  # the step's FLOP/s as a fraction of the device's own matmul rate
+                    r["of_matmul_rate"] = r["tflops_per_s"] * 1e3 / result["matmul"]["gflops_per_s"]
                 rows.append(r)
                 mfu = f"{100 * r['mfu']:.1f}%" if r["mfu"] is not None else "-"
                 dev = f"{r['device_peak_mb']:.0f}" if r["device_peak_mb"] else "-"

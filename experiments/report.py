@@ -62,6 +62,14 @@ def history(path: str) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
+PAPER_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "paper_metaworld_ml45.json")
+
+
+def paper_table() -> dict:
+    """The paper's per-task ML45 SR and return by method (appendix Tables 7 and 8, images)."""
+    return _read_json(PAPER_FILE)
+
+
 def summary_markdown(exp, evals: dict[str, dict], budgets: dict[str, dict]) -> str:
     lines = [
         f"# {exp.name}",
@@ -85,11 +93,28 @@ def summary_markdown(exp, evals: dict[str, dict], budgets: dict[str, dict]) -> s
         )
     tasks = list(dict.fromkeys(r["task"] for ev in evals.values() for r in ev["rows"]))
     names = list(evals)
-    lines += ["", "## SR per task", "", "| task | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    # the paper's rows for the variants evaluated here (its numbers are with 224x224 images)
+    paper = paper_table()["methods"]
+    variants = list(dict.fromkeys(exp.training(ev["training"]).variant for ev in evals.values()))
+    paper_cols = [v for v in variants if v in paper]
+    head = names + [f"paper {v}" for v in paper_cols]
+    lines += [
+        "",
+        "## SR per task",
+        "",
+        "Paper columns: the DualMind appendix, Tables 7/8 (ML45 with 224x224 images).",
+        "",
+        "| task | " + " | ".join(head) + " |",
+        "|---|" + "---|" * len(head),
+    ]
     by = {(n, r["task"]): r for n, ev in evals.items() for r in ev["rows"] if r["policy"] == "model"}
     for task in tasks:
         cells = [f"{by[(n, task)]['sr']:.1f}" if (n, task) in by else "" for n in names]
+        cells += [f"{paper[v][task]['sr']:.1f}" if task in paper[v] else "" for v in paper_cols]
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    cells = [f"**{np.mean([by[(n, t)]['sr'] for t in tasks if (n, t) in by]):.3f}**" for n in names]
+    cells += [f"**{np.mean([paper[v][t]['sr'] for t in tasks if t in paper[v]]):.3f}**" for v in paper_cols]
+    lines.append("| **mean** | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

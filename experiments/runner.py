@@ -65,6 +65,7 @@ class Training:
     prompt_encoder: str = "minilm"
     ckpt_every: int = 500
     log_every: int = 50
+    curriculum_stages: int | None = None
 
 
 @dataclasses.dataclass(frozen=True)

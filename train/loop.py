@@ -85,6 +85,10 @@ class TrainConfig:
     progress: bool = True
     # Stop after this many steps of THIS invocation (tests use it to emulate a killed run).
     stop_after: int | None = None
+    # The hindsight curriculum over equal parts of the run instead of over data epochs (None):
+    # a run of less than one epoch would otherwise mask every step of the window from its
+    # first step on (docs/design.md, Hindsight curriculum).
+    curriculum_stages: int | None = None
 
 
 @flax.struct.dataclass
@@ -294,6 +298,10 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         raise ValueError("give the run length as steps or epochs")
     total_steps = int(tcfg.steps if tcfg.steps is not None else math.ceil(tcfg.epochs * steps_per_epoch))
     curriculum_epochs = max(1, math.ceil(total_steps / steps_per_epoch))
+    if tcfg.curriculum_stages is not None:  # a run shorter than its data: the masking grows over its steps
+        if tcfg.curriculum_stages < 1:
+            raise ValueError(f"curriculum_stages must be >= 1, got {tcfg.curriculum_stages}")
+        curriculum_epochs = tcfg.curriculum_stages
     text_table = TextPromptTable(getattr(loader, "prompt_texts", []), encoder) if obj.uses_prompt else None
 
     # State: fresh, from Phase I, or resumed.
@@ -384,7 +392,8 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
     try:
         for step in range(start_step, end_step):
             epoch = step // steps_per_epoch
-            k_act, k_obs = hindsight_curriculum(epoch, curriculum_epochs, cfg.context)
+            stage = epoch if tcfg.curriculum_stages is None else step * curriculum_epochs // total_steps
+            k_act, k_obs = hindsight_curriculum(stage, curriculum_epochs, cfg.context)
             batch = shard_batch(mesh, prepare_batch(next(it), obj, cfg, text_table, encoder))
             state, metrics = update(state, batch, jnp.int32(k_act), jnp.int32(k_obs))
             pending.append((step + 1, metrics))

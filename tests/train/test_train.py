@@ -298,3 +298,20 @@ def test_sigkilled_cli_run_resumes_to_the_same_losses(tmp_path, dataset):
     a, b = read(tmp_path / "full"), read(tmp_path / "killed")
     assert max(b) == 40
     np.testing.assert_allclose([b[s] for s in range(30, 41)], [a[s] for s in range(30, 41)], rtol=1e-5, atol=1e-6)
+
+
+def test_curriculum_stages_grow_the_masking_over_a_run_shorter_than_an_epoch(tmp_path, dataset, monkeypatch):
+    """With curriculum_stages the hindsight curriculum runs over equal parts of the run's steps;
+    without, a run of less than one epoch is one epoch, masked at the hardest level throughout."""
+    from train import loop
+
+    seen = []
+    real = loop.hindsight_curriculum
+    monkeypatch.setattr(loop, "hindsight_curriculum", lambda e, n, c: seen.append((e, n)) or real(e, n, c))
+    run(tcfg(tmp_path / "staged", dataset, steps=8, ckpt_every=8, curriculum_stages=4))
+    assert seen == [(0, 4), (0, 4), (1, 4), (1, 4), (2, 4), (2, 4), (3, 4), (3, 4)]
+    seen.clear()
+    run(tcfg(tmp_path / "epochs", dataset, steps=3, ckpt_every=8))
+    assert seen == [(0, 1)] * 3
+    with pytest.raises(ValueError, match="curriculum_stages must be >= 1"):
+        run(tcfg(tmp_path / "bad", dataset, steps=2, curriculum_stages=0))
