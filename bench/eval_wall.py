@@ -164,7 +164,8 @@ def main(argv=None):
         pass
     print(
         f"eval.metaworld run_tasks: {len(names)} tasks x {args.seeds} seeds, {env_steps} env steps "
-        f"with frames in {wall:.1f} s ({env_steps / wall:.0f} steps/s); host RSS: main {row['peak_host_rss_mb']:.0f} MB, "
+        f"with frames in {wall:.1f} s ({env_steps / wall:.0f} steps/s); "
+        f"host RSS: main {row['peak_host_rss_mb']:.0f} MB, "
         f"tree of {row['tree_max_procs']} processes {row['tree_rss_peak_mb'] or 0:.0f} MB at its peak "
         f"(sum of their own peaks {row['tree_hwm_sum_mb'] or 0:.0f} MB)",
         flush=True,

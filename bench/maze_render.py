@@ -125,6 +125,44 @@ def calls_for(seconds_per_call: float, target: float) -> int:
     return int(min(200, max(3, target / max(seconds_per_call, 1e-6))))
 
 
+def measure_batch(row: dict, step, render, base, r: int, target: float, repeats: int) -> None:
+    """Times one batch size, row["batch"] envs tiled from the `r` reset episodes in `base`:
+    the jitted `step` under random forward/turn actions, then `render` alone at the final
+    poses. Fills `row` as it goes, so a size that fails to allocate part way keeps what it
+    measured before."""
+    b = row["batch"]
+    idx = jnp.arange(b) % r
+    state = jax.tree.map(lambda x: x[idx], base)
+    p_actions = jnp.array([0.0, 0.7, 0.15, 0.15])
+    actions = jax.random.choice(jax.random.key(b), 4, (64, b), p=p_actions).astype(jnp.int32)
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(step(state, actions[0]))
+    row["step_compile_s"] = time.perf_counter() - t0
+    i = 0
+
+    def one_step():
+        nonlocal state, i
+        i += 1
+        state = step(state, actions[i % 64])
+        return state.obs
+
+    calls = calls_for(min(timed(one_step, 1, 2, True)), target)
+    step_s = timed(one_step, calls, repeats, False)
+    pos, yaw, sc = state.pos, state.yaw, state.scene
+    jax.block_until_ready(render(sc, pos, yaw))
+    render_s = timed(lambda: render(sc, pos, yaw), calls, repeats, True)
+    row.update(
+        step_fps=b / statistics.median(step_s),
+        step_fps_best=b / min(step_s),
+        render_fps=b / statistics.median(render_s),
+        render_fps_best=b / min(render_s),
+        ms_per_step=statistics.median(step_s) * 1e3,
+        calls_per_round=calls,
+        peak_rss_bytes=peak_rss_bytes(),
+        device_memory=device_memory(),
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", type=int, nargs="+", help=f"batch sizes (default {ALL_SIZES})")
@@ -163,7 +201,10 @@ def main() -> None:
         f"LD_PRELOAD={os.environ.get('LD_PRELOAD', '')!r}; load average {load_before[0]:.2f}"
     )
     print(f"reset: {r} envs in {reset_s:.3f} s = {reset_s / r * 1e3:.2f} ms/env (compile {reset_compile_s:.1f} s)")
-    header = f"{'batch':>7} {'step frames/s':>14} {'render frames/s':>16} {'ms/step':>9} {'peak RSS GB':>12} {'device peak GB':>15}"
+    header = (
+        f"{'batch':>7} {'step frames/s':>14} {'render frames/s':>16} {'ms/step':>9} "
+        f"{'peak RSS GB':>12} {'device peak GB':>15}"
+    )
     print(header)
     for b in sizes:
         row = {"batch": b}
@@ -174,38 +215,7 @@ def main() -> None:
             print(f"{b:>7} skipped: {row['skipped']}")
             continue
         try:
-            idx = jnp.arange(b) % r
-            state = jax.tree.map(lambda x: x[idx], base)
-            actions = jax.random.choice(jax.random.key(b), 4, (64, b), p=jnp.array([0.0, 0.7, 0.15, 0.15])).astype(
-                jnp.int32
-            )
-            t0 = time.perf_counter()
-            state = jax.block_until_ready(step(state, actions[0]))
-            row["step_compile_s"] = time.perf_counter() - t0
-            i = 0
-
-            def one_step():
-                nonlocal state, i
-                i += 1
-                state = step(state, actions[i % 64])
-                return state.obs
-
-            calls = calls_for(min(timed(one_step, 1, 2, True)), target)
-            step_s = timed(one_step, calls, args.repeats, False)
-            pos, yaw, sc = state.pos, state.yaw, state.scene
-            jax.block_until_ready(render(sc, pos, yaw))
-            render_s = timed(lambda: render(sc, pos, yaw), calls, args.repeats, True)
-            row.update(
-                step_fps=b / statistics.median(step_s),
-                step_fps_best=b / min(step_s),
-                render_fps=b / statistics.median(render_s),
-                render_fps_best=b / min(render_s),
-                ms_per_step=statistics.median(step_s) * 1e3,
-                calls_per_round=calls,
-                peak_rss_bytes=peak_rss_bytes(),
-                device_memory=device_memory(),
-            )
-            del state
+            measure_batch(row, step, render, base, r, target, args.repeats)
         except Exception as e:  # an allocation failure skips the size, anything else is a bug
             if "RESOURCE_EXHAUSTED" not in str(e) and "out of memory" not in str(e).lower():
                 raise

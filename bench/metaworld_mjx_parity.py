@@ -1,9 +1,10 @@
-"""MJX backend vs native backend vs metaworld, task by task (a benchmark, not a test):
+r"""MJX backend vs native backend vs metaworld, task by task (a benchmark, not a test):
 scripted-expert episodes on the evaluation variations, jitted on MJX in chunks of --chunk
 steps (a task stops once all its episodes have succeeded).
 
     python bench/metaworld_mjx_parity.py --tasks MT50 --seeds 10 --compile-threads 16 --out p.json   # GPU
-    XLA_FLAGS=--xla_cpu_use_fusion_emitters=false python bench/metaworld_mjx_parity.py --tasks reach --seeds 2 --steps 30
+    XLA_FLAGS=--xla_cpu_use_fusion_emitters=false \
+        python bench/metaworld_mjx_parity.py --tasks reach --seeds 2 --steps 30
 
 Per task: expert success on MJX, native and in metaworld itself (the last from
 docs/data/metaworld_expert_native_cpu.json when it covers the seeds, else not run), the
@@ -23,7 +24,8 @@ machine with the same mujoco) and saves, per task, the success of each seed and 
 compares against that file instead of running 500 native steps a task there
 (a task missing from the file, or a file made with other seeds, steps or mujoco, is an error).
 
-    .venv-warp/bin/python bench/metaworld_mjx_parity.py --tasks MT50 --native-only docs/data/native_ref_mt50_mujoco317.npz
+    .venv-warp/bin/python bench/metaworld_mjx_parity.py --tasks MT50 \
+        --native-only docs/data/native_ref_mt50_mujoco317.npz
 """
 
 from __future__ import annotations
@@ -84,7 +86,7 @@ def load_native_ref(path, names, meta: dict) -> dict:
         with np.load(path) as z:
             arrays = {k: z[k] for k in z.files}
     except Exception as e:  # noqa: BLE001 (a clear message, not numpy's traceback)
-        raise SystemExit(f"--native-ref {path}: not a readable native reference file ({type(e).__name__}: {e})")
+        raise SystemExit(f"--native-ref {path}: not a readable native reference file ({type(e).__name__}: {e})") from e
     for k, want in meta.items():
         got = arrays.get(f"meta/{k}")
         ok = got is not None and (
@@ -237,7 +239,8 @@ def main(argv=None):
         if ref.get("seeds") == args.seeds:
             upstream = {r["task"]: r["upstream"] for r in ref["rows"]}
     print(
-        f"{'task':30s} {'mjx':>5s} {'native':>6s} {'upstr':>5s} {'same':>5s} {'obs diff':>9s} {'rew diff':>9s} {'run s':>6s}"
+        f"{'task':30s} {'mjx':>5s} {'native':>6s} {'upstr':>5s} {'same':>5s} "
+        f"{'obs diff':>9s} {'rew diff':>9s} {'run s':>6s}"
     )
     for name in names:
         if args.budget_s and time.perf_counter() - t_start > args.budget_s:

@@ -125,7 +125,8 @@ def main(argv=None):
             steps_per_s=float(np.mean([r["steps_per_s"] for r in rs])),
         )
     print(
-        f"\n{'setting':18s} {'expert SR':>9s} {'changed':>8s} {'median drift':>12s} {'worst drift':>11s} {'steps/s':>8s}"
+        f"\n{'setting':18s} {'expert SR':>9s} {'changed':>8s} "
+        f"{'median drift':>12s} {'worst drift':>11s} {'steps/s':>8s}"
     )
     for setting, v in summary.items():
         print(

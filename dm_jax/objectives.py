@@ -201,7 +201,6 @@ def loss_fn(
     """Returns (loss, metrics). `batch`: frames/image [B,T,S,S,3] uint8 (absent for
     state-only), state [B,T,44], action [B,T,5], timestep [B,T], step_mask [B,T], and the
     prompt inputs of `prompt_inputs`. `target_obs`: the EMA observation encoders."""
-    cfg = model.cfg
     apply = lambda method, *a, rngs=None, **kw: model.apply({"params": params}, *a, method=method, rngs=rngs, **kw)
     frames = batch.get("image")
     state, action, timestep = batch["state"], batch["action"], batch["timestep"]

@@ -51,7 +51,8 @@ def _expert(episodes: int, split: str, out: str | None) -> None:
     table = evaluate(env, episodes)
     print(f"expert on {split} ({', '.join(env.names)}), {episodes} episodes per scene x difficulty")
     print(
-        f"{'difficulty':<10} {'episodes':>8} {'SR':>6} {'SPL':>6} {'steps':>6} {'l (m)':>6} {'p (m)':>6} {'p/covered':>9}"
+        f"{'difficulty':<10} {'episodes':>8} {'SR':>6} {'SPL':>6} {'steps':>6} "
+        f"{'l (m)':>6} {'p (m)':>6} {'p/covered':>9}"
     )
     for d, r in table.items():
         print(

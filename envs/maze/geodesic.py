@@ -46,7 +46,7 @@ _PAD = max(_JUMPS)
 
 def free_space(walls: np.ndarray, config: MazeConfig) -> np.ndarray:
     """bool [F, F]: fine cells whose centre the agent can occupy, in the main component."""
-    n, h, g = config.fine, config.fine_size, config.grid
+    n, h = config.fine, config.fine_size
     centre = (np.arange(n) + 0.5) * h
     py, px = np.meshgrid(centre, centre, indexing="ij")
     cy, cx = (py // config.cell_size).astype(int), (px // config.cell_size).astype(int)

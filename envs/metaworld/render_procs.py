@@ -216,7 +216,7 @@ def _worker(
             _, seq, which = msg
             stage = "render"
             t0 = time.perf_counter()
-            for (model, datas, rows, g0, _), r, b in zip(parts, renderers, batches):
+            for (_, datas, rows, g0, _), r, b in zip(parts, renderers, batches):
                 n = len(datas)
                 if which is None:
                     js = np.arange(n)

@@ -10,10 +10,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspa
 
 from bench.profiling import kernel_table, scope_of, scope_table  # noqa: E402
 
-HLO = """
-HloModule jit_step_one, entry_computation_layout={}
-  %fusion.12 = f32[8,711,15]{2,1,0} fusion(%p0), kind=kLoop, metadata={op_name="jit(step_one)/vmap()/while/body/eval_jaxpr/step/forward/solve/while/body/dot_general"}
-  ROOT %loop_add-fusion.3 = f32[8,3]{1,0} fusion(%p1), kind=kLoop, metadata={op_name="jit(step_one)/vmap()/while/body/step/forward/collision/add"}
+# op_names as the MJX step's HLO carries them: a solver matmul and a collision add
+SOLVE_OP = "jit(step_one)/vmap()/while/body/eval_jaxpr/step/forward/solve/while/body/dot_general"
+COLLISION_OP = "jit(step_one)/vmap()/while/body/step/forward/collision/add"
+HLO = f"""
+HloModule jit_step_one, entry_computation_layout={{}}
+  %fusion.12 = f32[8,711,15]{{2,1,0}} fusion(%p0), kind=kLoop, metadata={{op_name="{SOLVE_OP}"}}
+  ROOT %loop_add-fusion.3 = f32[8,3]{{1,0}} fusion(%p1), kind=kLoop, metadata={{op_name="{COLLISION_OP}"}}
 """
 
 
@@ -61,8 +64,7 @@ def test_kernel_table_and_missing_trace(tmp_path):
 
 
 def test_scope_of_drops_wrappers_and_the_primitive():
-    name = "jit(step_one)/vmap()/while/body/eval_jaxpr/step/forward/solve/while/body/dot_general"
-    assert scope_of(name, 3) == "while/body/step"
+    assert scope_of(SOLVE_OP, 3) == "while/body/step"
     assert scope_of("jit(f)/add", 4) == "(top)"
 
 

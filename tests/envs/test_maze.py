@@ -197,7 +197,7 @@ def test_done_state_is_frozen(hand_env, hand_fns):
 def test_episode_ends_after_max_steps():
     env = MazeEnv.from_scenes([hand_scene(ROOM)], MazeConfig(max_steps=5, render_obs=False))
     s = env.reset_to(0, jnp.array([1.55, 1.55]), 0.0, jnp.array([4.45, 4.45]), 0.0)
-    for i in range(5):
+    for _ in range(5):
         assert not bool(s.done)
         s = env.step(s, jnp.int32(TURN_LEFT))
     assert bool(s.done) and not bool(episode_metrics(s)["success"])
@@ -464,5 +464,5 @@ def test_expert_succeeds_in_every_band():
     s = jax.vmap(env.reset)(jax.random.split(jax.random.key(12), 4), jnp.zeros(4, jnp.int32), jnp.arange(4) % 3)
     batched = jax.jit(jax.vmap(lambda st: expert_action(env, st)))(s)
     one = jax.jit(lambda st: expert_action(env, st))
-    single = [int(one(jax.tree.map(lambda x: x[i], s))) for i in range(4)]
+    single = [int(one(jax.tree.map(lambda x, i=i: x[i], s))) for i in range(4)]
     assert batched.dtype == jnp.int32 and list(np.asarray(batched)) == single
