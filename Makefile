@@ -16,7 +16,7 @@ $(BIN)/.installed: pyproject.toml
 	$(BIN)/pip install -q --no-deps $(NODEPS)
 	touch $@
 
-.PHONY: setup demo test test-warp
+.PHONY: setup demo test test-warp lint
 setup: $(BIN)/.installed
 
 demo: setup
@@ -24,6 +24,11 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -n 2 -q
+
+# ruff's lint and format checks (configured in pyproject.toml)
+lint: setup
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 # MJX's Warp route needs mujoco 3.17 + warp-lang beside metaworld 3.1.1 (which pins mujoco 3.3.0):
 # its own environment, .venv-warp (requirements-warp.txt), and its tests run there; with
