@@ -115,13 +115,21 @@ def make_schedule(tcfg: TrainConfig, total_steps: int) -> optax.Schedule:
 
 
 def make_optimizer(tcfg: TrainConfig, labels, total_steps: int) -> optax.GradientTransformation:
-    """AdamW (decay on matrices only) on the "train" labels; frozen leaves get zero updates."""
+    """AdamW (weight decay on the Dense/Conv kernels only) on the "train" labels; frozen leaves
+    get zero updates."""
     lr = make_schedule(tcfg, total_steps)
-    decay_mask = lambda params: jax.tree_util.tree_map(lambda x: x.ndim >= 2, params)
     adamw = optax.adamw(lr, b1=tcfg.b1, b2=tcfg.b2, weight_decay=tcfg.weight_decay, mask=decay_mask)
     if tcfg.clip_norm:
         adamw = optax.chain(optax.clip_by_global_norm(tcfg.clip_norm), adamw)
     return optax.multi_transform({"train": adamw, "freeze": optax.set_to_zero()}, labels)
+
+
+def decay_mask(params):
+    """True for the leaves weight decay applies to: the kernels of Dense, DenseGeneral and Conv
+    layers. Biases (also the (heads, head_dim) q/k/v biases), LayerNorm scales, embedding
+    tables (timestep, action bins), the mask embedding, the global token and the position
+    table do not decay, whatever their rank."""
+    return jax.tree_util.tree_map_with_path(lambda path, _: getattr(path[-1], "key", None) == "kernel", params)
 
 
 # optax >= 0.2.5 calls it tree_norm; older releases (as on some GPU images) tree_l2_norm.

@@ -315,3 +315,25 @@ def test_curriculum_stages_grow_the_masking_over_a_run_shorter_than_an_epoch(tmp
     assert seen == [(0, 1)] * 3
     with pytest.raises(ValueError, match="curriculum_stages must be >= 1"):
         run(tcfg(tmp_path / "bad", dataset, steps=2, curriculum_stages=0))
+
+
+def test_weight_decay_applies_to_dense_and_conv_kernels_only():
+    from dm_jax.model import init_params
+    from train.loop import decay_mask
+
+    params = jax.eval_shape(lambda: init_params(get_config("tiny"), jax.random.PRNGKey(0)))
+    decays = {
+        "/".join(str(getattr(k, "key", k)) for k in path): bool(d)
+        for path, d in jax.tree_util.tree_leaves_with_path(decay_mask(params))
+    }
+    shapes = {
+        "/".join(str(getattr(k, "key", k)) for k in path): x.shape
+        for path, x in jax.tree_util.tree_leaves_with_path(params)
+    }
+    assert decays and all(d == name.endswith("/kernel") for name, d in decays.items())
+    # rank >= 2 leaves that must not decay: q/k/v biases, embedding tables, the global token
+    kept = [n for n, d in decays.items() if not d and len(shapes[n]) >= 2]
+    assert any(n.endswith("/bias") for n in kept)
+    assert any(n.endswith("/embedding") for n in kept)
+    assert any(n.endswith("global_token") for n in kept)
+    assert sum(decays.values()) == sum(n.endswith("/kernel") for n in shapes) > 0
