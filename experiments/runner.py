@@ -238,7 +238,9 @@ class Runner:
                 progress_bar=self.progress,
                 log=self.log,
             )
-            return dict(episodes=sum(r["episodes"] for r in rows), steps=sum(r["steps"] for r in rows))
+            # the collection's own time over all its runs (a resumed one included), beside this call's
+            return dict(episodes=sum(r["episodes"] for r in rows), steps=sum(r["steps"] for r in rows),
+                        collection_seconds=round(sum(r["seconds"] for r in rows), 1))
 
         self._each("collect", self.exp.datasets, one)
 
