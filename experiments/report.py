@@ -138,8 +138,8 @@ def plot_sr_per_task(evals: dict[str, dict], path: str) -> None:
     ax.set_xticks(x, [t.removesuffix("-v3") for t in tasks], rotation=90, fontsize=7)
     ax.set_ylabel("success rate (10 seeds)" if evals else "success rate")
     ax.set_ylim(0, 1.05)
-    ax.set_title("Meta-World: success rate per task")
-    ax.legend(fontsize=8, loc="lower left")
+    ax.set_title("Meta-World: success rate per task", loc="left")
+    ax.legend(fontsize=8, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=max(1, len(names)), frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -157,12 +157,13 @@ def plot_learning_curves(runs: dict[str, list[dict]], path: str) -> None:
     cols = min(3, len(panels))
     rows = -(-len(panels) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
+    colors = {name: f"C{i}" for i, name in enumerate(runs)}  # one colour per run in every panel
     for ax, key in zip(axes.flat, panels):
         for name, h in runs.items():
             pts = [(m["step"], m[key]) for m in h if key in m]
             if pts:
                 s, v = zip(*pts)
-                ax.plot(s, v, label=name, lw=1)
+                ax.plot(s, v, label=name, lw=1, color=colors[name])
         ax.set_title(key, fontsize=9)
         ax.set_xlabel("gradient step", fontsize=8)
         if key != "lr":
@@ -170,8 +171,9 @@ def plot_learning_curves(runs: dict[str, list[dict]], path: str) -> None:
         ax.tick_params(labelsize=7)
     for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
-    axes.flat[0].legend(fontsize=7)
-    fig.tight_layout()
+    handles = [plt.Line2D([], [], color=c, lw=2) for c in colors.values()]
+    fig.legend(handles, list(colors), loc="upper center", ncol=len(colors), fontsize=9, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
     fig.savefig(path, dpi=100)
     plt.close(fig)
 

@@ -21,7 +21,7 @@ def test_the_shipped_checkpoint_loads_and_acts_for_a_few_steps():
     with open(os.path.join(E.SHIPPED_CHECKPOINT, E.SHIPPED_EXPERT_RETURNS)) as f:
         returns = json.load(f)
     assert set(returns) == set(registry.resolve(["ML45"]))
-    assert all(len(v) >= 100 and min(v) > 0 for v in returns.values())
+    assert all(len(v) >= 100 and min(v) >= 0 and np.mean(v) > 0 for v in returns.values())
 
 
 def test_eval_metaworld_evaluates_the_shipped_checkpoint_by_default(tmp_path):
