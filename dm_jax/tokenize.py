@@ -51,9 +51,28 @@ def max_roundtrip_error() -> float:
     return 0.5 / (ACTION_BINS / 2) * float(np.exp(c_max + 1.0 / ACTION_BINS)) / MU
 
 
+class ActionClippedWarning(UserWarning):
+    """Meta-World actions outside [-1, 1] were clipped to it before they were stored."""
+
+
 def metaworld_action(a4):
-    """Meta-World's 4-d action in [-1, 1] -> the shared [0, a1, a2, a3, a4]."""
+    """Meta-World's 4-d action -> the shared [0, a1, a2, a3, a4], clipped to [-1, 1] as the
+    Meta-World env clips what it is given (so the stored action is the one executed). On
+    host (numpy) data a clipped value is announced by an ActionClippedWarning; NaN stays NaN
+    (and `Episode` refuses it)."""
     xp = jnp if isinstance(a4, jnp.ndarray) else np
+    if xp is np:
+        a4 = np.asarray(a4)
+        outside = np.abs(a4) > 1.0
+        if outside.any():
+            import warnings
+
+            warnings.warn(
+                f"metaworld_action: {int(outside.sum())} action values outside [-1, 1] (largest |a| "
+                f"{float(np.abs(a4[outside]).max()):g}) clipped to [-1, 1], as the Meta-World env clips them",
+                ActionClippedWarning,
+                stacklevel=2,
+            )
     a4 = xp.clip(a4, -1.0, 1.0)
     return xp.concatenate([xp.zeros_like(a4[..., :1]), a4], axis=-1)
 

@@ -45,6 +45,9 @@ FORMAT_NAME = "dualmind-episodes"
 FORMAT_VERSION = 1
 DOMAINS = ("metaworld", "maze")  # the loader's domain id is the index in this tuple
 IMAGE_FORMATS = ("jpeg", "raw")
+# Every entry of the shared 5-d action vector lies in [-1, 1] (Meta-World's own action range;
+# the maze's a / 5), the range the action tokeniser covers: an episode outside it is refused.
+ACTION_LIMIT = 1.0
 
 INFO_FILE = "dataset.json"
 INDEX_FILE = "index.jsonl"
@@ -78,7 +81,9 @@ class Episode:
     reward[t] / success[t] are what the environment returned for that action (docs/design.md, Data protocol).
 
     Arrays are coerced to the stored dtypes on construction. `state` may be narrower than
-    44 (Meta-World's 39-d observation): it is zero-padded with `tokenize.pad_state`.
+    44 (Meta-World's 39-d observation): it is zero-padded with `tokenize.pad_state`. State,
+    action, reward and return must be finite, and every action entry within [-1, 1]
+    (ACTION_LIMIT): anything else raises ValueError naming the episode and the array.
     """
 
     task: str
@@ -120,9 +125,30 @@ class Episode:
         self.seed = int(self.seed)
         self.return_ = float(self.reward.sum() if self.return_ is None else self.return_)
         self.extra = dict(self.extra)
+        # A NaN reaches training as action token 0 or a NaN loss far from its cause, and an
+        # action outside the shared vector's range would be clipped by the tokeniser: refused here.
+        for name in ("state", "action", "reward"):
+            _check_finite(getattr(self, name), name, self.task, self.seed)
+        if not np.isfinite(self.return_):
+            raise ValueError(f"episode {self.task!r} seed {self.seed}: return is {self.return_}, not finite")
+        worst = float(np.abs(self.action).max(initial=0.0))
+        if worst > ACTION_LIMIT:
+            raise ValueError(
+                f"episode {self.task!r} seed {self.seed}: action value {worst:g} is outside the shared action "
+                f"vector's range [-{ACTION_LIMIT:g}, {ACTION_LIMIT:g}] (tokenize.metaworld_action / habitat_action)"
+            )
 
     def __len__(self) -> int:
         return len(self.state)
+
+
+def _check_finite(x: np.ndarray, name: str, task: str, seed: int) -> None:
+    bad = ~np.isfinite(x)
+    if bad.any():
+        step = int(np.argwhere(bad)[0][0])
+        raise ValueError(
+            f"episode {task!r} seed {seed}: {name} has {int(bad.sum())} non-finite values (first at step {step})"
+        )
 
 
 def _coerce(x, dtype, shape, name) -> np.ndarray:
@@ -429,6 +455,8 @@ class _EpisodeFile:
             a = _read_npy(self.zip, name)
         if a.shape != shape or a.dtype != dtype:
             raise DatasetError(f"{self.path}: {name} is {a.dtype} {list(a.shape)}, expected {dtype} {list(shape)}")
+        if a.dtype.kind == "f" and not np.isfinite(a).all():  # written by other code, or damaged
+            raise DatasetError(f"{self.path}: {name} holds non-finite values; delete the episode or restore it")
         return a
 
     def _locate_frames(self) -> tuple[np.ndarray, int]:

@@ -47,7 +47,8 @@ def test_habitat_actions_roundtrip():
 
 def test_metaworld_action_layout_and_state_padding():
     a = np.array([[0.5, -0.5, 2.0, 0.1]], np.float32)
-    v = tokenize.metaworld_action(a)
+    with pytest.warns(tokenize.ActionClippedWarning, match="largest"):
+        v = tokenize.metaworld_action(a)
     assert np.allclose(v, [[0, 0.5, -0.5, 1.0, 0.1]])  # clipped to [-1, 1]
     s = tokenize.pad_state(np.ones((3, 39), np.float32))
     assert s.shape == (3, 44) and s[:, 39:].sum() == 0
