@@ -20,6 +20,7 @@ downloads anything.
 from __future__ import annotations
 
 import os
+import zipfile
 from collections.abc import Mapping
 from typing import Any
 
@@ -43,13 +44,20 @@ def load_state_dict(path: str) -> dict[str, np.ndarray]:
     if not os.path.exists(path):
         raise WeightError(f"weights file {path} does not exist")
     if path.endswith(".npz"):
-        sd = dict(np.load(path))
+        try:  # allow_pickle=False: an object array (a pickle) is refused, never executed
+            with np.load(path, allow_pickle=False) as z:
+                sd = {k: z[k] for k in z.files}
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
+            raise WeightError(f"{path}: not a .npz of numeric arrays ({type(e).__name__}: {e})") from None
     elif path.endswith(".safetensors"):
         try:
             from safetensors.numpy import load_file
         except ImportError as e:
             raise WeightError(f"{path}: reading .safetensors needs the safetensors package") from e
-        sd = load_file(path)
+        try:
+            sd = load_file(path)
+        except Exception as e:  # the Rust reader raises its own SafetensorError for a damaged file
+            raise WeightError(f"{path}: not a readable .safetensors file ({type(e).__name__}: {e})") from None
     else:
         try:
             import torch
@@ -62,7 +70,15 @@ def load_state_dict(path: str) -> dict[str, np.ndarray]:
     for key in ("model", "state_dict", "module"):
         if isinstance(sd, Mapping) and key in sd and isinstance(sd[key], Mapping):
             sd = sd[key]
-    return {k: _np(v) for k, v in sd.items()}
+    if not isinstance(sd, Mapping):
+        raise WeightError(f"{path}: holds a {type(sd).__name__}, not a state dict (names -> arrays)")
+    out = {}
+    for k, v in sd.items():
+        try:
+            out[k] = _np(v)
+        except (TypeError, ValueError) as e:
+            raise WeightError(f"{path}: entry {k!r} is not a numeric array ({e})") from None
+    return out
 
 
 def resize_pos_embed(table: np.ndarray, grid: int) -> np.ndarray:
