@@ -8,14 +8,28 @@ the loader's iterator state at that step, the prompt texts and the prompt encode
 (names, weight/vocabulary SHA-256; checked on resume and by evaluators). Orbax writes each
 step into a temporary directory and renames it when complete, so a killed run never
 leaves a half checkpoint that reads as whole.
+
+`meta` also records a CRC-32 of every array of `params` and `train` (`checksums`), computed
+from the arrays that were saved; every restore recomputes them and refuses a checkpoint whose
+arrays differ (flipped bytes on disk would otherwise load as NaN or wrong weights), naming
+the checkpoint and the first damaged array. Checkpoints written before the checksums existed
+restore unchecked.
 """
 
 from __future__ import annotations
 
+import contextlib
+import glob
+import logging
 import os
+import re
+import shutil
+import sys
+import zlib
 from typing import Any
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 from dm_jax.config import ModelConfig, diff_configs
@@ -25,8 +39,16 @@ from dm_jax.objectives import Objective
 ITEMS = ("params", "train", "meta")
 
 
+CHECKSUMS = "checksums"  # meta key: {item: {array path: CRC-32}}
+
+
 class CheckpointError(ValueError):
     pass
+
+
+class CheckpointWriteError(RuntimeError):
+    """A checkpoint could not be written (a full disk, a vanished directory); the message names
+    the step and the reason. The step's temporary directory has been removed."""
 
 
 def manager(workdir: str, max_to_keep: int = 3) -> ocp.CheckpointManager:
@@ -37,13 +59,147 @@ def manager(workdir: str, max_to_keep: int = 3) -> ocp.CheckpointManager:
     )
 
 
+def _host(x) -> np.ndarray:
+    """A (replicated) array's values on this host; on several hosts, this host's copy."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        x = x.addressable_data(0)
+    return np.ascontiguousarray(np.asarray(x))
+
+
+def checksums(tree) -> dict[str, int]:
+    """{array path: CRC-32 of its bytes} for every array of a pytree."""
+    leaves = jax.tree_util.tree_leaves_with_path(tree)
+    return {jax.tree_util.keystr(path): zlib.crc32(_host(x).tobytes()) for path, x in leaves}
+
+
+def verify(item: str, tree, meta: dict, where: str) -> None:
+    """Raises CheckpointError naming `where` and the first array whose bytes differ from the
+    CRC-32 recorded at save; a checkpoint without a record for `item` passes."""
+    want = (meta.get(CHECKSUMS) or {}).get(item)
+    if want is None:
+        return
+    got = checksums(tree)
+    if set(got) != set(want):
+        raise CheckpointError(
+            f"checkpoint {where} is damaged: its {item} arrays are not the ones recorded at save "
+            f"({len(set(want) - set(got))} missing, {len(set(got) - set(want))} unexpected)"
+        )
+    bad = [k for k in want if got[k] != want[k]]
+    if bad:
+        raise CheckpointError(
+            f"checkpoint {where} is damaged: {len(bad)} {item} array(s) differ from their checksum at save, "
+            f"first {item}{bad[0]}; restore the checkpoint from a copy or resume from an earlier step"
+        )
+
+
+def _remove_temporaries(mgr: ocp.CheckpointManager, step: int) -> None:
+    for tmp in glob.glob(os.path.join(str(mgr.directory), f"{step}.orbax-checkpoint-tmp*")):
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def save(mgr: ocp.CheckpointManager, step: int, params, train_state: dict | None, meta: dict) -> None:
-    """One step's items; `train_state` None writes an acting-only checkpoint (params + meta)."""
-    items = dict(params=ocp.args.StandardSave(params), meta=ocp.args.JsonSave(meta))
+    """One step's items; `train_state` None writes an acting-only checkpoint (params + meta).
+    The arrays' checksums go into `meta`. A failed write (a full disk) raises
+    CheckpointWriteError after removing the step's temporary directory; the checkpoints
+    already there are untouched."""
+    sums = {"params": checksums(params)}
+    items = dict(params=ocp.args.StandardSave(params))
     if train_state is not None:
+        sums["train"] = checksums(train_state)
         items["train"] = ocp.args.StandardSave(train_state)
-    mgr.save(step, args=ocp.args.Composite(**items), force=True)
-    mgr.wait_until_finished()
+    items["meta"] = ocp.args.JsonSave(dict(meta, **{CHECKSUMS: sums}))
+    with _failed_writes_reported_once():
+        try:
+            mgr.save(step, args=ocp.args.Composite(**items), force=True)
+            mgr.wait_until_finished()
+        except Exception as e:  # orbax / tensorstore raise many kinds for a failed write
+            _join_orbax_threads()  # they still write (and re-create the temporary directory) after save raised
+            _remove_temporaries(mgr, step)
+            raise CheckpointWriteError(
+                f"cannot write checkpoint step {step} to {mgr.directory}: {_write_reason(e)}"
+            ) from e
+
+
+def _join_orbax_threads(timeout_s: float = 60.0) -> None:
+    """Waits for orbax's background write threads (its private _SignalingThread; with another
+    orbax version that has none, nothing to wait for)."""
+    import threading
+
+    from orbax.checkpoint._src.futures import future as orbax_future
+
+    cls = getattr(orbax_future, "_SignalingThread", None)
+    if cls is None:
+        return
+    for t in threading.enumerate():
+        if isinstance(t, cls) and t is not threading.current_thread():
+            t.join(timeout_s)
+
+
+def _write_reason(e: BaseException) -> str:
+    """The operating system's reason for a failed write ("No space left on device"), which
+    tensorstore buries in a long message as os_error_code='28'; else the message's start."""
+    if isinstance(e, OSError) and e.errno:
+        return os.strerror(e.errno)
+    code = re.search(r"os_error_code='?(\d+)", str(e))
+    return os.strerror(int(code.group(1))) if code else _first_line(e, 200)
+
+
+class _ClosedLoopReportsDropped:
+    """An unraisable-exception hook that drops tensorstore's late "Event loop is closed" reports
+    and hands every other report to the hook it replaced."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def __call__(self, unraisable) -> None:
+        if isinstance(unraisable.exc_value, RuntimeError) and "Event loop is closed" in str(unraisable.exc_value):
+            return
+        self.inner(unraisable)
+
+
+@contextlib.contextmanager
+def _failed_writes_reported_once():
+    """A write that fails (a full disk) makes orbax report it once per array: an absl ERROR log
+    with a traceback from each worker thread, an "Event loop is closed" report from each
+    tensorstore callback that arrives after orbax closed its event loop, and, when the futures
+    are collected, asyncio's "exception was never retrieved" logs -- thousands of lines. The
+    caller reports the failure in one line instead, so these are silenced while the save runs,
+    and after a failed save the late ones (asyncio's, the closed loop's) stay silenced."""
+    absl_log, asyncio_log = logging.getLogger("absl"), logging.getLogger("asyncio")
+    levels = absl_log.level, asyncio_log.level
+    hook = sys.unraisablehook
+    if not isinstance(hook, _ClosedLoopReportsDropped):
+        sys.unraisablehook = _ClosedLoopReportsDropped(hook)
+    absl_log.setLevel(logging.CRITICAL)
+    asyncio_log.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        absl_log.setLevel(levels[0])
+    asyncio_log.setLevel(levels[1])
+    sys.unraisablehook = hook
+
+
+def _first_line(e: BaseException, limit: int = 300) -> str:
+    """An exception as one short line: tensorstore's messages run over many lines."""
+    text = " ".join(str(e).split()) or type(e).__name__
+    return text[:limit] + (" …" if len(text) > limit else "")
+
+
+def restore_train(mgr: ocp.CheckpointManager, step: int, abstract_params, abstract_train, meta: dict, where: str):
+    """(params, train) of a training checkpoint, verified against the checksums in `meta`."""
+    try:
+        restored = mgr.restore(
+            step,
+            args=ocp.args.Composite(
+                params=ocp.args.StandardRestore(abstract_params), train=ocp.args.StandardRestore(abstract_train)
+            ),
+        )
+    except Exception as e:
+        raise CheckpointError(f"cannot restore checkpoint {where}: {_first_line(e, 400)}") from e
+    verify("params", restored["params"], meta, where)
+    verify("train", restored["train"], meta, where)
+    return restored["params"], restored["train"]
 
 
 def _resolve(path: str) -> tuple[str, int]:
@@ -103,11 +259,11 @@ def load_params(path: str, expected: ModelConfig | None = None) -> tuple[ModelCo
     try:
         params = mgr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))["params"]
     except Exception as e:
-        msg = str(e)
         raise CheckpointError(
             f"cannot restore parameters from {ckpt_dir}/{step} (written by an incompatible "
-            f"version or config?): {msg[:400]}{' …' if len(msg) > 400 else ''}"
+            f"version or config, or damaged?): {_first_line(e, 400)}"
         ) from e
+    verify("params", params, meta, f"{ckpt_dir}/{step}")
     return cfg, params, meta
 
 
