@@ -6,14 +6,12 @@ import argparse
 import json
 import sys
 
-from dm_jax.checkpoint import CheckpointError
+from dm_jax.argtypes import float_in, int_at_least, nonnegative_float, positive_float
 from dm_jax.config import PRESETS
-from dm_jax.data import DatasetError
 from dm_jax.objectives import VARIANT_PHASES
-from dm_jax.prompts import DEFAULT_TEXT_ENCODER, PromptEncoderError
+from dm_jax.prompts import DEFAULT_TEXT_ENCODER
 from dm_jax.prompts.args import add_prompt_args
-from dm_jax.weights import WeightError
-from train.loop import NonFiniteLoss, TrainConfig, run
+from train.loop import RESUME_MAY_CHANGE, NonFiniteLoss, TrainConfig, WriteFailed, run
 
 PHASE_DEFAULTS = {1: dict(lr=5e-5, batch_size=16), 2: dict(lr=1e-4, batch_size=128)}
 
@@ -30,7 +28,7 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=f"python -m train.phase{phase}", description=what)
     ap.add_argument("--workdir", required=True, help="checkpoints, TensorBoard logs and history.jsonl go here")
     ap.add_argument("--data", nargs="+", required=True, help="episode dataset directories")
-    ap.add_argument("--data-weights", type=float, nargs="+", default=None, help="mixing weight per dataset")
+    ap.add_argument("--data-weights", type=positive_float, nargs="+", default=None, help="mixing weight per dataset")
     ap.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
     ap.add_argument(
         "--tokenization",
@@ -38,7 +36,9 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
         default=None,
         help="multi (TokenLearner, the paper), single (the /single ablation), state_only",
     )
-    ap.add_argument("--context", type=int, default=None, help="context length in steps (default: the preset's 6)")
+    ap.add_argument(
+        "--context", type=int_at_least(1), default=None, help="context length in steps (default: the preset's 6)"
+    )
     ap.add_argument(
         "--gelu",
         choices=["exact", "tanh"],
@@ -47,24 +47,30 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
     )
     ap.add_argument("--variant", choices=variants, default="dualmind")
     length = ap.add_mutually_exclusive_group(required=True)
-    length.add_argument("--steps", type=int)
-    length.add_argument("--epochs", type=float)
-    ap.add_argument("--batch-size", type=int, default=d["batch_size"])
-    ap.add_argument("--lr", type=float, default=d["lr"])
-    ap.add_argument("--weight-decay", type=float, default=0.1)
-    ap.add_argument("--warmup-steps", type=int, default=0)
+    length.add_argument("--steps", type=int_at_least(1))
+    length.add_argument("--epochs", type=positive_float)
+    ap.add_argument("--batch-size", type=int_at_least(1), default=d["batch_size"])
+    ap.add_argument("--lr", type=positive_float, default=d["lr"])
+    ap.add_argument("--weight-decay", type=nonnegative_float, default=0.1)
+    ap.add_argument("--warmup-steps", type=int_at_least(0), default=0)
     ap.add_argument("--schedule", choices=["constant", "cosine"], default="constant")
-    ap.add_argument("--clip-norm", type=float, default=None)
+    ap.add_argument("--clip-norm", type=positive_float, default=None)
     ap.add_argument("--bf16", action="store_true", help="bfloat16 compute (parameters stay float32)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--ckpt-every", type=int, default=500)
-    ap.add_argument("--log-every", type=int, default=10)
-    ap.add_argument("--num-workers", type=int, default=0, help="Grain worker processes")
+    ap.add_argument("--seed", type=int_at_least(0), default=0)
+    ap.add_argument("--ckpt-every", type=int_at_least(1), default=500)
+    ap.add_argument("--log-every", type=int_at_least(1), default=10)
+    ap.add_argument("--num-workers", type=int_at_least(0), default=0, help="Grain worker processes")
     ap.add_argument("--no-augment", action="store_true")
-    ap.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --workdir")
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the last checkpoint in --workdir; only "
+        + ", ".join("--" + k.replace("_", "-") for k in RESUME_MAY_CHANGE if k != "progress")
+        + " and --no-progress may differ from the checkpoint's run (any other difference is refused, by name)",
+    )
     ap.add_argument("--no-progress", action="store_true")
     if phase == 1:
-        ap.add_argument("--ema-tau", type=float, default=0.005)
+        ap.add_argument("--ema-tau", type=float_in(0.0, 1.0, low_open=True), default=0.005)
         ap.add_argument(
             "--init-encoder",
             default=None,
@@ -92,43 +98,45 @@ def main(phase: int, argv=None) -> dict:
         overrides["encoder"] = {"gelu": args.gelu}
     if phase == 2 and args.variant == "dualmind" and not args.init_from:
         sys.exit("error: --variant dualmind in Phase II needs --init-from <Phase I workdir>")
-    tcfg = TrainConfig(
-        workdir=args.workdir,
-        data=tuple(args.data),
-        phase=phase,
-        variant=args.variant,
-        preset=args.preset,
-        model_overrides=overrides,
-        data_weights=tuple(args.data_weights) if args.data_weights else None,
-        steps=args.steps,
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        weight_decay=args.weight_decay,
-        warmup_steps=args.warmup_steps,
-        schedule=args.schedule,
-        clip_norm=args.clip_norm,
-        bf16=args.bf16,
-        seed=args.seed,
-        ckpt_every=args.ckpt_every,
-        log_every=args.log_every,
-        num_workers=args.num_workers,
-        augment=not args.no_augment,
-        resume=args.resume,
-        progress=not args.no_progress,
-        ema_tau=getattr(args, "ema_tau", 0.005),
-        init_from=getattr(args, "init_from", None),
-        init_encoder=getattr(args, "init_encoder", None),
-        train_blocks=getattr(args, "train_blocks", False),
-        prompt_encoder=getattr(args, "prompt_encoder", DEFAULT_TEXT_ENCODER),
-        clip_weights=getattr(args, "clip_weights", None),
-        clip_act=getattr(args, "clip_act", "quick_gelu"),
-        prompt_pooled=getattr(args, "prompt_pooled", False),
-        prompt_cache=getattr(args, "prompt_cache", None),
-    )
     try:
+        tcfg = TrainConfig(
+            workdir=args.workdir,
+            data=tuple(args.data),
+            phase=phase,
+            variant=args.variant,
+            preset=args.preset,
+            model_overrides=overrides,
+            data_weights=tuple(args.data_weights) if args.data_weights else None,
+            steps=args.steps,
+            epochs=args.epochs,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            weight_decay=args.weight_decay,
+            warmup_steps=args.warmup_steps,
+            schedule=args.schedule,
+            clip_norm=args.clip_norm,
+            bf16=args.bf16,
+            seed=args.seed,
+            ckpt_every=args.ckpt_every,
+            log_every=args.log_every,
+            num_workers=args.num_workers,
+            augment=not args.no_augment,
+            resume=args.resume,
+            progress=not args.no_progress,
+            ema_tau=getattr(args, "ema_tau", 0.005),
+            init_from=getattr(args, "init_from", None),
+            init_encoder=getattr(args, "init_encoder", None),
+            train_blocks=getattr(args, "train_blocks", False),
+            prompt_encoder=getattr(args, "prompt_encoder", DEFAULT_TEXT_ENCODER),
+            clip_weights=getattr(args, "clip_weights", None),
+            clip_act=getattr(args, "clip_act", "quick_gelu"),
+            prompt_pooled=getattr(args, "prompt_pooled", False),
+            prompt_cache=getattr(args, "prompt_cache", None),
+        )
         summary = run(tcfg)
-    except (NonFiniteLoss, DatasetError, CheckpointError, WeightError, PromptEncoderError) as e:
+    # ValueError: bad data, checkpoints, weights or settings (DatasetError, CheckpointError,
+    # WeightError, PromptEncoderError among them); each names the file or setting at fault
+    except (ValueError, NonFiniteLoss, WriteFailed) as e:
         sys.exit(f"error: {e}")
     last = summary["history"][-1] if summary["history"] else {}
     print(

@@ -43,6 +43,19 @@ class NonFiniteLoss(RuntimeError):
     pass
 
 
+class WriteFailed(RuntimeError):
+    """A checkpoint or log could not be written (a full disk): the run stopped cleanly, and the
+    message names what failed and what was kept."""
+
+
+# The settings a `--resume` may change (docs/design.md, Training): how long the run goes, how
+# often it logs and checkpoints, and how its data are read. Every other TrainConfig field must
+# equal the checkpoint's, or the resumed run would not be the run the checkpoint belongs to.
+RESUME_MAY_CHANGE = ("steps", "epochs", "log_every", "ckpt_every", "progress", "num_workers")
+# not settings of the run: where it lives, whether this invocation resumes, test hooks
+_NOT_COMPARED = ("workdir", "resume", "stop_after")
+
+
 @dataclasses.dataclass
 class TrainConfig:
     workdir: str
@@ -89,6 +102,71 @@ class TrainConfig:
     # a run of less than one epoch would otherwise mask every step of the window from its
     # first step on (docs/design.md, Hindsight curriculum).
     curriculum_stages: int | None = None
+
+    def __post_init__(self):
+        """Numeric settings out of range are refused here, naming the field, not deep in a run."""
+        at_least = dict(batch_size=1, warmup_steps=0, seed=0, ckpt_every=1, log_every=1, num_workers=0, phase=1)
+        for name, low in at_least.items():
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+        for name in ("steps", "stop_after", "curriculum_stages"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, (int, np.integer)) or value < 1):
+                raise ValueError(f"{name} must be >= 1 or None, got {value!r}")
+        positive = dict(lr=self.lr, epochs=self.epochs, clip_norm=self.clip_norm)
+        for name, value in positive.items():
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise ValueError(f"weight_decay must be a finite number >= 0, got {self.weight_decay!r}")
+        for name in ("b1", "b2"):
+            if not 0 <= getattr(self, name) < 1:
+                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)!r}")
+        if not 0 < self.ema_tau <= 1:
+            raise ValueError(f"ema_tau must be in (0, 1], got {self.ema_tau!r}")
+        if self.data_weights is not None and not all(math.isfinite(w) and w > 0 for w in self.data_weights):
+            raise ValueError(f"data_weights must be finite numbers > 0, got {list(self.data_weights)}")
+
+
+def check_resume_config(tcfg: TrainConfig, saved: dict | None, where: str) -> None:
+    """Refuses a resume whose settings differ from those the checkpoint was trained with, naming
+    every differing field; only RESUME_MAY_CHANGE may differ. A field the checkpoint does not
+    record (written before the field existed) must have its default."""
+    if saved is None:
+        return
+    now = json.loads(json.dumps(dataclasses.asdict(tcfg)))
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
+    diffs = []
+    for key, value in now.items():
+        if key in RESUME_MAY_CHANGE or key in _NOT_COMPARED:
+            continue
+        if key in saved:
+            before = saved[key]
+        elif key in defaults:
+            before = json.loads(json.dumps(defaults[key]))
+        else:
+            continue
+        if value != before:
+            diffs.append(f"{key}: {value!r} != {before!r}")
+    if diffs:
+        raise ckpt_lib.CheckpointError(
+            f"--resume: this run's settings differ from those of checkpoint {where} (requested != checkpoint): "
+            f"{'; '.join(diffs)}. Only {', '.join(RESUME_MAY_CHANGE)} may change on resume; "
+            f"train with other settings in a new --workdir"
+        )
+
+
+def check_frames(cfg: ModelConfig, datasets: dict, preset: str) -> None:
+    """An image model needs frames in every dataset: refuse state-only data, naming both."""
+    if not cfg.uses_images:
+        return
+    for path, ds in datasets.items():
+        if not ds.has_frames:
+            raise ValueError(
+                f"the model (preset {preset}, tokenization {cfg.tokenization}) reads image frames, but dataset "
+                f"{path} is state-only (no frames): train it with --tokenization state_only, or on data with frames"
+            )
 
 
 @flax.struct.dataclass
@@ -289,7 +367,9 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         weights = tcfg.data_weights or (1.0,) * len(tcfg.data)
         if len(weights) != len(tcfg.data):
             raise ValueError(f"{len(tcfg.data)} datasets but {len(weights)} mixing weights")
-        sources = [(EpisodeDataset(p), w) for p, w in zip(tcfg.data, weights)]
+        datasets = {p: EpisodeDataset(p) for p in tcfg.data}
+        check_frames(cfg, datasets, tcfg.preset)
+        sources = [(datasets[p], w) for p, w in zip(tcfg.data, weights)]
         loader = make_loader(
             sources,
             context=cfg.context,
@@ -307,8 +387,6 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
     total_steps = int(tcfg.steps if tcfg.steps is not None else math.ceil(tcfg.epochs * steps_per_epoch))
     curriculum_epochs = max(1, math.ceil(total_steps / steps_per_epoch))
     if tcfg.curriculum_stages is not None:  # a run shorter than its data: the masking grows over its steps
-        if tcfg.curriculum_stages < 1:
-            raise ValueError(f"curriculum_stages must be >= 1, got {tcfg.curriculum_stages}")
         curriculum_epochs = tcfg.curriculum_stages
     text_table = TextPromptTable(getattr(loader, "prompt_texts", []), encoder) if obj.uses_prompt else None
 
@@ -336,28 +414,28 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
     start_step = 0
     if tcfg.resume and mgr.latest_step() is not None:
         step = mgr.latest_step()
+        where = f"{os.path.abspath(tcfg.workdir)}/checkpoints/{step}"
         meta = mgr.restore(step, args=ckpt_lib.ocp.args.Composite(meta=ckpt_lib.ocp.args.JsonRestore()))["meta"]
         if encoder is not None:
-            ckpt_lib.check_prompt_encoder(encoder.identity, meta, path=f"{tcfg.workdir}/checkpoints/{step}")
-        ckpt_lib.check_config(cfg, meta, path=f"{tcfg.workdir}/checkpoints/{step}")
+            ckpt_lib.check_prompt_encoder(encoder.identity, meta, path=where)
+        ckpt_lib.check_config(cfg, meta, path=where)
         if meta["objective"] != json.loads(json.dumps(dataclasses.asdict(obj))):
             raise ckpt_lib.CheckpointError(
                 f"--resume: the checkpoint in {tcfg.workdir} was trained with "
                 f"{meta['objective']}, this run asks for {dataclasses.asdict(obj)}"
             )
+        check_resume_config(tcfg, meta.get("train_config"), where)
+        try:
+            loader.set_state(meta["loader_state"])
+        except ValueError as e:  # the data on disk changed since the checkpoint (episodes added or removed)
+            raise ckpt_lib.CheckpointError(f"--resume from {where}: {e}") from None
         abstract_train = jax.eval_shape(
             lambda: {"opt_state": state.opt_state, "target_obs": state.target_obs, "rng": state.rng, "step": state.step}
         )
-        restored = mgr.restore(
-            step,
-            args=ckpt_lib.ocp.args.Composite(
-                params=ckpt_lib.ocp.args.StandardRestore(jax.eval_shape(lambda: state.params)),
-                train=ckpt_lib.ocp.args.StandardRestore(abstract_train),
-            ),
+        params, tr = ckpt_lib.restore_train(
+            mgr, step, jax.eval_shape(lambda: state.params), abstract_train, meta, where
         )
-        tr = restored["train"]
-        state = TrainState(tr["step"], restored["params"], tr["opt_state"], tr["target_obs"], tr["rng"])
-        loader.set_state(meta["loader_state"])
+        state = TrainState(tr["step"], params, tr["opt_state"], tr["target_obs"], tr["rng"])
         start_step = int(step)
 
     repl = NamedSharding(mesh, P())
@@ -391,9 +469,13 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
 
     history: list[dict] = []
     pending: list[tuple[int, dict]] = []
-    # Appended as steps are logged, so a killed run keeps the history it had.
-    history_file = open(os.path.join(tcfg.workdir, "history.jsonl"), "a")
+    # Appended as steps are logged, so a killed run keeps the history it had; cut back to the
+    # step this run starts from, so a resumed run's history is an unbroken run's.
+    history_path = os.path.join(tcfg.workdir, "history.jsonl")
+    _truncate_history(history_path, start_step)
+    history_file = open(history_path, "a")
     last_good = mgr.latest_step()
+    logged = start_step  # history.jsonl is complete to this step
     it = iter(loader)
     t0, steps_done = time.perf_counter(), 0
     end_step = total_steps if tcfg.stop_after is None else min(total_steps, start_step + tcfg.stop_after)
@@ -424,6 +506,7 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
                             writer.add_scalar(f"train/{k}", v, s)
                 pending.clear()
                 history_file.flush()
+                logged = history[-1]["step"]
                 rate = steps_done / (time.perf_counter() - t0)
                 writer.add_scalar("train/steps_per_s", rate, step + 1)
                 bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", steps_s=f"{rate:.2f}")
@@ -431,12 +514,23 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
             if at_ckpt:
                 save(step + 1, state)
                 last_good = step + 1
+    except (ckpt_lib.CheckpointWriteError, OSError) as e:  # a full disk: what is on disk stays as it was
+        kept = f"checkpoint step {last_good}" if last_good else "no checkpoint"
+        # an OSError in the loop is a history.jsonl write (the data reader raises DatasetError)
+        what = str(e) if isinstance(e, ckpt_lib.CheckpointWriteError) else f"{e.filename or history_path}: {e.strerror}"
+        raise WriteFailed(
+            f"{what}; the run stopped. Kept: {kept} in {os.path.abspath(tcfg.workdir)}/checkpoints and "
+            f"history.jsonl to step {logged}; free space and rerun with --resume"
+        ) from e
     finally:
         bar.close()
-        writer.close()
-        history_file.close()
-        if hasattr(loader, "close"):  # stops Grain's worker processes
-            loader.close()
+        for close in (writer.close, history_file.close, mgr.close, getattr(loader, "close", None)):
+            if close is None:
+                continue
+            try:  # a full disk can fail the flush in close too; the first error is the one reported
+                close()
+            except Exception:  # noqa: BLE001 -- cleanup: the run's own outcome is what gets reported
+                pass
     return {
         "history": history,
         "last_checkpoint": last_good,
@@ -444,6 +538,25 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         "total_steps": total_steps,
         "steps_per_epoch": steps_per_epoch,
     }
+
+
+def _truncate_history(path: str, last_step: int) -> None:
+    """Keeps the lines of history.jsonl up to `last_step` (a killed run may have logged steps
+    past its last checkpoint, which the resumed run logs again); a torn last line goes too."""
+    if not os.path.exists(path):
+        return
+    kept = []
+    with open(path) as f:
+        for line in f:
+            try:
+                if json.loads(line)["step"] <= last_step:
+                    kept.append(line if line.endswith("\n") else line + "\n")
+            except (ValueError, KeyError, TypeError):
+                continue
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        f.writelines(kept)
+    os.replace(tmp, path)
 
 
 def _summary_writer(workdir: str):

@@ -201,6 +201,11 @@ class _MakeWindow(grain.transforms.MapWithIndex):
 # --------------------------------------------------------------------------------------
 
 
+def _short(value, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + " …"
+
+
 def _derive_seed(seed: int, *keys: int) -> int:
     """A 32-bit seed for one use (one source's shuffle, the augmentation), decorrelated from
     the others; Grain's shuffle adds the epoch to its seed, so seed + k would collide."""
@@ -223,6 +228,7 @@ class WindowLoader:
         num_workers: int,
         read_threads: int,
         fingerprint: str,
+        settings: dict | None = None,
         steps_per_epoch: int,
         num_batches: int | None,
         tasks: list[str],
@@ -232,6 +238,7 @@ class WindowLoader:
         self._num_workers = num_workers
         self._read_threads = read_threads
         self._fingerprint = fingerprint
+        self._settings = settings or {}  # what the fingerprint hashes, to name what changed
         self.steps_per_epoch = steps_per_epoch
         self.num_batches = num_batches  # None: an endless stream
         self.tasks = tasks
@@ -264,7 +271,12 @@ class WindowLoader:
         return batch
 
     def get_state(self) -> dict[str, Any]:
-        return {"version": _STATE_VERSION, "next_batch": self._next_batch, "fingerprint": self._fingerprint}
+        return {
+            "version": _STATE_VERSION,
+            "next_batch": self._next_batch,
+            "fingerprint": self._fingerprint,
+            "settings": self._settings,
+        }
 
     def set_state(self, state: dict[str, Any] | str | bytes) -> None:
         if isinstance(state, (str, bytes)):
@@ -272,9 +284,20 @@ class WindowLoader:
         if state.get("version") != _STATE_VERSION:
             raise ValueError(f"loader state version {state.get('version')!r}, expected {_STATE_VERSION}")
         if state.get("fingerprint") != self._fingerprint:
+            saved = state.get("settings") or {}
+            diffs = [
+                f"{k}: {_short(self._settings.get(k))} != {_short(saved.get(k))}"
+                for k in sorted(set(saved) | set(self._settings))
+                if saved.get(k) != self._settings.get(k)
+            ]
             raise ValueError(
-                "loader state was saved for different data or settings "
-                "(datasets, weights, seed, context, batch or image size, flags)"
+                "loader state was saved for different data or settings ("
+                + (
+                    "now != saved: " + "; ".join(diffs)
+                    if diffs
+                    else "datasets, weights, seed, context, batch or image size, flags"
+                )
+                + ")"
             )
         self.close()
         self._next_batch = int(state["next_batch"])
@@ -389,31 +412,28 @@ def make_loader(
         num_batches = num_samples // batch_size if drop_remainder else -(-num_samples // batch_size)
         if num_batches == 0:
             raise ValueError(f"{num_samples} windows make no batch of {batch_size} with drop_remainder=True")
-    fingerprint = hashlib.sha256(
-        json.dumps(
-            {
-                "windows": num_windows,
-                "episodes": [len(ds) for ds in datasets],
-                "weights": weights,
-                "tasks": tasks,
-                "prompt_texts": prompt_texts,
-                "context": context,
-                "image_size": image_size if with_images else 0,
-                "batch_size": batch_size,
-                "seed": seed,
-                "augment": augment,
-                "shuffle": shuffle,
-                "num_epochs": num_epochs,
-                "drop_remainder": drop_remainder,
-            },
-            sort_keys=True,
-        ).encode()
-    ).hexdigest()[:16]
+    settings = {
+        "windows": num_windows,
+        "episodes": [len(ds) for ds in datasets],
+        "weights": weights,
+        "tasks": tasks,
+        "prompt_texts": prompt_texts,
+        "context": context,
+        "image_size": image_size if with_images else 0,
+        "batch_size": batch_size,
+        "seed": seed,
+        "augment": augment,
+        "shuffle": shuffle,
+        "num_epochs": num_epochs,
+        "drop_remainder": drop_remainder,
+    }
+    fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
     return WindowLoader(
         batches,
         num_workers=num_workers,
         read_threads=read_threads,
         fingerprint=fingerprint,
+        settings=json.loads(json.dumps(settings)),
         steps_per_epoch=per_epoch,
         num_batches=num_batches,
         tasks=tasks,

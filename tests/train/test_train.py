@@ -55,9 +55,9 @@ def test_resume_is_exact(tmp_path, dataset):
     rest = run(tcfg(tmp_path / "killed", dataset, resume=True))
     assert [h["step"] for h in rest["history"]] == [4, 5, 6]
     np.testing.assert_allclose(losses(rest), losses(full)[3:], rtol=1e-5, atol=1e-6)
-    # history.jsonl holds every step of both invocations.
+    # history.jsonl is an unbroken run's: the killed run's step 4 (past its checkpoint) is cut on resume.
     lines = [json.loads(l) for l in open(tmp_path / "killed" / "history.jsonl")]
-    assert [l["step"] for l in lines] == [1, 2, 3, 4, 4, 5, 6]
+    assert [l["step"] for l in lines] == [1, 2, 3, 4, 5, 6]
 
 
 def test_phase2_freezes_all_but_xattn_prompt_and_bc(tmp_path, dataset):
