@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dm_jax.agent import Agent
+from dm_jax.argtypes import int_at_least
 from dm_jax.prompts.args import add_prompt_args
 from envs.maze import DIFFICULTIES, NUM_ACTIONS, MazeEnv, episode_metrics, expert_action
 from envs.maze.splits import EVAL_SCENES
@@ -49,6 +50,9 @@ def evaluate(
     env: MazeEnv, policies, *, episodes: int, seeds: int, difficulties=EVAL_DIFFICULTIES, batch: int = 512
 ) -> list[dict]:
     """Per-episode records for every policy on the same episodes."""
+    for name, value in (("episodes", episodes), ("seeds", seeds), ("batch", batch)):
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
     jobs = [
         (seed, s, d)
         for seed in range(seeds)
@@ -100,13 +104,13 @@ def main(argv=None):
     ap.add_argument("--checkpoint", default=None, help="Phase II workdir or step folder (omit: references only)")
     ap.add_argument("--scenes", nargs="+", default=list(EVAL_SCENES))
     ap.add_argument("--difficulties", nargs="+", default=list(EVAL_DIFFICULTIES), choices=EVAL_DIFFICULTIES)
-    ap.add_argument("--episodes", type=int, default=100, help="per scene, difficulty and seed")
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--episodes", type=int_at_least(1), default=100, help="per scene, difficulty and seed")
+    ap.add_argument("--seeds", type=int_at_least(1), default=3)
     ap.add_argument("--sample", action="store_true", help="sample from the 4-way softmax (default: greedy)")
     ap.add_argument("--reference", nargs="*", default=["expert", "random"], choices=["expert", "random"])
-    ap.add_argument("--batch", type=int, default=512, help="episodes per jitted rollout")
+    ap.add_argument("--batch", type=int_at_least(1), default=512, help="episodes per jitted rollout")
     ap.add_argument("--video", default=None, help="write a GIF of the first policy's first episodes here")
-    ap.add_argument("--video-episodes", type=int, default=2)
+    ap.add_argument("--video-episodes", type=int_at_least(1), default=2)
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None)
     add_prompt_args(ap, defaults=False)
@@ -123,6 +127,7 @@ def main(argv=None):
                 clip_weights=args.clip_weights,
                 prompt_cache=args.prompt_cache,
             )
+            # refuses a Phase I checkpoint (Agent.require_policy), naming the command that makes a policy of it
             policies.append(model_policy(agent, env, domain="maze", greedy=not args.sample))
     except ValueError as e:  # CheckpointError and PromptEncoderError included: one line naming the cause
         sys.exit(f"error: {e}")

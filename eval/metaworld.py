@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dm_jax.argtypes import int_at_least
 from dm_jax.prompts.args import add_prompt_args
 from envs.metaworld import BACKENDS
 
@@ -632,7 +633,7 @@ def main(argv=None) -> int:
         "checkpoints/metaworld_ml45_state; 'none': reference policies only)",
     )
     ap.add_argument("--tasks", nargs="+", default=["ML45"], help="task or set names: ML45, ML45-test, ML10, MT10, MT50")
-    ap.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 per task (at most 50)")
+    ap.add_argument("--seeds", type=int_at_least(1), default=10, help="seeds 0..N-1 per task (at most 50)")
     ap.add_argument(
         "--backend",
         choices=BACKENDS,
@@ -653,7 +654,9 @@ def main(argv=None) -> int:
         choices=("expert", "random"),
         help="reference policies to evaluate beside the model",
     )
-    ap.add_argument("--window", type=int, default=DEFAULT_WINDOW, help="expert-return window W (docs/design.md)")
+    ap.add_argument(
+        "--window", type=int_at_least(1), default=DEFAULT_WINDOW, help="expert-return window W (docs/design.md)"
+    )
     ap.add_argument(
         "--expert-data",
         default=None,
@@ -666,7 +669,10 @@ def main(argv=None) -> int:
         "--goal-hidden", action="store_true", help="the model sees the goal coordinates as zeros (partially observable)"
     )
     ap.add_argument(
-        "--tasks-per-batch", type=int, default=None, help="tasks stepped together (default: all; fewer bounds memory)"
+        "--tasks-per-batch",
+        type=int_at_least(1),
+        default=None,
+        help="tasks stepped together (default: all; fewer bounds memory)",
     )
     ap.add_argument(
         "--any-renderer",
@@ -674,11 +680,14 @@ def main(argv=None) -> int:
         help="evaluate an image model on frames from a renderer its training data did not use",
     )
     ap.add_argument(
-        "--render-procs", type=int, default=0, help="draw frames in N worker processes (0: in this process, on threads)"
+        "--render-procs",
+        type=int_at_least(0),
+        default=0,
+        help="draw frames in N worker processes (0: in this process, on threads)",
     )
     ap.add_argument(
         "--lanes",
-        type=int,
+        type=int_at_least(1),
         default=1,
         help="image models, native backend: split the seeds into N lanes whose frames are drawn "
         "while the lane before acts and steps (2 overlaps OpenGL drawing with the policy and "

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import argparse
 
+from dm_jax.argtypes import int_at_least
+
 from . import splits
 
 
@@ -68,7 +70,9 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m envs.maze", description=__doc__)
     parser.add_argument("--split", choices=sorted(splits.SPLITS), help="print every scene name of a split")
     parser.add_argument("--map", metavar="NAME", help="print the layout of a scene")
-    parser.add_argument("--expert", type=int, metavar="N", help="expert SR/SPL, N episodes per scene x difficulty")
+    parser.add_argument(
+        "--expert", type=int_at_least(1), metavar="N", help="expert SR/SPL, N episodes per scene x difficulty"
+    )
     parser.add_argument("--expert-split", default="eval", help="the split --expert runs on")
     parser.add_argument("--out", help="with --expert: write the table as JSON here")
     args = parser.parse_args(argv)

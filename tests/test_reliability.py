@@ -1,0 +1,334 @@
+"""What a hostile user does to the command lines, the data and the checkpoints: each case ends
+in a one-line error naming the bad thing (or, for an interrupted job, in the result of an
+unbroken one), and nothing already written is lost or altered. Tiny data and one tiny
+training run shared by the training cases; a full disk is a faked ENOSPC (and a real small
+tmpfs where this machine lets a test mount one)."""
+
+import errno
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from dm_jax import checkpoint as ckpt_lib
+from dm_jax.data import DatasetError, DatasetWriter, Episode, EpisodeDataset, make_loader, write_synthetic_dataset
+from dm_jax.data import episodes as episodes_lib
+from dm_jax.tokenize import ActionClippedWarning, metaworld_action
+from dm_jax.weights import WeightError, load_state_dict
+from train.loop import TrainConfig, run
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# the tiny preset with two-step windows, as the command line's `--context 2` asks for it (so
+# a command-line resume matches a run started here)
+TWO_STEPS = {"context": 2}
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    write_synthetic_dataset(root / "frames", 8, seed=0, frame_size=32, max_len=8)
+    write_synthetic_dataset(root / "states", 8, seed=0, frame_size=0, max_len=8)
+    return {"frames": str(root / "frames"), "states": str(root / "states")}
+
+
+def cfg(workdir, data, kind="frames", **kw):
+    base = dict(
+        workdir=str(workdir),
+        data=(data[kind],),
+        batch_size=2,
+        steps=4,
+        ckpt_every=2,
+        log_every=1,
+        progress=False,
+        model_overrides=TWO_STEPS,
+        lr=1e-3,
+    )
+    return TrainConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, data):
+    """An unbroken 4-step Phase I run, and the same run "killed" after step 3 (its last
+    checkpoint at step 2, its history to step 3)."""
+    root = tmp_path_factory.mktemp("runs")
+    full = run(cfg(root / "full", data))
+    killed = run(cfg(root / "killed", data, stop_after=3))
+    assert killed["last_checkpoint"] == 2 and [h["step"] for h in killed["history"]] == [1, 2, 3]
+    return {"full": str(root / "full"), "killed": str(root / "killed"), "full_history": full["history"]}
+
+
+def _copy(src, tmp_path, name="run"):
+    dst = tmp_path / name
+    shutil.copytree(src, dst)
+    return str(dst)
+
+
+def _cli_error(main, argv) -> str:
+    """The message a command line exits with (sys.exit("error: ...")): one line, no traceback."""
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    msg = str(exc.value.code)
+    assert msg.startswith("error: ") and "\n" not in msg, msg
+    return msg
+
+
+def _train_cli(phase=1):
+    from train.cli import main
+
+    return lambda argv: main(phase, argv)
+
+
+def _train_args(workdir, data, *extra):
+    return [
+        "--workdir",
+        str(workdir),
+        "--data",
+        data,
+        "--steps",
+        "4",
+        "--batch-size",
+        "2",
+        "--ckpt-every",
+        "2",
+        "--log-every",
+        "1",
+        "--lr",
+        "1e-3",
+        "--context",
+        "2",
+        "--no-progress",
+        *extra,
+    ]
+
+
+# ------------------------------------------------------------------ D2, D3: what a resume may change
+def test_resume_refuses_changed_hyper_parameters_naming_each_field(runs, data, tmp_path):
+    wd = _copy(runs["killed"], tmp_path)
+    with pytest.raises(ckpt_lib.CheckpointError, match=r"lr: 0\.002 != 0\.001; weight_decay: 0\.2 != 0\.1") as exc:
+        run(cfg(wd, data, resume=True, lr=2e-3, weight_decay=0.2))
+    assert "steps, epochs, log_every, ckpt_every, progress, num_workers may change" in str(exc.value)
+    # nothing was trained or written: the checkpoint and the history are the killed run's
+    assert os.listdir(os.path.join(wd, "checkpoints")) == ["2"]
+    assert len(open(os.path.join(wd, "history.jsonl")).readlines()) == 3
+
+
+def test_resume_with_another_batch_size_or_seed_names_the_setting(runs, data, tmp_path):
+    wd = _copy(runs["killed"], tmp_path)
+    with pytest.raises(ckpt_lib.CheckpointError, match=r"batch_size: 4 != 2"):
+        run(cfg(wd, data, resume=True, batch_size=4))
+    with pytest.raises(ckpt_lib.CheckpointError, match=r"seed: 1 != 0"):
+        run(cfg(wd, data, resume=True, seed=1))
+    # the command line: one line naming the setting, no traceback
+    msg = _cli_error(_train_cli(), _train_args(wd, data["frames"], "--resume", "--seed", "3"))
+    assert "seed: 3 != 0" in msg
+    # the loader's own check names what differs too (data changed on disk under the same path)
+    ds = EpisodeDataset(data["frames"])
+    two = make_loader([(ds, 1.0)], context=2, image_size=0, batch_size=2, seed=0)
+    four = make_loader([(ds, 1.0)], context=2, image_size=0, batch_size=4, seed=0)
+    with pytest.raises(ValueError, match=r"batch_size: 4 != 2"):
+        four.set_state(two.get_state())
+
+
+# ------------------------------------------------------------------ D4: history after a resume
+def test_resumed_history_is_the_unbroken_runs(runs, data, tmp_path):
+    wd = _copy(runs["killed"], tmp_path)
+    rest = run(cfg(wd, data, resume=True, ckpt_every=4))  # ckpt_every may change on resume
+    assert [h["step"] for h in rest["history"]] == [3, 4]
+    lines = [json.loads(line) for line in open(os.path.join(wd, "history.jsonl"))]
+    assert [h["step"] for h in lines] == [1, 2, 3, 4]
+    np.testing.assert_allclose(
+        [h["loss"] for h in lines], [h["loss"] for h in runs["full_history"]], rtol=1e-5, atol=1e-6
+    )
+
+
+# ------------------------------------------------------------------ D5: an image model on state-only data
+def test_image_model_on_state_only_data_is_refused_naming_both(data, tmp_path):
+    with pytest.raises(ValueError, match=rf"tokenization multi\) reads image frames, but dataset {data['states']}"):
+        run(cfg(tmp_path / "w", data, "states"))
+    msg = _cli_error(_train_cli(), _train_args(tmp_path / "w", data["states"]))
+    assert data["states"] in msg and "--tokenization state_only" in msg
+
+
+# ------------------------------------------------------------------ D6: NaN and out-of-range arrays
+def _episode(n=4, **kw):
+    base = dict(
+        task="t",
+        domain="metaworld",
+        state=np.zeros((n, 39), np.float32),
+        action=np.zeros((n, 5), np.float32),
+        reward=np.ones(n, np.float32),
+        success=np.arange(n) == n - 1,
+    )
+    return Episode(**{**base, **kw})
+
+
+def test_episodes_with_non_finite_or_out_of_range_values_are_refused(tmp_path):
+    nan_action = np.zeros((4, 5), np.float32)
+    nan_action[2, 3] = np.nan
+    with pytest.raises(ValueError, match=r"action has 1 non-finite values \(first at step 2\)"):
+        _episode(action=nan_action)
+    with pytest.raises(ValueError, match="state has 156 non-finite"):
+        _episode(state=np.full((4, 39), np.inf, np.float32))
+    with pytest.raises(ValueError, match="reward has 1 non-finite"):
+        _episode(reward=np.array([1, 1, np.nan, 1], np.float32))
+    with pytest.raises(ValueError, match=r"action value 1e\+06 is outside .* \[-1, 1\]"):
+        _episode(action=np.full((4, 5), 1e6, np.float32))
+    # the writer re-validates an episode changed after construction: nothing reaches the disk
+    ep = _episode()
+    ep.action[0, 1] = np.nan
+    with DatasetWriter(tmp_path / "d", fsync=False) as w, pytest.raises(ValueError, match="action has 1 non-finite"):
+        w.append(ep)
+    assert not os.listdir(tmp_path / "d" / "episodes")
+    # Meta-World actions are clipped to the env's [-1, 1] by a documented rule, with a warning
+    with pytest.warns(ActionClippedWarning, match=r"largest \|a\| 1e\+06"):
+        clipped = metaworld_action(np.full((2, 4), 1e6, np.float32))
+    assert np.array_equal(clipped[:, 1:], np.ones((2, 4)))
+
+
+def test_reader_refuses_non_finite_arrays_written_by_other_code(tmp_path):
+    root = tmp_path / "d"
+    with DatasetWriter(root, fsync=False) as w:
+        w.append(_episode())
+    ep = _episode()
+    ep.action[1, 2] = np.nan  # bypasses Episode's checks, as a file written by other code would
+    meta = episodes_lib._episode_meta(ep, "jpeg", 95)
+    path = root / "episodes" / "000000001.npz"
+    episodes_lib._write_episode_file(path, ep, meta, "jpeg", 95, False)
+    ds = EpisodeDataset(root)
+    with pytest.raises(DatasetError, match=rf"{path}: action.npy holds non-finite values"):
+        ds.arrays(1)
+    loader = make_loader([(ds, 1.0)], context=2, image_size=0, batch_size=8, seed=0, shuffle=False)
+    with pytest.raises(Exception, match="000000001.npz: action.npy holds non-finite values"):
+        next(iter(loader))
+    loader.close()
+
+
+# ------------------------------------------------------------------ D7: flipped bytes in a checkpoint
+def _flip_largest_file(item_dir: str) -> None:
+    files = [os.path.join(d, f) for d, _, fs in os.walk(item_dir) for f in fs if "/d/" in os.path.join(d, f)]
+    path = max(files, key=os.path.getsize)
+    raw = bytearray(open(path, "rb").read())
+    mid = len(raw) // 2
+    raw[mid : mid + 64] = bytes(b ^ 0xFF for b in raw[mid : mid + 64])
+    open(path, "wb").write(raw)
+
+
+def test_a_checkpoint_with_flipped_bytes_is_named_not_loaded(runs, data, tmp_path):
+    from dm_jax.agent import Agent
+
+    wd = _copy(runs["killed"], tmp_path)
+    step = os.path.join(wd, "checkpoints", "2")
+    _flip_largest_file(os.path.join(step, "params"))
+    with pytest.raises(ckpt_lib.CheckpointError, match=rf"checkpoint {step} is damaged: .* differ from their checksum"):
+        ckpt_lib.load_params(wd)
+    with pytest.raises(ckpt_lib.CheckpointError, match=rf"{step} is damaged"):
+        Agent.load(wd)
+    with pytest.raises(ckpt_lib.CheckpointError, match=rf"{step} is damaged"):
+        run(cfg(wd, data, resume=True))
+    # the optimiser state too: a resume from damaged moments is refused
+    wd2 = _copy(runs["killed"], tmp_path, "run2")
+    _flip_largest_file(os.path.join(wd2, "checkpoints", "2", "train"))
+    with pytest.raises(ckpt_lib.CheckpointError, match=r"damaged: .* train array\(s\) differ"):
+        run(cfg(wd2, data, resume=True))
+
+
+# ------------------------------------------------------------------ D8, D9: the evaluators
+def test_evaluators_refuse_a_phase1_checkpoint_naming_the_fix(runs, capsys):
+    from eval import habitat, metaworld
+
+    p1 = runs["killed"]
+    msg = _cli_error(habitat.main, ["--checkpoint", p1, "--scenes", "Convoy", "--episodes", "1", "--seeds", "1"])
+    assert "is a Phase I checkpoint" in msg and f"python -m train.phase2 --init-from {p1}" in msg
+    assert metaworld.main(["--checkpoint", p1, "--tasks", "reach-v3", "--seeds", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "is a Phase I checkpoint" in err and "--init-from" in err and len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize(
+    "flag, value",
+    [("--seeds", "0"), ("--episodes", "0"), ("--episodes", "-1"), ("--batch", "0"), ("--video-episodes", "0")],
+)
+def test_eval_habitat_refuses_counts_below_one(flag, value, capsys):
+    from eval import habitat
+
+    with pytest.raises(SystemExit) as exc:
+        habitat.main(["--reference", "random", flag, value])
+    assert exc.value.code == 2
+    assert f"argument {flag}: must be an integer >= 1, got '{value}'" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ D11: a weights file of objects
+def test_npz_with_object_arrays_is_a_weight_error_naming_the_file(data, tmp_path):
+    path = str(tmp_path / "objects.npz")
+    np.savez(path, a=np.array([{"payload": 1}], dtype=object))
+    with pytest.raises(WeightError, match=rf"{path}: not a \.npz of numeric arrays"):
+        load_state_dict(path)
+    text = str(tmp_path / "text.npz")
+    np.savez(text, name=np.array(["abc"]))
+    with pytest.raises(WeightError, match=rf"{text}: entry 'name' is not a numeric array"):
+        load_state_dict(text)
+    msg = _cli_error(_train_cli(), _train_args(tmp_path / "w", data["frames"], "--init-encoder", path))
+    assert path in msg
+
+
+# ------------------------------------------------------------------ D12: training into a full disk
+def test_training_into_a_full_disk_stops_in_one_line_keeping_the_last_checkpoint(runs, data, tmp_path, monkeypatch):
+    wd = _copy(runs["killed"], tmp_path)
+    before = ckpt_lib.read_meta(wd)[0]["checksums"]
+    real_save = ckpt_lib.ocp.CheckpointManager.save
+
+    def full_disk(self, step, *args, **kwargs):  # what a write into a full disk leaves and raises
+        os.makedirs(os.path.join(str(self.directory), f"{step}.orbax-checkpoint-tmp-1", "params"))
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(ckpt_lib.ocp.CheckpointManager, "save", full_disk)
+    msg = _cli_error(_train_cli(), _train_args(wd, data["frames"], "--resume"))
+    assert msg.startswith(f"error: cannot write checkpoint step 4 to {wd}/checkpoints: No space left on device")
+    assert "Kept: checkpoint step 2" in msg and "history.jsonl to step 4" in msg
+    monkeypatch.setattr(ckpt_lib.ocp.CheckpointManager, "save", real_save)
+    # what was on disk is as it was, and the step's temporary directory is gone
+    assert os.listdir(os.path.join(wd, "checkpoints")) == ["2"]
+    meta, _, step = ckpt_lib.read_meta(wd)
+    assert step == 2 and meta["checksums"] == before
+    ckpt_lib.load_params(wd)  # verifies every array against its checksum
+
+
+FULL_DISK_SCRIPT = textwrap.dedent("""
+    import sys
+    import numpy as np
+    from dm_jax import checkpoint as ckpt_lib
+    mgr = ckpt_lib.manager(sys.argv[1])
+    rng = np.random.default_rng(0)
+    ckpt_lib.save(mgr, 1, {"w": rng.random((64, 64), np.float32)}, None, {})
+    try:  # 8 MB of incompressible arrays into what is left of a 4 MB filesystem
+        ckpt_lib.save(mgr, 2, {f"w{i}": rng.random((256, 1024), np.float32) for i in range(8)}, None, {})
+    except ckpt_lib.CheckpointWriteError as e:
+        print("RESULT", e)
+    mgr.close()
+""")
+
+
+def test_a_real_full_filesystem_gives_one_clean_checkpoint_error(tmp_path):
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mnt)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here (the faked ENOSPC cases cover the logic)")
+    try:
+        res = subprocess.run(
+            [sys.executable, "-c", FULL_DISK_SCRIPT, str(mnt / "w")],
+            env=dict(os.environ, PYTHONPATH=REPO),
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert res.returncode == 0, res.stderr[-3000:]
+        assert f"RESULT cannot write checkpoint step 2 to {mnt}/w/checkpoints: No space left on device" in res.stdout
+        assert res.stderr.strip() == "", res.stderr[:3000]  # none of orbax's per-array reports
+        assert sorted(os.listdir(mnt / "w" / "checkpoints")) == ["1"]
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
