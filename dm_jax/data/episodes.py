@@ -771,18 +771,23 @@ class DatasetWriter:
         try:
             _write_episode_file(tmp, episode, meta, self.image_format, self.jpeg_quality, self._fsync)
             os.replace(tmp, final)
+        except OSError as e:  # a full disk: the partial file goes (finally), the dataset is as it was
+            raise OSError(e.errno, e.strerror, str(final)) from e
         finally:
             if tmp.exists():
                 tmp.unlink()
         if self._fsync:
             _fsync_dir(self._ep_dir)
-        # The episode is durable now; the index line is only a cache (a crash before it
-        # lands costs the next open one header read).
-        with open(self.root / INDEX_FILE, "a") as f:
-            f.write(_dumps({"file": name, "size": final.stat().st_size, "meta": line_meta}) + "\n")
         self._next_id += 1
         self._num += 1
         self._counts[episode.task] += 1
+        # The episode is durable now; the index line is only a cache (a crash before it
+        # lands, or a torn line, costs the next open one header read).
+        try:
+            with open(self.root / INDEX_FILE, "a") as f:
+                f.write(_dumps({"file": name, "size": final.stat().st_size, "meta": line_meta}) + "\n")
+        except OSError as e:
+            raise OSError(e.errno, e.strerror, str(self.root / INDEX_FILE)) from e
         return eid
 
     def close(self) -> None:
