@@ -11,6 +11,14 @@ atomically (dm_jax.data.DatasetWriter). Episode k of scene s always comes from t
 key, so an interrupted collection resumes where the dataset's per-scene counts stop and
 produces the same episodes as an uninterrupted one. Failed expert episodes are counted
 and not written.
+
+The summary table is rebuilt from the dataset (`scene_summary`), so a resumed collection
+reports what an uninterrupted one does: per scene the episodes written, their steps and mean
+return, and the failed expert episodes, which are the keys below the last written one that
+have no episode (a scene's collection ends at a success, so none comes after it). Only the
+run's time and frame rate are this invocation's. A full disk (or any failed write) stops the
+collection with one line naming the file; the episodes already written are kept, and
+rerunning the same command resumes.
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dm_jax.argtypes import int_at_least
 from dm_jax.data import DatasetWriter, Episode, EpisodeDataset
 from dm_jax.tokenize import habitat_action
 
@@ -119,6 +128,31 @@ def collect_wave(env: MazeEnv, keys, scenes, difficulty, chunk: int = 50):
     return out
 
 
+def scene_summary(ds: EpisodeDataset | None, scenes) -> dict[str, dict]:
+    """Per scene, from the episodes on disk: episodes, steps, failed (keys 0..last written with
+    no episode), expert_sr and mean_return (None where nothing was attempted)."""
+    by_scene: dict[str, list[dict]] = {s: [] for s in scenes}
+    if ds is not None:
+        for task, seed, length, ret in zip(ds.column("task"), ds.column("seed"), ds.lengths, ds.column("return")):
+            if task in by_scene:
+                by_scene[task].append(dict(k=int(seed), steps=int(length), ret=float(ret)))
+    out = {}
+    for s, eps in by_scene.items():
+        attempts = max((e["k"] for e in eps), default=-1) + 1
+        out[s] = dict(
+            episodes=len(eps),
+            failed=attempts - len(eps),
+            steps=sum(e["steps"] for e in eps),
+            expert_sr=len(eps) / attempts if attempts else None,
+            mean_return=float(np.mean([e["ret"] for e in eps])) if eps else None,
+        )
+    return out
+
+
+class CollectionStopped(RuntimeError):
+    """A write failed (a full disk): the message names the file and what was kept."""
+
+
 def collect(
     out: str,
     scenes: tuple[str, ...],
@@ -130,13 +164,42 @@ def collect(
     chunk: int = 50,
     progress: bool = True,
 ) -> dict:
-    """Collects `episodes` successful expert episodes per scene (resuming) into `out`."""
-    from tqdm import tqdm
-
+    """Collects `episodes` successful expert episodes per scene (resuming) into `out`; returns
+    `scene_summary` of the dataset and this run's time and frames."""
     diff = DIFFICULTIES.index(difficulty) if difficulty in DIFFICULTIES else None
     if diff is None:
         raise ValueError(f"unknown difficulty {difficulty!r}; valid: {', '.join(DIFFICULTIES)}")
-    writer = DatasetWriter(out)
+    for name, value in (("episodes", episodes), ("batch", batch), ("chunk", chunk)):
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    if not scenes:
+        raise ValueError("no scenes to collect")
+    writer = None
+    try:
+        with DatasetWriter(out) as writer:
+            t0 = time.perf_counter()
+            frames = _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, progress)
+            dt = time.perf_counter() - t0
+    except OSError as e:  # a full disk: what is on disk stays as it was
+        n = writer.num_episodes if writer is not None else None
+        kept = f"the {n} episode{'s' * (n != 1)} in {out}" if n is not None else f"everything in {out}"
+        raise CollectionStopped(
+            f"{e.filename or out}: {e.strerror or e}; the collection stopped. Kept: {kept}; free space and "
+            f"rerun the same command to resume"
+        ) from e
+    ds = EpisodeDataset(out) if writer.num_episodes else None
+    return {
+        "scenes": scene_summary(ds, scenes),
+        "seconds": dt,
+        "frames_written": frames,
+        "frames_per_s": frames / dt if dt > 0 else None,
+    }
+
+
+def _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, progress) -> int:
+    """The waves still needed, into the open `writer`; returns the frames written."""
+    from tqdm import tqdm
+
     have = writer.count_by_task()
     # Episode k of scene s is drawn from episode_key(seed, s, k); a failed expert episode
     # is skipped and the next k taken, so resuming continues at the dataset's count.
@@ -148,9 +211,13 @@ def collect(
             if m["task"] in next_k:
                 next_k[m["task"]] = max(next_k[m["task"]], int(m["seed"]) + 1)
     need = {s: max(0, episodes - have.get(s, 0)) for s in scenes}
-    summary = {s: dict(episodes=have.get(s, 0), failed=0, steps=0, returns=[]) for s in scenes}
-    bar = tqdm(total=sum(need.values()), disable=not progress, desc="maze expert episodes")
-    t0, frames = time.perf_counter(), 0
+    with tqdm(total=sum(need.values()), disable=not progress, desc="maze expert episodes") as bar:
+        return _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, bar)
+
+
+def _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, bar) -> int:
+    difficulty = DIFFICULTIES[diff]
+    frames = 0
     # Scenes go in groups of a fixed size (the last one padded with repeats), so every
     # group's stacked scene table has the same shapes and the jitted rollout compiles once.
     size = min(len(scenes), SCENE_GROUP)
@@ -172,11 +239,8 @@ def collect(
             keys = jnp.stack([episode_key(seed, s, k) for s, k in items])
             scene_ids = jnp.asarray([group.index(s) for s, _ in items], jnp.int32)
             for (s, k), ep in zip(items, collect_wave(env, keys, scene_ids, diff, chunk)):
-                if not (ep["valid"] and ep["metrics"]["success"] > 0):
-                    summary[s]["failed"] += 1
-                    continue
-                if need[s] == 0:
-                    continue
+                if not (ep["valid"] and ep["metrics"]["success"] > 0) or need[s] == 0:
+                    continue  # a failed expert episode (scene_summary counts the keys skipped)
                 n = len(ep["action"])
                 writer.append(
                     Episode(
@@ -196,36 +260,27 @@ def collect(
                     )
                 )
                 need[s] -= 1
-                summary[s]["episodes"] += 1
-                summary[s]["steps"] += n
-                summary[s]["returns"].append(float(ep["reward"].sum()))
                 frames += n
                 bar.update(1)
-    bar.close()
-    dt = time.perf_counter() - t0
-    for s, v in summary.items():
-        attempts = v["episodes"] - have.get(s, 0) + v["failed"]
-        v["expert_sr"] = (v["episodes"] - have.get(s, 0)) / attempts if attempts else None
-        v["mean_return"] = float(np.mean(v.pop("returns"))) if v["returns"] else None
-    return {"scenes": summary, "seconds": dt, "frames_written": frames, "frames_per_s": frames / dt if dt > 0 else None}
+    return frames
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="tiny", help=f"one of {', '.join(PRESETS)}")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--episodes", type=int, default=None, help="per scene (default: the preset's)")
+    ap.add_argument("--episodes", type=int_at_least(1), default=None, help="per scene (default: the preset's)")
     ap.add_argument("--scenes", nargs="+", default=None, help="scene names (default: the preset's)")
     ap.add_argument("--difficulty", default="any", choices=DIFFICULTIES)
-    ap.add_argument("--batch", type=int, default=64)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--batch", type=int_at_least(1), default=64)
+    ap.add_argument("--seed", type=int_at_least(0), default=0)
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     try:
         scenes = tuple(args.scenes) if args.scenes else preset_scenes(args.preset)
         if args.scenes:
             MazeEnv.from_names(scenes)  # unknown names: a clear error before any work
-        episodes = args.episodes or PRESETS[args.preset]["episodes"]
+        episodes = PRESETS[args.preset]["episodes"] if args.episodes is None else args.episodes
         res = collect(
             args.out,
             scenes,
@@ -235,14 +290,14 @@ def main(argv=None):
             difficulty=args.difficulty,
             progress=not args.no_progress,
         )
-    except ValueError as e:
+    except (ValueError, CollectionStopped) as e:
         sys.exit(f"error: {e}")
     print(f"{'scene':24} {'episodes':>8} {'steps':>7} {'failed':>6} {'expert SR':>9} {'mean return':>11}")
     for s, v in res["scenes"].items():
         sr = f"{v['expert_sr']:.3f}" if v["expert_sr"] is not None else "-"
         ret = f"{v['mean_return']:.2f}" if v["mean_return"] is not None else "-"
         print(f"{s:24} {v['episodes']:>8} {v['steps']:>7} {v['failed']:>6} {sr:>9} {ret:>11}")
-    print(json.dumps({k: v for k, v in res.items() if k != "scenes"}))
+    print("this run:", json.dumps({k: v for k, v in res.items() if k != "scenes"}))
     return res
 
 
