@@ -249,7 +249,8 @@ def check_prompt_encoder(expected: dict, meta: dict, *, path: str = "") -> None:
 
 
 def load_params(path: str, expected: ModelConfig | None = None) -> tuple[ModelConfig, Any, dict]:
-    """Params of the latest (or given) step. Checks the config against `expected` if given."""
+    """Params of the latest (or given) step, verified against the checksums recorded at save,
+    and the step's metadata (less the checksums). Checks the config against `expected` if given."""
     meta, ckpt_dir, step = read_meta(path)
     cfg = ModelConfig.from_dict(meta["model_config"])
     if expected is not None:
@@ -264,7 +265,8 @@ def load_params(path: str, expected: ModelConfig | None = None) -> tuple[ModelCo
             f"version or config, or damaged?): {_first_line(e, 400)}"
         ) from e
     verify("params", params, meta, f"{ckpt_dir}/{step}")
-    return cfg, params, meta
+    # the checksums describe the files just read; a save of these params records its own
+    return cfg, params, {k: v for k, v in meta.items() if k != CHECKSUMS}
 
 
 def objective_from_meta(meta: dict, *, path: str = "") -> Objective:

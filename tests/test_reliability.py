@@ -332,3 +332,199 @@ def test_a_real_full_filesystem_gives_one_clean_checkpoint_error(tmp_path):
         assert sorted(os.listdir(mnt / "w" / "checkpoints")) == ["1"]
     finally:
         subprocess.run(["umount", str(mnt)], check=False)
+
+
+# ------------------------------------------------------------------ D1: interrupted collections
+class Killed(BaseException):
+    """A SIGKILL at a chosen point: nothing after it runs, no handler sees it."""
+
+
+def _dataset_files(root) -> dict[str, bytes]:
+    ep_dir = os.path.join(root, "episodes")
+    return {n: open(os.path.join(ep_dir, n), "rb").read() for n in sorted(os.listdir(ep_dir))}
+
+
+def test_an_interrupted_metaworld_collection_resumes_to_the_unbroken_files(tmp_path, monkeypatch):
+    """Killed right after push-v3's first episode file is written (before its record, and
+    before any progress of push-v3 is saved), then run again: the same progress, summary and
+    episode files as an uninterrupted collection, full-horizon returns included."""
+    from envs.metaworld import collect as C
+
+    names = ["reach-v3", "push-v3"]
+    quiet = dict(obs="state", batch=2, full_return_episodes=2, progress_bar=False, log=lambda *a: None)
+    ref, out = str(tmp_path / "ref"), str(tmp_path / "out")
+    C.collect(names, ref, 3, **quiet)
+    real_append = DatasetWriter.append
+
+    def killed_after_push(self, episode):
+        eid = real_append(self, episode)
+        if episode.task == "push-v3":
+            raise Killed
+        return eid
+
+    monkeypatch.setattr(DatasetWriter, "append", killed_after_push)
+    with pytest.raises(Killed):
+        C.collect(names, out, 3, **quiet)
+    assert "push-v3" not in C.load_progress(out) and len(EpisodeDataset(out)) == 4
+    monkeypatch.setattr(DatasetWriter, "append", real_append)
+    C.collect(names, out, 3, **quiet)
+    for name in (C.PROGRESS_FILE, C.SUMMARY_FILE):
+        assert open(os.path.join(out, name)).read() == open(os.path.join(ref, name)).read(), name
+    assert _dataset_files(out) == _dataset_files(ref)
+    progress = C.load_progress(out)
+    assert [progress[n]["next"] for n in names] == [3, 3] and len(progress["push-v3"]["full_returns"]) == 2
+    # the record is the disk's: without its progress file (or its log) a collection rebuilds it
+    os.remove(os.path.join(out, C.PROGRESS_FILE))
+    os.remove(os.path.join(out, C.EPISODES_LOG))
+    C.collect(names, out, 3, **quiet)
+    assert open(os.path.join(out, C.PROGRESS_FILE)).read() == open(os.path.join(ref, C.PROGRESS_FILE)).read()
+
+
+def _full_disk_after(monkeypatch, n_files: int):
+    """The n-th episode file write onwards fails as a full disk would (ENOSPC mid-write)."""
+    real_write, calls = episodes_lib._write_episode_file, []
+
+    def write(path, *args, **kwargs):
+        calls.append(path)
+        if len(calls) > n_files:
+            open(path, "wb").write(b"PK\x03\x04 half an episode")  # what a full disk leaves
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(path, *args, **kwargs)
+
+    monkeypatch.setattr(episodes_lib, "_write_episode_file", write)
+    return real_write
+
+
+def test_metaworld_collection_into_a_full_disk_stops_in_one_line_and_resumes(tmp_path, monkeypatch, capsys):
+    from envs.metaworld import collect as C
+
+    ref, out = str(tmp_path / "ref"), str(tmp_path / "out")
+    args = ["--tasks", "reach-v3", "--episodes", "3", "--batch", "2", "--obs", "state", "--full-return-episodes", "0"]
+    assert C.main([*args, "--out", ref]) == 0
+    capsys.readouterr()
+    real_write = _full_disk_after(monkeypatch, 1)
+    assert C.main([*args, "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    err = err.strip().replace("\r", "\n").splitlines()[-1]  # after the progress bar
+    assert err.startswith(f"error: {out}/episodes/000000001.npz: No space left on device")
+    assert "Kept: the 1 episode in" in err
+    assert sorted(os.listdir(os.path.join(out, "episodes"))) == ["000000000.npz"]  # no partial file left
+    monkeypatch.setattr(episodes_lib, "_write_episode_file", real_write)
+    assert C.main([*args, "--out", out]) == 0
+    assert _dataset_files(out) == _dataset_files(ref)
+    for name in (C.PROGRESS_FILE, C.SUMMARY_FILE):
+        assert open(os.path.join(out, name)).read() == open(os.path.join(ref, name)).read(), name
+
+
+def test_maze_collection_into_a_full_disk_stops_in_one_line_and_its_resume_reports_the_unbroken_summary(
+    tmp_path, monkeypatch
+):
+    from envs.maze import collect as M
+
+    scenes, ref, out = ("Convoy", "Beach"), str(tmp_path / "ref"), str(tmp_path / "out")
+    uninterrupted = M.collect(ref, scenes, 3, seed=0, batch=4, progress=False)
+    real_write = _full_disk_after(monkeypatch, 2)
+    argv = ["--scenes", *scenes, "--episodes", "3", "--batch", "4", "--no-progress", "--out", out]
+    msg = _cli_error(M.main, argv)
+    assert msg.startswith(f"error: {out}/episodes/000000002.npz: No space left on device")
+    assert "Kept: the 2 episodes in" in msg
+    assert sorted(os.listdir(os.path.join(out, "episodes"))) == ["000000000.npz", "000000001.npz"]
+    assert len(EpisodeDataset(out)) == 2
+    monkeypatch.setattr(episodes_lib, "_write_episode_file", real_write)
+    resumed = M.collect(out, scenes, 3, seed=0, batch=4, progress=False)
+    assert resumed["scenes"] == uninterrupted["scenes"]
+    assert all(v["episodes"] == 3 and v["steps"] > 0 for v in resumed["scenes"].values())
+
+
+# ------------------------------------------------------------------ D10: every numeric flag of every CLI
+def _argparse_refuses(main, argv, flag, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert f"argument {flag}: must be" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "flag, value",
+    [
+        ("--episodes", "0"),
+        ("--batch", "0"),
+        ("--threads", "0"),
+        ("--render-procs", "-1"),
+        ("--tasks-at-once", "0"),
+        ("--seed", "-1"),
+        ("--full-return-episodes", "-1"),
+    ],
+)
+def test_metaworld_collector_refuses_bad_counts(flag, value, tmp_path, capsys):
+    from envs.metaworld import collect as C
+
+    _argparse_refuses(C.main, ["--out", str(tmp_path / "x"), flag, value], flag, capsys)
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("flag, value", [("--episodes", "0"), ("--episodes", "-1"), ("--batch", "0"), ("--seed", "-1")])
+def test_maze_collector_refuses_bad_counts_leaving_no_skeleton(flag, value, tmp_path, capsys):
+    from envs.maze import collect as M
+
+    _argparse_refuses(M.main, ["--out", str(tmp_path / "x"), flag, value], flag, capsys)
+    assert not (tmp_path / "x").exists()
+
+
+def test_collectors_refuse_bad_counts_as_library_calls_too(tmp_path):
+    from envs.maze import collect as M
+    from envs.metaworld import collect as C
+
+    with pytest.raises(ValueError, match="episodes must be an int >= 1, got 0"):
+        C.collect(["reach-v3"], str(tmp_path / "a"), 0, obs="state", progress_bar=False)
+    with pytest.raises(ValueError, match="batch must be an int >= 1, got 0"):
+        C.collect(["reach-v3"], str(tmp_path / "a"), 2, batch=0, obs="state", progress_bar=False)
+    with pytest.raises(ValueError, match="episodes must be an integer >= 1, got -1"):
+        M.collect(str(tmp_path / "b"), ("Convoy",), -1, progress=False)
+    with pytest.raises(ValueError, match="batch must be an integer >= 1, got 0"):
+        M.collect(str(tmp_path / "b"), ("Convoy",), 2, batch=0, progress=False)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+@pytest.mark.parametrize(
+    "flag, value",
+    [
+        ("--steps", "0"),
+        ("--epochs", "0"),
+        ("--batch-size", "0"),
+        ("--lr", "nan"),
+        ("--lr", "-1e-4"),
+        ("--weight-decay", "-0.1"),
+        ("--warmup-steps", "-1"),
+        ("--clip-norm", "0"),
+        ("--seed", "-1"),
+        ("--ckpt-every", "0"),
+        ("--log-every", "0"),
+        ("--num-workers", "-1"),
+        ("--context", "0"),
+        ("--ema-tau", "0"),
+        ("--data-weights", "0"),
+    ],
+)
+def test_train_cli_refuses_bad_numbers(flag, value, tmp_path, capsys):
+    from train.cli import main
+
+    argv = ["--workdir", str(tmp_path / "w"), "--data", "d", flag, value]
+    if flag not in ("--steps", "--epochs"):
+        argv += ["--steps", "1"]
+    _argparse_refuses(lambda a: main(1, a), argv, flag, capsys)
+
+
+def test_train_config_refuses_bad_numbers_as_a_library_call():
+    with pytest.raises(ValueError, match="ckpt_every must be an integer >= 1, got 0"):
+        TrainConfig(workdir="w", data=("d",), steps=1, ckpt_every=0)
+    with pytest.raises(ValueError, match="lr must be a finite number > 0, got nan"):
+        TrainConfig(workdir="w", data=("d",), steps=1, lr=float("nan"))
+
+
+@pytest.mark.parametrize("flag, value", [("--window", "0"), ("--tasks-per-batch", "0"), ("--lanes", "0")])
+def test_eval_metaworld_refuses_bad_counts(flag, value, capsys):
+    from eval import metaworld
+
+    _argparse_refuses(metaworld.main, ["--checkpoint", "none", "--reference", "random", flag, value], flag, capsys)
