@@ -4,6 +4,7 @@
     context = agent.init_context(num_envs)
     prompt = agent.prompt_for_texts(texts)     # or agent.prompt_for_goal_images(goal_images)
     actions, context = agent.act(context, dict(image=..., state=..., timestep=...), prompt, rng)
+    actions, context, attention = agent.act_with_attention(context, inputs, prompt, rng)  # eval.attention
 
 Every evaluator acts through an Agent. The prompt encoder the checkpoint records is rebuilt
 and verified on first use, and only the side that is used (a Meta-World evaluation never
@@ -16,10 +17,8 @@ parameters start Phase II) but refuses to act: its BC head was never trained.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import os
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -61,7 +60,7 @@ class Agent:
         self._encoder = encoder
         self._encoder_options: dict = {}
         self._encoders: dict[str, PromptEncoder] = {}
-        self._programs: dict[tuple[str, bool], object] = {}
+        self._programs: dict[tuple[str, bool, bool], object] = {}
 
     @classmethod
     def load(
@@ -186,11 +185,30 @@ class Agent:
         """One step for N envs: inputs dict(image uint8 [N,H,W,3] (image models), state [N, <=44],
         timestep int [N]) -> (env actions, new context). Meta-World's actions are float32 [N, 4],
         the maze's int32 [N]. `greedy`: argmax decoding, else sampled with `rng`."""
-        self.require_policy()
-        key = (domain, greedy)
-        if key not in self._programs:
-            self._programs[key] = jax.jit(
-                functools.partial(policy.act, model=self.model, obj=self.objective, domain=domain, greedy=greedy)
-            )
-        env_action, _, context = self._programs[key](self.params, context, inputs, prompt, rng)
+        env_action, _, context = self._program(domain, greedy, False)(self.params, context, inputs, prompt, rng)
         return env_action, context
+
+    def act_with_attention(
+        self,
+        context: policy.Context,
+        inputs: dict,
+        prompt: policy.Prompt | None,
+        rng,
+        *,
+        domain: str = "metaworld",
+        greedy: bool = True,
+    ):
+        """`act`, and the step's attention weights: (env actions, new context, attention), the
+        attention as `dm_jax.policy.attention_of` describes (TokenLearner maps, cross-attention
+        on the prompt tokens). The actions and context are `act`'s."""
+        env_action, _, context, attention = self._program(domain, greedy, True)(
+            self.params, context, inputs, prompt, rng
+        )
+        return env_action, context, attention
+
+    def _program(self, domain: str, greedy: bool, attention: bool):
+        self.require_policy()
+        key = (domain, greedy, attention)
+        if key not in self._programs:
+            self._programs[key] = policy.make_act(self.model, self.objective, domain, greedy, attention)
+        return self._programs[key]

@@ -90,17 +90,28 @@ def act(
     obj: Objective,
     domain: str = "metaworld",
     greedy: bool = True,
+    attention: bool = False,
 ):
     """One step for N envs.
 
     obs: dict(image uint8 [N,H,W,3] (any size; resized to the model's), state [N, <=44],
     timestep int [N]). Returns (env_action, action_vector [N,5], new context): env_action is
     Meta-World's 4-d continuous action or ImageNav's discrete action (int32).
+    `attention`: also return, fourth, the step's attention weights (`attention_of`); the
+    first three outputs are the same as without it.
     """
     if domain not in DOMAINS:
         raise ValueError(f"unknown domain {domain!r}; valid: {', '.join(DOMAINS)}")
     cfg = model.cfg
-    apply = lambda method, *a, **kw: model.apply({"params": params}, *a, method=method, **kw)
+    sown = {}
+
+    def apply(method, *a, **kw):
+        if not attention:
+            return model.apply({"params": params}, *a, method=method, **kw)
+        out, variables = model.apply({"params": params}, *a, method=method, mutable=["intermediates"], **kw)
+        sown[method.__name__] = variables.get("intermediates", {})
+        return out
+
     frames = None
     if cfg.uses_images:
         frames = resize_jnp(obs["image"], cfg.encoder.image_size)[:, None]
@@ -130,9 +141,38 @@ def act(
         vec = tokenize.decode_action(toks).at[..., 0].set(0.0)
         env_action = tokenize.metaworld_from_action(vec)
     ctx = ctx.replace(action=ctx.action.at[:, -1].set(vec))
+    if attention:
+        return env_action, vec, ctx, attention_of(cfg, obj, sown, p_mask)
     return env_action, vec, ctx
 
 
-def make_act(model: DualMind, obj: Objective, domain: str = "metaworld", greedy: bool = True):
+def attention_of(cfg, obj: Objective, sown: dict, prompt_mask) -> dict:
+    """The attention weights one `act` step sowed, as a dict:
+
+    image_tokens [N, image_tokens, g, g]: the TokenLearner's spatial map of each image token
+        over the frame's g x g patch grid (each map sums to 1); only with tokenization "multi".
+    prompt [N, layers, heads, P]: each cross-attention layer's weights from the token the
+        policy head reads (this step's state token; the action token for a hindsight head)
+        over the P prompt tokens (each row sums to 1 over the valid ones); only with
+        prompt_mode "xattn".
+    prompt_mask [N, P]: the valid prompt tokens (with `prompt`).
+    """
+    out = {}
+    tokenizer = sown.get("encode_obs", {}).get("image_tokenizer", {})
+    if "attention_maps" in tokenizer:
+        maps = tokenizer["attention_maps"][0].astype(jnp.float32)  # [N*1, K, P]
+        grid = cfg.encoder.grid
+        out["image_tokens"] = maps.reshape(maps.shape[0], maps.shape[1], grid, grid)
+    trunk = sown.get("run_trunk", {}).get("trunk", {})
+    if "xattn_0" in trunk:
+        k = cfg.tokens_per_step
+        query = cfg.context * k - 1 if obj.policy_head == "hindsight" else (cfg.context - 1) * k + cfg.obs_tokens - 1
+        layers = [trunk[f"xattn_{i}"]["attn"]["weights"][0][:, :, query] for i in range(cfg.layers)]
+        out["prompt"] = jnp.stack(layers, axis=1).astype(jnp.float32)
+        out["prompt_mask"] = prompt_mask
+    return out
+
+
+def make_act(model: DualMind, obj: Objective, domain: str = "metaworld", greedy: bool = True, attention: bool = False):
     """`act` with its static arguments bound, jitted: (params, ctx, obs, prompt, rng) -> ..."""
-    return jax.jit(functools.partial(act, model=model, obj=obj, domain=domain, greedy=greedy))
+    return jax.jit(functools.partial(act, model=model, obj=obj, domain=domain, greedy=greedy, attention=attention))

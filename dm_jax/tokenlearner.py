@@ -2,6 +2,11 @@
 
 `TokenLearner` is V1.1: 196 patch tokens -> 8 learned spatial soft-pools -> Linear to D.
 `SingleTokenPool` is the `/single` ablation: mean-pool -> LayerNorm -> Linear -> one token.
+
+TokenLearner sows its spatial attention maps ([N, num_tokens, P], each summing to 1 over
+the P patch positions) into the "intermediates" collection as `attention_maps`; flax
+stores them only when a caller applies the model with that collection mutable
+(eval.attention does), so training and acting are unchanged.
 """
 
 from __future__ import annotations
@@ -56,6 +61,7 @@ class TokenLearner(nn.Module):
         a = Pointwise(self.num_tokens, 1, self.dtype, name="attn_conv2")(a)
         a = a.reshape(n, grid * grid, self.num_tokens).transpose(0, 2, 1)
         a = jax.nn.softmax(a.astype(jnp.float32), axis=-1).astype(self.dtype)
+        self.sow("intermediates", "attention_maps", a)
         # Features: the un-normalised map through its own 1x1 grouped conv.
         f = Pointwise(c, self.groups, self.dtype, name="feat_conv")(fmap).reshape(n, grid * grid, c)
         pooled = jnp.einsum("nkp,npc->nkc", a, f)

@@ -1,5 +1,10 @@
 """Control Transformer (docs/design.md, Control Transformer): pre-LN causal blocks with a cross-attention layer before
-each block (Phase II "XAttn"), and a final LayerNorm."""
+each block (Phase II "XAttn"), and a final LayerNorm.
+
+Every attention layer sows its softmax weights ([B, heads, Lq, Lk], before dropout) into the
+"intermediates" collection as `weights`; they are kept only where the caller applies the
+model with that collection mutable (eval.attention reads the cross-attention layers'), so
+training and acting, which do not, are unchanged."""
 
 from __future__ import annotations
 
@@ -33,6 +38,7 @@ class MultiHeadAttention(nn.Module):
         if mask is not None:
             logits = jnp.where(mask, logits, NEG_INF)
         weights = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
+        self.sow("intermediates", "weights", weights)
         if self.dropout > 0.0 and not deterministic:
             weights = nn.Dropout(self.dropout)(weights, deterministic=False)
         out = jnp.einsum("bhqk,bkhd->bqhd", weights, v)

@@ -2,13 +2,14 @@
 
     python -m eval.habitat --checkpoint runs/p2 [--scenes Convoy Beach ...] [--episodes 100]
         [--seeds 3] [--sample] [--reference expert random] [--json out.json] [--markdown out.md]
-        [--video episodes.gif --video-episodes 2] [--clip-weights PATH]
+        [--video episodes.gif --video-episodes 2] [--clip-weights PATH] [--plot]
 
 For each seed, scene and difficulty (easy 1.5-3 m, medium 3-5 m, hard 5-10 m geodesic),
 `--episodes` episodes are drawn (a pure function of seed, scene, difficulty and index) and
 run batched and jitted to STOP or 1000 steps. The table shows the mean +- std over seeds of
 each seed's SR and SPL. The expert (shortest-path follower) and a uniformly random policy
-run on the same episodes as reference rows.
+run on the same episodes as reference rows. `--plot` draws the table as bars (SR and SPL by
+scene and difficulty, a bar per policy), a PNG beside `--json`.
 
 Goal images are encoded as the checkpoint records (its `prompt_encoder` metadata): by CLIP's
 image tower when it was trained with --clip-weights (pass the same file again if it moved;
@@ -31,6 +32,7 @@ from dm_jax.prompts.args import add_prompt_args
 from envs.maze import DIFFICULTIES, NUM_ACTIONS, MazeEnv, episode_metrics, expert_action
 from envs.maze.splits import EVAL_SCENES
 from eval import report
+from eval.plots import plot_path_beside, plot_sr_spl
 from eval.rollout import expert_policy, model_policy, random_policy, record_episodes, run_episodes, write_gif
 
 EVAL_DIFFICULTIES = ("easy", "medium", "hard")
@@ -109,10 +111,12 @@ def main(argv=None):
     ap.add_argument("--video-episodes", type=int, default=2)
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None)
+    ap.add_argument("--plot", action="store_true", help="also write SR and SPL as bars, a PNG beside --json")
     add_prompt_args(ap, defaults=False)
     args = ap.parse_args(argv)
 
     try:
+        plot_path = plot_path_beside(args.json) if args.plot else None
         env = MazeEnv.from_names(args.scenes)
         policies = []
         agent = None
@@ -158,6 +162,9 @@ def main(argv=None):
         },
         title=title,
     )
+    if plot_path:
+        plot_sr_spl(rows, plot_path, title=f"ImageNav (maze): {args.episodes} episodes x {args.seeds} seeds per bar")
+        print(f"plot -> {plot_path}")
     return rows
 
 

@@ -47,6 +47,7 @@ import numpy as np
 
 from dm_jax.prompts.args import add_prompt_args
 from envs.metaworld import BACKENDS
+from eval import plots
 
 DEFAULT_WINDOW = 100
 # The trained model shipped with the repository (experiments/metaworld_state.py, `--ship`):
@@ -686,6 +687,9 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None)
+    ap.add_argument(
+        "--plot", action="store_true", help="also write the SR per task per policy as bars, a PNG beside --json"
+    )
     ap.add_argument("--video", default=None, help="write a GIF of the first policy's episodes of the first task")
     add_prompt_args(ap, defaults=False)
     args = ap.parse_args(argv)
@@ -701,6 +705,7 @@ def main(argv=None) -> int:
         if args.render_procs < 0:
             raise ValueError(f"--render-procs must be >= 0, got {args.render_procs}")
         check_lanes(args.lanes, args.backend)
+        plot_path = plots.plot_path_beside(args.json) if args.plot else None
         if not 1 <= args.seeds <= 50:
             raise ValueError(f"--seeds must be in 1..50 (upstream pre-draws 50 variations), got {args.seeds}")
         policies = []
@@ -762,6 +767,14 @@ def main(argv=None) -> int:
                 f,
                 indent=1,
             )
+    if plot_path:
+        plots.plot_sr_per_task(
+            plots.sr_series_of_rows(rows),
+            plot_path,
+            title=f"Meta-World: success rate per task ({args.backend} backend, full 500-step episodes)",
+            ylabel=f"success rate ({args.seeds} seed{'s' if args.seeds > 1 else ''} a task)",
+        )
+        print(f"plot -> {plot_path}")
     if args.video:
         _write_video(args.video, names[0], policies[0], min(args.seeds, 4), args.backend, args.render_procs)
     return 0

@@ -14,6 +14,9 @@ import os
 
 import numpy as np
 
+from eval.plots import plot_sr_per_task
+from train.plot import plot_learning_curves
+
 
 def _read_json(path: str):
     with open(path) as f:
@@ -118,62 +121,9 @@ def summary_markdown(exp, evals: dict[str, dict], budgets: dict[str, dict]) -> s
     return "\n".join(lines) + "\n"
 
 
-def plot_sr_per_task(evals: dict[str, dict], path: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    tasks = list(dict.fromkeys(r["task"] for ev in evals.values() for r in ev["rows"]))
-    names = list(evals)
-    width = 0.8 / max(len(names), 1)
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.32 * len(tasks) * max(1, len(names)) ** 0.5 + 2), 4.2))
-    x = np.arange(len(tasks))
-    for i, n in enumerate(names):
-        by = {r["task"]: r["sr"] for r in evals[n]["rows"] if r["policy"] == "model"}
-        mean = np.mean(list(by.values())) if by else float("nan")
-        ax.bar(
-            x + i * width - 0.4 + width / 2, [by.get(t, np.nan) for t in tasks], width, label=f"{n} (mean {mean:.2f})"
-        )
-    ax.set_xticks(x, [t.removesuffix("-v3") for t in tasks], rotation=90, fontsize=7)
-    ax.set_ylabel("success rate (10 seeds)" if evals else "success rate")
-    ax.set_ylim(0, 1.05)
-    ax.set_title("Meta-World: success rate per task")
-    ax.legend(fontsize=8, loc="lower left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_learning_curves(runs: dict[str, list[dict]], path: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    skip = {"step", "epoch", "lr", "grad_norm"}
-    terms = sorted({k for h in runs.values() for m in h for k in m if k not in skip})
-    panels = terms + ["lr", "grad_norm"]
-    cols = min(3, len(panels))
-    rows = -(-len(panels) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
-    for ax, key in zip(axes.flat, panels):
-        for name, h in runs.items():
-            pts = [(m["step"], m[key]) for m in h if key in m]
-            if pts:
-                s, v = zip(*pts)
-                ax.plot(s, v, label=name, lw=1)
-        ax.set_title(key, fontsize=9)
-        ax.set_xlabel("gradient step", fontsize=8)
-        if key != "lr":
-            ax.set_yscale("log")
-        ax.tick_params(labelsize=7)
-    for ax in list(axes.flat)[len(panels) :]:
-        ax.axis("off")
-    axes.flat[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+def sr_series(evals: dict[str, dict]) -> dict[str, dict[str, float]]:
+    """Evaluation name -> {task: the model's SR}, for eval.plots.plot_sr_per_task."""
+    return {name: {r["task"]: r["sr"] for r in ev["rows"] if r["policy"] == "model"} for name, ev in evals.items()}
 
 
 def write_report(runner, out: str) -> list[str]:
@@ -207,7 +157,13 @@ def write_report(runner, out: str) -> list[str]:
         _write_atomic(path, summary_markdown(exp, evals, budgets))
         written.append(path)
         path = os.path.join(out, "sr_per_task.png")
-        plot_sr_per_task(evals, path)
+        seeds = sorted({ev.get("seeds") for ev in evals.values()} - {None})
+        plot_sr_per_task(
+            sr_series(evals),
+            path,
+            title=f"Meta-World ({exp.name}): success rate per task",
+            ylabel=f"success rate ({'/'.join(map(str, seeds))} seeds)" if seeds else "success rate",
+        )
         written.append(path)
     runs = {
         t.name: history(os.path.join(runner.train_dir(t.name), "history.jsonl"))
