@@ -20,7 +20,7 @@ from dm_jax.data import DatasetError, DatasetWriter, Episode, EpisodeDataset, ma
 from dm_jax.data import episodes as episodes_lib
 from dm_jax.tokenize import ActionClippedWarning, metaworld_action
 from dm_jax.weights import WeightError, load_state_dict
-from train.loop import TrainConfig, run
+from train.loop import TrainConfig, WriteFailed, run
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # the tiny preset with two-step windows, as the command line's `--context 2` asks for it (so
@@ -298,6 +298,33 @@ def test_training_into_a_full_disk_stops_in_one_line_keeping_the_last_checkpoint
     ckpt_lib.load_params(wd)  # verifies every array against its checksum
 
 
+def test_a_history_write_into_a_full_disk_stops_the_run_naming_the_file(runs, data, tmp_path, monkeypatch):
+    from train import loop
+
+    wd = _copy(runs["killed"], tmp_path)
+
+    class FullFile:
+        def __init__(self, f):
+            self.f = f
+
+        def write(self, text):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+        def __getattr__(self, name):
+            return getattr(self.f, name)
+
+    def open_(path, mode="r", *args, **kwargs):
+        f = open(path, mode, *args, **kwargs)
+        return FullFile(f) if str(path).endswith("history.jsonl") and "a" in mode else f
+
+    monkeypatch.setattr(loop, "open", open_, raising=False)
+    with pytest.raises(WriteFailed, match=rf"{wd}/history.jsonl: No space left on device; .* Kept: checkpoint step 2"):
+        run(cfg(wd, data, resume=True))
+    monkeypatch.undo()
+    assert [json.loads(line)["step"] for line in open(os.path.join(wd, "history.jsonl"))] == [1, 2]
+    assert os.listdir(os.path.join(wd, "checkpoints")) == ["2"]
+
+
 FULL_DISK_SCRIPT = textwrap.dedent("""
     import sys
     import numpy as np
@@ -510,7 +537,7 @@ def test_collectors_refuse_bad_counts_as_library_calls_too(tmp_path):
 def test_train_cli_refuses_bad_numbers(flag, value, tmp_path, capsys):
     from train.cli import main
 
-    argv = ["--workdir", str(tmp_path / "w"), "--data", "d", flag, value]
+    argv = ["--workdir", str(tmp_path / "w"), "--data", "d", f"{flag}={value}"]  # "-1e-4" would read as a flag
     if flag not in ("--steps", "--epochs"):
         argv += ["--steps", "1"]
     _argparse_refuses(lambda a: main(1, a), argv, flag, capsys)
@@ -528,3 +555,11 @@ def test_eval_metaworld_refuses_bad_counts(flag, value, capsys):
     from eval import metaworld
 
     _argparse_refuses(metaworld.main, ["--checkpoint", "none", "--reference", "random", flag, value], flag, capsys)
+
+
+@pytest.mark.parametrize("flag", ["--episodes", "--steps1", "--steps2", "--batch-size", "--eval-episodes"])
+def test_demo_refuses_counts_below_one(flag, tmp_path, capsys):
+    from train import demo
+
+    _argparse_refuses(demo.main, ["--workdir", str(tmp_path / "demo"), flag, "0"], flag, capsys)
+    assert not (tmp_path / "demo").exists()

@@ -17,6 +17,7 @@ import argparse
 import os
 import time
 
+from dm_jax.argtypes import int_at_least
 from envs.maze.collect import collect, preset_scenes
 from train.loop import TrainConfig, run
 
@@ -24,11 +25,11 @@ from train.loop import TrainConfig, run
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--workdir", default="runs/demo")
-    ap.add_argument("--episodes", type=int, default=60, help="expert episodes per scene")
-    ap.add_argument("--steps1", type=int, default=300, help="Phase I gradient steps")
-    ap.add_argument("--steps2", type=int, default=2000, help="Phase II gradient steps")
-    ap.add_argument("--batch-size", type=int, default=16)
-    ap.add_argument("--eval-episodes", type=int, default=8, help="per scene and difficulty")
+    ap.add_argument("--episodes", type=int_at_least(1), default=60, help="expert episodes per scene")
+    ap.add_argument("--steps1", type=int_at_least(1), default=300, help="Phase I gradient steps")
+    ap.add_argument("--steps2", type=int_at_least(1), default=2000, help="Phase II gradient steps")
+    ap.add_argument("--batch-size", type=int_at_least(1), default=16)
+    ap.add_argument("--eval-episodes", type=int_at_least(1), default=8, help="per scene and difficulty")
     ap.add_argument(
         "--greedy", action="store_true", help="greedy decoding (default: sample the 4-way softmax, as the release does)"
     )
