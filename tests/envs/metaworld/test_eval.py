@@ -360,7 +360,9 @@ def test_lanes_reject_bad_settings():
         E.run_tasks(["reach-v3"], E.random_policy(), range(2), max_steps=2, lanes=2, backend="mjx")
     with pytest.raises(ValueError, match="video"):
         E.run_tasks(["reach-v3"], E.random_policy(), range(2), max_steps=2, lanes=2, video=True)
-    assert E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "reach", "--lanes", "0"]) == 2
+    with pytest.raises(SystemExit) as exit_:  # argparse refuses a count below 1
+        E.main(["--checkpoint", "none", "--reference", "expert", "--tasks", "reach", "--lanes", "0"])
+    assert exit_.value.code == 2
     assert (
         E.main(
             ["--checkpoint", "none", "--reference", "expert", "--tasks", "reach", "--lanes", "2", "--backend", "mjx"]
