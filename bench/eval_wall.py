@@ -86,7 +86,12 @@ def main(argv=None):
     from envs.metaworld.registry import resolve
     from eval.metaworld import run_tasks
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python bench/eval_wall.py",
+        description=__doc__.split("\n\n")[0],
+        epilog="example: MUJOCO_GL=egl python bench/eval_wall.py --tasks reach-v3 --seeds 2 --preset tiny "
+        "--max-steps 20",
+    )
     ap.add_argument("--tasks", nargs="+", default=["ML45"])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--preset", default="paper")

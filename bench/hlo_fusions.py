@@ -51,7 +51,11 @@ def short(op_name: str) -> str:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python bench/hlo_fusions.py",
+        description=__doc__.split("\n\n")[0],
+        epilog="example: python bench/hlo_fusions.py train_xla.json paper_p1_b128_xla.hlo.txt.gz --top 40",
+    )
     ap.add_argument("profile_json", help="bench/train_step.py --out JSON (a row with a profile)")
     ap.add_argument("hlo", help="the .hlo.txt(.gz) saved beside the profile")
     ap.add_argument("--row", type=int, default=0)

@@ -164,7 +164,12 @@ def measure_batch(row: dict, step, render, base, r: int, target: float, repeats:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python bench/maze_render.py",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="example: python bench/maze_render.py --quick",
+    )
     parser.add_argument("--sizes", type=int, nargs="+", help=f"batch sizes (default {ALL_SIZES})")
     parser.add_argument("--quick", action="store_true", help=f"sizes {QUICK_SIZES}, shorter timing")
     parser.add_argument("--reset-batch", type=int, default=64, help="distinct episodes reset (and timed)")

@@ -34,7 +34,11 @@ def dir_bytes(path: str) -> int:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python bench/metaworld_collect.py",
+        description=__doc__.split("\n\n")[0],
+        epilog="example: MUJOCO_GL=egl python bench/metaworld_collect.py --tasks reach-v3 --episodes 4 --batch 4",
+    )
     p.add_argument("--tasks", nargs="+", default=["reach-v3", "pick-place-v3", "door-open-v3"])
     p.add_argument("--episodes", type=int, default=32, help="episodes per task")
     p.add_argument("--batch", type=int, default=32)

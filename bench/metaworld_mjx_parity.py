@@ -109,7 +109,11 @@ def main(argv=None):
     from envs.metaworld.mjx_backend import MjxEnv, expert_chunk_fn
     from envs.metaworld.variations import eval_variations
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python bench/metaworld_mjx_parity.py",
+        description=__doc__.split("\n\n")[0],
+        epilog="example: python bench/metaworld_mjx_parity.py --tasks reach --seeds 2 --steps 30",
+    )
     ap.add_argument("--tasks", nargs="+", default=["MT50"])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--steps", type=int, default=500)

@@ -417,7 +417,11 @@ def run(
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python bench/metaworld_render.py",
+        description=__doc__.split("\n\n")[0],
+        epilog="example: MUJOCO_GL=egl python bench/metaworld_render.py --procs 1 2 --batch 8 --steps 20",
+    )
     ap.add_argument("--tasks", nargs="+", default=["pick-place-v3"])
     ap.add_argument(
         "--procs",

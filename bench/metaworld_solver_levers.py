@@ -78,7 +78,11 @@ def main(argv=None):
     from envs.metaworld.registry import resolve
     from envs.metaworld.variations import eval_variations
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python bench/metaworld_solver_levers.py",
+        description=__doc__.split("\n\n")[0],
+        epilog="example: python bench/metaworld_solver_levers.py --tasks MT50 --seeds 10 --out levers.json",
+    )
     ap.add_argument("--tasks", nargs="+", default=["MT50"])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--steps", type=int, default=500)

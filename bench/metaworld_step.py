@@ -276,7 +276,11 @@ def compile_wave(specs, options, threads: int, may_start, started, finished, imp
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python bench/metaworld_step.py",
+        description=__doc__.split("\n\n")[0],
+        epilog="example: python bench/metaworld_step.py --tasks reach-v3 pick-place-v3 --skip metaworld native --batch",
+    )
     p.add_argument("--tasks", nargs="*", default=None, help="task names or sets (default: the ported tasks)")
     p.add_argument("--batch", nargs="*", type=int, default=[1024, 4096], help="MJX batch sizes")
     p.add_argument("--native-batch", nargs="*", type=int, default=[1, 16, 64, 256])

@@ -129,7 +129,11 @@ def bench_row(name: str, batch: int, steps: int, png_dir: str | None) -> dict:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python bench/metaworld_warp_render.py",
+        description=__doc__.split("\n\n")[0],
+        epilog="example: python bench/metaworld_warp_render.py --tasks pick-place-v3 --batch 256 1024 --out r.json",
+    )
     p.add_argument("--tasks", nargs="+", default=["pick-place-v3"])
     p.add_argument("--batch", nargs="+", type=int, default=[256, 1024, 4096])
     p.add_argument("--steps", type=int, default=20)

@@ -272,7 +272,12 @@ def compare_losses(curves: dict[int, list[float]], rtol: float) -> dict:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python bench/train_step.py",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="example: python bench/train_step.py --preset tiny --batch 4 8",
+    )
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--phase", choices=["1", "2", "both"], default="both")
     ap.add_argument("--batch", type=int, nargs="+", default=[4])

@@ -15,6 +15,7 @@ import json
 import jax
 import numpy as np
 
+from dm_jax.cli import examples
 from dm_jax.config import PRESETS, get_config
 from dm_jax.model import init_params, param_count
 from dm_jax.objectives import get_objective, trainable_labels
@@ -53,7 +54,12 @@ def param_report(preset: str, **overrides) -> dict:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m dm_jax.param_report",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples("python -m dm_jax.param_report --preset paper --json"),
+    )
     ap.add_argument("--preset", choices=sorted(PRESETS), default="paper")
     ap.add_argument("--tokenization", choices=["multi", "single", "state_only"], default=None)
     ap.add_argument("--json", action="store_true")

@@ -23,6 +23,7 @@ import argparse
 import sys
 
 from dm_jax.checkpoint import CheckpointError
+from dm_jax.progress import add_progress_argument
 from experiments.runner import STAGES, Dataset, Evaluation, Experiment, Runner, StageError, Training
 
 # The budget of every method: Phase I and Phase II steps of DualMind; a single-phase
@@ -150,7 +151,7 @@ def main(argv=None) -> int:
         help="instead of a stage: write finished training RUN as the shipped checkpoint (--ship-to)",
     )
     ap.add_argument("--ship-to", default=None, help="default: the checkpoint eval.metaworld evaluates by default")
-    ap.add_argument("--no-progress", action="store_true")
+    add_progress_argument(ap)
     args = ap.parse_args(argv)
     try:
         runner = Runner(

@@ -158,7 +158,11 @@ def pack(cache_dir: str, out: str) -> list[str]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python tools/warp_aot_cache.py",
+        description=__doc__.split("\n\n")[0],
+        epilog="example: .venv-warp/bin/python tools/warp_aot_cache.py --tasks MT50 --arch 90 --out .wkc",
+    )
     ap.add_argument("--tasks", nargs="+", default=["MT50"], help="task names or sets (default: all 50)")
     ap.add_argument("--arch", type=int, default=90, help="CUDA compute capability (90: H100 / H200)")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="modules compiled at once")

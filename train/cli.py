@@ -10,6 +10,7 @@ from dm_jax.checkpoint import CheckpointError
 from dm_jax.config import PRESETS
 from dm_jax.data import DatasetError
 from dm_jax.objectives import VARIANT_PHASES
+from dm_jax.progress import add_progress_argument
 from dm_jax.prompts import DEFAULT_TEXT_ENCODER, PromptEncoderError
 from dm_jax.prompts.args import add_prompt_args
 from dm_jax.weights import WeightError
@@ -27,7 +28,12 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
         if phase == 1
         else "Phase II: prompt-conditioned imitation (docs/design.md, Phase II), and the single-phase baselines"
     )
-    ap = argparse.ArgumentParser(prog=f"python -m train.phase{phase}", description=what)
+    example = (
+        "python -m train.phase1 --workdir runs/p1 --data data/mw-tiny --preset tiny --steps 200 --no-progress"
+        if phase == 1
+        else "python -m train.phase2 --workdir runs/p2 --data data/mw-tiny --init-from runs/p1 --steps 500"
+    )
+    ap = argparse.ArgumentParser(prog=f"python -m train.phase{phase}", description=what, epilog=f"example: {example}")
     ap.add_argument("--workdir", required=True, help="checkpoints, TensorBoard logs and history.jsonl go here")
     ap.add_argument("--data", nargs="+", required=True, help="episode dataset directories")
     ap.add_argument("--data-weights", type=float, nargs="+", default=None, help="mixing weight per dataset")
@@ -62,7 +68,7 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
     ap.add_argument("--num-workers", type=int, default=0, help="Grain worker processes")
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --workdir")
-    ap.add_argument("--no-progress", action="store_true")
+    add_progress_argument(ap)
     if phase == 1:
         ap.add_argument("--ema-tau", type=float, default=0.005)
         ap.add_argument(

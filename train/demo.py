@@ -17,12 +17,19 @@ import argparse
 import os
 import time
 
+from dm_jax.cli import examples
+from dm_jax.progress import add_progress_argument
 from envs.maze.collect import collect, preset_scenes
 from train.loop import TrainConfig, run
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m train.demo",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples("python -m train.demo --workdir runs/demo --no-progress"),
+    )
     ap.add_argument("--workdir", default="runs/demo")
     ap.add_argument("--episodes", type=int, default=60, help="expert episodes per scene")
     ap.add_argument("--steps1", type=int, default=300, help="Phase I gradient steps")
@@ -32,14 +39,17 @@ def main(argv=None):
     ap.add_argument(
         "--greedy", action="store_true", help="greedy decoding (default: sample the 4-way softmax, as the release does)"
     )
+    add_progress_argument(ap)
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
 
     data = os.path.join(args.workdir, "data")
-    summary = collect(data, preset_scenes("tiny"), args.episodes, seed=0, batch=48)
+    summary = collect(data, preset_scenes("tiny"), args.episodes, seed=0, batch=48, progress=not args.no_progress)
     print(f"[demo] data: {summary['frames_written']} new frames at {data} ({time.perf_counter() - t0:.0f} s)")
 
-    common = dict(data=(data,), preset="tiny", batch_size=args.batch_size, lr=1e-3, log_every=20)
+    common = dict(
+        data=(data,), preset="tiny", batch_size=args.batch_size, lr=1e-3, log_every=20, progress=not args.no_progress
+    )
     p1, p2 = os.path.join(args.workdir, "phase1"), os.path.join(args.workdir, "phase2")
     # Checkpoints a few times per phase, so a killed demo resumes mid-phase.
     s1 = run(

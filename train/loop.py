@@ -35,6 +35,7 @@ from dm_jax.objectives import (
     make_loss,
     trainable_labels,
 )
+from dm_jax.progress import progress_bar
 from dm_jax.prompts import DEFAULT_TEXT_ENCODER, PromptEncoder, TextPromptTable, build_prompt_encoder
 from dm_jax.weights import load_encoder_into
 
@@ -460,12 +461,4 @@ def _summary_writer(workdir: str):
 
 
 def _progress(tcfg: TrainConfig, start: int, total: int):
-    from tqdm import tqdm
-
-    return tqdm(
-        total=total,
-        initial=start,
-        disable=not tcfg.progress,
-        desc=f"phase {tcfg.phase} {tcfg.variant}",
-        dynamic_ncols=True,
-    )
+    return progress_bar(total, initial=start, enabled=tcfg.progress, desc=f"phase {tcfg.phase} {tcfg.variant}")

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import argparse
 
+from dm_jax.cli import examples
+
 from . import splits
 
 
@@ -65,7 +67,12 @@ def _expert(episodes: int, split: str, out: str | None) -> None:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m envs.maze", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m envs.maze",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples("python -m envs.maze --map Convoy", "python -m envs.maze --expert 20 --out expert.json"),
+    )
     parser.add_argument("--split", choices=sorted(splits.SPLITS), help="print every scene name of a split")
     parser.add_argument("--map", metavar="NAME", help="print the layout of a scene")
     parser.add_argument("--expert", type=int, metavar="N", help="expert SR/SPL, N episodes per scene x difficulty")

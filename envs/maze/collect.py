@@ -25,7 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dm_jax.cli import examples
 from dm_jax.data import DatasetWriter, Episode, EpisodeDataset
+from dm_jax.progress import add_progress_argument, progress_bar
 from dm_jax.tokenize import habitat_action
 
 from .env import MazeEnv
@@ -131,8 +133,6 @@ def collect(
     progress: bool = True,
 ) -> dict:
     """Collects `episodes` successful expert episodes per scene (resuming) into `out`."""
-    from tqdm import tqdm
-
     diff = DIFFICULTIES.index(difficulty) if difficulty in DIFFICULTIES else None
     if diff is None:
         raise ValueError(f"unknown difficulty {difficulty!r}; valid: {', '.join(DIFFICULTIES)}")
@@ -149,7 +149,7 @@ def collect(
                 next_k[m["task"]] = max(next_k[m["task"]], int(m["seed"]) + 1)
     need = {s: max(0, episodes - have.get(s, 0)) for s in scenes}
     summary = {s: dict(episodes=have.get(s, 0), failed=0, steps=0, returns=[]) for s in scenes}
-    bar = tqdm(total=sum(need.values()), disable=not progress, desc="maze expert episodes")
+    bar = progress_bar(sum(need.values()), desc="maze expert episodes", enabled=progress)
     t0, frames = time.perf_counter(), 0
     # Scenes go in groups of a fixed size (the last one padded with repeats), so every
     # group's stacked scene table has the same shapes and the jitted rollout compiles once.
@@ -211,7 +211,12 @@ def collect(
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m envs.maze.collect",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples("python -m envs.maze.collect --preset tiny --out data/maze-tiny --no-progress"),
+    )
     ap.add_argument("--preset", default="tiny", help=f"one of {', '.join(PRESETS)}")
     ap.add_argument("--out", required=True)
     ap.add_argument("--episodes", type=int, default=None, help="per scene (default: the preset's)")
@@ -219,7 +224,7 @@ def main(argv=None):
     ap.add_argument("--difficulty", default="any", choices=DIFFICULTIES)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--no-progress", action="store_true")
+    add_progress_argument(ap)
     args = ap.parse_args(argv)
     try:
         scenes = tuple(args.scenes) if args.scenes else preset_scenes(args.preset)

@@ -13,6 +13,8 @@ import os
 import jax
 import numpy as np
 
+from dm_jax.cli import examples as example_commands  # this module's examples() draws a figure
+
 from . import textures
 from .env import MazeEnv
 from .expert import expert_action
@@ -103,7 +105,12 @@ def expert_frames(env: MazeEnv, path: str, scene: int = 0, frames: int = 6) -> N
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m envs.maze.figures", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m envs.maze.figures",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=example_commands("python -m envs.maze.figures --out docs/img --scenes Convoy Beach"),
+    )
     parser.add_argument("--out", default="docs/img")
     parser.add_argument("--scenes", nargs="+", default=["Convoy", "Beach"])
     args = parser.parse_args(argv)

@@ -45,6 +45,8 @@ from concurrent.futures import ThreadPoolExecutor
 import jax
 import numpy as np
 
+from dm_jax import progress as progress_lib
+from dm_jax.cli import examples
 from dm_jax.data import RENDERER_FILE, DatasetWriter, Episode, EpisodeDataset, dataset_renderer
 from dm_jax.tokenize import metaworld_action
 
@@ -328,8 +330,6 @@ def collect(
         task_lib.make(n)  # unported or unknown tasks fail before any work
     if obs not in ("image", "state"):
         raise ValueError(f"obs must be 'image' or 'state', got {obs!r}")
-    from tqdm import tqdm
-
     os.makedirs(out, exist_ok=True)
     if obs == "image":
         check_renderer(out, RENDERER_OF_BACKEND[backend])
@@ -378,7 +378,7 @@ def collect(
                     f"expert SR {p['successes'] / max(n, 1):.3f}, {p['steps']} steps"
                 )
 
-        with tqdm(total=todo, desc="Meta-World expert episodes", disable=not progress_bar) as bar:
+        with progress_lib.progress_bar(todo, desc="Meta-World expert episodes", enabled=progress_bar) as bar:
             if at_once == 1:
                 for name in names:
                     one(name)
@@ -394,7 +394,15 @@ def collect(
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m envs.metaworld.collect", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m envs.metaworld.collect",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples(
+            "python -m envs.metaworld.collect --preset tiny --out data/mw-tiny",
+            "python -m envs.metaworld.collect --tasks reach-v3 --episodes 2 --obs state --out data/reach --no-progress",
+        ),
+    )
     ap.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
     ap.add_argument("--tasks", nargs="+", default=None, help="task or set names (overrides the preset's)")
     ap.add_argument("--episodes", type=int, default=None, help="episodes per task (overrides the preset's)")
@@ -429,6 +437,7 @@ def main(argv=None) -> int:
         help="the first N episodes of each task run the whole horizon and record their full-horizon "
         "returns (the expert score's reference)",
     )
+    progress_lib.add_progress_argument(ap)
     ap.add_argument(
         "--goal-hidden", action="store_true", help="store the goal coordinates as zeros (the expert still sees them)"
     )
@@ -448,6 +457,7 @@ def main(argv=None) -> int:
             backend=args.backend,
             tasks_at_once=args.tasks_at_once,
             full_return_episodes=args.full_return_episodes,
+            progress_bar=not args.no_progress,
         )
     except (ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -108,6 +108,11 @@ _FIELDS = ("qpos", "qvel", "xpos", "xquat", "xmat", "site_xpos", "site_xmat", "g
 _BASE = -1  # a model-content key: the base model's body and site positions (see NativeEnv._key)
 
 
+def _stack(consts: list) -> dict:
+    """Per-env consts (dicts of arrays) stacked along a new leading batch axis, float64."""
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x, np.float64) for x in xs]), *consts)
+
+
 def _cpus() -> int:
     """The CPUs this process may run on (a container's or taskset's share, where os.cpu_count
     counts the host's)."""
@@ -271,10 +276,43 @@ class NativeEnv:
 
     # --- the env API ---------------------------------------------------------------------
     def reset(self, rand_vecs) -> MetaWorldState:
+        rand_vecs = self._check_rand_vecs(rand_vecs)
+        consts = self._reset_physics(rand_vecs, np.ones(self.num_envs, bool))
+        self._gather(np.arange(self.num_envs))
+        return self._init(self._phys(), _stack(consts))
+
+    def reset_where(self, mask, state: MetaWorldState, rand_vecs) -> MetaWorldState:
+        """The envs where `mask` (bool [num_envs]) start new episodes from their rows of
+        `rand_vecs`; the others carry on from `state` untouched (a Gymnasium vector env's
+        auto-reset of the episodes that ended)."""
+        rand_vecs = self._check_rand_vecs(rand_vecs)
+        mask = np.asarray(mask, bool)
+        if mask.shape != (self.num_envs,):
+            raise ValueError(f"{self.name}: mask must have shape {(self.num_envs,)}, got {mask.shape}")
+        if mask.all():
+            return self.reset(rand_vecs)
+        if not mask.any():
+            return state
+        consts = self._reset_physics(rand_vecs, mask)
+        self._gather(np.flatnonzero(mask))
+        # the kept envs' initial states are computed and dropped: their consts only fill the batch
+        fill = consts[int(np.flatnonzero(mask)[0])]
+        fresh = self._init(self._phys(), _stack([c if c is not None else fill for c in consts]))
+
+        def pick(new, old):
+            return np.where(mask.reshape((-1,) + (1,) * (np.ndim(old) - 1)), new, old)
+
+        return jax.tree.map(pick, fresh, state)
+
+    def _check_rand_vecs(self, rand_vecs) -> np.ndarray:
         rand_vecs = np.asarray(rand_vecs, np.float64)
         expect = (self.num_envs, len(self.task.reset_low))
         if rand_vecs.shape != expect:
             raise ValueError(f"{self.name}: rand_vecs must have shape {expect}, got {rand_vecs.shape}")
+        return rand_vecs
+
+    def _reset_physics(self, rand_vecs: np.ndarray, mask: np.ndarray) -> list:
+        """Runs the task's reset on the MjData of the envs in `mask`; their consts (None elsewhere)."""
         consts = [None] * self.num_envs
 
         # The task's reset is Python around ~250 hand-reset physics steps per env, so unlike a
@@ -294,10 +332,8 @@ class NativeEnv:
                 )
                 self._key[i] = self._holds[t] = _BASE if same else i
 
-        self._map(chunk, self._chunks)
-        self._gather(np.arange(self.num_envs))
-        stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x, np.float64) for x in xs]), *consts)
-        return self._init(self._phys(), stacked)
+        self._map(chunk, [c[mask[c]] for c in self._chunks])
+        return consts
 
     def step(self, state: MetaWorldState, actions) -> MetaWorldState:
         actions = np.asarray(actions, np.float32)

@@ -127,6 +127,10 @@ class Task:
         obs = jnp.concatenate([curr, prev, goal])
         if not clip:
             return obs
+        return jnp.clip(obs, *self.obs_bounds(goal_observable))
+
+    def obs_bounds(self, goal_observable: bool) -> tuple[np.ndarray, np.ndarray]:
+        """float32 [39] low and high of the observation space (SawyerXYZEnv.sawyer_observation_space)."""
         hand_lo, hand_hi = HAND_SPACE_LOW, HAND_SPACE_HIGH
         inf = np.full(OBS_OBJ_MAX_LEN, np.inf)
         frame_lo = np.concatenate([hand_lo, [-1.0], -inf])
@@ -137,7 +141,7 @@ class Task:
             g_lo = g_hi = np.zeros(3)
         lo = np.concatenate([frame_lo, frame_lo, g_lo]).astype(np.float32)
         hi = np.concatenate([frame_hi, frame_hi, g_hi]).astype(np.float32)
-        return jnp.clip(obs, lo, hi)
+        return lo, hi
 
 
 # The task registry: name -> a zero-argument constructor (task family files register here).

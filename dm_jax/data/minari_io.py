@@ -1,0 +1,297 @@
+"""Minari datasets from the project's episode datasets, and back (docs/ecosystem.md, Minari).
+
+    from dm_jax.data.minari_io import export_minari, import_minari
+
+    export_minari("data/mw-tiny", "dualmind/metaworld-tiny-v0")   # under $MINARI_DATASETS_PATH
+    minari.load_dataset("dualmind/metaworld-tiny-v0")
+    import_minari("dualmind/metaworld-tiny-v0", "data/mw-back")
+
+What an exported episode holds (one Minari episode per stored episode, in id order):
+  observations  L + 1 steps. A Dict of the domain's own parts: "state" (Meta-World's 39-d
+                vector; the maze has none), "image" (the frames, uint8 [H, W, 3]) and
+                "goal_image" (the episode's prompt image, the maze's goal view, repeated at
+                every step as Habitat's imagegoal sensor is). The collectors store o_t with
+                the a_t taken from it and not the observation after the last action, so the
+                last observation repeats o_{L-1} (the metadata says so).
+  actions       Meta-World's 4-d action in [-1, 1]; the maze's Discrete(4) action.
+  rewards       as stored; terminations: True at the last step of an episode that ended
+                at its first success (every collected episode does), truncations: True at
+                the last step of one that did not.
+  infos         "success" and "timestep", L + 1 entries (the first is the reset's).
+  metadata      per episode: task, prompt_text, seed, return and the free-form `extra`
+                (JSON); per dataset, under "dualmind": the domain, the prompt of every task,
+                the frame format, the source directory and the final-observation note.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from dm_jax.data.episodes import DOMAINS, DatasetError, DatasetWriter, Episode, EpisodeDataset
+from dm_jax.progress import progress_bar
+from dm_jax.tokenize import NUM_HABITAT_ACTIONS, STATE_DIM, habitat_action, metaworld_action, metaworld_from_action
+
+# The width of each domain's own observation vector inside the stored 44 (the rest is padding)
+STATE_WIDTH = {"metaworld": 39, "maze": 0}
+METAWORLD_ACTION_DIM = 4  # the shared action vector's dims 1..4 (tokenize.metaworld_action)
+METADATA_KEY = "dualmind"
+FINAL_OBSERVATION = (
+    "the last observation of every episode repeats the one before it: the collector stores "
+    "o_t with a_t, not the observation after the last action"
+)
+EPISODES_PER_WRITE = 32  # Minari appends buffers in chunks: a dataset of image episodes never sits whole in memory
+
+
+def _minari():
+    try:
+        import minari
+    except ImportError as e:  # an optional dependency
+        raise ImportError("the Minari export needs minari and h5py (pip install minari==0.5.4 h5py==3.16.0)") from e
+    return minari
+
+
+def _spaces(ds: EpisodeDataset, has_goal: bool):
+    from gymnasium import spaces
+
+    parts = {}
+    width = STATE_WIDTH[ds.domain]
+    if width:
+        parts["state"] = spaces.Box(-np.inf, np.inf, (width,), np.float32)
+    if ds.has_frames:
+        h, w = ds.frame_size
+        parts["image"] = spaces.Box(0, 255, (h, w, 3), np.uint8)
+    if has_goal:
+        shape = tuple(ds.meta(0)["prompt_image"])
+        parts["goal_image"] = spaces.Box(0, 255, shape, np.uint8)
+    if not parts:
+        raise DatasetError(f"{ds.root}: a {ds.domain} dataset without frames has no observation to export")
+    if ds.domain == "maze":
+        action = spaces.Discrete(NUM_HABITAT_ACTIONS)
+    else:
+        action = spaces.Box(-1.0, 1.0, (METAWORLD_ACTION_DIM,), np.float32)
+    return spaces.Dict(parts), action
+
+
+def _goal_shapes(ds: EpisodeDataset) -> set:
+    return {None if m is None else tuple(m) for m in ds.column("prompt_image")}
+
+
+def _with_final(x: np.ndarray) -> np.ndarray:
+    """x [L, ...] -> [L + 1, ...]: the last entry repeated (see FINAL_OBSERVATION)."""
+    return np.concatenate([x, x[-1:]], axis=0)
+
+
+def episode_buffer(ep: Episode, ds: EpisodeDataset, has_goal: bool):
+    """One stored episode as a Minari EpisodeBuffer (see the module doc)."""
+    from minari.data_collector import EpisodeBuffer
+
+    n = len(ep)
+    obs = {}
+    width = STATE_WIDTH[ep.domain]
+    if width:
+        obs["state"] = _with_final(ep.state[:, :width])
+    if ds.has_frames:
+        obs["image"] = _with_final(ep.frames)
+    if has_goal:
+        obs["goal_image"] = np.repeat(ep.prompt_image[None], n + 1, axis=0)
+    if ep.domain == "maze":
+        actions = np.rint(ep.action[:, 0] * 5.0).astype(np.int64)  # tokenize.habitat_action's a / 5
+    else:
+        actions = metaworld_from_action(ep.action).astype(np.float32)
+    end = np.zeros(n, bool)
+    terminations, truncations = end.copy(), end.copy()
+    terminations[-1], truncations[-1] = bool(ep.success[-1]), not bool(ep.success[-1])
+    infos = {
+        "success": np.concatenate([[False], ep.success]),
+        "timestep": np.concatenate([[0], ep.timestep]).astype(np.int32),
+    }
+    return EpisodeBuffer(
+        seed=ep.seed,
+        observations=obs,
+        actions=actions,
+        rewards=ep.reward.astype(np.float64),
+        terminations=terminations,
+        truncations=truncations,
+        infos=infos,
+    )
+
+
+def _episode_metadata(meta: dict) -> dict:
+    """Per-episode Minari metadata (HDF5 attributes: no None values, `extra` as JSON)."""
+    out = {"task": meta["task"], "return": float(meta["return"]), "extra": json.dumps(meta["extra"], sort_keys=True)}
+    if meta.get("prompt_text") is not None:
+        out["prompt_text"] = meta["prompt_text"]
+    return out
+
+
+def _chunks(n: int, size: int) -> Iterator[range]:
+    for start in range(0, n, size):
+        yield range(start, min(n, start + size))
+
+
+def export_minari(
+    dataset_dir,
+    dataset_id: str,
+    *,
+    jpeg_images: bool = True,
+    author: str | None = None,
+    author_email: str | None = None,
+    description: str | None = None,
+    algorithm_name: str | None = None,
+    code_permalink: str | None = None,
+    progress: bool = True,
+):
+    """Writes the episode dataset at `dataset_dir` as the Minari dataset `dataset_id`
+    (namespace/name-vN) under Minari's datasets path ($MINARI_DATASETS_PATH, else
+    ~/.minari/datasets) and returns it (a minari.MinariDataset). `jpeg_images`: Minari's
+    JPEG encoding of image observations (smaller, lossy); False stores the raw pixels."""
+    minari = _minari()
+    ds = EpisodeDataset(dataset_dir)
+    if len(ds) == 0:
+        raise DatasetError(f"{dataset_dir}: the dataset has no episodes to export")
+    goals = _goal_shapes(ds)
+    if len(goals) > 1:
+        raise DatasetError(f"{dataset_dir}: episodes differ in their prompt image (shapes {sorted(map(str, goals))})")
+    has_goal = goals != {None}
+    obs_space, action_space = _spaces(ds, has_goal)
+    tasks = {}
+    for m in (ds.meta(i) for i in range(len(ds))):
+        tasks.setdefault(m["task"], m["prompt_text"])
+    created = None
+    with progress_bar(len(ds), desc=f"Minari export {dataset_id}", enabled=progress) as bar:
+        for chunk in _chunks(len(ds), EPISODES_PER_WRITE):
+            buffers = [episode_buffer(ds.episode(i), ds, has_goal) for i in chunk]
+            if created is None:
+                created = minari.create_dataset_from_buffers(
+                    dataset_id,
+                    buffers,
+                    observation_space=obs_space,
+                    action_space=action_space,
+                    author=author,
+                    author_email=author_email,
+                    description=description
+                    or f"{len(ds)} {ds.domain} episodes exported from a dualmind-jax episode dataset",
+                    algorithm_name=algorithm_name,
+                    code_permalink=code_permalink,
+                    data_format="hdf5",
+                    jpeg_encoding=jpeg_images,
+                )
+            else:
+                created.update_dataset_from_buffer(buffers)
+            bar.update(len(chunk))
+    storage = created.storage
+    storage.update_episode_metadata([_episode_metadata(ds.meta(i)) for i in range(len(ds))], range(len(ds)))
+    info = {
+        "domain": ds.domain,
+        "tasks": tasks,
+        "frames": None if not ds.has_frames else {"height": ds.frame_size[0], "width": ds.frame_size[1]},
+        "source": str(Path(dataset_dir).resolve()),
+        "final_observation": FINAL_OBSERVATION,
+    }
+    storage.update_metadata({METADATA_KEY: info})
+    return minari.load_dataset(dataset_id)
+
+
+def _infer_domain(action_space) -> str:
+    from gymnasium import spaces
+
+    if isinstance(action_space, spaces.Discrete) and action_space.n == NUM_HABITAT_ACTIONS:
+        return "maze"
+    if isinstance(action_space, spaces.Box) and action_space.shape in ((4,), (3,), (2,), (1,)):
+        return "metaworld"
+    raise DatasetError(
+        f"cannot map the action space {action_space} onto a domain: the maze takes Discrete(4), "
+        "Meta-World's layout a Box of at most 4 dims (pass domain=...)"
+    )
+
+
+def _split_observations(obs) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """(state, frames, goal image) of an episode's observations, the final one dropped."""
+    if isinstance(obs, dict):
+        state = obs.get("state")
+        frames = obs.get("image")
+        goal = obs.get("goal_image")
+        return (
+            None if state is None else np.asarray(state)[:-1],
+            None if frames is None else np.asarray(frames)[:-1],
+            None if goal is None else np.asarray(goal)[0],
+        )
+    return np.asarray(obs)[:-1], None, None
+
+
+def import_minari(
+    dataset_id: str,
+    out,
+    *,
+    domain: str | None = None,
+    task: str | None = None,
+    prompt_text: str | None = None,
+    image_format: str = "jpeg",
+    progress: bool = True,
+) -> EpisodeDataset:
+    """Writes the local Minari dataset `dataset_id` as an episode dataset at `out` and returns
+    its reader. A dataset this module exported comes back as it was (bar Minari's JPEG
+    encoding of images). Another Minari dataset needs a vector (or Dict "state"/"image")
+    observation of at most 44 dims and Discrete(4) or a Box of at most 4 dims as its action;
+    `domain`, `task` and `prompt_text` fill what its metadata does not say (the task default:
+    the dataset's name); success is read from infos["success"], else from terminations."""
+    minari = _minari()
+    ds = minari.load_dataset(dataset_id)
+    ours = ds.storage.metadata.get(METADATA_KEY) or {}
+    domain = domain or ours.get("domain") or _infer_domain(ds.action_space)
+    if domain not in DOMAINS:
+        raise ValueError(f"domain must be one of {', '.join(DOMAINS)}, got {domain!r}")
+    default_task = task or ds.spec.dataset_name
+    prompts = ours.get("tasks", {})
+    metas = list(ds.storage.get_episode_metadata(range(ds.total_episodes)))
+    if os.path.exists(os.path.join(out, "dataset.json")):
+        raise DatasetError(f"{out}: already holds an episode dataset; import into a new directory")
+    with (
+        DatasetWriter(out, image_format=image_format) as writer,
+        progress_bar(ds.total_episodes, desc=f"Minari import {dataset_id}", enabled=progress) as bar,
+    ):
+        for ep, meta in zip(ds.iterate_episodes(), metas):
+            state, frames, goal = _split_observations(ep.observations)
+            n = len(ep.rewards)
+            if n < 1:
+                continue
+            if state is None:
+                state = np.zeros((n, STATE_DIM), np.float32)
+            if state.ndim != 2 or state.shape[1] > STATE_DIM:
+                raise DatasetError(
+                    f"{dataset_id}: observations of shape {state.shape[1:]} do not fit the {STATE_DIM}-d state"
+                )
+            actions = np.asarray(ep.actions)
+            if domain == "maze":
+                action = habitat_action(actions.astype(np.int64).reshape(n))
+            else:
+                a4 = np.zeros((n, METAWORLD_ACTION_DIM), np.float32)
+                a4[:, : actions.reshape(n, -1).shape[1]] = actions.reshape(n, -1)
+                action = metaworld_action(a4)
+            infos = ep.infos or {}
+            success = np.asarray(infos["success"])[1:] if "success" in infos else np.asarray(ep.terminations)
+            name = meta.get("task", default_task)
+            writer.append(
+                Episode(
+                    task=name,
+                    domain=domain,
+                    state=state.astype(np.float32),
+                    action=action,
+                    reward=np.asarray(ep.rewards, np.float32),
+                    success=success.astype(bool),
+                    timestep=np.asarray(infos["timestep"])[1:] if "timestep" in infos else None,
+                    frames=frames,
+                    prompt_text=meta.get("prompt_text", prompts.get(name, prompt_text)),
+                    prompt_image=goal,
+                    seed=int(meta.get("seed", ep.id)),
+                    return_=meta.get("return"),
+                    extra=json.loads(meta["extra"]) if "extra" in meta else {"minari_id": dataset_id},
+                )
+            )
+            bar.update(1)
+    return EpisodeDataset(out)

@@ -1,0 +1,115 @@
+"""dm_jax/data/minari_io.py and its CLIs: episode datasets round-trip through Minari
+(`minari.load_dataset` from a local datasets path, no network): observations, actions, rewards,
+terminations/truncations, and the task and prompt in the metadata."""
+
+import minari
+import numpy as np
+import pytest
+
+from dm_jax.data import DatasetError, DatasetWriter, Episode, EpisodeDataset, write_synthetic_dataset
+from dm_jax.data import export as export_cli
+from dm_jax.data import import_minari as import_cli
+from dm_jax.data.minari_io import METADATA_KEY, export_minari, import_minari
+from dm_jax.tokenize import habitat_action
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*(is set to None|env_spec is None):UserWarning")
+
+
+@pytest.fixture
+def minari_root(tmp_path, monkeypatch):
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    return root
+
+
+def test_synthetic_dataset_round_trips_through_minari(tmp_path, minari_root, capsys):
+    src = write_synthetic_dataset(tmp_path / "src", 3, seed=0, frame_size=16)
+    argv = ["--format", "minari", str(tmp_path / "src"), "dualmind/synth-v0", "--raw-images", "--no-progress"]
+    assert export_cli.main([*argv, "--minari-root", str(minari_root)]) == 0
+    assert "3 episodes" in capsys.readouterr().out
+    ds = minari.load_dataset("dualmind/synth-v0")
+    assert ds.total_episodes == 3 and ds.total_steps == sum(len(src.episode(i)) for i in range(3))
+    meta = ds.storage.metadata[METADATA_KEY]
+    assert meta["domain"] == "metaworld" and meta["tasks"] == {
+        src.meta(i)["task"]: src.meta(i)["prompt_text"] for i in range(3)
+    }
+    episode_meta = list(ds.storage.get_episode_metadata(range(3)))
+    for i, ep in enumerate(ds.iterate_episodes()):
+        want = src.episode(i)
+        n = len(want)
+        assert ep.observations["state"].shape == (n + 1, 39) and ep.observations["image"].shape == (n + 1, 16, 16, 3)
+        np.testing.assert_array_equal(ep.observations["state"][:n], want.state[:, :39])
+        np.testing.assert_array_equal(ep.observations["image"][:n], want.frames)
+        np.testing.assert_array_equal(ep.observations["goal_image"][0], want.prompt_image)
+        np.testing.assert_array_equal(ep.actions, want.action[:, 1:])
+        np.testing.assert_allclose(ep.rewards, want.reward)
+        assert ep.terminations[-1] == want.success[-1] and ep.truncations[-1] != want.success[-1]
+        assert not ep.terminations[:-1].any() and not ep.truncations[:-1].any()
+        assert episode_meta[i]["task"] == want.task and episode_meta[i]["prompt_text"] == want.prompt_text
+        assert episode_meta[i]["seed"] == want.seed
+    # and back: the same episodes
+    assert import_cli.main(["dualmind/synth-v0", str(tmp_path / "back"), "--image-format", "raw", "--no-progress"]) == 0
+    back = EpisodeDataset(tmp_path / "back")
+    for i in range(3):
+        a, b = src.episode(i), back.episode(i)
+        assert (a.task, a.prompt_text, a.seed, a.extra) == (b.task, b.prompt_text, b.seed, b.extra)
+        for field in ("state", "action", "reward", "success", "timestep", "frames", "prompt_image"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+
+
+def test_collected_metaworld_episodes_export(tmp_path, minari_root):
+    from envs.metaworld.collect import collect
+
+    data = str(tmp_path / "reach")
+    collect(["reach-v3"], data, 2, obs="state", batch=2, full_return_episodes=0, progress_bar=False, log=lambda *a: 0)
+    src = EpisodeDataset(data)
+    ds = export_minari(data, "dualmind/reach-v0", progress=False)
+    assert ds.total_episodes == len(src) == 2
+    assert set(ds.observation_space.spaces) == {"state"}  # state-only data, no prompt image
+    assert ds.storage.metadata[METADATA_KEY]["tasks"] == {"reach-v3": src.meta(0)["prompt_text"]}
+    for i, ep in enumerate(ds.iterate_episodes()):
+        want = src.episode(i)
+        np.testing.assert_array_equal(ep.observations["state"][:-1], want.state[:, :39])
+        np.testing.assert_array_equal(ep.observations["state"][-1], want.state[-1, :39])  # repeated final obs
+        assert ep.terminations[-1] and ep.infos["success"][-1]
+
+
+def test_maze_actions_are_discrete(tmp_path, minari_root):
+    rng = np.random.default_rng(0)
+    with DatasetWriter(tmp_path / "maze", fsync=False) as w:
+        for k in range(2):
+            n = 4 + k
+            w.append(
+                Episode(
+                    task="Convoy",
+                    domain="maze",
+                    state=np.zeros((n, 44), np.float32),
+                    action=habitat_action(rng.integers(0, 4, n)),
+                    reward=rng.normal(size=n),
+                    success=np.arange(n) == n - 1,
+                    frames=rng.integers(0, 255, (n, 8, 8, 3), dtype=np.uint8),
+                    prompt_image=rng.integers(0, 255, (8, 8, 3), dtype=np.uint8),
+                    seed=k,
+                )
+            )
+    src = EpisodeDataset(tmp_path / "maze")
+    ds = export_minari(tmp_path / "maze", "dualmind/maze-v0", jpeg_images=False, progress=False)
+    assert ds.action_space.n == 4 and set(ds.observation_space.spaces) == {"image", "goal_image"}
+    for i, ep in enumerate(ds.iterate_episodes()):
+        np.testing.assert_array_equal(ep.actions, np.rint(src.episode(i).action[:, 0] * 5))
+    back = import_minari("dualmind/maze-v0", tmp_path / "back", image_format="raw", progress=False)
+    assert back.domain == "maze"
+    for i in range(2):
+        np.testing.assert_array_equal(back.episode(i).action, src.episode(i).action)
+        np.testing.assert_array_equal(back.episode(i).frames, src.episode(i).frames)
+
+
+def test_errors_name_the_problem(tmp_path, minari_root, capsys):
+    write_synthetic_dataset(tmp_path / "src", 1, seed=0, frame_size=0)
+    export_minari(tmp_path / "src", "dualmind/once-v0", progress=False)
+    with pytest.raises(ValueError, match="already exists"):
+        export_minari(tmp_path / "src", "dualmind/once-v0", progress=False)
+    assert export_cli.main(["--format", "minari", str(tmp_path / "none"), "dualmind/x-v0", "--no-progress"]) == 2
+    assert "error:" in capsys.readouterr().err
+    with pytest.raises(DatasetError, match="already holds"):
+        import_minari("dualmind/once-v0", tmp_path / "src", progress=False)
