@@ -3,7 +3,7 @@ them through brax's registry and wrappers (envs/brax_envs.py; a benchmark, not a
 
     python bench/brax_ppo.py --env maze --out brax_ppo_maze.json                  # GPU, ~1 minute
     python bench/brax_ppo.py --env metaworld --task reach-v3 --out brax_ppo_mw.json   # GPU, MJX
-    python bench/brax_ppo.py --env maze --trace        # CPU: build the training program only
+    python bench/brax_ppo.py --env maze --smoke        # CPU: build it and take one tiny update
 
 Each run makes the env with `brax.envs.get_environment`, hands it to `ppo.train` (which wraps
 it with brax.envs.training.wrap: vmap, episode length, auto-reset) and trains for a few PPO
@@ -13,10 +13,15 @@ evaluation, the env steps taken, and the wall time of the whole run and of the t
 after its first compile. The maze runs with `obs="pointgoal"` (PointGoal with GPS+compass,
 no frames), Meta-World with the MJX backend's 39-d state.
 
-`--trace` runs `ppo.train` with no environment steps and no evaluation: the env, its
-wrappers, the networks and the training epoch are traced and compiled, nothing is trained
-(what the CPU test runs). Without a GPU and without --trace the script refuses to run: PPO on
-MJX on a CPU takes hours.
+`--smoke` runs `ppo.train` for one PPO update on a batch of 4 envs x 5 steps x 2 minibatches
+and no evaluation: the env, its wrappers, the networks and the training epoch are traced,
+compiled and run once (what the CPU test runs). Without a GPU and without --smoke the script
+refuses to run: PPO on MJX on a CPU takes hours. (`num_timesteps=0` would not do: ppo.train
+returns before it builds the training epoch.)
+
+brax 0.14.2's training code replicates its state over the devices with
+`jax.device_put_replicated`, which the pinned jax (0.10) no longer has; `_replicate_shim`
+provides it (the value stacked once per device, sharded over them) before ppo.train runs.
 """
 
 from __future__ import annotations
@@ -60,8 +65,27 @@ PPO = {
         num_timesteps=1_000_000,
     ),
 }
-# --trace: the smallest batch that satisfies ppo.train's divisibility checks
-TRACE = dict(num_envs=4, batch_size=4, num_minibatches=2, unroll_length=5, num_timesteps=0, num_evals=1)
+# --smoke: one PPO update on the smallest batch that satisfies ppo.train's divisibility checks
+# (batch_size * num_minibatches a multiple of num_envs; one update takes 4 * 5 * 2 env steps)
+SMOKE = dict(num_envs=4, batch_size=4, num_minibatches=2, unroll_length=5, num_timesteps=40, num_evals=1)
+
+
+def _replicate_shim() -> None:
+    """jax.device_put_replicated for brax's training code, where jax no longer has it: x with
+    a new leading axis of len(devices), one slice on each device (what pmap takes)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    if "device_put_replicated" in vars(jax):
+        return
+
+    def device_put_replicated(x, devices):
+        mesh = jax.sharding.Mesh(np.asarray(devices), ("devices",))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("devices"))
+        return jax.tree.map(lambda a: jax.device_put(jnp.stack([a] * len(devices)), sharding), x)
+
+    jax.device_put_replicated = device_put_replicated
 
 
 def make_env(env: str, task: str = "reach-v3"):
@@ -77,14 +101,16 @@ def make_env(env: str, task: str = "reach-v3"):
     raise ValueError(f"unknown env {env!r}; choose maze or metaworld")
 
 
-def run(env: str = "maze", task: str = "reach-v3", *, trace: bool = False, seed: int = 0, **overrides) -> dict:
+def run(env: str = "maze", task: str = "reach-v3", *, smoke: bool = False, seed: int = 0, **overrides) -> dict:
     """One PPO run; returns the bench row (see the module doc)."""
     import jax
+    import numpy as np
     from brax.training.agents.ppo import train as ppo
 
+    _replicate_shim()
     settings = dict(PPO[env])
-    if trace:
-        settings.update(TRACE, run_evals=False)
+    if smoke:
+        settings.update(SMOKE, run_evals=False)
     settings.update(overrides)
     evals = []
     t0 = time.perf_counter()
@@ -100,18 +126,29 @@ def run(env: str = "maze", task: str = "reach-v3", *, trace: bool = False, seed:
         )
         print(f"  {evals[-1]}", flush=True)
 
+    snapshots = []  # (env steps, policy parameters) before training and after each epoch
+
+    def keep_params(step, make_policy, params):
+        snapshots.append((int(step), jax.tree.map(np.asarray, params[1])))
+
     brax_env = make_env(env, task)
-    _, params, _ = ppo.train(environment=brax_env, seed=seed, progress_fn=progress, **settings)
+    _, params, _ = ppo.train(
+        environment=brax_env, seed=seed, progress_fn=progress, policy_params_fn=keep_params, **settings
+    )
     wall = time.perf_counter() - t0
     leaves = [x for x in jax.tree.leaves(params) if hasattr(x, "shape")]  # arrays, not counters
+    first, last = snapshots[0][1], snapshots[-1][1]
+    moved = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(last)))
     row = dict(
         env=env if env == "maze" else f"metaworld {task} (mjx)",
-        trace=trace,
+        smoke=smoke,
         device=str(jax.devices()[0].device_kind),
         settings=settings,
         evals=evals,
         params=int(sum(x.size for x in leaves)),
         params_finite=bool(all(bool(jax.numpy.isfinite(x).all()) for x in leaves)),
+        trained_env_steps=snapshots[-1][0],
+        policy_change=moved,  # the largest change of a policy parameter over the run
         wall_s=round(wall, 2),
     )
     if len(evals) >= 2:
@@ -129,7 +166,7 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--env", choices=sorted(PPO), default="maze")
     ap.add_argument("--task", default="reach-v3", help="the Meta-World task of --env metaworld")
-    ap.add_argument("--trace", action="store_true", help="build the training program only (no env steps)")
+    ap.add_argument("--smoke", action="store_true", help="build the training program and take one tiny update")
     ap.add_argument("--timesteps", type=int, default=None, help="override the row's num_timesteps")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="JSON file for the row")
@@ -138,11 +175,11 @@ def main(argv=None) -> int:
 
     from bench.jsonout import write_json
 
-    if not args.trace and jax.default_backend() != "gpu":
-        print("error: a PPO run needs a GPU (or pass --trace to only build it)", file=sys.stderr)
+    if not args.smoke and jax.default_backend() != "gpu":
+        print("error: a PPO run needs a GPU (or pass --smoke to only build it and take one update)", file=sys.stderr)
         return 2
     overrides = {} if args.timesteps is None else dict(num_timesteps=args.timesteps)
-    row = run(args.env, args.task, trace=args.trace, seed=args.seed, **overrides)
+    row = run(args.env, args.task, smoke=args.smoke, seed=args.seed, **overrides)
     row["host"] = platform.node()
     write_json(args.out, row)
     print({k: v for k, v in row.items() if k != "settings"})

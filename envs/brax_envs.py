@@ -176,7 +176,12 @@ class MazeBraxEnv(Env):
             obs=self._observe(ms),
             reward=ms.reward,
             done=_f32(ms.done),
-            metrics={"success": _f32(succeeded), "spl": jnp.where(succeeded, m["spl"], 0.0).astype(jnp.float32)},
+            # updated, not replaced: brax's wrappers keep their own entries here (EvalWrapper's reward)
+            metrics={
+                **state.metrics,
+                "success": _f32(succeeded),
+                "spl": jnp.where(succeeded, m["spl"], 0.0).astype(jnp.float32),
+            },
         )
 
 
@@ -282,9 +287,10 @@ class MetaWorldBraxEnv(Env):
         old = state.pipeline_state
         action = _f32(action)
         ms = self.env.batch_step(old, action) if self.batched else self.env.step_one(old, action)
-        new = self._brax_state(ms, old)  # the wrappers' info is kept
+        new = self._brax_state(ms, old)  # the wrappers' info and metrics entries are kept
+        metrics = {**state.metrics, **new.metrics}
         return state.replace(
-            pipeline_state=new.pipeline_state, obs=new.obs, reward=new.reward, done=new.done, metrics=new.metrics
+            pipeline_state=new.pipeline_state, obs=new.obs, reward=new.reward, done=new.done, metrics=metrics
         )
 
 

@@ -54,6 +54,21 @@ def test_wrapped_maze_truncates_auto_resets_and_scores_a_stop():
     assert float(bare.reward) == pytest.approx(float(bare.pipeline_state.reward))
 
 
+def test_metrics_of_brax_wrappers_survive_a_scan_of_steps():
+    """brax's evaluator scans EvalWrapper.step, whose reset adds a `reward` metric: a step must
+    keep the metrics it was given (the carry's structure) and only update its own."""
+    env = brax.envs.get_environment("dualmind_maze", scenes="Convoy", obs="pointgoal")
+    wrapped = brax.envs.training.EvalWrapper(brax.envs.training.wrap(env, episode_length=5))
+
+    def unroll(keys):
+        state = wrapped.reset(keys)
+        state, _ = jax.lax.scan(lambda s, _: (wrapped.step(s, _one_hot(MOVE_FORWARD, 2)), None), state, None, length=2)
+        return state
+
+    state = jax.eval_shape(unroll, jax.random.split(jax.random.PRNGKey(0), 2))
+    assert set(state.metrics) == {"success", "spl", "reward"}
+
+
 def test_maze_pixels_follow_brax_vision_keys():
     env = brax.envs.get_environment("dualmind_maze", scenes="Convoy", obs="pixels", image_size=16)
     assert env.observation_size == {"pixels/view": (16, 16, 3), "pixels/goal": (16, 16, 3)}
