@@ -9,6 +9,7 @@ import sys
 from dm_jax.argtypes import float_in, int_at_least, nonnegative_float, positive_float
 from dm_jax.config import PRESETS
 from dm_jax.objectives import VARIANT_PHASES
+from dm_jax.progress import add_progress_argument
 from dm_jax.prompts import DEFAULT_TEXT_ENCODER
 from dm_jax.prompts.args import add_prompt_args
 from train.loop import RESUME_MAY_CHANGE, NonFiniteLoss, TrainConfig, WriteFailed, run
@@ -25,7 +26,12 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
         if phase == 1
         else "Phase II: prompt-conditioned imitation (docs/design.md, Phase II), and the single-phase baselines"
     )
-    ap = argparse.ArgumentParser(prog=f"python -m train.phase{phase}", description=what)
+    example = (
+        "python -m train.phase1 --workdir runs/p1 --data data/mw-tiny --preset tiny --steps 200 --no-progress"
+        if phase == 1
+        else "python -m train.phase2 --workdir runs/p2 --data data/mw-tiny --init-from runs/p1 --steps 500"
+    )
+    ap = argparse.ArgumentParser(prog=f"python -m train.phase{phase}", description=what, epilog=f"example: {example}")
     ap.add_argument("--workdir", required=True, help="checkpoints, TensorBoard logs and history.jsonl go here")
     ap.add_argument("--data", nargs="+", required=True, help="episode dataset directories")
     ap.add_argument("--data-weights", type=positive_float, nargs="+", default=None, help="mixing weight per dataset")
@@ -68,7 +74,7 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
         + ", ".join("--" + k.replace("_", "-") for k in RESUME_MAY_CHANGE if k != "progress")
         + " and --no-progress may differ from the checkpoint's run (any other difference is refused, by name)",
     )
-    ap.add_argument("--no-progress", action="store_true")
+    add_progress_argument(ap)
     if phase == 1:
         ap.add_argument("--ema-tau", type=float_in(0.0, 1.0, low_open=True), default=0.005)
         ap.add_argument(

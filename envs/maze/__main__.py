@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 
 from dm_jax.argtypes import int_at_least
+from dm_jax.cli import examples
 
 from . import splits
 
@@ -67,7 +68,12 @@ def _expert(episodes: int, split: str, out: str | None) -> None:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m envs.maze", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m envs.maze",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples("python -m envs.maze --map Convoy", "python -m envs.maze --expert 20 --out expert.json"),
+    )
     parser.add_argument("--split", choices=sorted(splits.SPLITS), help="print every scene name of a split")
     parser.add_argument("--map", metavar="NAME", help="print the layout of a scene")
     parser.add_argument(
