@@ -108,7 +108,7 @@ def metaworld_episode(agent, task: str, *, seed: int = 0, max_steps: int | None 
         while not bool(np.asarray(state.done)[0]):
             frames, state = env.render(state)
             obs = dict(image=frames, state=np.asarray(state.proprio), timestep=np.asarray(state.steps))
-            rng = jax.random.PRNGKey(len(rec.frames))
+            rng = jax.random.fold_in(jax.random.PRNGKey(seed), len(rec.frames))
             actions, ctx, att = agent.act_with_attention(ctx, obs, prompt, rng, domain="metaworld", greedy=greedy)
             rec.add(frames[0], att)
             state = env.step(state, np.asarray(actions))
@@ -143,7 +143,7 @@ def maze_episode(
             break
         obs = dict(image=states.obs, state=states.proprio, timestep=states.steps)
         actions, ctx, att = agent.act_with_attention(
-            ctx, obs, prompt, jax.random.PRNGKey(t), domain="maze", greedy=greedy
+            ctx, obs, prompt, jax.random.fold_in(jax.random.PRNGKey(seed), t), domain="maze", greedy=greedy
         )
         rec.add(states.obs[0], att)
         states = step(states, actions)
@@ -258,7 +258,7 @@ def _draw_step(ep: Episode, t: int, axes, vmax, titles: bool) -> None:
         ax.set_xticks(range(prompt.shape[0]), [f"layer {i + 1}" for i in range(prompt.shape[0])], fontsize=6)
         ax.yaxis.tick_right()
         if titles:
-            ax.set_title("cross-attention on the prompt", fontsize=8)
+            ax.set_title("text prompt", fontsize=8)
         for (token, layer), value in np.ndenumerate(prompt.T):  # the weights as numbers: no colour bar to read
             ink = "black" if value > 0.6 * vmax else "white"
             ax.text(layer, token, f"{value:.2f}", ha="center", va="center", fontsize=5, color=ink)
@@ -293,31 +293,31 @@ def _draw_goal(ax, goal, weights, titles: bool) -> None:
     ax.set_xticks([])
     ax.set_yticks([])
     if titles:
-        ax.set_title("cross-attention on the goal", fontsize=8)
+        ax.set_title("goal-image prompt", fontsize=8)
+
+
+def _image(fig):
+    """The figure's pixels as a 256-colour PIL image: a grid of frames and heat maps is
+    several times smaller so than as full RGB, with no visible loss."""
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    fig.canvas.draw()
+    image = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3]).quantize(256)
+    plt.close(fig)
+    return image
 
 
 def write_png(ep: Episode, path: str, frames: int = 6) -> list[int]:
     """The grid of `frames` steps; returns the steps shown."""
     steps = pick_steps(ep.steps, frames)
-    fig = _figure(ep, steps)
-    fig.savefig(path, dpi=DPI)
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
+    _image(_figure(ep, steps)).save(path, optimize=True)
     return steps
 
 
 def write_gif(ep: Episode, path: str, fps: int = 4) -> None:
     """Every step as one frame of a GIF (a one-row figure each)."""
-    import matplotlib.pyplot as plt
-    from PIL import Image
-
-    images = []
-    for t in range(ep.steps):
-        fig = _figure(ep, [t])
-        fig.canvas.draw()
-        images.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3]))
-        plt.close(fig)
+    images = [_image(_figure(ep, [t])) for t in range(ep.steps)]
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
 
 

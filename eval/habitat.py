@@ -29,6 +29,7 @@ import numpy as np
 
 from dm_jax.agent import Agent
 from dm_jax.argtypes import int_at_least
+from dm_jax.cli import examples
 from dm_jax.prompts.args import add_prompt_args
 from envs.maze import DIFFICULTIES, NUM_ACTIONS, MazeEnv, episode_metrics, expert_action
 from envs.maze.splits import EVAL_SCENES
@@ -102,7 +103,15 @@ def write_video(env: MazeEnv, policy, path: str, n: int, difficulty: str) -> Non
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m eval.habitat",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples(
+            "python -m eval.habitat --episodes 20 --seeds 1",
+            "python -m eval.habitat --checkpoint runs/demo/phase2 --json eval.json --plot",
+        ),
+    )
     ap.add_argument("--checkpoint", default=None, help="Phase II workdir or step folder (omit: references only)")
     ap.add_argument("--scenes", nargs="+", default=list(EVAL_SCENES))
     ap.add_argument("--difficulties", nargs="+", default=list(EVAL_DIFFICULTIES), choices=EVAL_DIFFICULTIES)
@@ -168,7 +177,12 @@ def main(argv=None):
         title=title,
     )
     if plot_path:
-        plot_sr_spl(rows, plot_path, title=f"ImageNav (maze): {args.episodes} episodes x {args.seeds} seeds per bar")
+        plot_sr_spl(
+            rows,
+            plot_path,
+            title=f"ImageNav (maze): {args.episodes} episodes x {args.seeds} seeds a bar "
+            f"(the bar: mean over seeds, its error bar: std over seeds)",
+        )
         print(f"plot -> {plot_path}")
     return rows
 

@@ -780,7 +780,7 @@ def main(argv=None) -> int:
         plots.plot_sr_per_task(
             plots.sr_series_of_rows(rows),
             plot_path,
-            title=f"Meta-World: success rate per task ({args.backend} backend, full 500-step episodes)",
+            title=f"Meta-World: success rate per task\n({args.backend} backend, full 500-step episodes)",
             ylabel=f"success rate ({args.seeds} seed{'s' if args.seeds > 1 else ''} a task)",
         )
         print(f"plot -> {plot_path}")

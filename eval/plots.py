@@ -13,6 +13,7 @@ import numpy as np
 
 DPI = 100
 BAR_SERIES_COLOURS = {"model": "tab:blue", "expert": "tab:green", "random": "tab:gray"}
+MAX_LABELLED_BARS = 40  # more bars than this: no value labels (they would overlap)
 
 
 def plot_path_beside(json_path: str | None) -> str:
@@ -47,19 +48,26 @@ def plot_sr_per_task(series: dict[str, dict[str, float]], path: str, *, title: s
     x = np.arange(len(tasks))
     for i, (name, by_task) in enumerate(series.items()):
         mean = np.mean(list(by_task.values())) if by_task else float("nan")
-        ax.bar(
+        bars = ax.bar(
             x + i * width - 0.4 + width / 2,
             [by_task.get(t, np.nan) for t in tasks],
             width,
             label=f"{name} (mean {mean:.2f})",
             color=BAR_SERIES_COLOURS.get(name),
         )
-    ax.set_xticks(x, [t.removesuffix("-v3") for t in tasks], rotation=90 if len(tasks) > 6 else 0, fontsize=7)
+        if len(tasks) * len(series) <= MAX_LABELLED_BARS:  # a zero bar is invisible without its number
+            ax.bar_label(bars, fmt="%.2f", fontsize=6, padding=1)
+    ax.set_xticks(
+        x,
+        [t.removesuffix("-v3") for t in tasks],
+        rotation=90 if len(tasks) > 6 else 0,
+        fontsize=7 if len(tasks) > 12 else 8,
+    )
     ax.set_xlim(-0.6, len(tasks) - 0.4)
     ax.set_ylabel(ylabel)
-    ax.set_ylim(0, 1.05)
+    ax.set_ylim(0, 1.08)
     ax.grid(axis="y", alpha=0.3, lw=0.5)
-    ax.set_title(title, fontsize=10)
+    ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
@@ -106,7 +114,7 @@ def plot_sr_spl(rows: list[dict], path: str, *, title: str) -> None:
             ax = axes[row, col]
             for i, pol in enumerate(policies):
                 cells = [by.get((pol, s, difficulty)) for s in scenes]
-                ax.bar(
+                bars = ax.bar(
                     x + i * width - 0.4 + width / 2,
                     [c[metric] if c else np.nan for c in cells],
                     width,
@@ -115,8 +123,10 @@ def plot_sr_spl(rows: list[dict], path: str, *, title: str) -> None:
                     color=BAR_SERIES_COLOURS.get(pol),
                     label=_policy_label(pol, overall.get(pol)),
                 )
+                if len(scenes) * len(policies) <= MAX_LABELLED_BARS // 2:
+                    ax.bar_label(bars, fmt="%.2f", fontsize=5, padding=1)
             ax.set_xticks(x, scenes, fontsize=8)
-            ax.set_ylim(0, 1.05)
+            ax.set_ylim(0, 1.1)
             ax.grid(axis="y", alpha=0.3, lw=0.5)
             if row == 0:
                 ax.set_title(f"{difficulty} episodes", fontsize=9)
@@ -132,4 +142,4 @@ def plot_sr_spl(rows: list[dict], path: str, *, title: str) -> None:
 def _policy_label(policy: str, overall: dict | None) -> str:
     if overall is None:
         return policy
-    return f"{policy}\n(all: SR {overall['success']:.2f}, SPL {overall['spl']:.2f})"
+    return f"{policy}\n(all episodes: SR {overall['success']:.2f}, SPL {overall['spl']:.2f})"

@@ -42,6 +42,13 @@ SCALES = {
         eval_seeds=10,
         ckpt_every=150,
         log_every=20,
+        # few-shot fine-tuning on the 5 held-out tasks (paper A.4: batch 64, lr 1e-4, constant;
+        # 10,000 steps there, 1,000 here so that the 9 runs fit the CPU next to the rest)
+        ood_tasks=("ML45-test",),
+        ood_episodes=(10, 100, 1000),
+        ood_steps=1000,
+        ood_batch=64,
+        ood_lr=1e-4,
     ),
     "tiny": dict(
         tasks=("reach-v3", "push-v3"),
@@ -56,6 +63,11 @@ SCALES = {
         eval_seeds=1,
         ckpt_every=4,
         log_every=2,
+        ood_tasks=("door-lock-v3",),
+        ood_episodes=(1, 2),
+        ood_steps=2,
+        ood_batch=8,
+        ood_lr=1e-4,
     ),
 }
 
@@ -88,9 +100,15 @@ def experiment(scale: str = "cpu") -> Experiment:
         for t in trainings
         if t.phase == 2
     ]
+    ood_data, ood_trainings = ood_few_shot(s, shared, {t.name: t for t in trainings})
+    evaluations += [
+        Evaluation(f"{t.name}_eval", t.name, tuple(s["ood_tasks"]), s["eval_seeds"], ood_data[-1].name)
+        for t in ood_trainings
+    ]
+    trainings += ood_trainings
     return Experiment(
         name=f"metaworld_state ({scale})",
-        datasets=(data,),
+        datasets=(data, *ood_data),
         trainings=tuple(trainings),
         evaluations=tuple(evaluations),
         description=(
@@ -100,6 +118,40 @@ def experiment(scale: str = "cpu") -> Experiment:
             f"{s['eval_seeds']} seeds per task, full-horizon returns."
         ),
     )
+
+
+# The ML45 runs that the few-shot study fine-tunes: DualMind with the causal blocks trained
+# in Phase II (the better of its two freeze sets on ML45, results/metaworld_state) and IL-only.
+OOD_SOURCES = {"dualmind": "dualmind_blocks", "il_only": "il_only"}
+
+
+def ood_few_shot(s: dict, shared: dict, runs: dict[str, Training]) -> tuple[list[Dataset], list[Training]]:
+    """The held-out tasks at each few-shot size: a dataset of that many expert episodes per
+    task (the same seeds, so the smaller sets are the larger ones' first episodes), then
+    DualMind and IL-only fine-tuned from their ML45 runs and Scratch from random weights, all
+    at one shared budget (paper A.4). A fine-tuned run trains what its ML45 run trained."""
+    sizes = s["ood_episodes"]
+    datasets = [
+        Dataset(f"ood{n}", tuple(s["ood_tasks"]), n, full_return_episodes=min(n, s["full_return_episodes"]))
+        for n in sizes
+    ]
+    budget = dict(
+        shared,
+        batch_size=s["ood_batch"],
+        lr=s["ood_lr"],
+        warmup_steps=0,
+        schedule="constant",
+        ckpt_every=max(1, s["ood_steps"] // 4),
+    )
+    trainings = []
+    for n in sizes:
+        common = dict(budget, data=(f"ood{n}",), steps=s["ood_steps"])
+        trainings += [
+            Training(f"ood{n}_{v}", v, 2, init_from=src, train_blocks=runs[src].train_blocks, **common)
+            for v, src in OOD_SOURCES.items()
+        ]
+        trainings.append(Training(f"ood{n}_scratch", "scratch", 2, **common))
+    return datasets, trainings
 
 
 def ship(runner: Runner, training: str, out: str) -> str:

@@ -73,12 +73,8 @@ def paper_table() -> dict:
     return _read_json(PAPER_FILE)
 
 
-def summary_markdown(exp, evals: dict[str, dict], budgets: dict[str, dict]) -> str:
+def _run_table(evals: dict[str, dict], budgets: dict[str, dict]) -> list[str]:
     lines = [
-        f"# {exp.name}",
-        "",
-        exp.description,
-        "",
         "| evaluation | run | mean SR | tasks with SR >= 0.9 | expert score | steps (all phases) | "
         "samples | train wall | hardware |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -94,22 +90,14 @@ def summary_markdown(exp, evals: dict[str, dict], budgets: dict[str, dict]) -> s
             f"{score:.2f} | {b['total_steps']} | {b['total_samples']} | {b['total_seconds'] / 60:.1f} min | "
             f"{hw} |"
         )
+    return lines
+
+
+def _per_task_table(evals: dict[str, dict], paper: dict, paper_cols: list[str]) -> list[str]:
     tasks = list(dict.fromkeys(r["task"] for ev in evals.values() for r in ev["rows"]))
     names = list(evals)
-    # the paper's rows for the variants evaluated here (its numbers are with 224x224 images)
-    paper = paper_table()["methods"]
-    variants = list(dict.fromkeys(exp.training(ev["training"]).variant for ev in evals.values()))
-    paper_cols = [v for v in variants if v in paper]
     head = names + [f"paper {v}" for v in paper_cols]
-    lines += [
-        "",
-        "## SR per task",
-        "",
-        "Paper columns: the DualMind appendix, Tables 7/8 (ML45 with 224x224 images).",
-        "",
-        "| task | " + " | ".join(head) + " |",
-        "|---|" + "---|" * len(head),
-    ]
+    lines = ["| task | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
     by = {(n, r["task"]): r for n, ev in evals.items() for r in ev["rows"] if r["policy"] == "model"}
     for task in tasks:
         cells = [f"{by[(n, task)]['sr']:.1f}" if (n, task) in by else "" for n in names]
@@ -118,6 +106,68 @@ def summary_markdown(exp, evals: dict[str, dict], budgets: dict[str, dict]) -> s
     cells = [f"**{np.mean([by[(n, t)]['sr'] for t in tasks if (n, t) in by]):.3f}**" for n in names]
     cells += [f"**{np.mean([paper[v][t]['sr'] for t in tasks if t in paper[v]]):.3f}**" for v in paper_cols]
     lines.append("| **mean** | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _few_shot_table(exp, evals: dict[str, dict]) -> list[str]:
+    """Mean SR by method (rows) and expert episodes per task in the training data (columns)."""
+    cell, sizes = {}, set()
+    for ev in evals.values():
+        t = exp.training(ev["training"])
+        n = next(d.episodes for d in exp.datasets if d.name == t.data[0])
+        sizes.add(n)
+        cell[(t.variant, n)] = np.mean([r["sr"] for r in ev["rows"] if r["policy"] == "model"])
+    sizes = sorted(sizes)
+    methods = list(dict.fromkeys(v for v, _ in cell))
+    lines = [
+        "| method | " + " | ".join(f"{n} episodes / task" for n in sizes) + " |",
+        "|---|" + "---|" * len(sizes),
+    ]
+    for m in methods:
+        lines.append(f"| {m} | " + " | ".join(f"{cell[(m, n)]:.3f}" if (m, n) in cell else "" for n in sizes) + " |")
+    return lines
+
+
+def eval_groups(exp, evals: dict[str, dict]) -> dict[str, dict[str, dict]]:
+    """Evaluations grouped by the expert data that scores them (one group a task set: ML45, then
+    the held-out tasks), in the experiment's order."""
+    groups: dict[str, dict[str, dict]] = {}
+    for e in exp.evaluations:
+        if e.name in evals:
+            groups.setdefault(e.expert_data, {})[e.name] = evals[e.name]
+    return groups
+
+
+def main_group(exp) -> str:
+    """The expert data of the experiment's main evaluations (its first): the training tasks."""
+    return exp.evaluations[0].expert_data
+
+
+def summary_markdown(exp, evals: dict[str, dict], budgets: dict[str, dict]) -> str:
+    groups = eval_groups(exp, evals)
+    main = groups.pop(main_group(exp), {})
+    lines = [f"# {exp.name}", "", exp.description, ""]
+    paper = paper_table()["methods"]
+    if main:
+        lines += _run_table(main, budgets)
+        # the paper's rows for the variants evaluated here (its numbers are with 224x224 images)
+        variants = list(dict.fromkeys(exp.training(ev["training"]).variant for ev in main.values()))
+        paper_cols = [v for v in variants if v in paper]
+        lines += ["", "## SR per task", ""]
+        lines += ["Paper columns: the DualMind appendix, Tables 7/8 (ML45 with 224x224 images).", ""]
+        lines += _per_task_table(main, paper, paper_cols)
+    for group in groups.values():
+        tasks = list(dict.fromkeys(r["task"] for ev in group.values() for r in ev["rows"]))
+        lines += [
+            "",
+            f"## Few-shot on held-out tasks ({', '.join(tasks)})",
+            "",
+            "Fine-tuned from the ML45 runs (DualMind, IL-only) or trained from random weights (Scratch) on "
+            "that many expert episodes of each held-out task; steps and samples count the ML45 run too.",
+            "",
+        ]
+        lines += _few_shot_table(exp, group) + [""] + _run_table(group, budgets) + [""]
+        lines += _per_task_table(group, paper, [])
     return "\n".join(lines) + "\n"
 
 
@@ -156,15 +206,18 @@ def write_report(runner, out: str) -> list[str]:
         path = os.path.join(out, "summary.md")
         _write_atomic(path, summary_markdown(exp, evals, budgets))
         written.append(path)
-        path = os.path.join(out, "sr_per_task.png")
-        seeds = sorted({ev.get("seeds") for ev in evals.values()} - {None})
-        plot_sr_per_task(
-            sr_series(evals),
-            path,
-            title=f"Meta-World ({exp.name}): success rate per task",
-            ylabel=f"success rate ({'/'.join(map(str, seeds))} seeds)" if seeds else "success rate",
-        )
-        written.append(path)
+        for data, group in eval_groups(exp, evals).items():
+            main = data == main_group(exp)
+            path = os.path.join(out, "sr_per_task.png" if main else f"sr_per_task_{data}.png")
+            seeds = sorted({ev.get("seeds") for ev in group.values()} - {None})
+            plot_sr_per_task(
+                sr_series(group),
+                path,
+                title=f"Meta-World ({exp.name}): success rate per task"
+                + ("" if main else f", few-shot (scored against {data})"),
+                ylabel=f"success rate ({'/'.join(map(str, seeds))} seeds)" if seeds else "success rate",
+            )
+            written.append(path)
     runs = {
         t.name: history(os.path.join(runner.train_dir(t.name), "history.jsonl"))
         for t in runner._selected(exp.trainings)

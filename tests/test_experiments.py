@@ -157,3 +157,31 @@ def test_a_shipped_checkpoint_is_what_eval_metaworld_evaluates(tiny_run, tmp_pat
         metaworld_state.ship(runner, "dualmind", out)
     with pytest.raises(StageError, match="has not finished"):
         metaworld_state.ship(runner, "jointly", str(tmp_path / "x"))
+
+
+@pytest.mark.slow
+def test_few_shot_runs_fine_tune_the_ml45_runs_and_report_their_own_table(tiny_run):
+    """The held-out stage at the smallest size: DualMind and IL-only start from their ML45 runs'
+    every weight, Scratch from random weights, each evaluated on the held-out task only, and the
+    report gives them a section and a figure of their own."""
+    from dm_jax import checkpoint as ckpt_lib
+
+    runner, work, _ = tiny_run
+    ood = ("ood1_dualmind", "ood1_il_only", "ood1_scratch")
+    only = ("ood1", "ood2", "dualmind_blocks", *ood, *(f"{n}_eval" for n in ood))
+    Runner(runner.exp, work, only=only, log=lambda *_: None, progress=False).run("all")
+    for name, source in zip(ood, ("dualmind_blocks", "il_only", None)):
+        _, _, meta = ckpt_lib.load_params(runner.train_dir(name))
+        init = meta["train_config"]["init_from"]
+        assert (init is None) if source is None else init == runner.train_dir(source)
+        ev = json.load(open(runner.eval_path(f"{name}_eval")))
+        assert {r["task"] for r in ev["rows"] if r["policy"] == "model"} == {"door-lock-v3"}
+    # DualMind's fine-tune trains what its ML45 run trained: the causal blocks too
+    assert runner.exp.training("ood1_dualmind").train_blocks == runner.exp.training("dualmind_blocks").train_blocks
+    out = os.path.join(work, "results")
+    summary = open(os.path.join(out, "summary.md")).read()
+    few_shot = summary.split("## Few-shot on held-out tasks (door-lock-v3)")[1]
+    for method in ("dualmind", "il_only", "scratch"):
+        assert f"| {method} |" in few_shot
+    assert "1 episodes / task" in few_shot
+    assert os.path.getsize(os.path.join(out, "sr_per_task_ood2.png")) > 0

@@ -86,7 +86,8 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
         ap.add_argument(
             "--init-from",
             default=None,
-            help="Phase I checkpoint (workdir or step folder); required for --variant dualmind",
+            help="a Phase I checkpoint (workdir or step folder; the Phase II parts start fresh), required for "
+            "--variant dualmind; or a Phase II or single-phase one, every weight kept, to fine-tune it",
         )
         ap.add_argument(
             "--train-blocks",

@@ -331,6 +331,35 @@ def merge_phase1(fresh, phase1):
     return out
 
 
+def keep_all(fresh, loaded, *, path: str = ""):
+    """Fine-tuning init (`init_from` a Phase II or single-phase run): every parameter from the
+    checkpoint, the policy included. The trees must agree leaf for leaf; a mismatch (another
+    prompt encoder's width, another preset) is named."""
+    fresh_leaves = jax.tree_util.tree_leaves_with_path(fresh)
+    loaded_leaves = dict(jax.tree_util.tree_leaves_with_path(loaded))
+    for key, leaf in fresh_leaves:
+        name = jax.tree_util.keystr(key)
+        if key not in loaded_leaves:
+            raise ValueError(f"{path}: the checkpoint has no parameter {name}; it cannot be fine-tuned by this run")
+        if loaded_leaves[key].shape != leaf.shape:
+            raise ValueError(
+                f"{path}: parameter {name} has shape {tuple(loaded_leaves[key].shape)} in the checkpoint but "
+                f"{tuple(leaf.shape)} in this run (another prompt encoder or model setting?)"
+            )
+    if len(loaded_leaves) != len(fresh_leaves):
+        raise ValueError(f"{path}: the checkpoint holds parameters this run's model does not have")
+    return loaded
+
+
+def init_from_run(fresh, loaded, meta: dict, *, path: str = ""):
+    """Parameters to start from another run's checkpoint: a Phase I run's encoders, causal blocks
+    and heads with the Phase II parts fresh (`merge_phase1`); a Phase II or single-phase run's
+    every parameter, to fine-tune it (e.g. on held-out tasks)."""
+    if ckpt_lib.objective_from_meta(meta, path=path).phase == 1:
+        return merge_phase1(fresh, loaded)
+    return keep_all(fresh, loaded, path=path)
+
+
 def describe_params(params, labels) -> dict:
     leaves = jax.tree_util.tree_leaves(params)
     lab = jax.tree_util.tree_leaves(labels)
@@ -400,11 +429,11 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
             raise ValueError("--init-encoder needs a model with image tokens (tokenization multi or single)")
         params = load_encoder_into(params, tcfg.init_encoder, cfg.encoder)
     if tcfg.init_from:
-        p1_cfg, p1_params, init_meta = ckpt_lib.load_params(tcfg.init_from)
+        _, start_params, init_meta = ckpt_lib.load_params(tcfg.init_from)
         ckpt_lib.check_config(
             cfg, init_meta, ignore=("text_prompt_dim", "image_prompt_dim", "dropout"), path=tcfg.init_from
         )
-        params = merge_phase1(params, p1_params)
+        params = init_from_run(params, start_params, init_meta, path=tcfg.init_from)
     labels = trainable_labels(params, cfg, obj)
     tx = make_optimizer(tcfg, labels, total_steps)
     schedule = make_schedule(tcfg, total_steps)

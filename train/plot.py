@@ -80,34 +80,37 @@ def plot_learning_curves(runs: dict[str, list[dict]], path: str, title: str | No
     fig, axes = plt.subplots(
         rows, cols, figsize=(cols * PANEL_WIDTH_PX / DPI, rows * PANEL_HEIGHT_PX / DPI), dpi=DPI, squeeze=False
     )
-    colours = {name: f"C{i}" for i, name in enumerate(runs)}  # a run keeps its colour in every panel
+    colours = {name: f"C{i % 10}" for i, name in enumerate(runs)}  # a run keeps its colour in every panel
     for ax, key in zip(axes.flat, panels):
         for name, history in runs.items():
             last = {r["step"]: r[key] for r in history if key in r}  # a resumed step: its last record
             if last:
                 steps = sorted(last)
-                ax.plot(
-                    steps,
-                    [last[s] for s in steps],
-                    label=name,
-                    lw=1.2,
-                    color=colours[name],
-                    marker="." if len(steps) < 30 else None,
-                )
+                marker = "." if len(steps) < 30 else None
+                ax.plot(steps, [last[s] for s in steps], color=colours[name], lw=1.2, marker=marker)
         ax.set_title(TITLES.get(key, key), fontsize=9)
         ax.set_xlabel("gradient step", fontsize=8)
         if key.endswith("_acc"):
             ax.set_ylim(-0.02, 1.02)
-        elif key == "lr":
-            ax.ticklabel_format(axis="y", style="sci", scilimits=(0, 0))
+        elif key == "lr":  # from zero, so a constant rate reads as one
+            from matplotlib.ticker import FormatStrFormatter
+
+            top = max(r[key] for h in runs.values() for r in h if key in r)
+            ax.set_ylim(0, 1.15 * top if top > 0 else 1.0)
+            ax.yaxis.set_major_formatter(FormatStrFormatter("%.1e"))
         elif all(r[key] > 0 for h in runs.values() for r in h if key in r):
             ax.set_yscale("log")
-        ax.tick_params(labelsize=7)
+        ax.tick_params(which="both", labelsize=7)
         ax.grid(alpha=0.3, lw=0.5)
-        if len(runs) > 1:
-            ax.legend(fontsize=7)
-    for ax in list(axes.flat)[len(panels) :]:
+    spare = list(axes.flat)[len(panels) :]
+    for ax in spare:
         ax.axis("off")
+    if len(runs) > 1:  # one legend: in a spare panel, else in the first
+        from matplotlib.lines import Line2D
+
+        handles = [Line2D([], [], color=colours[n], lw=1.2, label=n) for n in runs]
+        where = spare[0] if spare else axes.flat[0]
+        where.legend(handles=handles, fontsize=8 if spare else 7, loc="center" if spare else "best", title="run")
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()

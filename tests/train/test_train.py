@@ -90,6 +90,34 @@ def test_phase2_freezes_all_but_xattn_prompt_and_bc(tmp_path, dataset):
     assert p1["param_counts"]["trainable"] > 0
 
 
+def test_init_from_a_phase2_run_keeps_every_weight(tmp_path, dataset):
+    """Fine-tuning: init_from a Phase II run keeps its policy (cross-attention, prompt projection,
+    BC head), where init_from a Phase I run starts them fresh."""
+    run(tcfg(tmp_path / "p1", dataset, steps=3))
+    run(tcfg(tmp_path / "p2", dataset, phase=2, steps=3, init_from=str(tmp_path / "p1")))
+    run(tcfg(tmp_path / "ft", dataset, phase=2, steps=1, lr=1e-12, init_from=str(tmp_path / "p2")))
+    _, p2, _ = ckpt_lib.load_params(str(tmp_path / "p2"))
+    _, ft, _ = ckpt_lib.load_params(str(tmp_path / "ft"))
+    for key in ("bc_head", "prompt_proj", "trunk"):
+        for a, b in zip(jax.tree_util.tree_leaves(p2[key]), jax.tree_util.tree_leaves(ft[key])):
+            np.testing.assert_allclose(a, b, atol=1e-7, err_msg=key)
+    # from the Phase I run instead, the trained BC head is not what the run starts from
+    run(tcfg(tmp_path / "fresh", dataset, phase=2, steps=1, lr=1e-12, init_from=str(tmp_path / "p1")))
+    _, fresh, _ = ckpt_lib.load_params(str(tmp_path / "fresh"))
+    assert not np.allclose(fresh["bc_head"]["kernel"], p2["bc_head"]["kernel"])
+
+
+def test_fine_tuning_a_checkpoint_of_other_shapes_is_refused_by_name():
+    from dm_jax.model import init_params
+    from train.loop import keep_all
+
+    small = init_params(get_config("tiny", **MICRO), jax.random.PRNGKey(0))
+    wide = init_params(get_config("tiny", **MICRO, text_prompt_dim=48), jax.random.PRNGKey(0))
+    assert keep_all(small, small) is small
+    with pytest.raises(ValueError, match=r"ckpt: parameter .*prompt_proj.* has shape"):
+        keep_all(small, wide, path="ckpt")
+
+
 @pytest.mark.slow
 def test_tiny_phase1_then_phase2_loss_falls(tmp_path, dataset):
     """The issue's smoke run: the `tiny` preset, Phase I then Phase II, loss falling."""
