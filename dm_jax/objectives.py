@@ -64,7 +64,10 @@ VARIANT_PHASES: dict[str, dict[int, Objective]] = {
 VARIANTS = tuple(VARIANT_PHASES)
 
 
-def get_objective(variant: str, phase: int, *, train_blocks: bool = False) -> Objective:
+def get_objective(variant: str, phase: int, *, train_blocks: bool | None = None) -> Objective:
+    """The objective of `variant` in `phase`. DualMind's Phase II trains the causal blocks with the
+    cross-attention, prompt projections and BC head unless `train_blocks` is False (the original
+    release's smaller set; docs/design.md, Phase II); `train_blocks=True` elsewhere is refused."""
     if variant not in VARIANT_PHASES:
         raise ValueError(f"unknown variant {variant!r}; valid variants: {', '.join(VARIANTS)}")
     phases = VARIANT_PHASES[variant]
@@ -75,11 +78,13 @@ def get_objective(variant: str, phase: int, *, train_blocks: bool = False) -> Ob
             f"prompt-conditioned variants run in train.phase2"
         )
     obj = phases[phase]
-    if train_blocks:
-        if obj.trainable != "phase2":
+    if obj.trainable != "phase2":
+        if train_blocks:
             raise ValueError("--train-blocks only applies to DualMind's Phase II")
-        obj = dataclasses.replace(obj, trainable="phase2+blocks")
-    return obj
+        return obj
+    if train_blocks is False:
+        return obj
+    return dataclasses.replace(obj, trainable="phase2+blocks")
 
 
 # ------------------------------------------------------------------ trainable sets

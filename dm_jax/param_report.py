@@ -4,7 +4,8 @@
 
 Counts come from the abstract parameter tree (`jax.eval_shape`), so even `paper` costs no
 memory. Phase I = DualMind's self-supervised phase; Phase II = its prompt-conditioned phase
-with its freeze set (docs/design.md, Phase II), and with `--train-blocks` (causal blocks trained too).
+with `--no-train-blocks` ("phase2": cross-attention, prompt projections, BC head) and with its
+default set ("phase2+blocks": the causal blocks too; docs/design.md, Phase II).
 """
 
 from __future__ import annotations

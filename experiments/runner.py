@@ -56,7 +56,7 @@ class Training:
     preset: str
     seed: int = 0
     init_from: str | None = None
-    train_blocks: bool = False
+    train_blocks: bool = False  # DualMind Phase II: True trains the causal blocks too (train.phase2's default)
     warmup_steps: int = 0
     schedule: str = "constant"
     clip_norm: float | None = None

@@ -91,8 +91,11 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
         )
         ap.add_argument(
             "--train-blocks",
-            action="store_true",
-            help="also train the causal blocks in Phase II (what the paper's 51.1M counts)",
+            action=argparse.BooleanOptionalAction,
+            default=None,
+            help="DualMind's Phase II trains the causal blocks with the cross-attention, prompt projections "
+            "and BC head (the default: the paper's 51.1M count, and better on ML45 in docs/results.md); "
+            "--no-train-blocks trains only the latter (the original release's set)",
         )
         add_prompt_args(ap)
     return ap
@@ -133,7 +136,7 @@ def main(phase: int, argv=None) -> dict:
             ema_tau=getattr(args, "ema_tau", 0.005),
             init_from=getattr(args, "init_from", None),
             init_encoder=getattr(args, "init_encoder", None),
-            train_blocks=getattr(args, "train_blocks", False),
+            train_blocks=getattr(args, "train_blocks", None),
             prompt_encoder=getattr(args, "prompt_encoder", DEFAULT_TEXT_ENCODER),
             clip_weights=getattr(args, "clip_weights", None),
             clip_act=getattr(args, "clip_act", "quick_gelu"),

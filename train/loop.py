@@ -85,7 +85,7 @@ class TrainConfig:
     ema_tau: float = 0.005
     init_from: str | None = None
     init_encoder: str | None = None  # MultiMAE / timm ViT weights for the image encoder
-    train_blocks: bool = False
+    train_blocks: bool | None = None  # DualMind Phase II: None or True trains the causal blocks too
     # Frozen prompt encoder (dm_jax/prompts, docs/prompts.md): text encoder minilm | clip |
     # hashed-words; CLIP weights (a file the user has) also encode goal images, else the
     # model's own Phase I encoder does. Features are cached under `prompt_cache` (default

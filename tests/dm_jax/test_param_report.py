@@ -14,8 +14,8 @@ OTHER_COMPONENTS = "the rest"
 HEADLINE_ROWS = {
     "whole model": lambda r: r["total"],
     "Phase I trainable": lambda r: r["phases"]["phase1"]["trainable"],
-    "Phase II trainable (": lambda r: r["phases"]["phase2"]["trainable"],
-    "Phase II trainable with `--train-blocks`": lambda r: r["phases"]["phase2+blocks"]["trainable"],
+    "Phase II trainable with `--no-train-blocks`": lambda r: r["phases"]["phase2"]["trainable"],
+    "Phase II trainable, the default": lambda r: r["phases"]["phase2+blocks"]["trainable"],
 }
 COMPONENT_ROWS = {
     "image encoder": "image_encoder",

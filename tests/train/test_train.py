@@ -63,7 +63,7 @@ def test_resume_is_exact(tmp_path, dataset):
 def test_phase2_freezes_all_but_xattn_prompt_and_bc(tmp_path, dataset):
     p1 = run(tcfg(tmp_path / "p1", dataset, steps=3))
     _, params1, _ = ckpt_lib.load_params(str(tmp_path / "p1"))
-    run(tcfg(tmp_path / "p2", dataset, phase=2, steps=3, init_from=str(tmp_path / "p1")))
+    run(tcfg(tmp_path / "p2", dataset, phase=2, steps=3, init_from=str(tmp_path / "p1"), train_blocks=False))
     _, params2, meta = ckpt_lib.load_params(str(tmp_path / "p2"))
     assert meta["objective"]["trainable"] == "phase2"
     for key in (
@@ -88,6 +88,21 @@ def test_phase2_freezes_all_but_xattn_prompt_and_bc(tmp_path, dataset):
     moved = jax.tree_util.tree_leaves(params2["trunk"]["xattn_0"])
     assert any(np.abs(np.asarray(x)).sum() > 0 for x in moved)
     assert p1["param_counts"]["trainable"] > 0
+
+
+def test_phase2_trains_the_causal_blocks_by_default(tmp_path, dataset):
+    """DualMind's default Phase II set: the causal blocks train with the cross-attention and BC
+    head, the observation encoders stay frozen."""
+    run(tcfg(tmp_path / "p1", dataset, steps=3))
+    _, params1, _ = ckpt_lib.load_params(str(tmp_path / "p1"))
+    run(tcfg(tmp_path / "p2", dataset, phase=2, steps=3, init_from=str(tmp_path / "p1")))
+    _, params2, meta = ckpt_lib.load_params(str(tmp_path / "p2"))
+    assert meta["objective"]["trainable"] == "phase2+blocks"
+    a, b = params1["trunk"]["block_0"], params2["trunk"]["block_0"]
+    assert any(not np.allclose(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+    for key in ("image_encoder", "image_tokenizer", "state_proj"):
+        for x, y in zip(jax.tree_util.tree_leaves(params1[key]), jax.tree_util.tree_leaves(params2[key])):
+            np.testing.assert_array_equal(x, y, err_msg=key)
 
 
 def test_init_from_a_phase2_run_keeps_every_weight(tmp_path, dataset):
