@@ -101,10 +101,10 @@ def experiment(scale: str = "cpu") -> Experiment:
         if t.phase == 2
     ]
     ood_data, ood_trainings = ood_few_shot(s, shared, {t.name: t for t in trainings})
-    evaluations += [
-        Evaluation(f"{t.name}_eval", t.name, tuple(s["ood_tasks"]), s["eval_seeds"], ood_data[-1].name)
-        for t in ood_trainings
-    ]
+    # the held-out tasks zero-shot (the ML45 runs as they are), then after each few-shot run
+    ood_eval = dict(tasks=tuple(s["ood_tasks"]), seeds=s["eval_seeds"], expert_data=ood_data[-1].name)
+    evaluations += [Evaluation(f"ood0_{v}_eval", src, **ood_eval) for v, src in OOD_SOURCES.items()]
+    evaluations += [Evaluation(f"{t.name}_eval", t.name, **ood_eval) for t in ood_trainings]
     trainings += ood_trainings
     return Experiment(
         name=f"metaworld_state ({scale})",

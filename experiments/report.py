@@ -14,7 +14,7 @@ import os
 
 import numpy as np
 
-from eval.plots import plot_sr_per_task
+from eval.plots import plot_few_shot, plot_sr_per_task
 from train.plot import plot_learning_curves
 
 
@@ -109,22 +109,29 @@ def _per_task_table(evals: dict[str, dict], paper: dict, paper_cols: list[str]) 
     return lines
 
 
-def _few_shot_table(exp, evals: dict[str, dict]) -> list[str]:
-    """Mean SR by method (rows) and expert episodes per task in the training data (columns)."""
-    cell, sizes = {}, set()
-    for ev in evals.values():
+def few_shot_cells(exp, evals: dict[str, dict]) -> dict[str, dict[int, float]]:
+    """Method -> {expert episodes per task of the evaluated tasks in its training data (0 for
+    a run that never saw them: zero-shot): mean SR}."""
+    cells: dict[str, dict[int, float]] = {}
+    for name, ev in evals.items():
         t = exp.training(ev["training"])
-        n = next(d.episodes for d in exp.datasets if d.name == t.data[0])
-        sizes.add(n)
-        cell[(t.variant, n)] = np.mean([r["sr"] for r in ev["rows"] if r["policy"] == "model"])
-    sizes = sorted(sizes)
-    methods = list(dict.fromkeys(v for v, _ in cell))
+        e = next(e for e in exp.evaluations if e.name == name)
+        data = next(d for d in exp.datasets if d.name == t.data[0])
+        n = data.episodes if data.tasks == e.tasks else 0
+        cells.setdefault(t.variant, {})[n] = float(np.mean([r["sr"] for r in ev["rows"] if r["policy"] == "model"]))
+    return cells
+
+
+def _few_shot_table(exp, evals: dict[str, dict]) -> list[str]:
+    """Mean SR by method (rows) and expert episodes per held-out task (columns)."""
+    cells = few_shot_cells(exp, evals)
+    sizes = sorted({n for by_n in cells.values() for n in by_n})
     lines = [
         "| method | " + " | ".join(f"{n} episodes / task" for n in sizes) + " |",
         "|---|" + "---|" * len(sizes),
     ]
-    for m in methods:
-        lines.append(f"| {m} | " + " | ".join(f"{cell[(m, n)]:.3f}" if (m, n) in cell else "" for n in sizes) + " |")
+    for m, by_n in cells.items():
+        lines.append(f"| {m} | " + " | ".join(f"{by_n[n]:.3f}" if n in by_n else "" for n in sizes) + " |")
     return lines
 
 
@@ -163,7 +170,8 @@ def summary_markdown(exp, evals: dict[str, dict], budgets: dict[str, dict]) -> s
             f"## Few-shot on held-out tasks ({', '.join(tasks)})",
             "",
             "Fine-tuned from the ML45 runs (DualMind, IL-only) or trained from random weights (Scratch) on "
-            "that many expert episodes of each held-out task; steps and samples count the ML45 run too.",
+            "that many expert episodes of each held-out task (0: the ML45 run as it is); steps and samples "
+            "count the ML45 run too.",
             "",
         ]
         lines += _few_shot_table(exp, group) + [""] + _run_table(group, budgets) + [""]
@@ -207,16 +215,20 @@ def write_report(runner, out: str) -> list[str]:
         _write_atomic(path, summary_markdown(exp, evals, budgets))
         written.append(path)
         for data, group in eval_groups(exp, evals).items():
-            main = data == main_group(exp)
-            path = os.path.join(out, "sr_per_task.png" if main else f"sr_per_task_{data}.png")
             seeds = sorted({ev.get("seeds") for ev in group.values()} - {None})
-            plot_sr_per_task(
-                sr_series(group),
-                path,
-                title=f"Meta-World ({exp.name}): success rate per task"
-                + ("" if main else f", few-shot (scored against {data})"),
-                ylabel=f"success rate ({'/'.join(map(str, seeds))} seeds)" if seeds else "success rate",
-            )
+            ylabel = f"success rate ({'/'.join(map(str, seeds))} seeds a task)" if seeds else "success rate"
+            if data == main_group(exp):
+                path = os.path.join(out, "sr_per_task.png")
+                plot_sr_per_task(sr_series(group), path, title=f"Meta-World, {exp.name}: SR per task", ylabel=ylabel)
+            else:
+                tasks = {r["task"] for ev in group.values() for r in ev["rows"]}
+                path = os.path.join(out, f"few_shot_{data}.png")
+                plot_few_shot(
+                    few_shot_cells(exp, group),
+                    path,
+                    title=f"Meta-World, {exp.name}: few-shot on {len(tasks)} held-out task{'s' * (len(tasks) > 1)}",
+                    ylabel="mean " + ylabel,
+                )
             written.append(path)
     runs = {
         t.name: history(os.path.join(runner.train_dir(t.name), "history.jsonl"))

@@ -168,7 +168,8 @@ def test_few_shot_runs_fine_tune_the_ml45_runs_and_report_their_own_table(tiny_r
 
     runner, work, _ = tiny_run
     ood = ("ood1_dualmind", "ood1_il_only", "ood1_scratch")
-    only = ("ood1", "ood2", "dualmind_blocks", *ood, *(f"{n}_eval" for n in ood))
+    zero_shot = ("ood0_dualmind_eval", "ood0_il_only_eval")
+    only = ("ood1", "ood2", "dualmind_blocks", *ood, *(f"{n}_eval" for n in ood), *zero_shot)
     Runner(runner.exp, work, only=only, log=lambda *_: None, progress=False).run("all")
     for name, source in zip(ood, ("dualmind_blocks", "il_only", None)):
         _, _, meta = ckpt_lib.load_params(runner.train_dir(name))
@@ -183,5 +184,7 @@ def test_few_shot_runs_fine_tune_the_ml45_runs_and_report_their_own_table(tiny_r
     few_shot = summary.split("## Few-shot on held-out tasks (door-lock-v3)")[1]
     for method in ("dualmind", "il_only", "scratch"):
         assert f"| {method} |" in few_shot
-    assert "1 episodes / task" in few_shot
-    assert os.path.getsize(os.path.join(out, "sr_per_task_ood2.png")) > 0
+    assert "| 0 episodes / task | 1 episodes / task |" in few_shot  # zero-shot, then fine-tuned
+    zs = json.load(open(runner.eval_path("ood0_il_only_eval")))
+    assert zs["checkpoint"] == runner.train_dir("il_only")
+    assert os.path.getsize(os.path.join(out, "few_shot_ood2.png")) > 0
