@@ -74,17 +74,26 @@ def plot_sr_per_task(series: dict[str, dict[str, float]], path: str, *, title: s
     plt.close(fig)
 
 
-def plot_few_shot(cells: dict[str, dict[int, float]], path: str, *, title: str, ylabel: str) -> None:
+def plot_few_shot(
+    cells: dict[str, dict[int, float]],
+    path: str,
+    *,
+    title: str,
+    ylabel: str,
+    errors: dict[str, dict[int, float]] | None = None,
+) -> None:
     """Mean success rate against the number of demonstrations per task, one line per method
-    (method -> {episodes per task: SR}); the x axis is categorical (0, 10, 100, 1000 read as
-    evenly spaced steps), each point labelled with its value."""
+    (method -> {episodes per task: SR}), with error bars where `errors` gives them (e.g. the
+    std over training seeds); the x axis is categorical (0, 10, 100, 1000 read as evenly
+    spaced steps), each point labelled with its value."""
     plt = _pyplot()
     sizes = sorted({n for by_n in cells.values() for n in by_n})
     fig, ax = plt.subplots(figsize=(640 / DPI, 400 / DPI), dpi=DPI)
     for name, by_n in cells.items():
         xs = [sizes.index(n) for n in sorted(by_n)]
         ys = [by_n[n] for n in sorted(by_n)]
-        ax.plot(xs, ys, marker="o", lw=1.5, label=name, color=BAR_SERIES_COLOURS.get(name))
+        err = [(errors or {}).get(name, {}).get(n, 0.0) for n in sorted(by_n)]
+        ax.errorbar(xs, ys, yerr=err, marker="o", lw=1.5, capsize=3, label=name, color=BAR_SERIES_COLOURS.get(name))
         for x, y in zip(xs, ys):
             ax.annotate(f"{y:.2f}", (x, y), textcoords="offset points", xytext=(0, 5), ha="center", fontsize=7)
     ax.set_xticks(range(len(sizes)), [f"{n}" + (" (zero-shot)" if n == 0 else "") for n in sizes], fontsize=8)

@@ -49,6 +49,7 @@ SCALES = {
         ood_steps=1000,
         ood_batch=64,
         ood_lr=1e-4,
+        ood_seeds=(0, 1),  # training seeds (data order, dropout; Scratch's init too)
     ),
     "tiny": dict(
         tasks=("reach-v3", "push-v3"),
@@ -68,6 +69,7 @@ SCALES = {
         ood_steps=2,
         ood_batch=8,
         ood_lr=1e-4,
+        ood_seeds=(0,),
     ),
 }
 
@@ -144,13 +146,15 @@ def ood_few_shot(s: dict, shared: dict, runs: dict[str, Training]) -> tuple[list
         ckpt_every=max(1, s["ood_steps"] // 4),
     )
     trainings = []
-    for n in sizes:
-        common = dict(budget, data=(f"ood{n}",), steps=s["ood_steps"])
-        trainings += [
-            Training(f"ood{n}_{v}", v, 2, init_from=src, train_blocks=runs[src].train_blocks, **common)
-            for v, src in OOD_SOURCES.items()
-        ]
-        trainings.append(Training(f"ood{n}_scratch", "scratch", 2, **common))
+    for seed in s["ood_seeds"]:
+        tag = "" if seed == 0 else f"_s{seed}"
+        for n in sizes:
+            common = dict(budget, data=(f"ood{n}",), steps=s["ood_steps"], seed=seed)
+            trainings += [
+                Training(f"ood{n}_{v}{tag}", v, 2, init_from=src, train_blocks=runs[src].train_blocks, **common)
+                for v, src in OOD_SOURCES.items()
+            ]
+            trainings.append(Training(f"ood{n}_scratch{tag}", "scratch", 2, **common))
     return datasets, trainings
 
 

@@ -109,29 +109,42 @@ def _per_task_table(evals: dict[str, dict], paper: dict, paper_cols: list[str]) 
     return lines
 
 
-def few_shot_cells(exp, evals: dict[str, dict]) -> dict[str, dict[int, float]]:
+def few_shot_runs(exp, evals: dict[str, dict]) -> dict[str, dict[int, list[float]]]:
     """Method -> {expert episodes per task of the evaluated tasks in its training data (0 for
-    a run that never saw them: zero-shot): mean SR}."""
-    cells: dict[str, dict[int, float]] = {}
+    a run that never saw them: zero-shot): the mean SR of each training seed's run}."""
+    cells: dict[str, dict[int, list[float]]] = {}
     for name, ev in evals.items():
         t = exp.training(ev["training"])
         e = next(e for e in exp.evaluations if e.name == name)
         data = next(d for d in exp.datasets if d.name == t.data[0])
         n = data.episodes if data.tasks == e.tasks else 0
-        cells.setdefault(t.variant, {})[n] = float(np.mean([r["sr"] for r in ev["rows"] if r["policy"] == "model"]))
+        sr = float(np.mean([r["sr"] for r in ev["rows"] if r["policy"] == "model"]))
+        cells.setdefault(t.variant, {}).setdefault(n, []).append(sr)
     return cells
+
+
+def few_shot_cells(exp, evals: dict[str, dict]) -> dict[str, dict[int, float]]:
+    """`few_shot_runs` averaged over the training seeds."""
+    return {m: {n: float(np.mean(v)) for n, v in by_n.items()} for m, by_n in few_shot_runs(exp, evals).items()}
+
+
+def _mean_std(values: list[float]) -> str:
+    """One run: its value; several: mean ± std over them (population std) and their count."""
+    if len(values) == 1:
+        return f"{values[0]:.3f}"
+    return f"{np.mean(values):.3f} ± {np.std(values):.3f} (n={len(values)})"
 
 
 def _few_shot_table(exp, evals: dict[str, dict]) -> list[str]:
     """Mean SR by method (rows) and expert episodes per held-out task (columns)."""
-    cells = few_shot_cells(exp, evals)
-    sizes = sorted({n for by_n in cells.values() for n in by_n})
+    runs = few_shot_runs(exp, evals)
+    sizes = sorted({n for by_n in runs.values() for n in by_n})
     lines = [
         "| method | " + " | ".join(f"{n} episodes / task" for n in sizes) + " |",
         "|---|" + "---|" * len(sizes),
     ]
-    for m, by_n in cells.items():
-        lines.append(f"| {m} | " + " | ".join(f"{by_n[n]:.3f}" if n in by_n else "" for n in sizes) + " |")
+    for m, by_n in runs.items():
+        lines.append(f"| {m} | " + " | ".join(_mean_std(by_n[n]) if n in by_n else "" for n in sizes) + " |")
     return lines
 
 
@@ -223,9 +236,11 @@ def write_report(runner, out: str) -> list[str]:
             else:
                 tasks = {r["task"] for ev in group.values() for r in ev["rows"]}
                 path = os.path.join(out, f"few_shot_{data}.png")
+                runs = few_shot_runs(exp, group)
                 plot_few_shot(
                     few_shot_cells(exp, group),
                     path,
+                    errors={m: {n: float(np.std(v)) for n, v in by_n.items()} for m, by_n in runs.items()},
                     title=f"Meta-World, {exp.name}: few-shot on {len(tasks)} held-out task{'s' * (len(tasks) > 1)}",
                     ylabel="mean " + ylabel,
                 )

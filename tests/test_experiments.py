@@ -188,3 +188,29 @@ def test_few_shot_runs_fine_tune_the_ml45_runs_and_report_their_own_table(tiny_r
     zs = json.load(open(runner.eval_path("ood0_il_only_eval")))
     assert zs["checkpoint"] == runner.train_dir("il_only")
     assert os.path.getsize(os.path.join(out, "few_shot_ood2.png")) > 0
+
+
+def test_few_shot_cells_give_mean_and_std_over_training_seeds():
+    from experiments import report
+
+    assert report._mean_std([0.5]) == "0.500"
+    assert report._mean_std([0.2, 0.4]) == "0.300 ± 0.100 (n=2)"
+    exp = metaworld_state.experiment("tiny")
+
+    def ev(training, sr):
+        return {"training": training, "rows": [{"policy": "model", "task": "door-lock-v3", "sr": sr}]}
+
+    evals = {"ood1_il_only_eval": ev("ood1_il_only", 0.2), "ood0_il_only_eval": ev("il_only", 0.1)}
+    assert report.few_shot_runs(exp, evals) == {"il_only": {1: [0.2], 0: [0.1]}}
+    # a second training seed of the same cell joins it
+    exp2 = metaworld_state.experiment("tiny")
+    import dataclasses as dc
+
+    seed1 = dc.replace(exp2.training("ood1_il_only"), name="ood1_il_only_s1", seed=1)
+    exp2 = dc.replace(
+        exp2,
+        trainings=(*exp2.trainings, seed1),
+        evaluations=(*exp2.evaluations, dc.replace(exp2.evaluations[-1], name="s1_eval", training=seed1.name)),
+    )
+    evals["s1_eval"] = ev("ood1_il_only_s1", 0.4)
+    assert report.few_shot_cells(exp2, evals)["il_only"][1] == pytest.approx(0.3)
