@@ -1,4 +1,4 @@
-"""Model presets `paper`, `small` and `tiny` as frozen dataclasses (docs/design.md, Model).
+"""Model presets `paper`, `small`, `compact`, `cpu` and `tiny` as frozen dataclasses (docs/design.md, Model).
 
 A config is plain data: hashable, so it can be a static argument of a jitted function,
 and serialisable to JSON, so a checkpoint records exactly what it was trained with.
@@ -140,6 +140,18 @@ PRESETS: dict[str, ModelConfig] = {
         heads=4,
         text_prompt_dim=384,
         image_prompt_dim=384,
+    ),
+    # 224x224 frames through a ViT-Ti/16-like encoder (width 192, 4 layers), 4 image tokens a
+    # frame and a 4-layer CT of D = 128: 6.5M parameters (26 MB in float32), sized for ML45 with
+    # images in minutes a phase on one GPU (experiments/metaworld_image.py).
+    "compact": ModelConfig(
+        encoder=EncoderConfig(image_size=224, patch_size=16, width=192, depth=4, heads=3),
+        image_tokens=4,
+        d_model=128,
+        layers=4,
+        heads=4,
+        text_prompt_dim=384,
+        image_prompt_dim=192,
     ),
     # State tokens only (no image encoder in use), D = 128, 4 causal layers: a 2-core CPU trains
     # it on ML45's 3.4M state steps (experiments/metaworld_state.py); chosen by measurement

@@ -667,6 +667,9 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--sample", action="store_true", help="sample actions instead of greedy decoding")
     ap.add_argument(
+        "--bf16", action="store_true", help="run the policy in bfloat16 (the float32 parameters cast per use)"
+    )
+    ap.add_argument(
         "--goal-hidden", action="store_true", help="the model sees the goal coordinates as zeros (partially observable)"
     )
     ap.add_argument(
@@ -772,6 +775,7 @@ def main(argv=None) -> int:
                     checkpoint=args.checkpoint,
                     tasks=list(names),
                     seeds=args.seeds,
+                    policy_dtype="bfloat16" if args.bf16 else "float32",
                 ),
                 f,
                 indent=1,
@@ -813,6 +817,7 @@ def _model_policy_from_args(args) -> HostPolicy:
         prompt_encoder=args.prompt_encoder,
         clip_weights=args.clip_weights,
         prompt_cache=args.prompt_cache,
+        dtype=jnp.bfloat16 if args.bf16 else jnp.float32,
     )
     cfg = agent.cfg
     want_images = cfg.uses_images if args.obs is None else args.obs == "image"

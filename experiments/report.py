@@ -141,7 +141,8 @@ def write_report(runner, out: str) -> list[str]:
             training=e.training,
             config=exp.training(e.training).__dict__,
             budget=b,
-            **{k: ev[k] for k in ("rows", "means", "seeds", "tasks", "window", "backend") if k in ev},
+            **{k: ev[k] for k in ("rows", "means", "seeds", "tasks", "window", "backend", "policy_dtype") if k in ev},
+            eval_seconds=ev.get("seconds"),
         )
         evals[e.name], budgets[e.name] = record, b
         path = os.path.join(out, f"{e.name}.json")

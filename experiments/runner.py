@@ -39,6 +39,8 @@ class Dataset:
     obs: str = "state"
     batch: int = 64
     full_return_episodes: int = 100
+    render_procs: int = 0  # frames from that many EGL/OSMesa worker processes (obs "image")
+    tasks_at_once: int = 1  # tasks collected side by side on threads
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,6 +68,8 @@ class Training:
     ckpt_every: int = 500
     log_every: int = 50
     curriculum_stages: int | None = None
+    bf16: bool = False  # bfloat16 compute (parameters and optimiser state stay float32)
+    num_workers: int = 0  # Grain loader worker processes (0: the pipeline in this process)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,6 +81,9 @@ class Evaluation:
     tasks: tuple[str, ...]
     seeds: int
     expert_data: str
+    bf16: bool = False  # the policy in bfloat16
+    render_procs: int = 0
+    lanes: int = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,9 +117,28 @@ class StageError(ValueError):
     pass
 
 
+class StageStopped(StageError):
+    """A training stopped at the runner's deadline, its checkpoint written: rerunning the
+    stage continues it."""
+
+
+# Fields added to the items after experiments had finished stages: left out of the fingerprint
+# while at their defaults, so the markers of those stages stay valid.
+LATER_FIELDS = {
+    Dataset: ("render_procs", "tasks_at_once"),
+    Training: ("bf16", "num_workers"),
+    Evaluation: ("bf16", "render_procs", "lanes"),
+}
+
+
 def fingerprint(item) -> str:
     """A short hash of an item's config: a finished item is reused only for the same config."""
-    text = json.dumps(dataclasses.asdict(item), sort_keys=True, default=str)
+    config = dataclasses.asdict(item)
+    defaults = {f.name: f.default for f in dataclasses.fields(item)}
+    for name in LATER_FIELDS.get(type(item), ()):
+        if config[name] == defaults[name]:
+            del config[name]
+    text = json.dumps(config, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -131,6 +157,11 @@ def hardware() -> str:
     return f"{cpu}, {os.cpu_count()} cores; JAX {jax.default_backend()}: {len(devices)} x {', '.join(kinds)}"
 
 
+def dir_bytes(path: str) -> int:
+    """The bytes of every file under `path`."""
+    return sum(os.path.getsize(os.path.join(d, f)) for d, _, files in os.walk(path) for f in files)
+
+
 class Runner:
     """Runs an experiment's stages over `workdir`; `only` limits every stage to the named
     items (datasets, trainings or evaluations), e.g. one training and its evaluation."""
@@ -144,8 +175,12 @@ class Runner:
         only: tuple[str, ...] = (),
         log: Callable[[str], None] = print,
         progress: bool = True,
+        deadline: float | None = None,
     ):
+        """`deadline` (a time.time() value): trainings stop at their first logged step past it,
+        with a checkpoint, and the stage raises StageStopped (no marker; a rerun continues)."""
         self.exp, self.workdir, self.results, self.log, self.progress = exp, workdir, results, log, progress
+        self.deadline = deadline
         known = {d.name for d in exp.datasets} | {t.name for t in exp.trainings} | {e.name for e in exp.evaluations}
         unknown = [n for n in only if n not in known]
         if unknown:
@@ -235,10 +270,17 @@ class Runner:
                 obs=d.obs,
                 batch=d.batch,
                 full_return_episodes=d.full_return_episodes,
+                render_procs=d.render_procs,
+                tasks_at_once=d.tasks_at_once,
                 progress_bar=self.progress,
                 log=self.log,
             )
-            return dict(episodes=sum(r["episodes"] for r in rows), steps=sum(r["steps"] for r in rows))
+            return dict(
+                episodes=sum(r["episodes"] for r in rows),
+                written=sum(r["written"] for r in rows),
+                steps=sum(r["steps"] for r in rows),
+                bytes=dir_bytes(self.data_dir(d.name)),
+            )
 
         self._each("collect", self.exp.datasets, one)
 
@@ -270,17 +312,27 @@ class Runner:
             init_from=init,
             train_blocks=t.train_blocks,
             prompt_encoder=t.prompt_encoder,
+            bf16=t.bf16,
+            num_workers=t.num_workers,
             resume=True,
             progress=self.progress,
+            deadline=self.deadline,
         )
         t0 = time.perf_counter()
         summary = run(tcfg)
+        if summary["stopped_at_deadline"]:
+            raise StageStopped(
+                f"training {t.name!r} stopped at the deadline at step {summary['last_checkpoint']} of "
+                f"{summary['total_steps']} ({summary.get('steady_samples_per_s') or 0:.1f} samples/s), its "
+                f"checkpoint written: rerun the stage to continue"
+            )
         last = summary["history"][-1] if summary["history"] else {}
         return dict(
             final={k: v for k, v in last.items()},
             train_seconds=round(time.perf_counter() - t0, 1),
             checkpoint_step=summary["last_checkpoint"],
             params=summary["param_counts"],
+            steady_samples_per_s=summary.get("steady_samples_per_s"),
         )
 
     def stage_phase1(self) -> None:
@@ -310,11 +362,17 @@ class Runner:
                 self.eval_path(e.name) + ".tmp",
                 "--markdown",
                 self.eval_path(e.name, "md"),
-            ]
+                "--render-procs",
+                str(e.render_procs),
+                "--lanes",
+                str(e.lanes),
+            ] + (["--bf16"] if e.bf16 else [])
             rc = mw_eval.main(argv)
             if rc:
                 raise StageError(f"evaluation {e.name!r} failed (eval.metaworld exit code {rc})")
             os.replace(self.eval_path(e.name) + ".tmp", self.eval_path(e.name))
+            with open(self.eval_path(e.name)) as f:
+                return dict(eval_seconds=round(json.load(f)["seconds"], 1))
 
         self._each("eval", self.exp.evaluations, one)
 

@@ -53,7 +53,7 @@ class WriteFailed(RuntimeError):
 # equal the checkpoint's, or the resumed run would not be the run the checkpoint belongs to.
 RESUME_MAY_CHANGE = ("steps", "epochs", "log_every", "ckpt_every", "progress", "num_workers")
 # not settings of the run: where it lives, whether this invocation resumes, test hooks
-_NOT_COMPARED = ("workdir", "resume", "stop_after")
+_NOT_COMPARED = ("workdir", "resume", "stop_after", "deadline")
 
 
 @dataclasses.dataclass
@@ -98,6 +98,9 @@ class TrainConfig:
     progress: bool = True
     # Stop after this many steps of THIS invocation (tests use it to emulate a killed run).
     stop_after: int | None = None
+    # Stop at the first logged step at or past this time (time.time()), with a checkpoint there:
+    # a run cut into sessions of limited length, each resumed from the last one's checkpoint.
+    deadline: float | None = None
     # The hindsight curriculum over equal parts of the run instead of over data epochs (None):
     # a run of less than one epoch would otherwise mask every step of the window from its
     # first step on (docs/design.md, Hindsight curriculum).
@@ -447,7 +450,9 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         "model_config": cfg.to_dict(),
         "preset": tcfg.preset,
         "objective": dataclasses.asdict(obj),
-        "train_config": {k: v for k, v in dataclasses.asdict(tcfg).items() if k not in ("progress", "stop_after")},
+        "train_config": {
+            k: v for k, v in dataclasses.asdict(tcfg).items() if k not in ("progress", "stop_after", "deadline")
+        },
         "prompt_texts": list(getattr(loader, "prompt_texts", [])),
         "tasks": list(getattr(loader, "tasks", [])),
         "prompt_encoder": encoder.identity if encoder is not None else None,
@@ -478,6 +483,10 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
     logged = start_step  # history.jsonl is complete to this step
     it = iter(loader)
     t0, steps_done = time.perf_counter(), 0
+    # the steady rate: from the first logged step (the update compiled, the loader warmed up) to
+    # the last; both are sync points (the metrics come to the host there)
+    warm: tuple[float, int] | None = None
+    last_sync: tuple[float, int] | None = None
     end_step = total_steps if tcfg.stop_after is None else min(total_steps, start_step + tcfg.stop_after)
     try:
         for step in range(start_step, end_step):
@@ -507,13 +516,20 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
                 pending.clear()
                 history_file.flush()
                 logged = history[-1]["step"]
-                rate = steps_done / (time.perf_counter() - t0)
+                now = time.perf_counter()
+                if warm is None:
+                    warm = (now, steps_done)
+                last_sync = (now, steps_done)
+                rate = steps_done / (now - t0)
                 writer.add_scalar("train/steps_per_s", rate, step + 1)
                 bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", steps_s=f"{rate:.2f}")
             bar.update(1)
-            if at_ckpt:
+            past_deadline = tcfg.deadline is not None and logged == step + 1 and time.time() >= tcfg.deadline
+            if at_ckpt or past_deadline:
                 save(step + 1, state)
                 last_good = step + 1
+            if past_deadline:
+                break
     except (ckpt_lib.CheckpointWriteError, OSError) as e:  # a full disk: what is on disk stays as it was
         kept = f"checkpoint step {last_good}" if last_good else "no checkpoint"
         # an OSError in the loop is a history.jsonl write (the data reader raises DatasetError)
@@ -531,8 +547,13 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
                 close()
             except Exception:  # noqa: BLE001 -- cleanup: the run's own outcome is what gets reported
                 pass
+    steady = None
+    if warm is not None and last_sync is not None and last_sync[1] > warm[1]:
+        steady = (last_sync[1] - warm[1]) * tcfg.batch_size / (last_sync[0] - warm[0])
     return {
         "history": history,
+        "steady_samples_per_s": steady,
+        "stopped_at_deadline": bool(tcfg.deadline is not None and last_good != total_steps and logged < end_step),
         "last_checkpoint": last_good,
         "param_counts": counts,
         "total_steps": total_steps,

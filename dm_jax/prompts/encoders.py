@@ -380,7 +380,10 @@ def build_prompt_encoder(
     try:
         weights = CLIPWeights(clip_weights, clip_act) if clip_weights else None
         if name == "minilm":
-            text = MiniLMText(minilm_dir)
+            from dm_jax.prompts.precomputed import from_environment
+
+            # DM_PROMPT_FEATURES: the features of a fixed set of texts, exported where the weights are
+            text = (from_environment(name) if minilm_dir is None else None) or MiniLMText(minilm_dir)
         elif name == "clip":
             text = CLIPText(weights, bpe_vocab)
         else:
