@@ -34,8 +34,7 @@ if [ ! -f "$WORKDIR/stages/collect.ml45_images.json" ]; then
     --workdir "$WORKDIR" --only ml45_images --no-progress --stage collect
   echo "collect exit $? at ${SECONDS}s"
 fi
-if [ -f "$WORKDIR/stages/collect.ml45_images.json" ] && [ ! -f "$WORKDIR/train_step_synthetic.json" ] \
-  && [ "$(left)" -gt 240 ]; then
+if [ ! -f "$WORKDIR/train_step_synthetic.json" ] && [ "$(left)" -gt 240 ]; then
   env MUJOCO_GL=disable "$PY" bench/train_step.py --preset compact --bf16 --phase both --batch 128 --steps 20 \
     --out "$WORKDIR/train_step_synthetic.json.tmp" && mv "$WORKDIR/train_step_synthetic.json.tmp" "$WORKDIR/train_step_synthetic.json"
   echo "synthetic bench exit $? at ${SECONDS}s"
