@@ -15,8 +15,8 @@ processes. DualMind: Phase I, then Phase II with MiniLM text prompts and cross-a
 release's freeze set; `dualmind_blocks` trains the causal blocks too). Evaluation:
 eval.metaworld on the 45 tasks x 10 seeds with the same renderer, the policy in bfloat16.
 
-A GPU host that keeps its files only briefly between sessions runs the stages in several
-sessions: `--deadline S` stops a training S seconds after the command started, at a logged
+A GPU host that keeps its files only briefly between runs of limited length runs the stages
+in several runs: `--deadline S` stops a training S seconds after the command started, at a logged
 step, with a checkpoint, and rerunning the stage continues it; `--pack` writes the workdir's
 stage markers, histories and latest checkpoints as parts of at most 15 MiB, which `--unpack`
 restores on a fresh host (the data, which are not packed, are collected again there:

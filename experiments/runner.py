@@ -39,7 +39,7 @@ class Dataset:
     obs: str = "state"
     batch: int = 64
     full_return_episodes: int = 100
-    render_procs: int = 0  # frames from that many EGL/OSMesa worker processes (obs "image")
+    render_procs: int = 0  # obs "image": frames drawn by that many worker processes (0: in the collector)
     tasks_at_once: int = 1  # tasks collected side by side on threads
 
 

@@ -99,7 +99,7 @@ class TrainConfig:
     # Stop after this many steps of THIS invocation (tests use it to emulate a killed run).
     stop_after: int | None = None
     # Stop at the first logged step at or past this time (time.time()), with a checkpoint there:
-    # a run cut into sessions of limited length, each resumed from the last one's checkpoint.
+    # a run cut into parts of limited length, each resumed from the last one's checkpoint.
     deadline: float | None = None
     # The hindsight curriculum over equal parts of the run instead of over data epochs (None):
     # a run of less than one epoch would otherwise mask every step of the window from its
