@@ -54,8 +54,10 @@ def test_all_stages_run_on_frames_in_bf16(image_run):
     assert json.load(open(os.path.join(ds, "renderer.json")))["renderer"] == "opengl"
     from dm_jax.data import EpisodeDataset
 
-    ep = EpisodeDataset(ds).load(0)
-    assert ep.frames is not None and ep.frames.shape[1:] == (224, 224, 3)
+    data = EpisodeDataset(ds)
+    assert data.has_frames and data.frame_size == (224, 224)
+    ep = data.episode(0)
+    assert ep.frames.shape == (len(ep.action), 224, 224, 3) and ep.frames.dtype == np.uint8
     for name in ("phase1.dualmind_p1", "phase2.dualmind"):
         m = json.load(open(os.path.join(work, "stages", f"{name}.json")))
         assert m["config"]["num_workers"] == 0 and m["steady_samples_per_s"] > 0
@@ -91,7 +93,7 @@ def test_a_training_stopped_at_the_deadline_continues(image_run, tmp_path, featu
     assert metaworld_image.main(["--scale", "tiny", "--workdir", work2, "--stage", "phase1", "--no-progress"]) == 0
     resumed = [json.loads(line) for line in open(os.path.join(work2, "train", "dualmind_p1", "history.jsonl"))]
     straight = [json.loads(line) for line in open(os.path.join(work, "train", "dualmind_p1", "history.jsonl"))]
-    assert [m["step"] for m in resumed] == [m["step"] for m in straight] == [2, 4]
+    assert [m["step"] for m in resumed] == [m["step"] for m in straight] == [1, 2, 3, 4]
     assert resumed[-1]["loss"] == pytest.approx(straight[-1]["loss"], rel=1e-5)
 
 
