@@ -85,8 +85,7 @@ def _run_chunk(env: MazeEnv, state, chunk: int):
     def body(s, _):
         a = jax.vmap(lambda x: expert_action(env, x))(s)
         new = jax.vmap(env.step)(s, a)
-        euclid = jnp.linalg.norm(new.pos - new.goal_pos, axis=-1)
-        ok = success(new.called_stop, euclid, env.config.success_distance) & ~s.done
+        ok = success(new.called_stop, new.distance_to_goal, env.config.success_distance) & ~s.done
         return new, (s.obs, a, new.reward, ok, ~s.done)
 
     return jax.lax.scan(body, state, None, length=chunk)

@@ -199,7 +199,7 @@ class MazeEnv:
         dist = geodesic.lookup(state.field, pos, cfg)
         dist = jnp.where(jnp.isfinite(dist), dist, state.distance_to_goal)
         steps = state.steps + 1
-        succeeded = success(stop, jnp.linalg.norm(pos - state.goal_pos), cfg.success_distance)
+        succeeded = success(stop, dist, cfg.success_distance)  # geodesic, strict: Habitat's Success
         reward = (state.distance_to_goal - dist) + SLACK_REWARD + jnp.where(succeeded, SUCCESS_REWARD, 0.0)
         new = state.replace(
             done=stop | (steps >= cfg.max_steps),

@@ -1,7 +1,9 @@
 """ImageNav episode metrics (docs/design.md, Evaluation: ImageNav maze; Anderson et al. 2018), pure jnp.
 
-success: STOP was called within `success_distance` (1.0 m) of the goal, measured in a
-         straight line, as Habitat's ImageNav success does;
+success: STOP was called strictly within `success_distance` (1.0 m) of the goal, measured
+         by GEODESIC distance (the episode's distance field, geodesic.py), as Habitat's
+         ImageNav `Success` measure does: beside a wall or in a doorway a goal 0.9 m away in a
+         straight line can be 1.2 m away on foot, and a STOP there fails;
 SPL:     success * l / max(p, l), with l the geodesic start-goal distance and p the length
          of the path actually walked;
 distance_to_goal: the geodesic distance left when the episode ended.
@@ -15,8 +17,9 @@ import jax
 import jax.numpy as jnp
 
 
-def success(called_stop: jax.Array, euclidean_to_goal: jax.Array, success_distance: float = 1.0) -> jax.Array:
-    return called_stop & (euclidean_to_goal <= success_distance)
+def success(called_stop: jax.Array, geodesic_to_goal: jax.Array, success_distance: float = 1.0) -> jax.Array:
+    """STOP called and the geodesic distance to the goal below `success_distance` (strict)."""
+    return called_stop & (geodesic_to_goal < success_distance)
 
 
 def spl(succeeded: jax.Array, geodesic: jax.Array, path_length: jax.Array) -> jax.Array:
@@ -27,8 +30,7 @@ def spl(succeeded: jax.Array, geodesic: jax.Array, path_length: jax.Array) -> ja
 
 def episode_metrics(state, success_distance: float = 1.0) -> dict[str, jax.Array]:
     """Metrics of (a batch of) maze states; meaningful once `state.done`."""
-    euclid = jnp.linalg.norm(state.pos - state.goal_pos, axis=-1)
-    s = success(state.called_stop, euclid, success_distance)
+    s = success(state.called_stop, state.distance_to_goal, success_distance)
     return {
         "success": s,
         "spl": spl(s, state.geodesic, state.path_length),

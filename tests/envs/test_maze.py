@@ -407,8 +407,9 @@ def test_difficulty_bands_are_respected():
 
 
 def test_spl_and_success_formulas():
-    s = success(jnp.array([True, True, False, True]), jnp.array([0.5, 1.0, 0.2, 1.01]))
-    np.testing.assert_array_equal(np.asarray(s), [True, True, False, False])
+    # Habitat's rule: STOP and a geodesic distance strictly below 1 m.
+    s = success(jnp.array([True, True, True, False, True]), jnp.array([0.5, 0.999, 1.0, 0.2, 1.01]))
+    np.testing.assert_array_equal(np.asarray(s), [True, True, False, False, False])
     got = spl(jnp.array([True, True, False]), jnp.array([4.0, 4.0, 4.0]), jnp.array([5.0, 3.0, 4.0]))
     np.testing.assert_allclose(np.asarray(got), [0.8, 1.0, 0.0])
 
@@ -444,6 +445,28 @@ def test_spl_on_hand_built_episodes(hand_fns):
     s = reset_to(0, start, 0.0, goal, 0.0)
     s, _ = walk(hand_fns, s, [MOVE_FORWARD] * 12)
     assert not bool(s.done) and not bool(episode_metrics(s)["success"])
+
+
+# A wall cell whose corner (2, 2) juts into an L-shaped room.
+CORNER = ["#####", "##..#", "#...#", "#...#", "#####"]
+
+
+def test_success_is_geodesic_beside_a_wall_corner():
+    env = MazeEnv.from_scenes([hand_scene(CORNER)], NO_RENDER)
+    reset_to, step = jax.jit(env.reset_to), jax.jit(env.step)
+    goal = jnp.array([2.25, 1.55])  # right of the wall cell
+    beside = jnp.array([1.55, 2.25])  # above it: 0.99 m in a straight line, ~1.19 m around the corner
+    s = reset_to(0, beside, 0.0, goal, 0.0)
+    assert bool(s.valid)
+    assert float(jnp.linalg.norm(beside - goal)) < 1.0 < float(s.distance_to_goal)
+    s = step(s, jnp.int32(STOP))
+    m = episode_metrics(s)
+    assert bool(s.done) and not bool(m["success"]) and float(m["spl"]) == 0.0
+    assert float(s.reward) == pytest.approx(-0.01, abs=1e-4)  # the slack penalty, no success bonus
+    # In sight of the goal, 0.7 m away: the same STOP succeeds, with the bonus.
+    s = step(reset_to(0, jnp.array([2.25, 2.25]), 0.0, goal, 0.0), jnp.int32(STOP))
+    assert float(s.distance_to_goal) == pytest.approx(0.7, abs=0.02)
+    assert bool(episode_metrics(s)["success"]) and float(s.reward) == pytest.approx(2.5 - 0.01, abs=1e-4)
 
 
 # --- expert ----------------------------------------------------------------------------
