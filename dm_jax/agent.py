@@ -184,7 +184,8 @@ class Agent:
     ):
         """One step for N envs: inputs dict(image uint8 [N,H,W,3] (image models), state [N, <=44],
         timestep int [N]) -> (env actions, new context). Meta-World's actions are float32 [N, 4],
-        the maze's int32 [N]. `greedy`: argmax decoding, else sampled with `rng`."""
+        the maze's int32 [N]. `greedy`: argmax decoding, else sampled with `rng`: one key for
+        the batch, or N keys (one per env), each env's action then drawn from its own key."""
         env_action, _, context = self._program(domain, greedy, False)(self.params, context, inputs, prompt, rng)
         return env_action, context
 

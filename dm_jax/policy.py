@@ -134,16 +134,27 @@ def act(
 
     if domain == "maze":
         logits4 = tokenize.habitat_logits(logits)
-        env_action = (jnp.argmax(logits4, -1) if greedy else jax.random.categorical(rng, logits4)).astype(jnp.int32)
+        env_action = (jnp.argmax(logits4, -1) if greedy else _sample(rng, logits4)).astype(jnp.int32)
         vec = tokenize.habitat_action(env_action)
     else:
-        toks = jnp.argmax(logits, -1) if greedy else jax.random.categorical(rng, logits)
+        toks = jnp.argmax(logits, -1) if greedy else _sample(rng, logits)
         vec = tokenize.decode_action(toks).at[..., 0].set(0.0)
         env_action = tokenize.metaworld_from_action(vec)
     ctx = ctx.replace(action=ctx.action.at[:, -1].set(vec))
     if attention:
         return env_action, vec, ctx, attention_of(cfg, obj, sown, p_mask)
     return env_action, vec, ctx
+
+
+def _sample(rng, logits):
+    """Categorical draws over the last axis of logits [N, ...]: from one key for the batch,
+    or, given one key per row (a leading axis of N keys), each row from its own key."""
+    typed = jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key)
+    if rng.ndim == (1 if typed else 2):
+        if rng.shape[0] != logits.shape[0]:
+            raise ValueError(f"{rng.shape[0]} per-row keys for a batch of {logits.shape[0]}")
+        return jax.vmap(jax.random.categorical)(rng, logits)
+    return jax.random.categorical(rng, logits)
 
 
 def attention_of(cfg, obj: Objective, sown: dict, prompt_mask) -> dict:

@@ -6,9 +6,11 @@
 
 For each seed, scene and difficulty (easy 1.5-3 m, medium 3-5 m, hard 5-10 m geodesic),
 `--episodes` episodes are drawn (a pure function of seed, scene, difficulty and index) and
-run batched and jitted to STOP or 1000 steps. The table shows the mean +- std over seeds of
-each seed's SR and SPL. The expert (shortest-path follower) and a uniformly random policy
-run on the same episodes as reference rows. `--plot` draws the table as bars (SR and SPL by
+run batched and jitted to STOP or 1000 steps. With `--sample`, each episode's actions are
+drawn from its own key, derived from the same four numbers, so `--batch` changes nothing.
+The table shows the mean +- std over seeds of each seed's SR and SPL. The expert
+(shortest-path follower) and a uniformly random policy run on the same episodes as
+reference rows. `--plot` draws the table as bars (SR and SPL by
 scene and difficulty, a bar per policy), a PNG beside `--json`.
 
 Goal images are encoded as the checkpoint records (its `prompt_encoder` metadata): by CLIP's
@@ -41,17 +43,31 @@ GROUP = ("policy", "scene", "difficulty")
 METRICS = ("success", "spl", "distance_to_goal")
 
 
+# The stream of an episode's key that its policy's random draws come from (its reset uses
+# the key itself).
+POLICY_STREAM = 0x7FFF_FFFF
+
+
 def episode_keys(seed: int, scene: str, difficulty: int, n: int) -> jax.Array:
+    """The reset keys of episodes 0..n-1 of (seed, scene, difficulty)."""
     base = jax.random.fold_in(
         jax.random.fold_in(jax.random.PRNGKey(10_000 + seed), zlib.crc32(scene.encode())), difficulty
     )
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
 
 
+def policy_keys(keys: jax.Array) -> jax.Array:
+    """Each episode's policy key, from its reset key: sampled actions are a function of
+    (seed, scene, difficulty, episode index) alone, whatever --batch is."""
+    return jax.vmap(lambda k: jax.random.fold_in(k, POLICY_STREAM))(keys)
+
+
 def evaluate(
     env: MazeEnv, policies, *, episodes: int, seeds: int, difficulties=EVAL_DIFFICULTIES, batch: int = 512
 ) -> list[dict]:
-    """Per-episode records for every policy on the same episodes."""
+    """Per-episode records for every policy on the same episodes. Episode i's reset and
+    its policy's random draws come from its own key, so the records do not depend on
+    `batch`."""
     for name, value in (("episodes", episodes), ("seeds", seeds), ("batch", batch)):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
@@ -74,7 +90,7 @@ def evaluate(
         for lo in range(0, len(keys), batch):
             sl = slice(lo, lo + batch)
             states = reset(keys[sl], scenes[sl], diffs[sl])
-            m = jax.device_get(rollout(states, jax.random.PRNGKey(lo)))
+            m = jax.device_get(rollout(states, policy_keys(keys[sl])))
             for i in range(len(m["success"])):
                 j = lo + i
                 records.append(
@@ -90,13 +106,14 @@ def evaluate(
 
 
 def write_video(env: MazeEnv, policy, path: str, n: int, difficulty: str) -> None:
-    """The first `n` episodes of seed 0 (scenes in turn) at `difficulty`, as one GIF."""
+    """The first `n` episodes of seed 0 (scenes in turn) at `difficulty`, as one GIF: the
+    same episodes, actions included, as the evaluation's."""
     scenes = jnp.arange(n, dtype=jnp.int32) % len(env.names)
     d = DIFFICULTIES.index(difficulty)
     keys = jnp.stack([episode_keys(0, env.names[int(s)], d, n)[i] for i, s in enumerate(scenes)])
     states = jax.jit(jax.vmap(env.reset))(keys, scenes, jnp.full((n,), d, jnp.int32))
     goals = np.asarray(jax.jit(jax.vmap(env.goal_image))(states))
-    frames, lengths = record_episodes(env, policy, states, jax.random.PRNGKey(0))
+    frames, lengths = record_episodes(env, policy, states, policy_keys(keys))
     write_gif(path, frames, goals, lengths)
     print(f"video of {n} {policy.name} episodes ({int(lengths.max())} steps) -> {path}")
 

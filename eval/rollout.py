@@ -1,9 +1,12 @@
 """Batched, jitted evaluation episodes (PureJaxRL style: the whole rollout is one program).
 
-A policy is a pair (init(states, rng) -> carry, step(carry, states, rng) -> (actions, carry)),
-pure functions over a batch of env states. `run_episodes` loops env steps in a
-`lax.while_loop` until every episode is done (the env leaves done states unchanged), so
-one call evaluates a whole batch of episodes with no Python in the loop.
+A policy is a pair (init(states, keys) -> carry, step(carry, states, keys) -> (actions, carry)),
+pure functions over a batch of env states. `keys` holds one PRNG key per episode (a leading
+batch axis): each episode draws its random actions from its own key, so an episode's
+actions do not depend on which other episodes share its batch, nor on the batch size.
+`run_episodes` loops env steps in a `lax.while_loop` until every episode is done (the env
+leaves done states unchanged), so one call evaluates a whole batch of episodes with no
+Python in the loop.
 """
 
 from __future__ import annotations
@@ -23,20 +26,32 @@ class Policy:
     step: Callable[[Any, Any, jax.Array], tuple[jax.Array, Any]]
 
 
-def run_episodes(env, policy: Policy, states, rng):
-    """Runs a batch of reset states to the end; returns the final states."""
+def episode_streams(keys: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Per-episode keys [N] -> (keys for policy.init, base keys of the steps): step t of
+    episode i draws from fold_in(base[i], t), whatever the batch around it."""
+    pairs = jax.vmap(jax.random.split)(keys)
+    return pairs[:, 0], pairs[:, 1]
+
+
+def step_keys(base: jax.Array, t) -> jax.Array:
+    return jax.vmap(lambda k: jax.random.fold_in(k, t))(base)
+
+
+def run_episodes(env, policy: Policy, states, keys):
+    """Runs a batch of reset states to the end, episode i's policy randomness drawn from
+    keys[i] (one key per episode); returns the final states."""
+    init_keys, base = episode_streams(keys)
 
     def cond(c):
         return ~jnp.all(c[0].done) & (c[2] < env.max_steps)
 
     def body(c):
-        s, carry, t, key = c
-        key, sub = jax.random.split(key)
-        actions, carry = policy.step(carry, s, sub)
-        return jax.vmap(env.step)(s, actions), carry, t + 1, key
+        s, carry, t = c
+        actions, carry = policy.step(carry, s, step_keys(base, t))
+        return jax.vmap(env.step)(s, actions), carry, t + 1
 
-    carry = policy.init(states, jax.random.fold_in(rng, 1))
-    final, *_ = jax.lax.while_loop(cond, body, (states, carry, jnp.int32(0), rng))
+    carry = policy.init(states, init_keys)
+    final, *_ = jax.lax.while_loop(cond, body, (states, carry, jnp.int32(0)))
     return final
 
 
@@ -46,14 +61,15 @@ def model_policy(agent, env, *, domain: str = "maze", greedy: bool = True) -> Po
     agent.require_policy()
     agent.prompt_encoder("image")  # rebuilt and checked now: a missing or changed CLIP file fails before any rollout
 
-    def init(states, rng):
+    def init(states, keys):
         goals = jax.vmap(env.goal_image)(states)
         return agent.init_context(states.done.shape[0]), agent.prompt_for_goal_images(goals)
 
-    def step(carry, states, rng):
+    def step(carry, states, keys):
         ctx, prompt = carry
         obs = dict(image=states.obs, state=states.proprio, timestep=states.steps)
-        actions, ctx = agent.act(ctx, obs, prompt, rng, domain=domain, greedy=greedy)
+        # one key per episode: agent.act samples each row from its own key
+        actions, ctx = agent.act(ctx, obs, prompt, keys, domain=domain, greedy=greedy)
         return actions, (ctx, prompt)
 
     return Policy("model", init, step)
@@ -64,30 +80,33 @@ def expert_policy(env, expert_fn) -> Policy:
 
 
 def random_policy(num_actions: int) -> Policy:
-    def step(c, s, r):
-        return jax.random.randint(r, s.done.shape, 0, num_actions, jnp.int32), c
+    def step(c, s, keys):
+        return jax.vmap(lambda k: jax.random.randint(k, (), 0, num_actions, jnp.int32))(keys), c
 
     return Policy("random", lambda s, r: (), step)
 
 
-def record_episodes(env, policy: Policy, states, rng, max_steps: int | None = None):
+def record_episodes(env, policy: Policy, states, keys, max_steps: int | None = None):
     """Frames of a (small) batch of episodes, for a video: uint8 [T, N, H, W, 3] and the
     number of real steps of each episode. Steps one jitted transition at a time until every
-    episode is done, so only the frames that exist are kept."""
+    episode is done, so only the frames that exist are kept. `keys` (one per episode) are
+    used as run_episodes uses them: the same keys give the same episodes."""
     import numpy as np
 
+    init_keys, base = episode_streams(keys)
+
     @jax.jit
-    def step(s, carry, key):
-        actions, carry = policy.step(carry, s, key)
+    def step(s, carry, t):
+        actions, carry = policy.step(carry, s, step_keys(base, t))
         return jax.vmap(env.step)(s, actions), carry
 
-    carry = policy.init(states, jax.random.fold_in(rng, 1))
+    carry = policy.init(states, init_keys)
     frames, lengths = [np.asarray(states.obs)], np.zeros(states.done.shape[0], int)
     for t in range(max_steps or env.max_steps):
         if bool(states.done.all()):
             break
         lengths += ~np.asarray(states.done)
-        states, carry = step(states, carry, jax.random.fold_in(rng, 100 + t))
+        states, carry = step(states, carry, jnp.int32(t))
         frames.append(np.asarray(states.obs))
     return np.stack(frames), lengths
 

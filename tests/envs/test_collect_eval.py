@@ -95,6 +95,26 @@ def test_model_policy_runs_in_the_maze():
         assert len(recs) == 4 and all(0.0 <= r["spl"] <= 1.0 for r in recs)
 
 
+def test_sampled_evaluation_does_not_depend_on_the_batch():
+    """Each episode's reset and sampled actions come from its own key: --batch 3 and
+    --batch 8 give the same per-episode results, for the model sampling its softmax and for
+    the random policy."""
+    cfg = get_config("tiny", layers=1, encoder={"depth": 1})
+    agent = Agent(
+        cfg,
+        init_params(cfg, jax.random.PRNGKey(0)),
+        get_objective("il_only", 2),
+        encoder=build_prompt_encoder("hashed-words", hashed_dim=cfg.text_prompt_dim),
+    )
+    env = MazeEnv.from_names(SCENES[:1], MazeConfig(max_steps=12))
+    policies = [model_policy(agent, env, greedy=False), random_policy(NUM_ACTIONS)]
+    run = lambda batch: evaluate(env, policies, episodes=3, seeds=1, difficulties=("easy", "medium"), batch=batch)
+    three, eight = run(3), run(8)
+    assert len(three) == 2 * 6 and three == eight
+    # The draws differ between episodes (a per-episode key, not one shared stream).
+    assert len({r["distance_to_goal"] for r in three if r["policy"] == "random"}) > 1
+
+
 def test_report_mean_and_std_over_seeds():
     recs = [
         dict(policy="p", scene="A", difficulty="easy", seed=s, success=v, spl=v / 2)
