@@ -31,6 +31,7 @@ import numpy as np
 
 from dm_jax.agent import Agent
 from dm_jax.argtypes import int_at_least
+from dm_jax.compilation_cache import enable_for_cli
 from dm_jax.prompts.args import add_prompt_args
 from envs.maze import DIFFICULTIES, NUM_ACTIONS, MazeEnv, episode_metrics, expert_action
 from envs.maze.splits import EVAL_SCENES
@@ -135,6 +136,7 @@ def main(argv=None):
     ap.add_argument("--plot", action="store_true", help="also write SR and SPL as bars, a PNG beside --json")
     add_prompt_args(ap, defaults=False)
     args = ap.parse_args(argv)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/compilation_cache.py)
 
     try:
         plot_path = plot_path_beside(args.json) if args.plot else None

@@ -46,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dm_jax.argtypes import int_at_least
+from dm_jax.compilation_cache import enable_for_cli
 from dm_jax.prompts.args import add_prompt_args
 from envs.metaworld import BACKENDS
 from eval import plots
@@ -702,6 +703,7 @@ def main(argv=None) -> int:
     ap.add_argument("--video", default=None, help="write a GIF of the first policy's episodes of the first task")
     add_prompt_args(ap, defaults=False)
     args = ap.parse_args(argv)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/compilation_cache.py)
 
     from envs.metaworld import registry
     from envs.metaworld import tasks as task_lib

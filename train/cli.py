@@ -7,6 +7,7 @@ import json
 import sys
 
 from dm_jax.argtypes import float_in, int_at_least, nonnegative_float, positive_float
+from dm_jax.compilation_cache import enable_for_cli
 from dm_jax.config import PRESETS
 from dm_jax.objectives import VARIANT_PHASES
 from dm_jax.prompts import DEFAULT_TEXT_ENCODER
@@ -93,6 +94,7 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
 
 def main(phase: int, argv=None) -> dict:
     args = build_parser(phase).parse_args(argv)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/compilation_cache.py)
     overrides = {k: v for k, v in (("tokenization", args.tokenization), ("context", args.context)) if v is not None}
     if args.gelu is not None:
         overrides["encoder"] = {"gelu": args.gelu}

@@ -18,6 +18,7 @@ import os
 import time
 
 from dm_jax.argtypes import int_at_least
+from dm_jax.compilation_cache import enable_for_cli
 from envs.maze.collect import collect, preset_scenes
 from train.loop import TrainConfig, run
 
@@ -34,6 +35,7 @@ def main(argv=None):
         "--greedy", action="store_true", help="greedy decoding (default: sample the 4-way softmax, as the release does)"
     )
     args = ap.parse_args(argv)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/compilation_cache.py)
     t0 = time.perf_counter()
 
     data = os.path.join(args.workdir, "data")

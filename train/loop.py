@@ -12,6 +12,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 import time
 from typing import Any
 
@@ -478,6 +479,7 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
     logged = start_step  # history.jsonl is complete to this step
     it = iter(loader)
     t0, steps_done = time.perf_counter(), 0
+    durations: list[float] = []  # seconds of this run's first TIMED_STEPS updates
     end_step = total_steps if tcfg.stop_after is None else min(total_steps, start_step + tcfg.stop_after)
     try:
         for step in range(start_step, end_step):
@@ -485,7 +487,13 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
             stage = epoch if tcfg.curriculum_stages is None else step * curriculum_epochs // total_steps
             k_act, k_obs = hindsight_curriculum(stage, curriculum_epochs, cfg.context)
             batch = shard_batch(mesh, prepare_batch(next(it), obj, cfg, text_table, encoder))
+            t_update = time.perf_counter()
             state, metrics = update(state, batch, jnp.int32(k_act), jnp.int32(k_obs))
+            if steps_done < TIMED_STEPS:  # the first of them compiles (or reads the persistent cache)
+                jax.block_until_ready(metrics)
+                durations.append(time.perf_counter() - t_update)
+                if len(durations) == min(TIMED_STEPS, end_step - start_step):
+                    _report_timing(tcfg, start_step, durations, bar)
             pending.append((step + 1, metrics))
             steps_done += 1
             at_ckpt = (step + 1) % tcfg.ckpt_every == 0 or step + 1 == total_steps
@@ -538,6 +546,44 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         "total_steps": total_steps,
         "steps_per_epoch": steps_per_epoch,
     }
+
+
+TIMED_STEPS = 5  # a run's first updates, timed one by one: compile time = first - steady (median of the rest)
+
+
+def step_timing(durations: list[float]) -> dict:
+    """Compile and step time from a run's first updates (seconds each, the first one
+    compiling): the steady step is the median of the others, the compile time the first
+    update minus it. With one update only, the steady step and compile time are None."""
+    first = durations[0]
+    steady = float(np.median(durations[1:])) if len(durations) > 1 else None
+    return {
+        "first_step_seconds": round(first, 4),
+        "steady_step_seconds": None if steady is None else round(steady, 4),
+        "compile_seconds": None if steady is None else round(first - steady, 4),
+        "timed_steps": len(durations),
+    }
+
+
+def _report_timing(tcfg: TrainConfig, start_step: int, durations: list[float], bar) -> None:
+    """One log line, and a line of timing.jsonl in the workdir, per run (a resumed run adds
+    its own). Wall-clock times stay out of history.jsonl and the returned summary, which a
+    resumed run reproduces exactly."""
+    t = step_timing(durations)
+    cache = jax.config.jax_compilation_cache_dir if jax.config.jax_enable_compilation_cache else None
+    record = dict(start_step=start_step, **t, backend=jax.default_backend(), compilation_cache=cache)
+    record["date"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    if t["steady_step_seconds"] is None:
+        line = f"first step {t['first_step_seconds']:.2f} s (compile included)"
+    else:
+        line = f"compile {t['compile_seconds']:.2f} s, step {t['steady_step_seconds']:.3f} s"
+    line = f"[phase {tcfg.phase} {tcfg.variant}] {line}; compilation cache: {cache or 'off'}"
+    if tcfg.progress:
+        bar.write(line)
+    else:
+        print(line, file=sys.stderr, flush=True)
+    with open(os.path.join(tcfg.workdir, "timing.jsonl"), "a") as f:
+        f.write(json.dumps(record) + "\n")
 
 
 def _truncate_history(path: str, last_step: int) -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 
 from dm_jax.argtypes import int_at_least
+from dm_jax.compilation_cache import enable_for_cli
 
 from . import splits
 
@@ -76,6 +77,7 @@ def main(argv=None) -> None:
     parser.add_argument("--expert-split", default="eval", help="the split --expert runs on")
     parser.add_argument("--out", help="with --expert: write the table as JSON here")
     args = parser.parse_args(argv)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/compilation_cache.py)
     if args.expert:
         _expert(args.expert, args.expert_split, args.out)
     elif args.map:

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dm_jax.argtypes import int_at_least
+from dm_jax.compilation_cache import enable_for_cli
 from dm_jax.data import DatasetWriter, Episode, EpisodeDataset
 from dm_jax.tokenize import habitat_action
 
@@ -275,6 +276,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int_at_least(0), default=0)
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/compilation_cache.py)
     try:
         scenes = tuple(args.scenes) if args.scenes else preset_scenes(args.preset)
         if args.scenes:

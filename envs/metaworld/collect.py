@@ -60,6 +60,7 @@ import jax
 import numpy as np
 
 from dm_jax.argtypes import int_at_least
+from dm_jax.compilation_cache import enable_for_cli
 from dm_jax.data import RENDERER_FILE, DatasetWriter, Episode, EpisodeDataset, dataset_renderer
 from dm_jax.tokenize import metaworld_action
 
@@ -622,6 +623,7 @@ def main(argv=None) -> int:
         "--goal-hidden", action="store_true", help="store the goal coordinates as zeros (the expert still sees them)"
     )
     args = ap.parse_args(argv)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/compilation_cache.py)
     preset = PRESETS[args.preset]
     try:
         rows = collect(

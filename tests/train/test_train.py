@@ -14,7 +14,7 @@ import pytest
 from dm_jax import checkpoint as ckpt_lib
 from dm_jax.config import get_config
 from dm_jax.data import write_synthetic_dataset
-from train.loop import NonFiniteLoss, TrainConfig, run
+from train.loop import NonFiniteLoss, TrainConfig, run, step_timing
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 # Smaller than `tiny` where a test only needs the machinery: compiles in seconds.
@@ -58,6 +58,23 @@ def test_resume_is_exact(tmp_path, dataset):
     # history.jsonl is an unbroken run's: the killed run's step 4 (past its checkpoint) is cut on resume.
     lines = [json.loads(l) for l in open(tmp_path / "killed" / "history.jsonl")]
     assert [l["step"] for l in lines] == [1, 2, 3, 4, 5, 6]
+    # Compile and step time: one timing.jsonl line per run (the resumed run adds its own),
+    # never in the history or the summary, which a resume reproduces.
+    timing = [json.loads(l) for l in open(tmp_path / "killed" / "timing.jsonl")]
+    assert [t["start_step"] for t in timing] == [0, 3] and [t["timed_steps"] for t in timing] == [4, 3]
+    for t in timing:
+        assert t["compile_seconds"] == pytest.approx(t["first_step_seconds"] - t["steady_step_seconds"], abs=1e-3)
+        assert t["compilation_cache"] == jax.config.jax_compilation_cache_dir
+    assert len(open(tmp_path / "full" / "timing.jsonl").readlines()) == 1
+    assert not any("seconds" in k for h in rest["history"] + lines for k in h) and "compile_seconds" not in rest
+
+
+def test_step_timing_is_first_minus_the_median_steady_step():
+    t = step_timing([12.0, 0.5, 0.3, 0.4, 9.0])
+    assert t == dict(first_step_seconds=12.0, steady_step_seconds=0.45, compile_seconds=11.55, timed_steps=5)
+    assert step_timing([3.0]) == dict(
+        first_step_seconds=3.0, steady_step_seconds=None, compile_seconds=None, timed_steps=1
+    )
 
 
 def test_phase2_freezes_all_but_xattn_prompt_and_bc(tmp_path, dataset):
