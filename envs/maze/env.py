@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from .. import core
-from . import episodes, geodesic, motion, render, splits
+from . import anyangle, episodes, geodesic, motion, render, splits
 from .config import MazeConfig
 from .metrics import success
 from .scene import Scene, SceneTable, build
@@ -44,8 +44,8 @@ class MazeState(core.State):
     pos: float32 [2] metres (x, y); yaw: float32 [] radians, 0 along +x, counter-clockwise;
     goal_pos, goal_yaw: the goal pose (goal_image renders the view from it);
     field: uint16 [F, F], geodesic centimetres to the goal on the fine grid;
-    geodesic: float32 [], the start-goal geodesic distance (SPL's l);
-    distance_to_goal: float32 [], the geodesic distance now;
+    geodesic: float32 [], the start-goal shortest path length, any-angle (SPL's l, anyangle.py);
+    distance_to_goal: float32 [], the geodesic distance now, from the field (success, reward);
     path_length: float32 [], metres walked (SPL's p);
     called_stop, collided: bool [], STOP was taken; the last forward step hit a wall;
     valid: bool [], the draw found a start in the difficulty band (episodes.py).
@@ -145,7 +145,8 @@ class MazeEnv:
     ) -> MazeState:
         """An episode with given start and goal poses, for fixed episode lists and
         hand-built tests. The distance field grows from the fine cell holding the goal;
-        `valid` is False if the start cannot reach it (or either pose is not free)."""
+        `valid` is False if the start cannot reach it (or either pose is not free). SPL's l
+        is the any-angle length between the two positions."""
         cfg = self.config
         scene = jnp.asarray(scene, jnp.int32)
         start_pos = jnp.asarray(start_pos, jnp.float32)
@@ -154,7 +155,10 @@ class MazeEnv:
         free = self.table.free[scene]
         units = geodesic.distance_field(free, cell[1] * cfg.fine + cell[0])
         field = geodesic.field_to_cm(units, cfg)
-        l = geodesic.lookup(field, start_pos, cfg)
+        on_grid = geodesic.lookup(field, start_pos, cfg)
+        l = anyangle.length(start_pos, goal_pos, *anyangle.table_graph(self.table, scene), cfg.radius)
+        # a start closer than the radius to a wall sees nothing: the lattice's distance then
+        l = jnp.where(jnp.isfinite(l), l, on_grid)
         ep = episodes.Episode(
             start_pos=start_pos,
             start_yaw=jnp.asarray(start_yaw, jnp.float32),
@@ -162,7 +166,7 @@ class MazeEnv:
             goal_yaw=jnp.asarray(goal_yaw, jnp.float32),
             field=field,
             geodesic=l,
-            valid=jnp.isfinite(l) & free[cell[1], cell[0]],
+            valid=jnp.isfinite(on_grid) & free[cell[1], cell[0]],
         )
         return self._begin(scene, difficulty, ep)
 

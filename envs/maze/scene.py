@@ -2,8 +2,9 @@
 
 A Scene is everything the env needs about one maze, built once from its name:
 the wall grid padded to config.grid, a texture per wall FACE (the finish of the room the
-face looks into, a poster, or a door frame), floor and ceiling colours, and the fine free
-space of the geodesic distance (geodesic.py). Building is deterministic in the name.
+face looks into, a poster, or a door frame), floor and ceiling colours, the fine free
+space of the geodesic distance (geodesic.py), and the visibility graph of the any-angle
+start-goal length (anyangle.py). Building is deterministic in the name.
 
 Scenes are batched by stacking: every scene has the same padded shapes, so a SceneTable
 holds [S, ...] arrays and an episode only carries its scene's index. A batch of envs can
@@ -20,8 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from . import anyangle, splits, textures
 from . import layout as layout_lib
-from . import splits, textures
 from .config import MazeConfig
 from .geodesic import free_space
 
@@ -51,6 +52,9 @@ class Scene:
     ceiling: np.ndarray  # uint8 [3]
     free: np.ndarray  # bool [F, F], fine free space of the agent's centre
     region: np.ndarray  # int32 [G, G], region of each free cell (layout.WALL on walls)
+    nodes: np.ndarray  # float [K, 2], the visibility graph's vertices (anyangle.graph)
+    node_dist: np.ndarray  # float [K, K], all-pairs shortest distances between them (inf: none)
+    boxes: np.ndarray  # float [B, 4], the wall cells next to free space, (x0, y0, x1, y1) metres
 
 
 def _pad(a: np.ndarray, g: int, fill) -> np.ndarray:
@@ -100,6 +104,7 @@ def from_layout(name: str, lay: layout_lib.Layout, seed: int, config: MazeConfig
                 break
             face_tex[y, x, f] = textures.POSTER_BASE + p
 
+    nodes, node_dist, boxes = anyangle.graph(walls, config.radius, config.cell_size)
     return Scene(
         name=name,
         walls=walls,
@@ -108,6 +113,9 @@ def from_layout(name: str, lay: layout_lib.Layout, seed: int, config: MazeConfig
         ceiling=np.array(_CEILINGS[rng.integers(len(_CEILINGS))], np.uint8),
         free=free_space(walls, config),
         region=region,
+        nodes=nodes,
+        node_dist=node_dist,
+        boxes=boxes,
     )
 
 
@@ -128,12 +136,28 @@ class SceneTable:
     ceiling: jax.Array  # uint32 [S]
     free: jax.Array  # bool [S, F, F]
     atlas: jax.Array  # uint32 [NUM_TEXTURES * TEX_V * TEX_U], flat
+    # The any-angle graphs, padded to the table's largest (at least 1): node_ok / box_ok
+    # mark the real entries; node_dist is inf to and from padding.
+    nodes: jax.Array  # float32 [S, K, 2]
+    node_ok: jax.Array  # bool [S, K]
+    node_dist: jax.Array  # float32 [S, K, K]
+    boxes: jax.Array  # float32 [S, B, 4]
+    box_ok: jax.Array  # bool [S, B]
     names: tuple[str, ...] = struct.field(pytree_node=False)
 
     @classmethod
     def stack(cls, scenes: list[Scene] | tuple[Scene, ...]) -> SceneTable:
         if not scenes:
             raise ValueError("a scene table needs at least one scene")
+        k = max(1, max(len(s.nodes) for s in scenes))
+        b = max(1, max(len(s.boxes) for s in scenes))
+        nodes = np.zeros((len(scenes), k, 2), np.float32)
+        node_dist = np.full((len(scenes), k, k), np.inf, np.float32)
+        boxes = np.zeros((len(scenes), b, 4), np.float32)
+        for i, s in enumerate(scenes):
+            nodes[i, : len(s.nodes)] = s.nodes
+            node_dist[i, : len(s.nodes), : len(s.nodes)] = s.node_dist
+            boxes[i, : len(s.boxes)] = s.boxes
         return cls(
             walls=jnp.asarray(np.stack([s.walls for s in scenes])),
             face_tex=jnp.asarray(np.stack([s.face_tex for s in scenes])),
@@ -141,6 +165,11 @@ class SceneTable:
             ceiling=jnp.asarray(textures.pack_rgb(np.stack([s.ceiling for s in scenes]))),
             free=jnp.asarray(np.stack([s.free for s in scenes])),
             atlas=jnp.asarray(textures.atlas().reshape(-1)),
+            nodes=jnp.asarray(nodes),
+            node_ok=jnp.asarray(np.arange(k)[None] < np.array([len(s.nodes) for s in scenes])[:, None]),
+            node_dist=jnp.asarray(node_dist),
+            boxes=jnp.asarray(boxes),
+            box_ok=jnp.asarray(np.arange(b)[None] < np.array([len(s.boxes) for s in scenes])[:, None]),
             names=tuple(s.name for s in scenes),
         )
 

@@ -23,6 +23,7 @@ from envs.maze import (
     TURN_RIGHT,
     MazeConfig,
     MazeEnv,
+    anyangle,
     episode_metrics,
     expert_action,
     geodesic,
@@ -33,6 +34,7 @@ from envs.maze import (
     spl,
     success,
 )
+from envs.maze import episodes as episodes_lib
 from envs.maze import scene as scene_lib
 
 CFG = MazeConfig()
@@ -398,9 +400,69 @@ def test_difficulty_bands_are_respected():
         lo, hi = BANDS[d]
         sel = np.asarray(diffs) == d
         assert ((l[sel] >= lo) & (l[sel] <= hi)).all(), DIFFICULTIES[d]
-    np.testing.assert_allclose(np.asarray(s.distance_to_goal), l, atol=0.01)
-    # The geodesic is never shorter than the straight line.
-    assert (l >= np.linalg.norm(np.asarray(s.pos - s.goal_pos), axis=-1) - 1e-4).all()
+    # l is the any-angle length: never shorter than the exact shortest path, and on
+    # average within 0.5% of it; the lattice field runs longer.
+    planners = [anyangle.ExactPlanner(scene_lib.build(n, CFG).walls, R) for n in EVAL]
+    pos, goal = np.asarray(s.pos), np.asarray(s.goal_pos)
+    exact = np.array([planners[int(sc)].length(pos[i], goal[i]) for i, sc in enumerate(np.asarray(scenes))])
+    assert (l >= exact - 1e-4).all() and np.mean(l / exact - 1) <= 0.005
+    lattice = np.asarray(s.distance_to_goal)
+    assert (lattice >= l - 0.01).all() and (lattice <= episodes_lib.UPPER_SLACK * l).all()
+    assert np.mean(lattice / exact - 1) > np.mean(l / exact - 1)
+    # Never shorter than the straight line.
+    assert (l >= np.linalg.norm(pos - goal, axis=-1) - 1e-4).all()
+
+
+# A 1 m wide loop around a 3 x 1 m block: from above the block to below it, the way round
+# its left end wraps two of its corners.
+DETOUR = ["#######", "#.....#", "#.###.#", "#.....#", "#######"]
+
+
+def _detour_exact(s, g, r):
+    """Around the block's left end, from s = (2, y0) above to g = (2, y1) below: a tangent
+    to the circle at corner (2, 2), its arc, the straight run down x = 2 - r, and the
+    mirror image at corner (2, 3)."""
+    d = abs(s[1] - 2.0)
+    tangent = math.sqrt(d**2 - r**2)
+    arc = r * (math.pi / 2 - math.acos(r / d))
+    return 2 * (tangent + arc) + 1.0
+
+
+def test_anyangle_lengths_on_hand_built_layouts():
+    cases = [
+        # straight corridor: the straight line
+        (CORRIDOR, (1.25, 1.55), (5.55, 1.55), 4.3),
+        # one corner of an L (corner (3, 2))
+        (ELL, (1.55, 1.55), (3.55, 3.55), _around_corner((1.55, 1.55), (3.55, 3.55), (3.0, 2.0), R)),
+        # a detour round the end of a block (two corners)
+        (DETOUR, (2.0, 1.5), (2.0, 3.5), _detour_exact((2.0, 1.5), (2.0, 3.5), R)),
+    ]
+    env = MazeEnv.from_scenes([hand_scene(rows) for rows, *_ in cases], NO_RENDER)
+    reset_to = jax.jit(env.reset_to)
+    for i, (rows, start, goal, known) in enumerate(cases):
+        walls = layout.from_ascii(rows).walls
+        exact = anyangle.exact_length(walls, start, goal, R)
+        assert exact == pytest.approx(known, abs=1e-4), rows
+        s = reset_to(i, jnp.array(start), 0.0, jnp.array(goal), 0.0)
+        l = float(s.geodesic)
+        # The env's l: never shorter than the exact path, and within the polygon's bound
+        # (3.7 mm per corner wrapped a full 90 degrees).
+        assert exact - 1e-5 <= l <= exact + 2 * 0.0037 + 1e-5, rows
+    assert _detour_exact((2.0, 1.5), (2.0, 3.5), R) == pytest.approx(2.0656, abs=1e-4)
+    # The lattice field at the ELL's start runs ~6% long; the any-angle l does not.
+    s = reset_to(1, jnp.array([1.55, 1.55]), 0.0, jnp.array([3.55, 3.55]), 0.0)
+    assert float(s.distance_to_goal) > 1.04 * float(s.geodesic)
+
+
+def test_anyangle_segment_box_distance():
+    box = np.array([1.0, 1.0, 2.0, 2.0])
+    seg = lambda p, q: float(anyangle.segment_box_distance(np.array(p, float), np.array(q, float), box))
+    assert seg((0.0, 1.5), (0.5, 1.5)) == pytest.approx(0.5)  # endpoint to a face
+    assert seg((0.0, 0.0), (3.0, 3.0)) == 0.0  # through the box
+    assert seg((0.0, 1.5), (3.0, 1.5)) == 0.0  # through, from outside both ends
+    assert seg((2.5, 0.0), (2.5, 3.0)) == pytest.approx(0.5)  # parallel to a face
+    assert seg((0.0, 3.0), (3.0, 3.0)) == pytest.approx(1.0)
+    assert seg((2.0, 3.0), (3.0, 2.0)) == pytest.approx(math.sqrt(0.5))  # past a corner
 
 
 # --- metrics -----------------------------------------------------------------------
