@@ -6,9 +6,10 @@ any-angle shortest path length (anyangle.py, within 0.13% of the exact one), whi
 SPL's l. The draw is a pure function of the key: the goal is a uniform free fine cell, its
 distance field is computed (geodesic.py), and the start is drawn uniformly from the free
 fine cells whose lattice distance lies in [LOWER_SLACK * lo, UPPER_SLACK * hi] until one's
-any-angle length lies in [lo, hi] (up to MAX_STARTS draws). The lattice distance runs
-0-8.4% above the any-angle one, so that range holds every cell of the band, and the start
-is uniform over the cells whose any-angle length lies in the band. Only when a goal has no
+any-angle length lies in [lo, hi] (up to MAX_STARTS draws). Over the evaluation episodes
+the lattice distance ran 0.12% below to 8.5% above the exact length (docs/maze.md), so that
+range holds every cell of the band, and the start is uniform over the cells whose any-angle
+length lies in the band. Only when a goal has no
 such start (a goal deep in a small scene, for the hard band) is a new goal drawn, up to
 MAX_ATTEMPTS times; `valid` is False if even that failed.
 
