@@ -4,7 +4,8 @@
 
 Counts come from the abstract parameter tree (`jax.eval_shape`), so even `paper` costs no
 memory. Phase I = DualMind's self-supervised phase; Phase II = its prompt-conditioned phase
-with its freeze set (docs/design.md, Phase II), and with `--train-blocks` (causal blocks trained too).
+with `--no-train-blocks` ("phase2": cross-attention, prompt projections, BC head) and with its
+default set ("phase2+blocks": the causal blocks too; docs/design.md, Phase II).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import json
 import jax
 import numpy as np
 
+from dm_jax.cli import examples
 from dm_jax.config import PRESETS, get_config
 from dm_jax.model import init_params, param_count
 from dm_jax.objectives import get_objective, trainable_labels
@@ -53,7 +55,12 @@ def param_report(preset: str, **overrides) -> dict:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m dm_jax.param_report",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples("python -m dm_jax.param_report --preset paper --json"),
+    )
     ap.add_argument("--preset", choices=sorted(PRESETS), default="paper")
     ap.add_argument("--tokenization", choices=["multi", "single", "state_only"], default=None)
     ap.add_argument("--json", action="store_true")

@@ -31,7 +31,7 @@ import numpy as np
 
 from dm_jax.agent import Agent
 from dm_jax.argtypes import int_at_least
-from dm_jax.compilation_cache import enable_for_cli
+from dm_jax.cli import enable_for_cli, examples
 from dm_jax.prompts.args import add_prompt_args
 from envs.maze import DIFFICULTIES, NUM_ACTIONS, MazeEnv, episode_metrics, expert_action
 from envs.maze.splits import EVAL_SCENES
@@ -120,7 +120,15 @@ def write_video(env: MazeEnv, policy, path: str, n: int, difficulty: str) -> Non
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m eval.habitat",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples(
+            "python -m eval.habitat --episodes 20 --seeds 1",
+            "python -m eval.habitat --checkpoint runs/demo/phase2 --json eval.json --plot",
+        ),
+    )
     ap.add_argument("--checkpoint", default=None, help="Phase II workdir or step folder (omit: references only)")
     ap.add_argument("--scenes", nargs="+", default=list(EVAL_SCENES))
     ap.add_argument("--difficulties", nargs="+", default=list(EVAL_DIFFICULTIES), choices=EVAL_DIFFICULTIES)
@@ -136,7 +144,7 @@ def main(argv=None):
     ap.add_argument("--plot", action="store_true", help="also write SR and SPL as bars, a PNG beside --json")
     add_prompt_args(ap, defaults=False)
     args = ap.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (dm_jax/compilation_cache.py)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
 
     try:
         plot_path = plot_path_beside(args.json) if args.plot else None
@@ -187,7 +195,12 @@ def main(argv=None):
         title=title,
     )
     if plot_path:
-        plot_sr_spl(rows, plot_path, title=f"ImageNav (maze): {args.episodes} episodes x {args.seeds} seeds per bar")
+        plot_sr_spl(
+            rows,
+            plot_path,
+            title=f"ImageNav (maze): {args.episodes} episodes x {args.seeds} seeds a bar "
+            f"(the bar: mean over seeds, its error bar: std over seeds)",
+        )
         print(f"plot -> {plot_path}")
     return rows
 

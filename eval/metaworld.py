@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dm_jax.argtypes import int_at_least
-from dm_jax.compilation_cache import enable_for_cli
+from dm_jax.cli import enable_for_cli
 from dm_jax.prompts.args import add_prompt_args
 from envs.metaworld import BACKENDS
 from eval import plots
@@ -703,7 +703,7 @@ def main(argv=None) -> int:
     ap.add_argument("--video", default=None, help="write a GIF of the first policy's episodes of the first task")
     add_prompt_args(ap, defaults=False)
     args = ap.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (dm_jax/compilation_cache.py)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
 
     from envs.metaworld import registry
     from envs.metaworld import tasks as task_lib
@@ -782,7 +782,7 @@ def main(argv=None) -> int:
         plots.plot_sr_per_task(
             plots.sr_series_of_rows(rows),
             plot_path,
-            title=f"Meta-World: success rate per task ({args.backend} backend, full 500-step episodes)",
+            title=f"Meta-World: success rate per task\n({args.backend} backend, full 500-step episodes)",
             ylabel=f"success rate ({args.seeds} seed{'s' if args.seeds > 1 else ''} a task)",
         )
         print(f"plot -> {plot_path}")

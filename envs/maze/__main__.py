@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 
 from dm_jax.argtypes import int_at_least
-from dm_jax.compilation_cache import enable_for_cli
+from dm_jax.cli import enable_for_cli, examples
 
 from . import splits
 
@@ -68,7 +68,12 @@ def _expert(episodes: int, split: str, out: str | None) -> None:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m envs.maze", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m envs.maze",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples("python -m envs.maze --map Convoy", "python -m envs.maze --expert 20 --out expert.json"),
+    )
     parser.add_argument("--split", choices=sorted(splits.SPLITS), help="print every scene name of a split")
     parser.add_argument("--map", metavar="NAME", help="print the layout of a scene")
     parser.add_argument(
@@ -77,7 +82,7 @@ def main(argv=None) -> None:
     parser.add_argument("--expert-split", default="eval", help="the split --expert runs on")
     parser.add_argument("--out", help="with --expert: write the table as JSON here")
     args = parser.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (dm_jax/compilation_cache.py)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
     if args.expert:
         _expert(args.expert, args.expert_split, args.out)
     elif args.map:

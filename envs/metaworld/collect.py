@@ -59,8 +59,9 @@ from concurrent.futures import ThreadPoolExecutor
 import jax
 import numpy as np
 
+from dm_jax import progress as progress_lib
 from dm_jax.argtypes import int_at_least
-from dm_jax.compilation_cache import enable_for_cli
+from dm_jax.cli import enable_for_cli, examples
 from dm_jax.data import RENDERER_FILE, DatasetWriter, Episode, EpisodeDataset, dataset_renderer
 from dm_jax.tokenize import metaworld_action
 
@@ -519,8 +520,6 @@ def collect(
 def _collect_into(writer: DatasetWriter, names, out: str, episodes: int, *, log, progress_bar, tasks_at_once, **kw):
     """`collect` with the dataset's writer open: records rebuilt from the disk, the tasks'
     missing waves run, the progress file rewritten after each wave and the summary at the end."""
-    from tqdm import tqdm
-
     full_return_episodes = kw["full_return_episodes"]
     _repair_log(out)  # with the writer's lock held: no other collection appends to the log
     ds = EpisodeDataset(out) if writer.num_episodes else None
@@ -568,7 +567,7 @@ def _collect_into(writer: DatasetWriter, names, out: str, episodes: int, *, log,
                 f"expert SR {p['successes'] / max(n, 1):.3f}, {p['steps']} steps ({time.time() - t0:.1f} s)"
             )
 
-    with tqdm(total=todo, desc="Meta-World expert episodes", disable=not progress_bar) as bar:
+    with progress_lib.progress_bar(todo, desc="Meta-World expert episodes", enabled=progress_bar) as bar:
         if at_once == 1:
             for name in names:
                 one(name)
@@ -584,7 +583,15 @@ def _collect_into(writer: DatasetWriter, names, out: str, episodes: int, *, log,
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m envs.metaworld.collect", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m envs.metaworld.collect",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples(
+            "python -m envs.metaworld.collect --preset tiny --out data/mw-tiny",
+            "python -m envs.metaworld.collect --tasks reach-v3 --episodes 2 --obs state --out data/reach --no-progress",
+        ),
+    )
     ap.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
     ap.add_argument("--tasks", nargs="+", default=None, help="task or set names (overrides the preset's)")
     ap.add_argument("--episodes", type=int_at_least(1), default=None, help="episodes per task (overrides the preset's)")
@@ -619,11 +626,12 @@ def main(argv=None) -> int:
         help="the first N episodes of each task run the whole horizon and record their full-horizon "
         "returns (the expert score's reference)",
     )
+    progress_lib.add_progress_argument(ap)
     ap.add_argument(
         "--goal-hidden", action="store_true", help="store the goal coordinates as zeros (the expert still sees them)"
     )
     args = ap.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (dm_jax/compilation_cache.py)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
     preset = PRESETS[args.preset]
     try:
         rows = collect(
@@ -639,6 +647,7 @@ def main(argv=None) -> int:
             backend=args.backend,
             tasks_at_once=args.tasks_at_once,
             full_return_episodes=args.full_return_episodes,
+            progress_bar=not args.no_progress,
         )
     except (ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)

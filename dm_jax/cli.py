@@ -1,10 +1,19 @@
-"""JAX's persistent compilation cache, on by default for the trainers and evaluators.
+"""What every command-line entry point of the project shares in its --help.
 
-    from dm_jax.compilation_cache import enable_compilation_cache
-    enable_compilation_cache()  # first thing in a CLI's main(), before anything compiles
+    ap = argparse.ArgumentParser(
+        prog="python -m envs.maze.collect",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples("python -m envs.maze.collect --preset tiny --out data/maze-tiny"),
+    )
 
-A program compiled once (minutes on a CPU for a training step) is read back from disk by
-every later process that compiles the same program. Where the cache lives:
+The raw formatter keeps the examples one per line (argparse would otherwise join them into
+one paragraph). The progress flag is dm_jax.progress.add_progress_argument.
+
+JAX's persistent compilation cache, on by default for the trainers, evaluators and
+collectors: `enable_for_cli()` first thing in their main(), before anything compiles. A
+program compiled once (minutes on a CPU for a training step) is then read back from disk
+by every later process that compiles the same program. Where the cache lives:
 - DM_JAX_COMPILATION_CACHE=off (or 0, false, none): no persistent cache;
 - DM_JAX_COMPILATION_CACHE=PATH: that directory;
 - else a directory set already (JAX_COMPILATION_CACHE_DIR, or a test harness's
@@ -17,11 +26,19 @@ default, 1 s) to compile are written.
 from __future__ import annotations
 
 import os
+import sys
 
-import jax
 
-ENV_VAR = "DM_JAX_COMPILATION_CACHE"
-OFF = ("off", "0", "false", "none")
+def examples(*commands: str) -> str:
+    """An argparse epilog listing example commands, one per line."""
+    if not commands:
+        raise ValueError("examples() needs at least one command")
+    head = "example:" if len(commands) == 1 else "examples:"
+    return "\n".join([head, *(f"  {c}" for c in commands)])
+
+
+COMPILATION_CACHE_ENV = "DM_JAX_COMPILATION_CACHE"
+CACHE_OFF = ("off", "0", "false", "none")
 
 
 def default_cache_dir() -> str:
@@ -32,8 +49,10 @@ def default_cache_dir() -> str:
 def enable_compilation_cache() -> str | None:
     """Turns the persistent cache on (or off) as described above; returns its directory,
     None when off. A directory that cannot be created is a ValueError naming it."""
-    value = os.environ.get(ENV_VAR, "").strip()
-    if value.lower() in OFF:
+    import jax  # here, so that importing this module for --help stays light
+
+    value = os.environ.get(COMPILATION_CACHE_ENV, "").strip()
+    if value.lower() in CACHE_OFF:
         jax.config.update("jax_enable_compilation_cache", False)
         return None
     if value:
@@ -45,7 +64,9 @@ def enable_compilation_cache() -> str | None:
     try:
         os.makedirs(path, exist_ok=True)
     except OSError as e:
-        raise ValueError(f"{ENV_VAR}: cannot create the compilation cache directory {path}: {e.strerror}") from None
+        raise ValueError(
+            f"{COMPILATION_CACHE_ENV}: cannot create the compilation cache directory {path}: {e.strerror}"
+        ) from None
     jax.config.update("jax_enable_compilation_cache", True)
     jax.config.update("jax_compilation_cache_dir", path)
     return path
@@ -54,8 +75,6 @@ def enable_compilation_cache() -> str | None:
 def enable_for_cli() -> str | None:
     """enable_compilation_cache() for a CLI's main(): an unusable directory exits with one
     line naming it."""
-    import sys
-
     try:
         return enable_compilation_cache()
     except ValueError as e:
