@@ -18,7 +18,7 @@ import os
 import time
 
 from dm_jax.argtypes import int_at_least
-from dm_jax.cli import examples
+from dm_jax.cli import enable_for_cli, examples
 from dm_jax.progress import add_progress_argument
 from envs.maze.collect import collect, preset_scenes
 from train.loop import TrainConfig, run
@@ -42,6 +42,7 @@ def main(argv=None):
     )
     add_progress_argument(ap)
     args = ap.parse_args(argv)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
     t0 = time.perf_counter()
 
     data = os.path.join(args.workdir, "data")

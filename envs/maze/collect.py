@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dm_jax.argtypes import int_at_least
-from dm_jax.cli import examples
+from dm_jax.cli import enable_for_cli, examples
 from dm_jax.data import DatasetWriter, Episode, EpisodeDataset
 from dm_jax.progress import add_progress_argument, progress_bar
 from dm_jax.tokenize import habitat_action
@@ -87,8 +87,7 @@ def _run_chunk(env: MazeEnv, state, chunk: int):
     def body(s, _):
         a = jax.vmap(lambda x: expert_action(env, x))(s)
         new = jax.vmap(env.step)(s, a)
-        euclid = jnp.linalg.norm(new.pos - new.goal_pos, axis=-1)
-        ok = success(new.called_stop, euclid, env.config.success_distance) & ~s.done
+        ok = success(new.called_stop, new.distance_to_goal, env.config.success_distance) & ~s.done
         return new, (s.obs, a, new.reward, ok, ~s.done)
 
     return jax.lax.scan(body, state, None, length=chunk)
@@ -281,6 +280,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int_at_least(0), default=0)
     add_progress_argument(ap)
     args = ap.parse_args(argv)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
     try:
         scenes = tuple(args.scenes) if args.scenes else preset_scenes(args.preset)
         if args.scenes:

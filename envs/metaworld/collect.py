@@ -61,7 +61,7 @@ import numpy as np
 
 from dm_jax import progress as progress_lib
 from dm_jax.argtypes import int_at_least
-from dm_jax.cli import examples
+from dm_jax.cli import enable_for_cli, examples
 from dm_jax.data import RENDERER_FILE, DatasetWriter, Episode, EpisodeDataset, dataset_renderer
 from dm_jax.tokenize import metaworld_action
 
@@ -631,6 +631,7 @@ def main(argv=None) -> int:
         "--goal-hidden", action="store_true", help="store the goal coordinates as zeros (the expert still sees them)"
     )
     args = ap.parse_args(argv)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
     preset = PRESETS[args.preset]
     try:
         rows = collect(
