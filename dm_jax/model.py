@@ -87,15 +87,23 @@ class DualMind(nn.Module):
         out = self.image_encoder(frames.reshape((-1,) + frames.shape[-3:]))
         return out.reshape(lead + out.shape[-2:])
 
-    def encode_obs(self, frames, state):
-        """Observation tokens at input level (no time embedding): [B, T, obs_tokens, D]."""
+    def image_tokens(self, frames):
+        """uint8 frames [..., S, S, 3] -> the image tokens [..., num_image_tokens, D] (ViT, then
+        TokenLearner or the single-token pool): what the Phase II feature cache stores."""
+        c = self.cfg
+        lead = frames.shape[:-3]
+        feats = self.image_encoder(frames.reshape((-1,) + frames.shape[-3:]))
+        return self.image_tokenizer(feats).reshape(lead + (c.num_image_tokens, c.d_model))
+
+    def encode_obs(self, frames, state, image_tokens=None):
+        """Observation tokens at input level (no time embedding): [B, T, obs_tokens, D].
+        `image_tokens` [B, T, num_image_tokens, D], when given, replaces the image encoder's
+        output for `frames` (precomputed by the frozen encoder: dm_jax/feature_cache.py)."""
         c = self.cfg
         state_tok = self.state_proj(state.astype(self.dtype))[..., None, :]
         if not c.uses_images:
             return state_tok
-        lead = frames.shape[:-3]
-        feats = self.image_encoder(frames.reshape((-1,) + frames.shape[-3:]))
-        img = self.image_tokenizer(feats).reshape(lead + (c.num_image_tokens, c.d_model))
+        img = self.image_tokens(frames) if image_tokens is None else image_tokens.astype(self.dtype)
         return jnp.concatenate([img, state_tok], axis=-2)
 
     def embed_actions(self, action):

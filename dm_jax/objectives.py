@@ -199,8 +199,10 @@ def loss_fn(
     params, batch, rng, *, model: DualMind, obj: Objective, target_obs=None, k_act=1, k_obs=1, train: bool = True
 ):
     """Returns (loss, metrics). `batch`: frames/image [B,T,S,S,3] uint8 (absent for
-    state-only), state [B,T,44], action [B,T,5], timestep [B,T], step_mask [B,T], and the
-    prompt inputs of `prompt_inputs`. `target_obs`: the EMA observation encoders."""
+    state-only) or, with a frozen image encoder, its cached output image_tokens
+    [B,T,num_image_tokens,D] instead; state [B,T,44], action [B,T,5], timestep [B,T],
+    step_mask [B,T], and the prompt inputs of `prompt_inputs`. `target_obs`: the EMA
+    observation encoders."""
     apply = lambda method, *a, rngs=None, **kw: model.apply({"params": params}, *a, method=method, rngs=rngs, **kw)
     frames = batch.get("image")
     state, action, timestep = batch["state"], batch["action"], batch["timestep"]
@@ -208,7 +210,13 @@ def loss_fn(
     rng_drop, rng_mask = jax.random.split(rng)
     det = not train
 
-    obs = apply(DualMind.encode_obs, frames, state)
+    cached = batch.get("image_tokens")  # the frozen encoder's output, read from the feature cache
+    if cached is not None and obj.needs_target:
+        raise ValueError(
+            "cached image tokens (image_tokens) cannot feed the forward-dynamics target: its EMA encoder "
+            "trains, so it needs the frames (image)"
+        )
+    obs = apply(DualMind.encode_obs, frames, state, cached)
     act = apply(DualMind.embed_actions, action)
     act_tokens = tokenize.encode_action(action)
     prompt, prompt_mask = prompt_inputs(model, params, batch) if obj.uses_prompt else (None, None)

@@ -65,7 +65,11 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
         "--resume",
         action="store_true",
         help="continue from the last checkpoint in --workdir; only "
-        + ", ".join("--" + k.replace("_", "-") for k in RESUME_MAY_CHANGE if k != "progress")
+        + ", ".join(
+            "--" + k.replace("_", "-")
+            for k in RESUME_MAY_CHANGE
+            if k != "progress" and (phase == 2 or k != "feature_cache")
+        )
         + " and --no-progress may differ from the checkpoint's run (any other difference is refused, by name)",
     )
     ap.add_argument("--no-progress", action="store_true")
@@ -86,6 +90,21 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
             "--train-blocks",
             action="store_true",
             help="also train the causal blocks in Phase II (what the paper's 51.1M counts)",
+        )
+        cache = ap.add_mutually_exclusive_group()
+        cache.add_argument(
+            "--feature-cache",
+            metavar="DIR",
+            default=None,
+            help="where the frozen image encoder's outputs are cached, one folder per dataset (default "
+            "<workdir>/feature_cache). Used wherever the encoder is frozen (--variant dualmind) and the data have "
+            "frames: each frame is encoded once, and Phase II trains on un-augmented frames (docs/design.md, "
+            "Feature cache)",
+        )
+        cache.add_argument(
+            "--no-feature-cache",
+            action="store_true",
+            help="run the frozen encoder on every batch's (augmented) frames instead of reading the cache",
         )
         add_prompt_args(ap)
     return ap
@@ -132,6 +151,8 @@ def main(phase: int, argv=None) -> dict:
             clip_act=getattr(args, "clip_act", "quick_gelu"),
             prompt_pooled=getattr(args, "prompt_pooled", False),
             prompt_cache=getattr(args, "prompt_cache", None),
+            use_feature_cache=not getattr(args, "no_feature_cache", False),
+            feature_cache=getattr(args, "feature_cache", None),
         )
         summary = run(tcfg)
     # ValueError: bad data, checkpoints, weights or settings (DatasetError, CheckpointError,

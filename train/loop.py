@@ -24,6 +24,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from dm_jax import checkpoint as ckpt_lib
+from dm_jax import feature_cache as fcache
 from dm_jax.config import ModelConfig, get_config
 from dm_jax.model import XATTN_PREFIX, DualMind, init_params, param_count
 from dm_jax.objectives import (
@@ -51,7 +52,9 @@ class WriteFailed(RuntimeError):
 # The settings a `--resume` may change (docs/design.md, Training): how long the run goes, how
 # often it logs and checkpoints, and how its data are read. Every other TrainConfig field must
 # equal the checkpoint's, or the resumed run would not be the run the checkpoint belongs to.
-RESUME_MAY_CHANGE = ("steps", "epochs", "log_every", "ckpt_every", "progress", "num_workers")
+# The feature cache's location is how the data are read too: its features are checked
+# against the run's parameters and data wherever it lies.
+RESUME_MAY_CHANGE = ("steps", "epochs", "log_every", "ckpt_every", "progress", "num_workers", "feature_cache")
 # not settings of the run: where it lives, whether this invocation resumes, test hooks
 _NOT_COMPARED = ("workdir", "resume", "stop_after")
 
@@ -94,6 +97,13 @@ class TrainConfig:
     clip_act: str = "quick_gelu"
     prompt_pooled: bool = False
     prompt_cache: str | None = None
+    # Phase II on cached frozen features (dm_jax/feature_cache.py, docs/design.md, Feature
+    # cache): where the objective freezes the image encoder and tokenizer and the data have
+    # frames, their output is computed once per dataset into `feature_cache` (default
+    # <workdir>/feature_cache) and read instead of the frames; the frames are then not
+    # augmented. use_feature_cache=False trains on (augmented) frames through the encoder.
+    use_feature_cache: bool = True
+    feature_cache: str | None = None
     resume: bool = False
     progress: bool = True
     # Stop after this many steps of THIS invocation (tests use it to emulate a killed run).
@@ -258,6 +268,7 @@ def shard_batch(mesh: Mesh, batch: dict) -> dict:
 
 MODEL_KEYS = (
     "image",
+    "image_tokens",
     "state",
     "action",
     "timestep",
@@ -279,11 +290,21 @@ def prepare_batch(
 ) -> dict:
     """Loader batch -> the arrays the loss reads: text prompts looked up on the host; goal
     images replaced by their cached CLIP features when `encoder` has CLIP weights (else left
-    for the model's own frozen encoder, announced once by a warning)."""
+    for the model's own frozen encoder, announced once by a warning, or, from a feature
+    cache, given as that encoder's cached goal features)."""
     out = {k: batch[k] for k in MODEL_KEYS if k in batch}
     if not cfg.uses_images:
         out.pop("image", None)
+        out.pop("image_tokens", None)
         out.pop("prompt_image", None)
+    clip_images = encoder is not None and encoder.image is not None
+    if obj.uses_prompt and cfg.uses_images and "goal_features" in batch and not clip_images:
+        # the model's own frozen encoder's output for the goal image, read from the feature cache
+        out["prompt_image_features"] = batch["goal_features"]
+        out.pop("prompt_image", None)
+        out.setdefault("prompt_image_mask", np.asarray(batch["domain"]) == 1)
+        if encoder is not None and np.asarray(out["prompt_image_mask"]).any():
+            encoder.note_goal_images()
     if not obj.uses_prompt:
         for k in ("prompt_image", "prompt_image_mask", "prompt_image_features", "prompt_features", "prompt_mask"):
             out.pop(k, None)
@@ -312,6 +333,63 @@ def make_prompt_encoder(tcfg: TrainConfig, cfg: ModelConfig) -> tuple[PromptEnco
         cache_dir=cache,
     )
     return enc, cfg.replace(text_prompt_dim=enc.text_dim, image_prompt_dim=enc.image_dim or cfg.encoder.width)
+
+
+# ------------------------------------------------------------------ feature cache
+def encoder_frozen(cfg: ModelConfig, labels) -> bool:
+    """True when the objective trains none of the image encoder's and tokenizer's parameters
+    (`objectives.trainable_labels`: DualMind's Phase II), so their output is a function of
+    the frame alone."""
+    if not cfg.uses_images:
+        return False
+    leaves = jax.tree_util.tree_leaves({k: labels[k] for k in fcache.ENCODER_KEYS if k in labels})
+    return bool(leaves) and all(l == "freeze" for l in leaves)
+
+
+def use_feature_cache(tcfg: TrainConfig, cfg: ModelConfig, obj: Objective, labels) -> bool:
+    """Whether the run reads the frozen encoder's output from a feature cache: wherever the
+    encoder is frozen and the model reads frames, unless use_feature_cache is False. A cache
+    directory given for a run that cannot use one is refused, naming why."""
+    frozen = encoder_frozen(cfg, labels)
+    if tcfg.feature_cache and not tcfg.use_feature_cache:
+        raise ValueError("feature_cache is set but use_feature_cache is False: give one or the other")
+    if tcfg.feature_cache and not frozen:
+        why = (
+            f"tokenization {cfg.tokenization} reads no frames"
+            if not cfg.uses_images
+            else f"variant {obj.variant} in phase {obj.phase} trains the image encoder"
+        )
+        raise ValueError(f"--feature-cache needs a frozen image encoder (DualMind's Phase II), but {why}")
+    return tcfg.use_feature_cache and frozen
+
+
+def build_feature_caches(tcfg: TrainConfig, cfg: ModelConfig, model: DualMind, params, datasets) -> list:
+    """Opens (building or resuming where needed) one feature cache per dataset under
+    tcfg.feature_cache (default <workdir>/feature_cache); a stale one is refused
+    (FeatureCacheError names what differs)."""
+    import sys
+
+    root = tcfg.feature_cache or os.path.join(tcfg.workdir, "feature_cache")
+    log = lambda msg: print(msg, file=sys.stderr, flush=True)
+    encode_frames, encode_goals = fcache.make_encoders(model, params)
+    caches = [
+        fcache.open_feature_cache(
+            fcache.cache_dir(root, ds),
+            ds,
+            fcache.identity(cfg, params, ds, model.dtype),
+            encode_frames,
+            encode_goals,
+            image_size=cfg.encoder.image_size,
+            log=log,
+        )
+        for ds in datasets
+    ]
+    if tcfg.augment:
+        log(
+            f"Phase II reads the frozen encoder's cached features ({root}): the frames are not augmented "
+            f"(--no-feature-cache trains on augmented frames through the encoder)"
+        )
+    return caches
 
 
 # ------------------------------------------------------------------ state init
@@ -360,37 +438,7 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
     if tcfg.batch_size % mesh.size:
         raise ValueError(f"batch size {tcfg.batch_size} is not divisible by the {mesh.size} devices")
 
-    # Data.
-    if loader_factory is None:
-        if not tcfg.data:
-            raise ValueError("no dataset given (--data PATH [PATH ...])")
-        weights = tcfg.data_weights or (1.0,) * len(tcfg.data)
-        if len(weights) != len(tcfg.data):
-            raise ValueError(f"{len(tcfg.data)} datasets but {len(weights)} mixing weights")
-        datasets = {p: EpisodeDataset(p) for p in tcfg.data}
-        check_frames(cfg, datasets, tcfg.preset)
-        sources = [(datasets[p], w) for p, w in zip(tcfg.data, weights)]
-        loader = make_loader(
-            sources,
-            context=cfg.context,
-            image_size=cfg.encoder.image_size if cfg.uses_images else 0,
-            batch_size=tcfg.batch_size // jax.process_count(),
-            seed=tcfg.seed + jax.process_index(),
-            num_workers=tcfg.num_workers,
-            augment=tcfg.augment,
-        )
-    else:
-        loader = loader_factory(tcfg.seed)
-    steps_per_epoch = max(1, int(loader.steps_per_epoch))
-    if tcfg.steps is None and tcfg.epochs is None:
-        raise ValueError("give the run length as steps or epochs")
-    total_steps = int(tcfg.steps if tcfg.steps is not None else math.ceil(tcfg.epochs * steps_per_epoch))
-    curriculum_epochs = max(1, math.ceil(total_steps / steps_per_epoch))
-    if tcfg.curriculum_stages is not None:  # a run shorter than its data: the masking grows over its steps
-        curriculum_epochs = tcfg.curriculum_stages
-    text_table = TextPromptTable(getattr(loader, "prompt_texts", []), encoder) if obj.uses_prompt else None
-
-    # State: fresh, from Phase I, or resumed.
+    # Parameters: fresh or from Phase I (a resumed run restores its own below).
     rng = jax.random.PRNGKey(tcfg.seed)
     params = init_params(cfg, jax.random.fold_in(rng, 1))
     init_meta = None
@@ -405,6 +453,46 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         )
         params = merge_phase1(params, p1_params)
     labels = trainable_labels(params, cfg, obj)
+
+    # Data.
+    caches = None
+    if loader_factory is None:
+        if not tcfg.data:
+            raise ValueError("no dataset given (--data PATH [PATH ...])")
+        weights = tcfg.data_weights or (1.0,) * len(tcfg.data)
+        if len(weights) != len(tcfg.data):
+            raise ValueError(f"{len(tcfg.data)} datasets but {len(weights)} mixing weights")
+        datasets = {p: EpisodeDataset(p) for p in tcfg.data}
+        check_frames(cfg, datasets, tcfg.preset)
+        if use_feature_cache(tcfg, cfg, obj, labels):
+            caches = build_feature_caches(tcfg, cfg, model, params, [datasets[p] for p in tcfg.data])
+        sources = [(datasets[p], w) for p, w in zip(tcfg.data, weights)]
+        loader = make_loader(
+            sources,
+            context=cfg.context,
+            image_size=cfg.encoder.image_size if cfg.uses_images else 0,
+            batch_size=tcfg.batch_size // jax.process_count(),
+            seed=tcfg.seed + jax.process_index(),
+            num_workers=tcfg.num_workers,
+            augment=tcfg.augment and caches is None,
+            features=caches,
+            # a CLIP goal-image encoder encodes the goal images themselves
+            prompt_images=encoder is not None and encoder.image is not None,
+        )
+    else:
+        if tcfg.feature_cache:
+            raise ValueError("feature_cache needs the run's own datasets (not a loader_factory)")
+        loader = loader_factory(tcfg.seed)
+    steps_per_epoch = max(1, int(loader.steps_per_epoch))
+    if tcfg.steps is None and tcfg.epochs is None:
+        raise ValueError("give the run length as steps or epochs")
+    total_steps = int(tcfg.steps if tcfg.steps is not None else math.ceil(tcfg.epochs * steps_per_epoch))
+    curriculum_epochs = max(1, math.ceil(total_steps / steps_per_epoch))
+    if tcfg.curriculum_stages is not None:  # a run shorter than its data: the masking grows over its steps
+        curriculum_epochs = tcfg.curriculum_stages
+    text_table = TextPromptTable(getattr(loader, "prompt_texts", []), encoder) if obj.uses_prompt else None
+
+    # State: fresh, from Phase I, or resumed.
     tx = make_optimizer(tcfg, labels, total_steps)
     schedule = make_schedule(tcfg, total_steps)
     target = init_target(params) if obj.needs_target else None
@@ -437,6 +525,11 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         )
         state = TrainState(tr["step"], params, tr["opt_state"], tr["target_obs"], tr["rng"])
         start_step = int(step)
+        if caches is not None and fcache.params_sha256(params) != caches[0].manifest["params_sha256"]:
+            raise ckpt_lib.CheckpointError(
+                f"--resume from {where}: its frozen image encoder differs from the one the feature cache "
+                f"{caches[0].root} was computed with (--init-from {tcfg.init_from})"
+            )
 
     repl = NamedSharding(mesh, P())
     state = jax.device_put(state, repl)
@@ -452,6 +545,9 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         "tasks": list(getattr(loader, "tasks", [])),
         "prompt_encoder": encoder.identity if encoder is not None else None,
         "param_counts": counts,
+        # the frozen encoder's outputs read from these caches instead of frames (not augmented)
+        "feature_caches": None if caches is None else [str(c.root) for c in caches],
+        "frames_augmented": bool(tcfg.augment and caches is None and cfg.uses_images),
         # which renderer drew each dataset's frames (eval.metaworld checks an image model against it)
         "frame_renderers": sorted(
             {r for r in (dataset_renderer(p) for p in (tcfg.data or ()) if loader_factory is None) if r}

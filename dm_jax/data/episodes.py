@@ -24,6 +24,7 @@ import collections
 import copy
 import dataclasses
 import fcntl
+import hashlib
 import io
 import json
 import os
@@ -526,6 +527,7 @@ class EpisodeDataset:
         entries = _scan(self.root, self.info)
         self._ep_dir = self.root / EPISODE_DIR
         self._files = [e["file"] for e in entries]
+        self._sizes = [int(e["size"]) for e in entries]
         self._metas = [e["meta"] for e in entries]
         self.lengths = np.array([m["length"] for m in self._metas], np.int64)
         self.tasks = sorted({m["task"] for m in self._metas})
@@ -579,6 +581,14 @@ class EpisodeDataset:
 
     def path(self, i: int) -> Path:
         return self._ep_dir / self._files[self._check(i)]
+
+    def fingerprint(self) -> str:
+        """SHA-256 (hex) of the dataset's manifest: dataset.json and, per episode, its file
+        name, byte size and metadata. Episode files are written once and never rewritten in
+        place, so an added, removed, replaced or truncated episode changes it; the frames'
+        bytes themselves are not read (each frame carries its own CRC-32, checked on read)."""
+        blob = _dumps({"info": self.info, "episodes": [list(x) for x in zip(self._files, self._sizes, self._metas)]})
+        return hashlib.sha256(blob.encode()).hexdigest()
 
     def column(self, key: str) -> list:
         """One metadata field for every episode, e.g. column("task"), without copying."""

@@ -142,7 +142,15 @@ class _MakeWindow(grain.transforms.MapWithIndex):
     """(source, window) at stream position `index` -> one sample dict."""
 
     def __init__(
-        self, sources: list[_Source], context: int, image_size: int, with_images: bool, augment: bool, seed: int
+        self,
+        sources: list[_Source],
+        context: int,
+        image_size: int,
+        with_images: bool,
+        augment: bool,
+        seed: int,
+        features: list | None = None,
+        prompt_images: bool = True,
     ):
         self.sources = sources
         self.context = context
@@ -150,6 +158,8 @@ class _MakeWindow(grain.transforms.MapWithIndex):
         self.with_images = with_images
         self.augment = augment
         self.seed = seed
+        self.features = features  # per source, a FeatureCache (dm_jax/feature_cache.py), or None
+        self.prompt_images = prompt_images
 
     def map_with_index(self, index: int, element) -> dict[str, np.ndarray]:
         k, w = element
@@ -179,7 +189,18 @@ class _MakeWindow(grain.transforms.MapWithIndex):
             "source": np.int32(k),
             "episode": np.int32(e),
         }
-        if self.with_images:
+        if self.features is not None:
+            fc = self.features[k]
+            tokens = np.empty((c, *fc.frame_shape), np.float32)
+            tokens[:pad] = fc.pad_frame
+            tokens[pad:] = fc.frames(e, lo, end)
+            sample["image_tokens"] = tokens
+            sample["goal_features"] = fc.goal(e)
+            if self.prompt_images:
+                s = self.image_size
+                prompt = ds.prompt_image(e)
+                sample["prompt_image"] = np.zeros((s, s, 3), np.uint8) if prompt is None else _resize(prompt, s)
+        elif self.with_images:
             s = self.image_size
             frames = ds.frames(e, range(lo, end + 1))
             if self.augment:
@@ -329,6 +350,8 @@ def make_loader(
     num_epochs: int | None = None,
     drop_remainder: bool = True,
     read_threads: int = 2,
+    features: Sequence | None = None,
+    prompt_images: bool = True,
 ) -> WindowLoader:
     """Batches of `context`-step windows from several datasets mixed by weight.
 
@@ -346,6 +369,12 @@ def make_loader(
     finish. With one source, epoch e is exactly one pass in its own shuffled order.
     `num_epochs=None` streams forever. `augment` applies the augmentation of docs/design.md, Training (only to
     frames; the prompt image is only resized); without it frames are resized with INTER_AREA.
+    `features`, one FeatureCache per source (dm_jax/feature_cache.py), replaces the frames by
+    the frozen encoder's cached output: `image` and `prompt_image` give way to
+    image_tokens f32 [B,T,num_image_tokens,D] (padded steps: the zero frame's tokens) and
+    goal_features f32 [B,P+1,C] (no goal image: the zero image's); `prompt_images=True`
+    still adds the resized prompt_image (for a CLIP goal-image encoder). The features are of
+    un-augmented frames, so `augment` must be False with them.
     `num_workers > 0` runs the pipeline in spawned processes (Grain's mp_prefetch): the main
     script needs an `if __name__ == "__main__":` guard. `read_threads` decode in parallel
     within each process (OpenCV releases the GIL).
@@ -369,6 +398,17 @@ def make_loader(
     with_images = image_size > 0 and all(with_frames)
     if image_size > 0 and any(with_frames) and not all(with_frames):
         raise ValueError("some sources have frames and some do not; pass image_size=0 to train on states only")
+
+    if features is not None:
+        if len(features) != len(datasets):
+            raise ValueError(f"{len(datasets)} sources but {len(features)} feature caches")
+        if augment:
+            raise ValueError("cached features are of un-augmented frames: pass augment=False with features")
+        if not with_images:
+            raise ValueError("feature caches need image data (every source with frames and image_size > 0)")
+        for ds, fc in zip(datasets, features):
+            if len(fc.lengths) != len(ds) or not np.array_equal(fc.lengths, ds.lengths):
+                raise ValueError(f"feature cache {fc.root} does not cover the episodes of {ds.root}")
 
     tasks = sorted(set().union(*(ds.tasks for ds in datasets)))
     prompt_texts = sorted(set().union(*(ds.prompt_texts for ds in datasets)))
@@ -402,7 +442,16 @@ def make_loader(
     if num_samples is not None:
         stream = stream[:num_samples]
     stream = stream.map_with_index(
-        _MakeWindow(tables, context, image_size, with_images, augment, _derive_seed(seed, 1))
+        _MakeWindow(
+            tables,
+            context,
+            image_size,
+            with_images,
+            augment,
+            _derive_seed(seed, 1),
+            None if features is None else list(features),
+            prompt_images,
+        )
     )
     batches = stream.batch(batch_size, drop_remainder=drop_remainder)
 
@@ -427,6 +476,9 @@ def make_loader(
         "num_epochs": num_epochs,
         "drop_remainder": drop_remainder,
     }
+    if features is not None:  # only then, so a loader without caches keeps its fingerprint
+        settings["feature_caches"] = [fc.key for fc in features]
+        settings["prompt_images"] = prompt_images
     fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
     return WindowLoader(
         batches,

@@ -1,0 +1,345 @@
+"""An on-disk cache of the frozen image encoder's outputs, for Phase II (docs/design.md, Feature cache).
+
+In DualMind's Phase II the image encoder and the image tokenizer are frozen
+(`objectives.trainable_labels`), so the image tokens of a frame, and the ViT tokens of a
+goal image, are the same at every step. They are computed once per dataset and read
+instead of running the encoder.
+
+Layout of one cache (one per dataset):
+
+    root/manifest.json                what the features were computed from (`identity`), their
+                                      shapes, and whether every episode is done ("complete")
+    root/pad_frame.npy                float32 [num_image_tokens, D]: the image tokens of an
+                                      all-zero frame (the loader's left padding)
+    root/pad_goal.npy                 float32 [P+1, C]: the ViT tokens of an all-zero goal image
+                                      (an episode without one)
+    root/episodes/<id>.goal.npy       float32 [P+1, C]: episode <id>'s goal image, if it has one
+    root/episodes/<id>.frames.npy     float32 [L, num_image_tokens, D]: every frame's image tokens
+
+<id> is the episode file's number in the dataset. Features are of the un-augmented frames,
+resized to the encoder's input size exactly as the loader resizes them
+(`loader.resize_frames`), so a Phase II run that reads the cache trains without
+augmentation. Every file is written under a temporary name and renamed into place
+(`os.replace`); an episode is done when its frames file exists (its goal file is written
+first). An interrupted build leaves whole files only, plus temporaries that the next build
+deletes, and continues with the episodes that have no frames file. A cache whose manifest
+was written for other parameters, another dataset or another model is refused, naming each
+field that differs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import re
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dm_jax.config import ModelConfig
+
+CACHE_FORMAT = "dualmind-feature-cache"
+CACHE_VERSION = 1
+MANIFEST = "manifest.json"
+EPISODES = "episodes"
+# The parameters the cached features depend on: the image encoder and the image tokenizer.
+ENCODER_KEYS = ("image_encoder", "image_tokenizer")
+_TEMP_MARK = ".tmp-"
+_FRAMES_FILE = re.compile(r"^(\d+)\.frames\.npy$")
+
+
+class FeatureCacheError(ValueError):
+    """A feature cache is stale (written for other parameters, data or model) or damaged; the
+    message names the cache and what differs."""
+
+
+# ----------------------------------------------------------------------------- identity
+def params_sha256(params) -> str:
+    """SHA-256 (hex) over the image encoder's and tokenizer's arrays: path, dtype, shape, bytes."""
+    h = hashlib.sha256()
+    tree = {k: params[k] for k in ENCODER_KEYS if k in params}
+    for path, x in jax.tree_util.tree_leaves_with_path(tree):
+        a = np.ascontiguousarray(np.asarray(x))
+        h.update(f"{jax.tree_util.keystr(path)}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def identity(cfg: ModelConfig, params, dataset, dtype) -> dict:
+    """What a cache's features are a function of: the encoder's parameters (hash), the model
+    settings that shape them, the compute dtype, and the dataset (path and fingerprint)."""
+    return {
+        "format": CACHE_FORMAT,
+        "version": CACHE_VERSION,
+        "params_sha256": params_sha256(params),
+        "encoder": dataclasses.asdict(cfg.encoder),
+        "tokenization": cfg.tokenization,
+        "num_image_tokens": cfg.num_image_tokens,
+        "tokenlearner_groups": cfg.tokenlearner_groups,
+        "d_model": cfg.d_model,
+        "dtype": jnp.dtype(dtype).name,
+        "frames": "un-augmented, resized as dm_jax.data.loader.resize_frames",
+        "dataset": os.path.abspath(str(dataset.root)),
+        "dataset_fingerprint": dataset.fingerprint(),
+        "dataset_episodes": len(dataset),
+        "dataset_steps": int(dataset.lengths.sum()),
+    }
+
+
+def cache_dir(root: str, dataset) -> str:
+    """The cache of `dataset` under a cache root: <root>/<dataset folder name>-<8 hex of its path>."""
+    path = os.path.abspath(str(dataset.root))
+    name = os.path.basename(path.rstrip("/")) or "data"
+    return os.path.join(root, f"{name}-{hashlib.sha256(path.encode()).hexdigest()[:8]}")
+
+
+def _short(v) -> str:
+    s = json.dumps(v, sort_keys=True) if not isinstance(v, str) else v
+    if isinstance(v, str) and re.fullmatch(r"[0-9a-f]{64}", v):
+        return v[:12] + "…"
+    return s if len(s) <= 60 else s[:60] + "…"
+
+
+def check_identity(root: str, want: dict, found: dict) -> None:
+    """Refuses a cache whose manifest differs from `want` in any identity field, naming them."""
+    diffs = [f"{k}: {_short(want[k])} != {_short(found.get(k))}" for k in want if found.get(k) != want[k]]
+    if diffs:
+        raise FeatureCacheError(
+            f"feature cache {root} is stale (this run != cache): {'; '.join(diffs)}; delete it or pass another "
+            f"--feature-cache directory"
+        )
+
+
+# ----------------------------------------------------------------------------- files
+def _atomic_save(path: Path, array: np.ndarray) -> None:
+    tmp = path.with_name(f".{path.name}{_TEMP_MARK}{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            np.save(f, np.ascontiguousarray(array, np.float32), allow_pickle=False)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _atomic_json(path: Path, obj: dict) -> None:
+    tmp = path.with_name(f".{path.name}{_TEMP_MARK}{os.getpid()}")
+    try:
+        tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _load(path: Path, shape: tuple, mmap: bool = True) -> np.ndarray:
+    """A float32 array of `shape` from a cache file, or FeatureCacheError naming the file."""
+    try:
+        a = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as e:
+        raise FeatureCacheError(f"feature cache file {path} is unreadable ({e}); delete it to recompute it") from None
+    if a.dtype != np.float32 or a.shape != tuple(shape):
+        raise FeatureCacheError(
+            f"feature cache file {path} is {a.dtype} {list(a.shape)}, expected float32 {list(shape)}; "
+            f"delete it to recompute it"
+        )
+    return a
+
+
+def _episode_id(dataset, i: int) -> str:
+    return str(dataset.meta(i)["file"]).removesuffix(".npz")
+
+
+# ----------------------------------------------------------------------------- the reader
+class FeatureCache:
+    """Read access to a complete cache of one dataset: `frames(e, lo, end)` -> float32
+    [end - lo + 1, num_image_tokens, D], `goal(e)` -> float32 [P+1, C] (the zero image's
+    tokens for an episode without a goal image), and the padding features. Episodes are
+    memory-mapped on first use (a bounded number stay open); pickles without them, for
+    Grain's worker processes."""
+
+    def __init__(self, root: str, manifest: dict, ids: list[str], lengths: np.ndarray, has_goal: list[bool]):
+        self.root = Path(root)
+        self.manifest = manifest
+        self.ids = ids
+        self.lengths = np.asarray(lengths, np.int64)
+        self.has_goal = has_goal
+        self.frame_shape = tuple(manifest["frame_shape"])
+        self.goal_shape = tuple(manifest["goal_shape"])
+        self.pad_frame = np.array(_load(self.root / "pad_frame.npy", self.frame_shape, mmap=False))
+        self.pad_goal = np.array(_load(self.root / "pad_goal.npy", self.goal_shape, mmap=False))
+        self._init_open()
+
+    @property
+    def key(self) -> str:
+        """16 hex of the manifest's identity: names this cache in a loader's fingerprint."""
+        ident = {k: v for k, v in self.manifest.items() if k not in ("complete", "frame_shape", "goal_shape")}
+        return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
+
+    def _init_open(self):
+        self._open: OrderedDict[int, np.ndarray] = OrderedDict()
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        del state["_open"]
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._init_open()
+
+    def _episode(self, e: int) -> np.ndarray:
+        a = self._open.get(e)
+        if a is None:
+            a = _load(self.root / EPISODES / f"{self.ids[e]}.frames.npy", (int(self.lengths[e]), *self.frame_shape))
+            self._open[e] = a
+            while len(self._open) > 64:
+                self._open.popitem(last=False)
+        return a
+
+    def frames(self, e: int, lo: int, end: int) -> np.ndarray:
+        return np.asarray(self._episode(e)[lo : end + 1])
+
+    def goal(self, e: int) -> np.ndarray:
+        if not self.has_goal[e]:
+            return self.pad_goal
+        return np.array(_load(self.root / EPISODES / f"{self.ids[e]}.goal.npy", self.goal_shape, mmap=False))
+
+
+# ----------------------------------------------------------------------------- the encoders
+def make_encoders(model, params, batch: int = 64) -> tuple[Callable, Callable]:
+    """Host functions (uint8 [N, S, S, 3] -> float32 features) of the frozen encoder: frames
+    -> image tokens [N, num_image_tokens, D], goal images -> ViT tokens [N, P+1, C]. Each runs
+    one jitted program on fixed batches of `batch` (the last one zero-padded), in the model's
+    compute dtype; the outputs are cast to float32 (exact from bfloat16)."""
+    from dm_jax.model import DualMind
+
+    enc = jax.device_put(params)
+    tok = jax.jit(lambda p, x: model.apply({"params": p}, x, method=DualMind.image_tokens).astype(jnp.float32))
+    vit = jax.jit(lambda p, x: model.apply({"params": p}, x, method=DualMind.image_features).astype(jnp.float32))
+
+    def chunked(fn):
+        def run(images: np.ndarray) -> np.ndarray:
+            outs = []
+            for lo in range(0, len(images), batch):
+                part = images[lo : lo + batch]
+                n = len(part)
+                if n < batch:
+                    part = np.concatenate([part, np.zeros((batch - n, *part.shape[1:]), np.uint8)])
+                outs.append(np.asarray(fn(enc, part))[:n])
+            return np.concatenate(outs) if outs else np.zeros((0,), np.float32)
+
+        return run
+
+    return chunked(tok), chunked(vit)
+
+
+# ----------------------------------------------------------------------------- build / open
+def _remove_temporaries(root: Path) -> None:
+    for d in (root, root / EPISODES):
+        if d.is_dir():
+            for p in d.iterdir():
+                if p.name.startswith(".") and _TEMP_MARK in p.name:
+                    p.unlink()
+
+
+def open_feature_cache(
+    root: str,
+    dataset,
+    ident: dict,
+    encode_frames: Callable,
+    encode_goals: Callable,
+    *,
+    image_size: int,
+    group_frames: int = 512,
+    log: Callable[[str], None] | None = None,
+) -> FeatureCache:
+    """The complete feature cache of `dataset` in `root`: opened if complete, else built or
+    resumed (only the episodes without a frames file are encoded). A manifest written for
+    another `ident` is refused (FeatureCacheError naming the fields). `encode_frames` /
+    `encode_goals` are `make_encoders`'s; frames are read and resized as the loader's
+    un-augmented path does, `group_frames` at a time."""
+    from dm_jax.data.loader import _resize, resize_frames  # the loader's exact resizing
+
+    root_p = Path(root)
+    (root_p / EPISODES).mkdir(parents=True, exist_ok=True)
+    man_path = root_p / MANIFEST
+    manifest = None
+    if man_path.exists():
+        try:
+            manifest = json.loads(man_path.read_text())
+        except (ValueError, UnicodeDecodeError) as e:
+            raise FeatureCacheError(f"feature cache {root}: {MANIFEST} is not valid JSON ({e}); delete it") from None
+        check_identity(root, ident, manifest)
+    n = len(dataset)
+    ids = [_episode_id(dataset, i) for i in range(n)]
+    lengths = dataset.lengths
+    has_goal = [dataset.meta(i)["prompt_image"] is not None for i in range(n)]
+    done_ids = set()
+    for d in os.scandir(root_p / EPISODES):
+        m = _FRAMES_FILE.match(d.name)
+        if m:
+            done_ids.add(m.group(1))
+    todo = [i for i in range(n) if ids[i] not in done_ids]
+    if manifest is not None and manifest.get("complete") and not todo:
+        return FeatureCache(root, manifest, ids, lengths, has_goal)
+
+    _remove_temporaries(root_p)
+    s = image_size
+    pad_frame = encode_frames(np.zeros((1, s, s, 3), np.uint8))[0]
+    pad_goal = encode_goals(np.zeros((1, s, s, 3), np.uint8))[0]
+    manifest = dict(ident, frame_shape=list(pad_frame.shape), goal_shape=list(pad_goal.shape), complete=False)
+    if not (root_p / "pad_frame.npy").exists() or not (root_p / "pad_goal.npy").exists():
+        _atomic_save(root_p / "pad_frame.npy", pad_frame)
+        _atomic_save(root_p / "pad_goal.npy", pad_goal)
+    _atomic_json(man_path, manifest)
+    # Episodes done by an earlier, interrupted build: checked whole before they are trusted.
+    for i in range(n):
+        if ids[i] in done_ids:
+            try:
+                _load(root_p / EPISODES / f"{ids[i]}.frames.npy", (int(lengths[i]), *pad_frame.shape))
+                if has_goal[i]:
+                    _load(root_p / EPISODES / f"{ids[i]}.goal.npy", tuple(pad_goal.shape))
+            except FeatureCacheError:
+                os.unlink(root_p / EPISODES / f"{ids[i]}.frames.npy")
+                todo.append(i)
+    todo.sort()
+    if todo and log is not None:
+        log(
+            f"feature cache {root}: encoding {len(todo)} of {n} episodes "
+            f"({int(lengths[todo].sum())} frames) with the frozen image encoder"
+        )
+    t0, written = time.perf_counter(), 0
+    group: list[int] = []
+    count = 0
+    for j, i in enumerate(todo):
+        group.append(i)
+        count += int(lengths[i])
+        if count < group_frames and j + 1 < len(todo):
+            continue
+        frames = [resize_frames(dataset.frames(e, range(int(lengths[e]))), s) for e in group]
+        feats = encode_frames(np.concatenate(frames))
+        goals = [e for e in group if has_goal[e]]
+        goal_feats = encode_goals(np.stack([_resize(dataset.prompt_image(e), s) for e in goals])) if goals else []
+        goal_of = dict(zip(goals, goal_feats))
+        offset = 0
+        for e in group:
+            length = int(lengths[e])
+            if e in goal_of:
+                _atomic_save(root_p / EPISODES / f"{ids[e]}.goal.npy", goal_of[e])
+            _atomic_save(root_p / EPISODES / f"{ids[e]}.frames.npy", feats[offset : offset + length])
+            offset += length
+        written += count
+        group, count = [], 0
+    manifest["complete"] = True
+    _atomic_json(man_path, manifest)
+    if todo and log is not None:
+        log(f"feature cache {root}: {written} frames encoded in {time.perf_counter() - t0:.1f} s")
+    return FeatureCache(root, manifest, ids, lengths, has_goal)
