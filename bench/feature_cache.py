@@ -13,11 +13,13 @@ parameters and data:
   frames          the same without augmentation (what the cache's features are computed from)
   cache           the cached image tokens and goal features, no frames
 
-The modes run back to back in rounds (A B C, A B C, ...) so that a machine shared with other
+After each mode's first step (its compile) and `--warmup` untimed steps, the modes run
+back to back in rounds (A B C, A B C, ...) so that a machine shared with other
 work loads them alike; a mode's figure is its median step over all rounds. Each row also
 gives the update alone on a batch already on the device (the loader's share is the
-difference), the compile time, and the peak host RSS sampled every 5 ms while that mode ran
-(the process's memory is shared, so a later mode's figure includes what earlier ones keep).
+difference), the model FLOPs of the update (bench/flops.py), the compile time, and the
+peak host RSS sampled every 5 ms while that mode ran (the process's memory is shared, so a
+later mode's figure includes what earlier ones keep).
 The cache is built first (or opened) under --cache; its build time is reported.
 Parameters are a fresh init unless --init-from names a Phase I checkpoint.
 """
@@ -36,6 +38,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from bench.flops import count_flops  # noqa: E402
 from bench.jsonout import write_json  # noqa: E402
 from dm_jax import checkpoint as ckpt_lib  # noqa: E402
 from dm_jax import feature_cache as fcache  # noqa: E402
@@ -100,6 +103,7 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--steps", type=int, default=10, help="timed steps per mode and round")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--warmup", type=int, default=3, help="untimed steps per mode after its first")
     ap.add_argument("--cache", default=None, help="feature cache root (default: <data>/../feature_cache_bench)")
     ap.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
     ap.add_argument("--out", default=None, help="write the results as JSON here")
@@ -178,14 +182,17 @@ def main(argv=None):
         return batch, m
 
     results = {}
-    for mode, r in runs.items():  # compile + first step
+    for mode, r in runs.items():  # compile + first step, then untimed warm-up steps
         t0 = time.perf_counter()
         batch, m = step(r)
         jax.block_until_ready(m["loss"])
         r["batch"] = batch
-        results[mode] = dict(
-            compile_and_first_step_s=time.perf_counter() - t0, step_ms=[], update_ms=[], peak_rss_mb=0.0
-        )
+        first_s = time.perf_counter() - t0
+        r["gflop"] = count_flops(update_fn, r["state"], batch, *keys) / 1e9
+        for _ in range(args.warmup):
+            _, m = step(r)
+        jax.block_until_ready(m["loss"])
+        results[mode] = dict(compile_and_first_step_s=first_s, step_ms=[], update_ms=[], peak_rss_mb=0.0)
     print(f"{'round':>5} " + " ".join(f"{m:>16}" for m in runs), flush=True)
     for rnd in range(args.rounds):
         row = []
@@ -213,6 +220,7 @@ def main(argv=None):
             update_ms=statistics.median(res["update_ms"]),
             samples_per_s=args.batch / statistics.median(res["step_ms"]) * 1e3,
             compile_and_first_step_s=res["compile_and_first_step_s"],
+            gflop_per_step=runs[mode]["gflop"],
             peak_rss_mb=res["peak_rss_mb"],
             rounds_step_ms=res["step_ms"],
             rounds_update_ms=res["update_ms"],
@@ -236,10 +244,14 @@ def main(argv=None):
     )
     if "cache" in summary:
         out["speedup"] = {m: summary[m]["step_ms"] / summary["cache"]["step_ms"] for m in summary if m != "cache"}
-    print(f"{'mode':16} {'step ms':>9} {'update ms':>10} {'samples/s':>10} {'compile s':>10} {'peak RSS MB':>12}")
+    print(
+        f"{'mode':16} {'step ms':>9} {'update ms':>10} {'samples/s':>10} {'GFLOP':>7} {'compile s':>10} "
+        f"{'peak RSS MB':>12}"
+    )
     for mode, s in summary.items():
         print(
             f"{mode:16} {s['step_ms']:9.1f} {s['update_ms']:10.1f} {s['samples_per_s']:10.1f} "
+            f"{s['gflop_per_step']:7.2f} "
             f"{s['compile_and_first_step_s']:10.1f} {s['peak_rss_mb']:12.0f}"
         )
     for m, x in out.get("speedup", {}).items():

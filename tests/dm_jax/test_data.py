@@ -261,6 +261,19 @@ def test_stale_index_entries_are_not_trusted(tmp_path):
     assert ds.lengths.tolist() == [4] and ds.tasks == ["other"]
 
 
+def test_fingerprint_follows_the_episodes_not_the_index(tmp_path):
+    _write(tmp_path / "d", [_episode(seed=i) for i in range(3)])
+    fp = EpisodeDataset(tmp_path / "d").fingerprint()
+    assert EpisodeDataset(tmp_path / "d").fingerprint() == fp
+    (tmp_path / "d" / episodes.INDEX_FILE).unlink()  # metadata read from the headers instead
+    assert EpisodeDataset(tmp_path / "d").fingerprint() == fp
+    _write(tmp_path / "d", [_episode(seed=3)])
+    grown = EpisodeDataset(tmp_path / "d").fingerprint()
+    assert grown != fp
+    _write(tmp_path / "e", [_episode(seed=i) for i in (0, 1, 2, 4)])  # same count, another last episode
+    assert EpisodeDataset(tmp_path / "e").fingerprint() not in (fp, grown)
+
+
 def test_missing_or_bad_dataset_json_names_the_file(tmp_path):
     with pytest.raises(DatasetError, match="dataset.json"):
         EpisodeDataset(tmp_path)

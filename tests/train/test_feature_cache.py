@@ -4,6 +4,7 @@ encoder, the loader's batches, stale caches refused, and an interrupted build re
 import dataclasses
 import json
 import os
+import pickle
 
 import jax
 import numpy as np
@@ -114,6 +115,9 @@ def test_loader_batches_from_the_cache_match_the_encoder(tmp_path, dataset):
     np.testing.assert_allclose(cached["image_tokens"], want, rtol=1e-5, atol=1e-5)
     goal = model.apply({"params": params}, plain["prompt_image"], method=DualMind.image_features)
     np.testing.assert_allclose(cached["goal_features"], goal, rtol=1e-5, atol=1e-5)
+    # Grain's worker processes get the cache pickled, without its open files
+    again = pickle.loads(pickle.dumps(fc))
+    np.testing.assert_array_equal(again.frames(1, 0, 3), fc.frames(1, 0, 3))
     with pytest.raises(ValueError, match="un-augmented"):
         make_loader([(ds, 1.0)], features=[fc], **dict(kw, augment=True))
 
