@@ -95,9 +95,45 @@ class PeakRSS:
         self.peak = max(self.peak, _rss_mb())
 
 
+def update_flops(preset: str, batch: int = 2) -> dict:
+    """Model FLOPs per sample of DualMind's Phase II update on goal-image prompts, through the
+    frozen encoder (frames) and from cached features, from the traced program alone (abstract
+    shapes: nothing is computed, so the `paper` preset costs seconds)."""
+    import jax.numpy as jnp
+
+    cfg = get_config(preset).replace(image_prompt_dim=get_config(preset).encoder.width)
+    obj = get_objective("dualmind", 2)
+    model = DualMind(cfg)
+    params = jax.eval_shape(lambda: init_params(cfg, jax.random.PRNGKey(0)))
+    labels = trainable_labels(params, cfg, obj)
+    tx = make_optimizer(TrainConfig(workdir="", data=(), phase=2), labels, 100)
+    state = jax.eval_shape(
+        lambda p: TrainState(jnp.zeros((), jnp.int32), p, tx.init(p), None, jax.random.PRNGKey(1)), params
+    )
+    t, s, p1, c = cfg.context, cfg.encoder.image_size, cfg.encoder.num_patches + 1, cfg.encoder.width
+    sd = jax.ShapeDtypeStruct
+    common = dict(
+        state=sd((batch, t, 44), jnp.float32),
+        action=sd((batch, t, 5), jnp.float32),
+        timestep=sd((batch, t), jnp.int32),
+        step_mask=sd((batch, t), bool),
+        prompt_image_mask=sd((batch,), bool),
+    )
+    frames = dict(common, image=sd((batch, t, s, s, 3), jnp.uint8), prompt_image=sd((batch, s, s, 3), jnp.uint8))
+    cached = dict(
+        common,
+        image_tokens=sd((batch, t, cfg.num_image_tokens, cfg.d_model), jnp.float32),
+        prompt_image_features=sd((batch, p1, c), jnp.float32),
+    )
+    fn = make_update_fn(model, obj, tx, labels, 0.005)
+    keys = (jnp.int32(1), jnp.int32(1))
+    out = {m: count_flops(fn, state, b, *keys) / batch / 1e9 for m, b in (("frames", frames), ("cache", cached))}
+    return dict(preset=preset, gflop_per_sample=out, ratio=out["frames"] / out["cache"])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True, help="an episode dataset with frames (e.g. envs.maze.collect's)")
+    ap.add_argument("--data", default=None, help="an episode dataset with frames (e.g. envs.maze.collect's)")
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--init-from", default=None, help="Phase I checkpoint (default: fresh parameters)")
     ap.add_argument("--batch", type=int, default=16)
@@ -112,11 +148,28 @@ def main(argv=None):
         default=os.path.join(os.path.expanduser("~"), ".cache", "dm_jax_bench_jit"),
         help="JAX's persistent compilation cache (a rerun skips the compiles; compile s is then a cache read)",
     )
+    ap.add_argument(
+        "--flops-only",
+        nargs="+",
+        default=None,
+        metavar="PRESET",
+        help="only count the update's model FLOPs per sample with and without the cache for these presets "
+        "(no data, nothing run)",
+    )
     args = ap.parse_args(argv)
+    if args.flops_only:
+        rows = [update_flops(p) for p in args.flops_only]
+        for r in rows:
+            g = r["gflop_per_sample"]
+            print(f"{r['preset']:6} GFLOP/sample: frames {g['frames']:.3f}, cache {g['cache']:.3f} ({r['ratio']:.1f}x)")
+        write_json(args.out, {"flops": rows})
+        return rows
     if args.jit_cache:
         jax.config.update("jax_compilation_cache_dir", args.jit_cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
+    if not args.data:
+        ap.error("--data is required (unless --flops-only)")
     cfg = get_config(args.preset)
     obj = get_objective("dualmind", 2)
     enc = build_prompt_encoder("hashed-words", hashed_dim=cfg.text_prompt_dim)

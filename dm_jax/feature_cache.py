@@ -34,6 +34,7 @@ import hashlib
 import json
 import os
 import re
+import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -184,33 +185,36 @@ class FeatureCache:
         return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
 
     def _init_open(self):
-        self._open: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._open: OrderedDict[tuple[int, str], np.ndarray] = OrderedDict()
+        self._lock = threading.Lock()
 
     def __getstate__(self):
         state = self.__dict__.copy()
-        del state["_open"]
+        del state["_open"], state["_lock"]
         return state
 
     def __setstate__(self, state):
         self.__dict__.update(state)
         self._init_open()
 
-    def _episode(self, e: int) -> np.ndarray:
-        a = self._open.get(e)
+    def _mapped(self, e: int, kind: str, shape: tuple) -> np.ndarray:
+        with self._lock:  # the loader reads with several threads
+            a = self._open.get((e, kind))
         if a is None:
-            a = _load(self.root / EPISODES / f"{self.ids[e]}.frames.npy", (int(self.lengths[e]), *self.frame_shape))
-            self._open[e] = a
-            while len(self._open) > 64:
-                self._open.popitem(last=False)
+            a = _load(self.root / EPISODES / f"{self.ids[e]}.{kind}.npy", shape)
+            with self._lock:
+                self._open[(e, kind)] = a
+                while len(self._open) > 128:
+                    self._open.popitem(last=False)
         return a
 
     def frames(self, e: int, lo: int, end: int) -> np.ndarray:
-        return np.asarray(self._episode(e)[lo : end + 1])
+        return np.array(self._mapped(e, "frames", (int(self.lengths[e]), *self.frame_shape))[lo : end + 1])
 
     def goal(self, e: int) -> np.ndarray:
         if not self.has_goal[e]:
             return self.pad_goal
-        return np.array(_load(self.root / EPISODES / f"{self.ids[e]}.goal.npy", self.goal_shape, mmap=False))
+        return np.array(self._mapped(e, "goal", self.goal_shape))
 
 
 # ----------------------------------------------------------------------------- the encoders
