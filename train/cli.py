@@ -9,6 +9,7 @@ import sys
 from dm_jax.argtypes import float_in, int_at_least, nonnegative_float, positive_float
 from dm_jax.config import PRESETS
 from dm_jax.objectives import VARIANT_PHASES
+from dm_jax.progress import add_progress_argument
 from dm_jax.prompts import DEFAULT_TEXT_ENCODER
 from dm_jax.prompts.args import add_prompt_args
 from train.loop import RESUME_MAY_CHANGE, NonFiniteLoss, TrainConfig, WriteFailed, run
@@ -25,7 +26,12 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
         if phase == 1
         else "Phase II: prompt-conditioned imitation (docs/design.md, Phase II), and the single-phase baselines"
     )
-    ap = argparse.ArgumentParser(prog=f"python -m train.phase{phase}", description=what)
+    example = (
+        "python -m train.phase1 --workdir runs/p1 --data data/mw-tiny --preset tiny --steps 200 --no-progress"
+        if phase == 1
+        else "python -m train.phase2 --workdir runs/p2 --data data/mw-tiny --init-from runs/p1 --steps 500"
+    )
+    ap = argparse.ArgumentParser(prog=f"python -m train.phase{phase}", description=what, epilog=f"example: {example}")
     ap.add_argument("--workdir", required=True, help="checkpoints, TensorBoard logs and history.jsonl go here")
     ap.add_argument("--data", nargs="+", required=True, help="episode dataset directories")
     ap.add_argument("--data-weights", type=positive_float, nargs="+", default=None, help="mixing weight per dataset")
@@ -72,7 +78,7 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
         )
         + " and --no-progress may differ from the checkpoint's run (any other difference is refused, by name)",
     )
-    ap.add_argument("--no-progress", action="store_true")
+    add_progress_argument(ap)
     if phase == 1:
         ap.add_argument("--ema-tau", type=float_in(0.0, 1.0, low_open=True), default=0.005)
         ap.add_argument(
@@ -84,12 +90,16 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
         ap.add_argument(
             "--init-from",
             default=None,
-            help="Phase I checkpoint (workdir or step folder); required for --variant dualmind",
+            help="a Phase I checkpoint (workdir or step folder; the Phase II parts start fresh), required for "
+            "--variant dualmind; or a Phase II or single-phase one, every weight kept, to fine-tune it",
         )
         ap.add_argument(
             "--train-blocks",
-            action="store_true",
-            help="also train the causal blocks in Phase II (what the paper's 51.1M counts)",
+            action=argparse.BooleanOptionalAction,
+            default=None,
+            help="DualMind's Phase II trains the causal blocks with the cross-attention, prompt projections "
+            "and BC head (the default: the paper's 51.1M count, and better on ML45 in docs/results.md); "
+            "--no-train-blocks trains only the latter (the original release's set)",
         )
         cache = ap.add_mutually_exclusive_group()
         cache.add_argument(
@@ -145,7 +155,7 @@ def main(phase: int, argv=None) -> dict:
             ema_tau=getattr(args, "ema_tau", 0.005),
             init_from=getattr(args, "init_from", None),
             init_encoder=getattr(args, "init_encoder", None),
-            train_blocks=getattr(args, "train_blocks", False),
+            train_blocks=getattr(args, "train_blocks", None),
             prompt_encoder=getattr(args, "prompt_encoder", DEFAULT_TEXT_ENCODER),
             clip_weights=getattr(args, "clip_weights", None),
             clip_act=getattr(args, "clip_act", "quick_gelu"),

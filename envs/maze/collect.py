@@ -34,7 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from dm_jax.argtypes import int_at_least
+from dm_jax.cli import examples
 from dm_jax.data import DatasetWriter, Episode, EpisodeDataset
+from dm_jax.progress import add_progress_argument, progress_bar
 from dm_jax.tokenize import habitat_action
 
 from .env import MazeEnv
@@ -198,8 +200,6 @@ def collect(
 
 def _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, progress) -> int:
     """The waves still needed, into the open `writer`; returns the frames written."""
-    from tqdm import tqdm
-
     have = writer.count_by_task()
     # Episode k of scene s is drawn from episode_key(seed, s, k); a failed expert episode
     # is skipped and the next k taken, so resuming continues at the dataset's count.
@@ -211,7 +211,7 @@ def _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, progr
             if m["task"] in next_k:
                 next_k[m["task"]] = max(next_k[m["task"]], int(m["seed"]) + 1)
     need = {s: max(0, episodes - have.get(s, 0)) for s in scenes}
-    with tqdm(total=sum(need.values()), disable=not progress, desc="maze expert episodes") as bar:
+    with progress_bar(sum(need.values()), desc="maze expert episodes", enabled=progress) as bar:
         return _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, bar)
 
 
@@ -266,7 +266,12 @@ def _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, bar) -> i
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m envs.maze.collect",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples("python -m envs.maze.collect --preset tiny --out data/maze-tiny --no-progress"),
+    )
     ap.add_argument("--preset", default="tiny", help=f"one of {', '.join(PRESETS)}")
     ap.add_argument("--out", required=True)
     ap.add_argument("--episodes", type=int_at_least(1), default=None, help="per scene (default: the preset's)")
@@ -274,7 +279,7 @@ def main(argv=None):
     ap.add_argument("--difficulty", default="any", choices=DIFFICULTIES)
     ap.add_argument("--batch", type=int_at_least(1), default=64)
     ap.add_argument("--seed", type=int_at_least(0), default=0)
-    ap.add_argument("--no-progress", action="store_true")
+    add_progress_argument(ap)
     args = ap.parse_args(argv)
     try:
         scenes = tuple(args.scenes) if args.scenes else preset_scenes(args.preset)
