@@ -95,14 +95,14 @@ class PeakRSS:
         self.peak = max(self.peak, _rss_mb())
 
 
-def update_flops(preset: str, batch: int = 2) -> dict:
+def update_flops(preset: str, batch: int = 2, train_blocks: bool | None = None) -> dict:
     """Model FLOPs per sample of DualMind's Phase II update on goal-image prompts, through the
     frozen encoder (frames) and from cached features, from the traced program alone (abstract
     shapes: nothing is computed, so the `paper` preset costs seconds)."""
     import jax.numpy as jnp
 
     cfg = get_config(preset).replace(image_prompt_dim=get_config(preset).encoder.width)
-    obj = get_objective("dualmind", 2)
+    obj = get_objective("dualmind", 2, train_blocks=train_blocks)
     model = DualMind(cfg)
     params = jax.eval_shape(lambda: init_params(cfg, jax.random.PRNGKey(0)))
     labels = trainable_labels(params, cfg, obj)
@@ -156,9 +156,15 @@ def main(argv=None):
         help="only count the update's model FLOPs per sample with and without the cache for these presets "
         "(no data, nothing run)",
     )
+    ap.add_argument(
+        "--no-train-blocks",
+        action="store_true",
+        help="freeze the causal blocks too (train.phase2 --no-train-blocks: the original release's Phase II set)",
+    )
     args = ap.parse_args(argv)
+    train_blocks = False if args.no_train_blocks else None
     if args.flops_only:
-        rows = [update_flops(p) for p in args.flops_only]
+        rows = [update_flops(p, train_blocks=train_blocks) for p in args.flops_only]
         for r in rows:
             g = r["gflop_per_sample"]
             print(f"{r['preset']:6} GFLOP/sample: frames {g['frames']:.3f}, cache {g['cache']:.3f} ({r['ratio']:.1f}x)")
@@ -171,7 +177,7 @@ def main(argv=None):
     if not args.data:
         ap.error("--data is required (unless --flops-only)")
     cfg = get_config(args.preset)
-    obj = get_objective("dualmind", 2)
+    obj = get_objective("dualmind", 2, train_blocks=train_blocks)
     enc = build_prompt_encoder("hashed-words", hashed_dim=cfg.text_prompt_dim)
     cfg = cfg.replace(text_prompt_dim=enc.text_dim, image_prompt_dim=cfg.encoder.width)
     model = DualMind(cfg)
@@ -280,6 +286,7 @@ def main(argv=None):
         )
     out = dict(
         preset=args.preset,
+        train_blocks=obj.trainable == "phase2+blocks",
         batch=args.batch,
         steps=args.steps,
         rounds=args.rounds,
