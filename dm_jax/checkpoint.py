@@ -115,6 +115,12 @@ def save(mgr: ocp.CheckpointManager, step: int, params, train_state: dict | None
         except Exception as e:  # orbax / tensorstore raise many kinds for a failed write
             _join_orbax_threads()  # they still write (and re-create the temporary directory) after save raised
             _remove_temporaries(mgr, step)
+            try:  # on a loaded machine a write can still be in flight: let orbax finish it, then clean again
+                mgr.wait_until_finished()
+            except Exception:  # noqa: BLE001 -- the same failed write; it is reported below
+                pass
+            _join_orbax_threads()
+            _remove_temporaries(mgr, step)
             raise CheckpointWriteError(
                 f"cannot write checkpoint step {step} to {mgr.directory}: {_write_reason(e)}"
             ) from e
