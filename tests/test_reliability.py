@@ -111,7 +111,7 @@ def test_resume_refuses_changed_hyper_parameters_naming_each_field(runs, data, t
     wd = _copy(runs["killed"], tmp_path)
     with pytest.raises(ckpt_lib.CheckpointError, match=r"lr: 0\.002 != 0\.001; weight_decay: 0\.2 != 0\.1") as exc:
         run(cfg(wd, data, resume=True, lr=2e-3, weight_decay=0.2))
-    assert "steps, epochs, log_every, ckpt_every, progress, num_workers may change" in str(exc.value)
+    assert "steps, epochs, log_every, ckpt_every, progress, num_workers, feature_cache may change" in str(exc.value)
     # nothing was trained or written: the checkpoint and the history are the killed run's
     assert os.listdir(os.path.join(wd, "checkpoints")) == ["2"]
     assert len(open(os.path.join(wd, "history.jsonl")).readlines()) == 3
