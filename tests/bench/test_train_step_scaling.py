@@ -1,4 +1,4 @@
-"""bench/train_step.py's multi-device report (issue 7): scaling efficiency and the loss check
+"""bench/train_step.py's multi-device report: scaling efficiency and the loss check
 that N devices follow the 1-device loss curve at the same global batch."""
 
 import json
