@@ -304,7 +304,7 @@ def test_eval_on_warp_matches_native_and_renders(tmp_path):
 def test_threaded_warp_setup_never_overlaps(monkeypatch):
     """MJX's Warp put_model / make_data switch Warp's process-wide default device to the CPU
     while they run, so a render context built meanwhile in another thread lands on the CPU
-    (on an H100, 2026-12-13: `eval.metaworld --backend warp` failed so, in Warp's CPU compiler).
+    (on an H100: `eval.metaworld --backend warp` failed so, in Warp's CPU compiler).
     eval.metaworld builds its envs and renderers in threads: no two of these calls may overlap.
     (On the CPU the default device is the CPU anyway, so the overlap itself is what is counted.)"""
     import threading
