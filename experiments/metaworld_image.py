@@ -31,7 +31,16 @@ import sys
 import time
 
 from dm_jax.checkpoint import CheckpointError
-from experiments.runner import STAGES, Dataset, Evaluation, Experiment, Runner, StageError, StageStopped, Training
+from experiments.runner import (
+    Dataset,
+    Evaluation,
+    Experiment,
+    Runner,
+    StageError,
+    StageStopped,
+    Training,
+    add_stage_arguments,
+)
 
 SCALES = {
     # One H100 or H200 (16 host cores) in about 20 minutes: collection ~4 min, each phase a few
@@ -156,17 +165,8 @@ def main(argv=None) -> int:
         epilog="example: python -m experiments.metaworld_image --stage all --workdir /tmp/mwi --scale gpu",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    ap.add_argument("--stage", default="all", choices=("all",) + STAGES)
     ap.add_argument("--workdir", default=None, help="data, runs, evaluations and stage markers go here")
-    ap.add_argument("--scale", default="gpu", choices=sorted(SCALES), help="gpu: one GPU; tiny: CI")
-    ap.add_argument(
-        "--only",
-        nargs="+",
-        default=(),
-        metavar="ITEM",
-        help="limit the stages to these datasets, trainings and evaluations",
-    )
-    ap.add_argument("--results", default=None, help="where the report stage writes (default <workdir>/results)")
+    add_stage_arguments(ap, SCALES, "gpu", "gpu: one GPU; tiny: CI")
     ap.add_argument(
         "--deadline",
         type=float,

@@ -24,7 +24,7 @@ import sys
 
 from dm_jax.checkpoint import CheckpointError
 from dm_jax.progress import add_progress_argument
-from experiments.runner import STAGES, Dataset, Evaluation, Experiment, Runner, StageError, Training
+from experiments.runner import Dataset, Evaluation, Experiment, Runner, StageError, Training, add_stage_arguments
 
 # The budget of every method: Phase I and Phase II steps of DualMind; a single-phase
 # baseline runs PHASE1 + PHASE2 steps. Shared optimiser settings (not tuned per method).
@@ -189,17 +189,8 @@ def main(argv=None) -> int:
         epilog="example: python -m experiments.metaworld_state --stage all --workdir runs/mw",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    ap.add_argument("--stage", default="all", choices=("all",) + STAGES)
     ap.add_argument("--workdir", required=True, help="data, runs, evaluations and stage markers go here")
-    ap.add_argument("--scale", default="cpu", choices=sorted(SCALES), help="cpu: the reproduction; tiny: CI")
-    ap.add_argument(
-        "--only",
-        nargs="+",
-        default=(),
-        metavar="ITEM",
-        help="limit the stages to these datasets, trainings and evaluations",
-    )
-    ap.add_argument("--results", default=None, help="where the report stage writes (default <workdir>/results)")
+    add_stage_arguments(ap, SCALES, "cpu", "cpu: the reproduction; tiny: CI")
     ap.add_argument(
         "--ship",
         default=None,

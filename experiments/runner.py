@@ -117,6 +117,20 @@ class StageError(ValueError):
     pass
 
 
+def add_stage_arguments(ap, scales, default_scale: str, scale_help: str) -> None:
+    """The options every experiment's CLI shares: --stage, --scale, --only, --results."""
+    ap.add_argument("--stage", default="all", choices=("all",) + STAGES)
+    ap.add_argument("--scale", default=default_scale, choices=sorted(scales), help=scale_help)
+    ap.add_argument(
+        "--only",
+        nargs="+",
+        default=(),
+        metavar="ITEM",
+        help="limit the stages to these datasets, trainings and evaluations",
+    )
+    ap.add_argument("--results", default=None, help="where the report stage writes (default <workdir>/results)")
+
+
 class StageStopped(StageError):
     """A training stopped at the runner's deadline, its checkpoint written: rerunning the
     stage continues it."""
