@@ -198,11 +198,13 @@ class FeatureCache:
         self._init_open()
 
     def _mapped(self, e: int, kind: str, shape: tuple) -> np.ndarray:
-        with self._lock:  # the loader reads with several threads
+        # The loader reads with several threads. Opening a file is under the lock too: np.load
+        # parses the .npy header with ast.literal_eval, which CPython 3.11 cannot run in two
+        # threads at once ("SystemError: AST constructor recursion depth mismatch").
+        with self._lock:
             a = self._open.get((e, kind))
-        if a is None:
-            a = _load(self.root / EPISODES / f"{self.ids[e]}.{kind}.npy", shape)
-            with self._lock:
+            if a is None:
+                a = _load(self.root / EPISODES / f"{self.ids[e]}.{kind}.npy", shape)
                 self._open[(e, kind)] = a
                 while len(self._open) > 128:
                     self._open.popitem(last=False)

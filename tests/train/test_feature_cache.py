@@ -122,6 +122,36 @@ def test_loader_batches_from_the_cache_match_the_encoder(tmp_path, dataset):
         make_loader([(ds, 1.0)], features=[fc], **dict(kw, augment=True))
 
 
+def test_cache_files_are_opened_one_thread_at_a_time(tmp_path, dataset, monkeypatch):
+    """The loader's threads read the cache at once; its files are opened under the cache's
+    lock (np.load parses a header with ast.literal_eval, which CPython 3.11 cannot run in two
+    threads together), so no two opens overlap however many threads ask."""
+    import threading
+    import time as _time
+    from concurrent.futures import ThreadPoolExecutor
+
+    cfg, model, params = micro_setup()
+    fc = build(tmp_path / "fc", EpisodeDataset(dataset), cfg, model, params)
+    inside, most, guard, real = [0], [0], threading.Lock(), fcache._load
+
+    def slow_load(path, shape, mmap=True):
+        with guard:
+            inside[0] += 1
+            most[0] = max(most[0], inside[0])
+        _time.sleep(0.02)  # widens the window two unguarded opens would share
+        try:
+            return real(path, shape, mmap)
+        finally:
+            with guard:
+                inside[0] -= 1
+
+    monkeypatch.setattr(fcache, "_load", slow_load)
+    with ThreadPoolExecutor(8) as pool:
+        out = list(pool.map(lambda e: fc.frames(e % 10, 0, 1), range(40)))
+    assert most[0] == 1 and len(out) == 40
+    np.testing.assert_array_equal(out[3], fc.frames(3, 0, 1))
+
+
 def test_stale_cache_is_refused_naming_what_differs(tmp_path):
     data = tmp_path / "data"
     ds = write_goal_image_dataset(data, 3)
