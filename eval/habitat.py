@@ -1,7 +1,7 @@
 """ImageNav evaluation on the maze stand-in: SR and SPL by scene and difficulty (paper Table 6).
 
     python -m eval.habitat --checkpoint runs/p2 [--scenes Convoy Beach ...] [--episodes 100]
-        [--seeds 3] [--sample] [--reference expert random] [--json out.json] [--markdown out.md]
+        [--seeds 3] [--sample] [--decoy-goals] [--reference expert random] [--json out.json] [--markdown out.md]
         [--video episodes.gif --video-episodes 2] [--clip-weights PATH] [--plot]
 
 For each seed, scene and difficulty (easy 1.5-3 m, medium 3-5 m, hard 5-10 m geodesic),
@@ -10,7 +10,10 @@ run batched and jitted to STOP or 1000 steps. With `--sample`, each episode's ac
 drawn from its own key, derived from the same four numbers, so `--batch` changes nothing.
 The table shows the mean +- std over seeds of each seed's SR and SPL. The expert
 (shortest-path follower) and a uniformly random policy run on the same episodes as
-reference rows. `--plot` draws the table as bars (SR and SPL by
+reference rows; `--decoy-goals` adds the model prompted by another episode's goal image
+(same scene and band) and scored at its own goal, which tells whether it reads its prompt.
+Beside SR, SPL and the geodesic distance left, the table gives the share of episodes that
+called STOP (the rest ran out of steps) and the actions taken. `--plot` draws the table as bars (SR and SPL by
 scene and difficulty, a bar per policy), a PNG beside `--json`.
 
 Goal images are encoded as the checkpoint records (its `prompt_encoder` metadata): by CLIP's
@@ -41,7 +44,12 @@ from eval.rollout import expert_policy, model_policy, random_policy, record_epis
 
 EVAL_DIFFICULTIES = ("easy", "medium", "hard")
 GROUP = ("policy", "scene", "difficulty")
-METRICS = ("success", "spl", "distance_to_goal")
+# column -> episode_metrics key: "stopped" is the share of episodes that called STOP (the
+# rest ran out of steps), "steps" the actions taken.
+METRIC_SOURCES = dict(
+    success="success", spl="spl", distance_to_goal="distance_to_goal", stopped="called_stop", steps="steps"
+)
+METRICS = tuple(METRIC_SOURCES)
 
 
 # The stream of an episode's key that its policy's random draws come from (its reset uses
@@ -64,17 +72,26 @@ def policy_keys(keys: jax.Array) -> jax.Array:
 
 
 def evaluate(
-    env: MazeEnv, policies, *, episodes: int, seeds: int, difficulties=EVAL_DIFFICULTIES, batch: int = 512
+    env: MazeEnv,
+    policies,
+    *,
+    episodes: int,
+    seeds: int,
+    difficulties=EVAL_DIFFICULTIES,
+    batch: int = 512,
+    first_seed: int = 0,
 ) -> list[dict]:
-    """Per-episode records for every policy on the same episodes. Episode i's reset and
-    its policy's random draws come from its own key, so the records do not depend on
-    `batch`."""
+    """Per-episode records for every policy on the same episodes, of seeds first_seed ..
+    first_seed + seeds - 1. Episode i's reset and its policy's random draws come from its
+    own key, so the records do not depend on `batch`."""
     for name, value in (("episodes", episodes), ("seeds", seeds), ("batch", batch)):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    if not isinstance(first_seed, int) or first_seed < 0:
+        raise ValueError(f"first_seed must be an integer >= 0, got {first_seed!r}")
     jobs = [
         (seed, s, d)
-        for seed in range(seeds)
+        for seed in range(first_seed, first_seed + seeds)
         for s in range(len(env.names))
         for d in (DIFFICULTIES.index(x) for x in difficulties)
     ]
@@ -100,7 +117,7 @@ def evaluate(
                         scene=env.names[int(scenes[j])],
                         difficulty=DIFFICULTIES[int(diffs[j])],
                         seed=int(seeds_of[j]),
-                        **{k: float(m[k][i]) for k in METRICS},
+                        **{k: float(m[src][i]) for k, src in METRIC_SOURCES.items()},
                     )
                 )
     return records
@@ -134,7 +151,20 @@ def main(argv=None):
     ap.add_argument("--difficulties", nargs="+", default=list(EVAL_DIFFICULTIES), choices=EVAL_DIFFICULTIES)
     ap.add_argument("--episodes", type=int_at_least(1), default=100, help="per scene, difficulty and seed")
     ap.add_argument("--seeds", type=int_at_least(1), default=3)
+    ap.add_argument(
+        "--first-seed",
+        type=int_at_least(0),
+        default=0,
+        help="evaluate seeds FIRST_SEED.. (default 0, the reported protocol's; development runs take others, "
+        "e.g. 1000, so that choices are not made on the evaluation episodes)",
+    )
     ap.add_argument("--sample", action="store_true", help="sample from the 4-way softmax (default: greedy)")
+    ap.add_argument(
+        "--decoy-goals",
+        action="store_true",
+        help="also run the model prompted by another episode's goal image (same scene and band), scored at "
+        "its own goal: whether the policy uses its prompt",
+    )
     ap.add_argument("--reference", nargs="*", default=["expert", "random"], choices=["expert", "random"])
     ap.add_argument("--batch", type=int_at_least(1), default=512, help="episodes per jitted rollout")
     ap.add_argument("--video", default=None, help="write a GIF of the first policy's first episodes here")
@@ -160,6 +190,8 @@ def main(argv=None):
             )
             # refuses a Phase I checkpoint (Agent.require_policy), naming the command that makes a policy of it
             policies.append(model_policy(agent, env, domain="maze", greedy=not args.sample))
+            if args.decoy_goals:
+                policies.append(model_policy(agent, env, domain="maze", greedy=not args.sample, decoy_goals=True))
     except ValueError as e:  # CheckpointError and PromptEncoderError included: one line naming the cause
         sys.exit(f"error: {e}")
     if "expert" in args.reference:
@@ -171,13 +203,22 @@ def main(argv=None):
 
     t0 = time.perf_counter()
     records = evaluate(
-        env, policies, episodes=args.episodes, seeds=args.seeds, difficulties=args.difficulties, batch=args.batch
+        env,
+        policies,
+        episodes=args.episodes,
+        seeds=args.seeds,
+        difficulties=args.difficulties,
+        batch=args.batch,
+        first_seed=args.first_seed,
     )
     dt = time.perf_counter() - t0
     if args.video:
         write_video(env, policies[0], args.video, args.video_episodes, args.difficulties[0])
     rows = report.aggregate(records, GROUP, METRICS)
-    title = f"ImageNav (maze): {args.episodes} episodes x {args.seeds} seeds per scene and difficulty"
+    seed_range = (
+        f"seeds {args.first_seed}..{args.first_seed + args.seeds - 1}" if args.first_seed else f"{args.seeds} seeds"
+    )
+    title = f"ImageNav (maze): {args.episodes} episodes x {seed_range} per scene and difficulty"
     print(report.markdown(rows, GROUP, METRICS, title))
     print(f"{len(records)} episodes in {dt:.1f} s")
     report.write(

@@ -55,14 +55,31 @@ def run_episodes(env, policy: Policy, states, keys):
     return final
 
 
-def model_policy(agent, env, *, domain: str = "maze", greedy: bool = True) -> Policy:
+# The stream of an episode's policy-init key that its decoy goal is drawn from.
+DECOY_STREAM = 0x5EED
+
+
+def decoy_goal_images(env, states, keys: jax.Array) -> jax.Array:
+    """For each episode, the goal image of another episode of its scene and difficulty band,
+    drawn from its own key: a prompt that says nothing about where this episode's goal is."""
+    decoy_keys = jax.vmap(lambda k: jax.random.fold_in(k, DECOY_STREAM))(keys)
+    bands = jnp.where(states.difficulty < 0, 3, states.difficulty)  # an episode given by reset_to: any band
+    decoys = jax.vmap(env.reset)(decoy_keys, states.scene, bands)
+    return jax.vmap(env.goal_image)(decoys)
+
+
+def model_policy(agent, env, *, domain: str = "maze", greedy: bool = True, decoy_goals: bool = False) -> Policy:
     """A `dm_jax.agent.Agent` acting in the rollout, each episode prompted by its goal image
-    (encoded as the agent's checkpoint records: CLIP's image tower or the model's own)."""
+    (encoded as the agent's checkpoint records: CLIP's image tower or the model's own).
+
+    With `decoy_goals`, each episode is prompted instead by the goal image of another episode
+    of the same scene and band (decoy_goal_images) while success is still measured at its own
+    goal: a policy that reads its prompt does worse so, one that ignores it does the same."""
     agent.require_policy()
     agent.prompt_encoder("image")  # rebuilt and checked now: a missing or changed CLIP file fails before any rollout
 
     def init(states, keys):
-        goals = jax.vmap(env.goal_image)(states)
+        goals = decoy_goal_images(env, states, keys) if decoy_goals else jax.vmap(env.goal_image)(states)
         return agent.init_context(states.done.shape[0]), agent.prompt_for_goal_images(goals)
 
     def step(carry, states, keys):
@@ -72,7 +89,7 @@ def model_policy(agent, env, *, domain: str = "maze", greedy: bool = True) -> Po
         actions, ctx = agent.act(ctx, obs, prompt, keys, domain=domain, greedy=greedy)
         return actions, (ctx, prompt)
 
-    return Policy("model", init, step)
+    return Policy("model (decoy goals)" if decoy_goals else "model", init, step)
 
 
 def expert_policy(env, expert_fn) -> Policy:

@@ -39,6 +39,7 @@ from dm_jax.data import DatasetWriter, Episode, EpisodeDataset
 from dm_jax.progress import add_progress_argument, progress_bar
 from dm_jax.tokenize import habitat_action
 
+from . import motion
 from .env import MazeEnv
 from .episodes import DIFFICULTIES
 from .expert import expert_action
@@ -58,6 +59,10 @@ PRESETS = {
 
 
 SCENE_GROUP = 16
+# The noisy expert's random moves (never STOP), and the stream of an episode's key they
+# are drawn from (its reset uses the key itself).
+MOVES = (motion.MOVE_FORWARD, motion.TURN_LEFT, motion.TURN_RIGHT)
+NOISE_STREAM = 0x401CE
 
 
 def preset_scenes(preset: str) -> tuple[str, ...]:
@@ -80,13 +85,30 @@ def episode_key(seed: int, scene: str, k: int) -> jax.Array:
     return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), zlib.crc32(scene.encode())), k)
 
 
-@functools.partial(jax.jit, static_argnames=("chunk",))
-def _run_chunk(env: MazeEnv, state, chunk: int):
-    """`chunk` expert steps for a batch; per step: o_t, a_t, r_t, success_t, real_t."""
+def executed_actions(expert: jax.Array, noise_keys: jax.Array, steps: jax.Array, noise: float) -> jax.Array:
+    """The actions a noisy expert takes (DART, Laskey et al. 2017): at each step, with
+    probability `noise`, a uniformly random move (forward, left or right; never STOP) in
+    place of the expert's action. The draw of step t of an episode comes from
+    fold_in(its noise key, t), so it depends on nothing else in the batch."""
+    if noise == 0.0:
+        return expert
+
+    def one(a, key, t):
+        k_flip, k_move = jax.random.split(jax.random.fold_in(key, t))
+        move = jax.random.choice(k_move, jnp.asarray(MOVES, jnp.int32))
+        return jnp.where(jax.random.uniform(k_flip) < noise, move, a)
+
+    return jax.vmap(one)(expert, noise_keys, steps)
+
+
+@functools.partial(jax.jit, static_argnames=("chunk", "noise"))
+def _run_chunk(env: MazeEnv, state, noise_keys, chunk: int, noise: float = 0.0):
+    """`chunk` steps of the (noisy) expert for a batch; per step: o_t, the expert's action
+    a*_t at o_t (the label, whatever was executed), r_t, success_t, real_t."""
 
     def body(s, _):
         a = jax.vmap(lambda x: expert_action(env, x))(s)
-        new = jax.vmap(env.step)(s, a)
+        new = jax.vmap(env.step)(s, executed_actions(a, noise_keys, s.steps, noise))
         ok = success(new.called_stop, new.distance_to_goal, env.config.success_distance) & ~s.done
         return new, (s.obs, a, new.reward, ok, ~s.done)
 
@@ -99,13 +121,15 @@ def _reset(env: MazeEnv, keys, scenes, difficulty):
     return state, jax.vmap(env.goal_image)(state)
 
 
-def collect_wave(env: MazeEnv, keys, scenes, difficulty, chunk: int = 50):
-    """Runs one batch of expert episodes to the end; returns host-side per-episode dicts."""
+def collect_wave(env: MazeEnv, keys, scenes, difficulty, chunk: int = 50, noise: float = 0.0):
+    """Runs one batch of expert episodes to the end (with `noise`, a noisy expert:
+    executed_actions); returns host-side per-episode dicts."""
     state, goal = _reset(env, keys, scenes, jnp.full(scenes.shape, difficulty, jnp.int32))
+    noise_keys = jax.vmap(lambda k: jax.random.fold_in(k, NOISE_STREAM))(keys)
     valid = np.asarray(state.valid)
     parts = []
     while True:
-        state, rec = _run_chunk(env, state, chunk)
+        state, rec = _run_chunk(env, state, noise_keys, chunk, noise)
         parts.append(jax.device_get(rec))
         if bool(state.done.all()) or sum(len(p[0]) for p in parts) >= env.max_steps:
             break
@@ -163,23 +187,28 @@ def collect(
     batch: int = 64,
     difficulty: str = "any",
     chunk: int = 50,
+    noise: float = 0.0,
     progress: bool = True,
 ) -> dict:
     """Collects `episodes` successful expert episodes per scene (resuming) into `out`; returns
-    `scene_summary` of the dataset and this run's time and frames."""
+    `scene_summary` of the dataset and this run's time and frames. With `noise` > 0 the
+    expert is noisy (executed_actions): the frames follow its perturbed path, the actions
+    stored are its labels, so the data shows recoveries from off-path states."""
     diff = DIFFICULTIES.index(difficulty) if difficulty in DIFFICULTIES else None
     if diff is None:
         raise ValueError(f"unknown difficulty {difficulty!r}; valid: {', '.join(DIFFICULTIES)}")
     for name, value in (("episodes", episodes), ("batch", batch), ("chunk", chunk)):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    if not 0.0 <= noise < 1.0:
+        raise ValueError(f"noise must be in [0, 1), got {noise!r}")
     if not scenes:
         raise ValueError("no scenes to collect")
     writer = None
     try:
         with DatasetWriter(out) as writer:
             t0 = time.perf_counter()
-            frames = _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, progress)
+            frames = _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, noise, progress)
             dt = time.perf_counter() - t0
     except OSError as e:  # a full disk: what is on disk stays as it was
         n = writer.num_episodes if writer is not None else None
@@ -197,7 +226,7 @@ def collect(
     }
 
 
-def _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, progress) -> int:
+def _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, noise, progress) -> int:
     """The waves still needed, into the open `writer`; returns the frames written."""
     have = writer.count_by_task()
     # Episode k of scene s is drawn from episode_key(seed, s, k); a failed expert episode
@@ -209,12 +238,17 @@ def _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, progr
             m = ds.meta(i)
             if m["task"] in next_k:
                 next_k[m["task"]] = max(next_k[m["task"]], int(m["seed"]) + 1)
+            if m["extra"].get("expert_noise", 0.0) != noise:
+                raise ValueError(
+                    f"{out} holds episodes of expert noise {m['extra'].get('expert_noise', 0.0)}, not {noise}: "
+                    f"collect into another folder"
+                )
     need = {s: max(0, episodes - have.get(s, 0)) for s in scenes}
     with progress_bar(sum(need.values()), desc="maze expert episodes", enabled=progress) as bar:
-        return _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, bar)
+        return _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, noise, bar)
 
 
-def _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, bar) -> int:
+def _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, noise, bar) -> int:
     difficulty = DIFFICULTIES[diff]
     frames = 0
     # Scenes go in groups of a fixed size (the last one padded with repeats), so every
@@ -237,7 +271,7 @@ def _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, bar) -> i
                         queued[s] += 1
             keys = jnp.stack([episode_key(seed, s, k) for s, k in items])
             scene_ids = jnp.asarray([group.index(s) for s, _ in items], jnp.int32)
-            for (s, k), ep in zip(items, collect_wave(env, keys, scene_ids, diff, chunk)):
+            for (s, k), ep in zip(items, collect_wave(env, keys, scene_ids, diff, chunk, noise)):
                 if not (ep["valid"] and ep["metrics"]["success"] > 0) or need[s] == 0:
                     continue  # a failed expert episode (scene_summary counts the keys skipped)
                 n = len(ep["action"])
@@ -254,7 +288,9 @@ def _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, bar) -> i
                         prompt_image=ep["goal"],
                         seed=k,
                         extra=dict(
-                            difficulty=difficulty, **{m: ep["metrics"][m] for m in ("geodesic", "spl", "path_length")}
+                            difficulty=difficulty,
+                            expert_noise=noise,
+                            **{m: ep["metrics"][m] for m in ("geodesic", "spl", "path_length")},
                         ),
                     )
                 )
@@ -278,6 +314,12 @@ def main(argv=None):
     ap.add_argument("--difficulty", default="any", choices=DIFFICULTIES)
     ap.add_argument("--batch", type=int_at_least(1), default=64)
     ap.add_argument("--seed", type=int_at_least(0), default=0)
+    ap.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        help="probability of a random move in place of the expert's at each step (DART); the label stays the expert's",
+    )
     add_progress_argument(ap)
     args = ap.parse_args(argv)
     enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
@@ -293,6 +335,7 @@ def main(argv=None):
             seed=args.seed,
             batch=args.batch,
             difficulty=args.difficulty,
+            noise=args.noise,
             progress=not args.no_progress,
         )
     except (ValueError, CollectionStopped) as e:

@@ -38,4 +38,5 @@ def episode_metrics(state, success_distance: float = 1.0) -> dict[str, jax.Array
         "path_length": state.path_length,
         "geodesic": state.geodesic,
         "steps": state.steps,
+        "called_stop": state.called_stop,
     }

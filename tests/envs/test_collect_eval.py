@@ -11,11 +11,11 @@ from dm_jax.data import EpisodeDataset
 from dm_jax.model import init_params
 from dm_jax.objectives import get_objective
 from dm_jax.prompts import build_prompt_encoder
-from envs.maze import NUM_ACTIONS, MazeConfig, MazeEnv, expert_action
-from envs.maze.collect import collect, preset_scenes
+from envs.maze import NUM_ACTIONS, MazeConfig, MazeEnv, expert_action, motion
+from envs.maze.collect import MOVES, collect, executed_actions, preset_scenes
 from eval import report
-from eval.habitat import evaluate
-from eval.rollout import expert_policy, model_policy, random_policy
+from eval.habitat import episode_keys, evaluate, policy_keys
+from eval.rollout import decoy_goal_images, episode_streams, expert_policy, model_policy, random_policy
 
 SCENES = ("Convoy", "Beach")
 
@@ -52,6 +52,36 @@ def test_collect_writes_resumes_and_is_deterministic(tmp_path):
     assert a == b
 
 
+def test_noisy_expert_moves_off_path_and_keeps_the_expert_labels(tmp_path):
+    """executed_actions swaps in a random move (never STOP) with probability `noise`, each
+    step's draw a function of its episode's key and step alone; the collected episodes then
+    walk longer paths than the noiseless expert's, start from the same views with the same
+    labels, record their noise, and a folder of one noise refuses a resume with another."""
+    expert = jax.numpy.full((64,), motion.STOP, jax.numpy.int32)
+    keys = jax.vmap(lambda i: jax.random.PRNGKey(i))(jax.numpy.arange(64))
+    steps = jax.numpy.arange(64, dtype=jax.numpy.int32)
+    np.testing.assert_array_equal(executed_actions(expert, keys, steps, 0.0), expert)
+    noisy = np.asarray(executed_actions(expert, keys, steps, 0.5))
+    swapped = noisy != motion.STOP
+    assert 10 < swapped.sum() < 54 and set(noisy[swapped]) <= set(MOVES)
+    np.testing.assert_array_equal(np.asarray(executed_actions(expert[:5], keys[:5], steps[:5], 0.5)), noisy[:5])
+
+    clean, rough = tmp_path / "clean", tmp_path / "rough"
+    collect(str(clean), SCENES, 3, seed=0, batch=8, difficulty="medium", progress=False)
+    collect(str(rough), SCENES, 3, seed=0, batch=8, difficulty="medium", noise=0.3, progress=False)
+    a, b = EpisodeDataset(clean), EpisodeDataset(rough)
+    paths = [sum(d.meta(i)["extra"]["path_length"] for i in range(6)) for d in (a, b)]
+    assert paths[1] > paths[0]
+    assert all(b.meta(i)["extra"]["expert_noise"] == 0.3 for i in range(6))
+    by_key = lambda d: {(d.meta(i)["task"], d.meta(i)["seed"]): d.episode(i) for i in range(6)}
+    ea, eb = by_key(a), by_key(b)
+    for k in set(ea) & set(eb):
+        np.testing.assert_array_equal(ea[k].frames[0], eb[k].frames[0])
+        np.testing.assert_array_equal(ea[k].action[0], eb[k].action[0])
+    with pytest.raises(ValueError, match="expert noise 0.3, not 0.0"):
+        collect(str(rough), SCENES, 4, seed=0, batch=8, difficulty="medium", progress=False)
+
+
 def test_collect_presets_and_errors():
     assert preset_scenes("tiny") == ("Convoy", "Beach", "Cooperstown", "Eagerville")
     assert len(preset_scenes("habitat50k")) == 72 + 61 + 800 + 4
@@ -77,6 +107,13 @@ def test_evaluate_expert_beats_random_on_the_same_episodes():
     # Same episodes for both: the same (scene, difficulty, seed) multiset.
     key = lambda r: (r["scene"], r["difficulty"], r["seed"])
     assert sorted(map(key, exp)) == sorted(map(key, rnd))
+    # first_seed: seed 1 alone gives seed 1's episodes of the two-seed run
+    later = evaluate(
+        env, [random_policy(NUM_ACTIONS)], episodes=3, seeds=1, difficulties=("easy", "hard"), first_seed=1
+    )
+    assert later == [r for r in rnd if r["seed"] == 1]
+    with pytest.raises(ValueError, match="first_seed"):
+        evaluate(env, [random_policy(NUM_ACTIONS)], episodes=1, seeds=1, first_seed=-1)
 
 
 def test_model_policy_runs_in_the_maze():
@@ -93,6 +130,36 @@ def test_model_policy_runs_in_the_maze():
     for greedy in (True, False):
         recs = evaluate(env, [model_policy(agent, env, greedy=greedy)], episodes=2, seeds=1, difficulties=("easy",))
         assert len(recs) == 4 and all(0.0 <= r["spl"] <= 1.0 for r in recs)
+
+
+def test_decoy_goals_are_other_goals_of_the_same_scene_and_band():
+    """The decoy prompt of an episode is the goal view of another episode of its scene and
+    band, drawn from its own key: it differs from the episode's own goal, it is the same
+    whichever episodes share the batch, and the model's decoy row is scored at the own goal."""
+    env = MazeEnv.from_names(SCENES)
+    keys = jax.numpy.concatenate([episode_keys(0, name, 1, 3) for name in SCENES])
+    scenes = jax.numpy.repeat(jax.numpy.arange(2), 3)
+    states = jax.vmap(env.reset)(keys, scenes, jax.numpy.full((6,), 1))
+    init_keys, _ = episode_streams(policy_keys(keys))
+    own = np.asarray(jax.vmap(env.goal_image)(states))
+    decoys = np.asarray(decoy_goal_images(env, states, init_keys))
+    assert decoys.shape == own.shape
+    assert all(not np.array_equal(d, o) for d, o in zip(decoys, own))
+    half = jax.tree.map(lambda x: x[3:], states)
+    assert np.array_equal(np.asarray(decoy_goal_images(env, half, init_keys[3:])), decoys[3:])
+
+    cfg = get_config("tiny", layers=1, encoder={"depth": 1})
+    agent = Agent(
+        cfg,
+        init_params(cfg, jax.random.PRNGKey(0)),
+        get_objective("il_only", 2),
+        encoder=build_prompt_encoder("hashed-words", hashed_dim=cfg.text_prompt_dim),
+    )
+    small = MazeEnv.from_names(SCENES, MazeConfig(max_steps=6))
+    policies = [model_policy(agent, small), model_policy(agent, small, decoy_goals=True)]
+    recs = evaluate(small, policies, episodes=2, seeds=1, difficulties=("easy",))
+    assert sorted({r["policy"] for r in recs}) == ["model", "model (decoy goals)"]
+    assert all(r["steps"] <= 6 and r["stopped"] in (0.0, 1.0) for r in recs)
 
 
 def test_sampled_evaluation_does_not_depend_on_the_batch():
