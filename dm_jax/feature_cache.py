@@ -45,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dm_jax.config import ModelConfig
+from dm_jax.data.episodes import NPY_HEADER_LOCK
 
 CACHE_FORMAT = "dualmind-feature-cache"
 CACHE_VERSION = 1
@@ -143,7 +144,8 @@ def _atomic_json(path: Path, obj: dict) -> None:
 def _load(path: Path, shape: tuple, mmap: bool = True) -> np.ndarray:
     """A float32 array of `shape` from a cache file, or FeatureCacheError naming the file."""
     try:
-        a = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+        with NPY_HEADER_LOCK:  # the header parse is not thread-safe (dm_jax/data/episodes.py)
+            a = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
     except (OSError, ValueError, EOFError) as e:
         raise FeatureCacheError(f"feature cache file {path} is unreadable ({e}); delete it to recompute it") from None
     if a.dtype != np.float32 or a.shape != tuple(shape):
@@ -198,9 +200,7 @@ class FeatureCache:
         self._init_open()
 
     def _mapped(self, e: int, kind: str, shape: tuple) -> np.ndarray:
-        # The loader reads with several threads. Opening a file is under the lock too: np.load
-        # parses the .npy header with ast.literal_eval, which CPython 3.11 cannot run in two
-        # threads at once ("SystemError: AST constructor recursion depth mismatch").
+        # The loader reads with several threads; a file is opened once, under the lock.
         with self._lock:
             a = self._open.get((e, kind))
             if a is None:

@@ -287,13 +287,15 @@ class _reading:
 
 # numpy parses .npy headers with ast.literal_eval, which CPython 3.11 cannot run in two
 # threads at once ("AST constructor recursion depth mismatch"); the loader reads with
-# several threads, so header parsing is serialised (the arrays themselves are tiny).
-_NPY_LOCK = threading.Lock()
+# several threads, so header parsing is serialised (the arrays themselves are tiny). One
+# lock for the process: every reader of .npy files in the loader's threads takes it
+# (dm_jax/feature_cache.py too).
+NPY_HEADER_LOCK = threading.Lock()
 
 
 def _npy_header(zf: zipfile.ZipFile, name: str):
     """(shape, dtype) of a .npy member, reading only its header."""
-    with _NPY_LOCK, zf.open(name) as f:
+    with NPY_HEADER_LOCK, zf.open(name) as f:
         version = np.lib.format.read_magic(f)
         if version == (1, 0):
             shape, _, dtype = np.lib.format.read_array_header_1_0(f)
@@ -304,7 +306,7 @@ def _npy_header(zf: zipfile.ZipFile, name: str):
 
 def _read_npy(zf: zipfile.ZipFile, name: str) -> np.ndarray:
     raw = zf.read(name)
-    with _NPY_LOCK:
+    with NPY_HEADER_LOCK:
         return np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
 
 

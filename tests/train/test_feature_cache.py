@@ -123,9 +123,9 @@ def test_loader_batches_from_the_cache_match_the_encoder(tmp_path, dataset):
 
 
 def test_cache_files_are_opened_one_thread_at_a_time(tmp_path, dataset, monkeypatch):
-    """The loader's threads read the cache at once; its files are opened under the cache's
-    lock (np.load parses a header with ast.literal_eval, which CPython 3.11 cannot run in two
-    threads together), so no two opens overlap however many threads ask."""
+    """The loader's threads read the cache at once; its files are opened under a lock (np.load
+    parses a header with ast.literal_eval, which CPython 3.11 cannot run in two threads
+    together), so no two opens overlap however many threads ask."""
     import threading
     import time as _time
     from concurrent.futures import ThreadPoolExecutor
@@ -150,6 +150,16 @@ def test_cache_files_are_opened_one_thread_at_a_time(tmp_path, dataset, monkeypa
         out = list(pool.map(lambda e: fc.frames(e % 10, 0, 1), range(40)))
     assert most[0] == 1 and len(out) == 40
     np.testing.assert_array_equal(out[3], fc.frames(3, 0, 1))
+    # ... and under the process-wide lock that the dataset's own header reads take, so a
+    # cache file and an episode file are never parsed at the same time either
+    monkeypatch.setattr(fcache, "_load", real)
+    held, real_np_load = [], np.load
+    monkeypatch.setattr(
+        fcache.np, "load", lambda *a, **k: held.append(fcache.NPY_HEADER_LOCK.locked()) or real_np_load(*a, **k)
+    )
+    fresh = pickle.loads(pickle.dumps(fc))  # nothing open yet
+    fresh.frames(0, 0, 1), fresh.goal(0)
+    assert held and all(held)
 
 
 def test_stale_cache_is_refused_naming_what_differs(tmp_path):
