@@ -1,0 +1,124 @@
+"""Does a policy read its prompt? Teacher-forced imitation on a dataset, prompted three ways.
+
+    python -m eval.prompt_use --checkpoint runs/demo/phase2 --data runs/demo/data [--batches 8] [--json out.json]
+
+For the same batches of training windows (the loader's sampling, seeded, no augmentation)
+the checkpoint's BC head is scored (accuracy of the discrete action and the BC loss, teacher
+forced: the true history in the context) with
+- `own`: each window's own prompt (goal image or text), as in training;
+- `other`: the prompt of the next window in the batch (another episode, as a rule);
+- `blank`: an all-black goal image (goal-image prompts only).
+A policy that uses its prompt loses accuracy without it; one that has learned to act from
+the observation and its history alone scores about the same in all three rows. The closed-
+loop counterpart is `python -m eval.habitat --decoy-goals`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dm_jax.argtypes import int_at_least
+from dm_jax.cli import enable_for_cli, examples
+
+PROMPT_KEYS = ("prompt_image", "prompt_image_features", "prompt_image_mask", "prompt_features", "prompt_mask")
+
+
+def prompt_variants(batch: dict) -> dict[str, dict]:
+    """The batch with its own prompts, with each row's prompt taken from the next row
+    (`other`), and, where the prompts are goal images, with black ones (`blank`)."""
+    out = {"own": batch, "other": {k: (jnp.roll(v, 1, axis=0) if k in PROMPT_KEYS else v) for k, v in batch.items()}}
+    image_key = next((k for k in ("prompt_image", "prompt_image_features") if k in batch), None)
+    if image_key is not None:
+        out["blank"] = dict(batch, **{image_key: jnp.zeros_like(batch[image_key])})
+    return out
+
+
+def score(agent, batches) -> dict[str, dict[str, float]]:
+    """Mean BC loss and accuracy (every action dimension right) of `agent` over `batches`
+    (prepared as training prepares them), per prompt variant."""
+    from dm_jax.objectives import loss_fn
+
+    if "bc" not in agent.objective.losses:
+        raise ValueError(f"{agent.where}: objective {agent.objective.variant} has no BC head to score")
+    model, obj, params = agent.model, agent.objective, agent.params
+    one = jax.jit(lambda b: loss_fn(params, b, jax.random.PRNGKey(0), model=model, obj=obj, train=False)[1])
+    sums: dict[str, list] = {}
+    for b in batches:
+        for name, variant in prompt_variants(b).items():
+            m = one(variant)
+            sums.setdefault(name, []).append((float(m["loss_bc"]), float(m["bc_acc"])))
+    return {
+        k: {"loss_bc": float(np.mean([x[0] for x in v])), "accuracy": float(np.mean([x[1] for x in v]))}
+        for k, v in sums.items()
+    }
+
+
+def training_batches(agent, data: list[str], n: int, batch_size: int, seed: int):
+    """`n` batches of windows of `data` as training reads them (no augmentation), prepared
+    for the loss with the agent's prompt encoder."""
+    from dm_jax.data import EpisodeDataset, make_loader
+    from train.loop import TextPromptTable, prepare_batch
+
+    datasets = [EpisodeDataset(p) for p in data]
+    encoder = agent.prompt_encoder("text") if any(d.domain != "maze" for d in datasets) else None
+    image_size = agent.cfg.encoder.image_size if agent.cfg.uses_images else 0
+    loader = make_loader(
+        [(d, 1.0) for d in datasets],
+        context=agent.cfg.context,
+        image_size=image_size,
+        batch_size=batch_size,
+        seed=seed,
+        augment=False,
+    )
+    table = TextPromptTable(getattr(loader, "prompt_texts", []), encoder) if encoder is not None else None
+    it = iter(loader)
+    for _ in range(n):
+        b = prepare_batch(next(it), agent.objective, agent.cfg, table, agent.prompt_encoder("image"))
+        yield {k: jnp.asarray(v) for k, v in b.items()}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(
+        prog="python -m eval.prompt_use",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples("python -m eval.prompt_use --checkpoint runs/demo/phase2 --data runs/demo/data --batches 4"),
+    )
+    ap.add_argument("--checkpoint", required=True, help="a Phase II (or single-phase) workdir or step folder")
+    ap.add_argument("--data", nargs="+", required=True, help="dataset folder(s), e.g. the training data")
+    ap.add_argument("--batches", type=int_at_least(1), default=8)
+    ap.add_argument("--batch-size", type=int_at_least(2), default=64)
+    ap.add_argument("--seed", type=int_at_least(0), default=0, help="the loader's sampling seed")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    enable_for_cli()
+    from dm_jax.agent import Agent
+
+    try:
+        agent = Agent.load(args.checkpoint)
+        agent.require_policy()
+        if not agent.objective.uses_prompt:
+            raise ValueError(f"{args.checkpoint}: objective {agent.objective.variant} takes no prompt")
+        rows = score(agent, training_batches(agent, args.data, args.batches, args.batch_size, args.seed))
+    except (ValueError, OSError) as e:  # CheckpointError, DatasetError, PromptEncoderError included
+        sys.exit(f"error: {e}")
+    print(f"teacher-forced BC on {args.batches} batches of {args.batch_size} windows of {', '.join(args.data)}")
+    print("| prompt | BC accuracy | BC loss |\n|---|---|---|")
+    for name, r in rows.items():
+        print(f"| {name} | {r['accuracy']:.3f} | {r['loss_bc']:.4f} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(
+                {"checkpoint": args.checkpoint, "data": args.data, "batches": args.batches, "rows": rows}, f, indent=1
+            )
+    return rows
+
+
+if __name__ == "__main__":
+    main()
