@@ -62,8 +62,9 @@ def score(agent, batches) -> dict[str, dict[str, float]]:
 def training_batches(agent, data: list[str], n: int, batch_size: int, seed: int):
     """`n` batches of windows of `data` as training reads them (no augmentation), prepared
     for the loss with the agent's prompt encoder."""
+    from dm_jax.batches import prepare_batch
     from dm_jax.data import EpisodeDataset, make_loader
-    from train.loop import TextPromptTable, prepare_batch
+    from dm_jax.prompts import TextPromptTable
 
     datasets = [EpisodeDataset(p) for p in data]
     encoder = agent.prompt_encoder("text") if any(d.domain != "maze" for d in datasets) else None

@@ -26,6 +26,7 @@ from jax.sharding import PartitionSpec as P
 
 from dm_jax import checkpoint as ckpt_lib
 from dm_jax import feature_cache as fcache
+from dm_jax.batches import prepare_batch
 from dm_jax.config import ModelConfig, get_config
 from dm_jax.model import XATTN_PREFIX, DualMind, init_params, param_count
 from dm_jax.objectives import (
@@ -269,61 +270,6 @@ def shard_batch(mesh: Mesh, batch: dict) -> dict:
     """Host-local numpy batch -> global arrays sharded on their leading (batch) axis."""
     sharding = NamedSharding(mesh, P("data"))
     return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in batch.items()}
-
-
-MODEL_KEYS = (
-    "image",
-    "image_tokens",
-    "state",
-    "action",
-    "timestep",
-    "step_mask",
-    "prompt_image",
-    "prompt_image_mask",
-    "prompt_image_features",
-    "prompt_features",
-    "prompt_mask",
-)
-
-
-def prepare_batch(
-    batch: dict,
-    obj: Objective,
-    cfg: ModelConfig,
-    text_table: TextPromptTable | None,
-    encoder: PromptEncoder | None = None,
-) -> dict:
-    """Loader batch -> the arrays the loss reads: text prompts looked up on the host; goal
-    images replaced by their cached CLIP features when `encoder` has CLIP weights (else left
-    for the model's own frozen encoder, announced once by a warning, or, from a feature
-    cache, given as that encoder's cached goal features)."""
-    out = {k: batch[k] for k in MODEL_KEYS if k in batch}
-    if not cfg.uses_images:
-        out.pop("image", None)
-        out.pop("image_tokens", None)
-        out.pop("prompt_image", None)
-    clip_images = encoder is not None and encoder.image is not None
-    if obj.uses_prompt and cfg.uses_images and "goal_features" in batch and not clip_images:
-        # the model's own frozen encoder's output for the goal image, read from the feature cache
-        out["prompt_image_features"] = batch["goal_features"]
-        out.pop("prompt_image", None)
-        out.setdefault("prompt_image_mask", np.asarray(batch["domain"]) == 1)
-        if encoder is not None and np.asarray(out["prompt_image_mask"]).any():
-            encoder.note_goal_images()
-    if not obj.uses_prompt:
-        for k in ("prompt_image", "prompt_image_mask", "prompt_image_features", "prompt_features", "prompt_mask"):
-            out.pop(k, None)
-        return out
-    if "prompt_image" in out and "prompt_image_mask" not in out:
-        out["prompt_image_mask"] = np.asarray(batch["domain"]) == 1  # goal images: the maze domain
-    if encoder is not None and "prompt_image" in out:
-        if encoder.image is not None:  # every batch, so the batch structure (and the jitted step) stays fixed
-            out["prompt_image_features"], _ = encoder.encode_images(out.pop("prompt_image"))
-        elif np.asarray(out["prompt_image_mask"]).any():
-            encoder.note_goal_images()
-    if text_table is not None and "prompt_id" in batch and len(text_table.texts):
-        out["prompt_features"], out["prompt_mask"] = text_table.lookup(batch["prompt_id"])
-    return out
 
 
 def make_prompt_encoder(tcfg: TrainConfig, cfg: ModelConfig) -> tuple[PromptEncoder, ModelConfig]:

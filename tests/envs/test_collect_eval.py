@@ -116,16 +116,21 @@ def test_evaluate_expert_beats_random_on_the_same_episodes():
         evaluate(env, [random_policy(NUM_ACTIONS)], episodes=1, seeds=1, first_seed=-1)
 
 
-def test_model_policy_runs_in_the_maze():
-    """An Agent in the jitted maze rollout, its goal images encoded by the model's own encoder
-    (no CLIP weights), greedy and sampled."""
+def micro_agent() -> Agent:
+    """An untrained one-layer IL-only agent of the tiny preset (goal images through its own encoder)."""
     cfg = get_config("tiny", layers=1, encoder={"depth": 1})
-    agent = Agent(
+    return Agent(
         cfg,
         init_params(cfg, jax.random.PRNGKey(0)),
         get_objective("il_only", 2),
         encoder=build_prompt_encoder("hashed-words", hashed_dim=cfg.text_prompt_dim),
     )
+
+
+def test_model_policy_runs_in_the_maze():
+    """An Agent in the jitted maze rollout, its goal images encoded by the model's own encoder
+    (no CLIP weights), greedy and sampled."""
+    agent = micro_agent()
     env = MazeEnv.from_names(SCENES, MazeConfig(max_steps=8))
     for greedy in (True, False):
         recs = evaluate(env, [model_policy(agent, env, greedy=greedy)], episodes=2, seeds=1, difficulties=("easy",))
@@ -148,13 +153,7 @@ def test_decoy_goals_are_other_goals_of_the_same_scene_and_band():
     half = jax.tree.map(lambda x: x[3:], states)
     assert np.array_equal(np.asarray(decoy_goal_images(env, half, init_keys[3:])), decoys[3:])
 
-    cfg = get_config("tiny", layers=1, encoder={"depth": 1})
-    agent = Agent(
-        cfg,
-        init_params(cfg, jax.random.PRNGKey(0)),
-        get_objective("il_only", 2),
-        encoder=build_prompt_encoder("hashed-words", hashed_dim=cfg.text_prompt_dim),
-    )
+    agent = micro_agent()
     small = MazeEnv.from_names(SCENES, MazeConfig(max_steps=6))
     policies = [model_policy(agent, small), model_policy(agent, small, decoy_goals=True)]
     recs = evaluate(small, policies, episodes=2, seeds=1, difficulties=("easy",))
@@ -166,13 +165,7 @@ def test_sampled_evaluation_does_not_depend_on_the_batch():
     """Each episode's reset and sampled actions come from its own key: --batch 3 and
     --batch 8 give the same per-episode results, for the model sampling its softmax and for
     the random policy."""
-    cfg = get_config("tiny", layers=1, encoder={"depth": 1})
-    agent = Agent(
-        cfg,
-        init_params(cfg, jax.random.PRNGKey(0)),
-        get_objective("il_only", 2),
-        encoder=build_prompt_encoder("hashed-words", hashed_dim=cfg.text_prompt_dim),
-    )
+    agent = micro_agent()
     env = MazeEnv.from_names(SCENES[:1], MazeConfig(max_steps=12))
     policies = [model_policy(agent, env, greedy=False), random_policy(NUM_ACTIONS)]
     run = lambda batch: evaluate(env, policies, episodes=3, seeds=1, difficulties=("easy", "medium"), batch=batch)
