@@ -8,7 +8,8 @@
 # on its training data with its own, another window's and a blank goal (eval.prompt_use).
 # If the rows agree, the policy does not use its goal image.
 #
-#   bash experiments/maze_remedies.sh                       # every variant (about 5 min each on 2 CPU cores)
+#   bash experiments/maze_remedies.sh                       # base .. long (2-9 min each on 2 CPU cores)
+#   VARIANTS=il bash experiments/maze_remedies.sh           # IL-only (about an hour)
 #   VARIANTS="base dart" bash experiments/maze_remedies.sh  # some of them
 #
 # Variants (name: expert episodes per scene, expert noise, context length, Phase I and
@@ -18,6 +19,10 @@
 #   ctx2: 60, 0, 2, 300, 2000      a 2-step context: less action history to copy from
 #   data: 240, 0, 6, 300, 2000     four times the episodes
 #   long: 240, 0, 6, 1000, 8000    four times the episodes and the steps
+#   il:   60, 0, 6, 0, 2300        IL-only, no Phase I: the image encoder trained by BC itself
+#                                  (on augmented frames), the same 2,300 steps in all as base;
+#                                  not in the default list: 1.4 s a step on 2 cores shared with
+#                                  another training run, against 0.02 s for a cached Phase II step
 # Every stage resumes from what it wrote; a finished variant is skipped. Results: one JSON
 # per variant and a summary table under $OUT.
 set -euo pipefail
@@ -36,7 +41,8 @@ spec() {
     ctx2) echo 60 0.0 2 300 2000 ;;
     data) echo 240 0.0 6 300 2000 ;;
     long) echo 240 0.0 6 1000 8000 ;;
-    *) echo "unknown variant $1 (valid: base dart ctx2 data long)" >&2; exit 2 ;;
+    il) echo 60 0.0 6 0 2300 ;;
+    *) echo "unknown variant $1 (valid: base dart ctx2 data long il)" >&2; exit 2 ;;
   esac
 }
 
@@ -47,9 +53,14 @@ for v in $VARIANTS; do
   if [ ! -f "$OUT/$v.json" ]; then
     $PY -m envs.maze.collect --preset tiny --episodes "$episodes" --noise "$noise" --out "$data" --batch 48 --no-progress
     common=(--data "$data" --preset tiny --context "$context" --batch-size 16 --lr 1e-3 --log-every 20 --no-progress)
-    $PY -m train.phase1 --workdir "$W/$v/phase1" --steps "$steps1" --ckpt-every 100 --resume "${common[@]}"
-    $PY -m train.phase2 --workdir "$W/$v/phase2" --steps "$steps2" --ckpt-every 500 --resume \
-      --init-from "$W/$v/phase1" "${common[@]}"
+    if [ "$steps1" -gt 0 ]; then
+      $PY -m train.phase1 --workdir "$W/$v/phase1" --steps "$steps1" --ckpt-every 100 --resume "${common[@]}"
+      $PY -m train.phase2 --workdir "$W/$v/phase2" --steps "$steps2" --ckpt-every 500 --resume \
+        --init-from "$W/$v/phase1" "${common[@]}"
+    else
+      $PY -m train.phase2 --workdir "$W/$v/phase2" --steps "$steps2" --ckpt-every 500 --resume --variant il_only \
+        "${common[@]}"
+    fi
     $PY -m eval.habitat --checkpoint "$W/$v/phase2" --episodes "$EVAL_EPISODES" --seeds 1 --first-seed 1000 \
       --sample --decoy-goals --reference --json "$OUT/$v.json.tmp" --markdown "$OUT/$v.md" >/dev/null
     mv "$OUT/$v.json.tmp" "$OUT/$v.json"
