@@ -114,6 +114,7 @@ CLIS = [
     ("experiments.metaworld_state", "main", "python -m experiments.metaworld_state"),
     ("eval.metaworld", "main", "python -m eval.metaworld"),
     ("eval.habitat", "main", "python -m eval.habitat"),
+    ("eval.prompt_use", "main", "python -m eval.prompt_use"),
     ("tools.warp_aot_cache", "main", "tools/warp_aot_cache.py"),
     ("bench.brax_ppo", "main", "python bench/brax_ppo.py"),
     ("bench.eval_wall", "main", "python bench/eval_wall.py"),
