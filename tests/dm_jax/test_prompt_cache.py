@@ -334,9 +334,9 @@ def test_phase2_default_text_encoder_and_fallback_warning(tmp_path, dataset):
 
 
 def test_prepare_batch_goal_images_clip_or_fallback(clip_files):
+    from dm_jax.batches import prepare_batch
     from dm_jax.config import get_config
     from dm_jax.objectives import get_objective
-    from dm_jax.batches import prepare_batch
 
     cfg, obj = get_config("tiny"), get_objective("il_only", 2)
     r = np.random.default_rng(0)
