@@ -20,6 +20,7 @@ returns, greedy decoding.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 from dm_jax.checkpoint import CheckpointError
@@ -40,6 +41,8 @@ SCALES = {
         lr=1e-3,
         warmup=100,
         eval_seeds=10,
+        # training seeds of the ML45 runs in SEEDED (data order, dropout, init); seed 0 is the plain name
+        train_seeds=(0, 1, 2),
         ckpt_every=150,
         log_every=20,
         # few-shot fine-tuning on the 5 held-out tasks (paper A.4: batch 64, lr 1e-4, constant;
@@ -62,6 +65,7 @@ SCALES = {
         lr=1e-3,
         warmup=0,
         eval_seeds=1,
+        train_seeds=(0, 1),
         ckpt_every=4,
         log_every=2,
         ood_tasks=("door-lock-v3",),
@@ -97,6 +101,7 @@ def experiment(scale: str = "cpu") -> Experiment:
         Training("dualmind_blocks", "dualmind", 2, steps=p2, init_from="dualmind_p1", train_blocks=True, **shared),
     ]
     trainings += [Training(v, v, 2, steps=p1 + p2, **shared) for v in ("il_only", "smart_only", "jointly", "gato_ct")]
+    trainings += seeded_runs(trainings, s["train_seeds"])
     evaluations = [
         Evaluation(f"{t.name}_eval", t.name, tuple(s["tasks"]), s["eval_seeds"], "ml45")
         for t in trainings
@@ -120,6 +125,38 @@ def experiment(scale: str = "cpu") -> Experiment:
             f"{s['eval_seeds']} seeds per task, full-horizon returns."
         ),
     )
+
+
+# The ML45 runs trained again under other training seeds, reported as mean ± std over seeds:
+# DualMind (its default, blocks trained in Phase II) with its own Phase I, and IL-only.
+SEEDED = ("dualmind_blocks", "il_only")
+
+
+def seed_suffix(seed: int) -> str:
+    return "" if seed == 0 else f"_s{seed}"
+
+
+def seeded_runs(trainings: list[Training], seeds: tuple[int, ...]) -> list[Training]:
+    """The SEEDED runs, and the runs they start from, under each training seed but 0 (the
+    runs as named): the same config with `seed` and `_s<seed>` names."""
+    by_name = {t.name: t for t in trainings}
+    chain: list[str] = []  # every SEEDED run after the runs it starts from
+    for name in SEEDED:
+        ancestry = []
+        while name is not None:
+            ancestry.insert(0, name)
+            name = by_name[name].init_from
+        chain += [n for n in ancestry if n not in chain]
+    out = []
+    for seed in seeds:
+        if seed == 0:
+            continue
+        tag = seed_suffix(seed)
+        for name in chain:
+            t = by_name[name]
+            init = t.init_from and t.init_from + tag
+            out.append(dataclasses.replace(t, name=name + tag, seed=seed, init_from=init))
+    return out
 
 
 # The ML45 runs that the few-shot study fine-tunes: DualMind with the causal blocks trained
@@ -147,7 +184,7 @@ def ood_few_shot(s: dict, shared: dict, runs: dict[str, Training]) -> tuple[list
     )
     trainings = []
     for seed in s["ood_seeds"]:
-        tag = "" if seed == 0 else f"_s{seed}"
+        tag = seed_suffix(seed)
         for n in sizes:
             common = dict(budget, data=(f"ood{n}",), steps=s["ood_steps"], seed=seed)
             trainings += [

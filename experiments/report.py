@@ -93,6 +93,35 @@ def _run_table(evals: dict[str, dict], budgets: dict[str, dict]) -> list[str]:
     return lines
 
 
+def seed_runs(exp, evals: dict[str, dict]) -> dict[str, list[tuple[float, int]]]:
+    """Run (its seed-0 name) -> (mean SR, tasks at SR >= 0.9) of each training seed's
+    evaluation, in the evaluations' order: a run trained under seed k is named `<run>_s<k>`."""
+    out: dict[str, list[tuple[float, int]]] = {}
+    for ev in evals.values():
+        t = exp.training(ev["training"])
+        run = t.name.removesuffix(f"_s{t.seed}") if t.seed else t.name
+        srs = [r["sr"] for r in ev["rows"] if r["policy"] == "model"]
+        out.setdefault(run, []).append((float(np.mean(srs)), sum(sr >= 0.9 for sr in srs)))
+    return out
+
+
+def _seeds_table(exp, evals: dict[str, dict]) -> list[str]:
+    """Mean SR and tasks at SR >= 0.9 as mean ± std over training seeds, for the runs trained
+    under more than one seed."""
+    runs = {k: v for k, v in seed_runs(exp, evals).items() if len(v) > 1}
+    if not runs:
+        return []
+    lines = ["| run | training seeds | mean SR | tasks with SR >= 0.9 | per seed |", "|---|---|---|---|---|"]
+    for run, cells in runs.items():
+        srs, tasks = [c[0] for c in cells], [float(c[1]) for c in cells]
+        per_seed = ", ".join(f"{sr:.3f}" for sr in srs)
+        lines.append(
+            f"| {run} | {len(cells)} | {np.mean(srs):.3f} ± {np.std(srs):.3f} | "
+            f"{np.mean(tasks):.1f} ± {np.std(tasks):.1f} | {per_seed} |"
+        )
+    return lines
+
+
 def _per_task_table(evals: dict[str, dict], paper: dict, paper_cols: list[str]) -> list[str]:
     tasks = list(dict.fromkeys(r["task"] for ev in evals.values() for r in ev["rows"]))
     names = list(evals)
@@ -170,6 +199,10 @@ def summary_markdown(exp, evals: dict[str, dict], budgets: dict[str, dict]) -> s
     paper = paper_table()["methods"]
     if main:
         lines += _run_table(main, budgets)
+        seeds = _seeds_table(exp, main)
+        if seeds:
+            lines += ["", "## Over training seeds", "", "Mean ± std (population) over each run's training seeds.", ""]
+            lines += seeds
         # the paper's rows for the variants evaluated here (its numbers are with 224x224 images)
         variants = list(dict.fromkeys(exp.training(ev["training"]).variant for ev in main.values()))
         paper_cols = [v for v in variants if v in paper]

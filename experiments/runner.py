@@ -106,7 +106,7 @@ class Experiment:
         for e in self.evaluations:
             if e.training not in runs:
                 raise ValueError(f"evaluation {e.name!r} names unknown training {e.training!r}")
-            if e.expert_data not in names:
+            if getattr(e, "expert_data", None) is not None and e.expert_data not in names:
                 raise ValueError(f"evaluation {e.name!r} names unknown dataset {e.expert_data!r}")
 
     def training(self, name: str) -> Training:

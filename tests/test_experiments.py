@@ -214,3 +214,36 @@ def test_few_shot_cells_give_mean_and_std_over_training_seeds():
     )
     evals["s1_eval"] = ev("ood1_il_only_s1", 0.4)
     assert report.few_shot_cells(exp2, evals)["il_only"][1] == pytest.approx(0.3)
+
+
+def test_seeded_ml45_runs_are_the_same_config_under_another_seed_and_report_mean_std():
+    """The SEEDED runs exist under every other training seed, each starting from its own
+    seed's Phase I, and the report gives mean ± std over the seeds of each run."""
+    from experiments import report
+
+    exp = metaworld_state.experiment("tiny")
+    s1 = exp.training("dualmind_blocks_s1")
+    assert s1.seed == 1 and s1.init_from == "dualmind_p1_s1"
+    assert dataclasses.replace(s1, name="dualmind_blocks", seed=0, init_from="dualmind_p1") == exp.training(
+        "dualmind_blocks"
+    )
+    assert exp.training("dualmind_p1_s1").seed == 1 and exp.training("il_only_s1").seed == 1
+    names = [t.name for t in exp.trainings]
+    assert names.index("dualmind_p1_s1") < names.index("dualmind_blocks_s1")
+    assert "jointly_s1" not in names and "il_only_s2" not in names  # the tiny scale trains seeds 0 and 1
+
+    def ev(training, srs):
+        return {
+            "training": training,
+            "rows": [{"policy": "model", "task": f"t{i}", "sr": v} for i, v in enumerate(srs)],
+        }
+
+    evals = {
+        "il_only_eval": ev("il_only", [1.0, 0.0]),
+        "il_only_s1_eval": ev("il_only_s1", [1.0, 1.0]),
+        "jointly_eval": ev("jointly", [0.5, 0.5]),
+    }
+    assert report.seed_runs(exp, evals) == {"il_only": [(0.5, 1), (1.0, 2)], "jointly": [(0.5, 0)]}
+    table = "\n".join(report._seeds_table(exp, evals))
+    assert "| il_only | 2 | 0.750 ± 0.250 | 1.5 ± 0.5 | 0.500, 1.000 |" in table
+    assert "jointly" not in table  # one seed: no row

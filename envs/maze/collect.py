@@ -44,7 +44,7 @@ from .env import MazeEnv
 from .episodes import DIFFICULTIES
 from .expert import expert_action
 from .metrics import episode_metrics, success
-from .splits import scene_names
+from .splits import SPLITS, scene_names, split_of
 
 # docs/design.md, Data protocol (paper A.3). The evaluation scenes are in-distribution (the paper collects data
 # in every scene it evaluates on), so the training presets include them.
@@ -68,8 +68,18 @@ NOISE_STREAM = 0x401CE
 def preset_scenes(preset: str) -> tuple[str, ...]:
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
+    return resolve_scenes(PRESETS[preset]["scenes"])
+
+
+def resolve_scenes(specs) -> tuple[str, ...]:
+    """Scene names from split specs: a split ("train", "eval", "heldout"), the first n of one
+    ("train[:12]"), or a scene's own name."""
     names: list[str] = []
-    for spec in PRESETS[preset]["scenes"]:
+    for spec in specs:
+        if "[" not in spec and spec not in SPLITS:
+            split_of(spec)  # an unknown name: a ValueError listing the valid ones
+            names.append(spec)
+            continue
         split, _, sl = spec.partition("[")
         part = scene_names(split)
         if sl:

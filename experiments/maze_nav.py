@@ -1,0 +1,326 @@
+"""ImageNav in the maze: DualMind against its baselines, the ablations and few-shot
+transfer to held-out scenes, with goal-image prompts (paper Table 6, B.2, B.3, Fig. 12).
+
+    python -m experiments.maze_nav --stage all --workdir runs/maze            # the CPU-scale study
+    python -m experiments.maze_nav --stage all --workdir runs/maze --only maze dualmind_p1 dualmind dualmind_eval
+    python -m experiments.maze_nav --stage report --workdir runs/maze --results results/maze_nav
+
+The stages and their conventions are experiments/runner.py's (resumable, a marker per
+finished item, a changed config refused): collect runs envs.maze.collect, phase1/phase2
+train.loop (DualMind's Phase II and every run whose image encoder is frozen read the
+feature cache), eval runs eval.habitat, and report writes the tables and figures
+(experiments/maze_report.py).
+
+What is trained and evaluated (scale `cpu`; every run at one shared budget, nothing tuned per
+method, batch 16 and lr 1e-3 as the quick start):
+- data: expert episodes in the 4 evaluation scenes and the first 12 training scenes;
+- main: DualMind (Phase I, then Phase II with goal-image prompts through cross-attention),
+  IL-only, SMART-only and Jointly; DualMind and IL-only under 2 training seeds. Scratch is
+  IL-only's objective from random weights, the same run as IL-only on the training scenes, so
+  it appears in the few-shot study only;
+- ablations under 2 training seeds: prefix prompting (GATO-CT) against cross-attention, one
+  state token a frame against TokenLearner's, and DualMind at context 2 / 4 / 6 / 10;
+- few-shot: DualMind and IL-only fine-tuned, and Scratch trained, on 10 / 100 / 1,000 expert
+  episodes of each of the 5 held-out scenes;
+- evaluation by the protocol: 4 scenes x 3 difficulty bands x 100 episodes per evaluation
+  seed (the 5 held-out scenes for few-shot), actions sampled from the 4-way softmax, SR and SPL.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import re
+import sys
+
+from dm_jax.checkpoint import CheckpointError
+from dm_jax.progress import add_progress_argument
+from experiments.metaworld_state import seed_suffix
+from experiments.runner import Experiment, Runner, StageError, Training, add_stage_arguments
+
+
+@dataclasses.dataclass(frozen=True)
+class MazeData:
+    """Expert (shortest-path follower) episodes, `episodes` per scene of `scenes` (split specs
+    as envs.maze.collect.resolve_scenes reads them: "eval", "train[:12]", a scene's name)."""
+
+    name: str
+    scenes: tuple[str, ...]
+    episodes: int
+    seed: int = 0
+    batch: int = 48
+    noise: float = 0.0  # DART: the probability of a random move in place of the expert's
+
+
+@dataclasses.dataclass(frozen=True)
+class MazeEvaluation:
+    """eval.habitat of a training run's final checkpoint: `episodes` per scene, band and seed."""
+
+    name: str
+    training: str
+    scenes: tuple[str, ...]
+    episodes: int
+    seeds: int
+    difficulties: tuple[str, ...] = ("easy", "medium", "hard")
+    first_seed: int = 0
+    sample: bool = True
+    reference: bool = False  # also the expert and a random policy on the same episodes
+
+
+SCALES = {
+    "cpu": dict(
+        scenes=("eval", "train[:12]"),
+        episodes=120,
+        preset="tiny",
+        phase1_steps=500,
+        phase2_steps=2500,
+        batch=16,
+        lr=1e-3,
+        ckpt_every=250,
+        log_every=20,
+        train_seeds=(0, 1),
+        contexts=(2, 4, 10),  # beside the preset's 6
+        eval_scenes=("eval",),
+        eval_episodes=100,
+        eval_seeds=1,
+        difficulties=("easy", "medium", "hard"),
+        ood_scenes=("heldout",),
+        ood_episodes=(10, 100, 1000),
+        ood_steps=1000,
+        ood_batch=16,
+        ood_lr=1e-4,
+    ),
+    "tiny": dict(
+        scenes=("Convoy",),
+        episodes=2,
+        preset="tiny",
+        phase1_steps=2,
+        phase2_steps=2,
+        batch=2,
+        lr=1e-3,
+        ckpt_every=2,
+        log_every=1,
+        train_seeds=(0, 1),
+        contexts=(2,),
+        eval_scenes=("Convoy",),
+        eval_episodes=1,
+        eval_seeds=1,
+        difficulties=("easy",),
+        ood_scenes=("Goffs",),
+        ood_episodes=(1,),
+        ood_steps=2,
+        ood_batch=2,
+        ood_lr=1e-4,
+    ),
+}
+
+# The report's main table: (label, run) pairs, each run evaluated as <run>_eval and trained
+# under seed k as <run>_s<k> (tables() gives the ablations').
+MAIN = (("DualMind", "dualmind"), ("IL-only", "il_only"), ("SMART-only", "smart_only"), ("Jointly", "jointly"))
+
+
+def experiment(scale: str = "cpu") -> Experiment:
+    if scale not in SCALES:
+        raise StageError(f"unknown scale {scale!r}; valid: {', '.join(SCALES)}")
+    s = SCALES[scale]
+    data = MazeData("maze", tuple(s["scenes"]), s["episodes"])
+    shared = dict(
+        data=(data.name,),
+        batch_size=s["batch"],
+        lr=s["lr"],
+        preset=s["preset"],
+        ckpt_every=s["ckpt_every"],
+        log_every=s["log_every"],
+    )
+    p1, p2 = s["phase1_steps"], s["phase2_steps"]
+
+    def dualmind(name: str, seed: int, **overrides) -> list[Training]:
+        tag, mo = seed_suffix(seed), tuple(sorted(overrides.items()))
+        first = Training(f"{name}_p1{tag}", "dualmind", 1, steps=p1, seed=seed, model_overrides=mo, **shared)
+        # Phase II trains the causal blocks too (the default freeze set, chosen on Meta-World ML45)
+        second = Training(
+            name + tag, "dualmind", 2, steps=p2, seed=seed, init_from=first.name, train_blocks=True,
+            model_overrides=mo, **shared,
+        )  # fmt: skip
+        return [first, second]
+
+    def single(name: str, variant: str, seed: int) -> Training:
+        return Training(name + seed_suffix(seed), variant, 2, steps=p1 + p2, seed=seed, **shared)
+
+    trainings: list[Training] = []
+    for seed in s["train_seeds"]:
+        trainings += dualmind("dualmind", seed)
+        trainings.append(single("il_only", "il_only", seed))
+        if seed == 0:
+            trainings += [single(v, v, seed) for v in ("smart_only", "jointly")]
+        trainings.append(single("gato_ct", "gato_ct", seed))
+        trainings += dualmind("dualmind_single", seed, tokenization="single")
+        for c in s["contexts"]:
+            trainings += dualmind(f"dualmind_ctx{c}", seed, context=c)
+
+    main_eval = dict(
+        scenes=tuple(s["eval_scenes"]),
+        episodes=s["eval_episodes"],
+        seeds=s["eval_seeds"],
+        difficulties=tuple(s["difficulties"]),
+    )
+    evaluations = [
+        MazeEvaluation(f"{t.name}_eval", t.name, reference=t.name == "dualmind", **main_eval)
+        for t in trainings
+        if t.phase == 2
+    ]
+    ood_data, ood_trainings = few_shot(s, shared)
+    ood_eval = dict(main_eval, scenes=tuple(s["ood_scenes"]))
+    evaluations += [
+        MazeEvaluation(f"ood0_{run}_eval", run, reference=run == "dualmind", **ood_eval) for run in OOD_SOURCES
+    ]
+    evaluations += [MazeEvaluation(f"{t.name}_eval", t.name, **ood_eval) for t in ood_trainings]
+    trainings += ood_trainings
+    return Experiment(
+        name=f"maze_nav ({scale})",
+        datasets=(data, *ood_data),
+        trainings=tuple(trainings),
+        evaluations=tuple(evaluations),
+        description=(
+            f"ImageNav maze, goal-image prompts; {s['episodes']} expert episodes in each of the scenes "
+            f"{', '.join(s['scenes'])}; preset {s['preset']}; batch {s['batch']}, AdamW lr {s['lr']} (constant); "
+            f"DualMind {p1} Phase I + {p2} Phase II steps, single-phase runs {p1 + p2} steps; "
+            f"training seeds {', '.join(map(str, s['train_seeds']))}; evaluation {s['eval_episodes']} episodes per "
+            f"scene and band x {s['eval_seeds']} seed(s), actions sampled."
+        ),
+    )
+
+
+def tables(exp: Experiment) -> dict[str, tuple[tuple[str, str], ...]]:
+    """The report's comparisons: table name -> (label, run) rows (the context rows: the
+    contexts `exp` trains)."""
+    found = (re.fullmatch(r"dualmind_ctx(\d+)", t.name) for t in exp.trainings)
+    contexts = sorted({6} | {int(m.group(1)) for m in found if m})
+    return {
+        "Main result": MAIN,
+        "Prompting: cross-attention against prefix (paper B.3)": (
+            ("DualMind (XAttn)", "dualmind"),
+            ("GATO-CT (prefix)", "gato_ct"),
+        ),
+        "State tokens: TokenLearner against one (paper B.2)": (
+            ("DualMind, TokenLearner tokens", "dualmind"),
+            ("DualMind, one token a frame", "dualmind_single"),
+        ),
+        "Context length (paper Fig. 12)": tuple(
+            (f"DualMind, context {c}", "dualmind" if c == 6 else f"dualmind_ctx{c}") for c in contexts
+        ),
+    }
+
+
+# The runs the few-shot study fine-tunes, by method; Scratch starts from random weights.
+OOD_SOURCES = {"dualmind": "dualmind", "il_only": "il_only"}
+
+
+def few_shot(s: dict, shared: dict) -> tuple[list[MazeData], list[Training]]:
+    """Held-out scenes at each few-shot size (the same episode keys, so the smaller sets are
+    the larger ones' first episodes); DualMind and IL-only fine-tuned from their training-scene
+    runs (training what those trained), Scratch from random weights, one shared budget."""
+    datasets = [MazeData(f"ood{n}", tuple(s["ood_scenes"]), n) for n in s["ood_episodes"]]
+    budget = dict(shared, batch_size=s["ood_batch"], lr=s["ood_lr"], ckpt_every=max(1, s["ood_steps"] // 4))
+    trainings = []
+    for n in s["ood_episodes"]:
+        common = dict(budget, data=(f"ood{n}",), steps=s["ood_steps"])
+        trainings += [
+            Training(f"ood{n}_{method}", method, 2, init_from=src, train_blocks=method == "dualmind", **common)
+            for method, src in OOD_SOURCES.items()
+        ]
+        trainings.append(Training(f"ood{n}_scratch", "scratch", 2, **common))
+    return datasets, trainings
+
+
+class MazeRunner(Runner):
+    """The runner's stages with the maze's collection, evaluation and report."""
+
+    def stage_collect(self) -> None:
+        from envs.maze.collect import collect, resolve_scenes
+
+        def one(d: MazeData):
+            res = collect(
+                self.data_dir(d.name),
+                resolve_scenes(d.scenes),
+                d.episodes,
+                seed=d.seed,
+                batch=d.batch,
+                noise=d.noise,
+                progress=self.progress,
+            )
+            scenes = res["scenes"].values()
+            return dict(
+                episodes=sum(v["episodes"] for v in scenes),
+                steps=sum(v["steps"] for v in scenes),
+                failed=sum(v["failed"] for v in scenes),
+                collection_seconds=round(res.get("seconds", 0.0), 1),
+            )
+
+        self._each("collect", self.exp.datasets, one)
+
+    def stage_eval(self) -> None:
+        from envs.maze.collect import resolve_scenes
+        from eval import habitat
+
+        def one(e: MazeEvaluation):
+            t = self.exp.training(e.training)
+            if not self.done(f"phase{t.phase}", t):
+                raise StageError(f"evaluation {e.name!r} needs training {t.name!r}, which has not finished")
+            os.makedirs(os.path.dirname(self.eval_path(e.name)), exist_ok=True)
+            argv = [
+                "--checkpoint", self.train_dir(t.name),
+                "--scenes", *resolve_scenes(e.scenes),
+                "--difficulties", *e.difficulties,
+                "--episodes", str(e.episodes),
+                "--seeds", str(e.seeds),
+                "--first-seed", str(e.first_seed),
+                "--json", self.eval_path(e.name) + ".tmp",
+                "--markdown", self.eval_path(e.name, "md"),
+                "--reference", *(("expert", "random") if e.reference else ()),
+            ] + (["--sample"] if e.sample else [])  # fmt: skip
+            try:
+                habitat.main(argv)
+            except SystemExit as exc:  # eval.habitat's one-line errors
+                raise StageError(f"evaluation {e.name!r} failed: {exc}") from None
+            os.replace(self.eval_path(e.name) + ".tmp", self.eval_path(e.name))
+            with open(self.eval_path(e.name)) as f:
+                return dict(eval_seconds=round(json.load(f)["seconds"], 1))
+
+        self._each("eval", self.exp.evaluations, one)
+
+    def stage_report(self) -> None:
+        from experiments import maze_report
+
+        out = self.results or os.path.join(self.workdir, "results")
+        written = maze_report.write_report(self, out)
+        self.log(f"[report] wrote {len(written)} files under {out}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.maze_nav",
+        description=__doc__.split("\n\n")[0],
+        epilog="example: python -m experiments.maze_nav --stage all --workdir runs/maze",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument("--workdir", required=True, help="data, runs, evaluations and stage markers go here")
+    add_stage_arguments(ap, SCALES, "cpu", "cpu: the study on 2 CPU cores; tiny: CI")
+    add_progress_argument(ap)
+    args = ap.parse_args(argv)
+    try:
+        exp = experiment(args.scale)
+        runner = MazeRunner(
+            exp, args.workdir, results=args.results, only=tuple(args.only), progress=not args.no_progress
+        )
+        runner.run(args.stage)
+    except (StageError, CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,208 @@
+"""The maze experiment's report stage: its evaluations as committed results.
+
+For every finished evaluation `<out>/<evaluation>.json` (eval.habitat's rows with the
+training run's config, budget and hardware beside them) and `.md`; then `summary.md`: the
+main result and each ablation as SR and SPL, mean ± std over training seeds, with the
+expert and a random policy on the same episodes; the few-shot table (method x expert
+episodes per held-out scene); SR per scene and band of the main runs. Figures:
+`main_sr_spl.png` (SR and SPL by scene and band, a bar per method) and `few_shot.png`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from eval.plots import plot_few_shot, plot_sr_spl
+from experiments.maze_nav import MAIN, tables
+from experiments.report import _read_json, _write_atomic, budget, history
+from train.plot import plot_learning_curves
+
+
+def overall(ev: dict, policy: str = "model") -> dict | None:
+    """An evaluation's row over every scene and band for `policy`."""
+    return next((r for r in ev["rows"] if r["policy"] == policy and r["scene"] == "overall"), None)
+
+
+def by_run(exp, evals: dict[str, dict]) -> dict[str, list[dict]]:
+    """Run (its seed-0 name) -> the overall model row of each training seed's evaluation."""
+    out: dict[str, list[dict]] = {}
+    for ev in evals.values():
+        t = exp.training(ev["training"])
+        run = t.name.removesuffix(f"_s{t.seed}") if t.seed else t.name
+        row = overall(ev)
+        if row is not None:
+            out.setdefault(run, []).append(row)
+    return out
+
+
+def _mean_std(values: list[float]) -> str:
+    if len(values) == 1:
+        return f"{values[0]:.3f}"
+    return f"{np.mean(values):.3f} ± {np.std(values):.3f}"
+
+
+def _table(rows: tuple[tuple[str, str], ...], runs: dict[str, list[dict]], budgets: dict[str, dict]) -> list[str]:
+    lines = [
+        "| method | run | training seeds | SR | SPL | geodesic left (m) | called STOP | SR per seed | "
+        "steps (all phases) | "
+        "train wall (seed 0) | hardware |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for label, run in rows:
+        cells = runs.get(run)
+        if not cells:
+            lines.append(f"| {label} | {run} | 0 | not run | | | | | | | |")
+            continue
+        b = budgets[run]
+        per_seed = ", ".join(f"{c['success']:.3f}" for c in cells)
+        lines.append(
+            f"| {label} | {run} | {len(cells)} | {_mean_std([c['success'] for c in cells])} | "
+            f"{_mean_std([c['spl'] for c in cells])} | {np.mean([c['distance_to_goal'] for c in cells]):.2f} | "
+            f"{np.mean([c['stopped'] for c in cells]):.2f} | {per_seed} | "
+            f"{b['total_steps']} | {b['total_seconds'] / 60:.1f} min | {b['chain'][0]['hardware'] or '?'} |"
+        )
+    return lines
+
+
+def few_shot_runs(exp, evals: dict[str, dict]) -> dict[str, dict[int, list[float]]]:
+    """Method -> {expert episodes per held-out scene in its training data (0: none, the
+    training-scene run as it is): each run's SR}."""
+    names = {d.name: d for d in exp.datasets}
+    cells: dict[str, dict[int, list[float]]] = {}
+    for name, ev in evals.items():
+        t = exp.training(ev["training"])
+        n = names[t.data[0]].episodes if name.startswith("ood") and not name.startswith("ood0_") else 0
+        cells.setdefault(t.variant, {}).setdefault(n, []).append(overall(ev)["success"])
+    return cells
+
+
+def _few_shot_table(cells: dict[str, dict[int, list[float]]]) -> list[str]:
+    sizes = sorted({n for by_n in cells.values() for n in by_n})
+    lines = ["| method | " + " | ".join(f"{n} episodes / scene" for n in sizes) + " |", "|---|" + "---|" * len(sizes)]
+    for m, by_n in cells.items():
+        lines.append(f"| {m} | " + " | ".join(_mean_std(by_n[n]) if n in by_n else "" for n in sizes) + " |")
+    return lines
+
+
+def main_rows(exp, evals: dict[str, dict]) -> list[dict]:
+    """The seed-0 rows of the main runs, their policy renamed to the method, and the expert's
+    and the random policy's rows: eval.plots.plot_sr_spl's input."""
+    rows = []
+    for label, run in MAIN:
+        ev = evals.get(f"{run}_eval")
+        if ev is not None:
+            rows += [dict(r, policy=label) for r in ev["rows"] if r["policy"] == "model"]
+    ref = next((ev for ev in evals.values() if overall(ev, "expert")), None)
+    if ref is not None:
+        rows += [r for r in ref["rows"] if r["policy"] in ("expert", "random")]
+    return rows
+
+
+def _per_scene_table(rows: list[dict]) -> list[str]:
+    detail = [r for r in rows if r["scene"] != "overall"]
+    policies = list(dict.fromkeys(r["policy"] for r in detail))
+    cells = list(dict.fromkeys((r["scene"], r["difficulty"]) for r in detail))
+    by = {(r["policy"], r["scene"], r["difficulty"]): r for r in detail}
+    lines = ["| scene | band | " + " | ".join(policies) + " |", "|---|---|" + "---|" * len(policies)]
+    for scene, band in cells:
+        vals = [f"{by[(p, scene, band)]['success']:.2f}" if (p, scene, band) in by else "" for p in policies]
+        lines.append(f"| {scene} | {band} | " + " | ".join(vals) + " |")
+    return lines
+
+
+def summary_markdown(exp, evals: dict[str, dict], budgets: dict[str, dict]) -> str:
+    main = {k: v for k, v in evals.items() if not k.startswith("ood")}
+    ood = {k: v for k, v in evals.items() if k.startswith("ood")}
+    runs = by_run(exp, main)
+    run_budgets = {exp.training(ev["training"]).name: budgets[k] for k, ev in main.items()}
+    base_budgets = {r: run_budgets[r] for r in runs if r in run_budgets}
+    lines = [f"# {exp.name}", "", exp.description, ""]
+    ref = next((ev for ev in main.values() if overall(ev, "expert")), None)
+    for title, rows in tables(exp).items():
+        lines += [f"## {title}", ""] + _table(rows, runs, base_budgets)
+        if title == "Main result" and ref is not None:
+            for policy in ("expert", "random"):
+                r = overall(ref, policy)
+                lines.append(
+                    f"| {policy} (reference) | | | {r['success']:.3f} | {r['spl']:.3f} | {r['distance_to_goal']:.2f} | "
+                    f"{r['stopped']:.2f} | | | | |"
+                )
+        lines.append("")
+    rows = main_rows(exp, main)
+    if rows:
+        lines += ["## SR per scene and band (training seed 0)", ""] + _per_scene_table(rows) + [""]
+    if ood:
+        lines += [
+            "## Few-shot on held-out scenes",
+            "",
+            "DualMind and IL-only fine-tuned from their training-scene runs, Scratch from random weights, on that "
+            "many expert episodes of each held-out scene (0: the training-scene run as it is).",
+            "",
+        ]
+        lines += _few_shot_table(few_shot_runs(exp, ood)) + [""]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(runner, out: str) -> list[str]:
+    """Writes the report files for every finished evaluation; returns their paths."""
+    exp = runner.exp
+    os.makedirs(out, exist_ok=True)
+    evals, budgets, written = {}, {}, []
+    for e in runner._selected(exp.evaluations):
+        if not os.path.exists(runner.eval_path(e.name)):
+            continue
+        ev = _read_json(runner.eval_path(e.name))
+        b = budget(runner, e.training)
+        record = dict(
+            evaluation=e.name,
+            training=e.training,
+            config=exp.training(e.training).__dict__,
+            budget=b,
+            rows=ev["rows"],
+            greedy=ev.get("greedy"),
+            eval_seconds=ev.get("seconds"),
+        )
+        evals[e.name], budgets[e.name] = record, b
+        path = os.path.join(out, f"{e.name}.json")
+        _write_atomic(path, json.dumps(record, indent=1, default=str))
+        written.append(path)
+        if os.path.exists(runner.eval_path(e.name, "md")):
+            md = os.path.join(out, f"{e.name}.md")
+            with open(runner.eval_path(e.name, "md")) as f:
+                _write_atomic(md, f.read())
+            written.append(md)
+    if not evals:
+        return written
+    path = os.path.join(out, "summary.md")
+    _write_atomic(path, summary_markdown(exp, evals, budgets))
+    written.append(path)
+    rows = main_rows(exp, {k: v for k, v in evals.items() if not k.startswith("ood")})
+    if rows:
+        path = os.path.join(out, "main_sr_spl.png")
+        plot_sr_spl(rows, path, title=f"ImageNav maze, {exp.name}: the main runs (training seed 0)")
+        written.append(path)
+    ood = {k: v for k, v in evals.items() if k.startswith("ood")}
+    if ood:
+        runs = few_shot_runs(exp, ood)
+        path = os.path.join(out, "few_shot.png")
+        plot_few_shot(
+            {m: {n: float(np.mean(v)) for n, v in by_n.items()} for m, by_n in runs.items()},
+            path,
+            errors={m: {n: float(np.std(v)) for n, v in by_n.items()} for m, by_n in runs.items()},
+            title=f"ImageNav maze, {exp.name}: few-shot on held-out scenes",
+            ylabel="SR",
+        )
+        written.append(path)
+    curves = {
+        t.name: history(os.path.join(runner.train_dir(t.name), "history.jsonl"))
+        for t in runner._selected(exp.trainings)
+    }
+    curves = {k: v for k, v in curves.items() if v}
+    if curves:
+        path = os.path.join(out, "learning_curves.png")
+        plot_learning_curves(curves, path)
+        written.append(path)
+    return written

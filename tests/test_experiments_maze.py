@@ -1,0 +1,116 @@
+"""The maze experiment end to end on its tiny scale: collection, DualMind's two phases, the
+evaluations by eval.habitat, a few-shot fine-tune and the report; a rerun that does
+nothing; the experiment's definition (shared budget, seeds, ablations)."""
+
+import json
+import os
+
+import pytest
+
+from experiments import maze_nav, maze_report
+from experiments.maze_nav import MazeRunner
+
+ONLY = (
+    "maze",
+    "dualmind_p1",
+    "dualmind",
+    "dualmind_eval",
+    "ood1",
+    "ood1_dualmind",
+    "ood1_dualmind_eval",
+    "ood0_dualmind_eval",
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_maze(tmp_path_factory):
+    work = str(tmp_path_factory.mktemp("maze"))
+    runner = MazeRunner(maze_nav.experiment("tiny"), work, only=ONLY, log=lambda *_: None, progress=False)
+    runner.run("all")
+    return runner, work
+
+
+@pytest.mark.slow
+def test_every_stage_runs_and_the_report_has_the_main_few_shot_and_ablation_tables(tiny_maze):
+    runner, work = tiny_maze
+    for item in ("collect.maze", "collect.ood1", "phase1.dualmind_p1", "phase2.dualmind", "eval.dualmind_eval"):
+        mark = json.load(open(os.path.join(work, "stages", f"{item}.json")))
+        assert "cores" in mark["hardware"]
+    assert json.load(open(os.path.join(work, "stages", "collect.maze.json")))["episodes"] == 2
+    ev = json.load(open(runner.eval_path("dualmind_eval")))
+    policies = {r["policy"] for r in ev["rows"]}
+    assert policies == {"model", "expert", "random"}  # the main DualMind evaluation carries the references
+    assert {r["scene"] for r in ev["rows"]} == {"Convoy", "overall"}
+    assert {r["policy"] for r in json.load(open(runner.eval_path("ood1_dualmind_eval")))["rows"]} == {"model"}
+    ood = json.load(open(runner.eval_path("ood1_dualmind_eval")))
+    assert {r["scene"] for r in ood["rows"]} == {"Goffs", "overall"}  # the held-out scene
+    out = os.path.join(work, "results")
+    for name in ("summary.md", "dualmind_eval.json", "main_sr_spl.png", "few_shot.png", "learning_curves.png"):
+        assert os.path.getsize(os.path.join(out, name)) > 0, name
+    summary = open(os.path.join(out, "summary.md")).read()
+    assert "## Main result" in summary and "| expert (reference) |" in summary
+    assert "| SMART-only | smart_only | 0 | not run |" in summary  # asked for, not run here
+    assert "## Context length (paper Fig. 12)" in summary
+    few = summary.split("## Few-shot on held-out scenes")[1]
+    assert "| 0 episodes / scene | 1 episodes / scene |" in few and "| dualmind |" in few
+    record = json.load(open(os.path.join(out, "dualmind_eval.json")))
+    assert record["budget"]["total_steps"] == 4  # Phase I + Phase II: what IL-only spends in its single run
+    assert "| IL-only | il_only | 0 | not run |" in summary
+
+
+@pytest.mark.slow
+def test_rerunning_finished_stages_does_nothing(tiny_maze):
+    runner, work = tiny_maze
+    stages = os.path.join(work, "stages")
+    before = {f: os.path.getmtime(os.path.join(stages, f)) for f in os.listdir(stages)}
+    logs = []
+    MazeRunner(runner.exp, work, only=ONLY, log=logs.append, progress=False).run("all")
+    assert before == {f: os.path.getmtime(os.path.join(stages, f)) for f in os.listdir(stages)}
+    assert sum("already finished, skipped" in line for line in logs) == len(before)
+
+
+def test_the_experiment_shares_one_budget_and_defines_the_seeds_and_ablations():
+    exp = maze_nav.experiment("cpu")
+    runs = {t.name: t for t in exp.trainings}
+    p1, p2 = runs["dualmind_p1"].steps, runs["dualmind"].steps
+    for name in ("il_only", "smart_only", "jointly", "gato_ct", "il_only_s1", "gato_ct_s1"):
+        assert runs[name].steps == p1 + p2 and runs[name].phase == 2, name
+    for name, t in runs.items():
+        if not name.startswith("ood"):
+            assert (t.batch_size, t.lr, t.data) == (16, 1e-3, ("maze",)), name
+    assert runs["dualmind"].train_blocks and runs["dualmind"].init_from == "dualmind_p1"
+    assert runs["dualmind_s1"].init_from == "dualmind_p1_s1" and runs["dualmind_p1_s1"].seed == 1
+    assert dict(runs["dualmind_single_p1"].model_overrides) == {"tokenization": "single"}
+    assert dict(runs["dualmind_ctx10"].model_overrides) == {"context": 10}
+    assert dict(runs["dualmind_ctx10_p1"].model_overrides) == {"context": 10}  # both phases
+    assert runs["gato_ct"].variant == "gato_ct"
+    # few-shot: fine-tunes start from the training-scene runs; Scratch from nothing
+    assert runs["ood100_dualmind"].init_from == "dualmind" and runs["ood100_dualmind"].train_blocks
+    assert runs["ood100_il_only"].init_from == "il_only" and runs["ood100_scratch"].init_from is None
+    evals = {e.name: e for e in exp.evaluations}
+    assert evals["dualmind_eval"].episodes == 100 and evals["dualmind_eval"].scenes == ("eval",)
+    assert evals["ood10_scratch_eval"].scenes == ("heldout",)
+    contexts = [run for _, run in maze_nav.tables(exp)["Context length (paper Fig. 12)"]]
+    assert contexts == ["dualmind_ctx2", "dualmind_ctx4", "dualmind", "dualmind_ctx10"]
+
+
+def test_the_report_averages_training_seeds_and_names_runs_not_yet_run():
+    exp = maze_nav.experiment("tiny")
+
+    def ev(training, sr):
+        row = dict(policy="model", scene="overall", difficulty="overall", success=sr, spl=sr / 2)
+        return {"training": training, "rows": [dict(row, distance_to_goal=1.0, stopped=1.0, steps=10.0)]}
+
+    evals = {"dualmind_eval": ev("dualmind", 0.2), "dualmind_s1_eval": ev("dualmind_s1", 0.4)}
+    runs = maze_report.by_run(exp, evals)
+    assert [r["success"] for r in runs["dualmind"]] == [0.2, 0.4]
+    b = dict(total_steps=4, total_seconds=60.0, chain=[dict(hardware="cpu")])
+    table = "\n".join(maze_report._table(maze_nav.MAIN, runs, {"dualmind": b}))
+    assert "| DualMind | dualmind | 2 | 0.300 ± 0.100 | 0.150 ± 0.050 |" in table
+    assert "| IL-only | il_only | 0 | not run |" in table
+
+
+def test_an_unknown_scale_or_item_is_named():
+    assert maze_nav.main(["--workdir", "/tmp/unused", "--only", "nope"]) == 2
+    with pytest.raises(SystemExit):
+        maze_nav.main(["--workdir", "/tmp/unused", "--scale", "huge"])
