@@ -36,6 +36,7 @@ import re
 import sys
 
 from dm_jax.checkpoint import CheckpointError
+from dm_jax.cli import enable_for_cli
 from dm_jax.progress import add_progress_argument
 from experiments.metaworld_state import seed_suffix
 from experiments.runner import Experiment, Runner, StageError, Training, add_stage_arguments
@@ -310,6 +311,7 @@ def main(argv=None) -> int:
     add_stage_arguments(ap, SCALES, "cpu", "cpu: the study on 2 CPU cores; tiny: CI")
     add_progress_argument(ap)
     args = ap.parse_args(argv)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
     try:
         exp = experiment(args.scale)
         runner = MazeRunner(

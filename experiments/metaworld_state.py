@@ -24,6 +24,7 @@ import dataclasses
 import sys
 
 from dm_jax.checkpoint import CheckpointError
+from dm_jax.cli import enable_for_cli
 from dm_jax.progress import add_progress_argument
 from experiments.runner import Dataset, Evaluation, Experiment, Runner, StageError, Training, add_stage_arguments
 
@@ -237,6 +238,7 @@ def main(argv=None) -> int:
     ap.add_argument("--ship-to", default=None, help="default: the checkpoint eval.metaworld evaluates by default")
     add_progress_argument(ap)
     args = ap.parse_args(argv)
+    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
     try:
         runner = Runner(
             experiment(args.scale),
