@@ -30,8 +30,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
 import re
 import sys
 
@@ -239,6 +237,8 @@ def few_shot(s: dict, shared: dict) -> tuple[list[MazeData], list[Training]]:
 class MazeRunner(Runner):
     """The runner's stages with the maze's collection, evaluation and report."""
 
+    report_module = "experiments.maze_report"
+
     def stage_collect(self) -> None:
         from envs.maze.collect import collect, resolve_scenes
 
@@ -267,10 +267,7 @@ class MazeRunner(Runner):
         from eval import habitat
 
         def one(e: MazeEvaluation):
-            t = self.exp.training(e.training)
-            if not self.done(f"phase{t.phase}", t):
-                raise StageError(f"evaluation {e.name!r} needs training {t.name!r}, which has not finished")
-            os.makedirs(os.path.dirname(self.eval_path(e.name)), exist_ok=True)
+            t = self._evaluated_run(e)
             argv = [
                 "--checkpoint", self.train_dir(t.name),
                 "--scenes", *resolve_scenes(e.scenes),
@@ -286,18 +283,9 @@ class MazeRunner(Runner):
                 habitat.main(argv)
             except SystemExit as exc:  # eval.habitat's one-line errors
                 raise StageError(f"evaluation {e.name!r} failed: {exc}") from None
-            os.replace(self.eval_path(e.name) + ".tmp", self.eval_path(e.name))
-            with open(self.eval_path(e.name)) as f:
-                return dict(eval_seconds=round(json.load(f)["seconds"], 1))
+            return self._publish_eval(e.name)
 
         self._each("eval", self.exp.evaluations, one)
-
-    def stage_report(self) -> None:
-        from experiments import maze_report
-
-        out = self.results or os.path.join(self.workdir, "results")
-        written = maze_report.write_report(self, out)
-        self.log(f"[report] wrote {len(written)} files under {out}")
 
 
 def main(argv=None) -> int:

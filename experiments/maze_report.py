@@ -10,15 +10,13 @@ episodes per held-out scene); SR per scene and band of the main runs. Figures:
 
 from __future__ import annotations
 
-import json
 import os
 
 import numpy as np
 
 from eval.plots import plot_few_shot, plot_sr_spl
 from experiments.maze_nav import MAIN, tables
-from experiments.report import _read_json, _write_atomic, budget, history
-from train.plot import plot_learning_curves
+from experiments.report import _write_atomic, copy_evaluations, learning_curves
 
 
 def overall(ev: dict, policy: str = "model") -> dict | None:
@@ -149,31 +147,7 @@ def summary_markdown(exp, evals: dict[str, dict], budgets: dict[str, dict]) -> s
 def write_report(runner, out: str) -> list[str]:
     """Writes the report files for every finished evaluation; returns their paths."""
     exp = runner.exp
-    os.makedirs(out, exist_ok=True)
-    evals, budgets, written = {}, {}, []
-    for e in runner._selected(exp.evaluations):
-        if not os.path.exists(runner.eval_path(e.name)):
-            continue
-        ev = _read_json(runner.eval_path(e.name))
-        b = budget(runner, e.training)
-        record = dict(
-            evaluation=e.name,
-            training=e.training,
-            config=exp.training(e.training).__dict__,
-            budget=b,
-            rows=ev["rows"],
-            greedy=ev.get("greedy"),
-            eval_seconds=ev.get("seconds"),
-        )
-        evals[e.name], budgets[e.name] = record, b
-        path = os.path.join(out, f"{e.name}.json")
-        _write_atomic(path, json.dumps(record, indent=1, default=str))
-        written.append(path)
-        if os.path.exists(runner.eval_path(e.name, "md")):
-            md = os.path.join(out, f"{e.name}.md")
-            with open(runner.eval_path(e.name, "md")) as f:
-                _write_atomic(md, f.read())
-            written.append(md)
+    evals, budgets, written = copy_evaluations(runner, out, keys=("rows", "greedy"))
     if not evals:
         return written
     path = os.path.join(out, "summary.md")
@@ -196,13 +170,4 @@ def write_report(runner, out: str) -> list[str]:
             ylabel="SR",
         )
         written.append(path)
-    curves = {
-        t.name: history(os.path.join(runner.train_dir(t.name), "history.jsonl"))
-        for t in runner._selected(exp.trainings)
-    }
-    curves = {k: v for k, v in curves.items() if v}
-    if curves:
-        path = os.path.join(out, "learning_curves.png")
-        plot_learning_curves(curves, path)
-        written.append(path)
-    return written
+    return written + learning_curves(runner, out)

@@ -230,8 +230,13 @@ def sr_series(evals: dict[str, dict]) -> dict[str, dict[str, float]]:
     return {name: {r["task"]: r["sr"] for r in ev["rows"] if r["policy"] == "model"} for name, ev in evals.items()}
 
 
-def write_report(runner, out: str) -> list[str]:
-    """Writes the report files for every finished evaluation; returns their paths."""
+EVAL_KEYS = ("rows", "means", "seeds", "tasks", "window", "backend", "policy_dtype")
+
+
+def copy_evaluations(runner, out: str, keys=EVAL_KEYS) -> tuple[dict, dict, list[str]]:
+    """Every finished evaluation as `<out>/<evaluation>.json` (its `keys`, with the training
+    run's config and budget beside them) and its Markdown; returns (evaluation name -> that
+    record, evaluation name -> budget, the paths written)."""
     exp = runner.exp
     os.makedirs(out, exist_ok=True)
     evals, budgets, written = {}, {}, []
@@ -245,7 +250,7 @@ def write_report(runner, out: str) -> list[str]:
             training=e.training,
             config=exp.training(e.training).__dict__,
             budget=b,
-            **{k: ev[k] for k in ("rows", "means", "seeds", "tasks", "window", "backend", "policy_dtype") if k in ev},
+            **{k: ev[k] for k in keys if k in ev},
             eval_seconds=ev.get("seconds"),
         )
         evals[e.name], budgets[e.name] = record, b
@@ -257,6 +262,27 @@ def write_report(runner, out: str) -> list[str]:
             with open(runner.eval_path(e.name, "md")) as f:
                 _write_atomic(md, f.read())
             written.append(md)
+    return evals, budgets, written
+
+
+def learning_curves(runner, out: str) -> list[str]:
+    """`<out>/learning_curves.png` from every selected run's history.jsonl (none: nothing)."""
+    runs = {
+        t.name: history(os.path.join(runner.train_dir(t.name), "history.jsonl"))
+        for t in runner._selected(runner.exp.trainings)
+    }
+    runs = {k: v for k, v in runs.items() if v}
+    if not runs:
+        return []
+    path = os.path.join(out, "learning_curves.png")
+    plot_learning_curves(runs, path)
+    return [path]
+
+
+def write_report(runner, out: str) -> list[str]:
+    """Writes the report files for every finished evaluation; returns their paths."""
+    exp = runner.exp
+    evals, budgets, written = copy_evaluations(runner, out)
     if evals:
         path = os.path.join(out, "summary.md")
         _write_atomic(path, summary_markdown(exp, evals, budgets))
@@ -279,13 +305,4 @@ def write_report(runner, out: str) -> list[str]:
                     ylabel="mean " + ylabel,
                 )
             written.append(path)
-    runs = {
-        t.name: history(os.path.join(runner.train_dir(t.name), "history.jsonl"))
-        for t in runner._selected(exp.trainings)
-    }
-    runs = {k: v for k, v in runs.items() if v}
-    if runs:
-        path = os.path.join(out, "learning_curves.png")
-        plot_learning_curves(runs, path)
-        written.append(path)
-    return written
+    return written + learning_curves(runner, out)

@@ -359,10 +359,7 @@ class Runner:
         from eval import metaworld as mw_eval
 
         def one(e: Evaluation):
-            t = self.exp.training(e.training)
-            if not self.done(f"phase{t.phase}", t):
-                raise StageError(f"evaluation {e.name!r} needs training {t.name!r}, which has not finished")
-            os.makedirs(os.path.dirname(self.eval_path(e.name)), exist_ok=True)
+            t = self._evaluated_run(e)
             argv = [
                 "--checkpoint",
                 self.train_dir(t.name),
@@ -384,15 +381,31 @@ class Runner:
             rc = mw_eval.main(argv)
             if rc:
                 raise StageError(f"evaluation {e.name!r} failed (eval.metaworld exit code {rc})")
-            os.replace(self.eval_path(e.name) + ".tmp", self.eval_path(e.name))
-            with open(self.eval_path(e.name)) as f:
-                return dict(eval_seconds=round(json.load(f)["seconds"], 1))
+            return self._publish_eval(e.name)
 
         self._each("eval", self.exp.evaluations, one)
 
+    def _evaluated_run(self, e) -> Training:
+        """Evaluation `e`'s training run, refused unless it finished; the eval folder made."""
+        t = self.exp.training(e.training)
+        if not self.done(f"phase{t.phase}", t):
+            raise StageError(f"evaluation {e.name!r} needs training {t.name!r}, which has not finished")
+        os.makedirs(os.path.dirname(self.eval_path(e.name)), exist_ok=True)
+        return t
+
+    def _publish_eval(self, name: str) -> dict:
+        """An evaluator's finished `<name>.json.tmp` in place (never a half-written file as
+        the result); its wall time, for the stage marker."""
+        os.replace(self.eval_path(name) + ".tmp", self.eval_path(name))
+        with open(self.eval_path(name)) as f:
+            return dict(eval_seconds=round(json.load(f)["seconds"], 1))
+
+    # the module whose write_report(runner, out) the report stage calls
+    report_module = "experiments.report"
+
     def stage_report(self) -> None:
-        from experiments import report
+        import importlib
 
         out = self.results or os.path.join(self.workdir, "results")
-        written = report.write_report(self, out)
+        written = importlib.import_module(self.report_module).write_report(self, out)
         self.log(f"[report] wrote {len(written)} files under {out}")
