@@ -36,8 +36,7 @@ import sys
 from dm_jax.checkpoint import CheckpointError
 from dm_jax.cli import enable_for_cli
 from dm_jax.progress import add_progress_argument
-from experiments.metaworld_state import seed_suffix
-from experiments.runner import Experiment, Runner, StageError, Training, add_stage_arguments
+from experiments.runner import Experiment, Runner, StageError, Training, add_stage_arguments, seed_suffix
 
 
 @dataclasses.dataclass(frozen=True)

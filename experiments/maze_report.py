@@ -17,6 +17,7 @@ import numpy as np
 from eval.plots import plot_few_shot, plot_sr_spl
 from experiments.maze_nav import MAIN, tables
 from experiments.report import _write_atomic, copy_evaluations, learning_curves
+from experiments.runner import seed_zero_name
 
 
 def overall(ev: dict, policy: str = "model") -> dict | None:
@@ -29,7 +30,7 @@ def by_run(exp, evals: dict[str, dict]) -> dict[str, list[dict]]:
     out: dict[str, list[dict]] = {}
     for ev in evals.values():
         t = exp.training(ev["training"])
-        run = t.name.removesuffix(f"_s{t.seed}") if t.seed else t.name
+        run = seed_zero_name(t)
         row = overall(ev)
         if row is not None:
             out.setdefault(run, []).append(row)

@@ -26,7 +26,16 @@ import sys
 from dm_jax.checkpoint import CheckpointError
 from dm_jax.cli import enable_for_cli
 from dm_jax.progress import add_progress_argument
-from experiments.runner import Dataset, Evaluation, Experiment, Runner, StageError, Training, add_stage_arguments
+from experiments.runner import (
+    Dataset,
+    Evaluation,
+    Experiment,
+    Runner,
+    StageError,
+    Training,
+    add_stage_arguments,
+    seed_suffix,
+)
 
 # The budget of every method: Phase I and Phase II steps of DualMind; a single-phase
 # baseline runs PHASE1 + PHASE2 steps. Shared optimiser settings (not tuned per method).
@@ -131,10 +140,6 @@ def experiment(scale: str = "cpu") -> Experiment:
 # The ML45 runs trained again under other training seeds, reported as mean ± std over seeds:
 # DualMind (its default, blocks trained in Phase II) with its own Phase I, and IL-only.
 SEEDED = ("dualmind_blocks", "il_only")
-
-
-def seed_suffix(seed: int) -> str:
-    return "" if seed == 0 else f"_s{seed}"
 
 
 def seeded_runs(trainings: list[Training], seeds: tuple[int, ...]) -> list[Training]:

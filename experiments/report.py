@@ -15,6 +15,7 @@ import os
 import numpy as np
 
 from eval.plots import plot_few_shot, plot_sr_per_task
+from experiments.runner import seed_zero_name
 from train.plot import plot_learning_curves
 
 
@@ -99,7 +100,7 @@ def seed_runs(exp, evals: dict[str, dict]) -> dict[str, list[tuple[float, int]]]
     out: dict[str, list[tuple[float, int]]] = {}
     for ev in evals.values():
         t = exp.training(ev["training"])
-        run = t.name.removesuffix(f"_s{t.seed}") if t.seed else t.name
+        run = seed_zero_name(t)
         srs = [r["sr"] for r in ev["rows"] if r["policy"] == "model"]
         out.setdefault(run, []).append((float(np.mean(srs)), sum(sr >= 0.9 for sr in srs)))
     return out

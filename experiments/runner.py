@@ -113,6 +113,16 @@ class Experiment:
         return next(t for t in self.trainings if t.name == name)
 
 
+def seed_suffix(seed: int) -> str:
+    """A run trained under training seed k is named `<run>_s<k>`; seed 0 is the plain name."""
+    return "" if seed == 0 else f"_s{seed}"
+
+
+def seed_zero_name(t: Training) -> str:
+    """The name of run `t` under training seed 0: what a report groups its seeds by."""
+    return t.name.removesuffix(seed_suffix(t.seed)) if t.seed else t.name
+
+
 class StageError(ValueError):
     pass
 
