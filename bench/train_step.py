@@ -2,6 +2,7 @@
 
     python bench/train_step.py --preset tiny --batch 4 8                   # CPU
     python bench/train_step.py --preset paper --bf16 --batch 16 128 --out bench.json   # GPU
+    python bench/train_step.py --preset tiny --phase 2 --variant il_only --goal-image --batch 16   # ImageNav IL-only
 
 Each row: a jitted, state-donating update of the real loss on a synthetic batch already on
 the device (so the loader is not measured), data-parallel over the first `--devices`
@@ -31,7 +32,7 @@ from bench.jsonout import write_json  # noqa: E402
 from bench.profiling import kernel_table  # noqa: E402
 from dm_jax.config import get_config  # noqa: E402
 from dm_jax.model import DualMind, init_params  # noqa: E402
-from dm_jax.objectives import get_objective, init_target, trainable_labels  # noqa: E402
+from dm_jax.objectives import VARIANTS, get_objective, init_target, trainable_labels  # noqa: E402
 from dm_jax.vit import resolve_attention  # noqa: E402
 from train.loop import TrainConfig, TrainState, describe_params, make_optimizer, make_update_fn  # noqa: E402
 
@@ -48,7 +49,7 @@ def peak_flops(device) -> float | None:
     return None
 
 
-def synthetic_batch(cfg, batch: int, phase: int, rng: np.random.Generator) -> dict:
+def synthetic_batch(cfg, batch: int, phase: int, rng: np.random.Generator, goal_image: bool = False) -> dict:
     t, s = cfg.context, cfg.encoder.image_size
     out = dict(
         state=rng.normal(size=(batch, t, 44)).astype(np.float32),
@@ -58,7 +59,10 @@ def synthetic_batch(cfg, batch: int, phase: int, rng: np.random.Generator) -> di
     )
     if cfg.uses_images:
         out["image"] = rng.integers(0, 256, (batch, t, s, s, 3), dtype=np.uint8)
-    if phase == 2:  # a text-prompt batch (Meta-World): 16 frozen text-encoder feature vectors per sample
+    if phase == 2 and goal_image:  # an ImageNav batch: one goal image per sample, through the model's own encoder
+        out["prompt_image"] = rng.integers(0, 256, (batch, s, s, 3), dtype=np.uint8)
+        out["prompt_image_mask"] = np.ones((batch,), bool)
+    elif phase == 2:  # a text-prompt batch (Meta-World): 16 frozen text-encoder feature vectors per sample
         out["prompt_features"] = rng.normal(size=(batch, PROMPT_LEN, cfg.text_prompt_dim)).astype(np.float32)
         out["prompt_mask"] = np.ones((batch, PROMPT_LEN), bool)
     return out
@@ -82,15 +86,37 @@ def count_flops_with_xla_attention(fn, *args) -> float:
         return count_flops(fn, *args)
 
 
+def model_config(preset: str, tokenization: str | None, gelu: str, overrides: dict | None = None):
+    """The preset with `--tokenization`, `--gelu` and `--set` applied (dotted keys reach the encoder)."""
+    top = {} if tokenization is None else dict(tokenization=tokenization)
+    enc = {"gelu": gelu}
+    for k, v in (overrides or {}).items():
+        if k.startswith("encoder."):
+            enc[k.removeprefix("encoder.")] = v
+        else:
+            top[k] = v
+    return get_config(preset, **top).replace(encoder=enc)
+
+
 def setup(
-    preset: str, phase: int, batch: int, bf16: bool, devices: list, tokenization: str, gelu: str, schedule_steps: int
+    preset: str,
+    phase: int,
+    batch: int,
+    bf16: bool,
+    devices: list,
+    tokenization: str,
+    gelu: str,
+    schedule_steps: int,
+    variant: str = "dualmind",
+    goal_image: bool = False,
+    overrides: dict | None = None,
 ):
     """The model, the sharded train state and synthetic batch, and the jitted update, data-parallel
     over `devices` (state replicated, batch split along its first axis). The same arguments give
-    the same parameters and batch whatever the device count."""
-    overrides = {} if tokenization is None else dict(tokenization=tokenization)
-    cfg = get_config(preset, **overrides).replace(encoder={"gelu": gelu})
-    obj = get_objective("dualmind", phase)
+    the same parameters and batch whatever the device count. Phase 1 is always DualMind's;
+    `variant` picks the phase-2 objective (a single-phase baseline trains from random weights)."""
+    cfg = model_config(preset, tokenization, gelu, overrides)
+    obj = get_objective("dualmind" if phase == 1 else variant, phase)
     model = DualMind(cfg, jnp.bfloat16 if bf16 else jnp.float32)
     mesh = Mesh(np.asarray(devices), ("data",))
     repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
@@ -102,7 +128,7 @@ def setup(
     state = jax.device_put(
         TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), target, jax.random.PRNGKey(1)), repl
     )
-    host_batch = synthetic_batch(cfg, batch, phase, np.random.default_rng(0))
+    host_batch = synthetic_batch(cfg, batch, phase, np.random.default_rng(0), goal_image)
     dev_batch = {k: jax.device_put(v, data) for k, v in host_batch.items()}
     update_fn = make_update_fn(model, obj, tx, labels, 0.005)
     update = jax.jit(update_fn, out_shardings=(repl, repl), donate_argnums=0)
@@ -143,8 +169,11 @@ def bench_one(
     tokenization: str,
     profile_dir: str | None = None,
     gelu: str = "exact",
+    variant: str = "dualmind",
+    goal_image: bool = False,
+    overrides: dict | None = None,
 ):
-    s = setup(preset, phase, batch, bf16, devices, tokenization, gelu, steps + 10)
+    s = setup(preset, phase, batch, bf16, devices, tokenization, gelu, steps + 10, variant, goal_image, overrides)
     cfg, model, labels, state, dev_batch, update = (
         s[k] for k in ("cfg", "model", "labels", "state", "batch", "update")
     )
@@ -194,7 +223,10 @@ def bench_one(
     counts = describe_params(state.params, labels)
     return {
         "preset": preset,
+        "overrides": overrides or {},
         "phase": phase,
+        "variant": "dualmind" if phase == 1 else variant,
+        "prompt": "goal image" if phase == 2 and goal_image else ("text" if phase == 2 else None),
         "tokenization": cfg.tokenization,
         "batch": batch,
         "bf16": bf16,
@@ -230,6 +262,14 @@ def matmul_rate(n: int, repeats: int = 10) -> dict:
         mm(a).block_until_ready()
         best = min(best, time.perf_counter() - t0)
     return dict(n=n, seconds=best, gflops_per_s=2 * n**3 / best / 1e9)
+
+
+def config_override(text: str) -> tuple[str, int | str]:
+    """KEY=VALUE for --set: an integer value where it parses as one."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE, e.g. d_model=128")
+    return key, int(value) if value.lstrip("-").isdigit() else value
 
 
 def scaling(rows: list[dict]) -> list[dict]:
@@ -311,6 +351,25 @@ def main(argv=None):
         default=None,
         help="the loss check's tolerance, relative (default: 2e-2 with --bf16, 1e-4 in float32)",
     )
+    ap.add_argument(
+        "--variant",
+        choices=VARIANTS,
+        default="dualmind",
+        help="the phase-2 objective: DualMind's Phase II or a single-phase baseline (which trains the encoder)",
+    )
+    ap.add_argument(
+        "--goal-image",
+        action="store_true",
+        help="phase 2 prompted by a goal image through the model's own encoder (ImageNav) instead of text features",
+    )
+    ap.add_argument(
+        "--set",
+        type=config_override,
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="model config overrides on the preset, e.g. d_model=128 layers=4 encoder.width=128 encoder.depth=4",
+    )
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
     ap.add_argument(
         "--attention",
@@ -335,6 +394,10 @@ def main(argv=None):
     if args.attention != "auto":
         os.environ["DM_JAX_ATTENTION"] = args.attention
     phases = [1, 2] if args.phase == "both" else [int(args.phase)]
+    try:
+        model_config(args.preset, args.tokenization, args.gelu, dict(args.set))
+    except (TypeError, ValueError) as e:  # an unknown preset or config field, named
+        ap.error(f"--preset/--set: {e}")
     counts = args.devices or [jax.local_device_count()]
     if max(counts) > jax.local_device_count() or min(counts) < 1:
         ap.error(f"--devices {counts}: this machine has {jax.local_device_count()} {jax.default_backend()} device(s)")
@@ -349,6 +412,9 @@ def main(argv=None):
     if args.matmul:
         result["matmul"] = matmul_rate(args.matmul)
         print(f"{args.matmul}x{args.matmul} float32 matmul: {result['matmul']['gflops_per_s']:.1f} GFLOP/s", flush=True)
+    if 2 in phases or args.set:
+        prompt = "goal image" if args.goal_image else "text features"
+        print(f"phase 2: {args.variant}, {prompt} prompts; config overrides: {dict(args.set) or 'none'}", flush=True)
     print(
         f"{'preset':7} {'ph':>2} {'dev':>3} {'batch':>5} {'step ms':>9} {'samples/s':>10} {'TFLOP/s':>8} "
         f"{'MFU':>6} {'host MB':>8} {'dev MB':>8} {'loss':>7}",
@@ -367,6 +433,9 @@ def main(argv=None):
                     args.tokenization,
                     args.profile,
                     args.gelu,
+                    args.variant,
+                    args.goal_image,
+                    dict(args.set),
                 )
                 if "matmul" in result:  # the step's FLOP/s as a fraction of the device's own matmul rate
                     r["of_matmul_rate"] = r["tflops_per_s"] * 1e3 / result["matmul"]["gflops_per_s"]
