@@ -21,8 +21,9 @@
 #   long: 240, 0, 6, 1000, 8000    four times the episodes and the steps
 #   il:   60, 0, 6, 0, 2300        IL-only, no Phase I: the image encoder trained by BC itself
 #                                  (on augmented frames), the same 2,300 steps in all as base;
-#                                  not in the default list: 1.4 s a step on 2 cores shared with
-#                                  another training run, against 0.02 s for a cached Phase II step
+#                                  not in the default list: 0.33 s a step on 2 cores shared with
+#                                  another training run (about 44 min in all), against 0.02 s
+#                                  for a cached Phase II step
 # Every stage resumes from what it wrote; a finished variant is skipped. Results: one JSON
 # per variant and a summary table under $OUT.
 set -euo pipefail
@@ -73,7 +74,8 @@ for v in $VARIANTS; do
   echo "[$v] $((SECONDS - t0)) s"
 done
 
-$PY - "$OUT" $VARIANTS <<'EOF'
+# the summary covers every variant with results under $OUT, whichever were run this time
+$PY - "$OUT" base dart ctx2 data long il <<'EOF'
 import json, os, sys
 out, names = sys.argv[1], sys.argv[2:]
 lines = [
