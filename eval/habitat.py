@@ -40,7 +40,14 @@ from envs.maze import DIFFICULTIES, NUM_ACTIONS, MazeEnv, episode_metrics, exper
 from envs.maze.splits import EVAL_SCENES
 from eval import report
 from eval.plots import plot_path_beside, plot_sr_spl
-from eval.rollout import expert_policy, model_policy, random_policy, record_episodes, run_episodes, write_gif
+from eval.rollout import (
+    expert_policy,
+    model_policy,
+    random_policy,
+    record_episodes,
+    run_episodes_pooled,
+    write_gif,
+)
 
 EVAL_DIFFICULTIES = ("easy", "medium", "hard")
 GROUP = ("policy", "scene", "difficulty")
@@ -50,6 +57,11 @@ METRIC_SOURCES = dict(
     success="success", spl="spl", distance_to_goal="distance_to_goal", stopped="called_stop", steps="steps"
 )
 METRICS = tuple(METRIC_SOURCES)
+# Default env slots: on 2 CPU cores 120 episodes of a sampled policy (mean 46 steps, longest
+# 280) took 67.5 s in one lock-step batch, 73.6 s on 120 slots, 24.7 s on 32 and 19.0 s on 16.
+CPU_SLOTS, ACCELERATOR_SLOTS = 32, 512
+# Episodes reset at once by `evaluate` (their states, 224x224 frames included, held while they run).
+EPISODES_PER_CHUNK = 2048
 
 
 # The stream of an episode's key that its policy's random draws come from (its reset uses
@@ -82,8 +94,9 @@ def evaluate(
     first_seed: int = 0,
 ) -> list[dict]:
     """Per-episode records for every policy on the same episodes, of seeds first_seed ..
-    first_seed + seeds - 1. Episode i's reset and its policy's random draws come from its
-    own key, so the records do not depend on `batch`."""
+    first_seed + seeds - 1, run on `batch` env slots (eval.rollout.run_episodes_pooled: a
+    slot takes the next episode when its own ends). Episode i's reset and its policy's random
+    draws come from its own key, so the records do not depend on `batch`."""
     for name, value in (("episodes", episodes), ("seeds", seeds), ("batch", batch)):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
@@ -100,13 +113,15 @@ def evaluate(
     diffs = jnp.repeat(jnp.asarray([d for _, _, d in jobs], jnp.int32), episodes)
     seeds_of = np.repeat([seed for seed, _, _ in jobs], episodes)
     reset = jax.jit(jax.vmap(env.reset))
+    metrics = lambda st: episode_metrics(st, env.config.success_distance)  # noqa: E731
+    # Episodes are reset a chunk at a time (a chunk's reset states are held while its slots
+    # run through it), `batch` of them stepping at once.
+    chunk = max(batch, EPISODES_PER_CHUNK)
     records = []
     for pol in policies:
-        rollout = jax.jit(
-            lambda st, key, pol=pol: episode_metrics(run_episodes(env, pol, st, key), env.config.success_distance)
-        )
-        for lo in range(0, len(keys), batch):
-            sl = slice(lo, lo + batch)
+        rollout = jax.jit(lambda st, key, pol=pol: run_episodes_pooled(env, pol, st, key, batch, metrics))
+        for lo in range(0, len(keys), chunk):
+            sl = slice(lo, lo + chunk)
             states = reset(keys[sl], scenes[sl], diffs[sl])
             m = jax.device_get(rollout(states, policy_keys(keys[sl])))
             for i in range(len(m["success"])):
@@ -166,7 +181,13 @@ def main(argv=None):
         "its own goal: whether the policy uses its prompt",
     )
     ap.add_argument("--reference", nargs="*", default=["expert", "random"], choices=["expert", "random"])
-    ap.add_argument("--batch", type=int_at_least(1), default=512, help="episodes per jitted rollout")
+    ap.add_argument(
+        "--batch",
+        type=int_at_least(1),
+        default=None,
+        help="env slots stepping at once, each taking the next episode when its own ends (default: "
+        f"{CPU_SLOTS} on a CPU, where a step's cost follows the slots, {ACCELERATOR_SLOTS} on an accelerator)",
+    )
     ap.add_argument("--video", default=None, help="write a GIF of the first policy's first episodes here")
     ap.add_argument("--video-episodes", type=int_at_least(1), default=2)
     ap.add_argument("--json", default=None)
@@ -208,7 +229,7 @@ def main(argv=None):
         episodes=args.episodes,
         seeds=args.seeds,
         difficulties=args.difficulties,
-        batch=args.batch,
+        batch=args.batch or (CPU_SLOTS if jax.default_backend() == "cpu" else ACCELERATOR_SLOTS),
         first_seed=args.first_seed,
     )
     dt = time.perf_counter() - t0

@@ -55,6 +55,58 @@ def run_episodes(env, policy: Policy, states, keys):
     return final
 
 
+def run_episodes_pooled(env, policy: Policy, states, keys, slots: int, metrics_fn):
+    """Runs N episodes (reset `states` and their `keys`, [N] each) on `slots` env slots, each
+    slot taking the next episode as soon as its own is done, and returns `metrics_fn` of every
+    episode's final state, [N] each, in episode order.
+
+    A batch run in lock step (run_episodes) keeps stepping its finished episodes until the
+    longest one ends; here a slot is refilled instead, so the loop's work follows the sum of
+    the episode lengths rather than the batch's longest. Episode i's steps draw from
+    fold_in(base[i], t) with t its own step count, and its policy carry starts from
+    policy.init of its own state, as in run_episodes: the same episodes give the same records
+    whatever `slots` is."""
+    n = keys.shape[0]
+    slots = max(1, min(int(slots), n))
+    init_keys, base = episode_streams(keys)
+    carry0 = policy.init(states, init_keys)
+
+    def take(tree, i):
+        return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+    def put(new, old, mask):
+        return jax.tree_util.tree_map(
+            lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old
+        )
+
+    first = jnp.arange(slots)
+    out = jax.tree_util.tree_map(lambda x: jnp.zeros((n,) + x.shape[1:], x.dtype), metrics_fn(take(states, first)))
+    init = (take(states, first), take(carry0, first), first, jnp.zeros(slots, jnp.int32), jnp.ones(slots, bool))
+
+    def cond(c):
+        return jnp.any(c[0][4])
+
+    def body(c):
+        (s, carry, idx, t, active), nxt, out = c
+        keys_t = jax.vmap(jax.random.fold_in)(base[idx], t)
+        actions, carry = policy.step(carry, s, keys_t)
+        s = jax.vmap(env.step)(s, actions)
+        finished = s.done & active
+        target = jnp.where(finished, idx, n)  # out of range: dropped
+        out = jax.tree_util.tree_map(lambda o, v: o.at[target].set(v, mode="drop"), out, metrics_fn(s))
+        new = nxt + jnp.cumsum(finished) - 1  # the finished slots take the next episodes in slot order
+        refill = finished & (new < n)
+        src = jnp.minimum(new, n - 1)
+        s, carry = put(take(states, src), s, refill), put(take(carry0, src), carry, refill)
+        idx = jnp.where(refill, new, idx)
+        t = jnp.where(refill, 0, t + 1)
+        active = (active & ~finished) | refill
+        return (s, carry, idx, t, active), nxt + refill.sum(), out
+
+    _, _, out = jax.lax.while_loop(cond, body, (init, jnp.int32(slots), out))
+    return out
+
+
 # The stream of an episode's policy-init key that its decoy goal is drawn from.
 DECOY_STREAM = 0x5EED
 

@@ -11,11 +11,19 @@ from dm_jax.data import EpisodeDataset
 from dm_jax.model import init_params
 from dm_jax.objectives import get_objective
 from dm_jax.prompts import build_prompt_encoder
-from envs.maze import NUM_ACTIONS, MazeConfig, MazeEnv, expert_action, motion
+from envs.maze import NUM_ACTIONS, MazeConfig, MazeEnv, episode_metrics, expert_action, motion
 from envs.maze.collect import MOVES, collect, executed_actions, preset_scenes
 from eval import report
 from eval.habitat import episode_keys, evaluate, policy_keys
-from eval.rollout import decoy_goal_images, episode_streams, expert_policy, model_policy, random_policy
+from eval.rollout import (
+    decoy_goal_images,
+    episode_streams,
+    expert_policy,
+    model_policy,
+    random_policy,
+    run_episodes,
+    run_episodes_pooled,
+)
 
 SCENES = ("Convoy", "Beach")
 
@@ -173,6 +181,24 @@ def test_sampled_evaluation_does_not_depend_on_the_batch():
     assert len(three) == 2 * 6 and three == eight
     # The draws differ between episodes (a per-episode key, not one shared stream).
     assert len({r["distance_to_goal"] for r in three if r["policy"] == "random"}) > 1
+
+
+def test_pooled_slots_give_each_episode_what_a_lock_step_batch_gives():
+    """run_episodes_pooled on fewer slots than episodes (each slot refilled with the next
+    episode when its own ends) returns, per episode, the final metrics that one lock-step
+    batch of all of them (run_episodes) gives: the same keys, the same step counts."""
+    agent = micro_agent()
+    env = MazeEnv.from_names(SCENES[:1], MazeConfig(max_steps=10))
+    keys = policy_keys(episode_keys(0, SCENES[0], 0, 6))
+    states = jax.vmap(env.reset)(episode_keys(0, SCENES[0], 0, 6), jax.numpy.zeros(6, int), jax.numpy.zeros(6, int))
+    metrics = lambda st: episode_metrics(st, env.config.success_distance)
+    for pol in (random_policy(NUM_ACTIONS), model_policy(agent, env, greedy=False)):
+        lock = jax.device_get(metrics(run_episodes(env, pol, states, keys)))
+        assert len(set(lock["steps"].tolist())) > 1  # episodes of different lengths: slots are refilled unevenly
+        for slots in (1, 2, 6, 9):
+            pooled = jax.device_get(run_episodes_pooled(env, pol, states, keys, slots, metrics))
+            for k in ("steps", "distance_to_goal", "path_length", "called_stop", "success"):
+                np.testing.assert_array_equal(pooled[k], lock[k], err_msg=f"{pol.name}, {slots} slots: {k}")
 
 
 def test_report_mean_and_std_over_seeds():
