@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
 
@@ -22,6 +23,46 @@ from dm_jax.cli import enable_for_cli, examples
 from dm_jax.progress import add_progress_argument
 from envs.maze.collect import collect, preset_scenes
 from train.loop import TrainConfig, run
+
+# The full navigation study's DualMind evaluation (python -m experiments.maze_nav; its report
+# copies each evaluation here), which the demo's result is printed beside.
+STUDY_EVAL = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "maze_nav", "dualmind_eval.json"
+)
+
+
+def _overall(rows, policy: str = "model") -> dict | None:
+    return next((r for r in rows if r["policy"] == policy and r["scene"] == "overall"), None)
+
+
+def beside_the_study(rows: list[dict], study_path: str = STUDY_EVAL) -> str:
+    """A Markdown table of the demo's overall SR and SPL beside the full navigation study's
+    DualMind (the same scenes, 1,200 protocol episodes), with the gap, or a line saying the
+    study's results are not here."""
+    demo = _overall(rows)
+    if demo is None:
+        raise ValueError("the demo's evaluation has no overall model row")
+    if not os.path.exists(study_path):
+        return f"(the navigation study's results are not at {study_path}: python -m experiments.maze_nav)"
+    with open(study_path) as f:
+        study = json.load(f)
+    full = _overall(study["rows"])
+    if full is None:
+        raise ValueError(f"{study_path} has no overall model row")
+    budget = study.get("budget", {})
+    cfg = study.get("config", {})
+    label = (
+        f"navigation study, DualMind ({cfg.get('preset', '?')} preset, {budget.get('total_steps', '?')} steps at "
+        f"batch {cfg.get('batch_size', '?')}, {', '.join(cfg.get('data', [])) or '?'} data)"
+    )
+    lines = [
+        "| run | episodes | SR | SPL |",
+        "|---|---|---|---|",
+        f"| this demo | {demo['episodes']} | {demo['success']:.3f} | {demo['spl']:.3f} |",
+        f"| {label} | {full['episodes']} | {full['success']:.3f} | {full['spl']:.3f} |",
+        f"| demo minus study | | {demo['success'] - full['success']:+.3f} | {demo['spl'] - full['spl']:+.3f} |",
+    ]
+    return "\n".join(lines)
 
 
 def main(argv=None):
@@ -88,7 +129,9 @@ def main(argv=None):
         "--markdown",
         os.path.join(args.workdir, "eval.md"),
     ]
-    eval_main(eval_args + ([] if args.greedy else ["--sample"]))
+    rows = eval_main(eval_args + ([] if args.greedy else ["--sample"]))
+    print("[demo] beside the full navigation study (results/maze_nav):")
+    print(beside_the_study(rows))
     print(f"[demo] total {time.perf_counter() - t0:.0f} s; results in {args.workdir}/eval.md")
 
 
