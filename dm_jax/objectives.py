@@ -246,7 +246,10 @@ def loss_fn(
     if need_causal:
         h = trunk(tokens, "main", drop_rngs[0])
     if "bc" in obj.losses:
-        terms["bc"], metrics["bc_acc"] = action_ce(apply(DualMind.bc_logits, h), act_tokens, step_mask)
+        # `score_mask` [B,T] (evaluation only, eval.prompt_use): the steps the BC loss and accuracy
+        # average over, a subset of step_mask; the trunk still attends to every valid step.
+        scored = batch.get("score_mask", step_mask).astype(bool) & step_mask
+        terms["bc"], metrics["bc_acc"] = action_ce(apply(DualMind.bc_logits, h), act_tokens, scored)
     if "forward" in obj.losses:
         if target_obs is None:
             raise ValueError("the forward-dynamics loss needs the EMA target encoder (target_obs)")

@@ -11,6 +11,10 @@ forced: the true history in the context) with
 A policy that uses its prompt loses accuracy without it; one that has learned to act from
 the observation and its history alone scores about the same in all three rows. The closed-
 loop counterpart is `python -m eval.habitat --decoy-goals`.
+
+On ImageNav data each row is also split by the expert's action (STOP, MOVE_FORWARD,
+TURN_LEFT, TURN_RIGHT): most steps walk straight on, where the view and the history decide,
+while the turns and the STOP are where the goal should matter.
 """
 
 from __future__ import annotations
@@ -39,24 +43,52 @@ def prompt_variants(batch: dict) -> dict[str, dict]:
     return out
 
 
-def score(agent, batches) -> dict[str, dict[str, float]]:
+def habitat_action_classes(batch: dict) -> jnp.ndarray:
+    """The discrete ImageNav action (0..3, tokenize.HABITAT_ACTIONS) of every step [B, T]."""
+    return jnp.round(batch["action"][..., 0] * 5.0).astype(jnp.int32)
+
+
+def score(agent, batches, by_action: bool = False) -> dict[str, dict]:
     """Mean BC loss and accuracy (every action dimension right) of `agent` over `batches`
-    (prepared as training prepares them), per prompt variant."""
+    (prepared as training prepares them), per prompt variant. With `by_action` (ImageNav
+    batches), each variant's `by_action` also gives them over the steps of each expert action,
+    weighted by its step count, with that count."""
     from dm_jax.objectives import loss_fn
+    from dm_jax.tokenize import HABITAT_ACTIONS
 
     if "bc" not in agent.objective.losses:
         raise ValueError(f"{agent.where}: objective {agent.objective.variant} has no BC head to score")
     model, obj, params = agent.model, agent.objective, agent.params
     one = jax.jit(lambda b: loss_fn(params, b, jax.random.PRNGKey(0), model=model, obj=obj, train=False)[1])
     sums: dict[str, list] = {}
+    per_action: dict[str, dict[str, list]] = {}
     for b in batches:
+        classes = habitat_action_classes(b) if by_action else None
         for name, variant in prompt_variants(b).items():
             m = one(variant)
             sums.setdefault(name, []).append((float(m["loss_bc"]), float(m["bc_acc"])))
-    return {
+            for c, action in enumerate(HABITAT_ACTIONS if by_action else ()):
+                mask = variant["step_mask"].astype(bool) & (classes == c)
+                steps = int(mask.sum())
+                if steps:
+                    mc = one(dict(variant, score_mask=mask))
+                    per_action.setdefault(name, {}).setdefault(action, []).append(
+                        (float(mc["loss_bc"]), float(mc["bc_acc"]), steps)
+                    )
+    rows = {
         k: {"loss_bc": float(np.mean([x[0] for x in v])), "accuracy": float(np.mean([x[1] for x in v]))}
         for k, v in sums.items()
     }
+    for name, actions in per_action.items():
+        rows[name]["by_action"] = {
+            a: {
+                "loss_bc": float(np.average([x[0] for x in v], weights=[x[2] for x in v])),
+                "accuracy": float(np.average([x[1] for x in v], weights=[x[2] for x in v])),
+                "steps": int(sum(x[2] for x in v)),
+            }
+            for a, v in actions.items()
+        }
+    return rows
 
 
 def training_batches(agent, data: list[str], n: int, batch_size: int, seed: int):
@@ -106,13 +138,23 @@ def main(argv=None):
         agent.require_policy()
         if not agent.objective.uses_prompt:
             raise ValueError(f"{args.checkpoint}: objective {agent.objective.variant} takes no prompt")
-        rows = score(agent, training_batches(agent, args.data, args.batches, args.batch_size, args.seed))
+        from dm_jax.data import EpisodeDataset
+
+        by_action = all(EpisodeDataset(p).domain == "maze" for p in args.data)  # discrete ImageNav actions
+        rows = score(agent, training_batches(agent, args.data, args.batches, args.batch_size, args.seed), by_action)
     except (ValueError, OSError) as e:  # CheckpointError, DatasetError, PromptEncoderError included
         sys.exit(f"error: {e}")
     print(f"teacher-forced BC on {args.batches} batches of {args.batch_size} windows of {', '.join(args.data)}")
     print("| prompt | BC accuracy | BC loss |\n|---|---|---|")
     for name, r in rows.items():
         print(f"| {name} | {r['accuracy']:.3f} | {r['loss_bc']:.4f} |")
+    actions = list(next(iter(rows.values())).get("by_action", {}))
+    if actions:
+        print("\nBC accuracy by the expert's action (steps scored)")
+        print("| prompt | " + " | ".join(actions) + " |\n|---|" + "---|" * len(actions))
+        for name, r in rows.items():
+            cells = [f"{r['by_action'][a]['accuracy']:.3f} ({r['by_action'][a]['steps']})" for a in actions]
+            print(f"| {name} | " + " | ".join(cells) + " |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(
