@@ -19,6 +19,8 @@
 #   ctx2: 60, 0, 2, 300, 2000      a 2-step context: less action history to copy from
 #   data: 240, 0, 6, 300, 2000     four times the episodes
 #   long: 240, 0, 6, 1000, 8000    four times the episodes and the steps
+#   tail: 60, 0, 6, 300, 2000      base with --tail-windows in Phase II: an episode's last steps
+#                                  (the STOP among them) scored in as many windows as its middle ones
 #   il:   60, 0, 6, 0, 2300        IL-only, no Phase I: the image encoder trained by BC itself
 #                                  (on augmented frames), the same 2,300 steps in all as base;
 #                                  not in the default list: 0.33 s a step on 2 cores shared with
@@ -42,13 +44,14 @@ spec() {
     ctx2) echo 60 0.0 2 300 2000 ;;
     data) echo 240 0.0 6 300 2000 ;;
     long) echo 240 0.0 6 1000 8000 ;;
+    tail) echo 60 0.0 6 300 2000 --tail-windows ;;
     il) echo 60 0.0 6 0 2300 ;;
-    *) echo "unknown variant $1 (valid: base dart ctx2 data long il)" >&2; exit 2 ;;
+    *) echo "unknown variant $1 (valid: base dart ctx2 data long tail il)" >&2; exit 2 ;;
   esac
 }
 
 for v in $VARIANTS; do
-  read -r episodes noise context steps1 steps2 < <(spec "$v")
+  read -r episodes noise context steps1 steps2 phase2_flags < <(spec "$v")
   data="$W/data_e${episodes}_n${noise}"
   t0=$SECONDS
   if [ ! -f "$OUT/$v.json" ]; then
@@ -56,8 +59,9 @@ for v in $VARIANTS; do
     common=(--data "$data" --preset tiny --context "$context" --batch-size 16 --lr 1e-3 --log-every 20 --no-progress)
     if [ "$steps1" -gt 0 ]; then
       $PY -m train.phase1 --workdir "$W/$v/phase1" --steps "$steps1" --ckpt-every 100 --resume "${common[@]}"
+      # shellcheck disable=SC2086  # phase2_flags: zero or more flags
       $PY -m train.phase2 --workdir "$W/$v/phase2" --steps "$steps2" --ckpt-every 500 --resume \
-        --init-from "$W/$v/phase1" "${common[@]}"
+        --init-from "$W/$v/phase1" "${common[@]}" $phase2_flags
     else
       $PY -m train.phase2 --workdir "$W/$v/phase2" --steps "$steps2" --ckpt-every 500 --resume --variant il_only \
         "${common[@]}"
@@ -75,13 +79,19 @@ for v in $VARIANTS; do
 done
 
 # the summary covers every variant with results under $OUT, whichever were run this time
-$PY - "$OUT" base dart ctx2 data long il <<'EOF'
+$PY - "$OUT" base dart ctx2 data long tail il <<'EOF'
 import json, os, sys
 out, names = sys.argv[1], sys.argv[2:]
 lines = [
-    "| variant | prompt | SR | SPL | geodesic left (m) | called STOP | steps | teacher-forced BC accuracy |",
-    "|---|---|---|---|---|---|---|---|",
+    "| variant | prompt | SR | SPL | geodesic left (m) | called STOP | steps | teacher-forced BC accuracy | teacher-forced accuracy at the expert's STOP |",
+    "|---|---|---|---|---|---|---|---|---|",
 ]
+
+
+def at_stop(row):  # prompt_use files written before its split by action have none
+    return f"{row['by_action']['STOP']['accuracy']:.3f}" if "STOP" in row.get("by_action", {}) else ""
+
+
 for v in names:
     path = os.path.join(out, f"{v}.json")
     if not os.path.exists(path):
@@ -90,10 +100,11 @@ for v in names:
     for r in json.load(open(path))["rows"]:
         if r["scene"] == "overall":
             decoy = "decoy" in r["policy"]
-            acc = tf["other" if decoy else "own"]["accuracy"]
+            tfr = tf["other" if decoy else "own"]
             lines.append(f"| {v} | {'decoy' if decoy else 'own'} goal | {r['success']:.3f} | {r['spl']:.3f} | "
-                         f"{r['distance_to_goal']:.2f} | {r['stopped']:.2f} | {r['steps']:.1f} | {acc:.3f} |")
-    lines.append(f"| {v} | blank goal | | | | | | {tf['blank']['accuracy']:.3f} |")
+                         f"{r['distance_to_goal']:.2f} | {r['stopped']:.2f} | {r['steps']:.1f} | "
+                         f"{tfr['accuracy']:.3f} | {at_stop(tfr)} |")
+    lines.append(f"| {v} | blank goal | | | | | | {tf['blank']['accuracy']:.3f} | {at_stop(tf['blank'])} |")
 open(os.path.join(out, "summary.md"), "w").write("\n".join(lines) + "\n")
 print("\n".join(lines))
 EOF

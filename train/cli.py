@@ -69,6 +69,12 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
     ap.add_argument("--num-workers", type=int_at_least(0), default=0, help="Grain worker processes")
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument(
+        "--tail-windows",
+        action="store_true",
+        help="also train on the windows that end past an episode's last step: every step, the last ones "
+        "included, is then scored in as many windows as any other (default: each step ends one window)",
+    )
+    ap.add_argument(
         "--resume",
         action="store_true",
         help="continue from the last checkpoint in --workdir; only "
@@ -152,6 +158,7 @@ def main(phase: int, argv=None) -> dict:
             log_every=args.log_every,
             num_workers=args.num_workers,
             augment=not args.no_augment,
+            tail_windows=args.tail_windows,
             resume=args.resume,
             progress=not args.no_progress,
             ema_tau=getattr(args, "ema_tau", 0.005),

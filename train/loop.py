@@ -87,6 +87,9 @@ class TrainConfig:
     log_every: int = 10
     num_workers: int = 0
     augment: bool = True
+    # also the windows that end past an episode's last step, so that every step is scored in
+    # `context` windows (dm_jax/data/loader.py); off: each step ends one window
+    tail_windows: bool = False
     ema_tau: float = 0.005
     init_from: str | None = None
     init_encoder: str | None = None  # MultiMAE / timm ViT weights for the image encoder
@@ -458,6 +461,7 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
             features=caches,
             # a CLIP goal-image encoder encodes the goal images themselves
             prompt_images=encoder is not None and encoder.image is not None,
+            tail_windows=tcfg.tail_windows,
         )
     else:
         if tcfg.feature_cache:

@@ -3,7 +3,11 @@
 Every step of every episode ends exactly one window, so an epoch trains on each step once
 as the newest step of its context, and a window that would start before the episode is
 left-padded with zeros (`step_mask` marks the real steps), as at inference, where the first
-steps of an episode have a short context.
+steps of an episode have a short context. The loss covers every step of a window, so an
+episode's last steps are scored in fewer windows than its middle ones (its last step in one,
+against `context` for a middle step). `tail_windows=True` adds the context - 1 windows that
+end past the episode's last step (right-padded, masked likewise): then every step is scored
+in exactly `context` windows.
 
 The pipeline is a chain of Grain MapDatasets, so every element is a pure function of its
 position in the stream:
@@ -151,7 +155,9 @@ class _MakeWindow(grain.transforms.MapWithIndex):
         seed: int,
         features: list | None = None,
         prompt_images: bool = True,
+        tail_windows: bool = False,
     ):
+        self.tail_windows = tail_windows
         self.sources = sources
         self.context = context
         self.image_size = image_size
@@ -166,15 +172,20 @@ class _MakeWindow(grain.transforms.MapWithIndex):
         src = self.sources[k]
         ds = src.dataset
         e = int(np.searchsorted(src.offsets, w, side="right")) - 1
-        end = w - int(src.offsets[e])
-        lo = max(0, end - self.context + 1)
-        pad = self.context - (end - lo + 1)
-        arrays = ds.arrays(e)
         c = self.context
+        # The window holds episode steps end - c + 1 .. end; those outside the episode are
+        # padding: `pad` before its first step, `back` after its last (tail windows only).
+        end = w - int(src.offsets[e])
+        last = int(ds.lengths[e]) - 1
+        lo, hi = max(0, end - c + 1), min(end, last)
+        pad = max(0, c - 1 - end)
+        back = c - pad - (hi - lo + 1)
+        arrays = ds.arrays(e)
+        valid = slice(pad, c - back)
 
         def window(a, shape, dtype):
             out = np.zeros((c, *shape), dtype)
-            out[pad:] = a[lo : end + 1]
+            out[valid] = a[lo : hi + 1]
             return out
 
         sample = {
@@ -182,7 +193,7 @@ class _MakeWindow(grain.transforms.MapWithIndex):
             "action": window(arrays["action"], (ACTION_DIMS,), np.float32),
             "reward": window(arrays["reward"], (), np.float32),
             "timestep": window(arrays["timestep"], (), np.int32),
-            "step_mask": np.arange(c) >= pad,
+            "step_mask": (np.arange(c) >= pad) & (np.arange(c) < c - back),
             "prompt_id": np.int32(src.prompt_id[e]),
             "domain": np.int32(src.domain_id),
             "task_id": np.int32(src.task_id[e]),
@@ -192,8 +203,8 @@ class _MakeWindow(grain.transforms.MapWithIndex):
         if self.features is not None:
             fc = self.features[k]
             tokens = np.empty((c, *fc.frame_shape), np.float32)
-            tokens[:pad] = fc.pad_frame
-            tokens[pad:] = fc.frames(e, lo, end)
+            tokens[:] = fc.pad_frame
+            tokens[valid] = fc.frames(e, lo, hi)
             sample["image_tokens"] = tokens
             sample["goal_features"] = fc.goal(e)
             if self.prompt_images:
@@ -202,7 +213,7 @@ class _MakeWindow(grain.transforms.MapWithIndex):
                 sample["prompt_image"] = np.zeros((s, s, 3), np.uint8) if prompt is None else _resize(prompt, s)
         elif self.with_images:
             s = self.image_size
-            frames = ds.frames(e, range(lo, end + 1))
+            frames = ds.frames(e, range(lo, hi + 1))
             if self.augment:
                 rng = np.random.default_rng((self.seed, index))
                 aug = sample_augmentation(rng, frames.shape[1], frames.shape[2])
@@ -210,7 +221,7 @@ class _MakeWindow(grain.transforms.MapWithIndex):
             else:
                 frames = resize_frames(frames, s)
             image = np.zeros((c, s, s, 3), np.uint8)
-            image[pad:] = frames
+            image[valid] = frames
             sample["image"] = image
             prompt = ds.prompt_image(e)
             sample["prompt_image"] = np.zeros((s, s, 3), np.uint8) if prompt is None else _resize(prompt, s)
@@ -352,6 +363,7 @@ def make_loader(
     read_threads: int = 2,
     features: Sequence | None = None,
     prompt_images: bool = True,
+    tail_windows: bool = False,
 ) -> WindowLoader:
     """Batches of `context`-step windows from several datasets mixed by weight.
 
@@ -359,7 +371,7 @@ def make_loader(
       image uint8 [B,T,S,S,3] and prompt_image uint8 [B,S,S,3]: only when every source has
         frames and S > 0; padded steps and missing prompt images are zeros;
       state f32 [B,T,44], action f32 [B,T,5], reward f32 [B,T], timestep i32 [B,T],
-      step_mask bool [B,T] (False on the left padding);
+      step_mask bool [B,T] (False on the padding: left, and with `tail_windows` right);
       prompt_id i32 [B] (index into `loader.prompt_texts`, -1 = none), task_id i32 [B]
         (index into `loader.tasks`), domain i32 [B] (index into episodes.DOMAINS);
       source i32 [B], episode i32 [B]: where the window came from (bookkeeping).
@@ -414,18 +426,19 @@ def make_loader(
     prompt_texts = sorted(set().union(*(ds.prompt_texts for ds in datasets)))
     task_ids = {t: i for i, t in enumerate(tasks)}
     prompt_ids = {p: i for i, p in enumerate(prompt_texts)}
+    tail = context - 1 if tail_windows else 0  # windows ending past an episode's last step
     tables = []
     for ds in datasets:
         tables.append(
             _Source(
                 dataset=ds,
-                offsets=np.concatenate([[0], np.cumsum(ds.lengths)]).astype(np.int64),
+                offsets=np.concatenate([[0], np.cumsum(ds.lengths + tail)]).astype(np.int64),
                 task_id=np.array([task_ids[t] for t in ds.column("task")], np.int32),
                 prompt_id=np.array([prompt_ids.get(p, -1) for p in ds.column("prompt_text")], np.int32),
                 domain_id=DOMAINS.index(ds.domain),
             )
         )
-    num_windows = [int(ds.lengths.sum()) for ds in datasets]
+    num_windows = [int(ds.lengths.sum()) + tail * len(ds) for ds in datasets]
     total = sum(num_windows)
 
     streams = []
@@ -451,6 +464,7 @@ def make_loader(
             _derive_seed(seed, 1),
             None if features is None else list(features),
             prompt_images,
+            tail_windows,
         )
     )
     batches = stream.batch(batch_size, drop_remainder=drop_remainder)
@@ -478,6 +492,8 @@ def make_loader(
     }
     if features is not None:  # only then, so a loader without caches keeps its fingerprint
         settings["feature_caches"] = [fc.key for fc in features]
+    if tail_windows:  # likewise
+        settings["tail_windows"] = True
         settings["prompt_images"] = prompt_images
     fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
     return WindowLoader(

@@ -405,6 +405,43 @@ def test_every_step_ends_one_window_per_epoch(marked):
     assert "image" not in batches[0] and "prompt_image" not in batches[0]  # image_size=0
 
 
+def test_tail_windows_score_every_step_in_context_windows(marked):
+    """With tail_windows, an episode also gets the context - 1 windows that end past its last
+    step (right-padded, masked): every step is then a real step of exactly `context` windows,
+    its frames and states in place, the padding zero; without, the last step is in one."""
+    c = 6
+    kw = dict(context=c, image_size=8, batch_size=4, seed=0, augment=False, num_epochs=1, drop_remainder=False)
+    counts = {}
+    loader = make_loader([(marked, 1.0)], tail_windows=True, **kw)
+    for b in loader:
+        for j in range(len(b["episode"])):
+            e, mask = int(b["episode"][j]), b["step_mask"][j]
+            steps = b["timestep"][j, mask]
+            assert mask.any() and np.array_equal(
+                np.flatnonzero(mask), np.arange(mask.argmax(), mask.argmax() + mask.sum())
+            )
+            np.testing.assert_array_equal(steps, np.arange(steps[0], steps[0] + len(steps)))
+            np.testing.assert_array_equal(b["state"][j, mask, 1], steps + 1)
+            np.testing.assert_array_equal(b["image"][j, mask, 3, 3, 0], 10 * e + steps)
+            for key in ("state", "action", "image"):
+                assert not b[key][j, ~mask].any(), key
+            for t in steps:
+                counts[(e, int(t))] = counts.get((e, int(t)), 0) + 1
+    lengths = marked.lengths
+    assert sum(len(b["episode"]) for b in make_loader([(marked, 1.0)], tail_windows=True, **kw)) == int(
+        lengths.sum()
+    ) + (c - 1) * len(lengths)
+    assert counts == {(e, t): c for e, n in enumerate(lengths) for t in range(n)}
+    plain = {}
+    for b in make_loader([(marked, 1.0)], **kw):
+        for j in range(len(b["episode"])):
+            for t in b["timestep"][j, b["step_mask"][j]]:
+                key = (int(b["episode"][j]), int(t))
+                plain[key] = plain.get(key, 0) + 1
+    assert plain[(1, 7)] == 1 and plain[(1, 0)] == c  # episode 1 has 8 steps: its last in one window
+    assert loader.get_state()["fingerprint"] != make_loader([(marked, 1.0)], **kw).get_state()["fingerprint"]
+
+
 def test_same_seed_same_batches(synth):
     def first(seed):
         return _batches(make_loader([(synth, 1.0)], image_size=24, batch_size=8, seed=seed), 3)

@@ -100,17 +100,20 @@ def build(root, ds, cfg, model, params, **kw):
     return fcache.open_feature_cache(str(root), ds, ident, enc_f, enc_g, image_size=cfg.encoder.image_size, **kw)
 
 
-def test_loader_batches_from_the_cache_match_the_encoder(tmp_path, dataset):
+@pytest.mark.parametrize("tail_windows", [False, True])
+def test_loader_batches_from_the_cache_match_the_encoder(tmp_path, dataset, tail_windows):
     cfg, model, params = micro_setup()
     ds = EpisodeDataset(dataset)
     fc = build(tmp_path / "fc", ds, cfg, model, params)
-    kw = dict(context=cfg.context, image_size=64, batch_size=8, seed=3, augment=False)
+    kw = dict(context=cfg.context, image_size=64, batch_size=8, seed=3, augment=False, tail_windows=tail_windows)
     plain = next(iter(make_loader([(ds, 1.0)], **kw)))
     cached = next(iter(make_loader([(ds, 1.0)], features=[fc], prompt_images=False, **kw)))
     assert set(cached) == (set(plain) - {"image", "prompt_image"}) | {"image_tokens", "goal_features"}
     for k in set(plain) & set(cached):
         np.testing.assert_array_equal(cached[k], plain[k], err_msg=k)
-    assert not plain["step_mask"].all()  # some windows are left-padded: the padding is checked too
+    assert not plain["step_mask"].all()  # some windows are padded: the padding is checked too
+    if tail_windows:  # some end past their episode (right-padded)
+        assert (~plain["step_mask"][:, -1]).any()
     want = model.apply({"params": params}, plain["image"], method=DualMind.image_tokens)
     np.testing.assert_allclose(cached["image_tokens"], want, rtol=1e-5, atol=1e-5)
     goal = model.apply({"params": params}, plain["prompt_image"], method=DualMind.image_features)
