@@ -41,6 +41,12 @@ def aggregate(records: list[dict], group_keys: tuple[str, ...], metrics: tuple[s
     return rows
 
 
+def overall_row(rows: list[dict], policy: str = "model") -> dict | None:
+    """The row over every scene and band of `policy` in an ImageNav table (eval.habitat's
+    rows), or None."""
+    return next((r for r in rows if r["policy"] == policy and r["scene"] == "overall"), None)
+
+
 def markdown(rows: list[dict], group_keys: tuple[str, ...], metrics: tuple[str, ...], title: str = "") -> str:
     head = list(group_keys) + [m.upper() for m in metrics] + ["episodes"]
     lines = [f"### {title}", ""] if title else []

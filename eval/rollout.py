@@ -34,7 +34,8 @@ def episode_streams(keys: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 
 def step_keys(base: jax.Array, t) -> jax.Array:
-    return jax.vmap(lambda k: jax.random.fold_in(k, t))(base)
+    """Each episode's key for its step t: `t` one count for all, or one per episode."""
+    return jax.vmap(jax.random.fold_in)(base, jnp.broadcast_to(t, base.shape[:1]))
 
 
 def run_episodes(env, policy: Policy, states, keys):
@@ -88,8 +89,7 @@ def run_episodes_pooled(env, policy: Policy, states, keys, slots: int, metrics_f
 
     def body(c):
         (s, carry, idx, t, active), nxt, out = c
-        keys_t = jax.vmap(jax.random.fold_in)(base[idx], t)
-        actions, carry = policy.step(carry, s, keys_t)
+        actions, carry = policy.step(carry, s, step_keys(base[idx], t))
         s = jax.vmap(env.step)(s, actions)
         finished = s.done & active
         target = jnp.where(finished, idx, n)  # out of range: dropped

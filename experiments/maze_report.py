@@ -15,6 +15,7 @@ import os
 import numpy as np
 
 from eval.plots import plot_few_shot, plot_sr_spl
+from eval.report import overall_row
 from experiments.maze_nav import MAIN, tables
 from experiments.report import _write_atomic, copy_evaluations, learning_curves
 from experiments.runner import seed_zero_name
@@ -22,7 +23,7 @@ from experiments.runner import seed_zero_name
 
 def overall(ev: dict, policy: str = "model") -> dict | None:
     """An evaluation's row over every scene and band for `policy`."""
-    return next((r for r in ev["rows"] if r["policy"] == policy and r["scene"] == "overall"), None)
+    return overall_row(ev["rows"], policy)
 
 
 def by_run(exp, evals: dict[str, dict]) -> dict[str, list[dict]]:

@@ -22,6 +22,7 @@ from dm_jax.argtypes import int_at_least
 from dm_jax.cli import enable_for_cli, examples
 from dm_jax.progress import add_progress_argument
 from envs.maze.collect import collect, preset_scenes
+from eval.report import overall_row
 from train.loop import TrainConfig, run
 
 # The full navigation study's DualMind evaluation (python -m experiments.maze_nav; its report
@@ -31,22 +32,18 @@ STUDY_EVAL = os.path.join(
 )
 
 
-def _overall(rows, policy: str = "model") -> dict | None:
-    return next((r for r in rows if r["policy"] == policy and r["scene"] == "overall"), None)
-
-
 def beside_the_study(rows: list[dict], study_path: str = STUDY_EVAL) -> str:
     """A Markdown table of the demo's overall SR and SPL beside the full navigation study's
     DualMind (the same scenes, 1,200 protocol episodes), with the gap, or a line saying the
     study's results are not here."""
-    demo = _overall(rows)
+    demo = overall_row(rows)
     if demo is None:
         raise ValueError("the demo's evaluation has no overall model row")
     if not os.path.exists(study_path):
         return f"(the navigation study's results are not at {study_path}: python -m experiments.maze_nav)"
     with open(study_path) as f:
         study = json.load(f)
-    full = _overall(study["rows"])
+    full = overall_row(study["rows"])
     if full is None:
         raise ValueError(f"{study_path} has no overall model row")
     budget = study.get("budget", {})
