@@ -36,7 +36,7 @@ from dm_jax.agent import Agent
 from dm_jax.argtypes import int_at_least
 from dm_jax.cli import enable_for_cli, examples
 from dm_jax.prompts.args import add_prompt_args
-from envs.maze import DIFFICULTIES, NUM_ACTIONS, MazeEnv, episode_metrics, expert_action
+from envs.maze import DIFFICULTIES, NUM_ACTIONS, MazeConfig, MazeEnv, episode_metrics, expert_action
 from envs.maze.splits import EVAL_SCENES
 from eval import report
 from eval.plots import plot_path_beside, plot_sr_spl
@@ -138,6 +138,18 @@ def evaluate(
     return records
 
 
+def env_config_for(agent: Agent | None) -> MazeConfig:
+    """The env a checkpoint acts in: the state vector its training data carried (the
+    pointgoal control's goal vector, or none; the checkpoint's `state_sensors`)."""
+    sensors = set(agent.meta.get("state_sensors") or ()) if agent is not None else set()
+    unknown = sensors - {"pointgoal"}
+    if unknown:
+        raise ValueError(
+            f"{agent.where}: trained on state sensors the maze does not have: {', '.join(sorted(unknown))}"
+        )
+    return MazeConfig(pointgoal="pointgoal" in sensors)
+
+
 def write_video(env: MazeEnv, policy, path: str, n: int, difficulty: str) -> None:
     """The first `n` episodes of seed 0 (scenes in turn) at `difficulty`, as one GIF: the
     same episodes, actions included, as the evaluation's."""
@@ -199,7 +211,6 @@ def main(argv=None):
 
     try:
         plot_path = plot_path_beside(args.json) if args.plot else None
-        env = MazeEnv.from_names(args.scenes)
         policies = []
         agent = None
         if args.checkpoint:
@@ -209,6 +220,8 @@ def main(argv=None):
                 clip_weights=args.clip_weights,
                 prompt_cache=args.prompt_cache,
             )
+        env = MazeEnv.from_names(args.scenes, env_config_for(agent))
+        if agent is not None:
             # refuses a Phase I checkpoint (Agent.require_policy), naming the command that makes a policy of it
             policies.append(model_policy(agent, env, domain="maze", greedy=not args.sample))
             if args.decoy_goals:
@@ -253,6 +266,7 @@ def main(argv=None):
             "checkpoint": args.checkpoint,
             "greedy": not args.sample,
             "step": agent.meta.get("step") if agent else None,
+            "state_sensors": list(agent.meta.get("state_sensors") or ()) if agent else [],
         },
         title=title,
     )

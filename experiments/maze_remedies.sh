@@ -21,6 +21,9 @@
 #   long: 240, 0, 6, 1000, 8000    four times the episodes and the steps
 #   tail: 60, 0, 6, 300, 2000      base with --tail-windows in Phase II: an episode's last steps
 #                                  (the STOP among them) scored in as many windows as its middle ones
+#   pointgoal: 60, 0, 6, 300, 2000 base with the goal's distance and bearing in the state vector
+#                                  (envs.maze.collect --pointgoal; Habitat PointNav's GPS+compass):
+#                                  a control, whether the pipeline navigates once the goal is legible
 #   il:   60, 0, 6, 0, 2300        IL-only, no Phase I: the image encoder trained by BC itself
 #                                  (on augmented frames), the same 2,300 steps in all as base;
 #                                  not in the default list: 0.33 s a step on 2 cores shared with
@@ -45,17 +48,21 @@ spec() {
     data) echo 240 0.0 6 300 2000 ;;
     long) echo 240 0.0 6 1000 8000 ;;
     tail) echo 60 0.0 6 300 2000 --tail-windows ;;
+    pointgoal) echo 60 0.0 6 300 2000 ;;
     il) echo 60 0.0 6 0 2300 ;;
-    *) echo "unknown variant $1 (valid: base dart ctx2 data long tail il)" >&2; exit 2 ;;
+    *) echo "unknown variant $1 (valid: base dart ctx2 data long tail pointgoal il)" >&2; exit 2 ;;
   esac
 }
 
 for v in $VARIANTS; do
   read -r episodes noise context steps1 steps2 phase2_flags < <(spec "$v")
-  data="$W/data_e${episodes}_n${noise}"
+  collect_flags=()
+  [ "$v" = pointgoal ] && collect_flags=(--pointgoal)
+  data="$W/data_e${episodes}_n${noise}${collect_flags:+_pointgoal}"
   t0=$SECONDS
   if [ ! -f "$OUT/$v.json" ]; then
-    $PY -m envs.maze.collect --preset tiny --episodes "$episodes" --noise "$noise" --out "$data" --batch 48 --no-progress
+    $PY -m envs.maze.collect --preset tiny --episodes "$episodes" --noise "$noise" --out "$data" --batch 48 --no-progress \
+      "${collect_flags[@]}"
     common=(--data "$data" --preset tiny --context "$context" --batch-size 16 --lr 1e-3 --log-every 20 --no-progress)
     if [ "$steps1" -gt 0 ]; then
       $PY -m train.phase1 --workdir "$W/$v/phase1" --steps "$steps1" --ckpt-every 100 --resume "${common[@]}"
@@ -79,7 +86,7 @@ for v in $VARIANTS; do
 done
 
 # the summary covers every variant with results under $OUT, whichever were run this time
-$PY - "$OUT" base dart ctx2 data long tail il <<'EOF'
+$PY - "$OUT" base dart ctx2 data long tail pointgoal il <<'EOF'
 import json, os, sys
 out, names = sys.argv[1], sys.argv[2:]
 lines = [

@@ -405,7 +405,12 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
 
     `loader_factory(seed) -> loader` overrides the dataset loader (benchmarks/tests).
     """
-    from dm_jax.data import EpisodeDataset, dataset_renderer, make_loader  # the data stack is a host-side edge
+    from dm_jax.data import (  # the data stack is a host-side edge
+        EpisodeDataset,
+        dataset_renderer,
+        dataset_state_sensors,
+        make_loader,
+    )
 
     if os.environ.get("JAX_COORDINATOR_ADDRESS"):
         jax.distributed.initialize()
@@ -439,6 +444,7 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
 
     # Data.
     caches = None
+    state_sensors: tuple[str, ...] = ()
     if loader_factory is None:
         if not tcfg.data:
             raise ValueError("no dataset given (--data PATH [PATH ...])")
@@ -447,6 +453,14 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
             raise ValueError(f"{len(tcfg.data)} datasets but {len(weights)} mixing weights")
         datasets = {p: EpisodeDataset(p) for p in tcfg.data}
         check_frames(cfg, datasets, tcfg.preset)
+        sensors = {p: dataset_state_sensors(ds) for p, ds in datasets.items()}
+        if len(set(sensors.values())) > 1:
+            raise ValueError(
+                "the datasets' state vectors differ: "
+                + "; ".join(f"{p}: {', '.join(v) or 'plain'}" for p, v in sensors.items())
+                + " (train on data collected alike, e.g. all or none with --pointgoal)"
+            )
+        state_sensors = next(iter(sensors.values()))
         if use_feature_cache(tcfg, cfg, obj, labels):
             caches = build_feature_caches(tcfg, cfg, model, params, [datasets[p] for p in tcfg.data])
         sources = [(datasets[p], w) for p, w in zip(tcfg.data, weights)]
@@ -534,6 +548,8 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         # the frozen encoder's outputs read from these caches instead of frames (not augmented)
         "feature_caches": None if caches is None else [str(c.root) for c in caches],
         "frames_augmented": bool(tcfg.augment and caches is None and cfg.uses_images),
+        # what the state vectors carry beyond the domain's own (eval.habitat builds its env to match)
+        "state_sensors": list(state_sensors),
         # which renderer drew each dataset's frames (eval.metaworld checks an image model against it)
         "frame_renderers": sorted(
             {r for r in (dataset_renderer(p) for p in (tcfg.data or ()) if loader_factory is None) if r}

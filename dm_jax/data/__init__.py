@@ -9,6 +9,7 @@ from dm_jax.data.episodes import (
     Episode,
     EpisodeDataset,
     dataset_renderer,
+    dataset_state_sensors,
 )
 from dm_jax.data.synthetic import write_synthetic_dataset
 
@@ -30,6 +31,7 @@ __all__ = [
     "RENDERER_FILE",
     "WindowLoader",
     "dataset_renderer",
+    "dataset_state_sensors",
     "make_loader",
     "write_synthetic_dataset",
 ]

@@ -833,3 +833,15 @@ def dataset_renderer(path) -> str | None:
             return json.load(fh)["renderer"]
     except (OSError, ValueError, KeyError) as e:
         raise DatasetError(f"{f}: unreadable renderer record ({e})") from e
+
+
+# --- what a dataset's state vector carries ---------------------------------------------------
+# The maze's state vector is zero (ImageNav has none) unless its episodes were collected with
+# the pointgoal control (envs.maze.collect --pointgoal), which adds the goal's distance and
+# bearing. A training run records it in the checkpoint, and eval.habitat builds its env to match.
+
+
+def dataset_state_sensors(ds: EpisodeDataset) -> tuple[str, ...]:
+    """The sensors in a dataset's state vectors beyond its domain's own: ("pointgoal",) for
+    maze episodes collected with the pointgoal control, () otherwise."""
+    return ("pointgoal",) if any(e.get("pointgoal") for e in ds.column("extra")) else ()

@@ -4,7 +4,8 @@
     python -m envs.maze.collect --preset habitat50k --out data/habitat50k [--batch 256]
 
 Each stored step pairs the observation o_t with the expert's action a_t taken from it
-(docs/design.md, Data protocol); the 44-d state vector is zero (the maze has none); the prompt is the goal image.
+(docs/design.md, Data protocol); the 44-d state vector is zero (ImageNav has none; with
+`--pointgoal` it carries the goal's distance and bearing, a control); the prompt is the goal image.
 Episodes are drawn in waves of `--batch` envs that step in lock step (jitted chunks of
 `--chunk` steps) until every one has stopped; finished episodes are then written
 atomically (dm_jax.data.DatasetWriter). Episode k of scene s always comes from the same
@@ -40,6 +41,7 @@ from dm_jax.progress import add_progress_argument, progress_bar
 from dm_jax.tokenize import habitat_action
 
 from . import motion
+from .config import MazeConfig
 from .env import MazeEnv
 from .episodes import DIFFICULTIES
 from .expert import expert_action
@@ -120,7 +122,7 @@ def _run_chunk(env: MazeEnv, state, noise_keys, chunk: int, noise: float = 0.0):
         a = jax.vmap(lambda x: expert_action(env, x))(s)
         new = jax.vmap(env.step)(s, executed_actions(a, noise_keys, s.steps, noise))
         ok = success(new.called_stop, new.distance_to_goal, env.config.success_distance) & ~s.done
-        return new, (s.obs, a, new.reward, ok, ~s.done)
+        return new, (s.obs, s.proprio, a, new.reward, ok, ~s.done)
 
     return jax.lax.scan(body, state, None, length=chunk)
 
@@ -143,7 +145,7 @@ def collect_wave(env: MazeEnv, keys, scenes, difficulty, chunk: int = 50, noise:
         parts.append(jax.device_get(rec))
         if bool(state.done.all()) or sum(len(p[0]) for p in parts) >= env.max_steps:
             break
-    obs, act, rew, ok, real = (np.concatenate([p[i] for p in parts]) for i in range(5))
+    obs, proprio, act, rew, ok, real = (np.concatenate([p[i] for p in parts]) for i in range(6))
     metrics = jax.device_get(episode_metrics(state, env.config.success_distance))
     goal = np.asarray(goal)
     out = []
@@ -152,6 +154,7 @@ def collect_wave(env: MazeEnv, keys, scenes, difficulty, chunk: int = 50, noise:
         out.append(
             dict(
                 frames=obs[:n, i],
+                state=proprio[:n, i],
                 action=act[:n, i],
                 reward=rew[:n, i],
                 success=ok[:n, i],
@@ -198,12 +201,15 @@ def collect(
     difficulty: str = "any",
     chunk: int = 50,
     noise: float = 0.0,
+    pointgoal: bool = False,
     progress: bool = True,
 ) -> dict:
     """Collects `episodes` successful expert episodes per scene (resuming) into `out`; returns
     `scene_summary` of the dataset and this run's time and frames. With `noise` > 0 the
     expert is noisy (executed_actions): the frames follow its perturbed path, the actions
-    stored are its labels, so the data shows recoveries from off-path states."""
+    stored are its labels, so the data shows recoveries from off-path states. With
+    `pointgoal` the env's state vector carries the goal's distance and bearing
+    (MazeConfig.pointgoal) and the episodes store it."""
     diff = DIFFICULTIES.index(difficulty) if difficulty in DIFFICULTIES else None
     if diff is None:
         raise ValueError(f"unknown difficulty {difficulty!r}; valid: {', '.join(DIFFICULTIES)}")
@@ -218,7 +224,8 @@ def collect(
     try:
         with DatasetWriter(out) as writer:
             t0 = time.perf_counter()
-            frames = _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, noise, progress)
+            config = MazeConfig(pointgoal=pointgoal)
+            frames = _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, noise, config, progress)
             dt = time.perf_counter() - t0
     except OSError as e:  # a full disk: what is on disk stays as it was
         n = writer.num_episodes if writer is not None else None
@@ -236,7 +243,7 @@ def collect(
     }
 
 
-def _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, noise, progress) -> int:
+def _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, noise, config, progress) -> int:
     """The waves still needed, into the open `writer`; returns the frames written."""
     have = writer.count_by_task()
     # Episode k of scene s is drawn from episode_key(seed, s, k); a failed expert episode
@@ -253,12 +260,18 @@ def _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, noise
                     f"{out} holds episodes of expert noise {m['extra'].get('expert_noise', 0.0)}, not {noise}: "
                     f"collect into another folder"
                 )
+            if m["extra"].get("pointgoal", False) != config.pointgoal:
+                have_sensor = "with" if m["extra"].get("pointgoal", False) else "without"
+                raise ValueError(
+                    f"{out} holds episodes {have_sensor} the pointgoal state vector: collect into another folder "
+                    f"or pass the same --pointgoal"
+                )
     need = {s: max(0, episodes - have.get(s, 0)) for s in scenes}
     with progress_bar(sum(need.values()), desc="maze expert episodes", enabled=progress) as bar:
-        return _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, noise, bar)
+        return _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, noise, config, bar)
 
 
-def _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, noise, bar) -> int:
+def _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, noise, config, bar) -> int:
     difficulty = DIFFICULTIES[diff]
     frames = 0
     # Scenes go in groups of a fixed size (the last one padded with repeats), so every
@@ -269,7 +282,7 @@ def _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, noise, ba
         if not any(need[s] for s in group):
             continue
         padded = tuple(group) + tuple(group[: size - len(group)]) * (size // max(len(group), 1) + 1)
-        env = MazeEnv.from_names(padded[:size])
+        env = MazeEnv.from_names(padded[:size], config)
         while any(need[s] for s in group):
             # Round-robin over the group's scenes, up to `batch` episodes still needed.
             items, queued = [], dict.fromkeys(group, 0)
@@ -290,7 +303,7 @@ def _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, noise, ba
                         task=s,
                         domain="maze",
                         frames=ep["frames"],
-                        state=np.zeros((n, 44), np.float32),
+                        state=ep["state"],
                         action=habitat_action(ep["action"].astype(np.int64)),
                         reward=ep["reward"],
                         success=ep["success"],
@@ -300,6 +313,7 @@ def _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, noise, ba
                         extra=dict(
                             difficulty=difficulty,
                             expert_noise=noise,
+                            pointgoal=config.pointgoal,
                             **{m: ep["metrics"][m] for m in ("geodesic", "spl", "path_length")},
                         ),
                     )
@@ -330,6 +344,12 @@ def main(argv=None):
         default=0.0,
         help="probability of a random move in place of the expert's at each step (DART); the label stays the expert's",
     )
+    ap.add_argument(
+        "--pointgoal",
+        action="store_true",
+        help="store the goal's distance and bearing in the state vector (Habitat PointNav's GPS+compass; "
+        "a control: the goal legible without the goal image)",
+    )
     add_progress_argument(ap)
     args = ap.parse_args(argv)
     enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
@@ -346,6 +366,7 @@ def main(argv=None):
             batch=args.batch,
             difficulty=args.difficulty,
             noise=args.noise,
+            pointgoal=args.pointgoal,
             progress=not args.no_progress,
         )
     except (ValueError, CollectionStopped) as e:

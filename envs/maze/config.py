@@ -35,6 +35,12 @@ class MazeConfig:
     # Render an observation in reset/step. Off for expert-only rollouts (metrics, tests),
     # which then carry a [0, 0, 3] placeholder `obs` and skip the raycaster entirely.
     render_obs: bool = True
+    # Habitat PointNav's GPS+compass sensor in the state vector: the goal's straight-line
+    # distance and bearing in the agent's frame, as (distance m, cos bearing, sin bearing) in
+    # its first three entries (the rest stay zero). Off, the maze's state vector is all zero,
+    # as ImageNav's is; on, it is a control that tells whether the training pipeline learns
+    # to navigate once the goal is legible without the goal image.
+    pointgoal: bool = False
 
     def __post_init__(self):
         if self.radius >= self.cell_size / 2:

@@ -127,6 +127,18 @@ class MazeEnv:
             return jnp.zeros(self.config.obs_shape, jnp.uint8)
         return self.render(scene, pos, yaw)
 
+    def _proprio(self, pos, yaw, goal_pos):
+        """The state vector: zero, or with config.pointgoal the goal's (distance, cos bearing,
+        sin bearing) in the agent's frame (bearing 0 straight ahead, positive to the left:
+        the direction a TURN_LEFT turns towards)."""
+        proprio = core.zero_proprio()
+        if not self.config.pointgoal:
+            return proprio
+        delta = goal_pos - pos
+        bearing = jnp.arctan2(delta[1], delta[0]) - yaw
+        vector = jnp.stack([jnp.linalg.norm(delta), jnp.cos(bearing), jnp.sin(bearing)])
+        return proprio.at[:3].set(vector.astype(jnp.float32))
+
     def reset(self, rng: jax.Array, scene: jax.Array, difficulty: jax.Array = 3) -> MazeState:
         """A new episode in scene `scene` (index into self.names) whose geodesic start-goal
         distance lies in band `difficulty` (index into episodes.DIFFICULTIES; 3 = "any")."""
@@ -173,7 +185,7 @@ class MazeEnv:
     def _begin(self, scene, difficulty, ep: episodes.Episode) -> MazeState:
         return MazeState(
             obs=self._observe(scene, ep.start_pos, ep.start_yaw),
-            proprio=core.zero_proprio(),
+            proprio=self._proprio(ep.start_pos, ep.start_yaw, ep.goal_pos),
             reward=jnp.float32(0.0),
             done=jnp.bool_(False),
             steps=jnp.int32(0),
@@ -218,5 +230,6 @@ class MazeEnv:
         new = core.keep_if_done(state, new, _STEP_FIELDS)
         return new.replace(
             obs=self._observe(new.scene, new.pos, new.yaw),
+            proprio=self._proprio(new.pos, new.yaw, new.goal_pos),
             reward=jnp.where(state.done, 0.0, reward).astype(jnp.float32),
         )

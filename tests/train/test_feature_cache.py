@@ -41,7 +41,7 @@ def dataset(tmp_path_factory):
 def tcfg(workdir, data, **kw):
     base = dict(
         workdir=str(workdir),
-        data=(data,),
+        data=tuple(data) if isinstance(data, (tuple, list)) else (data,),
         preset="tiny",
         model_overrides=MICRO,
         batch_size=4,
