@@ -20,6 +20,9 @@ method, batch 16 and lr 1e-3 as the quick start):
   it appears in the few-shot study only;
 - ablations under 2 training seeds: prefix prompting (GATO-CT) against cross-attention, one
   state token a frame against TokenLearner's, and DualMind at context 2 / 4 / 6 / 10;
+- a control under 2 training seeds: DualMind trained and evaluated with the goal's distance and
+  bearing in its state vector (Habitat PointNav's GPS+compass; data `maze_pointgoal`, the same
+  episodes), which tells whether the pipeline navigates once the goal is legible;
 - few-shot: DualMind and IL-only fine-tuned, and Scratch trained, on 10 / 100 / 1,000 expert
   episodes of each of the 5 held-out scenes;
 - evaluation by the protocol: 4 scenes x 3 difficulty bands x 100 episodes per evaluation
@@ -36,7 +39,15 @@ import sys
 from dm_jax.checkpoint import CheckpointError
 from dm_jax.cli import enable_for_cli
 from dm_jax.progress import add_progress_argument
-from experiments.runner import Experiment, Runner, StageError, Training, add_stage_arguments, seed_suffix
+from experiments.runner import (
+    LATER_FIELDS,
+    Experiment,
+    Runner,
+    StageError,
+    Training,
+    add_stage_arguments,
+    seed_suffix,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +61,13 @@ class MazeData:
     seed: int = 0
     batch: int = 48
     noise: float = 0.0  # DART: the probability of a random move in place of the expert's
+    # the goal's distance and bearing in the state vector (envs.maze.collect --pointgoal): the
+    # control that tells whether the pipeline navigates once the goal is legible
+    pointgoal: bool = False
+
+
+# added after the study's first stages had finished: out of their fingerprints while False
+LATER_FIELDS[MazeData] = ("pointgoal",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,6 +142,8 @@ def experiment(scale: str = "cpu") -> Experiment:
         raise StageError(f"unknown scale {scale!r}; valid: {', '.join(SCALES)}")
     s = SCALES[scale]
     data = MazeData("maze", tuple(s["scenes"]), s["episodes"])
+    # the same episodes with the goal's distance and bearing in the state vector
+    pointgoal_data = dataclasses.replace(data, name="maze_pointgoal", pointgoal=True)
     shared = dict(
         data=(data.name,),
         batch_size=s["batch"],
@@ -134,13 +154,14 @@ def experiment(scale: str = "cpu") -> Experiment:
     )
     p1, p2 = s["phase1_steps"], s["phase2_steps"]
 
-    def dualmind(name: str, seed: int, **overrides) -> list[Training]:
+    def dualmind(name: str, seed: int, data: MazeData = data, **overrides) -> list[Training]:
         tag, mo = seed_suffix(seed), tuple(sorted(overrides.items()))
-        first = Training(f"{name}_p1{tag}", "dualmind", 1, steps=p1, seed=seed, model_overrides=mo, **shared)
+        common = dict(shared, data=(data.name,))
+        first = Training(f"{name}_p1{tag}", "dualmind", 1, steps=p1, seed=seed, model_overrides=mo, **common)
         # Phase II trains the causal blocks too (the default freeze set, chosen on Meta-World ML45)
         second = Training(
             name + tag, "dualmind", 2, steps=p2, seed=seed, init_from=first.name, train_blocks=True,
-            model_overrides=mo, **shared,
+            model_overrides=mo, **common,
         )  # fmt: skip
         return [first, second]
 
@@ -157,6 +178,7 @@ def experiment(scale: str = "cpu") -> Experiment:
         trainings += dualmind("dualmind_single", seed, tokenization="single")
         for c in s["contexts"]:
             trainings += dualmind(f"dualmind_ctx{c}", seed, context=c)
+        trainings += dualmind("dualmind_pointgoal", seed, data=pointgoal_data)
 
     main_eval = dict(
         scenes=tuple(s["eval_scenes"]),
@@ -178,7 +200,7 @@ def experiment(scale: str = "cpu") -> Experiment:
     trainings += ood_trainings
     return Experiment(
         name=f"maze_nav ({scale})",
-        datasets=(data, *ood_data),
+        datasets=(data, pointgoal_data, *ood_data),
         trainings=tuple(trainings),
         evaluations=tuple(evaluations),
         description=(
@@ -208,6 +230,10 @@ def tables(exp: Experiment) -> dict[str, tuple[tuple[str, str], ...]]:
         ),
         "Context length (paper Fig. 12)": tuple(
             (f"DualMind, context {c}", "dualmind" if c == 6 else f"dualmind_ctx{c}") for c in contexts
+        ),
+        "Goal legibility: the goal image alone against PointNav's GPS+compass beside it (a control)": (
+            ("DualMind, goal image (ImageNav)", "dualmind"),
+            ("DualMind, goal image + goal distance and bearing", "dualmind_pointgoal"),
         ),
     }
 
@@ -249,6 +275,7 @@ class MazeRunner(Runner):
                 seed=d.seed,
                 batch=d.batch,
                 noise=d.noise,
+                pointgoal=d.pointgoal,
                 progress=self.progress,
             )
             scenes = res["scenes"].values()

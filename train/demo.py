@@ -1,9 +1,14 @@
 """The quick-start job: maze expert data, Phase I, Phase II and eval.habitat, `tiny` preset.
 
     python -m train.demo [--workdir runs/demo] [--episodes 60] [--steps1 300] [--steps2 2000] [--greedy]
+        [--goal-image-only]
 
 1. collects expert (shortest-path follower) episodes in the four evaluation scenes of the
-   ImageNav maze (envs/maze), 224x224 RGB with the goal image as the prompt;
+   ImageNav maze (envs/maze), 224x224 RGB with the goal image as the prompt and, in the state
+   vector, the goal's distance and bearing (Habitat PointNav's GPS+compass: the maze's
+   pointgoal control). With `--goal-image-only` the state vector stays zero and the goal
+   image is all the agent has, ImageNav proper, which this recipe does not learn: the
+   navigation study measures it (docs/maze.md);
 2. trains DualMind's Phase I (self-supervised) on them, then Phase II (goal-image prompted
    imitation through cross-attention) from that checkpoint;
 3. evaluates the model with eval.habitat next to the expert and a random policy (actions
@@ -25,11 +30,12 @@ from envs.maze.collect import collect, preset_scenes
 from eval.report import overall_row
 from train.loop import TrainConfig, run
 
-# The full navigation study's DualMind evaluation (python -m experiments.maze_nav; its report
-# copies each evaluation here), which the demo's result is printed beside.
-STUDY_EVAL = os.path.join(
-    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "maze_nav", "dualmind_eval.json"
-)
+# The full navigation study's DualMind evaluations (python -m experiments.maze_nav; its report
+# copies each evaluation here), which the demo's result is printed beside: the run trained as
+# the demo is, with or without the goal's distance and bearing.
+STUDY_RESULTS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "maze_nav")
+STUDY_EVAL = os.path.join(STUDY_RESULTS, "dualmind_eval.json")
+STUDY_POINTGOAL_EVAL = os.path.join(STUDY_RESULTS, "dualmind_pointgoal_eval.json")
 
 
 def beside_the_study(rows: list[dict], study_path: str = STUDY_EVAL) -> str:
@@ -78,19 +84,34 @@ def main(argv=None):
     ap.add_argument(
         "--greedy", action="store_true", help="greedy decoding (default: sample the 4-way softmax, as the release does)"
     )
+    ap.add_argument(
+        "--goal-image-only",
+        action="store_true",
+        help="ImageNav proper: no goal distance and bearing in the state vector, the goal image alone "
+        "(runs under <workdir>/imagenav; the default runs under <workdir>/pointgoal)",
+    )
     add_progress_argument(ap)
     args = ap.parse_args(argv)
     enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
     t0 = time.perf_counter()
+    pointgoal = not args.goal_image_only
+    workdir = os.path.join(args.workdir, "pointgoal" if pointgoal else "imagenav")
+    print(
+        "[demo] the goal image and the goal's distance and bearing (PointNav's GPS+compass)"
+        if pointgoal
+        else "[demo] the goal image alone (ImageNav)"
+    )
 
-    data = os.path.join(args.workdir, "data")
-    summary = collect(data, preset_scenes("tiny"), args.episodes, seed=0, batch=48, progress=not args.no_progress)
+    data = os.path.join(workdir, "data")
+    summary = collect(
+        data, preset_scenes("tiny"), args.episodes, seed=0, batch=48, pointgoal=pointgoal, progress=not args.no_progress
+    )
     print(f"[demo] data: {summary['frames_written']} new frames at {data} ({time.perf_counter() - t0:.0f} s)")
 
     common = dict(
         data=(data,), preset="tiny", batch_size=args.batch_size, lr=1e-3, log_every=20, progress=not args.no_progress
     )
-    p1, p2 = os.path.join(args.workdir, "phase1"), os.path.join(args.workdir, "phase2")
+    p1, p2 = os.path.join(workdir, "phase1"), os.path.join(workdir, "phase2")
     # Checkpoints a few times per phase, so a killed demo resumes mid-phase.
     s1 = run(
         TrainConfig(workdir=p1, phase=1, steps=args.steps1, ckpt_every=max(1, args.steps1 // 3), resume=True, **common)
@@ -122,14 +143,14 @@ def main(argv=None):
         "--seeds",
         "1",
         "--json",
-        os.path.join(args.workdir, "eval.json"),
+        os.path.join(workdir, "eval.json"),
         "--markdown",
-        os.path.join(args.workdir, "eval.md"),
+        os.path.join(workdir, "eval.md"),
     ]
     rows = eval_main(eval_args + ([] if args.greedy else ["--sample"]))
     print("[demo] beside the full navigation study (results/maze_nav):")
-    print(beside_the_study(rows))
-    print(f"[demo] total {time.perf_counter() - t0:.0f} s; results in {args.workdir}/eval.md")
+    print(beside_the_study(rows, STUDY_POINTGOAL_EVAL if pointgoal else STUDY_EVAL))
+    print(f"[demo] total {time.perf_counter() - t0:.0f} s; results in {workdir}/eval.md")
 
 
 if __name__ == "__main__":
