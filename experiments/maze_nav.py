@@ -39,15 +39,8 @@ import sys
 from dm_jax.checkpoint import CheckpointError
 from dm_jax.cli import enable_for_cli
 from dm_jax.progress import add_progress_argument
-from experiments.runner import (
-    LATER_FIELDS,
-    Experiment,
-    Runner,
-    StageError,
-    Training,
-    add_stage_arguments,
-    seed_suffix,
-)
+from experiments import runner as runner_lib
+from experiments.runner import Experiment, Runner, StageError, Training, add_stage_arguments, seed_suffix
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,7 +60,7 @@ class MazeData:
 
 
 # added after the study's first stages had finished: out of their fingerprints while False
-LATER_FIELDS[MazeData] = ("pointgoal",)
+runner_lib.LATER_FIELDS[MazeData] = ("pointgoal",)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -2,6 +2,7 @@
 evaluations by eval.habitat, a few-shot fine-tune and the report; a rerun that does
 nothing; the experiment's definition (shared budget, seeds, ablations)."""
 
+import dataclasses
 import json
 import os
 
@@ -19,6 +20,10 @@ ONLY = (
     "ood1_dualmind",
     "ood1_dualmind_eval",
     "ood0_dualmind_eval",
+    "maze_pointgoal",
+    "dualmind_pointgoal_p1",
+    "dualmind_pointgoal",
+    "dualmind_pointgoal_eval",
 )
 
 
@@ -56,6 +61,10 @@ def test_every_stage_runs_and_the_report_has_the_main_few_shot_and_ablation_tabl
     record = json.load(open(os.path.join(out, "dualmind_eval.json")))
     assert record["budget"]["total_steps"] == 4  # Phase I + Phase II: what IL-only spends in its single run
     assert "| IL-only | il_only | 0 | not run |" in summary
+    # the pointgoal control: its data carries the goal vector, its evaluation ran with the sensor
+    assert json.load(open(runner.eval_path("dualmind_pointgoal_eval")))["state_sensors"] == ["pointgoal"]
+    assert ev["state_sensors"] == []
+    assert "## Goal legibility" in summary and "| dualmind_pointgoal | 1 |" in summary
 
 
 @pytest.mark.slow
@@ -77,7 +86,11 @@ def test_the_experiment_shares_one_budget_and_defines_the_seeds_and_ablations():
         assert runs[name].steps == p1 + p2 and runs[name].phase == 2, name
     for name, t in runs.items():
         if not name.startswith("ood"):
-            assert (t.batch_size, t.lr, t.data) == (16, 1e-3, ("maze",)), name
+            data = ("maze_pointgoal",) if "pointgoal" in name else ("maze",)
+            assert (t.batch_size, t.lr, t.data) == (16, 1e-3, data), name
+    datasets = {d.name: d for d in exp.datasets}
+    assert datasets["maze_pointgoal"] == dataclasses.replace(datasets["maze"], name="maze_pointgoal", pointgoal=True)
+    assert runs["dualmind_pointgoal_s1"].init_from == "dualmind_pointgoal_p1_s1"
     assert runs["dualmind"].train_blocks and runs["dualmind"].init_from == "dualmind_p1"
     assert runs["dualmind_s1"].init_from == "dualmind_p1_s1" and runs["dualmind_p1_s1"].seed == 1
     assert dict(runs["dualmind_single_p1"].model_overrides) == {"tokenization": "single"}
