@@ -149,7 +149,7 @@ def summary_markdown(exp, evals: dict[str, dict], budgets: dict[str, dict]) -> s
 def write_report(runner, out: str) -> list[str]:
     """Writes the report files for every finished evaluation; returns their paths."""
     exp = runner.exp
-    evals, budgets, written = copy_evaluations(runner, out, keys=("rows", "greedy"))
+    evals, budgets, written = copy_evaluations(runner, out, keys=("rows", "greedy", "state_sensors"))
     if not evals:
         return written
     path = os.path.join(out, "summary.md")

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from train.demo import STUDY_EVAL, beside_the_study
+from train.demo import STUDY_EVAL, beside_the_study, study_eval_for
 
 
 def _row(policy, scene, sr, spl, episodes):
@@ -40,3 +40,11 @@ def test_without_the_studys_results_it_says_where_they_would_be(tmp_path):
 def test_the_shipped_study_result_is_the_one_compared_against():
     rows = json.load(open(STUDY_EVAL))["rows"]
     assert any(r["policy"] == "model" and r["scene"] == "overall" for r in rows)
+
+
+def test_the_demo_is_compared_with_the_study_run_trained_as_it_is():
+    """The default demo (goal image + the pointgoal sensor) against the study's pointgoal run,
+    --goal-image-only against its ImageNav run: the shipped files record the sensors."""
+    with_sensor, image_only = json.load(open(study_eval_for(True))), json.load(open(study_eval_for(False)))
+    assert with_sensor["state_sensors"] == ["pointgoal"] and with_sensor["training"] == "dualmind_pointgoal"
+    assert image_only.get("state_sensors", []) == [] and image_only["training"] == "dualmind"

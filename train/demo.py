@@ -38,6 +38,12 @@ STUDY_EVAL = os.path.join(STUDY_RESULTS, "dualmind_eval.json")
 STUDY_POINTGOAL_EVAL = os.path.join(STUDY_RESULTS, "dualmind_pointgoal_eval.json")
 
 
+def study_eval_for(pointgoal: bool) -> str:
+    """The study's evaluation of the run trained as the demo is: with the pointgoal sensor or
+    with the goal image alone."""
+    return STUDY_POINTGOAL_EVAL if pointgoal else STUDY_EVAL
+
+
 def beside_the_study(rows: list[dict], study_path: str = STUDY_EVAL) -> str:
     """A Markdown table of the demo's overall SR and SPL beside the full navigation study's
     DualMind (the same scenes, 1,200 protocol episodes), with the gap, or a line saying the
@@ -149,7 +155,7 @@ def main(argv=None):
     ]
     rows = eval_main(eval_args + ([] if args.greedy else ["--sample"]))
     print("[demo] beside the full navigation study (results/maze_nav):")
-    print(beside_the_study(rows, STUDY_POINTGOAL_EVAL if pointgoal else STUDY_EVAL))
+    print(beside_the_study(rows, study_eval_for(pointgoal)))
     print(f"[demo] total {time.perf_counter() - t0:.0f} s; results in {workdir}/eval.md")
 
 
