@@ -266,7 +266,7 @@ def main(argv=None):
             "checkpoint": args.checkpoint,
             "greedy": not args.sample,
             "step": agent.meta.get("step") if agent else None,
-            "state_sensors": list(agent.meta.get("state_sensors") or ()) if agent else [],
+            "state_sensors": ["pointgoal"] if env.config.pointgoal else [],  # what the env ran with
         },
         title=title,
     )

@@ -461,6 +461,14 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
                 + " (train on data collected alike, e.g. all or none with --pointgoal)"
             )
         state_sensors = next(iter(sensors.values()))
+        # a run fine-tuned from another acts on the state vectors that run learnt (older
+        # checkpoints record none: their data had the plain vector)
+        if init_meta is not None and list(init_meta.get("state_sensors") or ()) != list(state_sensors):
+            raise ValueError(
+                f"--init-from {tcfg.init_from} was trained on state vectors with "
+                f"{', '.join(init_meta.get('state_sensors') or ()) or 'no sensor'}, this run's data has "
+                f"{', '.join(state_sensors) or 'no sensor'}: collect the data alike"
+            )
         if use_feature_cache(tcfg, cfg, obj, labels):
             caches = build_feature_caches(tcfg, cfg, model, params, [datasets[p] for p in tcfg.data])
         sources = [(datasets[p], w) for p, w in zip(tcfg.data, weights)]

@@ -260,11 +260,11 @@ def _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, noise
                     f"{out} holds episodes of expert noise {m['extra'].get('expert_noise', 0.0)}, not {noise}: "
                     f"collect into another folder"
                 )
-            if m["extra"].get("pointgoal", False) != config.pointgoal:
-                have_sensor = "with" if m["extra"].get("pointgoal", False) else "without"
+            held = bool(m["extra"].get("pointgoal", False))
+            if held != config.pointgoal:
                 raise ValueError(
-                    f"{out} holds episodes {have_sensor} the pointgoal state vector: collect into another folder "
-                    f"or pass the same --pointgoal"
+                    f"{out} holds episodes {'with' if held else 'without'} the pointgoal state vector: collect "
+                    f"into another folder or pass the same --pointgoal"
                 )
     need = {s: max(0, episodes - have.get(s, 0)) for s in scenes}
     with progress_bar(sum(need.values()), desc="maze expert episodes", enabled=progress) as bar:

@@ -83,6 +83,8 @@ def test_a_run_records_its_state_sensors_and_evaluation_builds_the_env_to_match(
     assert not env_config_for(None).pointgoal
     with pytest.raises(ValueError, match="state vectors differ"):
         run(tcfg(tmp_path / "mixed", (sensed, plain), phase=2, variant="il_only", steps=1))
+    with pytest.raises(ValueError, match="init-from .* no sensor"):  # fine-tuning across kinds
+        run(tcfg(tmp_path / "across", plain, phase=2, variant="il_only", steps=1, init_from=str(tmp_path / "il")))
     # a checkpoint of data without the sensor acts in the plain env
     run(tcfg(tmp_path / "plain_il", plain, phase=2, variant="il_only", steps=1, ckpt_every=1))
     agent = Agent.load(str(tmp_path / "plain_il"))
