@@ -22,7 +22,8 @@ method, batch 16 and lr 1e-3 as the quick start):
   state token a frame against TokenLearner's, and DualMind at context 2 / 4 / 6 / 10;
 - a control under 2 training seeds: DualMind trained and evaluated with the goal's distance and
   bearing in its state vector (Habitat PointNav's GPS+compass; data `maze_pointgoal`, the same
-  episodes), which tells whether the pipeline navigates once the goal is legible;
+  episodes), which tells whether the pipeline navigates once the goal is legible, and the same
+  three ablations on it, where a direction can show;
 - few-shot: DualMind and IL-only fine-tuned, and Scratch trained, on 10 / 100 / 1,000 expert
   episodes of each of the 5 held-out scenes;
 - evaluation by the protocol: 4 scenes x 3 difficulty bands x 100 episodes per evaluation
@@ -91,6 +92,9 @@ SCALES = {
         log_every=20,
         train_seeds=(0, 1),
         contexts=(2, 4, 10),  # beside the preset's 6
+        # the ablations again on the pointgoal control, where the agent navigates and a
+        # difference can show (from the goal image alone every method sits at chance)
+        control_ablations=True,
         eval_scenes=("eval",),
         eval_episodes=100,
         eval_seeds=1,
@@ -100,6 +104,8 @@ SCALES = {
         ood_steps=1000,
         ood_batch=16,
         ood_lr=1e-4,
+        # held-out evaluation: 5 scenes x 3 bands x 50 = 750 episodes a run (11 runs to evaluate)
+        ood_eval_episodes=50,
     ),
     "tiny": dict(
         scenes=("Convoy",),
@@ -113,6 +119,7 @@ SCALES = {
         log_every=1,
         train_seeds=(0, 1),
         contexts=(2,),
+        control_ablations=False,
         eval_scenes=("Convoy",),
         eval_episodes=1,
         eval_seeds=1,
@@ -122,6 +129,7 @@ SCALES = {
         ood_steps=2,
         ood_batch=2,
         ood_lr=1e-4,
+        ood_eval_episodes=1,
     ),
 }
 
@@ -158,8 +166,9 @@ def experiment(scale: str = "cpu") -> Experiment:
         )  # fmt: skip
         return [first, second]
 
-    def single(name: str, variant: str, seed: int) -> Training:
-        return Training(name + seed_suffix(seed), variant, 2, steps=p1 + p2, seed=seed, **shared)
+    def single(name: str, variant: str, seed: int, data: MazeData = data) -> Training:
+        common = dict(shared, data=(data.name,))
+        return Training(name + seed_suffix(seed), variant, 2, steps=p1 + p2, seed=seed, **common)
 
     trainings: list[Training] = []
     for seed in s["train_seeds"]:
@@ -172,6 +181,11 @@ def experiment(scale: str = "cpu") -> Experiment:
         for c in s["contexts"]:
             trainings += dualmind(f"dualmind_ctx{c}", seed, context=c)
         trainings += dualmind("dualmind_pointgoal", seed, data=pointgoal_data)
+        if s["control_ablations"]:
+            trainings.append(single("gato_ct_pointgoal", "gato_ct", seed, data=pointgoal_data))
+            trainings += dualmind("dualmind_pointgoal_single", seed, data=pointgoal_data, tokenization="single")
+            for c in s["contexts"]:
+                trainings += dualmind(f"dualmind_pointgoal_ctx{c}", seed, data=pointgoal_data, context=c)
 
     main_eval = dict(
         scenes=tuple(s["eval_scenes"]),
@@ -185,7 +199,7 @@ def experiment(scale: str = "cpu") -> Experiment:
         if t.phase == 2
     ]
     ood_data, ood_trainings = few_shot(s, shared)
-    ood_eval = dict(main_eval, scenes=tuple(s["ood_scenes"]))
+    ood_eval = dict(main_eval, scenes=tuple(s["ood_scenes"]), episodes=s["ood_eval_episodes"])
     evaluations += [
         MazeEvaluation(f"ood0_{run}_eval", run, reference=run == "dualmind", **ood_eval) for run in OOD_SOURCES
     ]
@@ -201,7 +215,9 @@ def experiment(scale: str = "cpu") -> Experiment:
             f"{', '.join(s['scenes'])}; preset {s['preset']}; batch {s['batch']}, AdamW lr {s['lr']} (constant); "
             f"DualMind {p1} Phase I + {p2} Phase II steps, single-phase runs {p1 + p2} steps; "
             f"training seeds {', '.join(map(str, s['train_seeds']))}; evaluation {s['eval_episodes']} episodes per "
-            f"scene and band x {s['eval_seeds']} seed(s), actions sampled."
+            f"scene and band x {s['eval_seeds']} seed(s), actions sampled; few-shot on the held-out scenes with "
+            f"{', '.join(map(str, s['ood_episodes']))} episodes per scene, {s['ood_steps']} steps, evaluated on "
+            f"{s['ood_eval_episodes']} episodes per scene and band."
         ),
     )
 
@@ -209,9 +225,11 @@ def experiment(scale: str = "cpu") -> Experiment:
 def tables(exp: Experiment) -> dict[str, tuple[tuple[str, str], ...]]:
     """The report's comparisons: table name -> (label, run) rows (the context rows: the
     contexts `exp` trains)."""
-    found = (re.fullmatch(r"dualmind_ctx(\d+)", t.name) for t in exp.trainings)
-    contexts = sorted({6} | {int(m.group(1)) for m in found if m})
-    return {
+    def contexts(run: str) -> list[int]:
+        found = (re.fullmatch(rf"{run}_ctx(\d+)", t.name) for t in exp.trainings)
+        return sorted({6} | {int(m.group(1)) for m in found if m})
+
+    tables = {
         "Main result": MAIN,
         "Prompting: cross-attention against prefix (paper B.3)": (
             ("DualMind (XAttn)", "dualmind"),
@@ -222,13 +240,28 @@ def tables(exp: Experiment) -> dict[str, tuple[tuple[str, str], ...]]:
             ("DualMind, one token a frame", "dualmind_single"),
         ),
         "Context length (paper Fig. 12)": tuple(
-            (f"DualMind, context {c}", "dualmind" if c == 6 else f"dualmind_ctx{c}") for c in contexts
+            (f"DualMind, context {c}", "dualmind" if c == 6 else f"dualmind_ctx{c}") for c in contexts("dualmind")
         ),
         "Goal legibility: the goal image alone against PointNav's GPS+compass beside it (a control)": (
             ("DualMind, goal image (ImageNav)", "dualmind"),
             ("DualMind, goal image + goal distance and bearing", "dualmind_pointgoal"),
         ),
     }
+    names = {t.name for t in exp.trainings}
+    if "gato_ct_pointgoal" in names:  # the ablations on the control
+        pg = "dualmind_pointgoal"
+        tables["On the pointgoal control: cross-attention against prefix"] = (
+            ("DualMind (XAttn) + pointgoal", pg),
+            ("GATO-CT (prefix) + pointgoal", "gato_ct_pointgoal"),
+        )
+        tables["On the pointgoal control: TokenLearner against one state token"] = (
+            ("DualMind + pointgoal, TokenLearner tokens", pg),
+            ("DualMind + pointgoal, one token a frame", f"{pg}_single"),
+        )
+        tables["On the pointgoal control: context length"] = tuple(
+            (f"DualMind + pointgoal, context {c}", pg if c == 6 else f"{pg}_ctx{c}") for c in contexts(pg)
+        )
+    return tables
 
 
 # The runs the few-shot study fine-tunes, by method; Scratch starts from random weights.

@@ -103,8 +103,24 @@ def test_the_experiment_shares_one_budget_and_defines_the_seeds_and_ablations():
     evals = {e.name: e for e in exp.evaluations}
     assert evals["dualmind_eval"].episodes == 100 and evals["dualmind_eval"].scenes == ("eval",)
     assert evals["ood10_scratch_eval"].scenes == ("heldout",)
-    contexts = [run for _, run in maze_nav.tables(exp)["Context length (paper Fig. 12)"]]
+    assert evals["ood10_scratch_eval"].episodes == 50  # 750 held-out episodes a run
+    tables = maze_nav.tables(exp)
+    contexts = [run for _, run in tables["Context length (paper Fig. 12)"]]
     assert contexts == ["dualmind_ctx2", "dualmind_ctx4", "dualmind", "dualmind_ctx10"]
+    # the ablations again on the pointgoal control: the same overrides, that data, both seeds
+    for seed in ("", "_s1"):
+        assert runs["gato_ct_pointgoal" + seed].variant == "gato_ct"
+        assert runs["gato_ct_pointgoal" + seed].steps == p1 + p2
+        assert dict(runs["dualmind_pointgoal_single" + seed].model_overrides) == {"tokenization": "single"}
+        assert runs["dualmind_pointgoal_ctx2" + seed].init_from == "dualmind_pointgoal_ctx2_p1" + seed
+        assert dict(runs["dualmind_pointgoal_ctx2_p1" + seed].model_overrides) == {"context": 2}
+    control = [run for _, run in tables["On the pointgoal control: context length"]]
+    assert control == [f"dualmind_pointgoal{c}" for c in ("_ctx2", "_ctx4", "", "_ctx10")]
+    assert [run for _, run in tables["On the pointgoal control: TokenLearner against one state token"]] == [
+        "dualmind_pointgoal",
+        "dualmind_pointgoal_single",
+    ]
+    assert "On the pointgoal control: context length" not in maze_nav.tables(maze_nav.experiment("tiny"))
 
 
 def test_the_report_averages_training_seeds_and_names_runs_not_yet_run():
