@@ -225,6 +225,7 @@ def experiment(scale: str = "cpu") -> Experiment:
 def tables(exp: Experiment) -> dict[str, tuple[tuple[str, str], ...]]:
     """The report's comparisons: table name -> (label, run) rows (the context rows: the
     contexts `exp` trains)."""
+
     def contexts(run: str) -> list[int]:
         found = (re.fullmatch(rf"{run}_ctx(\d+)", t.name) for t in exp.trainings)
         return sorted({6} | {int(m.group(1)) for m in found if m})
