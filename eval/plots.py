@@ -81,8 +81,10 @@ def plot_few_shot(
     title: str,
     ylabel: str,
     errors: dict[str, dict[int, float]] | None = None,
+    unit: str = "task",
 ) -> None:
-    """Mean success rate against the number of demonstrations per task, one line per method
+    """Mean success rate against the number of demonstrations per task (or per `unit`: the
+    maze's are scenes), one line per method
     (method -> {episodes per task: SR}), with error bars where `errors` gives them (e.g. the
     std over training seeds); the x axis is categorical (0, 10, 100, 1000 read as evenly
     spaced steps), each point labelled with its value."""
@@ -97,7 +99,7 @@ def plot_few_shot(
         for x, y in zip(xs, ys):
             ax.annotate(f"{y:.2f}", (x, y), textcoords="offset points", xytext=(0, 5), ha="center", fontsize=7)
     ax.set_xticks(range(len(sizes)), [f"{n}" + (" (zero-shot)" if n == 0 else "") for n in sizes], fontsize=8)
-    ax.set_xlabel("expert episodes per held-out task")
+    ax.set_xlabel(f"expert episodes per held-out {unit}")
     ax.set_ylabel(ylabel)
     ax.set_ylim(0, 1.08)
     ax.grid(alpha=0.3, lw=0.5)

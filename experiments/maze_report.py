@@ -170,6 +170,7 @@ def write_report(runner, out: str) -> list[str]:
             errors={m: {n: float(np.std(v)) for n, v in by_n.items()} for m, by_n in runs.items()},
             title=f"ImageNav maze, {exp.name}: few-shot on held-out scenes",
             ylabel="SR",
+            unit="scene",
         )
         written.append(path)
     return written + learning_curves(runner, out)
