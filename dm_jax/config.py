@@ -66,6 +66,14 @@ class ModelConfig:
     # Training sets both from the chosen prompt encoder (dm_jax/prompts).
     text_prompt_dim: int = 384
     image_prompt_dim: int = 768
+    # Privileged state: the first `privileged_state` entries of the state vector are hidden
+    # from the model (zeroed wherever it reads a state) and, in every phase with the BC loss,
+    # predicted from each step's state token by a regression head, `privileged_weight` times
+    # its mean squared error added to the loss. Training may thus use a reading the policy
+    # never sees, e.g. the maze's goal distance and bearing (`MazeConfig(pointgoal=True)`) as a
+    # target that makes the trunk locate the goal from the goal image and the views.
+    privileged_state: int = 0
+    privileged_weight: float = 1.0
 
     def __post_init__(self):
         if self.tokenization not in ("multi", "single", "state_only"):
@@ -84,6 +92,8 @@ class ModelConfig:
             raise ValueError("encoder.width must be divisible by tokenlearner_groups")
         if self.text_prompt_dim < 1 or self.image_prompt_dim < 1:
             raise ValueError("text_prompt_dim and image_prompt_dim must be positive")
+        if not 0 <= self.privileged_state <= self.state_dim:
+            raise ValueError(f"privileged_state must be in 0..state_dim={self.state_dim}; got {self.privileged_state}")
 
     @property
     def uses_images(self) -> bool:

@@ -53,6 +53,13 @@ class ActionEmbed(nn.Module):
         return nn.Dense(self.d_model, dtype=self.dtype, name="proj")(jnp.concatenate(embs, axis=-1))
 
 
+def hide_privileged(state, n: int):
+    """`state` with its first `n` entries zeroed: what the model sees of a privileged state."""
+    if not n:
+        return state
+    return jnp.concatenate([jnp.zeros_like(state[..., :n]), state[..., n:]], axis=-1)
+
+
 class DualMind(nn.Module):
     cfg: ModelConfig
     dtype: Any = jnp.float32
@@ -79,6 +86,8 @@ class DualMind(nn.Module):
         self.inverse_head = nn.Dense(logits, dtype=self.dtype)
         self.hindsight_head = nn.Dense(logits, dtype=self.dtype)
         self.forward_head = nn.Dense(c.obs_tokens * c.d_model, dtype=self.dtype)
+        if c.privileged_state:
+            self.privileged_head = nn.Dense(c.privileged_state, dtype=self.dtype)
 
     # ---------------------------------------------------------------- encoders
     def image_features(self, frames):
@@ -100,6 +109,7 @@ class DualMind(nn.Module):
         `image_tokens` [B, T, num_image_tokens, D], when given, replaces the image encoder's
         output for `frames` (precomputed by the frozen encoder: dm_jax/feature_cache.py)."""
         c = self.cfg
+        state = hide_privileged(state, c.privileged_state)
         state_tok = self.state_proj(state.astype(self.dtype))[..., None, :]
         if not c.uses_images:
             return state_tok
@@ -176,6 +186,12 @@ class DualMind(nn.Module):
         k, state_idx = self.cfg.tokens_per_step, self.cfg.obs_tokens - 1
         return self._logits(self.bc_head, h.reshape(h.shape[0], -1, k, h.shape[-1])[:, :, state_idx])
 
+    def privileged_prediction(self, h):
+        """The hidden privileged state entries, read at each step's state token: -> [B,T,n]."""
+        k, state_idx = self.cfg.tokens_per_step, self.cfg.obs_tokens - 1
+        h_state = h.reshape(h.shape[0], -1, k, h.shape[-1])[:, :, state_idx]
+        return self.privileged_head(h_state).astype(jnp.float32)
+
     def hindsight_logits(self, h):
         """Masked hindsight control, read at each action token: -> [B,T,5,256]."""
         k = self.cfg.tokens_per_step
@@ -207,6 +223,8 @@ class DualMind(nn.Module):
         self.project_goal(jnp.zeros(prompt_features.shape[:2] + (self.cfg.image_prompt_dim,), self.dtype))
         h = self.run_trunk(tokens, "main", step_mask, prompt, prompt_mask, "xattn")
         _ = self.inverse_logits(h, h), self.hindsight_logits(h), self.forward_prediction(h)
+        if self.cfg.privileged_state:
+            self.privileged_prediction(h)
         return self.bc_logits(h)
 
 

@@ -94,6 +94,8 @@ def _used_top_keys(cfg: ModelConfig, obj: Objective) -> set[str]:
         keys |= {"image_encoder", "image_tokenizer"}
     heads = {"forward": "forward_head", "inverse": "inverse_head", "hindsight": "hindsight_head", "bc": "bc_head"}
     keys |= {heads[l] for l in obj.losses}
+    if "bc" in obj.losses and cfg.privileged_state:
+        keys.add("privileged_head")
     if "hindsight" in obj.losses:
         keys.add("mask_embed")
     if obj.uses_prompt:
@@ -114,7 +116,7 @@ def trainable_labels(params, cfg: ModelConfig, obj: Objective):
         if obj.trainable in ("phase2", "phase2+blocks"):
             train = (
                 is_xattn
-                or top in ("prompt_proj", "goal_proj", "bc_head")
+                or top in ("prompt_proj", "goal_proj", "bc_head", "privileged_head")
                 or (obj.trainable == "phase2+blocks" and is_block)
             )
         else:
@@ -250,6 +252,11 @@ def loss_fn(
         # average over, a subset of step_mask; the trunk still attends to every valid step.
         scored = batch.get("score_mask", step_mask).astype(bool) & step_mask
         terms["bc"], metrics["bc_acc"] = action_ce(apply(DualMind.bc_logits, h), act_tokens, scored)
+        n_priv = model.cfg.privileged_state
+        if n_priv:  # the hidden entries as a regression target (ModelConfig.privileged_state)
+            err = (apply(DualMind.privileged_prediction, h) - state[..., :n_priv].astype(jnp.float32)) ** 2
+            w = scored.astype(jnp.float32)
+            privileged = (err.mean(-1) * w).sum() / jnp.maximum(w.sum(), 1.0)
     if "forward" in obj.losses:
         if target_obs is None:
             raise ValueError("the forward-dynamics loss needs the EMA target encoder (target_obs)")
@@ -280,6 +287,9 @@ def loss_fn(
 
     loss = sum(terms.values()) / len(terms)
     metrics.update({f"loss_{k}": v for k, v in terms.items()})
+    if "bc" in obj.losses and model.cfg.privileged_state:
+        metrics["loss_privileged"] = privileged
+        loss = loss + model.cfg.privileged_weight * privileged
     metrics["loss"] = loss
     return loss, metrics
 

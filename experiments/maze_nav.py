@@ -24,6 +24,8 @@ method, batch 16 and lr 1e-3 as the quick start):
   bearing in its state vector (Habitat PointNav's GPS+compass; data `maze_pointgoal`, the same
   episodes), which tells whether the pipeline navigates once the goal is legible, and the same
   three ablations on it, where a direction can show;
+- a remedy under 2 training seeds: DualMind from the goal image alone, trained in Phase II to
+  predict the goal's distance and bearing too (hidden from the policy; `privileged_state`);
 - few-shot: DualMind and IL-only fine-tuned, and Scratch trained, on 10 / 100 / 1,000 expert
   episodes of each of the 5 held-out scenes;
 - evaluation by the protocol: 4 scenes x 3 difficulty bands x 100 episodes per evaluation
@@ -181,6 +183,9 @@ def experiment(scale: str = "cpu") -> Experiment:
         for c in s["contexts"]:
             trainings += dualmind(f"dualmind_ctx{c}", seed, context=c)
         trainings += dualmind("dualmind_pointgoal", seed, data=pointgoal_data)
+        # ImageNav with the goal's distance and bearing as a training target only: hidden from
+        # the policy, predicted by an auxiliary head in Phase II (ModelConfig.privileged_state)
+        trainings += dualmind("dualmind_privileged", seed, data=pointgoal_data, privileged_state=3)
         if s["control_ablations"]:
             trainings.append(single("gato_ct_pointgoal", "gato_ct", seed, data=pointgoal_data))
             trainings += dualmind("dualmind_pointgoal_single", seed, data=pointgoal_data, tokenization="single")
@@ -246,6 +251,7 @@ def tables(exp: Experiment) -> dict[str, tuple[tuple[str, str], ...]]:
         "Goal legibility: the goal image alone against PointNav's GPS+compass beside it (a control)": (
             ("DualMind, goal image (ImageNav)", "dualmind"),
             ("DualMind, goal image + goal distance and bearing", "dualmind_pointgoal"),
+            ("DualMind, goal image; distance and bearing a training target only", "dualmind_privileged"),
         ),
     }
     names = {t.name for t in exp.trainings}

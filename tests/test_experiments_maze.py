@@ -6,8 +6,10 @@ import dataclasses
 import json
 import os
 
+import numpy as np
 import pytest
 
+from dm_jax.checkpoint import read_meta
 from experiments import maze_nav, maze_report
 from experiments.maze_nav import MazeRunner
 
@@ -24,6 +26,9 @@ ONLY = (
     "dualmind_pointgoal_p1",
     "dualmind_pointgoal",
     "dualmind_pointgoal_eval",
+    "dualmind_privileged_p1",
+    "dualmind_privileged",
+    "dualmind_privileged_eval",
 )
 
 
@@ -65,6 +70,15 @@ def test_every_stage_runs_and_the_report_has_the_main_few_shot_and_ablation_tabl
     assert json.load(open(runner.eval_path("dualmind_pointgoal_eval")))["state_sensors"] == ["pointgoal"]
     assert ev["state_sensors"] == []
     assert "## Goal legibility" in summary and "| dualmind_pointgoal | 1 |" in summary
+    # the privileged remedy: the same data, the vector hidden from the policy and a Phase II target
+    meta, _, _ = read_meta(runner.train_dir("dualmind_privileged"))
+    assert meta["model_config"]["privileged_state"] == 3
+    history_path = os.path.join(runner.train_dir("dualmind_privileged"), "history.jsonl")
+    history = [json.loads(line) for line in open(history_path)]
+    bc_steps = [h for h in history if "loss_bc" in h]
+    assert bc_steps and all(np.isfinite(h["loss_privileged"]) for h in bc_steps)
+    assert json.load(open(runner.eval_path("dualmind_privileged_eval")))["state_sensors"] == ["pointgoal"]
+    assert "| dualmind_privileged | 1 |" in summary
 
 
 @pytest.mark.slow
@@ -86,11 +100,13 @@ def test_the_experiment_shares_one_budget_and_defines_the_seeds_and_ablations():
         assert runs[name].steps == p1 + p2 and runs[name].phase == 2, name
     for name, t in runs.items():
         if not name.startswith("ood"):
-            data = ("maze_pointgoal",) if "pointgoal" in name else ("maze",)
+            data = ("maze_pointgoal",) if "pointgoal" in name or "privileged" in name else ("maze",)
             assert (t.batch_size, t.lr, t.data) == (16, 1e-3, data), name
     datasets = {d.name: d for d in exp.datasets}
     assert datasets["maze_pointgoal"] == dataclasses.replace(datasets["maze"], name="maze_pointgoal", pointgoal=True)
     assert runs["dualmind_pointgoal_s1"].init_from == "dualmind_pointgoal_p1_s1"
+    for name in ("dualmind_privileged_p1", "dualmind_privileged", "dualmind_privileged_s1"):
+        assert dict(runs[name].model_overrides) == {"privileged_state": 3} and runs[name].data == ("maze_pointgoal",)
     assert runs["dualmind"].train_blocks and runs["dualmind"].init_from == "dualmind_p1"
     assert runs["dualmind_s1"].init_from == "dualmind_p1_s1" and runs["dualmind_p1_s1"].seed == 1
     assert dict(runs["dualmind_single_p1"].model_overrides) == {"tokenization": "single"}

@@ -252,6 +252,44 @@ def test_forward_dynamics_loss_is_mse_to_the_ema_encoding_of_the_next_step(setup
     assert abs(float(want) - float((mse * 1.0).mean())) > 1e-6  # the mask matters here
 
 
+def test_privileged_state_is_hidden_from_the_model_and_is_the_aux_target():
+    """privileged_state=3: the first 3 state entries change no prediction (the policy never
+    sees them), and Phase II adds privileged_weight x the MSE of the head's reading of them,
+    whose head trains with the Phase II set."""
+    cfg = dataclasses.replace(CFG, privileged_state=3, privileged_weight=0.5)
+    model, params = DualMind(cfg), init_params(cfg, jax.random.PRNGKey(0))
+    batch = make_batch(4)
+    other = dict(batch, state=batch["state"].at[..., :3].add(5.0))
+    bc = lambda b: passes(model, params, b, "xattn")["bc"]
+    np.testing.assert_array_equal(bc(batch), bc(other))
+    moved = dict(batch, state=batch["state"].at[..., 3].add(5.0))  # a visible entry still matters
+    assert not np.allclose(bc(batch), bc(moved))
+
+    obj = O.get_objective("dualmind", 2)
+    rng = jax.random.PRNGKey(0)
+    loss, m = O.loss_fn(params, batch, rng, model=model, obj=obj, train=False)
+    loss_other, m_other = O.loss_fn(params, other, rng, model=model, obj=obj, train=False)
+    np.testing.assert_allclose(float(m["loss_bc"]), float(m_other["loss_bc"]), rtol=1e-6)
+    assert float(m_other["loss_privileged"]) > float(m["loss_privileged"])  # the target moved, not the input
+    np.testing.assert_allclose(float(loss), float(m["loss_bc"]) + 0.5 * float(m["loss_privileged"]), rtol=1e-5)
+    # by hand: the head at each step's state token against the hidden entries
+    ap = lambda meth, *a: model.apply({"params": params}, *a, method=meth)
+    obs = ap(DualMind.encode_obs, batch["image"], batch["state"])
+    tokens = ap(DualMind.sequence, obs, ap(DualMind.embed_actions, batch["action"]), batch["timestep"])
+    prompt, pmask = O.prompt_inputs(model, params, batch)
+    h = ap(DualMind.run_trunk, tokens, "main", batch["step_mask"], prompt, pmask, "xattn")
+    want = ((ap(DualMind.privileged_prediction, h) - batch["state"][..., :3]) ** 2).mean()
+    np.testing.assert_allclose(float(m["loss_privileged"]), float(want), rtol=1e-5)
+    labels = O.trainable_labels(params, cfg, obj)
+    assert set(jax.tree_util.tree_leaves(labels["privileged_head"])) == {"train"}
+    p1_obj = O.get_objective("dualmind", 1)
+    _, p1 = O.loss_fn(params, batch, rng, model=model, obj=p1_obj, target_obs=O.init_target(params), train=False)
+    assert "loss_privileged" not in p1  # no BC, no goal to locate: Phase I has no such term
+    with pytest.raises(ValueError, match="privileged_state"):
+        dataclasses.replace(CFG, privileged_state=45)
+    assert "privileged_head" not in init_params(CFG, jax.random.PRNGKey(0))  # off by default
+
+
 def test_param_report_phase_counts():
     from dm_jax.param_report import param_report
 
