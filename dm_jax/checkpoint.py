@@ -25,6 +25,7 @@ import os
 import re
 import shutil
 import sys
+import time
 import zlib
 from typing import Any
 
@@ -92,9 +93,17 @@ def verify(item: str, tree, meta: dict, where: str) -> None:
         )
 
 
-def _remove_temporaries(mgr: ocp.CheckpointManager, step: int) -> None:
-    for tmp in glob.glob(os.path.join(str(mgr.directory), f"{step}.orbax-checkpoint-tmp*")):
-        shutil.rmtree(tmp, ignore_errors=True)
+def _remove_temporaries(mgr: ocp.CheckpointManager, step: int, attempts: int = 50) -> None:
+    """Removes the step's temporary directories until none is left. On a loaded machine
+    tensorstore's own threads can still be writing into one while it is removed (rmtree then
+    leaves it, not empty), so the removal is repeated after a short pause."""
+    pattern = os.path.join(str(mgr.directory), f"{step}.orbax-checkpoint-tmp*")
+    for _ in range(attempts):
+        for tmp in glob.glob(pattern):
+            shutil.rmtree(tmp, ignore_errors=True)
+        time.sleep(0.02)  # a write still in flight shows itself again within this
+        if not glob.glob(pattern):
+            return
 
 
 def save(mgr: ocp.CheckpointManager, step: int, params, train_state: dict | None, meta: dict) -> None:
