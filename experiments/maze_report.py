@@ -57,12 +57,13 @@ def _table(rows: tuple[tuple[str, str], ...], runs: dict[str, list[dict]], budge
             lines.append(f"| {label} | {run} | 0 | not run | | | | | | | |")
             continue
         b = budgets[run]
+        wall = f"{b['total_seconds'] / 60:.1f} min" + (f" (seed {b['seed']})" if b.get("seed") else "")
         per_seed = ", ".join(f"{c['success']:.3f}" for c in cells)
         lines.append(
             f"| {label} | {run} | {len(cells)} | {_mean_std([c['success'] for c in cells])} | "
             f"{_mean_std([c['spl'] for c in cells])} | {np.mean([c['distance_to_goal'] for c in cells]):.2f} | "
             f"{np.mean([c['stopped'] for c in cells]):.2f} | {per_seed} | "
-            f"{b['total_steps']} | {b['total_seconds'] / 60:.1f} min | {b['chain'][0]['hardware'] or '?'} |"
+            f"{b['total_steps']} | {wall} | {b['chain'][0]['hardware'] or '?'} |"
         )
     return lines
 
@@ -117,8 +118,14 @@ def summary_markdown(exp, evals: dict[str, dict], budgets: dict[str, dict]) -> s
     main = {k: v for k, v in evals.items() if not k.startswith("ood")}
     ood = {k: v for k, v in evals.items() if k.startswith("ood")}
     runs = by_run(exp, main)
-    run_budgets = {exp.training(ev["training"]).name: budgets[k] for k, ev in main.items()}
-    base_budgets = {r: run_budgets[r] for r in runs if r in run_budgets}
+    # each run's budget column: its seed-0 training's, else (a later seed evaluated alone,
+    # e.g. under --only) the first evaluated seed's, named
+    base_budgets: dict[str, dict] = {}
+    for k, ev in sorted(main.items()):
+        t = exp.training(ev["training"])
+        run = seed_zero_name(t)
+        if t.name == run or run not in base_budgets:
+            base_budgets[run] = dict(budgets[k], seed=t.seed)
     lines = [f"# {exp.name}", "", exp.description, ""]
     ref = next((ev for ev in main.values() if overall(ev, "expert")), None)
     for title, rows in tables(exp).items():

@@ -155,6 +155,16 @@ def test_the_report_averages_training_seeds_and_names_runs_not_yet_run():
     assert "| IL-only | il_only | 0 | not run |" in table
 
 
+def test_the_report_of_a_later_seed_alone_names_that_seed():
+    """`--only` a seed-1 evaluation: its run's row still gets a budget, marked as seed 1's."""
+    exp = maze_nav.experiment("tiny")
+    row = dict(policy="model", scene="overall", difficulty="overall", success=0.5, spl=0.25)
+    ev = {"training": "dualmind_s1", "rows": [dict(row, distance_to_goal=1.0, stopped=1.0, steps=10.0)]}
+    b = dict(total_steps=4, total_seconds=120.0, chain=[dict(hardware="cpu")])
+    summary = maze_report.summary_markdown(exp, {"dualmind_s1_eval": ev}, {"dualmind_s1_eval": b})
+    assert "| DualMind | dualmind | 1 | 0.500 | 0.250 |" in summary and "| 2.0 min (seed 1) | cpu |" in summary
+
+
 def test_an_unknown_scale_or_item_is_named():
     assert maze_nav.main(["--workdir", "/tmp/unused", "--only", "nope"]) == 2
     with pytest.raises(SystemExit):
