@@ -6,7 +6,8 @@ One pure loss function, `loss_fn(params, batch, rng, ...)`, whose terms are chos
   inverse   - inverse dynamics: CE of a_t from o_t (causal pass) and o_{t+1} (inverse pass)
   hindsight - random masked hindsight control: CE at masked action tokens, bidirectional pass
   bc        - prompt-conditioned behaviour cloning: CE at every step's state token
-The loss is the mean of the chosen terms. Which parameters train is also part of the
+The loss is the mean of the chosen terms (plus, with ModelConfig.privileged_state, the
+weighted MSE of the hidden state entries wherever BC is a term). Which parameters train is also part of the
 Objective (`trainable_labels`), applied by the optimiser through an optax mask.
 """
 
