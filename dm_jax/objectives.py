@@ -243,6 +243,7 @@ def loss_fn(
     drop_rngs = jax.random.split(rng_drop, 3)
 
     terms, metrics = {}, {}
+    aux = 0.0  # added beside the mean of the terms: the privileged-state regression
     pair_valid = step_mask[:, :-1] & step_mask[:, 1:]
     tokens = apply(DualMind.sequence, obs, act, timestep)  # shared by the causal and inverse passes
     need_causal = any(l in obj.losses for l in ("forward", "inverse", "bc"))
@@ -257,7 +258,8 @@ def loss_fn(
         if n_priv:  # the hidden entries as a regression target (ModelConfig.privileged_state)
             err = (apply(DualMind.privileged_prediction, h) - state[..., :n_priv].astype(jnp.float32)) ** 2
             w = scored.astype(jnp.float32)
-            privileged = (err.mean(-1) * w).sum() / jnp.maximum(w.sum(), 1.0)
+            metrics["loss_privileged"] = (err.mean(-1) * w).sum() / jnp.maximum(w.sum(), 1.0)
+            aux = model.cfg.privileged_weight * metrics["loss_privileged"]
     if "forward" in obj.losses:
         if target_obs is None:
             raise ValueError("the forward-dynamics loss needs the EMA target encoder (target_obs)")
@@ -286,11 +288,8 @@ def loss_fn(
         logits = apply(DualMind.hindsight_logits, h_bi)
         terms["hindsight"], metrics["hindsight_acc"] = action_ce(logits, act_tokens, act_m)
 
-    loss = sum(terms.values()) / len(terms)
+    loss = sum(terms.values()) / len(terms) + aux
     metrics.update({f"loss_{k}": v for k, v in terms.items()})
-    if "bc" in obj.losses and model.cfg.privileged_state:
-        metrics["loss_privileged"] = privileged
-        loss = loss + model.cfg.privileged_weight * privileged
     metrics["loss"] = loss
     return loss, metrics
 
