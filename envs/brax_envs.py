@@ -62,8 +62,9 @@ from flax import struct
 from . import maze
 from .maze import motion, splits
 from .maze.config import MazeConfig
+from .metaworld import backends_with, reference, registry
+from .metaworld import capabilities as metaworld_capabilities
 from .metaworld import make as make_metaworld
-from .metaworld import reference, registry
 from .metaworld.task import ACTION_DIM, OBS_DIM
 from .metaworld.variations import eval_variations, sample_variation
 
@@ -216,15 +217,15 @@ class MetaWorldBraxEnv(Env):
         num_envs: int | None = None,
         **options,
     ):
-        if backend not in ("mjx", "warp"):
+        caps = metaworld_capabilities(backend)
+        if not caps.pure_jax:
+            pure = " or ".join(repr(b) for b in backends_with("pure_jax"))
             raise ValueError(
-                f"metaworld brax env: backend must be 'mjx' or 'warp' (pure JAX), got {backend!r}; "
+                f"metaworld brax env: backend must be {pure} (pure JAX), got {backend!r}; "
                 "the native backend's CPU envs are envs.gym_envs.MetaWorldVectorEnv (Gymnasium)"
             )
-        if backend == "warp" and num_envs is None:
-            raise ValueError(
-                "metaworld brax env: backend 'warp' steps whole batches (a shared contact pool); pass num_envs"
-            )
+        if not caps.per_env and num_envs is None:
+            raise ValueError(f"metaworld brax env: backend {backend!r} steps whole batches only; pass num_envs")
         if num_envs is not None and (not isinstance(num_envs, int) or num_envs < 1):
             raise ValueError(f"metaworld brax env: num_envs must be None or an int >= 1, got {num_envs!r}")
         if variations not in METAWORLD_VARIATIONS:

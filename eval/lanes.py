@@ -21,6 +21,7 @@ from concurrent.futures import ThreadPoolExecutor
 import jax
 import numpy as np
 
+from envs.metaworld import backends_with, capabilities
 from eval import metaworld as mw
 
 
@@ -28,10 +29,11 @@ def check_lanes(lanes, backend: str, video: bool = False) -> None:
     """`lanes` (the CLI's --lanes) against the backend: a clear error, before any work."""
     if not isinstance(lanes, int) or lanes < 1:
         raise ValueError(f"lanes must be an int >= 1, got {lanes!r}")
-    if lanes > 1 and backend != "native":
+    if lanes > 1 and not capabilities(backend).lanes:
         raise ValueError(
-            f"lanes > 1 overlaps OpenGL drawing with the policy and the physics: it needs "
-            f"backend native, got {backend!r} (the Warp route's calls are already asynchronous)"
+            f"lanes > 1 overlaps drawing on the host with the policy and the physics: it needs "
+            f"backend {' or '.join(backends_with('lanes'))}, got {backend!r} (an accelerator's calls are "
+            "already asynchronous)"
         )
     if lanes > 1 and video:
         raise ValueError("video records one lane's frames: use lanes=1")

@@ -180,10 +180,15 @@ def make_env(
     return make(name, n, backend, stop_on_success=stop_on_success, **options)
 
 
-FRAMES_NEED = (
-    "frames come from the native backend's OpenGL renderer or MuJoCo Warp's ray caster: image "
-    "models and --video need --backend native or warp"
-)
+def check_frames(backend: str, frames_needed: bool) -> None:
+    """Image models and videos need a backend with a renderer: a clear error, before any work."""
+    from envs.metaworld import backends_with, capabilities
+
+    if frames_needed and capabilities(backend).renderer is None:
+        raise ValueError(
+            f"backend {backend} draws no frames: image models and --video need --backend "
+            f"{' or '.join(backends_with('renderer'))}"
+        )
 
 
 def run_tasks(
@@ -234,8 +239,7 @@ def run_tasks(
         )
     names, seeds = list(names), list(seeds)
     frames_needed = policy.needs_frames or video
-    if backend == "mjx" and frames_needed:
-        raise ValueError(FRAMES_NEED)
+    check_frames(backend, frames_needed)
     rng = jax.random.PRNGKey(0) if rng is None else rng
     clock = Stopwatch(timings)
     recorded = []
@@ -289,9 +293,12 @@ class TaskPool:
     numbers on any thread count). Other backends: one task after another."""
 
     def __init__(self, names, backend: str, threads: int | None = None):
+        from envs.metaworld import capabilities
+
         cpus = os.cpu_count() or 1
-        self.threads = max(1, min(threads or cpus, len(names))) if backend == "native" else 1
-        self.physics_threads = max(1, cpus // self.threads) if backend == "native" else None
+        on_threads = capabilities(backend).threads
+        self.threads = max(1, min(threads or cpus, len(names))) if on_threads else 1
+        self.physics_threads = max(1, cpus // self.threads) if on_threads else None
         self._executor = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
     def map(self, fn, xs) -> list:
@@ -318,8 +325,10 @@ def build_batch(
 ) -> EnvBatch:
     """Every task's envs for `seeds` (one env batch a task, full horizon), with a renderer
     when `frames`."""
-    if backend == "warp":  # on the GPU, each task's batch in one call; frames from the states themselves
-        envs, renderers = _warp_envs(names, len(seeds), max_steps, frames)
+    from envs.metaworld import capabilities
+
+    if capabilities(backend).compile_ahead:  # each task's batch in one call; frames from the states themselves
+        envs, renderers = _compiled_envs(names, len(seeds), backend, max_steps, frames)
     else:
         envs = pool.map(
             lambda name: make_env(
@@ -450,30 +459,31 @@ class Stopwatch:
             self.out[key] = value
 
 
-def _warp_envs(names, n: int, max_steps, frames: bool, threads: int = 8):
-    """WarpEnvs (and WarpRenderers) for every task, compiled ahead of time in `threads`
-    threads before any runs (WarpEnv.precompile): ML45's 45 programs compile in parallel
-    instead of one after another at their first step. The first is built alone: Warp's runtime
-    and its FFI targets are set up on first use, which is not thread-safe."""
+def _compiled_envs(names, n: int, backend: str, max_steps, frames: bool, threads: int = 8):
+    """Envs (and their renderers) of a backend that compiles ahead (WarpEnv.precompile) for
+    every task, compiled in `threads` threads before any runs: ML45's 45 programs compile in
+    parallel instead of one after another at their first step. The first is built alone:
+    Warp's runtime and its FFI targets are set up on first use, which is not thread-safe."""
 
     def build(name):
-        env = make_env(name, n, "warp", max_steps, stop_on_success=False).precompile()
-        if frames:  # the env's WarpRenderer, made and compiled now too
+        env = make_env(name, n, backend, max_steps, stop_on_success=False).precompile()
+        if frames:  # the env's renderer, made and compiled now too
             env.renderer().precompile(env.state_shape)
         return env
 
     envs = [build(names[0])] if names else []
     with ThreadPoolExecutor(max(1, min(threads, len(names)))) as pool:
         envs += list(pool.map(build, names[1:]))
-    return envs, (_WarpFrames([e.renderer() for e in envs]) if frames else None)
+    return envs, (_StateFrames([e.renderer() for e in envs]) if frames else None)
 
 
-class _WarpFrames:
-    """One WarpRenderer per task: frames of the tasks' states, concatenated in task order (the
-    states come back too: MJX threads the render's execution token through their Data). The
-    frames stay on the device: ML45 x 10's are 68 MB a step, which a copy to the host and back
-    to the model would move twice (~1.5 GB/s measured for the copy out on the H200: ~45 ms a
-    step, ~20 s an eval each way); run_tasks copies them only to record a video."""
+class _StateFrames:
+    """One renderer of the state per task (WarpRenderer): frames of the tasks' states,
+    concatenated in task order (the states come back too: MJX threads the render's execution
+    token through their Data). The frames stay on the device: ML45 x 10's are 68 MB a step,
+    which a copy to the host and back to the model would move twice (~1.5 GB/s measured for
+    the copy out on the H200: ~45 ms a step, ~20 s an eval each way); run_tasks copies them
+    only to record a video."""
 
     renders_state = True
 
@@ -736,8 +746,7 @@ def main(argv=None) -> int:
         if not policies:
             raise ValueError("nothing to evaluate: --checkpoint none needs --reference")
         expert_data = expert_returns_from_data(args.expert_data) if args.expert_data else None
-        if args.backend == "mjx" and (args.video or any(p.needs_frames for p in policies)):
-            raise ValueError(FRAMES_NEED)
+        check_frames(args.backend, bool(args.video) or any(p.needs_frames for p in policies))
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -799,12 +808,12 @@ def check_frame_renderer(meta: dict, backend: str, where: str = "the checkpoint"
     """An image model sees frames from the renderer its training data was drawn with: refuse the
     other (OpenGL and MuJoCo Warp pixels differ). A checkpoint that recorded no renderer
     (state data, older runs) is not checked."""
-    from envs.metaworld.collect import RENDERER_OF_BACKEND
+    from envs.metaworld import BACKENDS, capabilities
 
     trained = meta.get("frame_renderers") or []
-    mine = RENDERER_OF_BACKEND.get(backend)
+    mine = capabilities(backend).renderer
     if trained and mine not in trained:
-        other = [b for b, r in RENDERER_OF_BACKEND.items() if r in trained]
+        other = [b for b in BACKENDS if capabilities(b).renderer in trained]
         raise ValueError(
             f"{where} was trained on frames from {', '.join(trained)}; --backend {backend} renders "
             f"with {mine}: use --backend {' or '.join(other)} (or --any-renderer to evaluate anyway)"

@@ -24,6 +24,8 @@ Options (keyword arguments of make; one a backend does not take is an error nami
   mjx: options (an mjx_model.MjxOptions) or any of its fields;
   warp: contacts_per_env, njmax, ccd_per_env, render_size, camera.
 The classes (NativeEnv, MjxEnv, WarpEnv) stay public for code that needs one backend.
+What a backend can do (its renderer, threads, lanes, ...) is its class's `capabilities`
+(env.Capabilities): `capabilities("warp").renderer`, `backends_with("lanes")`.
 
 Folders: registry.py (names, sets, prompts), task.py + tasks/ (one file per task family),
 sim.py (the physics API tasks use), native.py / mjx_backend.py / warp_backend.py (backends),
@@ -56,14 +58,25 @@ def env_class(backend: str) -> type:
     return getattr(_importlib.import_module(f".{module}", __name__), name)
 
 
+def capabilities(backend: str):
+    """What a backend can do (env.Capabilities), from its env class."""
+    return env_class(backend).capabilities
+
+
+def backends_with(capability: str) -> tuple[str, ...]:
+    """The backends whose `capability` (a field of env.Capabilities) is set, in BACKENDS order."""
+    return tuple(b for b in BACKENDS if getattr(capabilities(b), capability))
+
+
 def backend_options(backend: str) -> tuple[str, ...]:
     """The options `make` takes for a backend: its env class's keyword-only arguments, and
-    where the class takes further keywords (MjxEnv: the adaptation's fields), those."""
+    where the class takes further keywords, those it names (KEYWORD_OPTIONS: MjxEnv the
+    adaptation's fields, WarpEnv the episode options it passes on)."""
     cls = env_class(backend)
     params = _inspect.signature(cls.__init__).parameters.values()
     names = [p.name for p in params if p.kind is p.KEYWORD_ONLY]
     if any(p.kind is p.VAR_KEYWORD for p in params):
-        names += list(cls.ADAPT_OPTIONS)
+        names += list(cls.KEYWORD_OPTIONS)
     return tuple(names)
 
 

@@ -65,7 +65,7 @@ from dm_jax.cli import enable_for_cli, examples
 from dm_jax.data import RENDERER_FILE, DatasetWriter, Episode, EpisodeDataset, dataset_renderer
 from dm_jax.tokenize import metaworld_action
 
-from . import make, registry
+from . import BACKENDS, backends_with, capabilities, env_class, make, registry
 from . import tasks as task_lib
 from .native import on_cpu
 from .task import GOAL_SLICE
@@ -220,10 +220,6 @@ def load_progress(out: str) -> dict:
         raise ValueError(f"{path}: unreadable progress file ({e}); delete it to recount from the dataset") from e
 
 
-# which renderer draws a backend's frames (recorded in a dataset, checked by eval.metaworld)
-RENDERER_OF_BACKEND = {"native": "opengl", "warp": "warp"}
-
-
 def check_renderer(out: str, renderer: str) -> None:
     """Record the dataset's frame renderer ('opengl' | 'warp'); refuse to add the other's frames."""
     path = os.path.join(out, RENDERER_FILE)
@@ -335,7 +331,7 @@ def collect_task(
                 env = make(name, len(ks), backend, stop_on_success=not full, **options)
             renderer = env.renderer() if obs == "image" else None
             expert = jax.jit(jax.vmap(env.task.expert))
-            if env.backend == "native":  # host observations: the expert runs beside them (native.on_cpu)
+            if not env.capabilities.pure_jax:  # host observations: the expert runs beside them (native.on_cpu)
                 expert = on_cpu(expert)
             rvs = sample_variations(env.task, seed, ks)
             steps, ok, full_ret = run_wave(env, expert, rvs, renderer)
@@ -469,16 +465,17 @@ def collect(
         raise ValueError(f"render_procs must be >= 0, got {render_procs}")
     if not isinstance(tasks_at_once, int) or tasks_at_once < 1:
         raise ValueError(f"tasks_at_once must be an int >= 1, got {tasks_at_once!r}")
-    if tasks_at_once > 1 and backend != "native":
-        raise ValueError(f"tasks_at_once > 1 needs backend native, got {backend!r} (a Warp wave runs on the card)")
-    if backend not in RENDERER_OF_BACKEND:
-        raise ValueError(f"backend must be one of {', '.join(RENDERER_OF_BACKEND)}, got {backend!r}")
-    if backend == "warp":
-        from .warp_backend import warp_available
-
-        why = warp_available()
-        if why:
-            raise RuntimeError(f"--backend warp: {why}")
+    caps = capabilities(backend)  # (an unknown backend: an error naming the valid ones)
+    if not caps.shipped_models:
+        choices = backends_with("shipped_models")
+        raise ValueError(f"backend must be one of {', '.join(choices)} (the shipped models), got {backend!r}")
+    if tasks_at_once > 1 and not caps.threads:
+        raise ValueError(
+            f"tasks_at_once > 1 needs backend {' or '.join(backends_with('threads'))} (CPU threads), got {backend!r}"
+        )
+    why = env_class(backend).unavailable()
+    if why:
+        raise RuntimeError(f"--backend {backend}: {why}")
     names = registry.resolve(tasks)
     for n in names:
         task_lib.make(n)  # unported or unknown tasks fail before any work
@@ -488,7 +485,7 @@ def collect(
     try:
         os.makedirs(out, exist_ok=True)
         if obs == "image":
-            check_renderer(out, RENDERER_OF_BACKEND[backend])
+            check_renderer(out, caps.renderer)
         with DatasetWriter(out) as writer:
             rows = _collect_into(
                 writer,
@@ -607,9 +604,10 @@ def main(argv=None) -> int:
     )
     ap.add_argument(
         "--backend",
-        choices=("native", "warp"),
+        choices=BACKENDS,
         default="native",
-        help="native: MuJoCo C + OpenGL frames; warp: MuJoCo Warp physics + ray-cast frames (GPU)",
+        help="native: MuJoCo C + OpenGL frames; warp: MuJoCo Warp physics + ray-cast frames (GPU); "
+        "mjx is refused: it steps models adapted for it, not the shipped ones",
     )
     ap.add_argument(
         "--tasks-at-once",

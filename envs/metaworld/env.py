@@ -1,5 +1,6 @@
-"""The backend-independent half of a Meta-World env: its State and the pure functions that
-turn a physics snapshot into observation, reward and success.
+"""The backend-independent half of a Meta-World env: its State, the pure functions that
+turn a physics snapshot into observation, reward and success, and what a backend can do
+(`Capabilities`, a class attribute of every env class).
 
 Both backends (native.py: MuJoCo C on CPU threads; mjx_backend.py: MJX on the accelerator)
 produce a `Phys` snapshot after each env step and call `initial_state` / `transition`
@@ -8,6 +9,8 @@ functions of the same physics on both.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -28,6 +31,39 @@ INFO_KEYS = (
     "obj_to_target",
     "unscaled_reward",
 )
+
+
+@dataclasses.dataclass(frozen=True)
+class Capabilities:
+    """What a backend can do, as its env class's `capabilities`: the evaluators and the
+    collector read these, never the backend's name (envs.metaworld.capabilities).
+
+    renderer:       whose pixels `render` gives, as datasets and checkpoints record them
+                    ("opengl": MuJoCo's OpenGL, "warp": MuJoCo Warp's ray caster); None: no frames.
+    threads:        the physics runs on the host's CPU threads (the `threads` option), so
+                    several tasks' envs can be built, reset and stepped side by side on threads.
+    lanes:          frames are drawn on the host, so one group of envs' drawing can overlap
+                    another's acting and stepping (eval.lanes).
+    pure_jax:       reset and step are pure JAX functions of a pytree state (batch_reset /
+                    batch_step, which jit, vmap and scan take). False: the physics is MuJoCo C
+                    on the host, and the jitted functions that read its observations run on
+                    the CPU device (native.on_cpu).
+    per_env:        with pure_jax, reset_one / step_one are pure per-env functions (brax's
+                    VmapWrapper); False: only whole batches step.
+    compile_ahead:  `precompile()` compiles reset and step (and its renderer's, `precompile`
+                    of `renderer()`) before any run: needed where running a program captures
+                    CUDA graphs, which another thread's compile breaks.
+    shipped_models: the tasks' models are stepped as shipped (False: adapted for the backend,
+                    docs/metaworld_mjx.md), so the episodes are Meta-World's own.
+    """
+
+    renderer: str | None
+    threads: bool
+    lanes: bool
+    pure_jax: bool
+    per_env: bool
+    compile_ahead: bool
+    shipped_models: bool
 
 
 @struct.dataclass

@@ -34,7 +34,7 @@ from mujoco import mjx
 
 from . import mjx_solver
 from . import tasks as task_lib
-from .env import MetaWorldState, initial_state, transition
+from .env import Capabilities, MetaWorldState, initial_state, transition
 from .mjx_model import MjxOptions, adapt_for_mjx
 from .sim import FRAME_SKIP, HAND_RESET_STEPS, MOCAP_QUAT, Index, Phys, View
 from .task import ACTION_DIM, ACTION_SCALE, MAX_PATH_LENGTH
@@ -63,7 +63,8 @@ def touch_forces_mjx(d: mjx.Data, index: Index):
     return jnp.sum(jnp.where(sel, force[None, None, :], 0.0), axis=-1)
 
 
-def phys_mjx(d: mjx.Data, index: Index) -> Phys:
+def phys_of_data(d, touch) -> Phys:
+    """Phys of one env's MJX Data (either route's, inside vmap) with its touch forces given."""
     nb, ns, ng = d.xpos.shape[0], d.site_xpos.shape[0], d.geom_xpos.shape[0]
     return Phys(
         qpos=d.qpos,
@@ -76,8 +77,12 @@ def phys_mjx(d: mjx.Data, index: Index) -> Phys:
         geom_xpos=d.geom_xpos,
         geom_xmat=d.geom_xmat.reshape(ng, 9),
         mocap_pos=d.mocap_pos,
-        touch=touch_forces_mjx(d, index),
+        touch=touch,
     )
+
+
+def phys_mjx(d: mjx.Data, index: Index) -> Phys:
+    return phys_of_data(d, touch_forces_mjx(d, index))
 
 
 @struct.dataclass
@@ -183,7 +188,16 @@ class MjxEnv:
     for MJX (mjx_model.MjxOptions); None where a subclass steps the shipped model (WarpEnv)."""
 
     backend = "mjx"
-    ADAPT_OPTIONS = ADAPT_OPTIONS  # the keywords taken as `adapt_options` (envs.metaworld.backend_options)
+    capabilities = Capabilities(
+        renderer=None,
+        threads=False,
+        lanes=False,
+        pure_jax=True,
+        per_env=True,
+        compile_ahead=False,
+        shipped_models=False,
+    )
+    KEYWORD_OPTIONS = ADAPT_OPTIONS  # what **adapt_options takes (envs.metaworld.backend_options)
 
     def __init__(
         self,
@@ -227,6 +241,11 @@ class MjxEnv:
         self.reset_batch = jax.jit(self.batch_reset)
         self.step_batch = jax.jit(self.batch_step)
 
+    @staticmethod
+    def unavailable() -> str | None:
+        """None where this backend can run here, else why not."""
+        return None
+
     # --- what a subclass changes of the construction -------------------------------------
     def _physics_model(self) -> mujoco.MjModel:
         """The MjModel the envs step: the task's, adapted for MJX by `self.options`."""
@@ -246,21 +265,26 @@ class MjxEnv:
 
     # --- the pure per-env functions ------------------------------------------------------
     def reset_one(self, rand_vec) -> MjxState:
+        """One env's state after reset (its sim's view: on the Warp route, without touch forces,
+        which a task's reset does not read)."""
         sim = self._sim(self._data0, self.mx.body_pos, self.mx.site_pos)
         sim, consts = self.task.reset(sim, jnp.asarray(rand_vec, jnp.float32))
-        st = initial_state(self.task, phys_mjx(sim.data, self.task.index), consts, goal_observable=self.goal_observable)
+        st = initial_state(self.task, sim.view().p, consts, goal_observable=self.goal_observable)
         return MjxState.wrap(st, sim)
+
+    def _act(self, state: MjxState, a) -> MjxSim:
+        """One env's physics after action `a`: SawyerXYZEnv.set_xyz_action (a float32 delta,
+        the mocap clipped to the task's box) and the gripper, FRAME_SKIP steps, a forward."""
+        sim = self._sim(state.data, state.body_pos, state.site_pos)
+        delta = jnp.clip(a[:3], -1, 1) * ACTION_SCALE
+        pos = sim.data.mocap_pos + delta[None]
+        pos = pos.at[0].set(jnp.clip(pos[0], self._low, self._high))
+        sim = sim.set_mocap(pos[0], MOCAP_QUAT)
+        return sim.simulate(jnp.stack([a[3], -a[3]]), FRAME_SKIP).forward()
 
     def step_one(self, state: MjxState, action) -> MjxState:
         a = jnp.asarray(action, jnp.float32)
-        sim = self._sim(state.data, state.body_pos, state.site_pos)
-        d = sim.data
-        # SawyerXYZEnv.set_xyz_action: float32 delta, mocap clipped to the task's box
-        delta = jnp.clip(a[:3], -1, 1) * ACTION_SCALE
-        pos = d.mocap_pos + delta[None]
-        pos = pos.at[0].set(jnp.clip(pos[0], self._low, self._high))
-        sim = sim.set_mocap(pos[0], MOCAP_QUAT)
-        sim = sim.simulate(jnp.stack([a[3], -a[3]]), FRAME_SKIP).forward()
+        sim = self._act(state, a)
         new = transition(
             self.task,
             phys_mjx(sim.data, self.task.index),

@@ -32,7 +32,7 @@ import mujoco
 import numpy as np
 
 from . import tasks as task_lib
-from .env import MetaWorldState, initial_state, transition
+from .env import Capabilities, MetaWorldState, initial_state, transition
 from .render import CAMERA, FRAME_SIZE
 from .sim import FRAME_SKIP, MOCAP_QUAT, Index, NativeSim, Phys, load_model, touch_forces_native
 from .task import ACTION_DIM, ACTION_SCALE, MAX_PATH_LENGTH
@@ -123,6 +123,20 @@ def _cpus() -> int:
 
 class NativeEnv:
     backend = "native"
+    capabilities = Capabilities(
+        renderer="opengl",
+        threads=True,
+        lanes=True,
+        pure_jax=False,
+        per_env=False,
+        compile_ahead=False,
+        shipped_models=True,
+    )
+
+    @staticmethod
+    def unavailable() -> str | None:
+        """None where this backend can run here (always: MuJoCo C is a dependency)."""
+        return None
 
     def __init__(
         self,

@@ -40,7 +40,7 @@ class WarpRenderer:
     renders_state = True  # render(state) -> (frames, state), not render(env) as render.py's renderers
 
     def __init__(self, env, size: int = FRAME_SIZE, camera: str = CAMERA, shadows: bool = False):
-        if getattr(env, "backend", None) != "warp":
+        if getattr(getattr(env, "capabilities", None), "renderer", None) != "warp":
             raise TypeError(f"WarpRenderer renders a WarpEnv, got {type(env).__name__}")
         if camera not in [env.model.camera(i).name for i in range(env.model.ncam)]:
             names = sorted(env.model.camera(i).name for i in range(env.model.ncam))

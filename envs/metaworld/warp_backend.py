@@ -34,6 +34,8 @@ Differences from mjx_backend, all from how MuJoCo Warp lays out a batch:
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import threading
 
 import jax
@@ -43,11 +45,11 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from .env import initial_state, transition
-from .mjx_backend import MjxEnv, MjxSim, MjxState
+from .env import transition
+from .mjx_backend import MjxEnv, MjxSim, MjxState, phys_of_data
 from .render import CAMERA, FRAME_SIZE
-from .sim import FRAME_SKIP, MOCAP_QUAT, Index, Phys, View, load_model
-from .task import ACTION_DIM, ACTION_SCALE, MAX_PATH_LENGTH
+from .sim import Index, View, load_model
+from .task import ACTION_DIM
 
 # MJX's Warp put_model / make_data switch Warp's process-wide default device to the CPU
 # while they run (`with wp.ScopedDevice("cpu")`, then back), and create_render_context
@@ -87,24 +89,6 @@ def warp_available() -> str | None:
     if not mjxw.WARP_INSTALLED:
         return "warp-lang is not importable (pip install warp-lang, the `warp` extra of mujoco-mjx)"
     return None
-
-
-def phys_warp(d, index: Index, touch) -> Phys:
-    """Phys of one world's Data (inside vmap), with its touch forces given."""
-    nb, ns, ng = d.xpos.shape[0], d.site_xpos.shape[0], d.geom_xpos.shape[0]
-    return Phys(
-        qpos=d.qpos,
-        qvel=d.qvel,
-        xpos=d.xpos,
-        xquat=d.xquat,
-        xmat=d.xmat.reshape(nb, 9),
-        site_xpos=d.site_xpos,
-        site_xmat=d.site_xmat.reshape(ns, 9),
-        geom_xpos=d.geom_xpos,
-        geom_xmat=d.geom_xmat.reshape(ng, 9),
-        mocap_pos=d.mocap_pos,
-        touch=touch,
-    )
 
 
 def touch_forces_warp(data, index: Index, num_envs: int):
@@ -201,7 +185,7 @@ class WarpSim(MjxSim):
 
     def view(self) -> View:
         touch = jnp.zeros((2, len(self.index.touch_geoms)), jnp.float32)
-        return View(phys_warp(self.data, self.index, touch), self.index, jnp)
+        return View(phys_of_data(self.data, touch), self.index, jnp)
 
     def set_body_pos(self, name, pos):
         sim = super().set_body_pos(name, pos)
@@ -218,27 +202,48 @@ class WarpSim(MjxSim):
         return sim.replace(data=d)
 
 
+# MjxEnv's keyword options but the adaptation's (`options`): WarpEnv takes them as they are
+EPISODE_OPTIONS = tuple(
+    name
+    for name, p in inspect.signature(MjxEnv.__init__).parameters.items()
+    if p.kind is p.KEYWORD_ONLY and name != "options"
+)
+
+
 class WarpEnv(MjxEnv):
     """MjxEnv's API on MuJoCo Warp with the task's shipped model (see the module doc).
     `render_size`, `camera`: the frames of `render` (render_warp.WarpRenderer, made on its
     first use)."""
 
     backend = "warp"
+    # MJX's, but with frames, whole batches only (the shared contact pool), compiled ahead
+    # (MuJoCo Warp captures CUDA graphs) and on the shipped models
+    capabilities = dataclasses.replace(
+        MjxEnv.capabilities, renderer="warp", per_env=False, compile_ahead=True, shipped_models=True
+    )
+
+    KEYWORD_OPTIONS = EPISODE_OPTIONS  # what **episode takes (envs.metaworld.backend_options)
 
     def __init__(
         self,
         task_name: str,
         num_envs: int,
         *,
-        goal_observable: bool = True,
-        stop_on_success: bool = True,
-        max_steps: int = MAX_PATH_LENGTH,
         contacts_per_env: int = CONTACTS_PER_ENV,
         njmax: int = NJMAX,
         ccd_per_env: int = CCD_PER_ENV,
         render_size: int = FRAME_SIZE,
         camera: str = CAMERA,
+        **episode,
     ):
+        """`episode`: MjxEnv's episode options (EPISODE_OPTIONS: goal_observable,
+        stop_on_success, max_steps), passed on."""
+        unknown = sorted(set(episode) - set(EPISODE_OPTIONS))
+        if unknown:
+            raise TypeError(
+                f"WarpEnv: unknown option {unknown[0]!r}; its own: contacts_per_env, njmax, ccd_per_env, "
+                f"render_size, camera; passed on to MjxEnv: {', '.join(EPISODE_OPTIONS)}"
+            )
         for what, v in (
             ("num_envs", num_envs),
             ("contacts_per_env", contacts_per_env),
@@ -254,14 +259,7 @@ class WarpEnv(MjxEnv):
         # the contact pool and constraint rows that _device_model allocates
         self.naconmax, self.njmax = int(contacts_per_env) * num_envs, int(njmax)
         self.naccdmax = min(int(ccd_per_env) * num_envs, self.naconmax)
-        super().__init__(
-            task_name,
-            num_envs,
-            goal_observable=goal_observable,
-            stop_on_success=stop_on_success,
-            max_steps=max_steps,
-            options=None,
-        )  # the shipped model: nothing adapted
+        super().__init__(task_name, num_envs, options=None, **episode)  # the shipped model: nothing adapted
         cameras = [self.model.camera(i).name for i in range(self.model.ncam)]
         if camera not in cameras:
             raise ValueError(f"unknown camera {camera!r} for {self.name}; cameras: {', '.join(sorted(cameras))}")
@@ -269,6 +267,10 @@ class WarpEnv(MjxEnv):
         self._renderer = None
         # read by _sim, which runs when reset or step is first traced (MjxEnv's jits are lazy)
         self.static = StaticGeoms(self.model)
+
+    @staticmethod
+    def unavailable() -> str | None:
+        return warp_available()
 
     def _physics_model(self) -> mujoco.MjModel:
         return load_model(self.task.xml_path)
@@ -315,25 +317,13 @@ class WarpEnv(MjxEnv):
         )
 
     # --- the pure functions (batched: the touch forces need the whole batch) ----------------
-    def reset_one(self, rand_vec) -> MjxState:
-        sim = self._sim(self._data0, self.mx.body_pos, self.mx.site_pos)
-        sim, consts = self.task.reset(sim, jnp.asarray(rand_vec, jnp.float32))
-        st = initial_state(self.task, sim.view().p, consts, goal_observable=self.goal_observable)
-        return MjxState.wrap(st, sim)
-
     def _physics_one(self, state: MjxState, action) -> MjxState:
-        a = jnp.asarray(action, jnp.float32)
-        sim = self._sim(state.data, state.body_pos, state.site_pos)
-        delta = jnp.clip(a[:3], -1, 1) * ACTION_SCALE
-        pos = sim.data.mocap_pos + delta[None]
-        pos = pos.at[0].set(jnp.clip(pos[0], self._low, self._high))
-        sim = sim.set_mocap(pos[0], MOCAP_QUAT)
-        sim = sim.simulate(jnp.stack([a[3], -a[3]]), FRAME_SKIP).forward()
+        sim = self._act(state, jnp.asarray(action, jnp.float32))
         # a done env's per-world physics stays (Data.where keeps the shared contact pool)
         return state.replace(data=sim.data.where(state.done, state.data))
 
     def _transition_one(self, old: MjxState, stepped: MjxState, touch, action) -> MjxState:
-        phys = phys_warp(stepped.data, self.task.index, touch)
+        phys = phys_of_data(stepped.data, touch)
         new = transition(
             self.task,
             phys,

@@ -338,7 +338,7 @@ def test_threaded_warp_setup_never_overlaps(monkeypatch):
     monkeypatch.setattr(warp_backend.WarpEnv, "precompile", lambda self: setattr(self, "state_shape", None) or self)
     monkeypatch.setattr(render_warp.WarpRenderer, "precompile", lambda self, shape: self)
     names = ["reach-v3", "window-close-v3", "drawer-open-v3", "button-press-v3"]
-    envs, frames = E._warp_envs(names, 2, 10, frames=True, threads=3)
+    envs, frames = E._compiled_envs(names, 2, "warp", 10, frames=True, threads=3)
     assert [e.name for e in envs] == names and frames is not None
     assert peak[0] == 1, f"{peak[0]} Warp setup calls ran at once"
 
