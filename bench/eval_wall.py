@@ -1,6 +1,6 @@
 """Wall time of the Meta-World evaluation with images (a benchmark, not a test): the paper-size
 image model, untrained, every episode its full 500 steps (as every evaluation runs them),
-over a task set x N seeds through eval.metaworld.run_tasks (every env of every task in one
+over a task set x N seeds through eval.metaworld.runner.run_tasks (every env of every task in one
 batch, one policy call per step, MuJoCo frames 224x224), next to the same work done
 the reference way: a sequential loop over `metaworld`'s own envs rendering through their
 own renderer with the policy at batch 1, timed on a few steps and scaled to the same number
@@ -84,7 +84,7 @@ def reference_loop(names, policy, steps: int) -> dict:
 
 def main(argv=None):
     from envs.metaworld.registry import resolve
-    from eval.metaworld import run_tasks
+    from eval.metaworld.runner import run_tasks
 
     ap = argparse.ArgumentParser(
         prog="python bench/eval_wall.py",
@@ -127,7 +127,7 @@ def main(argv=None):
             seeds=args.seeds,
             preset=args.preset,
             complete=False,
-            stage="building the policy and running eval.metaworld.run_tasks",
+            stage="building the policy and running eval.metaworld.runner.run_tasks",
             device=jax.devices()[0].device_kind,
             mujoco_gl=os.environ.get("MUJOCO_GL"),
         ),

@@ -40,7 +40,8 @@ def upstream_success(name: str, rand_vecs) -> tuple[list[bool], float]:
 
 
 def ours_success(name: str, seeds, backend: str) -> tuple[list[bool], float]:
-    from eval.metaworld import expert_policy, run_task
+    from eval.metaworld import expert_policy
+    from eval.metaworld.runner import run_task
 
     t0 = time.perf_counter()
     r = run_task(name, expert_policy(), seeds, backend=backend)

@@ -16,7 +16,7 @@ import json
 import jax
 import numpy as np
 
-from dm_jax.cli import examples
+from cmdline import examples
 from dm_jax.config import PRESETS, get_config
 from dm_jax.model import init_params, param_count
 from dm_jax.objectives import get_objective, trainable_labels

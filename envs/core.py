@@ -25,7 +25,10 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from dm_jax.tokenize import STATE_DIM
+# The width of every env's state vector (State.proprio): a domain's own entries first,
+# zeros after. The model takes state vectors of its own width (dm_jax.tokenize.STATE_DIM),
+# which tests/envs/test_core.py keeps equal to this one.
+STATE_DIM = 44
 
 
 @struct.dataclass
@@ -34,7 +37,8 @@ class State:
 
     obs:     what the agent observes: the maze's frame, uint8 [H, W, 3]; Meta-World's
              observation vector, float32 [39].
-    proprio: the model's state vector, float32 [44] (docs/design.md, Tokens); zeros where a domain has none.
+    proprio: the state vector, float32 [STATE_DIM] (docs/design.md, Tokens): the domain's own
+             entries (`pad_state`), zeros where a domain has none.
     reward:  float32 [], the reward of the last transition.
     done:    bool [], the episode is over; `step` leaves a done state unchanged.
     steps:   int32 [], actions taken in this episode.
@@ -86,6 +90,15 @@ class BatchEnv(Env, Protocol):
 def zero_proprio() -> jax.Array:
     """The state vector of a domain that has none (Habitat, the maze)."""
     return jnp.zeros((STATE_DIM,), jnp.float32)
+
+
+def pad_state(entries) -> jax.Array:
+    """One episode's state vector from the domain's own entries [n] (Meta-World's 39-d
+    observation): those first, zeros after."""
+    n = entries.shape[-1]
+    if entries.ndim != 1 or n > STATE_DIM:
+        raise ValueError(f"a state vector holds at most {STATE_DIM} entries [n], got shape {tuple(entries.shape)}")
+    return zero_proprio().at[:n].set(jnp.asarray(entries, jnp.float32))
 
 
 def keep_if_done(old: State, new: State, fields: tuple[str, ...]) -> State:

@@ -32,9 +32,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cmdline import enable_for_cli, examples
+from cmdline.argtypes import int_at_least
 from dm_jax.agent import Agent
-from dm_jax.argtypes import int_at_least
-from dm_jax.cli import enable_for_cli, examples
 from dm_jax.prompts.args import add_prompt_args
 from envs.maze import DIFFICULTIES, NUM_ACTIONS, MazeConfig, MazeEnv, episode_metrics, expert_action
 from envs.maze.splits import EVAL_SCENES
@@ -207,7 +207,7 @@ def main(argv=None):
     ap.add_argument("--plot", action="store_true", help="also write SR and SPL as bars, a PNG beside --json")
     add_prompt_args(ap, defaults=False)
     args = ap.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
+    enable_for_cli()  # the persistent compilation cache (cmdline)
 
     try:
         plot_path = plot_path_beside(args.json) if args.plot else None

@@ -27,8 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dm_jax.argtypes import int_at_least
-from dm_jax.cli import enable_for_cli, examples
+from cmdline import enable_for_cli, examples
+from cmdline.argtypes import int_at_least
 
 PROMPT_KEYS = ("prompt_image", "prompt_image_features", "prompt_image_mask", "prompt_features", "prompt_mask")
 

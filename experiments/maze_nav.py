@@ -39,9 +39,9 @@ import dataclasses
 import re
 import sys
 
+from cmdline import enable_for_cli
+from cmdline.progress import add_progress_argument
 from dm_jax.checkpoint import CheckpointError
-from dm_jax.cli import enable_for_cli
-from dm_jax.progress import add_progress_argument
 from experiments import runner as runner_lib
 from experiments.runner import Experiment, Runner, StageError, Training, add_stage_arguments, seed_suffix
 
@@ -358,7 +358,7 @@ def main(argv=None) -> int:
     add_stage_arguments(ap, SCALES, "cpu", "cpu: the study on 2 CPU cores; tiny: CI")
     add_progress_argument(ap)
     args = ap.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
+    enable_for_cli()  # the persistent compilation cache (cmdline)
     try:
         exp = experiment(args.scale)
         runner = MazeRunner(

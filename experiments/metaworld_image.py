@@ -30,8 +30,8 @@ import argparse
 import sys
 import time
 
+from cmdline import enable_for_cli
 from dm_jax.checkpoint import CheckpointError
-from dm_jax.cli import enable_for_cli
 from experiments.runner import (
     Dataset,
     Evaluation,
@@ -183,7 +183,7 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
+    enable_for_cli()  # the persistent compilation cache (cmdline)
     from experiments import transfer
 
     t_start = time.time()

@@ -23,9 +23,9 @@ import argparse
 import dataclasses
 import sys
 
+from cmdline import enable_for_cli
+from cmdline.progress import add_progress_argument
 from dm_jax.checkpoint import CheckpointError
-from dm_jax.cli import enable_for_cli
-from dm_jax.progress import add_progress_argument
 from experiments.runner import (
     Dataset,
     Evaluation,
@@ -243,7 +243,7 @@ def main(argv=None) -> int:
     ap.add_argument("--ship-to", default=None, help="default: the checkpoint eval.metaworld evaluates by default")
     add_progress_argument(ap)
     args = ap.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
+    enable_for_cli()  # the persistent compilation cache (cmdline)
     try:
         runner = Runner(
             experiment(args.scale),

@@ -11,6 +11,6 @@ import jax  # noqa: E402
 
 _CACHE = os.environ.get("DM_JAX_TEST_CACHE", "/tmp/dm_jax_test_jit_cache")
 jax.config.update("jax_compilation_cache_dir", _CACHE)
-# The CLIs the tests start as subprocesses use it too (dm_jax/cli.py), not ~/.cache.
+# The CLIs the tests start as subprocesses use it too (cmdline/__init__.py), not ~/.cache.
 os.environ.setdefault("DM_JAX_COMPILATION_CACHE", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

@@ -6,11 +6,11 @@ import argparse
 import json
 import sys
 
-from dm_jax.argtypes import float_in, int_at_least, nonnegative_float, positive_float
-from dm_jax.cli import enable_for_cli
+from cmdline import enable_for_cli
+from cmdline.argtypes import float_in, int_at_least, nonnegative_float, positive_float
+from cmdline.progress import add_progress_argument
 from dm_jax.config import PRESETS
 from dm_jax.objectives import VARIANT_PHASES
-from dm_jax.progress import add_progress_argument
 from dm_jax.prompts import DEFAULT_TEXT_ENCODER
 from dm_jax.prompts.args import add_prompt_args
 from train.loop import RESUME_MAY_CHANGE, NonFiniteLoss, TrainConfig, WriteFailed, run
@@ -129,7 +129,7 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
 
 def main(phase: int, argv=None) -> dict:
     args = build_parser(phase).parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
+    enable_for_cli()  # the persistent compilation cache (cmdline)
     overrides = {k: v for k, v in (("tokenization", args.tokenization), ("context", args.context)) if v is not None}
     if args.gelu is not None:
         overrides["encoder"] = {"gelu": args.gelu}

@@ -23,9 +23,9 @@ import json
 import os
 import time
 
-from dm_jax.argtypes import int_at_least
-from dm_jax.cli import enable_for_cli, examples
-from dm_jax.progress import add_progress_argument
+from cmdline import enable_for_cli, examples
+from cmdline.argtypes import int_at_least
+from cmdline.progress import add_progress_argument
 from envs.maze.collect import collect, preset_scenes
 from eval.report import overall_row
 from train.loop import TrainConfig, run
@@ -98,7 +98,7 @@ def main(argv=None):
     )
     add_progress_argument(ap)
     args = ap.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
+    enable_for_cli()  # the persistent compilation cache (cmdline)
     t0 = time.perf_counter()
     pointgoal = not args.goal_image_only
     workdir = os.path.join(args.workdir, "pointgoal" if pointgoal else "imagenav")

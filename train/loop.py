@@ -24,6 +24,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from cmdline.progress import progress_bar
 from dm_jax import checkpoint as ckpt_lib
 from dm_jax import feature_cache as fcache
 from dm_jax.batches import prepare_batch
@@ -38,7 +39,6 @@ from dm_jax.objectives import (
     make_loss,
     trainable_labels,
 )
-from dm_jax.progress import progress_bar
 from dm_jax.prompts import DEFAULT_TEXT_ENCODER, PromptEncoder, TextPromptTable, build_prompt_encoder
 from dm_jax.weights import load_encoder_into
 

@@ -14,9 +14,9 @@ import argparse
 import os
 import sys
 
-from dm_jax.cli import examples
+from cmdline import examples
+from cmdline.progress import add_progress_argument
 from dm_jax.data.episodes import DatasetError
-from dm_jax.progress import add_progress_argument
 
 FORMATS = ("minari",)
 

@@ -13,9 +13,9 @@ import argparse
 import os
 import sys
 
-from dm_jax.cli import examples
+from cmdline import examples
+from cmdline.progress import add_progress_argument
 from dm_jax.data.episodes import DOMAINS, DatasetError
-from dm_jax.progress import add_progress_argument
 
 
 def build_parser() -> argparse.ArgumentParser:

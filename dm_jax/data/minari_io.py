@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cmdline.progress import progress_bar
 from dm_jax.data.episodes import DOMAINS, DatasetError, DatasetWriter, Episode, EpisodeDataset
-from dm_jax.progress import progress_bar
 from dm_jax.tokenize import NUM_HABITAT_ACTIONS, STATE_DIM, habitat_action, metaworld_action, metaworld_from_action
 
 # The width of each domain's own observation vector inside the stored 44 (the rest is padding)

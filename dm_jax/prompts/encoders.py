@@ -30,6 +30,7 @@ import numpy as np
 
 from dm_jax.prompts import hashed
 from dm_jax.prompts.cache import PromptCache, encoder_key, image_hash, text_hash
+from dm_jax.prompts.errors import PromptEncoderError
 from dm_jax.weights import WeightError
 
 log = logging.getLogger(__name__)
@@ -40,10 +41,6 @@ PHASE1_IMAGE = {"name": "phase1-encoder"}
 CODE_VERSION = 1
 _TEXT_BATCH = 32
 _IMAGE_BATCH = 16
-
-
-class PromptEncoderError(ValueError):
-    pass
 
 
 class GoalImageFallbackWarning(UserWarning):

@@ -1,7 +1,7 @@
 """Precomputed text-prompt features: a frozen text encoder's outputs for a fixed set of texts
 in one small file, for hosts that lack the encoder's weights.
 
-    python -m dm_jax.prompts.precomputed --out minilm_mt50.npz            # every Meta-World text
+    python -m train.prompt_features --out minilm_mt50.npz                 # every Meta-World text
     DM_PROMPT_FEATURES=minilm_mt50.npz python -m experiments.metaworld_image ...
 
 The file (`.npz`, no pickles) holds every text's token features and pooled embedding as the
@@ -15,14 +15,12 @@ weights are an 88 MB package; the 50 Meta-World task texts' features are about 1
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import sys
 
 import numpy as np
 
-from dm_jax.prompts.encoders import PromptEncoderError
+from dm_jax.prompts.errors import PromptEncoderError
 
 ENV_VAR = "DM_PROMPT_FEATURES"
 FORMAT_VERSION = 1
@@ -90,7 +88,7 @@ class PrecomputedText:
         if missing:
             raise PrecomputedTextError(
                 f"{self.path} holds no features for the text {missing[0]!r} "
-                f"({len(missing)} missing): export them with python -m dm_jax.prompts.precomputed"
+                f"({len(missing)} missing): export them with python -m train.prompt_features"
             )
         return [{"tokens": self._rows[t][0], "pooled": self._rows[t][1]} for t in texts]
 
@@ -105,35 +103,3 @@ def from_environment(name: str) -> PrecomputedText | None:
     if text.name != name:
         raise PrecomputedTextError(f"{ENV_VAR}={path} holds {text.name!r} features, the run asks for {name!r}")
     return text
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m dm_jax.prompts.precomputed", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", required=True, help="the .npz file to write")
-    ap.add_argument("--encoder", default="minilm", choices=("minilm", "hashed-words"))
-    ap.add_argument(
-        "--tasks",
-        nargs="+",
-        default=["MT50", "ML45-test"],
-        help="Meta-World task or set names whose descriptions to encode",
-    )
-    ap.add_argument("--texts", nargs="*", default=[], help="further texts to encode")
-    args = ap.parse_args(argv)
-    from dm_jax.prompts.encoders import build_prompt_encoder
-    from envs.metaworld import registry
-
-    try:
-        texts = [registry.DESCRIPTIONS[n] for n in registry.resolve(args.tasks)] + list(args.texts)
-        if os.environ.get(ENV_VAR):
-            raise PrecomputedTextError(f"unset {ENV_VAR} to export features from the encoder's own weights")
-        enc = build_prompt_encoder(args.encoder)
-        export_text_features(enc, texts, args.out)
-    except ValueError as e:  # PromptEncoderError, unknown task names
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(f"{len(dict.fromkeys(texts))} texts -> {args.out} ({os.path.getsize(args.out) / 1e6:.2f} MB)")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

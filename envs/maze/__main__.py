@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import argparse
 
-from dm_jax.argtypes import int_at_least
-from dm_jax.cli import enable_for_cli, examples
+from cmdline import enable_for_cli, examples
+from cmdline.argtypes import int_at_least
 
 from . import splits
 
@@ -82,7 +82,7 @@ def main(argv=None) -> None:
     parser.add_argument("--expert-split", default="eval", help="the split --expert runs on")
     parser.add_argument("--out", help="with --expert: write the table as JSON here")
     args = parser.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
+    enable_for_cli()  # the persistent compilation cache (cmdline)
     if args.expert:
         _expert(args.expert, args.expert_split, args.out)
     elif args.map:

@@ -34,10 +34,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dm_jax.argtypes import int_at_least
-from dm_jax.cli import enable_for_cli, examples
+from cmdline import enable_for_cli, examples
+from cmdline.argtypes import int_at_least
+from cmdline.progress import add_progress_argument, progress_bar
 from dm_jax.data import DatasetWriter, Episode, EpisodeDataset
-from dm_jax.progress import add_progress_argument, progress_bar
 from dm_jax.tokenize import habitat_action
 
 from . import motion
@@ -352,7 +352,7 @@ def main(argv=None):
     )
     add_progress_argument(ap)
     args = ap.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
+    enable_for_cli()  # the persistent compilation cache (cmdline)
     try:
         scenes = tuple(args.scenes) if args.scenes else preset_scenes(args.preset)
         if args.scenes:

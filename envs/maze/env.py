@@ -131,13 +131,11 @@ class MazeEnv:
         """The state vector: zero, or with config.pointgoal the goal's (distance, cos bearing,
         sin bearing) in the agent's frame (bearing 0 straight ahead, positive to the left:
         the direction a TURN_LEFT turns towards)."""
-        proprio = core.zero_proprio()
         if not self.config.pointgoal:
-            return proprio
+            return core.zero_proprio()
         delta = goal_pos - pos
         bearing = jnp.arctan2(delta[1], delta[0]) - yaw
-        vector = jnp.stack([jnp.linalg.norm(delta), jnp.cos(bearing), jnp.sin(bearing)])
-        return proprio.at[:3].set(vector.astype(jnp.float32))
+        return core.pad_state(jnp.stack([jnp.linalg.norm(delta), jnp.cos(bearing), jnp.sin(bearing)]))
 
     def reset(self, rng: jax.Array, scene: jax.Array, difficulty: jax.Array = 3) -> MazeState:
         """A new episode in scene `scene` (index into self.names) whose geodesic start-goal

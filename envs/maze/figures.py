@@ -13,7 +13,7 @@ import os
 import jax
 import numpy as np
 
-from dm_jax.cli import examples as example_commands  # this module's examples() draws a figure
+from cmdline import examples as example_commands  # this module's examples() draws a figure
 
 from . import textures
 from .env import MazeEnv

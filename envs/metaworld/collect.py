@@ -59,9 +59,9 @@ from concurrent.futures import ThreadPoolExecutor
 import jax
 import numpy as np
 
-from dm_jax import progress as progress_lib
-from dm_jax.argtypes import int_at_least
-from dm_jax.cli import enable_for_cli, examples
+from cmdline import enable_for_cli, examples
+from cmdline import progress as progress_lib
+from cmdline.argtypes import int_at_least
 from dm_jax.data import RENDERER_FILE, DatasetWriter, Episode, EpisodeDataset, dataset_renderer
 from dm_jax.tokenize import metaworld_action
 
@@ -629,7 +629,7 @@ def main(argv=None) -> int:
         "--goal-hidden", action="store_true", help="store the goal coordinates as zeros (the expert still sees them)"
     )
     args = ap.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
+    enable_for_cli()  # the persistent compilation cache (cmdline)
     preset = PRESETS[args.preset]
     try:
         rows = collect(

@@ -16,9 +16,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from dm_jax.tokenize import pad_state
-
 from .. import core
+from ..core import pad_state
 from .sim import Phys, View
 from .task import MAX_PATH_LENGTH, Task
 
@@ -43,7 +42,7 @@ class Capabilities:
     threads:        the physics runs on the host's CPU threads (the `threads` option), so
                     several tasks' envs can be built, reset and stepped side by side on threads.
     lanes:          frames are drawn on the host, so one group of envs' drawing can overlap
-                    another's acting and stepping (eval.lanes).
+                    another's acting and stepping (eval.metaworld.runner, lanes).
     pure_jax:       reset and step are pure JAX functions of a pytree state (batch_reset /
                     batch_step, which jit, vmap and scan take). False: the physics is MuJoCo C
                     on the host, and the jitted functions that read its observations run on
@@ -72,7 +71,7 @@ class MetaWorldState(core.State):
 
     core.State's fields, here:
     obs:        float32 [39], the observation after the last step (clipped as upstream).
-    proprio:    float32 [44], obs zero-padded (the model's state vector, docs/design.md, Tokens).
+    proprio:    float32 [44], obs zero-padded (core.pad_state: the state vector, docs/design.md, Tokens).
     reward:     float32 [], reward of the last step.
     done:       bool [], episode over (horizon, or first success when stop_on_success).
     steps:      int32 [], actions taken.

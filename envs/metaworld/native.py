@@ -180,6 +180,7 @@ class NativeEnv:
         self._renderer = None
         self.name = name
         self.base_model = base
+        self.own_model = model is not None  # else base is the task's shipped model, shared by its envs
         self.num_envs = num_envs
         self.goal_observable, self.stop_on_success, self.max_steps = goal_observable, stop_on_success, max_steps
         self.mocap_low, self.mocap_high = self.task.mocap_bounds

@@ -281,8 +281,6 @@ class ProcessRenderFarm:
         self._procs, self._conns, self._blocks, self._in, self._out = [], [], [], None, None
         import mujoco
 
-        from .native import _loaded
-
         envs = _as_envs(envs)
         if not envs:
             raise ValueError("no envs to render")
@@ -341,9 +339,8 @@ class ProcessRenderFarm:
                     lo, hi = max(a, starts[k]), min(b, starts[k + 1])
                     if lo >= hi:
                         continue
-                    task, shipped = _loaded(e.name)
                     model = None
-                    if e.base_model is not shipped:  # its own model: sent as it is
+                    if e.own_model:  # a model of its own, not the task's shipped one: sent as it is
                         if k not in pickled:
                             import pickle
 
@@ -352,7 +349,7 @@ class ProcessRenderFarm:
                     jobs.append(
                         dict(
                             name=e.name,
-                            xml_path=task.xml_path,
+                            xml_path=e.task.xml_path,
                             model=model,
                             num_envs=e.num_envs,
                             i0=int(lo - starts[k]),

@@ -20,12 +20,23 @@ state comes back with the frames.
 
 from __future__ import annotations
 
+import threading
+
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
 from .render import CAMERA, FRAME_SIZE
-from .warp_backend import WARP_SETUP_LOCK
+
+# MJX's Warp put_model / make_data switch Warp's process-wide default device to the CPU
+# while they run (`with wp.ScopedDevice("cpu")`, then back), and create_render_context
+# allocates and launches on whatever the default is at that moment. Two threads setting up
+# at once (eval.metaworld builds ML45's 45 envs and renderers in 8) can therefore build a
+# render context on the CPU: on an H100 (2026-12-13) that failed in Warp's CPU compiler,
+# which the GPU bundle leaves out. Every Warp host-side setup (WarpEnv's put_model and
+# make_data, the render contexts here) takes this lock; the compiles (precompile) run
+# outside it, in parallel.
+WARP_SETUP_LOCK = threading.Lock()
 
 
 def unpack_rgb(packed, size: int):

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-import threading
 
 import jax
 import jax.numpy as jnp
@@ -48,17 +47,9 @@ from mujoco import mjx
 from .env import transition
 from .mjx_backend import MjxEnv, MjxSim, MjxState, phys_of_data
 from .render import CAMERA, FRAME_SIZE
+from .render_warp import WARP_SETUP_LOCK, WarpRenderer
 from .sim import Index, View, load_model
 from .task import ACTION_DIM
-
-# MJX's Warp put_model / make_data switch Warp's process-wide default device to the CPU
-# while they run (`with wp.ScopedDevice("cpu")`, then back), and create_render_context
-# allocates and launches on whatever the default is at that moment. Two threads setting up
-# at once (eval.metaworld builds ML45's 45 envs and renderers in 8) can therefore build a
-# render context on the CPU: on an H100 (2026-12-13) that failed in Warp's CPU compiler,
-# which the GPU bundle leaves out. Every Warp host-side setup here takes this lock; the
-# compiles (precompile) run outside it, in parallel.
-WARP_SETUP_LOCK = threading.Lock()
 
 # Per-env contact budget: the shipped models make 4 (reach, idle) to ~30 (a grasp against
 # the table with the arm's meshes near fixtures) active contacts; 64 leaves headroom, and
@@ -287,8 +278,6 @@ class WarpEnv(MjxEnv):
         """The batch's render_warp.WarpRenderer (made on first use: it holds a render context
         sized for the batch)."""
         if self._renderer is None:
-            from .render_warp import WarpRenderer
-
             self._renderer = WarpRenderer(self, self.render_size, self.camera)
         return self._renderer
 

@@ -1,5 +1,5 @@
 """eval.metaworld: the expert score over full-horizon returns, reference policies, the plain loop and the
-lanes (eval.lanes), the CLI and its errors."""
+lanes (eval.metaworld.runner), the CLI and its errors."""
 
 import json
 import math
@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from eval import metaworld as E
+from eval.metaworld import runner as R
 
 
 def test_expert_return_is_the_best_window_mean():
@@ -207,7 +208,7 @@ def test_run_tasks_wall_time_breakdown(monkeypatch):
     import functools
 
     now = [0.0]
-    monkeypatch.setattr(E, "Stopwatch", functools.partial(E.Stopwatch, clock=lambda: now[0]))
+    monkeypatch.setattr(R, "Stopwatch", functools.partial(R.Stopwatch, clock=lambda: now[0]))
     base = E.random_policy()
 
     def ticking(carry, obs, frames, rng):
@@ -255,7 +256,7 @@ def test_returns_cover_the_full_horizon_and_success_counts_at_any_step():
 
     seeds, horizon = range(2), 120
     out = E.run_tasks(["reach-v3"], _there_and_away(), seeds, max_steps=horizon)["reach-v3"]
-    env = E.make_env("reach-v3", 2, "native", horizon, stop_on_success=False)
+    env = R.make_env("reach-v3", 2, "native", horizon, stop_on_success=False)
     policy = _there_and_away()
     carry = policy.init(["reach-v3"] * 2)
     s = env.reset(eval_variations("reach-v3", list(seeds)))

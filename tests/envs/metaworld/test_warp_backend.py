@@ -314,7 +314,7 @@ def test_threaded_warp_setup_never_overlaps(monkeypatch):
     from mujoco import mjx
 
     from envs.metaworld import render_warp, warp_backend
-    from eval import metaworld as E
+    from eval.metaworld import runner as R
 
     active, peak, count = [0], [0], threading.Lock()
 
@@ -338,7 +338,7 @@ def test_threaded_warp_setup_never_overlaps(monkeypatch):
     monkeypatch.setattr(warp_backend.WarpEnv, "precompile", lambda self: setattr(self, "state_shape", None) or self)
     monkeypatch.setattr(render_warp.WarpRenderer, "precompile", lambda self, shape: self)
     names = ["reach-v3", "window-close-v3", "drawer-open-v3", "button-press-v3"]
-    envs, frames = E._compiled_envs(names, 2, "warp", 10, frames=True, threads=3)
+    envs, frames = R._compiled_envs(names, 2, "warp", 10, frames=True, threads=3)
     assert [e.name for e in envs] == names and frames is not None
     assert peak[0] == 1, f"{peak[0]} Warp setup calls ran at once"
 

@@ -22,7 +22,7 @@ Frames (image models, --video) are drawn in this process (render.RenderFarm, one
 per task on all cores' threads) or, with --render-procs N, by N worker processes
 (render_procs.ProcessRenderFarm): the same frames, but GL contexts of separate processes
 draw in parallel where threads of one process do not (the GPU machine: ~2.2k vs ~300
-frames/s, and ML45 x 10 seeds draws 450 frames a step). --lanes N (eval/lanes.py) draws
+frames/s, and ML45 x 10 seeds draws 450 frames a step). --lanes N (runner.py) draws
 one group of seeds' frames while another group acts and steps. With --backend warp (GPU,
 MJX's Warp route: docs/metaworld_mjx.md) physics and frames are MuJoCo Warp's: each task's
 batch stepped and ray-cast on the card, every task compiled ahead of time in parallel; its
@@ -38,26 +38,25 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dm_jax.argtypes import int_at_least
-from dm_jax.cli import enable_for_cli
+from cmdline import enable_for_cli
+from cmdline.argtypes import int_at_least
 from dm_jax.prompts.args import add_prompt_args
 from envs.metaworld import BACKENDS
 from eval import plots
+from eval.metaworld.runner import check_frames, check_lanes, run_task, run_tasks
 
 DEFAULT_WINDOW = 100
 # The trained model shipped with the repository (experiments/metaworld_state.py, `--ship`):
 # DualMind on ML45 with state observations, evaluated when no --checkpoint is given, with the
 # full-horizon expert returns of its training data beside it as the expert score's reference.
-SHIPPED_CHECKPOINT = os.path.join(
-    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "checkpoints", "metaworld_ml45_state"
-)
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+SHIPPED_CHECKPOINT = os.path.join(ROOT, "checkpoints", "metaworld_ml45_state")
 SHIPPED_EXPERT_RETURNS = "expert_returns.json"
 
 
@@ -160,350 +159,6 @@ def model_policy(agent, *, greedy: bool = True, goal_hidden: bool = False) -> Ho
         return np.asarray(actions, np.float32), (ctx, prompt)
 
     return HostPolicy("model", init, act, needs_frames=agent.uses_images)
-
-
-def make_env(
-    name: str,
-    n: int,
-    backend: str,
-    max_steps: int | None = None,
-    threads: int | None = None,
-    stop_on_success: bool = True,
-):
-    """envs.metaworld.make for run_tasks: max_steps, the episode horizon (None: Meta-World's
-    500); threads, NativeEnv's physics threads (None: its default, the CPUs; only the native
-    backend takes it); stop_on_success: end an episode at its first success (the evaluation
-    runs the full horizon: False)."""
-    from envs.metaworld import make
-
-    options = {k: v for k, v in dict(max_steps=max_steps, threads=threads).items() if v is not None}
-    return make(name, n, backend, stop_on_success=stop_on_success, **options)
-
-
-def check_frames(backend: str, frames_needed: bool) -> None:
-    """Image models and videos need a backend with a renderer: a clear error, before any work."""
-    from envs.metaworld import backends_with, capabilities
-
-    if frames_needed and capabilities(backend).renderer is None:
-        raise ValueError(
-            f"backend {backend} draws no frames: image models and --video need --backend "
-            f"{' or '.join(backends_with('renderer'))}"
-        )
-
-
-def run_tasks(
-    names,
-    policy: HostPolicy,
-    seeds,
-    *,
-    backend: str = "native",
-    rng=None,
-    video: bool = False,
-    render_threads: int | None = None,
-    max_steps: int | None = None,
-    render_procs: int = 0,
-    env_threads: int | None = None,
-    lanes: int = 1,
-    timings: dict | None = None,
-) -> dict[str, dict]:
-    """One full-horizon episode per (task, seed), every task's seeds in one env batch and all
-    of them stepped together, so the policy runs once per step over every env. Returns per
-    task the per-seed success (at any step), return (every step's reward), length (steps
-    run) and first_success (the step of the first success; -1: none), and with video the
-    frames [T, n, H, W, 3].
-    Frames are drawn on `render_threads` threads (default: all cores), one GL context per task,
-    or with `render_procs` > 0 by that many worker processes (render_procs.ProcessRenderFarm).
-    `env_threads` (native backend; default: the CPUs, at most one a task): the tasks' envs
-    are built, reset and stepped that many at a time (TaskPool).
-    `lanes` > 1: eval.lanes.run_tasks_in_lanes, the same episodes with the drawing overlapped.
-    `timings`: a dict filled with where the wall time went (seconds): build (envs and
-    renderers, Warp's compiles included), reset, policy_init, first_step (the first loop
-    step whole: the policy's and the envs' first-call compiles), then over the other steps
-    obs, render, policy and env_step, and steps (the loop's count)."""
-    if lanes != 1:
-        from eval.lanes import check_lanes, run_tasks_in_lanes
-
-        check_lanes(lanes, backend, video)
-        return run_tasks_in_lanes(
-            names,
-            policy,
-            seeds,
-            lanes=lanes,
-            backend=backend,
-            rng=rng,
-            render_threads=render_threads,
-            max_steps=max_steps,
-            render_procs=render_procs,
-            env_threads=env_threads,
-            timings=timings,
-        )
-    names, seeds = list(names), list(seeds)
-    frames_needed = policy.needs_frames or video
-    check_frames(backend, frames_needed)
-    rng = jax.random.PRNGKey(0) if rng is None else rng
-    clock = Stopwatch(timings)
-    recorded = []
-    with TaskPool(names, backend, env_threads) as pool:
-        batch = build_batch(
-            names,
-            seeds,
-            backend,
-            pool,
-            frames=frames_needed,
-            max_steps=max_steps,
-            render_procs=render_procs,
-            render_threads=render_threads,
-        )
-        try:  # (a ProcessRenderFarm's processes and shared memory: freed on errors too)
-            clock.lap("build")
-            batch.reset(pool)
-            clock.lap("reset")
-            carry = policy.init(batch.task_of_env)
-            clock.lap("policy_init")
-            t = 0
-            while not batch.finished():
-                obs = batch.observations()
-                clock.lap("obs", t)
-                frames = batch.frames() if frames_needed else None
-                if video:
-                    recorded.append(np.asarray(frames))
-                clock.lap("render", t)
-                actions, carry = policy.act(carry, obs, frames, jax.random.fold_in(rng, t))
-                clock.lap("policy", t)
-                batch.step(actions, pool)
-                clock.lap("env_step", t)
-                t += 1
-            clock.count("steps", t)
-        finally:
-            batch.close()
-    out = merge_results([batch])
-    if video:
-        n = len(seeds)
-        for i, name in enumerate(names):
-            out[name]["frames"] = np.stack([f[i * n : (i + 1) * n] for f in recorded])
-    return out
-
-
-class TaskPool:
-    """Runs a function over the tasks' envs side by side: on the native backend `threads`
-    tasks at a time (default: the CPUs, at most one a task), each with the CPUs left over as
-    its envs' physics threads (`physics_threads`). MuJoCo's physics and XLA release the GIL,
-    so the tasks' builds (loading models, XML and meshes), first-call compiles and steps
-    overlap; the states are the same as one task after another (NativeEnv gives the same
-    numbers on any thread count). Other backends: one task after another."""
-
-    def __init__(self, names, backend: str, threads: int | None = None):
-        from envs.metaworld import capabilities
-
-        cpus = os.cpu_count() or 1
-        on_threads = capabilities(backend).threads
-        self.threads = max(1, min(threads or cpus, len(names))) if on_threads else 1
-        self.physics_threads = max(1, cpus // self.threads) if on_threads else None
-        self._executor = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
-
-    def map(self, fn, xs) -> list:
-        return list(self._executor.map(fn, xs)) if self._executor else [fn(x) for x in xs]
-
-    def __enter__(self) -> TaskPool:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._executor:
-            self._executor.shutdown()
-
-
-def build_batch(
-    names,
-    seeds,
-    backend: str,
-    pool: TaskPool,
-    *,
-    frames: bool,
-    max_steps: int | None = None,
-    render_procs: int = 0,
-    render_threads: int | None = None,
-) -> EnvBatch:
-    """Every task's envs for `seeds` (one env batch a task, full horizon), with a renderer
-    when `frames`."""
-    from envs.metaworld import capabilities
-
-    if capabilities(backend).compile_ahead:  # each task's batch in one call; frames from the states themselves
-        envs, renderers = _compiled_envs(names, len(seeds), backend, max_steps, frames)
-    else:
-        envs = pool.map(
-            lambda name: make_env(
-                name, len(seeds), backend, max_steps, threads=pool.physics_threads, stop_on_success=False
-            ),
-            names,
-        )
-        renderers = None
-        if frames and render_procs > 0:
-            from envs.metaworld.render_procs import ProcessRenderFarm
-
-            renderers = ProcessRenderFarm(envs, render_procs)
-        elif frames:
-            from envs.metaworld.render import RenderFarm
-
-            renderers = RenderFarm(envs, threads=render_threads or os.cpu_count() or 1)
-    return EnvBatch(list(names), list(seeds), envs, renderers)
-
-
-@dataclasses.dataclass(eq=False)
-class EnvBatch:
-    """One env batch per task over the same seeds, with their renderer, states (and the host
-    copies the loop reads: _on_host), returns and first successes so far."""
-
-    names: list
-    seeds: list
-    envs: list
-    renderers: Any = None
-    states: list = None
-    host: list = None
-    returns: np.ndarray = None
-    first_success: np.ndarray = None
-
-    @property
-    def task_of_env(self) -> list[str]:
-        return [name for name in self.names for _ in self.seeds]
-
-    def reset(self, pool: TaskPool) -> None:
-        from envs.metaworld.variations import eval_variations
-
-        self.states = pool.map(
-            lambda i: self.envs[i].reset(eval_variations(self.names[i], self.seeds)), range(len(self.names))
-        )
-        self.host = _on_host(self.states)
-        self.returns = np.zeros((len(self.names), len(self.seeds)))
-        self.first_success = np.full((len(self.names), len(self.seeds)), -1)
-
-    def finished(self) -> bool:
-        return all(bool(np.all(h["done"])) for h in self.host)
-
-    def observations(self) -> dict:
-        """obs [N, 39], proprio [N, 44], steps [N] of every env, tasks in order."""
-        return {k: np.concatenate([h[k] for h in self.host]) for k in ("obs", "proprio", "steps")}
-
-    def frames(self):
-        if getattr(self.renderers, "renders_state", False):  # Warp: the frames of the states themselves
-            frames, self.states = self.renderers.render(self.states)
-            return frames
-        return self.renderers.render(self.envs)
-
-    def step(self, actions, pool: TaskPool) -> None:
-        """Every unfinished task's envs stepped (all before any state is replaced); a reward
-        counts until its env's episode has ended (the horizon)."""
-        n = len(self.seeds)
-        was_done = [h["done"] for h in self.host]  # (numpy already: _on_host)
-
-        def step(i):
-            return None if was_done[i].all() else self.envs[i].step(self.states[i], actions[i * n : (i + 1) * n])
-
-        for i, new in enumerate(pool.map(step, range(len(self.envs)))):
-            if new is not None:
-                self.states[i] = new
-        self.host = _on_host(self.states)
-        for i, h in enumerate(self.host):
-            self.returns[i] += np.where(was_done[i], 0.0, h["reward"])
-            first = (self.first_success[i] < 0) & h["ever_success"]
-            self.first_success[i] = np.where(first, h["steps"], self.first_success[i])
-
-    def close(self) -> None:
-        """The renderer, then every task's env (a native env's physics threads)."""
-        if self.renderers:
-            self.renderers.close()
-        for env in self.envs:
-            env.close()
-
-
-def merge_results(batches: list[EnvBatch]) -> dict[str, dict]:
-    """Per task, the per-seed results of every batch, batches (groups of seeds) in order."""
-    out = {}
-    for i, name in enumerate(batches[0].names):
-        states = [b.states[i] for b in batches]
-        out[name] = dict(
-            success=np.concatenate([np.asarray(s.ever_success) for s in states]).astype(float),
-            ret=np.concatenate([b.returns[i] for b in batches]),
-            length=np.concatenate([np.asarray(s.steps) for s in states]),
-            first_success=np.concatenate([b.first_success[i] for b in batches]),
-        )
-    return out
-
-
-def _on_host(states) -> list[dict]:
-    """The fields the loop reads of every task's state, copied to the host in one go: on the
-    GPU the copies start together and the loop waits once, not once a field a task (45 tasks
-    x 6 fields a step). A done env's reward is its last step's again; the loop counts it once."""
-    keys = ("obs", "proprio", "steps", "done", "reward", "ever_success")
-    return jax.device_get([{k: getattr(s, k) for k in keys} for s in states])
-
-
-class Stopwatch:
-    """run_tasks' wall-time breakdown into a caller's dict (nothing when it is None): lap(key)
-    adds the time since the last lap to key; in the loop, step 0's laps all go to
-    first_step, where the first calls compile. `clock`: where the time comes from."""
-
-    def __init__(self, out: dict | None, clock: Callable[[], float] | None = None):
-        self.clock = clock or time.perf_counter
-        self.out, self.t = out, self.clock()
-
-    def lap(self, key: str, step: int | None = None) -> None:
-        if self.out is None:
-            return
-        now = self.clock()
-        key = "first_step" if step == 0 else key
-        self.out[key] = self.out.get(key, 0.0) + now - self.t
-        self.t = now
-
-    def count(self, key: str, value: int) -> None:
-        if self.out is not None:
-            self.out[key] = value
-
-
-def _compiled_envs(names, n: int, backend: str, max_steps, frames: bool, threads: int = 8):
-    """Envs (and their renderers) of a backend that compiles ahead (WarpEnv.precompile) for
-    every task, compiled in `threads` threads before any runs: ML45's 45 programs compile in
-    parallel instead of one after another at their first step. The first is built alone:
-    Warp's runtime and its FFI targets are set up on first use, which is not thread-safe."""
-
-    def build(name):
-        env = make_env(name, n, backend, max_steps, stop_on_success=False).precompile()
-        if frames:  # the env's renderer, made and compiled now too
-            env.renderer().precompile(env.state_shape)
-        return env
-
-    envs = [build(names[0])] if names else []
-    with ThreadPoolExecutor(max(1, min(threads, len(names)))) as pool:
-        envs += list(pool.map(build, names[1:]))
-    return envs, (_StateFrames([e.renderer() for e in envs]) if frames else None)
-
-
-class _StateFrames:
-    """One renderer of the state per task (WarpRenderer): frames of the tasks' states,
-    concatenated in task order (the states come back too: MJX threads the render's execution
-    token through their Data). The frames stay on the device: ML45 x 10's are 68 MB a step,
-    which a copy to the host and back to the model would move twice (~1.5 GB/s measured for
-    the copy out on the H200: ~45 ms a step, ~20 s an eval each way); run_tasks copies them
-    only to record a video."""
-
-    renders_state = True
-
-    def __init__(self, renderers):
-        self.renderers = renderers
-
-    def render(self, states):
-        frames, out = [], []
-        for r, s in zip(self.renderers, states):
-            f, s = r.render(s)
-            frames.append(f)
-            out.append(s)
-        return jnp.concatenate(frames), out
-
-    def close(self):
-        self.renderers = []
-
-
-def run_task(name: str, policy: HostPolicy, seeds, **kw) -> dict:
-    return run_tasks([name], policy, seeds, **kw)[name]
 
 
 def expert_returns_from_data(path: str) -> dict[str, list[float]]:
@@ -716,11 +371,10 @@ def main(argv=None) -> int:
     ap.add_argument("--video", default=None, help="write a GIF of the first policy's episodes of the first task")
     add_prompt_args(ap, defaults=False)
     args = ap.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (dm_jax/cli.py)
+    enable_for_cli()  # the persistent compilation cache (cmdline)
 
     from envs.metaworld import registry
     from envs.metaworld import tasks as task_lib
-    from eval.lanes import check_lanes
 
     try:
         names = registry.resolve(args.tasks)
@@ -851,7 +505,3 @@ def _write_video(path: str, name: str, policy: HostPolicy, n: int, backend: str,
     row = np.concatenate([frames[:, i] for i in range(frames.shape[1])], axis=2)
     images = [Image.fromarray(f) for f in row]
     images[0].save(path, save_all=True, append_images=images[1:], duration=50, loop=0)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -8,7 +8,7 @@
     )
 
 The raw formatter keeps the examples one per line (argparse would otherwise join them into
-one paragraph). The progress flag is dm_jax.progress.add_progress_argument.
+one paragraph). The progress flag is cmdline.progress.add_progress_argument.
 
 JAX's persistent compilation cache, on by default for the trainers, evaluators and
 collectors: `enable_for_cli()` first thing in their main(), before anything compiles. A

@@ -1,6 +1,6 @@
 """Progress reporting that every CLI shares: one flag, one bar, log-friendly when redirected.
 
-    from dm_jax.progress import add_progress_argument, progress_bar
+    from cmdline.progress import add_progress_argument, progress_bar
 
     add_progress_argument(parser)                        # --no-progress, the same everywhere
     with progress_bar(total=1000, desc="episodes", enabled=not args.no_progress) as bar:

@@ -1,4 +1,4 @@
-"""dm_jax.progress: plain progress lines where the bar's stream is no terminal, tqdm's bar on
+"""cmdline.progress: plain progress lines where the bar's stream is no terminal, tqdm's bar on
 one, nothing when disabled; and the CLIs that share it: --no-progress and an example command
 in every --help."""
 
@@ -9,7 +9,7 @@ import sys
 import pytest
 from tqdm import tqdm
 
-from dm_jax.progress import LineProgress, add_progress_argument, progress_bar
+from cmdline.progress import LineProgress, add_progress_argument, progress_bar
 
 
 class FakeClock:

@@ -3,8 +3,8 @@
 import jax
 import pytest
 
-from dm_jax.cli import COMPILATION_CACHE_ENV as ENV_VAR
-from dm_jax.cli import default_cache_dir, enable_compilation_cache
+from cmdline import COMPILATION_CACHE_ENV as ENV_VAR
+from cmdline import default_cache_dir, enable_compilation_cache
 
 
 @pytest.fixture

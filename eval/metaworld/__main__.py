@@ -1,0 +1,5 @@
+import sys
+
+from eval.metaworld import main
+
+sys.exit(main())
