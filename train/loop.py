@@ -62,6 +62,9 @@ RESUME_MAY_CHANGE = ("steps", "epochs", "log_every", "ckpt_every", "progress", "
 _NOT_COMPARED = ("workdir", "resume", "stop_after", "deadline")
 
 
+LOADERS = ("host", "device")
+
+
 @dataclasses.dataclass
 class TrainConfig:
     workdir: str
@@ -86,6 +89,10 @@ class TrainConfig:
     ckpt_every: int = 500
     log_every: int = 10
     num_workers: int = 0
+    # where batches are built: "host" (the Grain loader, dm_jax/data/loader.py) or "device"
+    # (the whole dataset in accelerator memory, windows gathered by a jitted function:
+    # dm_jax/data/device_loader.py; one dataset, one device)
+    loader: str = "host"
     augment: bool = True
     # also the windows that end past an episode's last step, so that every step is scored in
     # `context` windows (dm_jax/data/loader.py); off: each step ends one window
@@ -144,6 +151,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)!r}")
         if not 0 < self.ema_tau <= 1:
             raise ValueError(f"ema_tau must be in (0, 1], got {self.ema_tau!r}")
+        if self.loader not in LOADERS:
+            raise ValueError(f"loader must be one of {', '.join(LOADERS)}, got {self.loader!r}")
         if self.data_weights is not None and not all(math.isfinite(w) and w > 0 for w in self.data_weights):
             raise ValueError(f"data_weights must be finite numbers > 0, got {list(self.data_weights)}")
 
@@ -400,6 +409,50 @@ def describe_params(params, labels) -> dict:
 
 
 # ------------------------------------------------------------------ the run
+def make_data_loader(tcfg: TrainConfig, cfg: ModelConfig, obj: Objective, encoder, sources, caches):
+    """The run's batches: the Grain loader on the host, or the dataset on the device."""
+    from dm_jax.data import make_loader  # the data stack is a host-side edge
+    from dm_jax.data.device_loader import DeviceWindowLoader
+
+    image_size = cfg.encoder.image_size if cfg.uses_images else 0
+    augment = tcfg.augment and caches is None
+    if tcfg.loader == "host":
+        return make_loader(
+            sources,
+            context=cfg.context,
+            image_size=image_size,
+            batch_size=tcfg.batch_size // jax.process_count(),
+            seed=tcfg.seed + jax.process_index(),
+            num_workers=tcfg.num_workers,
+            augment=augment,
+            features=caches,
+            # a CLIP goal-image encoder encodes the goal images themselves
+            prompt_images=encoder is not None and encoder.image is not None,
+            tail_windows=tcfg.tail_windows,
+        )
+    if len(sources) != 1 or jax.device_count() != 1:
+        raise ValueError(
+            f"loader='device' reads one dataset on one device (here {len(sources)} datasets, "
+            f"{jax.device_count()} devices): use loader='host'"
+        )
+    if encoder is not None and encoder.image is not None:
+        raise ValueError("loader='device' does not encode goal images with CLIP weights: use loader='host'")
+    loader = DeviceWindowLoader(
+        sources[0][0],
+        context=cfg.context,
+        image_size=image_size,
+        batch_size=tcfg.batch_size,
+        seed=tcfg.seed,
+        augment=augment,
+        feature_cache=None if caches is None else caches[0],
+        tail_windows=tcfg.tail_windows,
+        uses_prompt=obj.uses_prompt,
+    )
+    if encoder is not None and obj.uses_prompt and loader.goal_images:
+        encoder.note_goal_images()  # the model's own frozen encoder encodes them (announced once)
+    return loader
+
+
 def run(tcfg: TrainConfig, loader_factory=None) -> dict:
     """Trains per `tcfg`; returns a summary (losses by step, final checkpoint step).
 
@@ -409,7 +462,6 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         EpisodeDataset,
         dataset_renderer,
         dataset_state_sensors,
-        make_loader,
     )
 
     if os.environ.get("JAX_COORDINATOR_ADDRESS"):
@@ -472,23 +524,14 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         if use_feature_cache(tcfg, cfg, obj, labels):
             caches = build_feature_caches(tcfg, cfg, model, params, [datasets[p] for p in tcfg.data])
         sources = [(datasets[p], w) for p, w in zip(tcfg.data, weights)]
-        loader = make_loader(
-            sources,
-            context=cfg.context,
-            image_size=cfg.encoder.image_size if cfg.uses_images else 0,
-            batch_size=tcfg.batch_size // jax.process_count(),
-            seed=tcfg.seed + jax.process_index(),
-            num_workers=tcfg.num_workers,
-            augment=tcfg.augment and caches is None,
-            features=caches,
-            # a CLIP goal-image encoder encodes the goal images themselves
-            prompt_images=encoder is not None and encoder.image is not None,
-            tail_windows=tcfg.tail_windows,
-        )
+        loader = make_data_loader(tcfg, cfg, obj, encoder, sources, caches)
     else:
         if tcfg.feature_cache:
             raise ValueError("feature_cache needs the run's own datasets (not a loader_factory)")
+        if tcfg.loader != "host":
+            raise ValueError("loader='device' needs the run's own datasets (not a loader_factory)")
         loader = loader_factory(tcfg.seed)
+    on_device = bool(getattr(loader, "on_device", False))  # batches already the model's, on the device
     steps_per_epoch = max(1, int(loader.steps_per_epoch))
     if tcfg.steps is None and tcfg.epochs is None:
         raise ValueError("give the run length as steps or epochs")
@@ -497,6 +540,8 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
     if tcfg.curriculum_stages is not None:  # a run shorter than its data: the masking grows over its steps
         curriculum_epochs = tcfg.curriculum_stages
     text_table = TextPromptTable(getattr(loader, "prompt_texts", []), encoder) if obj.uses_prompt else None
+    if on_device:
+        loader.set_text_table(text_table)
 
     # State: fresh, from Phase I, or resumed.
     tx = make_optimizer(tcfg, labels, total_steps)
@@ -595,7 +640,10 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
             epoch = step // steps_per_epoch
             stage = epoch if tcfg.curriculum_stages is None else step * curriculum_epochs // total_steps
             k_act, k_obs = hindsight_curriculum(stage, curriculum_epochs, cfg.context)
-            batch = shard_batch(mesh, prepare_batch(next(it), obj, cfg, text_table, encoder))
+            if on_device:  # already the model's batch, on the device
+                batch = next(it)
+            else:
+                batch = shard_batch(mesh, prepare_batch(next(it), obj, cfg, text_table, encoder))
             t_update = time.perf_counter()
             state, metrics = update(state, batch, jnp.int32(k_act), jnp.int32(k_obs))
             if steps_done < TIMED_STEPS:  # the first of them compiles (or reads the persistent cache)
