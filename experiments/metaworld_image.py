@@ -10,9 +10,11 @@ every stored step (OpenGL through EGL, drawn by worker processes, several tasks 
 by side), JPEG in the episode format; the first episodes of each task also run to the 500-step
 horizon for the expert score's reference returns. Model: the `compact` preset (ViT-Ti/16-like
 encoder of 4 layers on 224x224 frames, 4 image tokens a frame, a 4-layer CT of D = 128) in
-bfloat16, trained through the Grain loader (JPEG decode, windows, augmentation) in worker
-processes. DualMind: Phase I, then Phase II with MiniLM text prompts and cross-attention, the
-causal blocks trained too (`dualmind_frozen`: the original release's freeze set). Evaluation:
+bfloat16, trained on batches built on the GPU (the frames decoded once into device memory,
+windows and augmentation gathered by a jitted function: dm_jax/data/device_loader.py).
+DualMind: Phase I, then Phase II with MiniLM text prompts and cross-attention, the
+causal blocks trained too (`dualmind_frozen`: the original release's freeze set); IL-only, the
+same imitation objective from scratch for as many steps as both DualMind phases. Evaluation:
 eval.metaworld on the 45 tasks x 10 seeds with the same renderer, the policy in bfloat16.
 
 A GPU host that keeps its files only briefly between runs of limited length runs the stages
@@ -57,8 +59,9 @@ SCALES = {
         preset="compact",
         bf16=True,
         num_workers=12,
-        phase1_steps=1500,
-        phase2_steps=800,
+        loader="device",
+        phase1_steps=8000,
+        phase2_steps=8000,
         batch=128,
         lr=5e-4,
         warmup=100,
@@ -66,8 +69,8 @@ SCALES = {
         eval_seeds=10,
         eval_render_procs=12,
         eval_lanes=2,
-        ckpt_every=500,
-        log_every=50,
+        ckpt_every=1000,
+        log_every=100,
     ),
     # CI: 2 tasks, 2 episodes each, a few steps of the tiny preset on 64x64 crops of the frames
     "tiny": dict(
@@ -81,6 +84,7 @@ SCALES = {
         preset="tiny",
         bf16=False,  # bfloat16 training compiles for minutes on a CPU; the evaluation's policy still runs in it
         num_workers=0,
+        loader="device",
         phase1_steps=4,
         phase2_steps=4,
         batch=4,
@@ -122,6 +126,7 @@ def experiment(scale: str = "gpu") -> Experiment:
         log_every=s["log_every"],
         bf16=s["bf16"],
         num_workers=s["num_workers"],
+        loader=s["loader"],
     )
     p1, p2 = s["phase1_steps"], s["phase2_steps"]
     trainings = (
@@ -129,6 +134,8 @@ def experiment(scale: str = "gpu") -> Experiment:
         # Phase II with the causal blocks trained (train.phase2's default), and with them frozen
         Training("dualmind", "dualmind", 2, steps=p2, init_from="dualmind_p1", train_blocks=True, **shared),
         Training("dualmind_frozen", "dualmind", 2, steps=p2, init_from="dualmind_p1", **shared),
+        # imitation alone, the encoder trained end to end: as many gradient steps as both DualMind phases
+        Training("il_only", "il_only", 2, steps=p1 + p2, **shared),
     )
     evaluations = tuple(
         Evaluation(
@@ -153,7 +160,7 @@ def experiment(scale: str = "gpu") -> Experiment:
             f"ML45 with 224x224 corner2 frames (OpenGL), {s['episodes']} expert episodes per task; preset "
             f"{s['preset']}{' in bfloat16' if s['bf16'] else ''}; batch {s['batch']}, AdamW lr {s['lr']} "
             f"(warmup {s['warmup']}, cosine, clip {s['clip_norm']}); DualMind {p1} Phase I + {p2} Phase II "
-            f"steps through the Grain loader ({s['num_workers']} workers); {s['eval_seeds']} seeds per "
+            f"steps, IL-only {p1 + p2} steps; batches from the {s['loader']} loader; {s['eval_seeds']} seeds per "
             f"task, full-horizon returns, policy in bfloat16."
         ),
     )

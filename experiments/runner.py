@@ -70,6 +70,7 @@ class Training:
     curriculum_stages: int | None = None
     bf16: bool = False  # bfloat16 compute (parameters and optimiser state stay float32)
     num_workers: int = 0  # Grain loader worker processes (0: the pipeline in this process)
+    loader: str = "host"  # train.loop.TrainConfig.loader: host (Grain) or device (the dataset on the accelerator)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,7 +151,7 @@ class StageStopped(StageError):
 # while at their defaults, so the markers of those stages stay valid.
 LATER_FIELDS = {
     Dataset: ("render_procs", "tasks_at_once"),
-    Training: ("bf16", "num_workers"),
+    Training: ("bf16", "num_workers", "loader"),
     Evaluation: ("bf16", "render_procs", "lanes"),
 }
 
@@ -338,6 +339,7 @@ class Runner:
             prompt_encoder=t.prompt_encoder,
             bf16=t.bf16,
             num_workers=t.num_workers,
+            loader=t.loader,
             resume=True,
             progress=self.progress,
             deadline=self.deadline,

@@ -67,6 +67,12 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
     ap.add_argument("--ckpt-every", type=int_at_least(1), default=500)
     ap.add_argument("--log-every", type=int_at_least(1), default=10)
     ap.add_argument("--num-workers", type=int_at_least(0), default=0, help="Grain worker processes")
+    ap.add_argument(
+        "--loader",
+        choices=("host", "device"),
+        default="host",
+        help="host: the Grain loader; device: the dataset in accelerator memory, batches gathered there",
+    )
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument(
         "--tail-windows",
@@ -157,6 +163,7 @@ def main(phase: int, argv=None) -> dict:
             ckpt_every=args.ckpt_every,
             log_every=args.log_every,
             num_workers=args.num_workers,
+            loader=args.loader,
             augment=not args.no_augment,
             tail_windows=args.tail_windows,
             resume=args.resume,

@@ -81,8 +81,8 @@ def resample(frames: jax.Array, rows: jax.Array, cols: jax.Array, brightness: ja
     """uint8 [T, H, W, 3] -> uint8 [T, S, S, 3]: rows [S, H] and cols [S, W] weights, then the
     brightness factor (rounded and clipped, as cv2.convertScaleAbs)."""
     x = frames.astype(jnp.float32)
-    x = jnp.einsum("sh,thwc->tswc", rows, x, precision=jax.lax.Precision.HIGHEST)
-    x = jnp.einsum("rw,tswc->tsrc", cols, x, precision=jax.lax.Precision.HIGHEST)
+    x = jnp.einsum("sh,thwc->tswc", rows, x)
+    x = jnp.einsum("rw,tswc->tsrc", cols, x)
     x = jnp.clip(jnp.floor(x + 0.5), 0, 255)  # OpenCV's fixed-point resize rounds halves up
     return jnp.clip(jnp.round(x * brightness), 0, 255).astype(jnp.uint8)
 
@@ -121,32 +121,19 @@ def sample_crop(key: jax.Array, height: int, width: int) -> tuple[jax.Array, ...
 # ----------------------------------------------------------------------------- host-side build
 
 
-def _decode_all(ds: EpisodeDataset, threads: int) -> list[np.ndarray]:
-    """Every episode's frames, decoded on `threads` threads (OpenCV releases the GIL)."""
+def _gather_host(ds: EpisodeDataset, read, shape: tuple, dtype, threads: int) -> np.ndarray:
+    """Every episode's `read(e)` ([length, *shape]) written in place into one host array, on
+    `threads` threads (JPEG decoding in OpenCV releases the GIL)."""
+    lengths = ds.lengths.astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)])
+    out = np.empty((int(starts[-1]), *shape), dtype)
+
+    def one(e: int) -> None:
+        out[starts[e] : starts[e + 1]] = read(e)
+
     with ThreadPoolExecutor(max(1, threads)) as pool:
-        return list(pool.map(lambda e: ds.frames(e, range(int(ds.lengths[e]))), range(len(ds))))
-
-
-def _to_device(chunks: list[np.ndarray], device) -> jax.Array:
-    """Concatenates per-episode host arrays into one device array without a host-side copy of
-    the whole: a preallocated device buffer updated in place, episode group by group."""
-    n = sum(len(c) for c in chunks)
-    shape, dtype = chunks[0].shape[1:], chunks[0].dtype
-    put = jax.jit(
-        lambda buf, part, at: jax.lax.dynamic_update_slice_in_dim(buf, part, at, 0),
-        donate_argnums=0,
-    )
-    buf = jax.device_put(jnp.zeros((n, *shape), dtype), device)
-    group_bytes = 256 << 20
-    at, group = 0, []
-    for k, c in enumerate(chunks):
-        group.append(c)
-        if sum(g.nbytes for g in group) >= group_bytes or k == len(chunks) - 1:
-            part = np.concatenate(group)
-            buf = put(buf, jax.device_put(part, device), jnp.int32(at))
-            at += len(part)
-            group = []
-    return buf
+        list(pool.map(one, range(len(ds))))
+    return out
 
 
 class DeviceWindowLoader:
@@ -228,11 +215,13 @@ class DeviceWindowLoader:
         self.goal_images = any(has_goal)
         if feature_cache is not None:
             fc = feature_cache
-            data["tokens"] = _to_device([fc.frames(e, 0, int(lengths[e]) - 1) for e in range(len(ds))], device)
+            read = lambda e: fc.frames(e, 0, int(lengths[e]) - 1)
+            data["tokens"] = put(_gather_host(ds, read, fc.frame_shape, np.float32, decode_threads))
             data["pad_tokens"] = put(np.asarray(fc.pad_frame, np.float32))
             data["goal_features"] = put(np.stack([fc.goal(e) for e in range(len(ds))]).astype(np.float32))
         elif with_images:
-            data["frames"] = _to_device(_decode_all(ds, decode_threads), device)
+            read = lambda e: ds.frames(e, range(int(lengths[e])))
+            data["frames"] = put(_gather_host(ds, read, (*ds.frame_size, 3), np.uint8, decode_threads))
             goals = [ds.prompt_image(e) for e in range(len(ds))]
             data["prompt_image"] = put(
                 np.stack([np.zeros((s, s, 3), np.uint8) if g is None else _resize(g, s) for g in goals])
@@ -284,7 +273,8 @@ class DeviceWindowLoader:
         epoch = b // self.steps_per_epoch
         pos = (b % self.steps_per_epoch) * self.batch_size
         if self.shuffle:
-            order = jax.random.permutation(jax.random.fold_in(jax.random.fold_in(self._key, 0), epoch), self.num_windows)
+            epoch_key = jax.random.fold_in(jax.random.fold_in(self._key, 0), epoch)
+            order = jax.random.permutation(epoch_key, self.num_windows)
         else:
             order = jnp.arange(self.num_windows, dtype=jnp.int32)
         return jax.lax.dynamic_slice_in_dim(order, pos, self.batch_size).astype(jnp.int32)
@@ -306,7 +296,7 @@ class DeviceWindowLoader:
             "step_mask": mask,
         }
         if "tokens" in d:
-            out["image_tokens"] = jnp.where(m[..., None, None], d["tokens"][g], d["pad_tokens"])
+            out["image_tokens"] = jnp.where(m[..., None], d["tokens"][g], d["pad_tokens"])
         if "frames" in d:
             out["image"] = self._images(b, d["frames"][g], mask)
         if not self.uses_prompt:
@@ -381,4 +371,3 @@ class DeviceWindowLoader:
 
     def close(self) -> None:
         self._data = {}
-

@@ -93,7 +93,8 @@ def test_augmentation_resamples_as_opencv():
         # a level apart before the brightness factor (OpenCV's fixed point) is up to two after it
         assert diff.max() <= 2 and diff.mean() < 0.2, (top, left, h, w, s)
     plain = resize_frames(frames, 16)
-    got = resample(frames, resize_matrix(30, np.int32(0), np.int32(30), 16), resize_matrix(40, np.int32(0), np.int32(40), 16), 1.0)
+    rows, cols = resize_matrix(30, np.int32(0), np.int32(30), 16), resize_matrix(40, np.int32(0), np.int32(40), 16)
+    got = resample(frames, rows, cols, 1.0)
     assert np.abs(np.asarray(got).astype(int) - plain.astype(int)).max() <= 1
 
 
@@ -167,3 +168,40 @@ def test_training_on_the_device_loader_resumes_exactly(tmp_path, dataset):
     # resuming the same workdir with the host loader would change the batch sequence: refused by name
     with pytest.raises(Exception, match="loader"):
         run(dataclasses.replace(cfg("killed", resume=True), loader="host", steps=8))
+
+
+def test_feature_cache_batches_are_the_host_loaders(tmp_path, dataset):
+    """Phase II on cached features: image tokens (the pad frame's outside the episode) and goal features."""
+    from dm_jax import feature_cache as fcache
+    from dm_jax.model import DualMind, init_params
+
+    cfg = get_config("tiny", **MICRO).replace(encoder={"image_size": 32})
+    model = DualMind(cfg)
+    params = init_params(cfg, jax.random.PRNGKey(0))
+    enc_f, enc_g = fcache.make_encoders(model, params, batch=16)
+    ident = fcache.identity(cfg, params, dataset, model.dtype)
+    fc = fcache.open_feature_cache(str(tmp_path / "fc"), dataset, ident, enc_f, enc_g, image_size=32)
+    obj = get_objective("dualmind", 2)
+    dev = DeviceWindowLoader(dataset, context=4, image_size=32, batch_size=6, seed=0, augment=False, feature_cache=fc)
+    table = TextPromptTable(dev.prompt_texts, 384, "hashed-words")
+    dev.set_text_table(table)
+    host = make_loader(
+        [(dataset, 1.0)],
+        context=4,
+        image_size=32,
+        batch_size=1,
+        seed=0,
+        shuffle=False,
+        augment=False,
+        features=[fc],
+        prompt_images=False,
+    )
+    for b in range(2):
+        windows = np.asarray(dev.windows(b))
+        samples = [host._batches[int(w)] for w in windows]
+        want = prepare_batch({k: np.concatenate([s[k] for s in samples]) for k in samples[0]}, obj, cfg, table)
+        got = jax.device_get(next(dev))
+        assert sorted(got) == sorted(want) and "image_tokens" in got and "image" not in got
+        assert not got["step_mask"].all()  # some windows start before their episode: the pad frame's tokens
+        for k in want:
+            np.testing.assert_allclose(got[k], want[k], rtol=1e-6, atol=1e-6, err_msg=k)
