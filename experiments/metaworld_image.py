@@ -51,7 +51,7 @@ SCALES = {
     "gpu": dict(
         tasks=("ML45",),
         eval_tasks=("ML45",),
-        episodes=50,
+        episodes=30,
         full_return_episodes=10,
         collect_batch=40,
         render_procs=16,
