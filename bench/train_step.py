@@ -122,7 +122,7 @@ def setup(
     repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     params = init_params(cfg, jax.random.PRNGKey(0))
     labels = trainable_labels(params, cfg, obj)
-    tcfg = TrainConfig(workdir="", data=(), phase=phase, lr=5e-5 if phase == 1 else 1e-4)
+    tcfg = TrainConfig(workdir="", data=(), phase=phase)  # the phase's lr (train.loop.PHASE_DEFAULTS)
     tx = make_optimizer(tcfg, labels, schedule_steps)
     target = init_target(params) if obj.needs_target else None
     state = jax.device_put(

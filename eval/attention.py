@@ -338,7 +338,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=6, help="PNG: the steps shown, spread over the episode")
     ap.add_argument("--sample", action="store_true", help="sample actions instead of greedy decoding")
     ap.add_argument("--out", required=True, help="a .png (a grid of --frames steps) or .gif (every step)")
-    add_prompt_args(ap, defaults=False)
+    add_prompt_args(ap)
     args = ap.parse_args(argv)
 
     from dm_jax.agent import Agent

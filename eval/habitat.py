@@ -205,7 +205,7 @@ def main(argv=None):
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None)
     ap.add_argument("--plot", action="store_true", help="also write SR and SPL as bars, a PNG beside --json")
-    add_prompt_args(ap, defaults=False)
+    add_prompt_args(ap)
     args = ap.parse_args(argv)
     enable_for_cli()  # the persistent compilation cache (cmdline)
 

@@ -43,7 +43,15 @@ from cmdline import enable_for_cli
 from cmdline.progress import add_progress_argument
 from dm_jax.checkpoint import CheckpointError
 from experiments import runner as runner_lib
-from experiments.runner import Experiment, Runner, StageError, Training, add_stage_arguments, seed_suffix
+from experiments.runner import (
+    Experiment,
+    Runner,
+    StageError,
+    Training,
+    add_stage_arguments,
+    seed_suffix,
+    training,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,23 +162,24 @@ def experiment(scale: str = "cpu") -> Experiment:
         preset=s["preset"],
         ckpt_every=s["ckpt_every"],
         log_every=s["log_every"],
+        train_blocks=False,  # DualMind's Phase II freezes the causal blocks unless a run trains them
     )
     p1, p2 = s["phase1_steps"], s["phase2_steps"]
 
     def dualmind(name: str, seed: int, data: MazeData = data, **overrides) -> list[Training]:
         tag, mo = seed_suffix(seed), tuple(sorted(overrides.items()))
         common = dict(shared, data=(data.name,))
-        first = Training(f"{name}_p1{tag}", "dualmind", 1, steps=p1, seed=seed, model_overrides=mo, **common)
+        first = training(f"{name}_p1{tag}", "dualmind", 1, steps=p1, seed=seed, model_overrides=mo, **common)
         # Phase II trains the causal blocks too (the default freeze set, chosen on Meta-World ML45)
-        second = Training(
-            name + tag, "dualmind", 2, steps=p2, seed=seed, init_from=first.name, train_blocks=True,
-            model_overrides=mo, **common,
+        second = training(
+            name + tag, "dualmind", 2, steps=p2, seed=seed, init_from=first.name, model_overrides=mo,
+            **dict(common, train_blocks=True),
         )  # fmt: skip
         return [first, second]
 
     def single(name: str, variant: str, seed: int, data: MazeData = data) -> Training:
         common = dict(shared, data=(data.name,))
-        return Training(name + seed_suffix(seed), variant, 2, steps=p1 + p2, seed=seed, **common)
+        return training(name + seed_suffix(seed), variant, 2, steps=p1 + p2, seed=seed, **common)
 
     trainings: list[Training] = []
     for seed in s["train_seeds"]:
@@ -285,10 +294,10 @@ def few_shot(s: dict, shared: dict) -> tuple[list[MazeData], list[Training]]:
     for n in s["ood_episodes"]:
         common = dict(budget, data=(f"ood{n}",), steps=s["ood_steps"])
         trainings += [
-            Training(f"ood{n}_{method}", method, 2, init_from=src, train_blocks=method == "dualmind", **common)
+            training(f"ood{n}_{method}", method, 2, init_from=src, **dict(common, train_blocks=method == "dualmind"))
             for method, src in OOD_SOURCES.items()
         ]
-        trainings.append(Training(f"ood{n}_scratch", "scratch", 2, **common))
+        trainings.append(training(f"ood{n}_scratch", "scratch", 2, **common))
     return datasets, trainings
 
 

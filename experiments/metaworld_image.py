@@ -41,8 +41,8 @@ from experiments.runner import (
     Runner,
     StageError,
     StageStopped,
-    Training,
     add_stage_arguments,
+    training,
 )
 
 SCALES = {
@@ -127,15 +127,16 @@ def experiment(scale: str = "gpu") -> Experiment:
         bf16=s["bf16"],
         num_workers=s["num_workers"],
         loader=s["loader"],
+        train_blocks=False,  # DualMind's Phase II freezes the causal blocks unless a run trains them
     )
     p1, p2 = s["phase1_steps"], s["phase2_steps"]
     trainings = (
-        Training("dualmind_p1", "dualmind", 1, steps=p1, **shared),
+        training("dualmind_p1", "dualmind", 1, steps=p1, **shared),
         # Phase II with the causal blocks trained (train.phase2's default), and with them frozen
-        Training("dualmind", "dualmind", 2, steps=p2, init_from="dualmind_p1", train_blocks=True, **shared),
-        Training("dualmind_frozen", "dualmind", 2, steps=p2, init_from="dualmind_p1", **shared),
+        training("dualmind", "dualmind", 2, steps=p2, init_from="dualmind_p1", **dict(shared, train_blocks=True)),
+        training("dualmind_frozen", "dualmind", 2, steps=p2, init_from="dualmind_p1", **shared),
         # imitation alone, the encoder trained end to end: as many gradient steps as both DualMind phases
-        Training("il_only", "il_only", 2, steps=p1 + p2, **shared),
+        training("il_only", "il_only", 2, steps=p1 + p2, **shared),
     )
     evaluations = tuple(
         Evaluation(

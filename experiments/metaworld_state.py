@@ -20,7 +20,6 @@ returns, greedy decoding.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 
 from cmdline import enable_for_cli
@@ -35,6 +34,7 @@ from experiments.runner import (
     Training,
     add_stage_arguments,
     seed_suffix,
+    training,
 )
 
 # The budget of every method: Phase I and Phase II steps of DualMind; a single-phase
@@ -103,14 +103,17 @@ def experiment(scale: str = "cpu") -> Experiment:
         ckpt_every=s["ckpt_every"],
         log_every=s["log_every"],
         model_overrides=(("tokenization", "state_only"),) if s["preset"] != "cpu" else (),
+        train_blocks=False,  # DualMind's Phase II freezes the causal blocks unless a run trains them
     )
     p1, p2 = s["phase1_steps"], s["phase2_steps"]
     trainings = [
-        Training("dualmind_p1", "dualmind", 1, steps=p1, **shared),
-        Training("dualmind", "dualmind", 2, steps=p2, init_from="dualmind_p1", **shared),
-        Training("dualmind_blocks", "dualmind", 2, steps=p2, init_from="dualmind_p1", train_blocks=True, **shared),
+        training("dualmind_p1", "dualmind", 1, steps=p1, **shared),
+        training("dualmind", "dualmind", 2, steps=p2, init_from="dualmind_p1", **shared),
+        training(
+            "dualmind_blocks", "dualmind", 2, steps=p2, init_from="dualmind_p1", **dict(shared, train_blocks=True)
+        ),
     ]
-    trainings += [Training(v, v, 2, steps=p1 + p2, **shared) for v in ("il_only", "smart_only", "jointly", "gato_ct")]
+    trainings += [training(v, v, 2, steps=p1 + p2, **shared) for v in ("il_only", "smart_only", "jointly", "gato_ct")]
     trainings += seeded_runs(trainings, s["train_seeds"])
     evaluations = [
         Evaluation(f"{t.name}_eval", t.name, tuple(s["tasks"]), s["eval_seeds"], "ml45")
@@ -161,7 +164,7 @@ def seeded_runs(trainings: list[Training], seeds: tuple[int, ...]) -> list[Train
         for name in chain:
             t = by_name[name]
             init = t.init_from and t.init_from + tag
-            out.append(dataclasses.replace(t, name=name + tag, seed=seed, init_from=init))
+            out.append(t.replace(name=name + tag, seed=seed, init_from=init))
     return out
 
 
@@ -194,10 +197,10 @@ def ood_few_shot(s: dict, shared: dict, runs: dict[str, Training]) -> tuple[list
         for n in sizes:
             common = dict(budget, data=(f"ood{n}",), steps=s["ood_steps"], seed=seed)
             trainings += [
-                Training(f"ood{n}_{v}{tag}", v, 2, init_from=src, train_blocks=runs[src].train_blocks, **common)
+                training(f"ood{n}_{v}{tag}", v, 2, init_from=src, **dict(common, train_blocks=runs[src].train_blocks))
                 for v, src in OOD_SOURCES.items()
             ]
-            trainings.append(Training(f"ood{n}_scratch{tag}", "scratch", 2, **common))
+            trainings.append(training(f"ood{n}_scratch{tag}", "scratch", 2, **common))
     return datasets, trainings
 
 

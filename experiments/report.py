@@ -15,6 +15,7 @@ import os
 import numpy as np
 
 from eval.plots import plot_few_shot, plot_sr_per_task
+from experiments import runner as runner_lib
 from experiments.runner import seed_zero_name
 from train.plot import plot_learning_curves
 
@@ -249,7 +250,7 @@ def copy_evaluations(runner, out: str, keys=EVAL_KEYS) -> tuple[dict, dict, list
         record = dict(
             evaluation=e.name,
             training=e.training,
-            config=exp.training(e.training).__dict__,
+            config=runner_lib.describe(exp.training(e.training)),
             budget=b,
             **{k: ev[k] for k in keys if k in ev},
             eval_seconds=ev.get("seconds"),

@@ -19,6 +19,7 @@ checkpoint (`--resume` semantics), so the result equals an uninterrupted run's.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -43,34 +44,101 @@ class Dataset:
     tasks_at_once: int = 1  # tasks collected side by side on threads
 
 
+# TrainConfig fields a Training leaves to the runner: where the run lives, reads and starts
+# from (named in the Training by dataset and run names), and how this invocation runs it
+RUNNER_SET = ("workdir", "data", "init_from", "resume", "progress", "deadline")
+
+
 @dataclasses.dataclass(frozen=True)
 class Training:
-    """One `train.loop.run`: `phase` 1 is DualMind's Phase I; phase 2 is its Phase II
-    (`init_from` a Phase I run) and every single-phase variant."""
+    """One `train.loop.run` on the experiment's datasets `data` (their names), started from
+    the run `init_from` (its name): `config` holds the TrainConfig fields this run sets, as
+    sorted (field, value) pairs (model_overrides as pairs too); every other field is
+    TrainConfig's default. A field reads as an attribute (`t.steps`, `t.phase`: its value for
+    this run); `training(...)` makes one, `t.replace(...)` another."""
 
     name: str
-    variant: str
-    phase: int
     data: tuple[str, ...]
-    steps: int
-    batch_size: int
-    lr: float
-    preset: str
-    seed: int = 0
     init_from: str | None = None
-    train_blocks: bool = False  # DualMind Phase II: True trains the causal blocks too (train.phase2's default)
-    warmup_steps: int = 0
-    schedule: str = "constant"
-    clip_norm: float | None = None
-    weight_decay: float = 0.1
-    model_overrides: tuple[tuple[str, object], ...] = ()
-    prompt_encoder: str = "minilm"
-    ckpt_every: int = 500
-    log_every: int = 50
-    curriculum_stages: int | None = None
-    bf16: bool = False  # bfloat16 compute (parameters and optimiser state stay float32)
-    num_workers: int = 0  # Grain loader worker processes (0: the pipeline in this process)
-    loader: str = "host"  # train.loop.TrainConfig.loader: host (Grain) or device (the dataset on the accelerator)
+    config: tuple[tuple[str, object], ...] = ()
+
+    def __getattr__(self, key: str):
+        # only reached for names that are not attributes: the TrainConfig fields
+        config = dict(object.__getattribute__(self, "config"))
+        if key in config:
+            return config[key]
+        if key == "model_overrides":
+            return ()  # TrainConfig's {}, as pairs
+        if key in train_fields():
+            return getattr(_resolved(object.__getattribute__(self, "config")), key)
+        raise AttributeError(f"Training has no attribute {key!r}")
+
+    def replace(self, **changes) -> Training:
+        """This run with `changes`: its name, data or init_from, or TrainConfig fields."""
+        own = {k: changes.pop(k) for k in ("name", "data", "init_from") if k in changes}
+        config = {**dict(self.config), **changes}
+        return training(
+            own.get("name", self.name),
+            config.pop("variant", self.variant),
+            config.pop("phase", self.phase),
+            data=own.get("data", self.data),
+            init_from=own.get("init_from", self.init_from),
+            **config,
+        )
+
+    def train_config(self, workdir: str, data: tuple[str, ...], init_from: str | None, **runner_set):
+        """The run's TrainConfig, with the paths (and `runner_set`: resume, progress, deadline)
+        the runner gives."""
+        from train.loop import TrainConfig
+
+        config = dict(self.config)
+        if "model_overrides" in config:
+            config["model_overrides"] = dict(config["model_overrides"])
+        return TrainConfig(workdir=workdir, data=data, init_from=init_from, **config, **runner_set)
+
+
+def training(name: str, variant: str, phase: int, *, data, init_from: str | None = None, **config) -> Training:
+    """A Training: `phase` 1 is DualMind's Phase I; phase 2 is its Phase II (`init_from` a
+    Phase I run) and every single-phase variant; `config` any other TrainConfig fields
+    (model_overrides as (field, value) pairs). An unknown field is refused by name."""
+    config.update(variant=variant, phase=phase)
+    fields = train_fields()
+    for key in config:
+        if key in RUNNER_SET or key not in fields:
+            allowed = ", ".join(f for f in fields if f not in RUNNER_SET)
+            raise StageError(f"training {name!r}: {key!r} is not a TrainConfig field a run sets; those: {allowed}")
+    if "model_overrides" in config:
+        config["model_overrides"] = tuple(sorted(dict(config["model_overrides"]).items()))
+    # a field at TrainConfig's default is not set: one run has one config
+    defaults = train_defaults()
+    config = {k: v for k, v in config.items() if k not in defaults or v != defaults[k]}
+    return Training(name, tuple(data), init_from, tuple(sorted(config.items())))
+
+
+def train_fields() -> tuple[str, ...]:
+    from train.loop import TrainConfig
+
+    return tuple(f.name for f in dataclasses.fields(TrainConfig))
+
+
+@functools.cache
+def train_defaults() -> dict:
+    """TrainConfig's field defaults (model_overrides' as the pairs a Training holds)."""
+    from train.loop import TrainConfig
+
+    out = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
+    return dict(out, model_overrides=())
+
+
+@functools.cache
+def _resolved(config: tuple):
+    """The TrainConfig of a Training's config alone (its defaults filled in, lr and batch_size
+    by phase): what a field left unset reads as."""
+    from train.loop import TrainConfig
+
+    values = dict(config)
+    values.pop("model_overrides", None)
+    return TrainConfig(workdir="", data=(), **values)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,19 +219,58 @@ class StageStopped(StageError):
 # while at their defaults, so the markers of those stages stay valid.
 LATER_FIELDS = {
     Dataset: ("render_procs", "tasks_at_once"),
-    Training: ("bf16", "num_workers", "loader"),
     Evaluation: ("bf16", "render_procs", "lanes"),
 }
+# The TrainConfig fields that a training's fingerprint holds whatever their value (those the
+# first experiments' markers hold); any other field counts only where the run sets it off
+# TrainConfig's default, so that a field added later leaves finished markers valid.
+MARKED_TRAINING_FIELDS = (
+    "variant",
+    "phase",
+    "steps",
+    "batch_size",
+    "lr",
+    "preset",
+    "seed",
+    "train_blocks",
+    "warmup_steps",
+    "schedule",
+    "clip_norm",
+    "weight_decay",
+    "model_overrides",
+    "prompt_encoder",
+    "ckpt_every",
+    "log_every",
+    "curriculum_stages",
+)
+
+
+def record(item) -> dict:
+    """An item's config as its fingerprint hashes it: each field added later only where it is
+    off its default."""
+    if not isinstance(item, Training):
+        config = dataclasses.asdict(item)
+        defaults = {f.name: f.default for f in dataclasses.fields(item)}
+        return {k: v for k, v in config.items() if k not in LATER_FIELDS.get(type(item), ()) or v != defaults[k]}
+    out = dict(name=item.name, data=item.data, init_from=item.init_from)
+    out.update({k: getattr(item, k) for k in MARKED_TRAINING_FIELDS})
+    defaults = _resolved(())
+    out.update({k: v for k, v in item.config if k not in out and v != getattr(defaults, k)})
+    return out
+
+
+def describe(item) -> dict:
+    """An item's whole config, as its marker and the report record it (a training: every
+    TrainConfig field it sets or leaves at its default, but those the runner sets)."""
+    if not isinstance(item, Training):
+        return dataclasses.asdict(item)
+    out = dict(name=item.name, data=item.data, init_from=item.init_from)
+    return out | {f: getattr(item, f) for f in train_fields() if f not in RUNNER_SET}
 
 
 def fingerprint(item) -> str:
     """A short hash of an item's config: a finished item is reused only for the same config."""
-    config = dataclasses.asdict(item)
-    defaults = {f.name: f.default for f in dataclasses.fields(item)}
-    for name in LATER_FIELDS.get(type(item), ()):
-        if config[name] == defaults[name]:
-            del config[name]
-    text = json.dumps(config, sort_keys=True, default=str)
+    text = json.dumps(record(item), sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -250,7 +357,7 @@ class Runner:
             seconds=round(seconds, 1),
             hardware=hardware(),
             finished=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
-            config=dataclasses.asdict(item),
+            config=describe(item),
             **extra,
         )
         path = self._marker(stage, item.name)
@@ -310,36 +417,17 @@ class Runner:
         self._each("collect", self.exp.datasets, one)
 
     def _train(self, t: Training) -> dict:
-        from train.loop import TrainConfig, run
+        from train.loop import run
 
         init = None
         if t.init_from is not None:
             init = self.train_dir(t.init_from)
             if not self.done(f"phase{self.exp.training(t.init_from).phase}", self.exp.training(t.init_from)):
                 raise StageError(f"training {t.name!r} starts from {t.init_from!r}, which has not finished")
-        tcfg = TrainConfig(
-            workdir=self.train_dir(t.name),
-            data=tuple(self.data_dir(d) for d in t.data),
-            phase=t.phase,
-            variant=t.variant,
-            preset=t.preset,
-            model_overrides=dict(t.model_overrides),
-            steps=t.steps,
-            batch_size=t.batch_size,
-            lr=t.lr,
-            weight_decay=t.weight_decay,
-            warmup_steps=t.warmup_steps,
-            schedule=t.schedule,
-            clip_norm=t.clip_norm,
-            seed=t.seed,
-            ckpt_every=t.ckpt_every,
-            log_every=t.log_every,
-            init_from=init,
-            train_blocks=t.train_blocks,
-            prompt_encoder=t.prompt_encoder,
-            bf16=t.bf16,
-            num_workers=t.num_workers,
-            loader=t.loader,
+        tcfg = t.train_config(
+            self.train_dir(t.name),
+            tuple(self.data_dir(d) for d in t.data),
+            init,
             resume=True,
             progress=self.progress,
             deadline=self.deadline,

@@ -10,6 +10,8 @@ import pytest
 from experiments import metaworld_state
 from experiments.runner import Runner, StageError, fingerprint
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
@@ -68,7 +70,7 @@ def test_rerunning_finished_stages_does_nothing(tiny_run):
 def test_a_changed_config_is_refused_naming_the_item(tiny_run):
     runner, work, _ = tiny_run
     exp = runner.exp
-    changed = dataclasses.replace(exp.training("dualmind"), lr=0.5)
+    changed = exp.training("dualmind").replace(lr=0.5)
     exp2 = dataclasses.replace(exp, trainings=tuple(changed if t.name == "dualmind" else t for t in exp.trainings))
     assert fingerprint(changed) != fingerprint(exp.training("dualmind"))
     with pytest.raises(StageError, match="phase2 'dualmind'.*another config"):
@@ -88,9 +90,7 @@ def test_a_killed_training_continues_from_its_checkpoint(tiny_run, tmp_path, mon
     shutil.copytree(os.path.join(work, "data"), os.path.join(work2, "data"))
     exp = dataclasses.replace(
         runner.exp,
-        trainings=tuple(
-            dataclasses.replace(t, ckpt_every=2) if t.name == "il_only" else t for t in runner.exp.trainings
-        ),
+        trainings=tuple(t.replace(ckpt_every=2) if t.name == "il_only" else t for t in runner.exp.trainings),
     )
     real_run = loop.run
 
@@ -206,7 +206,7 @@ def test_few_shot_cells_give_mean_and_std_over_training_seeds():
     exp2 = metaworld_state.experiment("tiny")
     import dataclasses as dc
 
-    seed1 = dc.replace(exp2.training("ood1_il_only"), name="ood1_il_only_s1", seed=1)
+    seed1 = exp2.training("ood1_il_only").replace(name="ood1_il_only_s1", seed=1)
     exp2 = dc.replace(
         exp2,
         trainings=(*exp2.trainings, seed1),
@@ -224,9 +224,7 @@ def test_seeded_ml45_runs_are_the_same_config_under_another_seed_and_report_mean
     exp = metaworld_state.experiment("tiny")
     s1 = exp.training("dualmind_blocks_s1")
     assert s1.seed == 1 and s1.init_from == "dualmind_p1_s1"
-    assert dataclasses.replace(s1, name="dualmind_blocks", seed=0, init_from="dualmind_p1") == exp.training(
-        "dualmind_blocks"
-    )
+    assert s1.replace(name="dualmind_blocks", seed=0, init_from="dualmind_p1") == exp.training("dualmind_blocks")
     assert exp.training("dualmind_p1_s1").seed == 1 and exp.training("il_only_s1").seed == 1
     names = [t.name for t in exp.trainings]
     assert names.index("dualmind_p1_s1") < names.index("dualmind_blocks_s1")
@@ -247,3 +245,29 @@ def test_seeded_ml45_runs_are_the_same_config_under_another_seed_and_report_mean
     table = "\n".join(report._seeds_table(exp, evals))
     assert "| il_only | 2 | 0.750 ± 0.250 | 1.5 ± 0.5 | 0.500, 1.000 |" in table
     assert "jointly" not in table  # one seed: no row
+
+
+# the Training fields a report recorded before a Training carried TrainConfig overrides, and
+# the defaults at which those added later were left out of its fingerprint
+RECORDED_LATER = dict(bf16=False, num_workers=0, loader="host")
+
+
+@pytest.mark.parametrize("folder, module", [("metaworld_state", "metaworld_state"), ("maze_nav", "maze_nav")])
+def test_finished_trainings_keep_their_fingerprints(folder, module):
+    """Every training of the committed results, as the report recorded its config then: the
+    fingerprint its markers hold is the one the experiment's Training has now, so finished
+    stages stay finished."""
+    import glob
+    import hashlib
+    import importlib
+
+    exp = importlib.import_module(f"experiments.{module}").experiment("cpu")
+    seen = 0
+    for path in sorted(glob.glob(os.path.join(ROOT, "results", folder, "*_eval.json"))):
+        with open(path) as f:
+            old = json.load(f)["config"]
+        old = {k: v for k, v in old.items() if RECORDED_LATER.get(k, object()) != v}
+        marked = hashlib.sha256(json.dumps(old, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        assert fingerprint(exp.training(old["name"])) == marked, old["name"]
+        seen += 1
+    assert seen > 10

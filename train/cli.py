@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 
@@ -11,14 +12,19 @@ from cmdline.argtypes import float_in, int_at_least, nonnegative_float, positive
 from cmdline.progress import add_progress_argument
 from dm_jax.config import PRESETS
 from dm_jax.objectives import VARIANT_PHASES
-from dm_jax.prompts import DEFAULT_TEXT_ENCODER
 from dm_jax.prompts.args import add_prompt_args
-from train.loop import RESUME_MAY_CHANGE, NonFiniteLoss, TrainConfig, WriteFailed, run
+from train.loop import LOADERS, PHASE_DEFAULTS, RESUME_MAY_CHANGE, NonFiniteLoss, TrainConfig, WriteFailed, run
+from train.overrides import parse_pair, set_fields
 
-PHASE_DEFAULTS = {1: dict(lr=5e-5, batch_size=16), 2: dict(lr=1e-4, batch_size=128)}
+
+def default(name: str):
+    """TrainConfig's default of a field (the CLI's flags default to None: "TrainConfig's")."""
+    return next(f.default for f in dataclasses.fields(TrainConfig) if f.name == name)
 
 
 def build_parser(phase: int) -> argparse.ArgumentParser:
+    """The flags of the common settings (each flag's dest is its TrainConfig field; None: the
+    field's default) and --set KEY=VALUE for any other field, the model's included."""
     variants = [v for v, phases in VARIANT_PHASES.items() if phase in phases]
     d = PHASE_DEFAULTS[phase]
     what = (
@@ -36,7 +42,7 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
     ap.add_argument("--workdir", required=True, help="checkpoints, TensorBoard logs and history.jsonl go here")
     ap.add_argument("--data", nargs="+", required=True, help="episode dataset directories")
     ap.add_argument("--data-weights", type=positive_float, nargs="+", default=None, help="mixing weight per dataset")
-    ap.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
+    ap.add_argument("--preset", choices=sorted(PRESETS), default=None, help=f"default {default('preset')}")
     ap.add_argument(
         "--tokenization",
         choices=["multi", "single", "state_only"],
@@ -44,45 +50,53 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
         help="multi (TokenLearner, the paper), single (the /single ablation), state_only",
     )
     ap.add_argument(
-        "--context", type=int_at_least(1), default=None, help="context length in steps (default: the preset's 6)"
+        "--context", type=int_at_least(1), default=None, help="context length in steps (default: the preset's)"
     )
     ap.add_argument(
         "--gelu",
         choices=["exact", "tanh"],
         default=None,
-        help="the ViT MLP's GELU (default exact, as the pretrained encoders; tanh: the approximation)",
+        help="the ViT MLP's GELU (default: the preset's, exact as the pretrained encoders; tanh: the approximation)",
     )
-    ap.add_argument("--variant", choices=variants, default="dualmind")
+    ap.add_argument("--variant", choices=variants, default=None, help=f"default {default('variant')}")
     length = ap.add_mutually_exclusive_group(required=True)
     length.add_argument("--steps", type=int_at_least(1))
     length.add_argument("--epochs", type=positive_float)
-    ap.add_argument("--batch-size", type=int_at_least(1), default=d["batch_size"])
-    ap.add_argument("--lr", type=positive_float, default=d["lr"])
-    ap.add_argument("--weight-decay", type=nonnegative_float, default=0.1)
-    ap.add_argument("--warmup-steps", type=int_at_least(0), default=0)
-    ap.add_argument("--schedule", choices=["constant", "cosine"], default="constant")
-    ap.add_argument("--clip-norm", type=positive_float, default=None)
-    ap.add_argument("--bf16", action="store_true", help="bfloat16 compute (parameters stay float32)")
-    ap.add_argument("--seed", type=int_at_least(0), default=0)
-    ap.add_argument("--ckpt-every", type=int_at_least(1), default=500)
-    ap.add_argument("--log-every", type=int_at_least(1), default=10)
-    ap.add_argument("--num-workers", type=int_at_least(0), default=0, help="Grain worker processes")
+    ap.add_argument("--batch-size", type=int_at_least(1), default=None, help=f"default {d['batch_size']}")
+    ap.add_argument("--lr", type=positive_float, default=None, help=f"default {d['lr']:g}")
+    ap.add_argument("--weight-decay", type=nonnegative_float, default=None, help=f"default {default('weight_decay')}")
+    ap.add_argument("--warmup-steps", type=int_at_least(0), default=None, help=f"default {default('warmup_steps')}")
+    ap.add_argument("--schedule", choices=["constant", "cosine"], default=None, help=f"default {default('schedule')}")
+    ap.add_argument("--clip-norm", type=positive_float, default=None, help="default: no clipping")
+    ap.add_argument("--bf16", action="store_true", default=None, help="bfloat16 compute (parameters stay float32)")
+    ap.add_argument("--seed", type=int_at_least(0), default=None, help=f"default {default('seed')}")
+    ap.add_argument("--ckpt-every", type=int_at_least(1), default=None, help=f"default {default('ckpt_every')}")
+    ap.add_argument("--log-every", type=int_at_least(1), default=None, help=f"default {default('log_every')}")
+    ap.add_argument(
+        "--num-workers",
+        type=int_at_least(0),
+        default=None,
+        help=f"Grain worker processes (default {default('num_workers')})",
+    )
     ap.add_argument(
         "--loader",
-        choices=("host", "device"),
-        default="host",
-        help="host: the Grain loader; device: the dataset in accelerator memory, batches gathered there",
+        choices=LOADERS,
+        default=None,
+        help=f"host: the Grain loader; device: the dataset in accelerator memory, batches gathered there "
+        f"(default {default('loader')})",
     )
-    ap.add_argument("--no-augment", action="store_true")
+    ap.add_argument("--no-augment", dest="augment", action="store_false", default=None)
     ap.add_argument(
         "--tail-windows",
         action="store_true",
+        default=None,
         help="also train on the windows that end past an episode's last step: every step, the last ones "
         "included, is then scored in as many windows as any other (default: each step ends one window)",
     )
     ap.add_argument(
         "--resume",
         action="store_true",
+        default=None,
         help="continue from the last checkpoint in --workdir; only "
         + ", ".join(
             "--" + k.replace("_", "-")
@@ -93,7 +107,9 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
     )
     add_progress_argument(ap)
     if phase == 1:
-        ap.add_argument("--ema-tau", type=float_in(0.0, 1.0, low_open=True), default=0.005)
+        ap.add_argument(
+            "--ema-tau", type=float_in(0.0, 1.0, low_open=True), default=None, help=f"default {default('ema_tau')}"
+        )
         ap.add_argument(
             "--init-encoder",
             default=None,
@@ -126,60 +142,48 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
         )
         cache.add_argument(
             "--no-feature-cache",
-            action="store_true",
+            dest="use_feature_cache",
+            action="store_false",
+            default=None,
             help="run the frozen encoder on every batch's (augmented) frames instead of reading the cache",
         )
-        add_prompt_args(ap)
+        add_prompt_args(ap, training=True)
+    ap.add_argument(
+        "--set",
+        type=parse_pair,
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any other TrainConfig field (e.g. curriculum_stages=10 b2=0.99), or a model field as "
+        "model.FIELD / model.encoder.FIELD (e.g. model.privileged_state=3 model.d_model=128); "
+        "train/overrides.py",
+    )
     return ap
+
+
+def train_config(phase: int, args) -> TrainConfig:
+    """The TrainConfig of parsed flags: every flag whose dest is a TrainConfig field and was
+    given, the model flags as model overrides, then --set."""
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    values = {k: v for k, v in vars(args).items() if k in fields and v is not None}
+    values.update(phase=phase, data=tuple(args.data), progress=not args.no_progress)
+    if args.data_weights:
+        values["data_weights"] = tuple(args.data_weights)
+    model = {k: v for k, v in (("tokenization", args.tokenization), ("context", args.context)) if v is not None}
+    if args.gelu is not None:
+        model["encoder"] = {"gelu": args.gelu}
+    if model:
+        values["model_overrides"] = model
+    return TrainConfig(**set_fields(values, args.set))
 
 
 def main(phase: int, argv=None) -> dict:
     args = build_parser(phase).parse_args(argv)
     enable_for_cli()  # the persistent compilation cache (cmdline)
-    overrides = {k: v for k, v in (("tokenization", args.tokenization), ("context", args.context)) if v is not None}
-    if args.gelu is not None:
-        overrides["encoder"] = {"gelu": args.gelu}
-    if phase == 2 and args.variant == "dualmind" and not args.init_from:
-        sys.exit("error: --variant dualmind in Phase II needs --init-from <Phase I workdir>")
     try:
-        tcfg = TrainConfig(
-            workdir=args.workdir,
-            data=tuple(args.data),
-            phase=phase,
-            variant=args.variant,
-            preset=args.preset,
-            model_overrides=overrides,
-            data_weights=tuple(args.data_weights) if args.data_weights else None,
-            steps=args.steps,
-            epochs=args.epochs,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            weight_decay=args.weight_decay,
-            warmup_steps=args.warmup_steps,
-            schedule=args.schedule,
-            clip_norm=args.clip_norm,
-            bf16=args.bf16,
-            seed=args.seed,
-            ckpt_every=args.ckpt_every,
-            log_every=args.log_every,
-            num_workers=args.num_workers,
-            loader=args.loader,
-            augment=not args.no_augment,
-            tail_windows=args.tail_windows,
-            resume=args.resume,
-            progress=not args.no_progress,
-            ema_tau=getattr(args, "ema_tau", 0.005),
-            init_from=getattr(args, "init_from", None),
-            init_encoder=getattr(args, "init_encoder", None),
-            train_blocks=getattr(args, "train_blocks", None),
-            prompt_encoder=getattr(args, "prompt_encoder", DEFAULT_TEXT_ENCODER),
-            clip_weights=getattr(args, "clip_weights", None),
-            clip_act=getattr(args, "clip_act", "quick_gelu"),
-            prompt_pooled=getattr(args, "prompt_pooled", False),
-            prompt_cache=getattr(args, "prompt_cache", None),
-            use_feature_cache=not getattr(args, "no_feature_cache", False),
-            feature_cache=getattr(args, "feature_cache", None),
-        )
+        tcfg = train_config(phase, args)
+        if tcfg.phase == 2 and tcfg.variant == "dualmind" and not tcfg.init_from:
+            sys.exit("error: --variant dualmind in Phase II needs --init-from <Phase I workdir>")
         summary = run(tcfg)
     # ValueError: bad data, checkpoints, weights or settings (DatasetError, CheckpointError,
     # WeightError, PromptEncoderError among them); each names the file or setting at fault

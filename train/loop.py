@@ -63,6 +63,9 @@ _NOT_COMPARED = ("workdir", "resume", "stop_after", "deadline")
 
 
 LOADERS = ("host", "device")
+# The phase's lr and batch_size where a TrainConfig leaves them None: Phase I's small batches
+# at a low rate, Phase II's larger ones.
+PHASE_DEFAULTS = {1: dict(lr=5e-5, batch_size=16), 2: dict(lr=1e-4, batch_size=128)}
 
 
 @dataclasses.dataclass
@@ -76,8 +79,8 @@ class TrainConfig:
     data_weights: tuple[float, ...] | None = None
     steps: int | None = None
     epochs: float | None = None
-    batch_size: int = 16
-    lr: float = 5e-5
+    batch_size: int | None = None  # None: the phase's (PHASE_DEFAULTS)
+    lr: float | None = None  # None: the phase's (PHASE_DEFAULTS)
     weight_decay: float = 0.1
     b1: float = 0.9
     b2: float = 0.95
@@ -130,7 +133,13 @@ class TrainConfig:
     curriculum_stages: int | None = None
 
     def __post_init__(self):
-        """Numeric settings out of range are refused here, naming the field, not deep in a run."""
+        """Numeric settings out of range are refused here, naming the field, not deep in a run;
+        an lr or batch_size left None becomes the phase's."""
+        if self.phase not in PHASE_DEFAULTS:
+            raise ValueError(f"phase must be one of {', '.join(map(str, PHASE_DEFAULTS))}, got {self.phase!r}")
+        for name, value in PHASE_DEFAULTS[self.phase].items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
         at_least = dict(batch_size=1, warmup_steps=0, seed=0, ckpt_every=1, log_every=1, num_workers=0, phase=1)
         for name, low in at_least.items():
             value = getattr(self, name)

@@ -7,16 +7,17 @@ import argparse
 from dm_jax.prompts.encoders import DEFAULT_TEXT_ENCODER, TEXT_ENCODERS
 
 
-def add_prompt_args(ap: argparse.ArgumentParser, *, defaults: bool = True) -> None:
-    """--prompt-encoder / --clip-weights / --clip-act / --prompt-pooled / --prompt-cache
-    (the evaluators pass `defaults=False`: None means "as the checkpoint records", and the
-    settings a checkpoint fixes, --clip-act and --prompt-pooled, are not offered)."""
+def add_prompt_args(ap: argparse.ArgumentParser, *, training: bool = False) -> None:
+    """--prompt-encoder / --clip-weights / --prompt-cache, and for a trainer (`training`) the
+    settings a checkpoint then fixes, --clip-act and --prompt-pooled. Each defaults to None:
+    a trainer's TrainConfig default, an evaluator's "as the checkpoint records"."""
     ap.add_argument(
         "--prompt-encoder",
         choices=TEXT_ENCODERS,
-        default=DEFAULT_TEXT_ENCODER if defaults else None,
-        help="frozen text-prompt encoder: minilm (all-MiniLM-L6-v2, offline; the default), clip (CLIP "
-        "ViT-B/16 text tower; needs --clip-weights), hashed-words (no semantics; tests)",
+        default=None,
+        help="frozen text-prompt encoder: minilm (all-MiniLM-L6-v2, offline), clip (CLIP ViT-B/16 text tower; "
+        f"needs --clip-weights), hashed-words (no semantics; tests); training's default {DEFAULT_TEXT_ENCODER}, "
+        "an evaluator's the checkpoint's",
     )
     ap.add_argument(
         "--clip-weights",
@@ -25,17 +26,18 @@ def add_prompt_args(ap: argparse.ArgumentParser, *, defaults: bool = True) -> No
         help="OpenAI CLIP / open_clip ViT-B/16 checkpoint (.pt/.pth/.safetensors) you have; also encodes "
         "goal images (without it the model's own frozen Phase I encoder does, with a warning)",
     )
-    if defaults:
+    if training:
         ap.add_argument(
             "--clip-act",
             choices=["quick_gelu", "gelu"],
-            default="quick_gelu",
+            default=None,
             help="CLIP MLP activation: quick_gelu (OpenAI's weights) or gelu (open_clip's non-quickgelu "
             "ViT-B-16 trainings)",
         )
         ap.add_argument(
             "--prompt-pooled",
             action="store_true",
+            default=None,
             help="one pooled prompt token (the original's) instead of the token sequence",
         )
     ap.add_argument(

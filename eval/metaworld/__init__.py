@@ -369,7 +369,7 @@ def main(argv=None) -> int:
         "--plot", action="store_true", help="also write the SR per task per policy as bars, a PNG beside --json"
     )
     ap.add_argument("--video", default=None, help="write a GIF of the first policy's episodes of the first task")
-    add_prompt_args(ap, defaults=False)
+    add_prompt_args(ap)
     args = ap.parse_args(argv)
     enable_for_cli()  # the persistent compilation cache (cmdline)
 
