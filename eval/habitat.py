@@ -24,6 +24,7 @@ its SHA-256 must match), else by the model's own frozen image encoder (with a wa
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 import zlib
@@ -35,10 +36,12 @@ import numpy as np
 from cmdline import enable_for_cli, examples
 from cmdline.argtypes import int_at_least
 from dm_jax.agent import Agent
-from dm_jax.prompts.args import add_prompt_args
+from dm_jax.checkpoint import read_meta
+from dm_jax.prompts.args import PromptOptions, add_prompt_args
 from envs.maze import DIFFICULTIES, NUM_ACTIONS, MazeConfig, MazeEnv, episode_metrics, expert_action
 from envs.maze.splits import EVAL_SCENES
 from eval import report
+from eval.errors import EvalError
 from eval.plots import plot_path_beside, plot_sr_spl
 from eval.rollout import (
     expert_policy,
@@ -83,7 +86,7 @@ def policy_keys(keys: jax.Array) -> jax.Array:
     return jax.vmap(lambda k: jax.random.fold_in(k, POLICY_STREAM))(keys)
 
 
-def evaluate(
+def episode_records(
     env: MazeEnv,
     policies,
     *,
@@ -141,13 +144,125 @@ def evaluate(
 def env_config_for(agent: Agent | None) -> MazeConfig:
     """The env a checkpoint acts in: the state vector its training data carried (the
     pointgoal control's goal vector, or none; the checkpoint's `state_sensors`)."""
-    sensors = set(agent.meta.get("state_sensors") or ()) if agent is not None else set()
+    return env_config_of(agent.meta if agent is not None else {}, agent.where if agent is not None else "")
+
+
+def env_config_of(meta: dict, where: str) -> MazeConfig:
+    """env_config_for of a checkpoint's record `meta` (at `where`)."""
+    sensors = set(meta.get("state_sensors") or ())
     unknown = sensors - {"pointgoal"}
     if unknown:
-        raise ValueError(
-            f"{agent.where}: trained on state sensors the maze does not have: {', '.join(sorted(unknown))}"
-        )
+        raise ValueError(f"{where}: trained on state sensors the maze does not have: {', '.join(sorted(unknown))}")
     return MazeConfig(pointgoal="pointgoal" in sensors)
+
+
+@dataclasses.dataclass(frozen=True)
+class Config(PromptOptions):
+    """One evaluation: what `python -m eval.habitat` takes but where it writes. checkpoint: a
+    Phase II workdir or step folder, None for the reference policies alone; batch: the env
+    slots (None: CPU_SLOTS on a CPU, ACCELERATOR_SLOTS on an accelerator). See the CLI's help
+    for each field."""
+
+    checkpoint: str | None = None
+    scenes: tuple[str, ...] = tuple(EVAL_SCENES)
+    difficulties: tuple[str, ...] = EVAL_DIFFICULTIES
+    episodes: int = 100
+    seeds: int = 3
+    first_seed: int = 0
+    sample: bool = False
+    decoy_goals: bool = False
+    reference: tuple[str, ...] = ("expert", "random")
+    batch: int | None = None
+
+
+CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(Config))
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """What `prepare` built: the env (as the checkpoint's data sensed it) and the policies."""
+
+    env: MazeEnv
+    policies: list
+
+
+def prepare(config: Config) -> Plan:
+    """The config's env and policies (the model loaded); EvalError names what cannot be
+    evaluated."""
+    try:
+        policies, agent = [], None
+        if config.checkpoint:
+            agent = Agent.load(
+                config.checkpoint,
+                prompt_encoder=config.prompt_encoder,
+                clip_weights=config.clip_weights,
+                prompt_cache=config.prompt_cache,
+            )
+        env = MazeEnv.from_names(list(config.scenes), env_config_for(agent))
+        if agent is not None:
+            # refuses a Phase I checkpoint (Agent.require_policy), naming the command that makes a policy of it
+            policies.append(model_policy(agent, env, domain="maze", greedy=not config.sample))
+            if config.decoy_goals:
+                policies.append(model_policy(agent, env, domain="maze", greedy=not config.sample, decoy_goals=True))
+    except ValueError as e:  # CheckpointError and PromptEncoderError included: one line naming the cause
+        raise EvalError(str(e)) from e
+    if "expert" in config.reference:
+        policies.append(expert_policy(env, expert_action))
+    if "random" in config.reference:
+        policies.append(random_policy(NUM_ACTIONS))
+    if not policies:
+        raise EvalError("nothing to evaluate: give --checkpoint and/or --reference")
+    return Plan(env, policies)
+
+
+def run(config: Config, plan: Plan) -> list[dict]:
+    """The prepared evaluation's rows: SR, SPL and the rest, mean and std over seeds, per
+    policy, scene and difficulty, with each policy's overall row."""
+    records = episode_records(
+        plan.env,
+        plan.policies,
+        episodes=config.episodes,
+        seeds=config.seeds,
+        difficulties=config.difficulties,
+        batch=config.batch or (CPU_SLOTS if jax.default_backend() == "cpu" else ACCELERATOR_SLOTS),
+        first_seed=config.first_seed,
+    )
+    return report.aggregate(records, GROUP, METRICS)
+
+
+def evaluate(config: Config) -> list[dict]:
+    """Rows of the evaluation `config` describes (`run`); EvalError for what cannot be
+    evaluated, before any episode runs."""
+    return run(config, prepare(config))
+
+
+def write(config: Config, rows: list[dict], seconds: float, *, json_path=None, markdown_path=None) -> str:
+    """The evaluation's record (`json_path`: rows and the settings that made them, the
+    checkpoint's step and state sensors) and table (`markdown_path`); returns the table."""
+    seed_range = (
+        f"seeds {config.first_seed}..{config.first_seed + config.seeds - 1}"
+        if config.first_seed
+        else f"{config.seeds} seeds"
+    )
+    title = f"ImageNav (maze): {config.episodes} episodes x {seed_range} per scene and difficulty"
+    meta = read_meta(config.checkpoint)[0] if config.checkpoint else {}
+    report.write(
+        rows,
+        json_path=json_path,
+        markdown_path=markdown_path,
+        group_keys=GROUP,
+        metrics=METRICS,
+        extra={
+            "seconds": seconds,
+            "checkpoint": config.checkpoint,
+            "greedy": not config.sample,
+            "step": meta.get("step") if config.checkpoint else None,
+            # what the env ran with
+            "state_sensors": ["pointgoal"] if env_config_of(meta, config.checkpoint or "").pointgoal else [],
+        },
+        title=title,
+    )
+    return report.markdown(rows, GROUP, METRICS, title)
 
 
 def write_video(env: MazeEnv, policy, path: str, n: int, difficulty: str) -> None:
@@ -163,7 +278,7 @@ def write_video(env: MazeEnv, policy, path: str, n: int, difficulty: str) -> Non
     print(f"video of {n} {policy.name} episodes ({int(lengths.max())} steps) -> {path}")
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="python -m eval.habitat",
         description=__doc__,
@@ -174,25 +289,33 @@ def main(argv=None):
         ),
     )
     ap.add_argument("--checkpoint", default=None, help="Phase II workdir or step folder (omit: references only)")
-    ap.add_argument("--scenes", nargs="+", default=list(EVAL_SCENES))
-    ap.add_argument("--difficulties", nargs="+", default=list(EVAL_DIFFICULTIES), choices=EVAL_DIFFICULTIES)
-    ap.add_argument("--episodes", type=int_at_least(1), default=100, help="per scene, difficulty and seed")
-    ap.add_argument("--seeds", type=int_at_least(1), default=3)
+    ap.add_argument("--scenes", nargs="+", default=None, help="default: the evaluation scenes")
+    ap.add_argument("--difficulties", nargs="+", default=None, choices=EVAL_DIFFICULTIES, help="default: all three")
+    ap.add_argument(
+        "--episodes",
+        type=int_at_least(1),
+        default=None,
+        help=f"per scene, difficulty and seed (default {Config.episodes})",
+    )
+    ap.add_argument("--seeds", type=int_at_least(1), default=None, help=f"default {Config.seeds}")
     ap.add_argument(
         "--first-seed",
         type=int_at_least(0),
-        default=0,
+        default=None,
         help="evaluate seeds FIRST_SEED.. (default 0, the reported protocol's; development runs take others, "
         "e.g. 1000, so that choices are not made on the evaluation episodes)",
     )
-    ap.add_argument("--sample", action="store_true", help="sample from the 4-way softmax (default: greedy)")
+    ap.add_argument(
+        "--sample", action="store_true", default=None, help="sample from the 4-way softmax (default: greedy)"
+    )
     ap.add_argument(
         "--decoy-goals",
         action="store_true",
+        default=None,
         help="also run the model prompted by another episode's goal image (same scene and band), scored at "
         "its own goal: whether the policy uses its prompt",
     )
-    ap.add_argument("--reference", nargs="*", default=["expert", "random"], choices=["expert", "random"])
+    ap.add_argument("--reference", nargs="*", default=None, choices=["expert", "random"], help="default: expert random")
     ap.add_argument(
         "--batch",
         type=int_at_least(1),
@@ -206,79 +329,43 @@ def main(argv=None):
     ap.add_argument("--markdown", default=None)
     ap.add_argument("--plot", action="store_true", help="also write SR and SPL as bars, a PNG beside --json")
     add_prompt_args(ap)
-    args = ap.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (cmdline)
+    return ap
 
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    enable_for_cli()  # the persistent compilation cache (cmdline)
     try:
         plot_path = plot_path_beside(args.json) if args.plot else None
-        policies = []
-        agent = None
-        if args.checkpoint:
-            agent = Agent.load(
-                args.checkpoint,
-                prompt_encoder=args.prompt_encoder,
-                clip_weights=args.clip_weights,
-                prompt_cache=args.prompt_cache,
-            )
-        env = MazeEnv.from_names(args.scenes, env_config_for(agent))
-        if agent is not None:
-            # refuses a Phase I checkpoint (Agent.require_policy), naming the command that makes a policy of it
-            policies.append(model_policy(agent, env, domain="maze", greedy=not args.sample))
-            if args.decoy_goals:
-                policies.append(model_policy(agent, env, domain="maze", greedy=not args.sample, decoy_goals=True))
-    except ValueError as e:  # CheckpointError and PromptEncoderError included: one line naming the cause
+        config = config_from_args(args)
+        plan = prepare(config)
+    except ValueError as e:  # EvalError, and plot_path_beside's
         sys.exit(f"error: {e}")
-    if "expert" in args.reference:
-        policies.append(expert_policy(env, expert_action))
-    if "random" in args.reference:
-        policies.append(random_policy(NUM_ACTIONS))
-    if not policies:
-        sys.exit("error: nothing to evaluate: give --checkpoint and/or --reference")
-
     t0 = time.perf_counter()
-    records = evaluate(
-        env,
-        policies,
-        episodes=args.episodes,
-        seeds=args.seeds,
-        difficulties=args.difficulties,
-        batch=args.batch or (CPU_SLOTS if jax.default_backend() == "cpu" else ACCELERATOR_SLOTS),
-        first_seed=args.first_seed,
-    )
+    rows = run(config, plan)
     dt = time.perf_counter() - t0
     if args.video:
-        write_video(env, policies[0], args.video, args.video_episodes, args.difficulties[0])
-    rows = report.aggregate(records, GROUP, METRICS)
-    seed_range = (
-        f"seeds {args.first_seed}..{args.first_seed + args.seeds - 1}" if args.first_seed else f"{args.seeds} seeds"
-    )
-    title = f"ImageNav (maze): {args.episodes} episodes x {seed_range} per scene and difficulty"
-    print(report.markdown(rows, GROUP, METRICS, title))
-    print(f"{len(records)} episodes in {dt:.1f} s")
-    report.write(
-        rows,
-        json_path=args.json,
-        markdown_path=args.markdown,
-        group_keys=GROUP,
-        metrics=METRICS,
-        extra={
-            "seconds": dt,
-            "checkpoint": args.checkpoint,
-            "greedy": not args.sample,
-            "step": agent.meta.get("step") if agent else None,
-            "state_sensors": ["pointgoal"] if env.config.pointgoal else [],  # what the env ran with
-        },
-        title=title,
-    )
+        write_video(plan.env, plan.policies[0], args.video, args.video_episodes, config.difficulties[0])
+    print(write(config, rows, dt, json_path=args.json, markdown_path=args.markdown))
+    print(f"{sum(r['episodes'] for r in rows if r['scene'] == 'overall')} episodes in {dt:.1f} s")
     if plot_path:
         plot_sr_spl(
             rows,
             plot_path,
-            title=f"ImageNav (maze): {args.episodes} episodes x {args.seeds} seeds a bar "
+            title=f"ImageNav (maze): {config.episodes} episodes x {config.seeds} seeds a bar "
             f"(the bar: mean over seeds, its error bar: std over seeds)",
         )
         print(f"plot -> {plot_path}")
     return rows
+
+
+def config_from_args(args) -> Config:
+    """The Config of parsed flags: each flag given sets its field, the others keep Config's defaults."""
+    values = {k: v for k, v in vars(args).items() if k in CONFIG_FIELDS and v is not None}
+    for k in ("scenes", "difficulties", "reference"):
+        if k in values:
+            values[k] = tuple(values[k])
+    return Config(**values)
 
 
 if __name__ == "__main__":

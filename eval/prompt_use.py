@@ -20,8 +20,10 @@ while the turns and the STOP are where the goal should matter.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
+import time
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +31,7 @@ import numpy as np
 
 from cmdline import enable_for_cli, examples
 from cmdline.argtypes import int_at_least
+from eval.errors import EvalError
 
 PROMPT_KEYS = ("prompt_image", "prompt_image_features", "prompt_image_mask", "prompt_features", "prompt_mask")
 
@@ -116,6 +119,61 @@ def training_batches(agent, data: list[str], n: int, batch_size: int, seed: int)
         yield {k: jnp.asarray(v) for k, v in b.items()}
 
 
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """One scoring: a Phase II (or single-phase) checkpoint on batches of its data's windows."""
+
+    checkpoint: str
+    data: tuple[str, ...]
+    batches: int = 8
+    batch_size: int = 64
+    seed: int = 0  # the loader's sampling seed
+
+
+def evaluate(config: Config) -> dict[str, dict]:
+    """The rows of `score` (own, other and blank prompts; on ImageNav data each split by the
+    expert's action); EvalError for a checkpoint or dataset that cannot be scored."""
+    from dm_jax.agent import Agent
+    from dm_jax.data import EpisodeDataset
+
+    try:
+        agent = Agent.load(config.checkpoint)
+        agent.require_policy()
+        if not agent.objective.uses_prompt:
+            raise ValueError(f"{config.checkpoint}: objective {agent.objective.variant} takes no prompt")
+        data = list(config.data)
+        by_action = all(EpisodeDataset(p).domain == "maze" for p in data)  # discrete ImageNav actions
+        batches = training_batches(agent, data, config.batches, config.batch_size, config.seed)
+        return score(agent, batches, by_action)
+    except (ValueError, OSError) as e:  # CheckpointError, DatasetError, PromptEncoderError included
+        raise EvalError(str(e)) from e
+
+
+def write(config: Config, rows: dict, seconds: float, *, json_path=None, markdown_path=None) -> str:
+    """The scoring's record (`json_path`) and tables (`markdown_path`); returns the tables."""
+    lines = [
+        f"teacher-forced BC on {config.batches} batches of {config.batch_size} windows of {', '.join(config.data)}"
+    ]
+    lines += ["| prompt | BC accuracy | BC loss |", "|---|---|---|"]
+    lines += [f"| {name} | {r['accuracy']:.3f} | {r['loss_bc']:.4f} |" for name, r in rows.items()]
+    actions = list(next(iter(rows.values())).get("by_action", {}))
+    if actions:
+        lines += ["", "BC accuracy by the expert's action (steps scored)"]
+        lines += ["| prompt | " + " | ".join(actions) + " |", "|---|" + "---|" * len(actions)]
+        for name, r in rows.items():
+            cells = [f"{r['by_action'][a]['accuracy']:.3f} ({r['by_action'][a]['steps']})" for a in actions]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    text = "\n".join(lines) + "\n"
+    if markdown_path:
+        with open(markdown_path, "w") as f:
+            f.write(text)
+    if json_path:
+        record = dict(checkpoint=config.checkpoint, data=list(config.data), batches=config.batches, rows=rows)
+        with open(json_path, "w") as f:
+            json.dump(dict(record, seconds=seconds), f, indent=1)
+    return text
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(
         prog="python -m eval.prompt_use",
@@ -125,41 +183,21 @@ def main(argv=None):
     )
     ap.add_argument("--checkpoint", required=True, help="a Phase II (or single-phase) workdir or step folder")
     ap.add_argument("--data", nargs="+", required=True, help="dataset folder(s), e.g. the training data")
-    ap.add_argument("--batches", type=int_at_least(1), default=8)
-    ap.add_argument("--batch-size", type=int_at_least(2), default=64)
-    ap.add_argument("--seed", type=int_at_least(0), default=0, help="the loader's sampling seed")
+    ap.add_argument("--batches", type=int_at_least(1), default=None, help=f"default {Config.batches}")
+    ap.add_argument("--batch-size", type=int_at_least(2), default=None, help=f"default {Config.batch_size}")
+    ap.add_argument("--seed", type=int_at_least(0), default=None, help="the loader's sampling seed (default 0)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     enable_for_cli()
-    from dm_jax.agent import Agent
-
+    fields = {f.name for f in dataclasses.fields(Config)}
+    values = {k: v for k, v in vars(args).items() if k in fields and v is not None}
+    config = Config(**dict(values, data=tuple(args.data)))
+    t0 = time.perf_counter()
     try:
-        agent = Agent.load(args.checkpoint)
-        agent.require_policy()
-        if not agent.objective.uses_prompt:
-            raise ValueError(f"{args.checkpoint}: objective {agent.objective.variant} takes no prompt")
-        from dm_jax.data import EpisodeDataset
-
-        by_action = all(EpisodeDataset(p).domain == "maze" for p in args.data)  # discrete ImageNav actions
-        rows = score(agent, training_batches(agent, args.data, args.batches, args.batch_size, args.seed), by_action)
-    except (ValueError, OSError) as e:  # CheckpointError, DatasetError, PromptEncoderError included
+        rows = evaluate(config)
+    except EvalError as e:
         sys.exit(f"error: {e}")
-    print(f"teacher-forced BC on {args.batches} batches of {args.batch_size} windows of {', '.join(args.data)}")
-    print("| prompt | BC accuracy | BC loss |\n|---|---|---|")
-    for name, r in rows.items():
-        print(f"| {name} | {r['accuracy']:.3f} | {r['loss_bc']:.4f} |")
-    actions = list(next(iter(rows.values())).get("by_action", {}))
-    if actions:
-        print("\nBC accuracy by the expert's action (steps scored)")
-        print("| prompt | " + " | ".join(actions) + " |\n|---|" + "---|" * len(actions))
-        for name, r in rows.items():
-            cells = [f"{r['by_action'][a]['accuracy']:.3f} ({r['by_action'][a]['steps']})" for a in actions]
-            print(f"| {name} | " + " | ".join(cells) + " |")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(
-                {"checkpoint": args.checkpoint, "data": args.data, "batches": args.batches, "rows": rows}, f, indent=1
-            )
+    print(write(config, rows, time.perf_counter() - t0, json_path=args.json), end="")
     return rows
 
 

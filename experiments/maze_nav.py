@@ -34,60 +34,20 @@ method, batch 16 and lr 1e-3 as the quick start):
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import re
 import sys
 
-from cmdline import enable_for_cli
-from cmdline.progress import add_progress_argument
-from dm_jax.checkpoint import CheckpointError
-from experiments import runner as runner_lib
+from experiments.maze_items import MazeData, MazeEvaluation
 from experiments.runner import (
     Experiment,
-    Runner,
     StageError,
     Training,
-    add_stage_arguments,
+    run_stages,
     seed_suffix,
+    stage_parser,
     training,
 )
-
-
-@dataclasses.dataclass(frozen=True)
-class MazeData:
-    """Expert (shortest-path follower) episodes, `episodes` per scene of `scenes` (split specs
-    as envs.maze.collect.resolve_scenes reads them: "eval", "train[:12]", a scene's name)."""
-
-    name: str
-    scenes: tuple[str, ...]
-    episodes: int
-    seed: int = 0
-    batch: int = 48
-    noise: float = 0.0  # DART: the probability of a random move in place of the expert's
-    # the goal's distance and bearing in the state vector (envs.maze.collect --pointgoal): the
-    # control that tells whether the pipeline navigates once the goal is legible
-    pointgoal: bool = False
-
-
-# added after the study's first stages had finished: out of their fingerprints while False
-runner_lib.LATER_FIELDS[MazeData] = ("pointgoal",)
-
-
-@dataclasses.dataclass(frozen=True)
-class MazeEvaluation:
-    """eval.habitat of a training run's final checkpoint: `episodes` per scene, band and seed."""
-
-    name: str
-    training: str
-    scenes: tuple[str, ...]
-    episodes: int
-    seeds: int
-    difficulties: tuple[str, ...] = ("easy", "medium", "hard")
-    first_seed: int = 0
-    sample: bool = True
-    reference: bool = False  # also the expert and a random policy on the same episodes
-
 
 SCALES = {
     "cpu": dict(
@@ -220,6 +180,7 @@ def experiment(scale: str = "cpu") -> Experiment:
     evaluations += [MazeEvaluation(f"{t.name}_eval", t.name, **ood_eval) for t in ood_trainings]
     trainings += ood_trainings
     return Experiment(
+        report="experiments.maze_report",
         name=f"maze_nav ({scale})",
         datasets=(data, pointgoal_data, *ood_data),
         trainings=tuple(trainings),
@@ -301,83 +262,16 @@ def few_shot(s: dict, shared: dict) -> tuple[list[MazeData], list[Training]]:
     return datasets, trainings
 
 
-class MazeRunner(Runner):
-    """The runner's stages with the maze's collection, evaluation and report."""
-
-    report_module = "experiments.maze_report"
-
-    def stage_collect(self) -> None:
-        from envs.maze.collect import collect, resolve_scenes
-
-        def one(d: MazeData):
-            res = collect(
-                self.data_dir(d.name),
-                resolve_scenes(d.scenes),
-                d.episodes,
-                seed=d.seed,
-                batch=d.batch,
-                noise=d.noise,
-                pointgoal=d.pointgoal,
-                progress=self.progress,
-            )
-            scenes = res["scenes"].values()
-            return dict(
-                episodes=sum(v["episodes"] for v in scenes),
-                steps=sum(v["steps"] for v in scenes),
-                failed=sum(v["failed"] for v in scenes),
-                collection_seconds=round(res.get("seconds", 0.0), 1),
-            )
-
-        self._each("collect", self.exp.datasets, one)
-
-    def stage_eval(self) -> None:
-        from envs.maze.collect import resolve_scenes
-        from eval import habitat
-
-        def one(e: MazeEvaluation):
-            t = self._evaluated_run(e)
-            argv = [
-                "--checkpoint", self.train_dir(t.name),
-                "--scenes", *resolve_scenes(e.scenes),
-                "--difficulties", *e.difficulties,
-                "--episodes", str(e.episodes),
-                "--seeds", str(e.seeds),
-                "--first-seed", str(e.first_seed),
-                "--json", self.eval_path(e.name) + ".tmp",
-                "--markdown", self.eval_path(e.name, "md"),
-                "--reference", *(("expert", "random") if e.reference else ()),
-            ] + (["--sample"] if e.sample else [])  # fmt: skip
-            try:
-                habitat.main(argv)
-            except SystemExit as exc:  # eval.habitat's one-line errors
-                raise StageError(f"evaluation {e.name!r} failed: {exc}") from None
-            return self._publish_eval(e.name)
-
-        self._each("eval", self.exp.evaluations, one)
-
-
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m experiments.maze_nav",
-        description=__doc__.split("\n\n")[0],
-        epilog="example: python -m experiments.maze_nav --stage all --workdir runs/maze",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    ap = stage_parser(
+        "python -m experiments.maze_nav",
+        __doc__,
+        "python -m experiments.maze_nav --stage all --workdir runs/maze",
+        SCALES,
+        "cpu",
+        "cpu: the study on 2 CPU cores; tiny: CI",
     )
-    ap.add_argument("--workdir", required=True, help="data, runs, evaluations and stage markers go here")
-    add_stage_arguments(ap, SCALES, "cpu", "cpu: the study on 2 CPU cores; tiny: CI")
-    add_progress_argument(ap)
-    args = ap.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (cmdline)
-    try:
-        exp = experiment(args.scale)
-        runner = MazeRunner(
-            exp, args.workdir, results=args.results, only=tuple(args.only), progress=not args.no_progress
-        )
-        runner.run(args.stage)
-    except (StageError, CheckpointError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return run_stages(experiment, ap.parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -28,7 +28,6 @@ prompts' features can come from a file (dm_jax/prompts/precomputed.py, DM_PROMPT
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
@@ -41,7 +40,7 @@ from experiments.runner import (
     Runner,
     StageError,
     StageStopped,
-    add_stage_arguments,
+    stage_parser,
     training,
 )
 
@@ -168,14 +167,15 @@ def experiment(scale: str = "gpu") -> Experiment:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m experiments.metaworld_image",
-        description=__doc__.split("\n\n")[0],
-        epilog="example: python -m experiments.metaworld_image --stage all --workdir /tmp/mwi --scale gpu",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    ap = stage_parser(
+        "python -m experiments.metaworld_image",
+        __doc__,
+        "python -m experiments.metaworld_image --stage all --workdir /tmp/mwi --scale gpu",
+        SCALES,
+        "gpu",
+        "gpu: one GPU; tiny: CI",
+        workdir=False,
     )
-    ap.add_argument("--workdir", default=None, help="data, runs, evaluations and stage markers go here")
-    add_stage_arguments(ap, SCALES, "gpu", "gpu: one GPU; tiny: CI")
     ap.add_argument(
         "--deadline",
         type=float,
@@ -189,7 +189,6 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--unpack", default=None, metavar="DIR", help="instead of a stage: unpack DIR's parts into --workdir"
     )
-    ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     enable_for_cli()  # the persistent compilation cache (cmdline)
     from experiments import transfer

@@ -19,11 +19,9 @@ returns, greedy decoding.
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 from cmdline import enable_for_cli
-from cmdline.progress import add_progress_argument
 from dm_jax.checkpoint import CheckpointError
 from experiments.runner import (
     Dataset,
@@ -32,8 +30,8 @@ from experiments.runner import (
     Runner,
     StageError,
     Training,
-    add_stage_arguments,
     seed_suffix,
+    stage_parser,
     training,
 )
 
@@ -229,14 +227,14 @@ def ship(runner: Runner, training: str, out: str) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m experiments.metaworld_state",
-        description=__doc__.split("\n\n")[0],
-        epilog="example: python -m experiments.metaworld_state --stage all --workdir runs/mw",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    ap = stage_parser(
+        "python -m experiments.metaworld_state",
+        __doc__,
+        "python -m experiments.metaworld_state --stage all --workdir runs/mw",
+        SCALES,
+        "cpu",
+        "cpu: the reproduction; tiny: CI",
     )
-    ap.add_argument("--workdir", required=True, help="data, runs, evaluations and stage markers go here")
-    add_stage_arguments(ap, SCALES, "cpu", "cpu: the reproduction; tiny: CI")
     ap.add_argument(
         "--ship",
         default=None,
@@ -244,7 +242,6 @@ def main(argv=None) -> int:
         help="instead of a stage: write finished training RUN as the shipped checkpoint (--ship-to)",
     )
     ap.add_argument("--ship-to", default=None, help="default: the checkpoint eval.metaworld evaluates by default")
-    add_progress_argument(ap)
     args = ap.parse_args(argv)
     enable_for_cli()  # the persistent compilation cache (cmdline)
     try:

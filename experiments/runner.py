@@ -2,6 +2,11 @@
 
 An experiment is plain data (configs as code, one module per experiment): the datasets to
 collect, the training runs (each one `train.loop.run` call) and the evaluations. The runner
+knows no domain: a dataset item collects itself (`collect(out, progress=, log=)`), an
+evaluation item names its evaluator module (`evaluator()`: `evaluate(config) -> rows`, which
+raises eval.errors.EvalError, and `write(config, rows, seconds, ...)`) and the evaluator's
+`config(checkpoint, data_dir)`, and the experiment names its report module. Meta-World's
+items are here (Dataset, Evaluation), the maze's in experiments/maze_items.py. The runner
 takes one stage or all of them, in order, over a work directory:
 
     <workdir>/data/<dataset>/          collected episodes (resumable collections)
@@ -32,7 +37,7 @@ STAGES = ("collect", "phase1", "phase2", "eval", "report")
 
 @dataclasses.dataclass(frozen=True)
 class Dataset:
-    """Expert episodes of `tasks` (task or set names), `episodes` per task."""
+    """Meta-World expert episodes of `tasks` (task or set names), `episodes` per task."""
 
     name: str
     tasks: tuple[str, ...]
@@ -42,6 +47,32 @@ class Dataset:
     full_return_episodes: int = 100
     render_procs: int = 0  # obs "image": frames drawn by that many worker processes (0: in the collector)
     tasks_at_once: int = 1  # tasks collected side by side on threads
+
+    # fields added after experiments had finished stages: out of the fingerprint at their defaults
+    LATER = ("render_procs", "tasks_at_once")
+
+    def collect(self, out: str, *, progress: bool, log) -> dict:
+        """Collects (or continues collecting) the episodes into `out`; the marker's figures."""
+        from envs.metaworld.collect import collect
+
+        rows = collect(
+            list(self.tasks),
+            out,
+            self.episodes,
+            obs=self.obs,
+            batch=self.batch,
+            full_return_episodes=self.full_return_episodes,
+            render_procs=self.render_procs,
+            tasks_at_once=self.tasks_at_once,
+            progress_bar=progress,
+            log=log,
+        )
+        return dict(
+            episodes=sum(r["episodes"] for r in rows),
+            written=sum(r["written"] for r in rows),
+            steps=sum(r["steps"] for r in rows),
+            bytes=dir_bytes(out),
+        )
 
 
 # TrainConfig fields a Training leaves to the runner: where the run lives, reads and starts
@@ -143,7 +174,8 @@ def _resolved(config: tuple):
 
 @dataclasses.dataclass(frozen=True)
 class Evaluation:
-    """`eval.metaworld` of a training run's final checkpoint on `tasks` x `seeds`."""
+    """`eval.metaworld` of a training run's final checkpoint on `tasks` x `seeds`, scored
+    against the expert returns of dataset `expert_data`."""
 
     name: str
     training: str
@@ -154,6 +186,26 @@ class Evaluation:
     render_procs: int = 0
     lanes: int = 1
 
+    LATER = ("bf16", "render_procs", "lanes")
+
+    @staticmethod
+    def evaluator():
+        """The evaluator module: evaluate(config) -> rows, write(config, rows, seconds, ...)."""
+        from eval import metaworld
+
+        return metaworld
+
+    def config(self, checkpoint: str, data_dir: Callable[[str], str]):
+        return self.evaluator().Config(
+            checkpoint=checkpoint,
+            tasks=tuple(self.tasks),
+            seeds=self.seeds,
+            expert_data=data_dir(self.expert_data),
+            bf16=self.bf16,
+            render_procs=self.render_procs,
+            lanes=self.lanes,
+        )
+
 
 @dataclasses.dataclass(frozen=True)
 class Experiment:
@@ -162,6 +214,8 @@ class Experiment:
     trainings: tuple[Training, ...]
     evaluations: tuple[Evaluation, ...]
     description: str = ""
+    # the module whose write_report(runner, out) the report stage calls
+    report: str = "experiments.report"
 
     def __post_init__(self):
         names = [d.name for d in self.datasets]
@@ -175,8 +229,9 @@ class Experiment:
         for e in self.evaluations:
             if e.training not in runs:
                 raise ValueError(f"evaluation {e.name!r} names unknown training {e.training!r}")
-            if getattr(e, "expert_data", None) is not None and e.expert_data not in names:
-                raise ValueError(f"evaluation {e.name!r} names unknown dataset {e.expert_data!r}")
+            for d in (getattr(e, "expert_data", None), *getattr(e, "data", ())):
+                if d is not None and d not in names:
+                    raise ValueError(f"evaluation {e.name!r} names unknown dataset {d!r}")
 
     def training(self, name: str) -> Training:
         return next(t for t in self.trainings if t.name == name)
@@ -194,6 +249,44 @@ def seed_zero_name(t: Training) -> str:
 
 class StageError(ValueError):
     pass
+
+
+def stage_parser(prog: str, doc: str, example: str, scales, default_scale: str, scale_help: str, *, workdir=True):
+    """An experiment CLI's parser: --workdir (required unless `workdir` is False), the stage
+    options (add_stage_arguments) and --no-progress; the caller adds its own."""
+    import argparse
+
+    from cmdline.progress import add_progress_argument
+
+    ap = argparse.ArgumentParser(
+        prog=prog,
+        description=doc.split("\n\n")[0],
+        epilog=f"example: {example}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument("--workdir", required=workdir, help="data, runs, evaluations and stage markers go here")
+    add_stage_arguments(ap, scales, default_scale, scale_help)
+    add_progress_argument(ap)
+    return ap
+
+
+def run_stages(make_experiment, args, only=None) -> int:
+    """An experiment CLI's stages (`args` from stage_parser; `make_experiment(scale)`, and
+    `only(exp)` the items to limit them to, default --only): an error in one line, exit 2."""
+    import sys
+
+    from cmdline import enable_for_cli
+    from dm_jax.checkpoint import CheckpointError
+
+    enable_for_cli()  # the persistent compilation cache
+    try:
+        exp = make_experiment(args.scale)
+        items = tuple(args.only) if only is None else only(exp)
+        Runner(exp, args.workdir, results=args.results, only=items, progress=not args.no_progress).run(args.stage)
+    except (StageError, CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
 
 
 def add_stage_arguments(ap, scales, default_scale: str, scale_help: str) -> None:
@@ -215,12 +308,6 @@ class StageStopped(StageError):
     stage continues it."""
 
 
-# Fields added to the items after experiments had finished stages: left out of the fingerprint
-# while at their defaults, so the markers of those stages stay valid.
-LATER_FIELDS = {
-    Dataset: ("render_procs", "tasks_at_once"),
-    Evaluation: ("bf16", "render_procs", "lanes"),
-}
 # The TrainConfig fields that a training's fingerprint holds whatever their value (those the
 # first experiments' markers hold); any other field counts only where the run sets it off
 # TrainConfig's default, so that a field added later leaves finished markers valid.
@@ -246,12 +333,13 @@ MARKED_TRAINING_FIELDS = (
 
 
 def record(item) -> dict:
-    """An item's config as its fingerprint hashes it: each field added later only where it is
-    off its default."""
+    """An item's config as its fingerprint hashes it: each field added later (its class's
+    LATER) only where it is off its default."""
     if not isinstance(item, Training):
         config = dataclasses.asdict(item)
         defaults = {f.name: f.default for f in dataclasses.fields(item)}
-        return {k: v for k, v in config.items() if k not in LATER_FIELDS.get(type(item), ()) or v != defaults[k]}
+        later = getattr(type(item), "LATER", ())
+        return {k: v for k, v in config.items() if k not in later or v != defaults[k]}
     out = dict(name=item.name, data=item.data, init_from=item.init_from)
     out.update({k: getattr(item, k) for k in MARKED_TRAINING_FIELDS})
     defaults = _resolved(())
@@ -392,27 +480,8 @@ class Runner:
         self.log(f"stage {stage}: {time.perf_counter() - t0:.1f} s wall on {hardware()}")
 
     def stage_collect(self) -> None:
-        from envs.metaworld.collect import collect
-
-        def one(d: Dataset):
-            rows = collect(
-                list(d.tasks),
-                self.data_dir(d.name),
-                d.episodes,
-                obs=d.obs,
-                batch=d.batch,
-                full_return_episodes=d.full_return_episodes,
-                render_procs=d.render_procs,
-                tasks_at_once=d.tasks_at_once,
-                progress_bar=self.progress,
-                log=self.log,
-            )
-            return dict(
-                episodes=sum(r["episodes"] for r in rows),
-                written=sum(r["written"] for r in rows),
-                steps=sum(r["steps"] for r in rows),
-                bytes=dir_bytes(self.data_dir(d.name)),
-            )
+        def one(d):
+            return d.collect(self.data_dir(d.name), progress=self.progress, log=self.log)
 
         self._each("collect", self.exp.datasets, one)
 
@@ -456,32 +525,22 @@ class Runner:
         self._each("phase2", [t for t in self.exp.trainings if t.phase == 2], self._train)
 
     def stage_eval(self) -> None:
-        from eval import metaworld as mw_eval
+        from eval.errors import EvalError
 
-        def one(e: Evaluation):
+        def one(e):
             t = self._evaluated_run(e)
-            argv = [
-                "--checkpoint",
-                self.train_dir(t.name),
-                "--tasks",
-                *e.tasks,
-                "--seeds",
-                str(e.seeds),
-                "--expert-data",
-                self.data_dir(e.expert_data),
-                "--json",
-                self.eval_path(e.name) + ".tmp",
-                "--markdown",
-                self.eval_path(e.name, "md"),
-                "--render-procs",
-                str(e.render_procs),
-                "--lanes",
-                str(e.lanes),
-            ] + (["--bf16"] if e.bf16 else [])
-            rc = mw_eval.main(argv)
-            if rc:
-                raise StageError(f"evaluation {e.name!r} failed (eval.metaworld exit code {rc})")
-            return self._publish_eval(e.name)
+            config = e.config(self.train_dir(t.name), self.data_dir)
+            evaluator = e.evaluator()
+            t0 = time.perf_counter()
+            try:
+                rows = evaluator.evaluate(config)
+            except EvalError as err:
+                raise StageError(f"evaluation {e.name!r} failed: {err}") from None
+            seconds = time.perf_counter() - t0
+            tmp = self.eval_path(e.name) + ".tmp"
+            evaluator.write(config, rows, seconds, json_path=tmp, markdown_path=self.eval_path(e.name, "md"))
+            os.replace(tmp, self.eval_path(e.name))
+            return dict(eval_seconds=round(seconds, 1))
 
         self._each("eval", self.exp.evaluations, one)
 
@@ -493,19 +552,9 @@ class Runner:
         os.makedirs(os.path.dirname(self.eval_path(e.name)), exist_ok=True)
         return t
 
-    def _publish_eval(self, name: str) -> dict:
-        """An evaluator's finished `<name>.json.tmp` in place (never a half-written file as
-        the result); its wall time, for the stage marker."""
-        os.replace(self.eval_path(name) + ".tmp", self.eval_path(name))
-        with open(self.eval_path(name)) as f:
-            return dict(eval_seconds=round(json.load(f)["seconds"], 1))
-
-    # the module whose write_report(runner, out) the report stage calls
-    report_module = "experiments.report"
-
     def stage_report(self) -> None:
         import importlib
 
         out = self.results or os.path.join(self.workdir, "results")
-        written = importlib.import_module(self.report_module).write_report(self, out)
+        written = importlib.import_module(self.exp.report).write_report(self, out)
         self.log(f"[report] wrote {len(written)} files under {out}")

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from experiments import metaworld_image, metaworld_state, transfer
-from experiments.runner import LATER_FIELDS, Runner, StageStopped, fingerprint
+from experiments.runner import Runner, StageStopped, fingerprint
 
 ONLY = ("ml45_images", "dualmind_p1", "dualmind", "dualmind_eval")
 
@@ -159,7 +159,7 @@ def test_state_experiment_fingerprints_are_unchanged():
     exp = metaworld_state.experiment("cpu")
     for item in exp.datasets + exp.evaluations:
         old = dataclasses.asdict(item)
-        for name in LATER_FIELDS[type(item)]:
+        for name in type(item).LATER:
             old.pop(name)
         text = json.dumps(old, sort_keys=True, default=str)
         assert fingerprint(item) == hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -11,7 +11,7 @@ import pytest
 
 from dm_jax.checkpoint import read_meta
 from experiments import maze_nav, maze_report
-from experiments.maze_nav import MazeRunner
+from experiments.runner import Runner
 
 ONLY = (
     "maze",
@@ -35,7 +35,7 @@ ONLY = (
 @pytest.fixture(scope="module")
 def tiny_maze(tmp_path_factory):
     work = str(tmp_path_factory.mktemp("maze"))
-    runner = MazeRunner(maze_nav.experiment("tiny"), work, only=ONLY, log=lambda *_: None, progress=False)
+    runner = Runner(maze_nav.experiment("tiny"), work, only=ONLY, log=lambda *_: None, progress=False)
     runner.run("all")
     return runner, work
 
@@ -87,7 +87,7 @@ def test_rerunning_finished_stages_does_nothing(tiny_maze):
     stages = os.path.join(work, "stages")
     before = {f: os.path.getmtime(os.path.join(stages, f)) for f in os.listdir(stages)}
     logs = []
-    MazeRunner(runner.exp, work, only=ONLY, log=logs.append, progress=False).run("all")
+    Runner(runner.exp, work, only=ONLY, log=logs.append, progress=False).run("all")
     assert before == {f: os.path.getmtime(os.path.join(stages, f)) for f in os.listdir(stages)}
     assert sum("already finished, skipped" in line for line in logs) == len(before)
 

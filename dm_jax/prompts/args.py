@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 from dm_jax.prompts.encoders import DEFAULT_TEXT_ENCODER, TEXT_ENCODERS
 
@@ -46,3 +47,13 @@ def add_prompt_args(ap: argparse.ArgumentParser, *, training: bool = False) -> N
         metavar="DIR",
         help="prompt feature cache (default: <first dataset>/prompt_cache)",
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class PromptOptions:
+    """An evaluator's prompt-encoder settings (the flags add_prompt_args gives it): None, as
+    the checkpoint records."""
+
+    prompt_encoder: str | None = None
+    clip_weights: str | None = None
+    prompt_cache: str | None = None

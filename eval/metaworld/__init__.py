@@ -46,9 +46,10 @@ import numpy as np
 
 from cmdline import enable_for_cli
 from cmdline.argtypes import int_at_least
-from dm_jax.prompts.args import add_prompt_args
+from dm_jax.prompts.args import PromptOptions, add_prompt_args
 from envs.metaworld import BACKENDS
 from eval import plots
+from eval.errors import EvalError
 from eval.metaworld.runner import check_frames, check_lanes, run_task, run_tasks
 
 DEFAULT_WINDOW = 100
@@ -189,7 +190,7 @@ def expert_returns_from_data(path: str) -> dict[str, list[float]]:
     return {task: p["full_returns"] for task, p in progress.items()}
 
 
-def evaluate(
+def evaluate_policies(
     tasks,
     policies: list[HostPolicy],
     seeds,
@@ -287,7 +288,129 @@ def markdown(rows: list[dict], title: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv=None) -> int:
+@dataclasses.dataclass(frozen=True)
+class Config(PromptOptions):
+    """One evaluation: what `python -m eval.metaworld` takes but where it writes. checkpoint:
+    a Phase II (or single-phase) checkpoint, None for the reference policies alone; with the
+    shipped checkpoint and no expert_data, its expert_returns.json scores. See the CLI's help
+    for each field."""
+
+    checkpoint: str | None = SHIPPED_CHECKPOINT
+    tasks: tuple[str, ...] = ("ML45",)
+    seeds: int = 10
+    backend: str = "native"
+    obs: str | None = None
+    reference: tuple[str, ...] = ()
+    window: int = DEFAULT_WINDOW
+    expert_data: str | None = None
+    sample: bool = False
+    bf16: bool = False
+    goal_hidden: bool = False
+    tasks_per_batch: int | None = None
+    any_renderer: bool = False
+    render_procs: int = 0
+    lanes: int = 1
+
+
+CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(Config))
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """What `prepare` checked and built: the tasks, the policies and the expert returns."""
+
+    names: list[str]
+    policies: list[HostPolicy]
+    expert_data: dict | None
+
+
+def prepare(config: Config) -> Plan:
+    """The config's tasks, policies (the model loaded) and expert returns, every setting
+    checked first; EvalError names what cannot be evaluated."""
+    from envs.metaworld import registry
+    from envs.metaworld import tasks as task_lib
+
+    try:
+        names = registry.resolve(config.tasks)
+        for n in names:
+            task_lib.make(n)
+        if config.render_procs < 0:
+            raise ValueError(f"--render-procs must be >= 0, got {config.render_procs}")
+        check_lanes(config.lanes, config.backend)
+        if not 1 <= config.seeds <= 50:
+            raise ValueError(f"--seeds must be in 1..50 (upstream pre-draws 50 variations), got {config.seeds}")
+        expert_data = config.expert_data
+        if config.checkpoint == SHIPPED_CHECKPOINT:
+            if not os.path.isdir(SHIPPED_CHECKPOINT):
+                raise ValueError(f"the shipped checkpoint {SHIPPED_CHECKPOINT} is missing: give --checkpoint PATH")
+            shipped = os.path.join(SHIPPED_CHECKPOINT, SHIPPED_EXPERT_RETURNS)
+            if expert_data is None and os.path.exists(shipped):
+                expert_data = shipped
+        policies = [_model_policy(config)] if config.checkpoint is not None else []
+        policies += [expert_policy() if r == "expert" else random_policy() for r in config.reference]
+        if not policies:
+            raise ValueError("nothing to evaluate: --checkpoint none needs --reference")
+        check_frames(config.backend, any(p.needs_frames for p in policies))
+        return Plan(list(names), policies, expert_returns_from_data(expert_data) if expert_data else None)
+    except EvalError:
+        raise
+    except ValueError as e:  # CheckpointError, PromptEncoderError, unknown tasks among them
+        raise EvalError(str(e)) from e
+
+
+def run(config: Config, plan: Plan) -> list[dict]:
+    """The prepared evaluation's rows (evaluate_policies)."""
+    return evaluate_policies(
+        plan.names,
+        plan.policies,
+        range(config.seeds),
+        backend=config.backend,
+        window=config.window,
+        expert_data=plan.expert_data,
+        tasks_per_batch=config.tasks_per_batch,
+        render_procs=config.render_procs,
+        lanes=config.lanes,
+    )
+
+
+def evaluate(config: Config) -> list[dict]:
+    """Rows (task, policy, sr, ret, expert_score, ...) of the evaluation `config` describes;
+    EvalError for what cannot be evaluated, before any episode runs."""
+    return run(config, prepare(config))
+
+
+def write(config: Config, rows: list[dict], seconds: float, *, json_path=None, markdown_path=None) -> str:
+    """The evaluation's record (`json_path`: rows, means and the settings that made them) and
+    table (`markdown_path`); returns the table."""
+    from envs.metaworld import registry
+
+    names = registry.resolve(config.tasks)
+    title = (
+        f"Meta-World: {len(names)} tasks x {config.seeds} seeds, full-horizon returns (500 steps), "
+        f"{config.backend} backend, expert window W={config.window}"
+    )
+    text = markdown(rows, title)
+    if markdown_path:
+        with open(markdown_path, "w") as f:
+            f.write(text)
+    if json_path:
+        record = dict(
+            rows=rows,
+            means=means(rows),
+            seconds=seconds,
+            window=config.window,
+            backend=config.backend,
+            checkpoint=config.checkpoint or "none",
+            tasks=list(names),
+            seeds=config.seeds,
+            policy_dtype="bfloat16" if config.bf16 else "float32",
+        )
+        with open(json_path, "w") as f:
+            json.dump(record, f, indent=1)
+    return text
+
+
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="python -m eval.metaworld",
         description=__doc__.split("\n\n")[0],
@@ -299,12 +422,16 @@ def main(argv=None) -> int:
         help="a Phase II (or single-phase) checkpoint directory (default: the shipped ML45 state model, "
         "checkpoints/metaworld_ml45_state; 'none': reference policies only)",
     )
-    ap.add_argument("--tasks", nargs="+", default=["ML45"], help="task or set names: ML45, ML45-test, ML10, MT10, MT50")
-    ap.add_argument("--seeds", type=int_at_least(1), default=10, help="seeds 0..N-1 per task (at most 50)")
+    ap.add_argument(
+        "--tasks", nargs="+", default=None, help="task or set names: ML45, ML45-test, ML10, MT10, MT50 (default ML45)"
+    )
+    ap.add_argument(
+        "--seeds", type=int_at_least(1), default=None, help="seeds 0..N-1 per task (at most 50; default 10)"
+    )
     ap.add_argument(
         "--backend",
         choices=BACKENDS,
-        default="native",
+        default=None,
         help="native: MuJoCo C on the CPU (frames: OpenGL); mjx: MJX's JAX route (state only); warp: "
         "MJX's Warp route on the GPU, frames from its ray caster (needs mujoco-mjx[warp] >= 3.17)",
     )
@@ -317,12 +444,15 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--reference",
         nargs="*",
-        default=[],
+        default=None,
         choices=("expert", "random"),
         help="reference policies to evaluate beside the model",
     )
     ap.add_argument(
-        "--window", type=int_at_least(1), default=DEFAULT_WINDOW, help="expert-return window W (docs/design.md)"
+        "--window",
+        type=int_at_least(1),
+        default=None,
+        help=f"expert-return window W (docs/design.md; default {DEFAULT_WINDOW})",
     )
     ap.add_argument(
         "--expert-data",
@@ -331,12 +461,18 @@ def main(argv=None) -> int:
         help="a collected dataset (or an expert_returns.json) whose full-horizon expert returns define "
         "the expert score (default with the shipped model: its expert_returns.json)",
     )
-    ap.add_argument("--sample", action="store_true", help="sample actions instead of greedy decoding")
+    ap.add_argument("--sample", action="store_true", default=None, help="sample actions instead of greedy decoding")
     ap.add_argument(
-        "--bf16", action="store_true", help="run the policy in bfloat16 (the float32 parameters cast per use)"
+        "--bf16",
+        action="store_true",
+        default=None,
+        help="run the policy in bfloat16 (the float32 parameters cast per use)",
     )
     ap.add_argument(
-        "--goal-hidden", action="store_true", help="the model sees the goal coordinates as zeros (partially observable)"
+        "--goal-hidden",
+        action="store_true",
+        default=None,
+        help="the model sees the goal coordinates as zeros (partially observable)",
     )
     ap.add_argument(
         "--tasks-per-batch",
@@ -347,18 +483,19 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--any-renderer",
         action="store_true",
+        default=None,
         help="evaluate an image model on frames from a renderer its training data did not use",
     )
     ap.add_argument(
         "--render-procs",
         type=int_at_least(0),
-        default=0,
+        default=None,
         help="draw frames in N worker processes (0: in this process, on threads)",
     )
     ap.add_argument(
         "--lanes",
         type=int_at_least(1),
-        default=1,
+        default=None,
         help="image models, native backend: split the seeds into N lanes whose frames are drawn "
         "while the lane before acts and steps (2 overlaps OpenGL drawing with the policy and "
         "the physics; each lane has its own renderer)",
@@ -370,92 +507,50 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--video", default=None, help="write a GIF of the first policy's episodes of the first task")
     add_prompt_args(ap)
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
     enable_for_cli()  # the persistent compilation cache (cmdline)
-
-    from envs.metaworld import registry
-    from envs.metaworld import tasks as task_lib
-
     try:
-        names = registry.resolve(args.tasks)
-        for n in names:
-            task_lib.make(n)
-        if args.render_procs < 0:
-            raise ValueError(f"--render-procs must be >= 0, got {args.render_procs}")
-        check_lanes(args.lanes, args.backend)
+        config = config_from_args(args)
         plot_path = plots.plot_path_beside(args.json) if args.plot else None
-        if not 1 <= args.seeds <= 50:
-            raise ValueError(f"--seeds must be in 1..50 (upstream pre-draws 50 variations), got {args.seeds}")
-        policies = []
-        if args.checkpoint is None:
-            args.checkpoint = SHIPPED_CHECKPOINT
-            if not os.path.isdir(SHIPPED_CHECKPOINT):
-                raise ValueError(f"the shipped checkpoint {SHIPPED_CHECKPOINT} is missing: give --checkpoint PATH")
-            shipped = os.path.join(SHIPPED_CHECKPOINT, SHIPPED_EXPERT_RETURNS)
-            if args.expert_data is None and os.path.exists(shipped):
-                args.expert_data = shipped
-        if args.checkpoint.lower() != "none":
-            policies.append(_model_policy_from_args(args))
-        policies += [expert_policy() if r == "expert" else random_policy() for r in args.reference]
-        if not policies:
-            raise ValueError("nothing to evaluate: --checkpoint none needs --reference")
-        expert_data = expert_returns_from_data(args.expert_data) if args.expert_data else None
-        check_frames(args.backend, bool(args.video) or any(p.needs_frames for p in policies))
-    except ValueError as e:
+        plan = prepare(config)
+        check_frames(config.backend, bool(args.video))
+    except ValueError as e:  # EvalError, and plot_path_beside's
         print(f"error: {e}", file=sys.stderr)
         return 2
-
     t0 = time.perf_counter()
-    rows = evaluate(
-        names,
-        policies,
-        range(args.seeds),
-        backend=args.backend,
-        window=args.window,
-        expert_data=expert_data,
-        tasks_per_batch=args.tasks_per_batch,
-        render_procs=args.render_procs,
-        lanes=args.lanes,
-    )
+    rows = run(config, plan)
     dt = time.perf_counter() - t0
-    title = (
-        f"Meta-World: {len(names)} tasks x {args.seeds} seeds, full-horizon returns (500 steps), "
-        f"{args.backend} backend, expert window W={args.window}"
-    )
-    text = markdown(rows, title)
-    print(text)
+    print(write(config, rows, dt, json_path=args.json, markdown_path=args.markdown))
     print(f"wall time {dt:.1f} s")
-    if args.markdown:
-        with open(args.markdown, "w") as f:
-            f.write(text)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(
-                dict(
-                    rows=rows,
-                    means=means(rows),
-                    seconds=dt,
-                    window=args.window,
-                    backend=args.backend,
-                    checkpoint=args.checkpoint,
-                    tasks=list(names),
-                    seeds=args.seeds,
-                    policy_dtype="bfloat16" if args.bf16 else "float32",
-                ),
-                f,
-                indent=1,
-            )
     if plot_path:
         plots.plot_sr_per_task(
             plots.sr_series_of_rows(rows),
             plot_path,
-            title=f"Meta-World: success rate per task\n({args.backend} backend, full 500-step episodes)",
-            ylabel=f"success rate ({args.seeds} seed{'s' if args.seeds > 1 else ''} a task)",
+            title=f"Meta-World: success rate per task\n({config.backend} backend, full 500-step episodes)",
+            ylabel=f"success rate ({config.seeds} seed{'s' if config.seeds > 1 else ''} a task)",
         )
         print(f"plot -> {plot_path}")
     if args.video:
-        _write_video(args.video, names[0], policies[0], min(args.seeds, 4), args.backend, args.render_procs)
+        _write_video(
+            args.video, plan.names[0], plan.policies[0], min(config.seeds, 4), config.backend, config.render_procs
+        )
     return 0
+
+
+def config_from_args(args) -> Config:
+    """The Config of parsed flags: each flag given sets its field ('none' as --checkpoint: no
+    model); the others keep Config's defaults."""
+    values = {k: v for k, v in vars(args).items() if k in CONFIG_FIELDS and v is not None}
+    for k in ("tasks", "reference"):
+        if k in values:
+            values[k] = tuple(values[k])
+    if str(values.get("checkpoint", "")).lower() == "none":
+        values["checkpoint"] = None
+    return Config(**values)
 
 
 def check_frame_renderer(meta: dict, backend: str, where: str = "the checkpoint") -> None:
@@ -474,27 +569,27 @@ def check_frame_renderer(meta: dict, backend: str, where: str = "the checkpoint"
         )
 
 
-def _model_policy_from_args(args) -> HostPolicy:
+def _model_policy(config: Config) -> HostPolicy:
     from dm_jax.agent import Agent
 
     agent = Agent.load(
-        args.checkpoint,
-        prompt_encoder=args.prompt_encoder,
-        clip_weights=args.clip_weights,
-        prompt_cache=args.prompt_cache,
-        dtype=jnp.bfloat16 if args.bf16 else jnp.float32,
+        config.checkpoint,
+        prompt_encoder=config.prompt_encoder,
+        clip_weights=config.clip_weights,
+        prompt_cache=config.prompt_cache,
+        dtype=jnp.bfloat16 if config.bf16 else jnp.float32,
     )
     cfg = agent.cfg
-    want_images = cfg.uses_images if args.obs is None else args.obs == "image"
+    want_images = cfg.uses_images if config.obs is None else config.obs == "image"
     if want_images != cfg.uses_images:
         raise ValueError(
-            f"--obs {args.obs}: the checkpoint's model "
+            f"--obs {config.obs}: the checkpoint's model "
             f"{'has' if cfg.uses_images else 'has no'} image encoder "
             f"(tokenization {cfg.tokenization!r})"
         )
-    if cfg.uses_images and not args.any_renderer:
-        check_frame_renderer(agent.meta, args.backend, where=f"checkpoint {args.checkpoint}")
-    return model_policy(agent, greedy=not args.sample, goal_hidden=args.goal_hidden)
+    if cfg.uses_images and not config.any_renderer:
+        check_frame_renderer(agent.meta, config.backend, where=f"checkpoint {config.checkpoint}")
+    return model_policy(agent, greedy=not config.sample, goal_hidden=config.goal_hidden)
 
 
 def _write_video(path: str, name: str, policy: HostPolicy, n: int, backend: str, render_procs: int = 0) -> None:

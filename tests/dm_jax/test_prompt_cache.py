@@ -293,12 +293,12 @@ def test_phase2_with_clip_caches_records_and_checks(tmp_path, dataset, clip_file
     # The maze policy with CLIP goal features, inside the jitted rollout.
     from dm_jax.agent import Agent
     from envs.maze import MazeConfig, MazeEnv
-    from eval.habitat import evaluate
+    from eval.habitat import episode_records
     from eval.rollout import model_policy
 
     env = MazeEnv.from_names(("Convoy",), MazeConfig(max_steps=4))
     pol = model_policy(Agent.load(str(tmp_path / "clip")), env)
-    recs = evaluate(env, [pol], episodes=2, seeds=1, difficulties=("easy",))
+    recs = episode_records(env, [pol], episodes=2, seeds=1, difficulties=("easy",))
     assert len(recs) == 2
 
 

@@ -14,7 +14,7 @@ from dm_jax.prompts import build_prompt_encoder
 from envs.maze import NUM_ACTIONS, MazeConfig, MazeEnv, episode_metrics, expert_action, motion
 from envs.maze.collect import MOVES, collect, executed_actions, preset_scenes
 from eval import report
-from eval.habitat import episode_keys, evaluate, policy_keys
+from eval.habitat import episode_keys, episode_records, policy_keys
 from eval.rollout import (
     decoy_goal_images,
     episode_streams,
@@ -100,7 +100,7 @@ def test_collect_presets_and_errors():
 
 def test_evaluate_expert_beats_random_on_the_same_episodes():
     env = MazeEnv.from_names(SCENES)
-    recs = evaluate(
+    recs = episode_records(
         env,
         [expert_policy(env, expert_action), random_policy(NUM_ACTIONS)],
         episodes=3,
@@ -116,12 +116,12 @@ def test_evaluate_expert_beats_random_on_the_same_episodes():
     key = lambda r: (r["scene"], r["difficulty"], r["seed"])
     assert sorted(map(key, exp)) == sorted(map(key, rnd))
     # first_seed: seed 1 alone gives seed 1's episodes of the two-seed run
-    later = evaluate(
+    later = episode_records(
         env, [random_policy(NUM_ACTIONS)], episodes=3, seeds=1, difficulties=("easy", "hard"), first_seed=1
     )
     assert later == [r for r in rnd if r["seed"] == 1]
     with pytest.raises(ValueError, match="first_seed"):
-        evaluate(env, [random_policy(NUM_ACTIONS)], episodes=1, seeds=1, first_seed=-1)
+        episode_records(env, [random_policy(NUM_ACTIONS)], episodes=1, seeds=1, first_seed=-1)
 
 
 def micro_agent() -> Agent:
@@ -141,7 +141,9 @@ def test_model_policy_runs_in_the_maze():
     agent = micro_agent()
     env = MazeEnv.from_names(SCENES, MazeConfig(max_steps=8))
     for greedy in (True, False):
-        recs = evaluate(env, [model_policy(agent, env, greedy=greedy)], episodes=2, seeds=1, difficulties=("easy",))
+        recs = episode_records(
+            env, [model_policy(agent, env, greedy=greedy)], episodes=2, seeds=1, difficulties=("easy",)
+        )
         assert len(recs) == 4 and all(0.0 <= r["spl"] <= 1.0 for r in recs)
 
 
@@ -164,7 +166,7 @@ def test_decoy_goals_are_other_goals_of_the_same_scene_and_band():
     agent = micro_agent()
     small = MazeEnv.from_names(SCENES, MazeConfig(max_steps=6))
     policies = [model_policy(agent, small), model_policy(agent, small, decoy_goals=True)]
-    recs = evaluate(small, policies, episodes=2, seeds=1, difficulties=("easy",))
+    recs = episode_records(small, policies, episodes=2, seeds=1, difficulties=("easy",))
     assert sorted({r["policy"] for r in recs}) == ["model", "model (decoy goals)"]
     assert all(r["steps"] <= 6 and r["stopped"] in (0.0, 1.0) for r in recs)
 
@@ -176,7 +178,9 @@ def test_sampled_evaluation_does_not_depend_on_the_batch():
     agent = micro_agent()
     env = MazeEnv.from_names(SCENES[:1], MazeConfig(max_steps=12))
     policies = [model_policy(agent, env, greedy=False), random_policy(NUM_ACTIONS)]
-    run = lambda batch: evaluate(env, policies, episodes=3, seeds=1, difficulties=("easy", "medium"), batch=batch)
+    run = lambda batch: episode_records(
+        env, policies, episodes=3, seeds=1, difficulties=("easy", "medium"), batch=batch
+    )
     three, eight = run(3), run(8)
     assert len(three) == 2 * 6 and three == eight
     # The draws differ between episodes (a per-episode key, not one shared stream).

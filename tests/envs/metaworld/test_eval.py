@@ -34,7 +34,7 @@ def test_reference_policies_batched_over_seeds():
     """Every episode runs the full 500 steps, the expert's too (the reference of the score
     here is a fresh expert run on the same seeds), so a policy that never succeeds collects
     rewards over as many steps as the expert: it cannot outscore it."""
-    rows = E.evaluate(
+    rows = E.evaluate_policies(
         ["reach-v3"], [E.expert_policy(), E.random_policy(), _zero_policy()], range(3), log=lambda *a: None
     )
     by = {r["policy"]: r for r in rows}
@@ -45,7 +45,7 @@ def test_reference_policies_batched_over_seeds():
     assert all(r["per_seed"]["length"] == [500] * 3 for r in rows)  # past the first success too
     assert all(0 < n < 500 for n in by["expert"]["per_seed"]["first_success"])
     # seeds are upstream's variations: the same seed gives the same episode
-    again = E.evaluate(["reach-v3"], [E.expert_policy()], [2], log=lambda *a: None)
+    again = E.evaluate_policies(["reach-v3"], [E.expert_policy()], [2], log=lambda *a: None)
     assert again[0]["per_seed"]["ret"][0] == pytest.approx(by["expert"]["per_seed"]["ret"][2], rel=1e-6)
 
 
@@ -119,7 +119,7 @@ def test_expert_score_from_collected_data(tmp_path):
     data = _progress_file(tmp_path / "d", **{"reach-v3": dict(stats, full_returns=[4500.0, 4300.0, 4700.0])})
     returns = E.expert_returns_from_data(data)["reach-v3"]
     assert returns == [4500.0, 4300.0, 4700.0]
-    rows = E.evaluate(
+    rows = E.evaluate_policies(
         ["reach-v3"],
         [_zero_policy()],
         range(2),

@@ -240,7 +240,9 @@ def test_eval_on_warp_matches_native_and_renders(tmp_path):
     from eval import metaworld as E
 
     rows = {
-        b: E.evaluate(["reach-v3", "window-close-v3"], [E.expert_policy()], range(2), backend=b, log=lambda *a: None)
+        b: E.evaluate_policies(
+            ["reach-v3", "window-close-v3"], [E.expert_policy()], range(2), backend=b, log=lambda *a: None
+        )
         for b in ("native", "warp")
     }
     for nat, wrp in zip(rows["native"], rows["warp"]):
