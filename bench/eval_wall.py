@@ -73,7 +73,8 @@ def reference_loop(names, policy, steps: int) -> dict:
                 obs=obs[None].astype(np.float32), proprio=np.zeros((1, 44), np.float32), steps=np.asarray([k], np.int32)
             )
             o["proprio"][0, :39] = obs
-            a, carry = policy.act(carry, o, np.ascontiguousarray(frame[None]), jax.random.PRNGKey(k))
+            o["frames"] = np.ascontiguousarray(frame[None])
+            a, carry = policy.act(carry, o, jax.random.PRNGKey(k))
             obs, _, _ = ref.step(a[0, :4])
             frame = ref.env.render()
         total += time.perf_counter() - t0

@@ -1,7 +1,7 @@
 """Batched, jitted evaluation episodes (PureJaxRL style: the whole rollout is one program).
 
-A policy is a pair (init(states, keys) -> carry, step(carry, states, keys) -> (actions, carry)),
-pure functions over a batch of env states. `keys` holds one PRNG key per episode (a leading
+A policy is an eval.policy.Policy: init(states, keys) -> carry and act(carry, states, keys) ->
+(actions, carry), pure functions over a batch of env states. `keys` holds one PRNG key per episode (a leading
 batch axis): each episode draws its random actions from its own key, so an episode's
 actions do not depend on which other episodes share its batch, nor on the batch size.
 `run_episodes` loops env steps in a `lax.while_loop` until every episode is done (the env
@@ -11,19 +11,10 @@ Python in the loop.
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Callable
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 
-
-@dataclasses.dataclass(frozen=True)
-class Policy:
-    name: str
-    init: Callable[[Any, jax.Array], Any]
-    step: Callable[[Any, Any, jax.Array], tuple[jax.Array, Any]]
+from eval.policy import Policy
 
 
 def episode_streams(keys: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -48,7 +39,7 @@ def run_episodes(env, policy: Policy, states, keys):
 
     def body(c):
         s, carry, t = c
-        actions, carry = policy.step(carry, s, step_keys(base, t))
+        actions, carry = policy.act(carry, s, step_keys(base, t))
         return jax.vmap(env.step)(s, actions), carry, t + 1
 
     carry = policy.init(states, init_keys)
@@ -89,7 +80,7 @@ def run_episodes_pooled(env, policy: Policy, states, keys, slots: int, metrics_f
 
     def body(c):
         (s, carry, idx, t, active), nxt, out = c
-        actions, carry = policy.step(carry, s, step_keys(base[idx], t))
+        actions, carry = policy.act(carry, s, step_keys(base[idx], t))
         s = jax.vmap(env.step)(s, actions)
         finished = s.done & active
         target = jnp.where(finished, idx, n)  # out of range: dropped
@@ -166,7 +157,7 @@ def record_episodes(env, policy: Policy, states, keys, max_steps: int | None = N
 
     @jax.jit
     def step(s, carry, t):
-        actions, carry = policy.step(carry, s, step_keys(base, t))
+        actions, carry = policy.act(carry, s, step_keys(base, t))
         return jax.vmap(env.step)(s, actions), carry
 
     carry = policy.init(states, init_keys)

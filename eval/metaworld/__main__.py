@@ -1,5 +1,5 @@
 import sys
 
-from eval.metaworld import main
+from eval.metaworld.cli import main
 
 sys.exit(main())

@@ -4,8 +4,8 @@ stepped together, so that the policy runs once per step over every env; optional
     out = run_tasks(["reach-v3", "push-v3"], policy, range(10), backend="native")
     out["reach-v3"]["success"], out["reach-v3"]["ret"]            # per seed
 
-The policy is a HostPolicy (eval.metaworld): init(task_of_env) -> carry, act(carry, obs,
-frames, rng) -> (actions, carry), needs_frames.
+The policy is an eval.policy.Policy: init(task_of_env) -> carry, act(carry, obs, key) ->
+(actions, carry), obs holding the frames where it needs_frames.
 
 Lanes (`lanes` > 1): the seeds split into that many groups, each with its own envs (one
 batch a task), renderer (with render_procs: its own worker processes) and policy carry,
@@ -147,17 +147,16 @@ def run_tasks(
                         continue
                     obs = batch.observations()
                     clock.lap("obs", t)
-                    frames = None
                     if frames_needed:
-                        frames = ahead.pop(g).result() if g in ahead else batch.frames()
+                        obs["frames"] = ahead.pop(g).result() if g in ahead else batch.frames()
                     if video:
-                        recorded.append(np.asarray(frames))
+                        recorded.append(np.asarray(obs["frames"]))
                     clock.lap("render", t)
                     nxt = _next_unfinished(batches, g)
                     if drawer and nxt is not None:  # until this lane has stepped, only this lane changes
                         ahead[nxt] = drawer.submit(batches[nxt].frames)
                     lane_key = key if len(batches) == 1 else jax.random.fold_in(key, g)
-                    actions, carries[g] = policy.act(carries[g], obs, frames, lane_key)
+                    actions, carries[g] = policy.act(carries[g], obs, lane_key)
                     clock.lap("policy", t)
                     batch.step(actions, pool)
                     clock.lap("env_step", t)

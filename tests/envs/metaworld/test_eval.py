@@ -23,10 +23,10 @@ def test_expert_return_is_the_best_window_mean():
 
 
 def _zero_policy():
-    return E.HostPolicy(
+    return E.Policy(
         "zero",
         lambda task_of_env: None,
-        lambda carry, obs, frames, rng: (np.zeros((obs["obs"].shape[0], 4), np.float32), carry),
+        lambda carry, obs, key: (np.zeros((obs["obs"].shape[0], 4), np.float32), carry),
     )
 
 
@@ -211,11 +211,11 @@ def test_run_tasks_wall_time_breakdown(monkeypatch):
     monkeypatch.setattr(R, "Stopwatch", functools.partial(R.Stopwatch, clock=lambda: now[0]))
     base = E.random_policy()
 
-    def ticking(carry, obs, frames, rng):
+    def ticking(carry, obs, key):
         now[0] += 1.0
-        return base.act(carry, obs, frames, rng)
+        return base.act(carry, obs, key)
 
-    policy = E.HostPolicy("ticking", base.init, ticking)
+    policy = E.Policy("ticking", base.init, ticking)
     zero = dict.fromkeys(("build", "reset", "policy_init", "obs", "render", "env_step"), 0.0)
     for lanes in (1, 2):
         timings = {}
@@ -239,13 +239,13 @@ def _there_and_away():
     comes and goes."""
     base = E.expert_policy()
 
-    def act(carry, obs, frames, rng):
-        a, carry = base.act(carry, obs, frames, rng)
+    def act(carry, obs, key):
+        a, carry = base.act(carry, obs, key)
         away = np.clip(100 * (obs["obs"][:, :3] - obs["obs"][:, 36:39]), -1, 1)
         late = obs["steps"][:, None] >= 70
         return np.where(late, np.concatenate([away, np.zeros((len(a), 1))], 1), a).astype(np.float32), carry
 
-    return E.HostPolicy("there-and-away", base.init, act)
+    return E.Policy("there-and-away", base.init, act)
 
 
 def test_returns_cover_the_full_horizon_and_success_counts_at_any_step():
@@ -263,7 +263,7 @@ def test_returns_cover_the_full_horizon_and_success_counts_at_any_step():
     total, first = np.zeros(2), np.full(2, -1)
     for t in range(horizon):
         obs = {k: np.asarray(getattr(s, k)) for k in ("obs", "proprio", "steps")}
-        a, carry = policy.act(carry, obs, None, None)
+        a, carry = policy.act(carry, obs, None)
         s = env.step(s, a)
         total += np.asarray(s.reward)
         first = np.where((first < 0) & np.asarray(s.success), t + 1, first)
@@ -280,13 +280,13 @@ def _frame_steered_expert():
     another state's frame (a lane's frames drawn before its step) moves differently."""
     base = E.expert_policy()
 
-    def act(carry, obs, frames, rng):
-        a, carry = base.act(carry, obs, None, rng)
+    def act(carry, obs, key):
+        a, carry = base.act(carry, obs, key)
         a = np.array(a, copy=True)
-        a[:, 0] = np.clip(a[:, 0] + 0.3 * np.sin(1e3 * frames.reshape(len(a), -1).mean(1)), -1, 1)
+        a[:, 0] = np.clip(a[:, 0] + 0.3 * np.sin(1e3 * obs["frames"].reshape(len(a), -1).mean(1)), -1, 1)
         return a, carry
 
-    return E.HostPolicy("steered", base.init, act, needs_frames=True)
+    return E.Policy("steered", base.init, act, needs_frames=True)
 
 
 def test_lanes_give_the_same_episodes_as_one_lane():
@@ -333,16 +333,16 @@ def test_lanes_draw_the_next_lanes_frames_while_one_acts(monkeypatch):
             inits.append(len(inits))
             return inits[-1], base.init(task_of_env)
 
-        def act(carry, obs, frames, rng):
+        def act(carry, obs, key):
             lane, inner = carry
             log.append(f"act {lane}")
             last = lane == lanes - 1 and obs["steps"][0] == horizon - 1
             if lanes > 1 and not last:
                 assert helper_draws.acquire(timeout=300), "no frames were drawn beside this act"
-            a, inner = base.act(inner, obs, frames, rng)
+            a, inner = base.act(inner, obs, key)
             return a, (lane, inner)
 
-        return E.HostPolicy("waiting", init, act, needs_frames=True)
+        return E.Policy("waiting", init, act, needs_frames=True)
 
     E.run_tasks(["reach-v3"], waiting_policy(1), range(2), max_steps=horizon)
     assert log == ["draw", "act 0"] * horizon

@@ -252,11 +252,11 @@ def test_eval_on_warp_matches_native_and_renders(tmp_path):
     seen = []
     expert = E.expert_policy()
 
-    def act(carry, obs, frames, rng):
-        seen.append(frames)
-        return expert.act(carry, obs, frames, rng)
+    def act(carry, obs, key):
+        seen.append(obs["frames"])
+        return expert.act(carry, obs, key)
 
-    looker = E.HostPolicy("looker", expert.init, act, needs_frames=True)
+    looker = E.Policy("looker", expert.init, act, needs_frames=True)
     E.run_tasks(["reach-v3"], looker, [0, 1], backend="warp", max_steps=3)
     assert all(isinstance(f, jax.Array) for f in seen), "Warp frames should reach the policy on the device"
     seen = [np.asarray(f) for f in seen]
