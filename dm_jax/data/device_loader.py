@@ -279,8 +279,8 @@ class DeviceWindowLoader:
             order = jnp.arange(self.num_windows, dtype=jnp.int32)
         return jax.lax.dynamic_slice_in_dim(order, pos, self.batch_size).astype(jnp.int32)
 
-    def _batch(self, b: jax.Array, text) -> dict[str, jax.Array]:
-        d, c = self._data, self.context
+    def _batch(self, d: dict, b: jax.Array, text) -> dict[str, jax.Array]:
+        c = self.context
         w = self.windows(b)
         e = jnp.searchsorted(d["offsets"], w, side="right").astype(jnp.int32) - 1
         end = w - d["offsets"][e]
@@ -340,7 +340,8 @@ class DeviceWindowLoader:
         return self
 
     def __next__(self) -> dict[str, jax.Array]:
-        batch = self._batch_fn(jnp.int32(self._next_batch), self._text)
+        # the dataset is an argument, not a constant captured by the trace
+        batch = self._batch_fn(self._data, jnp.int32(self._next_batch), self._text)
         self._next_batch += 1
         return batch
 

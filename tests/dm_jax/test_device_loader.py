@@ -205,3 +205,14 @@ def test_feature_cache_batches_are_the_host_loaders(tmp_path, dataset):
         assert not got["step_mask"].all()  # some windows start before their episode: the pad frame's tokens
         for k in want:
             np.testing.assert_allclose(got[k], want[k], rtol=1e-6, atol=1e-6, err_msg=k)
+
+
+def test_the_dataset_is_an_argument_of_the_batch_function_not_a_constant(tmp_path):
+    """A dataset captured by the trace would be embedded in the program (15 GB for ML45's
+    frames): the lowered batch function is the same size whatever the dataset's."""
+    sizes = []
+    for n in (4, 16):
+        ds = write_synthetic_dataset(tmp_path / f"d{n}", n, seed=1, frame_size=32, max_len=9)
+        dev = DeviceWindowLoader(ds, context=3, image_size=16, batch_size=4, seed=0)
+        sizes.append(len(dev._batch_fn.lower(dev._data, jax.numpy.int32(0), None).as_text()))
+    assert abs(sizes[1] - sizes[0]) < 2000, sizes
