@@ -89,6 +89,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(
         prog="python bench/eval_wall.py",
         description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="example: MUJOCO_GL=egl python bench/eval_wall.py --tasks reach-v3 --seeds 2 --preset tiny "
         "--max-steps 20",
     )

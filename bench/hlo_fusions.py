@@ -54,6 +54,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(
         prog="python bench/hlo_fusions.py",
         description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="example: python bench/hlo_fusions.py train_xla.json paper_p1_b128_xla.hlo.txt.gz --top 40",
     )
     ap.add_argument("profile_json", help="bench/train_step.py --out JSON (a row with a profile)")

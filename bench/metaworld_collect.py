@@ -37,6 +37,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(
         prog="python bench/metaworld_collect.py",
         description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="example: MUJOCO_GL=egl python bench/metaworld_collect.py --tasks reach-v3 --episodes 4 --batch 4",
     )
     p.add_argument("--tasks", nargs="+", default=["reach-v3", "pick-place-v3", "door-open-v3"])

@@ -58,6 +58,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(
         prog="python bench/metaworld_expert.py",
         description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="example: python bench/metaworld_expert.py --tasks MT50 --seeds 10 --out expert.json",
     )
     ap.add_argument("--tasks", nargs="+", default=["MT50"])

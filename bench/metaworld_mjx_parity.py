@@ -112,6 +112,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(
         prog="python bench/metaworld_mjx_parity.py",
         description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="example: python bench/metaworld_mjx_parity.py --tasks reach --seeds 2 --steps 30",
     )
     ap.add_argument("--tasks", nargs="+", default=["MT50"])

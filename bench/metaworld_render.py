@@ -420,6 +420,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(
         prog="python bench/metaworld_render.py",
         description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="example: MUJOCO_GL=egl python bench/metaworld_render.py --procs 1 2 --batch 8 --steps 20",
     )
     ap.add_argument("--tasks", nargs="+", default=["pick-place-v3"])

@@ -279,6 +279,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(
         prog="python bench/metaworld_step.py",
         description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="example: python bench/metaworld_step.py --tasks reach-v3 pick-place-v3 --skip metaworld native --batch",
     )
     p.add_argument("--tasks", nargs="*", default=None, help="task names or sets (default: the ported tasks)")

@@ -132,6 +132,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(
         prog="python bench/metaworld_warp_render.py",
         description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="example: python bench/metaworld_warp_render.py --tasks pick-place-v3 --batch 256 1024 --out r.json",
     )
     p.add_argument("--tasks", nargs="+", default=["pick-place-v3"])

@@ -325,6 +325,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m eval.attention",
         description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="example: python -m eval.attention --checkpoint runs/p2 --task pick-place-v3 --max-steps 80 "
         "--out att.png",
     )

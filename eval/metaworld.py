@@ -626,6 +626,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m eval.metaworld",
         description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="example: python -m eval.metaworld --seeds 10 --tasks reach-v3 push-v3 --json eval.json",
     )
     ap.add_argument(

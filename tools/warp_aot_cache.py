@@ -161,6 +161,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="python tools/warp_aot_cache.py",
         description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="example: .venv-warp/bin/python tools/warp_aot_cache.py --tasks MT50 --arch 90 --out .wkc",
     )
     ap.add_argument("--tasks", nargs="+", default=["MT50"], help="task names or sets (default: all 50)")

@@ -7,7 +7,7 @@ import json
 import sys
 
 from dm_jax.argtypes import float_in, int_at_least, nonnegative_float, positive_float
-from dm_jax.cli import enable_for_cli
+from dm_jax.cli import enable_for_cli, examples
 from dm_jax.config import PRESETS
 from dm_jax.objectives import VARIANT_PHASES
 from dm_jax.progress import add_progress_argument
@@ -32,7 +32,12 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
         if phase == 1
         else "python -m train.phase2 --workdir runs/p2 --data data/mw-tiny --init-from runs/p1 --steps 500"
     )
-    ap = argparse.ArgumentParser(prog=f"python -m train.phase{phase}", description=what, epilog=f"example: {example}")
+    ap = argparse.ArgumentParser(
+        prog=f"python -m train.phase{phase}",
+        description=what,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples(example),
+    )
     ap.add_argument("--workdir", required=True, help="checkpoints, TensorBoard logs and history.jsonl go here")
     ap.add_argument("--data", nargs="+", required=True, help="episode dataset directories")
     ap.add_argument("--data-weights", type=positive_float, nargs="+", default=None, help="mixing weight per dataset")

@@ -130,6 +130,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m train.plot",
         description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="example: python -m train.plot runs/p1 runs/p2 --names 'Phase I' 'Phase II' --out curves.png",
     )
     ap.add_argument("workdirs", nargs="+", metavar="WORKDIR", help="training workdirs holding history.jsonl")

@@ -2,6 +2,7 @@
 one, nothing when disabled; and the CLIs that share it: --no-progress and an example command
 in every --help."""
 
+import argparse
 import importlib
 import io
 import sys
@@ -115,6 +116,10 @@ CLIS = [
     ("eval.metaworld", "main", "python -m eval.metaworld"),
     ("eval.habitat", "main", "python -m eval.habitat"),
     ("eval.prompt_use", "main", "python -m eval.prompt_use"),
+    ("eval.attention", "main", "python -m eval.attention"),
+    ("train.plot", "main", "python -m train.plot"),
+    ("experiments.maze_nav", "main", "python -m experiments.maze_nav"),
+    ("experiments.metaworld_image", "main", "python -m experiments.metaworld_image"),
     ("tools.warp_aot_cache", "main", "tools/warp_aot_cache.py"),
     ("bench.brax_ppo", "main", "python bench/brax_ppo.py"),
     ("bench.eval_wall", "main", "python bench/eval_wall.py"),
@@ -147,8 +152,7 @@ def example_lines(text: str, command: str) -> list[str]:
     return out
 
 
-@pytest.mark.parametrize("module,entry,command", CLIS, ids=[f"{m}:{e}" for m, e, _ in CLIS])
-def test_every_cli_help_shows_an_example_command(module, entry, command, monkeypatch, capsys):
+def _help(module, entry, command, monkeypatch):
     mod = importlib.import_module(module)
     monkeypatch.setattr(sys, "argv", [command.split()[-1], "--help"])
     with pytest.raises(SystemExit) as exit_:
@@ -157,8 +161,34 @@ def test_every_cli_help_shows_an_example_command(module, entry, command, monkeyp
         else:
             getattr(mod, entry)()
     assert exit_.value.code == 0
+
+
+@pytest.mark.parametrize("module,entry,command", CLIS, ids=[f"{m}:{e}" for m, e, _ in CLIS])
+def test_every_cli_help_shows_an_example_command(module, entry, command, monkeypatch, capsys):
+    _help(module, entry, command, monkeypatch)
     text = capsys.readouterr().out
     assert example_lines(text, command), text
+
+
+@pytest.mark.parametrize("module,entry,command", CLIS, ids=[f"{m}:{e}" for m, e, _ in CLIS])
+def test_every_cli_help_prints_its_examples_unwrapped_at_80_columns(module, entry, command, monkeypatch, capsys):
+    """The epilog's lines come out as written (a raw formatter), so an example command copied
+    from an 80-column terminal runs: argparse's default formatter re-wraps them."""
+    epilogs = []
+    real = argparse.ArgumentParser.format_help
+
+    def format_help(self):
+        epilogs.append(self.epilog or "")
+        return real(self)
+
+    monkeypatch.setenv("COLUMNS", "80")
+    monkeypatch.setattr(argparse.ArgumentParser, "format_help", format_help)
+    _help(module, entry, command, monkeypatch)
+    lines = capsys.readouterr().out.splitlines()
+    (epilog,) = epilogs
+    assert epilog.strip(), f"{module} has no examples epilog"
+    for line in epilog.splitlines():
+        assert line.rstrip() in lines, f"{line!r} is re-wrapped in:\n" + "\n".join(lines[-6:])
 
 
 def test_example_lines_skip_usage_and_prose():
