@@ -16,6 +16,10 @@ ACTION_DIMS = 5
 ACTION_BINS = 256
 MU = 1.7  # c = sign(x) * log(MU |x| + 1)
 
+# Each domain's episode horizon, the most steps an episode runs: Meta-World's 500-step path
+# length and Habitat ImageNav's 1000 steps. A stored timestep lies in [0, horizon).
+HORIZONS = {"metaworld": 500, "maze": 1000}
+
 # Habitat ImageNav's discrete actions become [a / 5, 0, 0, 0, 0].
 HABITAT_ACTIONS = ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
 NUM_HABITAT_ACTIONS = len(HABITAT_ACTIONS)

@@ -190,6 +190,22 @@ def test_episodes_with_non_finite_or_out_of_range_values_are_refused(tmp_path):
     assert np.array_equal(clipped[:, 1:], np.ones((2, 4)))
 
 
+def test_episodes_with_negative_timesteps_or_past_their_horizon_are_refused(tmp_path):
+    with pytest.raises(ValueError, match=r"timestep -5 \(step 1\) is negative"):
+        _episode(timestep=[0, -5, 2, 3])
+    with pytest.raises(ValueError, match=r"timestep 1000000 \(step 3\) is past the metaworld horizon of 500 steps"):
+        _episode(timestep=[0, 1, 2, 1e6])
+    with pytest.raises(ValueError, match=r"timestep 10000000000 \(step 0\) is past the maze horizon of 1000 steps"):
+        _episode(domain="maze", action=np.zeros((4, 5), np.float32), timestep=np.array([1e10, 1, 2, 3]))
+    _episode(timestep=[496, 497, 498, 499])  # the last steps of a full Meta-World episode
+    # the writer re-validates an episode changed after construction: nothing reaches the disk
+    ep = _episode()
+    ep.timestep[2] = -5
+    with DatasetWriter(tmp_path / "d", fsync=False) as w, pytest.raises(ValueError, match="timestep -5"):
+        w.append(ep)
+    assert not os.listdir(tmp_path / "d" / "episodes")
+
+
 def test_reader_refuses_non_finite_arrays_written_by_other_code(tmp_path):
     root = tmp_path / "d"
     with DatasetWriter(root, fsync=False) as w:

@@ -40,7 +40,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from dm_jax.tokenize import ACTION_DIMS, STATE_DIM, pad_state
+from dm_jax.tokenize import ACTION_DIMS, HORIZONS, STATE_DIM, pad_state
 
 FORMAT_NAME = "dualmind-episodes"
 FORMAT_VERSION = 1
@@ -83,8 +83,9 @@ class Episode:
 
     Arrays are coerced to the stored dtypes on construction. `state` may be narrower than
     44 (Meta-World's 39-d observation): it is zero-padded with `tokenize.pad_state`. State,
-    action, reward and return must be finite, and every action entry within [-1, 1]
-    (ACTION_LIMIT): anything else raises ValueError naming the episode and the array.
+    action, reward and return must be finite, every action entry within [-1, 1]
+    (ACTION_LIMIT), and every timestep a whole number in [0, the domain's horizon)
+    (tokenize.HORIZONS): anything else raises ValueError naming the episode and the array.
     """
 
     task: str
@@ -116,7 +117,7 @@ class Episode:
         self.success = _coerce(np.asarray(self.success) != 0, bool, (n,), "success")
         if self.timestep is None:
             self.timestep = np.arange(n, dtype=np.int32)
-        self.timestep = _coerce(self.timestep, np.int32, (n,), "timestep")
+        self.timestep = _timesteps(self.timestep, n, self.domain, f"episode {self.task!r} seed {self.seed}")
         if self.frames is not None:
             self.frames = _check_image(self.frames, "frames", leading=(n,))
         if self.prompt_image is not None:
@@ -150,6 +151,28 @@ def _check_finite(x: np.ndarray, name: str, task: str, seed: int) -> None:
         raise ValueError(
             f"episode {task!r} seed {seed}: {name} has {int(bad.sum())} non-finite values (first at step {step})"
         )
+
+
+def _timesteps(timestep, n: int, domain: str, where: str) -> np.ndarray:
+    """int32 [n] whole timesteps in [0, the domain's horizon) (tokenize.HORIZONS), checked
+    before the cast so that a value past int32's range is named too."""
+    raw = np.asarray(timestep)
+    if raw.shape != (n,):
+        raise ValueError(f"timestep must have shape {(n,)}, got {raw.shape}")
+    horizon = HORIZONS[domain]
+    values = raw.astype(np.float64)
+    whole = np.isfinite(values) & (values == np.round(values))
+    bad = np.flatnonzero(~whole | (values < 0) | (values >= horizon))
+    if len(bad):
+        step, value = int(bad[0]), values[bad[0]]
+        if not whole[step]:
+            why = f"timestep {value:g} (step {step}) is not a whole number"
+        elif value < 0:
+            why = f"timestep {int(value)} (step {step}) is negative"
+        else:
+            why = f"timestep {int(value)} (step {step}) is past the {domain} horizon of {horizon} steps"
+        raise ValueError(f"{where}: {why}; timesteps lie in 0..{horizon - 1}")
+    return np.ascontiguousarray(raw, np.int32)
 
 
 def _coerce(x, dtype, shape, name) -> np.ndarray:

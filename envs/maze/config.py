@@ -11,6 +11,8 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from dm_jax.tokenize import HORIZONS
+
 
 @dataclasses.dataclass(frozen=True)
 class MazeConfig:
@@ -24,7 +26,7 @@ class MazeConfig:
     radius: float = 0.18
     forward_step: float = 0.25
     turn_degrees: float = 30.0
-    max_steps: int = 1000
+    max_steps: int = HORIZONS["maze"]
     success_distance: float = 1.0
 
     # Camera and walls.

@@ -28,6 +28,8 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
+from dm_jax.tokenize import HORIZONS
+
 from .rewards import quat_from_xmat
 from .sim import Index, View
 
@@ -39,7 +41,7 @@ OBS_DIM = 39
 GOAL_SLICE = slice(36, 39)  # the goal's place in the 39-d observation
 ACTION_DIM = 4
 ACTION_SCALE = 1.0 / 100
-MAX_PATH_LENGTH = 500
+MAX_PATH_LENGTH = HORIZONS["metaworld"]
 
 
 def asset_path(relative: str) -> str:
