@@ -25,6 +25,7 @@ What an exported episode holds (one Minari episode per stored episode, in id ord
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Iterator
@@ -224,6 +225,29 @@ def _split_observations(obs) -> tuple[np.ndarray | None, np.ndarray | None, np.n
     return np.asarray(obs)[:-1], None, None
 
 
+@contextlib.contextmanager
+def _reading(ds):
+    """h5py's OSError for a truncated or damaged file (a traceback of h5py frames) as one
+    DatasetError naming the file."""
+    try:
+        yield
+    except OSError as e:
+        path = getattr(ds.storage, "_file_path", ds.spec.data_path)  # HDF5Storage's data file
+        raise DatasetError(f"{path}: cannot read the Minari data ({e}); copy or export it again") from None
+
+
+def _episodes(ds) -> Iterator:
+    """ds.iterate_episodes(), each read under `_reading` (and nothing else: a write error of
+    the import's own output is not Minari's)."""
+    episodes = iter(ds.iterate_episodes())
+    while True:
+        with _reading(ds):
+            ep = next(episodes, None)
+        if ep is None:
+            return
+        yield ep
+
+
 def import_minari(
     dataset_id: str,
     out,
@@ -248,14 +272,15 @@ def import_minari(
         raise ValueError(f"domain must be one of {', '.join(DOMAINS)}, got {domain!r}")
     default_task = task or ds.spec.dataset_name
     prompts = ours.get("tasks", {})
-    metas = list(ds.storage.get_episode_metadata(range(ds.total_episodes)))
+    with _reading(ds):
+        metas = list(ds.storage.get_episode_metadata(range(ds.total_episodes)))
     if os.path.exists(os.path.join(out, "dataset.json")):
         raise DatasetError(f"{out}: already holds an episode dataset; import into a new directory")
     with (
         DatasetWriter(out, image_format=image_format) as writer,
         progress_bar(ds.total_episodes, desc=f"Minari import {dataset_id}", enabled=progress) as bar,
     ):
-        for ep, meta in zip(ds.iterate_episodes(), metas):
+        for ep, meta in zip(_episodes(ds), metas):
             state, frames, goal = _split_observations(ep.observations)
             n = len(ep.rewards)
             if n < 1:

@@ -113,3 +113,16 @@ def test_errors_name_the_problem(tmp_path, minari_root, capsys):
     assert "error:" in capsys.readouterr().err
     with pytest.raises(DatasetError, match="already holds"):
         import_minari("dualmind/once-v0", tmp_path / "src", progress=False)
+
+
+def test_a_truncated_minari_file_is_one_line_naming_it(tmp_path, minari_root, capsys):
+    write_synthetic_dataset(tmp_path / "src", 2, seed=0, frame_size=0)
+    ds = export_minari(tmp_path / "src", "dualmind/cut-v0", progress=False)
+    (path,) = [p for p in (minari_root / "dualmind" / "cut-v0").rglob("*.hdf5")]
+    assert str(path).startswith(str(ds.spec.data_path))
+    raw = path.read_bytes()
+    path.write_bytes(raw[: len(raw) // 2])  # what an interrupted copy leaves
+    assert import_cli.main(["dualmind/cut-v0", str(tmp_path / "back"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"error: {path}: ") and "truncated" in err, err
+    assert not (tmp_path / "back").exists()  # nothing half-imported left behind
