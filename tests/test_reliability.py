@@ -559,6 +559,17 @@ def test_train_cli_refuses_bad_numbers(flag, value, tmp_path, capsys):
     _argparse_refuses(lambda a: main(1, a), argv, flag, capsys)
 
 
+def test_a_batch_larger_than_the_data_is_refused_before_any_window_is_read(data, tmp_path):
+    ds = EpisodeDataset(data["frames"])
+    windows = int(ds.lengths.sum())
+    with pytest.raises(ValueError, match=rf"batch_size 1000000000 is larger than the {windows} windows"):
+        make_loader([(ds, 1.0)], context=2, image_size=0, batch_size=10**9, seed=0)
+    msg = _cli_error(_train_cli(), _train_args(tmp_path / "w", data["frames"], "--batch-size", "1000000000"))
+    assert f"batch_size 1000000000 is larger than the {windows} windows" in msg and data["frames"] in msg
+    assert not (tmp_path / "w" / "checkpoints").exists()
+    make_loader([(ds, 1.0)], context=2, image_size=0, batch_size=windows, seed=0)  # one epoch a batch: fine
+
+
 def test_train_config_refuses_bad_numbers_as_a_library_call():
     with pytest.raises(ValueError, match="ckpt_every must be an integer >= 1, got 0"):
         TrainConfig(workdir="w", data=("d",), steps=1, ckpt_every=0)

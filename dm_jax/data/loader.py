@@ -440,6 +440,11 @@ def make_loader(
         )
     num_windows = [int(ds.lengths.sum()) + tail * len(ds) for ds in datasets]
     total = sum(num_windows)
+    if batch_size > total:  # a batch would repeat windows, assembled one by one (a silent hang when huge)
+        raise ValueError(
+            f"batch_size {batch_size} is larger than the {total} windows of one epoch of "
+            f"{', '.join(str(ds.root) for ds in datasets)}: give a batch size of at most {total}"
+        )
 
     streams = []
     for k, n in enumerate(num_windows):
