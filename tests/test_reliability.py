@@ -11,6 +11,7 @@ import shutil
 import subprocess
 import sys
 import textwrap
+import time
 
 import numpy as np
 import pytest
@@ -18,9 +19,10 @@ import pytest
 from dm_jax import checkpoint as ckpt_lib
 from dm_jax.data import DatasetError, DatasetWriter, Episode, EpisodeDataset, make_loader, write_synthetic_dataset
 from dm_jax.data import episodes as episodes_lib
+from dm_jax.lockfile import ExclusiveLock
 from dm_jax.tokenize import ActionClippedWarning, metaworld_action
 from dm_jax.weights import WeightError, load_state_dict
-from train.loop import TrainConfig, WriteFailed, run
+from train.loop import RUN_LOCK, TrainConfig, WriteFailed, run
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # the tiny preset with two-step windows, as the command line's `--context 2` asks for it (so
@@ -104,6 +106,37 @@ def _train_args(workdir, data, *extra):
         "--no-progress",
         *extra,
     ]
+
+
+# ------------------------------------------------------------------ two trainings in one workdir
+def test_a_second_training_in_a_busy_workdir_is_refused_naming_the_first(data, tmp_path):
+    """A run holds its workdir from start to end: a second one there, with other settings,
+    is refused in one line naming the first (its pid and command); once the first is killed
+    (its lock dies with it), the workdir is free again."""
+    wd = tmp_path / "w"
+    first = subprocess.Popen(
+        [sys.executable, "-m", "train.phase1", *_train_args(wd, data["frames"], "--steps", "100")],
+        cwd=REPO,
+        env=dict(os.environ, PYTHONPATH=REPO),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        holder = lambda: open(wd / RUN_LOCK).read() if (wd / RUN_LOCK).exists() else ""  # noqa: E731
+        while first.poll() is None and f'"pid": {first.pid}' not in holder():  # for as long as it lives
+            time.sleep(0.05)
+        assert first.poll() is None, f"the first run ended before taking its workdir: {first.stderr.read()[-2000:]}"
+        msg = _cli_error(_train_cli(), _train_args(wd, data["frames"], "--lr", "2e-3", "--seed", "1"))
+        assert msg.startswith(f"error: --workdir {wd} is in use by another training run (pid {first.pid}")
+        assert "train.phase1" in msg and "--steps 100" in msg
+    finally:
+        first.kill()
+        first.wait()
+    # the killed run's lock went with it: the workdir is free again
+    with ExclusiveLock(wd / RUN_LOCK) as lock:
+        assert f'"pid": {os.getpid()}' in open(wd / RUN_LOCK).read()
+    assert not lock.held and open(wd / RUN_LOCK).read() == ""
 
 
 # ------------------------------------------------------------------ D2, D3: what a resume may change

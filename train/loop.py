@@ -28,6 +28,7 @@ from dm_jax import checkpoint as ckpt_lib
 from dm_jax import feature_cache as fcache
 from dm_jax.batches import prepare_batch
 from dm_jax.config import ModelConfig, get_config
+from dm_jax.lockfile import ExclusiveLock, LockHeld
 from dm_jax.model import XATTN_PREFIX, DualMind, init_params, param_count
 from dm_jax.objectives import (
     Objective,
@@ -400,11 +401,31 @@ def describe_params(params, labels) -> dict:
 
 
 # ------------------------------------------------------------------ the run
+RUN_LOCK = ".run.lock"  # in the workdir: held by its one live run (dm_jax/lockfile.py), naming it
+
+
 def run(tcfg: TrainConfig, loader_factory=None) -> dict:
     """Trains per `tcfg`; returns a summary (losses by step, final checkpoint step).
 
-    `loader_factory(seed) -> loader` overrides the dataset loader (benchmarks/tests).
+    `loader_factory(seed) -> loader` overrides the dataset loader (benchmarks/tests). The run
+    holds its workdir from start to end: a second run there is refused (ValueError naming the
+    first), so two runs never write one workdir's checkpoints and history.
     """
+    os.makedirs(tcfg.workdir, exist_ok=True)
+    try:
+        lock = ExclusiveLock(os.path.join(tcfg.workdir, RUN_LOCK))
+    except LockHeld as e:
+        raise LockHeld(
+            e.path,
+            e.holder,
+            f"--workdir {tcfg.workdir} is in use by another training run ({e.holder}): wait for it to end, "
+            f"or train in another --workdir",
+        ) from None
+    with lock:
+        return _run(tcfg, loader_factory)
+
+
+def _run(tcfg: TrainConfig, loader_factory) -> dict:
     from dm_jax.data import (  # the data stack is a host-side edge
         EpisodeDataset,
         dataset_renderer,

@@ -7,7 +7,7 @@ A dataset is a directory:
     root/episodes/000000123.npz one episode (a ZIP of .npy members, so `np.load` reads it)
     root/index.jsonl           one line per episode: file name, size and metadata; a cache
                                that is checked against the directory on every open
-    root/.writer.lock          held (flock) by the one live DatasetWriter
+    root/.writer.lock          held (flock) by the one live DatasetWriter, naming it (dm_jax/lockfile.py)
 
 Why this shape: collection appends episodes for days and may crash at any time, and a
 training job opens ~50k episodes and then reads six frames at a time from random
@@ -23,7 +23,6 @@ from __future__ import annotations
 import collections
 import copy
 import dataclasses
-import fcntl
 import hashlib
 import io
 import json
@@ -40,6 +39,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from dm_jax.lockfile import ExclusiveLock, LockHeld
 from dm_jax.tokenize import ACTION_DIMS, HORIZONS, STATE_DIM, pad_state
 
 FORMAT_NAME = "dualmind-episodes"
@@ -713,7 +713,7 @@ class DatasetWriter:
     file that readers ignore and the next writer deletes. Opening an existing dataset
     validates every episode (raising DatasetError on a damaged one), removes leftovers and
     rewrites the index so it matches the directory. One writer per dataset at a time (an
-    flock on .writer.lock enforces it; a crashed writer's lock dies with its process).
+    flock on .writer.lock enforces it, dm_jax.lockfile; a crashed writer's lock dies with its process).
     """
 
     def __init__(self, root, image_format: str = "jpeg", jpeg_quality: int = 95, *, fsync: bool = True):
@@ -728,12 +728,10 @@ class DatasetWriter:
         self._ep_dir = self.root / EPISODE_DIR
         self._ep_dir.mkdir(parents=True, exist_ok=True)
 
-        self._lock_file = open(self.root / LOCK_FILE, "a")
         try:
-            fcntl.flock(self._lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            self._lock_file.close()
-            raise DatasetError(f"{self.root / LOCK_FILE}: another DatasetWriter has this dataset open") from None
+            self._lock = ExclusiveLock(self.root / LOCK_FILE)
+        except LockHeld as e:
+            raise DatasetError(f"{e.path}: another DatasetWriter has this dataset open ({e.holder})") from None
         try:
             self._open_existing()
         except BaseException:
@@ -789,7 +787,7 @@ class DatasetWriter:
 
     def append(self, episode: Episode) -> int:
         """Writes one episode; returns its id (the number in its file name)."""
-        if self._lock_file.closed:
+        if not self._lock.held:
             raise ValueError("append on a closed DatasetWriter")
         # A copy through __init__ re-validates fields reassigned after construction.
         episode = dataclasses.replace(episode)
@@ -826,9 +824,7 @@ class DatasetWriter:
         return eid
 
     def close(self) -> None:
-        if not self._lock_file.closed:
-            fcntl.flock(self._lock_file, fcntl.LOCK_UN)
-            self._lock_file.close()
+        self._lock.release()
 
     def __enter__(self) -> DatasetWriter:
         return self

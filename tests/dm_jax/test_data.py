@@ -6,6 +6,7 @@ import collections
 import hashlib
 import io
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -177,7 +178,7 @@ def test_writer_resumes_and_counts_tasks(tmp_path):
         assert w.num_episodes == 3 and w.count_by_task() == {"a": 2, "b": 1}
         assert w.append(_episode(2, task="c")) == 3
         assert w.count_by_task() == {"a": 2, "b": 1, "c": 1}
-        with pytest.raises(DatasetError, match="another DatasetWriter"):
+        with pytest.raises(DatasetError, match=rf"another DatasetWriter has this dataset open \(pid {os.getpid()} "):
             DatasetWriter(tmp_path)
     assert len(EpisodeDataset(tmp_path)) == 4
 
