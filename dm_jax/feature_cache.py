@@ -15,27 +15,33 @@ Layout of one cache (one per dataset):
                                       (an episode without one)
     root/episodes/<id>.goal.npy       float32 [P+1, C]: episode <id>'s goal image, if it has one
     root/episodes/<id>.frames.npy     float32 [L, num_image_tokens, D]: every frame's image tokens
+    root/checksums.jsonl              one line per file written: {"file", "crc32"} of its bytes
 
 <id> is the episode file's number in the dataset. Features are of the un-augmented frames,
 resized to the encoder's input size exactly as the loader resizes them
 (`loader.resize_frames`), so a Phase II run that reads the cache trains without
 augmentation. Every file is written under a temporary name and renamed into place
-(`os.replace`); an episode is done when its frames file exists (its goal file is written
-first). An interrupted build leaves whole files only, plus temporaries that the next build
-deletes, and continues with the episodes that have no frames file. A cache whose manifest
-was written for other parameters, another dataset or another model is refused, naming each
-field that differs.
+(`os.replace`), then its CRC-32 appended to checksums.jsonl; an episode is done when its
+frames file (written after its goal file) and its checksum are there. An interrupted build
+leaves whole files only, plus temporaries that the next build deletes, and continues with
+the episodes that are not done. Every open checks every file against its checksum: a file
+whose bytes differ (damage that keeps its shape, such as a scaled step) is reported (a
+FeatureCacheWarning naming it) and recomputed. A cache whose manifest was written for other
+parameters, another dataset or another model is refused, naming each field that differs.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
 import os
 import re
 import threading
 import time
+import warnings
+import zlib
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
@@ -50,16 +56,20 @@ from dm_jax.data.episodes import NPY_HEADER_LOCK
 CACHE_FORMAT = "dualmind-feature-cache"
 CACHE_VERSION = 1
 MANIFEST = "manifest.json"
+CHECKSUMS = "checksums.jsonl"
 EPISODES = "episodes"
 # The parameters the cached features depend on: the image encoder and the image tokenizer.
 ENCODER_KEYS = ("image_encoder", "image_tokenizer")
 _TEMP_MARK = ".tmp-"
-_FRAMES_FILE = re.compile(r"^(\d+)\.frames\.npy$")
 
 
 class FeatureCacheError(ValueError):
     """A feature cache is stale (written for other parameters, data or model) or damaged; the
     message names the cache and what differs."""
+
+
+class FeatureCacheWarning(UserWarning):
+    """A cache file differs from its checksum (damaged on disk) and is recomputed."""
 
 
 # ----------------------------------------------------------------------------- identity
@@ -120,11 +130,79 @@ def check_identity(root: str, want: dict, found: dict) -> None:
 
 
 # ----------------------------------------------------------------------------- files
-def _atomic_save(path: Path, array: np.ndarray) -> None:
+def _atomic_save(path: Path, array: np.ndarray) -> int:
+    """Writes `array` as float32 .npy under a temporary name, renames it into place and
+    returns the CRC-32 of the file's bytes."""
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(array, np.float32), allow_pickle=False)
+    data = buf.getvalue()
     tmp = path.with_name(f".{path.name}{_TEMP_MARK}{os.getpid()}")
     try:
         with open(tmp, "wb") as f:
-            np.save(f, np.ascontiguousarray(array, np.float32), allow_pickle=False)
+            f.write(data)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return zlib.crc32(data)
+
+
+def write_features(root: Path, name: str, array: np.ndarray, sums: dict[str, int]) -> None:
+    """The cache file `name` (relative to `root`) written whole, then its checksum recorded
+    in checksums.jsonl and in `sums`: a file without a record is not trusted."""
+    crc = _atomic_save(root / name, array)
+    with open(root / CHECKSUMS, "a") as f:
+        f.write(json.dumps({"file": name, "crc32": crc}) + "\n")
+    sums[name] = crc
+
+
+def read_checksums(root: Path) -> dict[str, int]:
+    """file -> CRC-32 from checksums.jsonl (a later line of a file wins); an unreadable line
+    (a torn last line) is skipped, which leaves its file unrecorded and so recomputed."""
+    sums: dict[str, int] = {}
+    path = root / CHECKSUMS
+    if not path.exists():
+        return sums
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+            sums[str(rec["file"])] = int(rec["crc32"])
+        except (ValueError, KeyError, TypeError):
+            continue
+    return sums
+
+
+def _file_crc(path: Path) -> int | None:
+    crc = 0
+    try:
+        with open(path, "rb") as f:
+            while chunk := f.read(1 << 20):
+                crc = zlib.crc32(chunk, crc)
+    except OSError:
+        return None
+    return crc
+
+
+def _intact(root: Path, name: str, sums: dict[str, int]) -> bool:
+    """Whether cache file `name` is there with its recorded checksum; a file that is there
+    but differs is reported (FeatureCacheWarning) before it is recomputed."""
+    if name not in sums or not (root / name).exists():
+        return False
+    if _file_crc(root / name) == sums[name]:
+        return True
+    warnings.warn(
+        f"feature cache file {root / name} is corrupt (its bytes differ from the CRC-32 recorded when it was "
+        f"written); recomputing it",
+        FeatureCacheWarning,
+        stacklevel=3,
+    )
+    return False
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}{_TEMP_MARK}{os.getpid()}")
+    try:
+        tmp.write_text(text)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
@@ -132,13 +210,12 @@ def _atomic_save(path: Path, array: np.ndarray) -> None:
 
 
 def _atomic_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}{_TEMP_MARK}{os.getpid()}")
-    try:
-        tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    _atomic_text(path, json.dumps(obj, indent=1, sort_keys=True) + "\n")
+
+
+def _episode_files(eid: str, has_goal: bool) -> list[str]:
+    """An episode's cache files, relative to the cache root: its frames', then its goal's."""
+    return [f"{EPISODES}/{eid}.frames.npy", *([f"{EPISODES}/{eid}.goal.npy"] if has_goal else [])]
 
 
 def _load(path: Path, shape: tuple, mmap: bool = True) -> np.ndarray:
@@ -267,8 +344,9 @@ def open_feature_cache(
     group_frames: int = 512,
     log: Callable[[str], None] | None = None,
 ) -> FeatureCache:
-    """The complete feature cache of `dataset` in `root`: opened if complete, else built or
-    resumed (only the episodes without a frames file are encoded). A manifest written for
+    """The complete feature cache of `dataset` in `root`: opened if complete and every file
+    matches its checksum, else built or resumed (only the episodes whose files are missing,
+    unrecorded or damaged are encoded; a damaged one is reported). A manifest written for
     another `ident` is refused (FeatureCacheError naming the fields). `encode_frames` /
     `encode_goals` are `make_encoders`'s; frames are read and resized as the loader's
     un-augmented path does, `group_frames` at a time."""
@@ -288,13 +366,12 @@ def open_feature_cache(
     ids = [_episode_id(dataset, i) for i in range(n)]
     lengths = dataset.lengths
     has_goal = [dataset.meta(i)["prompt_image"] is not None for i in range(n)]
-    done_ids = set()
-    for d in os.scandir(root_p / EPISODES):
-        m = _FRAMES_FILE.match(d.name)
-        if m:
-            done_ids.add(m.group(1))
-    todo = [i for i in range(n) if ids[i] not in done_ids]
-    if manifest is not None and manifest.get("complete") and not todo:
+    # Every file is checked against its checksum: an episode is done when its files are intact.
+    sums = read_checksums(root_p)
+    pads = ("pad_frame.npy", "pad_goal.npy")
+    pads_intact = all([_intact(root_p, name, sums) for name in pads])  # each one checked (and reported)
+    todo = [i for i in range(n) if not all(_intact(root_p, name, sums) for name in _episode_files(ids[i], has_goal[i]))]
+    if manifest is not None and manifest.get("complete") and not todo and pads_intact:
         return FeatureCache(root, manifest, ids, lengths, has_goal)
 
     _remove_temporaries(root_p)
@@ -302,21 +379,10 @@ def open_feature_cache(
     pad_frame = encode_frames(np.zeros((1, s, s, 3), np.uint8))[0]
     pad_goal = encode_goals(np.zeros((1, s, s, 3), np.uint8))[0]
     manifest = dict(ident, frame_shape=list(pad_frame.shape), goal_shape=list(pad_goal.shape), complete=False)
-    if not (root_p / "pad_frame.npy").exists() or not (root_p / "pad_goal.npy").exists():
-        _atomic_save(root_p / "pad_frame.npy", pad_frame)
-        _atomic_save(root_p / "pad_goal.npy", pad_goal)
+    if not pads_intact:
+        write_features(root_p, pads[0], pad_frame, sums)
+        write_features(root_p, pads[1], pad_goal, sums)
     _atomic_json(man_path, manifest)
-    # Episodes done by an earlier, interrupted build: checked whole before they are trusted.
-    for i in range(n):
-        if ids[i] in done_ids:
-            try:
-                _load(root_p / EPISODES / f"{ids[i]}.frames.npy", (int(lengths[i]), *pad_frame.shape))
-                if has_goal[i]:
-                    _load(root_p / EPISODES / f"{ids[i]}.goal.npy", tuple(pad_goal.shape))
-            except FeatureCacheError:
-                os.unlink(root_p / EPISODES / f"{ids[i]}.frames.npy")
-                todo.append(i)
-    todo.sort()
     if todo and log is not None:
         log(
             f"feature cache {root}: encoding {len(todo)} of {n} episodes "
@@ -338,12 +404,16 @@ def open_feature_cache(
         offset = 0
         for e in group:
             length = int(lengths[e])
+            frames_name, *goal_name = _episode_files(ids[e], has_goal[e])
             if e in goal_of:
-                _atomic_save(root_p / EPISODES / f"{ids[e]}.goal.npy", goal_of[e])
-            _atomic_save(root_p / EPISODES / f"{ids[e]}.frames.npy", feats[offset : offset + length])
+                write_features(root_p, goal_name[0], goal_of[e], sums)
+            write_features(root_p, frames_name, feats[offset : offset + length], sums)
             offset += length
         written += count
         group, count = [], 0
+    # one line per file left (the latest record of each), then the cache is complete
+    keep = [*pads, *(name for i in range(n) for name in _episode_files(ids[i], has_goal[i]))]
+    _atomic_text(root_p / CHECKSUMS, "".join(json.dumps({"file": k, "crc32": sums[k]}) + "\n" for k in keep))
     manifest["complete"] = True
     _atomic_json(man_path, manifest)
     if todo and log is not None:

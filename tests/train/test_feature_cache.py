@@ -5,6 +5,7 @@ import dataclasses
 import json
 import os
 import pickle
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -78,11 +79,13 @@ def test_cached_features_give_the_same_phase2_losses(tmp_path, dataset):
     assert len([f for f in os.listdir(os.path.join(root, "episodes")) if f.endswith(".frames.npy")]) == 10
     assert ckpt_lib.read_meta(str(tmp_path / "plain"))[0]["feature_caches"] is None
 
-    # The cached run reads the cache (not the frames): other features there give other losses.
+    # The cached run reads the cache (not the frames): other features there (written with their
+    # checksums, as the cache's own build writes) give other losses.
+    sums = fcache.read_checksums(Path(root))
     for f in os.listdir(os.path.join(root, "episodes")):
         if f.endswith(".frames.npy"):
-            path = os.path.join(root, "episodes", f)
-            np.save(path, np.zeros_like(np.load(path)))
+            zeros = np.zeros_like(np.load(os.path.join(root, "episodes", f)))
+            fcache.write_features(Path(root), f"episodes/{f}", zeros, sums)
     changed = run(tcfg(tmp_path / "changed", dataset, feature_cache=str(tmp_path / "fc"), **p2))
     assert abs(losses(changed)[0] - losses(plain)[0]) > 1e-4
 
@@ -218,7 +221,8 @@ def test_interrupted_build_resumes_to_the_same_cache(tmp_path, dataset):
         counted.append(len(images))
         return enc_f(images)
 
-    resumed = build(tmp_path / "fc", ds, cfg, model, params, encoders=(counting, enc_g), group_frames=20)
+    with pytest.warns(fcache.FeatureCacheWarning, match=f"{done[0]} is corrupt"):
+        resumed = build(tmp_path / "fc", ds, cfg, model, params, encoders=(counting, enc_g), group_frames=20)
     whole = build(tmp_path / "whole", ds, cfg, model, params)
     lengths = ds.lengths
     redone = [i for i in range(len(ds)) if f"{resumed.ids[i]}.frames.npy" not in done[1:]]
@@ -229,6 +233,41 @@ def test_interrupted_build_resumes_to_the_same_cache(tmp_path, dataset):
         np.testing.assert_allclose(resumed.frames(e, 0, lengths[e] - 1), whole.frames(e, 0, lengths[e] - 1), atol=1e-6)
         np.testing.assert_allclose(resumed.goal(e), whole.goal(e), atol=1e-6)
     np.testing.assert_array_equal(resumed.pad_frame, whole.pad_frame)
+
+
+def test_a_damaged_cache_file_is_recomputed_with_a_warning_naming_it(tmp_path, dataset):
+    """One step of an episode's features scaled by -7 (a file still of the right shape and
+    dtype): the next open finds its checksum differs, says so, and recomputes that episode
+    alone; the features are the undamaged cache's again."""
+    cfg, model, params = micro_setup()
+    ds = EpisodeDataset(dataset)
+    clean = build(tmp_path / "fc", ds, cfg, model, params)
+    want = [clean.frames(e, 0, ds.lengths[e] - 1) for e in range(len(ds))]
+    path = tmp_path / "fc" / "episodes" / f"{clean.ids[3]}.frames.npy"
+    feats = np.load(path)
+    feats[2] *= -7
+    np.save(path, feats)
+    counted = []
+
+    def counting(images):
+        counted.append(len(images))
+        return enc_f(images)
+
+    enc_f, enc_g = fcache.make_encoders(model, params, batch=16)
+    with pytest.warns(UserWarning, match=rf"feature cache file {path} is corrupt .*recomputing it"):
+        again = build(tmp_path / "fc", ds, cfg, model, params, encoders=(counting, enc_g))
+    assert sum(counted) == 1 + int(ds.lengths[3])  # the zero frame, then that episode only
+    for e in range(len(ds)):
+        np.testing.assert_array_equal(again.frames(e, 0, ds.lengths[e] - 1), want[e])
+    # damaged goal features and padding are found too
+    goal = tmp_path / "fc" / "episodes" / f"{clean.ids[0]}.goal.npy"
+    np.save(goal, -7 * np.load(goal))
+    np.save(tmp_path / "fc" / "pad_frame.npy", -7 * np.load(tmp_path / "fc" / "pad_frame.npy"))
+    with pytest.warns(UserWarning) as caught:
+        again = build(tmp_path / "fc", ds, cfg, model, params)
+    assert {str(goal), str(tmp_path / "fc" / "pad_frame.npy")} <= {str(w.message).split()[3] for w in caught}
+    np.testing.assert_array_equal(again.goal(0), clean.goal(0))
+    np.testing.assert_array_equal(again.pad_frame, clean.pad_frame)
 
 
 def test_feature_cache_for_a_trained_encoder_is_refused(tmp_path, dataset):
