@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 
 import jax.numpy as jnp
 import numpy as np
@@ -32,6 +33,35 @@ from dm_jax.objectives import Objective
 from dm_jax.prompts import PromptEncoder, encoder_for_checkpoint
 
 PROMPT_KINDS = ("text", "image")
+# The evaluator of each domain's checkpoints (named when a checkpoint of another domain is refused)
+EVALUATORS = {"metaworld": "python -m eval.metaworld", "maze": "python -m eval.habitat"}
+
+
+class DomainUnknownWarning(UserWarning):
+    """A checkpoint records no domain and none can be inferred: it is evaluated unchecked."""
+
+
+def checkpoint_domains(meta: dict) -> tuple[str, ...] | None:
+    """The domains of a checkpoint's training data: its record (`domains`), else, for a
+    checkpoint written before the record, the domains of the datasets its run names (where
+    each is still at that path), else those of its task names (Meta-World's task names, the
+    maze's scene names); None when none of these tells."""
+    if meta.get("domains"):
+        return tuple(meta["domains"])
+    from dm_jax.data.episodes import dataset_domain
+
+    found = [dataset_domain(path) for path in (meta.get("train_config") or {}).get("data") or ()]
+    if found and None not in found:
+        return tuple(sorted(set(found)))
+    from envs.maze.splits import SPLITS
+    from envs.metaworld.registry import ALL_TASKS
+
+    names = {"metaworld": set(ALL_TASKS), "maze": {n for split in SPLITS.values() for n in split}}
+    tasks = meta.get("tasks") or []
+    of_task = [next((d for d, known in names.items() if t in known), None) for t in tasks]
+    if not tasks or None in of_task:
+        return None
+    return tuple(sorted(set(of_task)))
 
 
 class Agent:
@@ -118,6 +148,29 @@ class Agent:
                 f"{self.objective.phase}, losses {', '.join(self.objective.losses)}): its BC head was never trained, "
                 f"so it cannot act; make a policy from it with python -m train.phase2 --init-from "
                 f"{self.path or 'PATH'} ..."
+            )
+
+    @property
+    def domains(self) -> tuple[str, ...] | None:
+        """The domains its training data came from (`checkpoint_domains`), None if unknown."""
+        return checkpoint_domains(self.meta)
+
+    def require_domain(self, domain: str) -> None:
+        """Raises CheckpointError, naming its domain and that domain's evaluator, unless the
+        agent was trained on `domain`'s data; an agent whose domain is unknown passes with a
+        DomainUnknownWarning."""
+        domains = self.domains
+        if domains is None:
+            warnings.warn(
+                f"{self.where} records no domain and none can be inferred (no task names, datasets gone): "
+                f"evaluating it as a {domain} policy unchecked",
+                DomainUnknownWarning,
+                stacklevel=2,
+            )
+        elif domain not in domains:
+            use = " or ".join(EVALUATORS.get(d, d) for d in domains)
+            raise CheckpointError(
+                f"{self.where} was trained on {', '.join(domains)} data, not {domain}: evaluate it with {use}"
             )
 
     def prompt_encoder(self, kind: str) -> PromptEncoder | None:

@@ -220,6 +220,8 @@ def main(argv=None):
                 clip_weights=args.clip_weights,
                 prompt_cache=args.prompt_cache,
             )
+            agent.require_policy()  # a Phase I checkpoint, named with the command that makes a policy of it
+            agent.require_domain("maze")  # another domain's checkpoint, named with its evaluator
         env = MazeEnv.from_names(args.scenes, env_config_for(agent))
         if agent is not None:
             # refuses a Phase I checkpoint (Agent.require_policy), naming the command that makes a policy of it

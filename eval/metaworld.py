@@ -822,6 +822,8 @@ def _model_policy_from_args(args) -> HostPolicy:
         prompt_cache=args.prompt_cache,
         dtype=jnp.bfloat16 if args.bf16 else jnp.float32,
     )
+    agent.require_policy()
+    agent.require_domain("metaworld")
     cfg = agent.cfg
     want_images = cfg.uses_images if args.obs is None else args.obs == "image"
     if want_images != cfg.uses_images:

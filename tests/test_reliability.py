@@ -298,6 +298,52 @@ def test_evaluators_refuse_a_phase1_checkpoint_naming_the_fix(runs, capsys):
     assert "is a Phase I checkpoint" in err and "--init-from" in err and len(err.splitlines()) == 1
 
 
+def _policy_checkpoint(path, **meta):
+    """An untrained Phase II policy saved with the given metadata (no training needed to test
+    what the evaluators accept)."""
+    import dataclasses
+
+    import jax
+
+    from dm_jax.agent import Agent
+    from dm_jax.config import get_config
+    from dm_jax.model import init_params
+    from dm_jax.objectives import get_objective
+    from dm_jax.prompts import build_prompt_encoder
+
+    c, obj = get_config("tiny", tokenization="state_only"), get_objective("dualmind", 2)
+    encoder = build_prompt_encoder("hashed-words", hashed_dim=c.text_prompt_dim)
+    base = {"model_config": c.to_dict(), "objective": dataclasses.asdict(obj), "prompt_encoder": encoder.identity}
+    Agent(c, init_params(c, jax.random.PRNGKey(0)), obj, {**base, **meta}).save(str(path))
+    return str(path)
+
+
+def test_evaluators_refuse_another_domains_checkpoint_naming_it(runs, data, tmp_path, capsys):
+    from dm_jax import agent as agent_lib
+    from eval import habitat, metaworld
+
+    # a training run records its data's domain
+    assert ckpt_lib.read_meta(runs["killed"])[0]["domains"] == ["metaworld"]
+    # a maze checkpoint given to eval.metaworld: one line naming its domain and its evaluator
+    maze = _policy_checkpoint(tmp_path / "maze", domains=["maze"], tasks=["Convoy"])
+    assert metaworld.main(["--checkpoint", maze, "--tasks", "reach-v3", "--seeds", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "was trained on maze data, not metaworld" in err, err
+    assert "python -m eval.habitat" in err
+    # the shipped Meta-World checkpoint predates the record: its task names tell its domain
+    shipped = metaworld.SHIPPED_CHECKPOINT
+    msg = _cli_error(habitat.main, ["--checkpoint", shipped, "--scenes", "Convoy", "--episodes", "1", "--seeds", "1"])
+    assert "was trained on metaworld data, not maze" in msg and "python -m eval.metaworld" in msg
+    # ... or, where the names are not the envs', the datasets it names (where they still are)
+    synthetic = _policy_checkpoint(tmp_path / "old", tasks=["dot-0"], train_config={"data": [data["states"]]})
+    assert agent_lib.Agent.load(synthetic).domains == ("metaworld",)
+    # a checkpoint that tells nothing: evaluated, with a warning saying so
+    unknown = agent_lib.Agent.load(_policy_checkpoint(tmp_path / "unknown"))
+    assert unknown.domains is None
+    with pytest.warns(UserWarning, match="records no domain"):
+        unknown.require_domain("maze")
+
+
 @pytest.mark.parametrize(
     "flag, value",
     [("--seeds", "0"), ("--episodes", "0"), ("--episodes", "-1"), ("--batch", "0"), ("--video-episodes", "0")],

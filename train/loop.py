@@ -466,6 +466,7 @@ def _run(tcfg: TrainConfig, loader_factory) -> dict:
     # Data.
     caches = None
     state_sensors: tuple[str, ...] = ()
+    domains = None  # the data's domains (an evaluator refuses another domain's checkpoint)
     if loader_factory is None:
         if not tcfg.data:
             raise ValueError("no dataset given (--data PATH [PATH ...])")
@@ -473,6 +474,7 @@ def _run(tcfg: TrainConfig, loader_factory) -> dict:
         if len(weights) != len(tcfg.data):
             raise ValueError(f"{len(tcfg.data)} datasets but {len(weights)} mixing weights")
         datasets = {p: EpisodeDataset(p) for p in tcfg.data}
+        domains = sorted({ds.domain for ds in datasets.values()})
         check_frames(cfg, datasets, tcfg.preset)
         sensors = {p: dataset_state_sensors(ds) for p, ds in datasets.items()}
         if len(set(sensors.values())) > 1:
@@ -572,6 +574,7 @@ def _run(tcfg: TrainConfig, loader_factory) -> dict:
         },
         "prompt_texts": list(getattr(loader, "prompt_texts", [])),
         "tasks": list(getattr(loader, "tasks", [])),
+        "domains": domains,
         "prompt_encoder": encoder.identity if encoder is not None else None,
         "param_counts": counts,
         # the frozen encoder's outputs read from these caches instead of frames (not augmented)

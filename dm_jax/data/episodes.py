@@ -833,6 +833,14 @@ class DatasetWriter:
         self.close()
 
 
+def dataset_domain(path) -> str | None:
+    """The domain recorded in a dataset directory's dataset.json; None if there is no readable one."""
+    try:
+        return _read_info(Path(path))["domain"]
+    except DatasetError:
+        return None
+
+
 # --- which renderer drew a dataset's frames -------------------------------------------------
 # Meta-World frames come from MuJoCo's OpenGL renderer or MuJoCo Warp's ray caster, whose
 # pixels differ (envs/metaworld/render_warp.py); the collector writes the one it used here, a
