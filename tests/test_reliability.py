@@ -468,8 +468,9 @@ def _dataset_files(root) -> dict[str, bytes]:
 
 def test_an_interrupted_metaworld_collection_resumes_to_the_unbroken_files(tmp_path, monkeypatch):
     """Killed right after push-v3's first episode file is written (before its record, and
-    before any progress of push-v3 is saved), then run again: the same progress, summary and
-    episode files as an uninterrupted collection, full-horizon returns included."""
+    before any progress of push-v3 is saved), then run again: the same progress, summary,
+    episode log and episode files as an uninterrupted collection, full-horizon returns
+    included (the killed episode's record line is written from its file)."""
     from envs.metaworld import collect as C
 
     names = ["reach-v3", "push-v3"]
@@ -490,7 +491,7 @@ def test_an_interrupted_metaworld_collection_resumes_to_the_unbroken_files(tmp_p
     assert "push-v3" not in C.load_progress(out) and len(EpisodeDataset(out)) == 4
     monkeypatch.setattr(DatasetWriter, "append", real_append)
     C.collect(names, out, 3, **quiet)
-    for name in (C.PROGRESS_FILE, C.SUMMARY_FILE):
+    for name in (C.PROGRESS_FILE, C.SUMMARY_FILE, C.EPISODES_LOG):  # the episode log too: every line
         assert open(os.path.join(out, name)).read() == open(os.path.join(ref, name)).read(), name
     assert _dataset_files(out) == _dataset_files(ref)
     progress = C.load_progress(out)

@@ -34,7 +34,7 @@ from the progress file: every episode's record (success, stored return, stored s
 full-horizon return) is appended to `collect_episodes.jsonl` once the episode is written,
 and each successful episode's file holds the same (`return`, `length`, and `full_return` in
 its `extra` for the full-horizon episodes), which covers a kill between the file and its
-record line. A wave is rerun if any of its episodes has no record; episodes already on disk
+record line: the resumed collection writes that line from the file. A wave is rerun if any of its episodes has no record; episodes already on disk
 are not written again. `collect_progress.json` and `collect_summary.json` are then functions
 of the records alone (no wall-clock figures), so an interrupted and resumed collection leaves
 the same files as an uninterrupted one.
@@ -115,10 +115,12 @@ def _record(success: bool, ret: float, steps: int, full_return: float | None) ->
     return {"success": bool(success), "return": float(ret), "steps": int(steps), "full_return": full_return}
 
 
-def read_records(out: str, dataset: EpisodeDataset | None) -> dict[str, dict[int, dict]]:
+def read_records(out: str, dataset: EpisodeDataset | None, *, complete_log: bool = False) -> dict[str, dict[int, dict]]:
     """task -> episode k -> record, from the episode log and the dataset's episode files (a
     successful episode whose record line a kill cut off is recorded by its own file). A torn
-    last line of the log (a kill mid-append) is ignored; damage elsewhere raises ValueError."""
+    last line of the log (a kill mid-append) is ignored; damage elsewhere raises ValueError.
+    `complete_log` (with the dataset's writer held): the lines the log lacks are appended, in
+    the dataset's order, so that it holds what an uninterrupted collection's would."""
     records: dict[str, dict[int, dict]] = {}
     path = os.path.join(out, EPISODES_LOG)
     lines = open(path).read().splitlines() if os.path.exists(path) else []
@@ -140,6 +142,8 @@ def read_records(out: str, dataset: EpisodeDataset | None) -> dict[str, dict[int
             k, extra = int(m["seed"]), m["extra"]
             if k not in records.setdefault(m["task"], {}):
                 records[m["task"]][k] = _record(True, m["return"], m["length"], extra.get("full_return"))
+                if complete_log:
+                    _append_records(out, m["task"], [(k, records[m["task"]][k])])
     return records
 
 
@@ -524,7 +528,7 @@ def _collect_into(writer: DatasetWriter, names, out: str, episodes: int, *, log,
     _repair_log(out)  # with the writer's lock held: no other collection appends to the log
     ds = EpisodeDataset(out) if writer.num_episodes else None
     written = set() if ds is None else {(t, int(k)) for t, k in zip(ds.column("task"), ds.column("seed"))}
-    records = read_records(out, ds)
+    records = read_records(out, ds, complete_log=True)
     progress = progress_of(records, names, full_return_episodes)
     todo = sum(not _known(records.get(n, {}), k, full_return_episodes) for n in names for k in range(episodes))
     at_once = min(tasks_at_once, len(names))
