@@ -503,6 +503,31 @@ def test_an_interrupted_metaworld_collection_resumes_to_the_unbroken_files(tmp_p
     assert open(os.path.join(out, C.PROGRESS_FILE)).read() == open(os.path.join(ref, C.PROGRESS_FILE)).read()
 
 
+@pytest.mark.parametrize("killed_after", [1, 3])
+def test_an_interrupted_maze_collection_resumes_to_the_unbroken_files(tmp_path, monkeypatch, killed_after):
+    """Killed right after its n-th episode file, then run again: the same episode files, in
+    the same order (file names), as an uninterrupted collection."""
+    from envs.maze import collect as M
+
+    scenes, ref, out = ("Convoy", "Beach"), str(tmp_path / "ref"), str(tmp_path / "out")
+    M.collect(ref, scenes, 3, seed=0, batch=4, progress=False)
+    real_append, written = DatasetWriter.append, []
+
+    def killed(self, episode):
+        written.append(real_append(self, episode))
+        if len(written) == killed_after:
+            raise Killed
+        return written[-1]
+
+    monkeypatch.setattr(DatasetWriter, "append", killed)
+    with pytest.raises(Killed):
+        M.collect(out, scenes, 3, seed=0, batch=4, progress=False)
+    monkeypatch.setattr(DatasetWriter, "append", real_append)
+    assert len(EpisodeDataset(out)) == killed_after
+    M.collect(out, scenes, 3, seed=0, batch=4, progress=False)
+    assert _dataset_files(out) == _dataset_files(ref)
+
+
 def _full_disk_after(monkeypatch, n_files: int):
     """The n-th episode file write onwards fails as a full disk would (ENOSPC mid-write)."""
     real_write, calls = episodes_lib._write_episode_file, []

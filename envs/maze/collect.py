@@ -9,9 +9,9 @@ Each stored step pairs the observation o_t with the expert's action a_t taken fr
 Episodes are drawn in waves of `--batch` envs that step in lock step (jitted chunks of
 `--chunk` steps) until every one has stopped; finished episodes are then written
 atomically (dm_jax.data.DatasetWriter). Episode k of scene s always comes from the same
-key, so an interrupted collection resumes where the dataset's per-scene counts stop and
-produces the same episodes as an uninterrupted one. Failed expert episodes are counted
-and not written.
+key, so an interrupted collection replays the uninterrupted one's waves, passing over
+those the disk already decides and running the rest (`_run_waves`): it writes the same
+episode files, numbered alike. Failed expert episodes are counted and not written.
 
 The summary table is rebuilt from the dataset (`scene_summary`), so a resumed collection
 reports what an uninterrupted one does: per scene the episodes written, their steps and mean
@@ -246,15 +246,12 @@ def collect(
 def _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, noise, config, progress) -> int:
     """The waves still needed, into the open `writer`; returns the frames written."""
     have = writer.count_by_task()
-    # Episode k of scene s is drawn from episode_key(seed, s, k); a failed expert episode
-    # is skipped and the next k taken, so resuming continues at the dataset's count.
-    next_k = {s: 0 for s in scenes}
+    on_disk: set[tuple[str, int]] = set()  # (scene, k) of the episodes already written
     if sum(have.values()):
         ds = EpisodeDataset(out)
         for i in range(len(ds)):
             m = ds.meta(i)
-            if m["task"] in next_k:
-                next_k[m["task"]] = max(next_k[m["task"]], int(m["seed"]) + 1)
+            on_disk.add((m["task"], int(m["seed"])))
             if m["extra"].get("expert_noise", 0.0) != noise:
                 raise ValueError(
                     f"{out} holds episodes of expert noise {m['extra'].get('expert_noise', 0.0)}, not {noise}: "
@@ -266,35 +263,61 @@ def _collect_into(writer, out, scenes, episodes, seed, batch, diff, chunk, noise
                     f"{out} holds episodes {'with' if held else 'without'} the pointgoal state vector: collect "
                     f"into another folder or pass the same --pointgoal"
                 )
-    need = {s: max(0, episodes - have.get(s, 0)) for s in scenes}
-    with progress_bar(sum(need.values()), desc="maze expert episodes", enabled=progress) as bar:
-        return _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, noise, config, bar)
+    todo = sum(max(0, episodes - have.get(s, 0)) for s in scenes)
+    with progress_bar(todo, desc="maze expert episodes", enabled=progress) as bar:
+        return _run_waves(writer, scenes, episodes, on_disk, seed, batch, diff, chunk, noise, config, bar)
 
 
-def _run_waves(writer, scenes, need, next_k, seed, batch, diff, chunk, noise, config, bar) -> int:
+def _wave_items(group, need: dict, next_k: dict, batch: int) -> list[tuple[str, int]]:
+    """The next wave: round-robin over the group's scenes, up to `batch` episodes still needed
+    (each scene's keys in order; `next_k` advances past those taken)."""
+    items, queued = [], dict.fromkeys(group, 0)
+    while len(items) < batch and any(need[s] > queued[s] for s in group):
+        for s in group:
+            if need[s] > queued[s] and len(items) < batch:
+                items.append((s, next_k[s]))
+                next_k[s] += 1
+                queued[s] += 1
+    return items
+
+
+def _run_waves(writer, scenes, episodes, on_disk, seed, batch, diff, chunk, noise, config, bar) -> int:
+    """The waves of an uninterrupted collection, in its order. Episode k of a scene is written
+    or failed for good (episode_key), and a scene's keys are tried and written in order, so
+    the disk decides a wave already run: an episode there was written, one missing below a
+    later written key of its scene failed. Such waves are passed over; the first one the disk
+    does not decide (where the collection stopped) and the rest are run, writing what is not
+    on disk yet, so a resumed collection writes the files, and numbers them, as an
+    uninterrupted one does."""
     difficulty = DIFFICULTIES[diff]
+    last_k = {}
+    for s, k in on_disk:
+        last_k[s] = max(last_k.get(s, -1), k)
+    decided = lambda s, k: (s, k) in on_disk or k < last_k.get(s, -1)  # noqa: E731
+    need = {s: episodes for s in scenes}
+    next_k = {s: 0 for s in scenes}
     frames = 0
     # Scenes go in groups of a fixed size (the last one padded with repeats), so every
     # group's stacked scene table has the same shapes and the jitted rollout compiles once.
     size = min(len(scenes), SCENE_GROUP)
     for g in range(0, len(scenes), size):
         group = scenes[g : g + size]
-        if not any(need[s] for s in group):
-            continue
-        padded = tuple(group) + tuple(group[: size - len(group)]) * (size // max(len(group), 1) + 1)
-        env = MazeEnv.from_names(padded[:size], config)
+        env = None
         while any(need[s] for s in group):
-            # Round-robin over the group's scenes, up to `batch` episodes still needed.
-            items, queued = [], dict.fromkeys(group, 0)
-            while len(items) < batch and any(need[s] > queued[s] for s in group):
-                for s in group:
-                    if need[s] > queued[s] and len(items) < batch:
-                        items.append((s, next_k[s]))
-                        next_k[s] += 1
-                        queued[s] += 1
+            items = _wave_items(group, need, next_k, batch)
+            if all(decided(s, k) for s, k in items):  # run before: what the disk holds of it stands
+                for s, k in items:
+                    need[s] -= (s, k) in on_disk
+                continue
+            if env is None:
+                padded = tuple(group) + tuple(group[: size - len(group)]) * (size // max(len(group), 1) + 1)
+                env = MazeEnv.from_names(padded[:size], config)
             keys = jnp.stack([episode_key(seed, s, k) for s, k in items])
             scene_ids = jnp.asarray([group.index(s) for s, _ in items], jnp.int32)
             for (s, k), ep in zip(items, collect_wave(env, keys, scene_ids, diff, chunk, noise)):
+                if (s, k) in on_disk:  # written before the collection stopped
+                    need[s] -= 1
+                    continue
                 if not (ep["valid"] and ep["metrics"]["success"] > 0) or need[s] == 0:
                     continue  # a failed expert episode (scene_summary counts the keys skipped)
                 n = len(ep["action"])
