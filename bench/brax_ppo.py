@@ -20,8 +20,8 @@ refuses to run: PPO on MJX on a CPU takes hours. (`num_timesteps=0` would not do
 returns before it builds the training epoch.)
 
 brax 0.14.2's training code replicates its state over the devices with
-`jax.device_put_replicated`, which the pinned jax (0.10) no longer has; `_replicate_shim`
-provides it (the value stacked once per device, sharded over them) before ppo.train runs.
+`jax.device_put_replicated`, which the pinned jax (0.10) no longer has; importing
+envs.brax_envs supplies it (`envs.brax_envs.supply_device_put_replicated`).
 """
 
 from __future__ import annotations
@@ -70,24 +70,6 @@ PPO = {
 SMOKE = dict(num_envs=4, batch_size=4, num_minibatches=2, unroll_length=5, num_timesteps=40, num_evals=1)
 
 
-def _replicate_shim() -> None:
-    """jax.device_put_replicated for brax's training code, where jax no longer has it: x with
-    a new leading axis of len(devices), one slice on each device (what pmap takes)."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    if "device_put_replicated" in vars(jax):
-        return
-
-    def device_put_replicated(x, devices):
-        mesh = jax.sharding.Mesh(np.asarray(devices), ("devices",))
-        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("devices"))
-        return jax.tree.map(lambda a: jax.device_put(jnp.stack([a] * len(devices)), sharding), x)
-
-    jax.device_put_replicated = device_put_replicated
-
-
 def make_env(env: str, task: str = "reach-v3"):
     """The brax env of a bench row, by its registered name."""
     import brax.envs
@@ -107,7 +89,8 @@ def run(env: str = "maze", task: str = "reach-v3", *, smoke: bool = False, seed:
     import numpy as np
     from brax.training.agents.ppo import train as ppo
 
-    _replicate_shim()
+    import envs.brax_envs  # noqa: F401 -- the registered envs, and what brax's training code needs of jax
+
     settings = dict(PPO[env])
     if smoke:
         settings.update(SMOKE, run_evals=False)

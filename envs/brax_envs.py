@@ -45,6 +45,12 @@ distance, whether the last forward step hit a wall) and draws no frames (fast).
 
 Metrics (summed over an episode by EpisodeWrapper): `success` is 1 on the step an episode
 first succeeds (its sum is the episode's success); the maze adds `spl` on that step.
+
+brax's own training code (PPO, SAC: `brax.training.agents.*`) replicates its state over the
+devices with `jax.device_put_replicated`, which the pinned jax no longer has; importing this
+module supplies it (`supply_device_put_replicated`, a no-op where jax has it), so
+`ppo.train(environment=brax.envs.get_environment("dualmind_maze"), ...)` runs with nothing
+else to import or patch.
 """
 
 from __future__ import annotations
@@ -66,6 +72,25 @@ from .metaworld import make as make_metaworld
 from .metaworld import reference, registry
 from .metaworld.task import ACTION_DIM, OBS_DIM
 from .metaworld.variations import eval_variations, sample_variation
+
+
+def supply_device_put_replicated() -> None:
+    """Gives jax `device_put_replicated(x, devices)` where it lacks it (jax >= 0.8 removed it;
+    brax 0.14.2's PPO and SAC call it): every array of `x` with a new leading axis of
+    len(devices), one slice on each device, as pmap takes it."""
+    if "device_put_replicated" in vars(jax):
+        return
+    import numpy as np
+
+    def device_put_replicated(x, devices):
+        mesh = jax.sharding.Mesh(np.asarray(devices), ("devices",))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("devices"))
+        return jax.tree.map(lambda a: jax.device_put(jnp.stack([a] * len(devices)), sharding), x)
+
+    jax.device_put_replicated = device_put_replicated
+
+
+supply_device_put_replicated()
 
 # The project's own step limits, lifted: brax's EpisodeWrapper owns the time limit here.
 NO_LIMIT = 2**31 - 1

@@ -129,3 +129,44 @@ def test_mjx_metaworld_wrapped_steps_and_auto_resets():
     # auto-reset: the step after the truncation starts from the first state again
     np.testing.assert_allclose(np.asarray(third.obs), np.asarray(first.obs), atol=1e-6)
     assert (np.asarray(third.pipeline_state.steps) == 1).all()
+
+
+PPO_AS_A_USER_RUNS_IT = """
+import json
+import brax.envs
+import jax
+import numpy as np
+from brax.training.agents.ppo import train as ppo
+import envs.brax_envs  # the registered envs; nothing else to import or patch
+
+env = brax.envs.get_environment("dualmind_maze", scenes="Convoy", difficulty="easy", obs="pointgoal")
+snapshots = []
+_, params, _ = ppo.train(
+    environment=env, num_timesteps=400, episode_length=50, num_envs=4, batch_size=4, num_minibatches=2,
+    unroll_length=5, num_updates_per_batch=1, num_evals=1, run_evals=False, seed=0,
+    policy_params_fn=lambda step, make, p: snapshots.append((int(step), jax.tree.map(np.asarray, p[1]))),
+)
+moved = max(float(np.abs(a - b).max()) for a, b in zip(*(jax.tree.leaves(s[1]) for s in (snapshots[0], snapshots[-1]))))
+finite = all(bool(np.isfinite(x).all()) for x in jax.tree.leaves(params) if hasattr(x, "shape"))
+print("RESULT", json.dumps(dict(steps=snapshots[-1][0], moved=moved, finite=finite)))
+"""
+
+
+def test_brax_ppo_trains_on_the_maze_with_nothing_patched():
+    """brax's own PPO on the registered maze, as a user calls it: a fresh interpreter that only
+    imports envs.brax_envs (whose shim supplies what brax's training code needs of the pinned
+    jax), 400 env steps on the CPU (10 PPO updates of 4 envs x 5 steps x 2 minibatches)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env = dict(os.environ, PYTHONPATH=repo, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir or "")
+    res = subprocess.run(
+        [sys.executable, "-c", PPO_AS_A_USER_RUNS_IT], cwd=repo, env=env, capture_output=True, text=True, timeout=900
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    (line,) = [x for x in res.stdout.splitlines() if x.startswith("RESULT ")]
+    out = json.loads(line.removeprefix("RESULT "))
+    assert out["steps"] == 400 and out["finite"] and out["moved"] > 0
