@@ -12,6 +12,9 @@ one of their episodes as a `gymnasium.Env` (what Gymnasium's env checker takes).
     envs = MazeVectorEnv(16, scenes="eval", difficulty="easy")      # {"rgb", "imagegoal"}, Discrete(4)
     env = SingleEnv(MetaWorldVectorEnv("reach-v3", 1, autoreset_mode=AutoresetMode.DISABLED))
 
+    env = gymnasium.make("DualMind/MetaWorld-pick-place-v3")             # registered on import, one id a task
+    envs = gymnasium.make_vec("DualMind/Maze-v0", num_envs=16, scenes="eval")
+
 A batch steps as one call of the project's batched env (NativeEnv's threads; the maze's
 jit(vmap)), and episodes that end are reset in place (`autoreset_mode`: Gymnasium's
 default NEXT_STEP, SAME_STEP, or DISABLED with `reset(options={"reset_mask": ...})`).
@@ -38,6 +41,7 @@ from .maze import DIFFICULTIES, MazeConfig, MazeEnv, difficulty_index, episode_m
 from .maze.motion import NUM_ACTIONS
 from .metaworld import make as make_metaworld
 from .metaworld import reference
+from .metaworld.registry import ALL_TASKS
 from .metaworld.render import FRAME_SIZE
 from .metaworld.task import ACTION_DIM, MAX_PATH_LENGTH
 from .metaworld.variations import MAX_DRAWS, eval_variations
@@ -389,3 +393,46 @@ def _first(x):
     if isinstance(x, dict):
         return {k: _first(v) for k, v in x.items() if not k.startswith("_")}
     return np.array(x[0])
+
+
+# --------------------------------------------------------------------------------------
+# Gymnasium's registry: gym.make / gym.make_vec
+# --------------------------------------------------------------------------------------
+
+MAZE_ID = "DualMind/Maze-v0"
+
+
+def metaworld_id(task: str) -> str:
+    """A Meta-World task's Gymnasium id: DualMind/MetaWorld-<task>, its -v3 the id's version."""
+    return f"DualMind/MetaWorld-{task}"
+
+
+def maze_env(**options) -> SingleEnv:
+    """gym.make's entry point for MAZE_ID: one maze episode at a time (MazeVectorEnv's options)."""
+    return SingleEnv(MazeVectorEnv(1, autoreset_mode=AutoresetMode.DISABLED, **options))
+
+
+def metaworld_env(task: str, **options) -> SingleEnv:
+    """gym.make's entry point for metaworld_id(task): one episode at a time (MetaWorldVectorEnv's options)."""
+    return SingleEnv(MetaWorldVectorEnv(task, 1, autoreset_mode=AutoresetMode.DISABLED, **options))
+
+
+def register_envs() -> None:
+    """Registers MAZE_ID and metaworld_id(task) for each of the 50 tasks with Gymnasium (done
+    on import; again, it changes nothing). gym.make builds a SingleEnv, gym.make_vec the
+    vector env itself (its vector entry point); keyword arguments are the env's options.
+    The envs truncate at their own horizon (max_steps), so the specs set no
+    max_episode_steps (which would add a TimeLimit wrapper)."""
+    specs = [(MAZE_ID, "maze_env", "MazeVectorEnv", {})]
+    specs += [(metaworld_id(t), "metaworld_env", "MetaWorldVectorEnv", {"task": t}) for t in ALL_TASKS]
+    for env_id, single, vector, kwargs in specs:
+        if env_id not in gym.registry:
+            gym.register(
+                env_id,
+                entry_point=f"{__name__}:{single}",
+                vector_entry_point=f"{__name__}:{vector}",
+                kwargs=kwargs,
+            )
+
+
+register_envs()

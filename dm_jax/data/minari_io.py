@@ -26,6 +26,7 @@ What an exported episode holds (one Minari episode per stored episode, in id ord
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 from collections.abc import Iterator
@@ -76,6 +77,33 @@ def _spaces(ds: EpisodeDataset, has_goal: bool):
     else:
         action = spaces.Box(-1.0, 1.0, (METAWORLD_ACTION_DIM,), np.float32)
     return spaces.Dict(parts), action
+
+
+def env_spec(ds: EpisodeDataset):
+    """The Gymnasium spec of the env a dataset's episodes come from (envs/gym_envs.py's ids),
+    which the export records so that Minari's `recover_environment()` builds it: the maze
+    over the dataset's scenes at its frame size; the task of a one-task Meta-World dataset,
+    with image observations at the frame size where it has frames. None where no one
+    registered env runs them all (several Meta-World tasks, tasks of neither env)."""
+    import gymnasium as gym
+
+    from envs import gym_envs  # registers the ids
+    from envs.maze.splits import SPLITS
+    from envs.metaworld.registry import ALL_TASKS
+
+    tasks = list(ds.tasks)
+    if ds.domain == "maze" and ds.has_frames and set(tasks) <= {n for names in SPLITS.values() for n in names}:
+        h, w = ds.frame_size
+        if h != w:
+            return None
+        return dataclasses.replace(gym.spec(gym_envs.MAZE_ID), kwargs={"scenes": tasks, "image_size": h})
+    if ds.domain == "metaworld" and len(tasks) == 1 and tasks[0] in ALL_TASKS:
+        base = gym.spec(gym_envs.metaworld_id(tasks[0]))
+        options = {"obs": "state"}
+        if ds.has_frames and ds.frame_size[0] == ds.frame_size[1]:
+            options = {"obs": "image", "render_size": ds.frame_size[0]}
+        return dataclasses.replace(base, kwargs={**base.kwargs, **options})
+    return None
 
 
 def _goal_shapes(ds: EpisodeDataset) -> set:
@@ -194,7 +222,10 @@ def export_minari(
         "source": str(Path(dataset_dir).resolve()),
         "final_observation": FINAL_OBSERVATION,
     }
-    storage.update_metadata({METADATA_KEY: info})
+    spec = env_spec(ds)
+    # recorded here rather than passed to Minari, which would build the env (a maze of many
+    # scenes takes minutes) only to read spaces the export already has
+    storage.update_metadata({METADATA_KEY: info, **({"env_spec": spec.to_json()} if spec is not None else {})})
     return minari.load_dataset(dataset_id)
 
 

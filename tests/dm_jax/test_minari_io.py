@@ -126,3 +126,51 @@ def test_a_truncated_minari_file_is_one_line_naming_it(tmp_path, minari_root, ca
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith(f"error: {path}: ") and "truncated" in err, err
     assert not (tmp_path / "back").exists()  # nothing half-imported left behind
+
+
+def _maze_dataset(root, n=2, size=32):
+    rng = np.random.default_rng(0)
+    with DatasetWriter(root, fsync=False) as w:
+        for k in range(n):
+            steps = 4 + k
+            w.append(
+                Episode(
+                    task="Convoy",
+                    domain="maze",
+                    state=np.zeros((steps, 44), np.float32),
+                    action=habitat_action(rng.integers(0, 4, steps)),
+                    reward=rng.normal(size=steps),
+                    success=np.arange(steps) == steps - 1,
+                    frames=rng.integers(0, 255, (steps, size, size, 3), dtype=np.uint8),
+                    prompt_image=rng.integers(0, 255, (size, size, 3), dtype=np.uint8),
+                    seed=k,
+                )
+            )
+    return EpisodeDataset(root)
+
+
+def test_the_export_records_its_env_so_minari_recovers_it(tmp_path, minari_root):
+    """A maze dataset exports the spec of DualMind/Maze-v0 over its scenes at its frame size,
+    a one-task Meta-World dataset that task's id: `recover_environment()` builds a working env
+    whose actions are the dataset's."""
+    _maze_dataset(tmp_path / "maze")
+    ds = export_minari(tmp_path / "maze", "dualmind/maze-env-v0", progress=False)
+    assert ds.spec.env_spec.id == "DualMind/Maze-v0" and ds.spec.env_spec.kwargs["scenes"] == ["Convoy"]
+    env = minari.load_dataset("dualmind/maze-env-v0").recover_environment()
+    assert env.action_space == ds.action_space
+    obs, _ = env.reset(seed=0)
+    assert obs["rgb"].shape == (32, 32, 3) and obs in env.observation_space
+    env.step(env.action_space.sample())
+
+    from envs.metaworld.collect import collect
+
+    data = str(tmp_path / "reach")
+    collect(["reach-v3"], data, 1, obs="state", batch=1, full_return_episodes=0, progress_bar=False, log=lambda *a: 0)
+    ds = export_minari(data, "dualmind/reach-env-v0", progress=False)
+    assert ds.spec.env_spec.id == "DualMind/MetaWorld-reach-v3"
+    env = ds.recover_environment(threads=1)
+    assert env.action_space == ds.action_space
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (39,)
+    env.step(env.action_space.sample())
+    env.close()

@@ -99,3 +99,37 @@ def test_bad_arguments_name_what_is_wrong():
     with pytest.raises(ValueError, match="actions must have shape"):
         envs.step(np.zeros((3, 4), np.float32))
     envs.close()
+
+
+def test_ids_are_registered_and_gym_make_and_make_vec_build_them():
+    """`import envs.gym_envs` registers DualMind/Maze-v0 and one id per Meta-World task, each
+    with a spec: gym.make gives one episode at a time (a gymnasium.Env), gym.make_vec the
+    batched env itself (the spec's vector entry point)."""
+    import gymnasium as gym
+
+    assert {f"DualMind/MetaWorld-{t}" for t in ALL_TASKS} | {"DualMind/Maze-v0"} <= set(gym.registry)
+    spec = gym.spec("DualMind/Maze-v0")
+    assert spec.namespace == "DualMind" and spec.vector_entry_point is not None
+
+    env = gym.make("DualMind/Maze-v0", scenes="Convoy", image_size=16)
+    obs, _ = env.reset(seed=0)
+    assert env.spec.id == "DualMind/Maze-v0" and obs in env.observation_space
+    obs, reward, terminated, truncated, info = env.step(STOP)
+    assert terminated and "spl" in info
+    envs = gym.make_vec("DualMind/Maze-v0", num_envs=3, scenes="Convoy", image_size=16)
+    assert isinstance(envs, MazeVectorEnv) and envs.num_envs == 3
+    obs, _ = envs.reset(seed=0)
+    assert obs["rgb"].shape == (3, 16, 16, 3)
+
+    env = gym.make("DualMind/MetaWorld-reach-v3", threads=1)
+    obs, _ = env.reset(seed=0)
+    assert env.spec.id == "DualMind/MetaWorld-reach-v3" and obs.shape == (39,)
+    obs, reward, *_ = env.step(env.action_space.sample())
+    assert reward > 0
+    env.close()
+    envs = gym.make_vec("DualMind/MetaWorld-reach-v3", num_envs=2, threads=1)
+    assert isinstance(envs, MetaWorldVectorEnv) and envs.task.name == "reach-v3"
+    envs.reset(seed=0)
+    _, reward, *_ = envs.step(envs.action_space.sample())
+    assert reward.shape == (2,)
+    envs.close()
