@@ -245,7 +245,9 @@ def _episode_meta(ep: Episode, image_format: str, quality: int) -> dict:
     }
 
 
-def _write_episode_file(path: Path, ep: Episode, meta: dict, image_format: str, quality: int, fsync: bool) -> None:
+def _write_episode_file(
+    path: Path, ep: Episode, meta: dict, image_format: str, quality: int, fsync: bool, encoded=None
+) -> None:
     def add(zf, name, data):
         zf.writestr(zipfile.ZipInfo(name, _ZIP_EPOCH), data, compress_type=zipfile.ZIP_STORED)
 
@@ -257,7 +259,7 @@ def _write_episode_file(path: Path, ep: Episode, meta: dict, image_format: str, 
             if ep.prompt_image is not None:
                 add(zf, _PROMPT_IMAGE, _npy_bytes(ep.prompt_image))
             if ep.frames is not None:
-                blobs = [_encode_frame(fr, image_format, quality) for fr in ep.frames]
+                blobs = encoded or [_encode_frame(fr, image_format, quality) for fr in ep.frames]
                 sizes = np.array([len(b) for b in blobs], np.int64)
                 table = np.stack(
                     [np.cumsum(sizes) - sizes, sizes, np.array([zlib.crc32(b) for b in blobs], np.int64)], axis=1
@@ -502,19 +504,23 @@ class _EpisodeFile:
                 raise DatasetError(f"{self.path}: {_FRAME_INDEX} points outside {_FRAMES}")
         return table, start
 
-    def frames(self, steps: np.ndarray) -> np.ndarray:
+    def blob(self, s: int) -> bytes:
+        """Frame s as stored (JPEG bytes, or raw pixels), checked against its CRC-32."""
         if self._frames_loc is None:  # one assignment, so a racing thread sees all or nothing
             self._frames_loc = self._locate_frames()
         table, start = self._frames_loc
+        off, n, crc = (int(v) for v in table[s])
+        blob = os.pread(self._f.fileno(), n, start + off)
+        if len(blob) != n or zlib.crc32(blob) != crc:
+            raise DatasetError(f"{self.path}: frame {s} is damaged (size or CRC mismatch)")
+        return blob
+
+    def frames(self, steps: np.ndarray) -> np.ndarray:
         fr = self.meta["frames"]
         h, w = fr["height"], fr["width"]
         out = np.empty((len(steps), h, w, 3), np.uint8)
-        fd = self._f.fileno()
         for j, s in enumerate(steps):
-            off, n, crc = (int(v) for v in table[s])
-            blob = os.pread(fd, n, start + off)
-            if len(blob) != n or zlib.crc32(blob) != crc:
-                raise DatasetError(f"{self.path}: frame {s} is damaged (size or CRC mismatch)")
+            blob = self.blob(s)
             if fr["format"] == "raw":
                 out[j] = np.frombuffer(blob, np.uint8).reshape(h, w, 3)
                 continue
@@ -664,6 +670,15 @@ class EpisodeDataset:
             raise IndexError(f"steps {steps.tolist()} out of range for an episode of {n} steps")
         return f.frames(steps)
 
+    def frame_bytes(self, i: int) -> list[bytes]:
+        """Every frame of episode i as stored (JPEG bytes in a "jpeg" dataset, raw pixels in a
+        "raw" one), CRC-checked and not decoded: what an export passes on unchanged."""
+        f = self._file(i)
+        if f.meta["frames"] is None:
+            raise ValueError(f"{f.path}: the dataset has no frames (state-only)")
+        with _reading(f.path):
+            return [f.blob(s) for s in range(f.meta["length"])]
+
     def episode(self, i: int, *, frames: bool = True) -> Episode:
         i = self._check(i)
         m = self._metas[i]
@@ -703,6 +718,23 @@ def _fsync_dir(path: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def _check_encoded(encoded, ep: Episode, image_format: str) -> list[bytes]:
+    """Encoded frames for `ep`, as bytes, each one decoding to its frames' size."""
+    if image_format != "jpeg" or ep.frames is None:
+        raise ValueError("encoded_frames needs a jpeg dataset and an episode with frames")
+    blobs = [bytes(b) for b in encoded]
+    if len(blobs) != len(ep):
+        raise ValueError(f"episode {ep.task!r} seed {ep.seed}: {len(blobs)} encoded frames for {len(ep)} steps")
+    for s, blob in enumerate(blobs):
+        img = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_COLOR)
+        if img is None or img.shape != ep.frames.shape[1:]:
+            raise ValueError(
+                f"episode {ep.task!r} seed {ep.seed}: encoded frame {s} does not decode to "
+                f"{'x'.join(map(str, ep.frames.shape[1:]))}"
+            )
+    return blobs
 
 
 class DatasetWriter:
@@ -785,12 +817,17 @@ class DatasetWriter:
         ):
             raise ValueError(f"episode frames {frames}; {self.root} stores {want}")
 
-    def append(self, episode: Episode) -> int:
-        """Writes one episode; returns its id (the number in its file name)."""
+    def append(self, episode: Episode, *, encoded_frames: list[bytes] | None = None) -> int:
+        """Writes one episode; returns its id (the number in its file name). `encoded_frames`
+        (a "jpeg" dataset): the frames' JPEG bytes, stored unchanged instead of encoding
+        `episode.frames` again (an import passing another dataset's bytes through); each must
+        decode to a frame of `episode.frames`' size."""
         if not self._lock.held:
             raise ValueError("append on a closed DatasetWriter")
         # A copy through __init__ re-validates fields reassigned after construction.
         episode = dataclasses.replace(episode)
+        if encoded_frames is not None:
+            encoded_frames = _check_encoded(encoded_frames, episode, self.image_format)
         meta = _episode_meta(episode, self.image_format, self.jpeg_quality)
         try:
             line_meta = json.loads(_dumps(meta))  # fails here, not half-way through a file
@@ -802,7 +839,7 @@ class DatasetWriter:
         final = self._ep_dir / name
         tmp = self._ep_dir / f".{name}{_TEMP_MARK}{os.getpid()}"
         try:
-            _write_episode_file(tmp, episode, meta, self.image_format, self.jpeg_quality, self._fsync)
+            _write_episode_file(tmp, episode, meta, self.image_format, self.jpeg_quality, self._fsync, encoded_frames)
             os.replace(tmp, final)
         except OSError as e:  # a full disk: the partial file goes (finally), the dataset is as it was
             raise OSError(e.errno, e.strerror, str(final)) from e

@@ -36,7 +36,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("dataset", help="the episode dataset directory")
     ap.add_argument("out", help="the Minari dataset id to write (namespace/name-vN)")
     ap.add_argument("--minari-root", default=None, help="Minari's datasets path (default: $MINARI_DATASETS_PATH)")
-    ap.add_argument("--raw-images", action="store_true", help="store image observations raw, not JPEG-encoded")
+    ap.add_argument(
+        "--raw-images",
+        action="store_true",
+        help="store image observations as decoded pixels (default: a JPEG dataset's frames as their stored bytes, "
+        "unchanged, in Minari's JPEG encoding, and goal images as PNG)",
+    )
     ap.add_argument("--author", default=None)
     ap.add_argument("--author-email", default=None)
     ap.add_argument("--description", default=None)

@@ -2,8 +2,8 @@
 
     python -m dm_jax.data.import_minari dualmind/metaworld-tiny-v0 data/mw-back
 
-A dataset that dm_jax.data.export wrote comes back as it was (bar Minari's JPEG encoding of
-images); another one needs a vector observation (or a Dict of "state" and "image") of at most
+A dataset that dm_jax.data.export wrote comes back as it was, frames bit for bit (their
+JPEG bytes pass through unchanged); another one needs a vector observation (or a Dict of "state" and "image") of at most
 44 dims and a Discrete(4) or at most 4-d Box action (dm_jax/data/minari_io.py).
 """
 
@@ -35,7 +35,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--domain", choices=DOMAINS, default=None, help="default: the export's, else from the action space")
     ap.add_argument("--task", default=None, help="the task of episodes whose metadata names none")
     ap.add_argument("--prompt-text", default=None, help="the prompt of episodes whose metadata has none")
-    ap.add_argument("--image-format", choices=("jpeg", "raw"), default="jpeg")
+    ap.add_argument(
+        "--image-format",
+        choices=("jpeg", "raw"),
+        default=None,
+        help="how the episode dataset stores frames (default: as the Minari dataset does; its JPEG bytes "
+        "are kept unchanged, so a round trip of dm_jax.data.export is bit-exact)",
+    )
     add_progress_argument(ap)
     return ap
 

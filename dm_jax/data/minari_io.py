@@ -8,9 +8,10 @@
 
 What an exported episode holds (one Minari episode per stored episode, in id order):
   observations  L + 1 steps. A Dict of the domain's own parts: "state" (Meta-World's 39-d
-                vector; the maze has none), "image" (the frames, uint8 [H, W, 3]) and
+                vector; the maze has none), "image" (the frames, uint8 [H, W, 3]; in
+                Minari's JPEG encoding, the stored JPEG bytes unchanged) and
                 "goal_image" (the episode's prompt image, the maze's goal view, repeated at
-                every step as Habitat's imagegoal sensor is). The collectors store o_t with
+                every step as Habitat's imagegoal sensor is; PNG in the JPEG encoding). The collectors store o_t with
                 the a_t taken from it and not the observation after the last action, so the
                 last observation repeats o_{L-1} (the metadata says so).
   actions       Meta-World's 4-d action in [-1, 1]; the maze's Discrete(4) action.
@@ -32,6 +33,7 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from dm_jax.data.episodes import DOMAINS, DatasetError, DatasetWriter, Episode, EpisodeDataset
@@ -115,8 +117,9 @@ def _with_final(x: np.ndarray) -> np.ndarray:
     return np.concatenate([x, x[-1:]], axis=0)
 
 
-def episode_buffer(ep: Episode, ds: EpisodeDataset, has_goal: bool):
-    """One stored episode as a Minari EpisodeBuffer (see the module doc)."""
+def episode_buffer(ep: Episode, ds: EpisodeDataset, has_goal: bool, encoded: tuple[str, ...] = ()):
+    """One stored episode as a Minari EpisodeBuffer (see the module doc); the observations
+    named in `encoded` are left out (`_write_encoded` writes them)."""
     from minari.data_collector import EpisodeBuffer
 
     n = len(ep)
@@ -124,9 +127,9 @@ def episode_buffer(ep: Episode, ds: EpisodeDataset, has_goal: bool):
     width = STATE_WIDTH[ep.domain]
     if width:
         obs["state"] = _with_final(ep.state[:, :width])
-    if ds.has_frames:
+    if ds.has_frames and "image" not in encoded:
         obs["image"] = _with_final(ep.frames)
-    if has_goal:
+    if has_goal and "goal_image" not in encoded:
         obs["goal_image"] = np.repeat(ep.prompt_image[None], n + 1, axis=0)
     if ep.domain == "maze":
         actions = np.rint(ep.action[:, 0] * 5.0).astype(np.int64)  # tokenize.habitat_action's a / 5
@@ -158,6 +161,60 @@ def _episode_metadata(meta: dict) -> dict:
     return out
 
 
+# --- image observations as encoded bytes ---------------------------------------------------
+# With Minari's JPEG encoding on, its HDF5 storage holds each image observation (a Box space
+# of uint8 [H, W, 3] in 0..255, at least 32 x 32: minari's is_image_space) as one uint8 array
+# of encoded bytes per step (episode_<i>/observations/<key>, variable length), which its
+# reader opens with PIL, whatever the format. Minari would encode the pixels again (JPEG at
+# PIL's quality 75); these leaves are written here instead: a frame's stored JPEG bytes,
+# passed through, and the goal image as PNG (lossless). A plain h5py reader decodes a step
+# with cv2.imdecode(f["episode_0/observations/image"][t], cv2.IMREAD_COLOR) (BGR) or
+# PIL.Image.open(io.BytesIO(...)) (RGB).
+
+
+def _encoded_keys(obs_space) -> tuple[str, ...]:
+    """The observations Minari's JPEG encoding stores as encoded bytes."""
+    from minari.dataset.minari_storage import is_image_space
+
+    return tuple(k for k, sp in obs_space.spaces.items() if k in ("image", "goal_image") and is_image_space(sp))
+
+
+def _hdf5_path(storage) -> Path:
+    return Path(storage._file_path)  # HDF5Storage's data file (minari 0.5.4, as pinned)
+
+
+def _png(image: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError("OpenCV failed to encode a goal image as PNG")
+    return buf.tobytes()
+
+
+def _write_encoded(storage, ds: EpisodeDataset, episodes: range, keys: tuple[str, ...]) -> None:
+    """The `keys` observations of Minari episodes `episodes` (= the dataset's episode ids),
+    L + 1 steps each: the frames' stored bytes, the goal image's PNG at every step."""
+    import h5py
+
+    vlen = h5py.vlen_dtype(np.uint8)
+    with h5py.File(_hdf5_path(storage), "a") as f:
+        for i in episodes:
+            group = f[f"episode_{i}/observations"]
+            for key in keys:
+                if key == "image":
+                    blobs = ds.frame_bytes(i)
+                    blobs.append(blobs[-1])  # the repeated final observation (FINAL_OBSERVATION)
+                else:
+                    blobs = [_png(ds.prompt_image(i))] * (int(ds.lengths[i]) + 1)
+                data = np.empty(len(blobs), object)
+                data[:] = [np.frombuffer(b, np.uint8) for b in blobs]
+                group.create_dataset(key, data=data, dtype=vlen)
+
+
+def _stored_frames(f, episode_id: int) -> list[bytes]:
+    """An episode's encoded frames as Minari stores them (bar the repeated final one)."""
+    return [bytes(b) for b in f[f"episode_{episode_id}/observations/image"][()]][:-1]
+
+
 def _chunks(n: int, size: int) -> Iterator[range]:
     for start in range(0, n, size):
         yield range(start, min(n, start + size))
@@ -177,8 +234,10 @@ def export_minari(
 ):
     """Writes the episode dataset at `dataset_dir` as the Minari dataset `dataset_id`
     (namespace/name-vN) under Minari's datasets path ($MINARI_DATASETS_PATH, else
-    ~/.minari/datasets) and returns it (a minari.MinariDataset). `jpeg_images`: Minari's
-    JPEG encoding of image observations (smaller, lossy); False stores the raw pixels."""
+    ~/.minari/datasets) and returns it (a minari.MinariDataset). `jpeg_images` (a dataset
+    of JPEG frames): Minari's JPEG encoding of image observations, holding the frames' stored
+    bytes unchanged and the goal images as PNG, so nothing is encoded again; False stores the
+    decoded pixels. A dataset of raw frames is stored raw."""
     minari = _minari()
     ds = EpisodeDataset(dataset_dir)
     if len(ds) == 0:
@@ -188,13 +247,17 @@ def export_minari(
         raise DatasetError(f"{dataset_dir}: episodes differ in their prompt image (shapes {sorted(map(str, goals))})")
     has_goal = goals != {None}
     obs_space, action_space = _spaces(ds, has_goal)
+    jpeg = jpeg_images and ds.image_format == "jpeg"
+    encoded = _encoded_keys(obs_space) if jpeg else ()
     tasks = {}
     for m in (ds.meta(i) for i in range(len(ds))):
         tasks.setdefault(m["task"], m["prompt_text"])
     created = None
     with progress_bar(len(ds), desc=f"Minari export {dataset_id}", enabled=progress) as bar:
         for chunk in _chunks(len(ds), EPISODES_PER_WRITE):
-            buffers = [episode_buffer(ds.episode(i), ds, has_goal) for i in chunk]
+            buffers = [
+                episode_buffer(ds.episode(i, frames="image" not in encoded), ds, has_goal, encoded) for i in chunk
+            ]
             if created is None:
                 created = minari.create_dataset_from_buffers(
                     dataset_id,
@@ -208,10 +271,11 @@ def export_minari(
                     algorithm_name=algorithm_name,
                     code_permalink=code_permalink,
                     data_format="hdf5",
-                    jpeg_encoding=jpeg_images,
+                    jpeg_encoding=jpeg,
                 )
             else:
                 created.update_dataset_from_buffer(buffers)
+            _write_encoded(created.storage, ds, chunk, encoded)
             bar.update(len(chunk))
     storage = created.storage
     storage.update_episode_metadata([_episode_metadata(ds.meta(i)) for i in range(len(ds))], range(len(ds)))
@@ -286,17 +350,26 @@ def import_minari(
     domain: str | None = None,
     task: str | None = None,
     prompt_text: str | None = None,
-    image_format: str = "jpeg",
+    image_format: str | None = None,
     progress: bool = True,
 ) -> EpisodeDataset:
     """Writes the local Minari dataset `dataset_id` as an episode dataset at `out` and returns
-    its reader. A dataset this module exported comes back as it was (bar Minari's JPEG
-    encoding of images). Another Minari dataset needs a vector (or Dict "state"/"image")
+    its reader. A dataset this module exported comes back as it was, frames and goal images
+    bit for bit. Another Minari dataset needs a vector (or Dict "state"/"image")
     observation of at most 44 dims and Discrete(4) or a Box of at most 4 dims as its action;
     `domain`, `task` and `prompt_text` fill what its metadata does not say (the task default:
-    the dataset's name); success is read from infos["success"], else from terminations."""
+    the dataset's name); success is read from infos["success"], else from terminations.
+    `image_format` None stores frames as the Minari dataset does: its JPEG-encoded frames as
+    "jpeg", their bytes passed through unchanged (so a round trip of an export is bit-exact),
+    raw pixels as "raw"; "jpeg" or "raw" converts where they differ."""
+    import h5py
+
     minari = _minari()
     ds = minari.load_dataset(dataset_id)
+    dict_obs = hasattr(ds.observation_space, "spaces")
+    stored = _encoded_keys(ds.observation_space) if ds.storage.jpeg_encoding and dict_obs else ()
+    image_format = image_format or ("jpeg" if "image" in stored else "raw")
+    pass_through = "image" in stored and image_format == "jpeg"
     ours = ds.storage.metadata.get(METADATA_KEY) or {}
     domain = domain or ours.get("domain") or _infer_domain(ds.action_space)
     if domain not in DOMAINS:
@@ -307,10 +380,13 @@ def import_minari(
         metas = list(ds.storage.get_episode_metadata(range(ds.total_episodes)))
     if os.path.exists(os.path.join(out, "dataset.json")):
         raise DatasetError(f"{out}: already holds an episode dataset; import into a new directory")
-    with (
-        DatasetWriter(out, image_format=image_format) as writer,
-        progress_bar(ds.total_episodes, desc=f"Minari import {dataset_id}", enabled=progress) as bar,
-    ):
+    with contextlib.ExitStack() as stack:
+        data_file = None
+        if pass_through:  # the frames' encoded bytes are read from the file as they are
+            with _reading(ds):
+                data_file = stack.enter_context(h5py.File(_hdf5_path(ds.storage), "r"))
+        writer = stack.enter_context(DatasetWriter(out, image_format=image_format))
+        bar = stack.enter_context(progress_bar(ds.total_episodes, desc=f"Minari import {dataset_id}", enabled=progress))
         for ep, meta in zip(_episodes(ds), metas):
             state, frames, goal = _split_observations(ep.observations)
             n = len(ep.rewards)
@@ -332,6 +408,8 @@ def import_minari(
             infos = ep.infos or {}
             success = np.asarray(infos["success"])[1:] if "success" in infos else np.asarray(ep.terminations)
             name = meta.get("task", default_task)
+            with _reading(ds):
+                frame_bytes = _stored_frames(data_file, ep.id) if pass_through else None
             writer.append(
                 Episode(
                     task=name,
@@ -347,7 +425,8 @@ def import_minari(
                     seed=int(meta.get("seed", ep.id)),
                     return_=meta.get("return"),
                     extra=json.loads(meta["extra"]) if "extra" in meta else {"minari_id": dataset_id},
-                )
+                ),
+                encoded_frames=frame_bytes,
             )
             bar.update(1)
     return EpisodeDataset(out)

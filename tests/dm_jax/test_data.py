@@ -577,3 +577,21 @@ def test_writers_import_without_the_loader():
         "from dm_jax.data import WindowLoader"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_encoded_frames_are_stored_as_given(tmp_path):
+    """A writer stores frames it is given already encoded byte for byte (what an import passes
+    through), after checking each one decodes to the episode's frame size."""
+    src = tmp_path / "src"
+    _write(src, [_episode(3)])
+    blobs = EpisodeDataset(src).frame_bytes(0)
+    ep = EpisodeDataset(src).episode(0)
+    with DatasetWriter(tmp_path / "dst", fsync=False) as w:
+        w.append(ep, encoded_frames=blobs)
+        with pytest.raises(ValueError, match="2 encoded frames for 3 steps"):
+            w.append(ep, encoded_frames=blobs[:2])
+        with pytest.raises(ValueError, match="encoded frame 1 does not decode to 16x16x3"):
+            w.append(ep, encoded_frames=[blobs[0], b"not an image", blobs[2]])
+    back = EpisodeDataset(tmp_path / "dst")
+    assert len(back) == 1 and back.frame_bytes(0) == blobs
+    np.testing.assert_array_equal(back.episode(0).frames, ep.frames)

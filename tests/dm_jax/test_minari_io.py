@@ -174,3 +174,37 @@ def test_the_export_records_its_env_so_minari_recovers_it(tmp_path, minari_root)
     assert obs.shape == (39,)
     env.step(env.action_space.sample())
     env.close()
+
+
+def test_images_round_trip_bit_exact_with_the_default_flags(tmp_path, minari_root):
+    """JPEG frames go to Minari as the bytes stored (not decoded and encoded again), and come
+    back as those bytes; goal images go as PNG (lossless): the round trip is bit-exact. A
+    plain h5py reader decodes the stored bytes as docs/ecosystem.md says."""
+    import cv2
+    import h5py
+
+    src = write_synthetic_dataset(tmp_path / "src", 3, seed=0, frame_size=48)
+    assert src.image_format == "jpeg"
+    ds = export_minari(tmp_path / "src", "dualmind/exact-v0", progress=False)
+    assert import_cli.main(["dualmind/exact-v0", str(tmp_path / "back"), "--no-progress"]) == 0
+    back = EpisodeDataset(tmp_path / "back")
+    assert back.image_format == "jpeg"
+    for i in range(len(src)):
+        a, b = src.episode(i), back.episode(i)
+        np.testing.assert_array_equal(b.frames, a.frames)
+        np.testing.assert_array_equal(b.prompt_image, a.prompt_image)
+        assert back.frame_bytes(i) == src.frame_bytes(i)
+    # Minari's own reader sees the same pixels (it decodes the same bytes) ...
+    first = next(iter(minari.load_dataset("dualmind/exact-v0").iterate_episodes()))
+    np.testing.assert_array_equal(first.observations["goal_image"][0], src.prompt_image(0))
+    assert np.abs(first.observations["image"][:-1].astype(int) - src.episode(0).frames).max() <= 1  # PIL vs OpenCV
+    # ... and so does h5py with OpenCV, byte for byte what the dataset stores
+    (path,) = (minari_root / "dualmind" / "exact-v0").rglob("*.hdf5")
+    with h5py.File(path, "r") as f:
+        stored = f["episode_0/observations/image"]
+        assert bytes(stored[0]) == src.frame_bytes(0)[0] and len(stored) == len(src.episode(0)) + 1
+        decode = lambda blob: cv2.cvtColor(cv2.imdecode(blob, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)  # noqa: E731
+        rgb, goal = decode(stored[0]), decode(f["episode_0/observations/goal_image"][0])
+    np.testing.assert_array_equal(rgb, src.episode(0).frames[0])
+    np.testing.assert_array_equal(goal, src.prompt_image(0))
+    assert ds.storage.metadata.get("jpeg_encoding") is not False
