@@ -74,25 +74,29 @@ def test_collected_metaworld_episodes_export(tmp_path, minari_root):
         assert ep.terminations[-1] and ep.infos["success"][-1]
 
 
-def test_maze_actions_are_discrete(tmp_path, minari_root):
+def _maze_dataset(root, n=2, size=32):
     rng = np.random.default_rng(0)
-    with DatasetWriter(tmp_path / "maze", fsync=False) as w:
-        for k in range(2):
-            n = 4 + k
+    with DatasetWriter(root, fsync=False) as w:
+        for k in range(n):
+            steps = 4 + k
             w.append(
                 Episode(
                     task="Convoy",
                     domain="maze",
-                    state=np.zeros((n, 44), np.float32),
-                    action=habitat_action(rng.integers(0, 4, n)),
-                    reward=rng.normal(size=n),
-                    success=np.arange(n) == n - 1,
-                    frames=rng.integers(0, 255, (n, 8, 8, 3), dtype=np.uint8),
-                    prompt_image=rng.integers(0, 255, (8, 8, 3), dtype=np.uint8),
+                    state=np.zeros((steps, 44), np.float32),
+                    action=habitat_action(rng.integers(0, 4, steps)),
+                    reward=rng.normal(size=steps),
+                    success=np.arange(steps) == steps - 1,
+                    frames=rng.integers(0, 255, (steps, size, size, 3), dtype=np.uint8),
+                    prompt_image=rng.integers(0, 255, (size, size, 3), dtype=np.uint8),
                     seed=k,
                 )
             )
-    src = EpisodeDataset(tmp_path / "maze")
+    return EpisodeDataset(root)
+
+
+def test_maze_actions_are_discrete(tmp_path, minari_root):
+    src = _maze_dataset(tmp_path / "maze", size=8)
     ds = export_minari(tmp_path / "maze", "dualmind/maze-v0", jpeg_images=False, progress=False)
     assert ds.action_space.n == 4 and set(ds.observation_space.spaces) == {"image", "goal_image"}
     for i, ep in enumerate(ds.iterate_episodes()):
@@ -126,27 +130,6 @@ def test_a_truncated_minari_file_is_one_line_naming_it(tmp_path, minari_root, ca
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith(f"error: {path}: ") and "truncated" in err, err
     assert not (tmp_path / "back").exists()  # nothing half-imported left behind
-
-
-def _maze_dataset(root, n=2, size=32):
-    rng = np.random.default_rng(0)
-    with DatasetWriter(root, fsync=False) as w:
-        for k in range(n):
-            steps = 4 + k
-            w.append(
-                Episode(
-                    task="Convoy",
-                    domain="maze",
-                    state=np.zeros((steps, 44), np.float32),
-                    action=habitat_action(rng.integers(0, 4, steps)),
-                    reward=rng.normal(size=steps),
-                    success=np.arange(steps) == steps - 1,
-                    frames=rng.integers(0, 255, (steps, size, size, 3), dtype=np.uint8),
-                    prompt_image=rng.integers(0, 255, (size, size, 3), dtype=np.uint8),
-                    seed=k,
-                )
-            )
-    return EpisodeDataset(root)
 
 
 def test_the_export_records_its_env_so_minari_recovers_it(tmp_path, minari_root):
