@@ -4,8 +4,10 @@ Layout: `<workdir>/checkpoints/<step>/{params, train, meta}`. `params` alone is 
 (`dm_jax.agent.Agent.load` and Phase II initialisation read only it and `meta`); `train`
 holds what `--resume` needs (optimiser state, EMA target encoder, PRNG key) and is absent
 from a checkpoint written by `Agent.save`; `meta` is JSON: the model config, the objective,
-the loader's iterator state at that step, the prompt texts and the prompt encoder's record
-(names, weight/vocabulary SHA-256; checked on resume and by evaluators). Orbax writes each
+the loader's iterator state at that step, the prompt texts, the domains of the training
+data (`domains`; an evaluator refuses another domain's checkpoint, `Agent.require_domain`)
+and the prompt encoder's record (names, weight/vocabulary SHA-256; checked on resume and by
+evaluators). Orbax writes each
 step into a temporary directory and renames it when complete, so a killed run never
 leaves a half checkpoint that reads as whole.
 

@@ -224,7 +224,6 @@ def main(argv=None):
             agent.require_domain("maze")  # another domain's checkpoint, named with its evaluator
         env = MazeEnv.from_names(args.scenes, env_config_for(agent))
         if agent is not None:
-            # refuses a Phase I checkpoint (Agent.require_policy), naming the command that makes a policy of it
             policies.append(model_policy(agent, env, domain="maze", greedy=not args.sample))
             if args.decoy_goals:
                 policies.append(model_policy(agent, env, domain="maze", greedy=not args.sample, decoy_goals=True))
