@@ -34,10 +34,11 @@ from the progress file: every episode's record (success, stored return, stored s
 full-horizon return) is appended to `collect_episodes.jsonl` once the episode is written,
 and each successful episode's file holds the same (`return`, `length`, and `full_return` in
 its `extra` for the full-horizon episodes), which covers a kill between the file and its
-record line: the resumed collection writes that line from the file. A wave is rerun if any of its episodes has no record; episodes already on disk
-are not written again. `collect_progress.json` and `collect_summary.json` are then functions
-of the records alone (no wall-clock figures), so an interrupted and resumed collection leaves
-the same files as an uninterrupted one.
+record line: the resumed collection writes that line from the file. A wave is rerun if any
+of its episodes has no record; episodes already on disk are not written again.
+`collect_progress.json` and `collect_summary.json` are then functions of the records alone
+(no wall-clock figures), so an interrupted and resumed collection leaves the same files, the
+episode log included, as an uninterrupted one.
 
 A full disk (or any failed write) stops the collection with one line naming the file; every
 episode already written, the records and the last progress file are kept, and rerunning the
