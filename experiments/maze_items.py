@@ -98,6 +98,7 @@ class PromptUse:
     training: str
     data: tuple[str, ...]
     batches: int = 8
+    batch_size: int | None = None  # windows a batch (None: eval.prompt_use's)
 
     @staticmethod
     def evaluator():
@@ -106,6 +107,7 @@ class PromptUse:
         return prompt_use
 
     def config(self, checkpoint: str, data_dir: Callable[[str], str]):
+        size = {} if self.batch_size is None else dict(batch_size=self.batch_size)
         return self.evaluator().Config(
-            checkpoint=checkpoint, data=tuple(data_dir(d) for d in self.data), batches=self.batches
+            checkpoint=checkpoint, data=tuple(data_dir(d) for d in self.data), batches=self.batches, **size
         )

@@ -55,9 +55,13 @@ DEFAULT_VARIANTS = ("base", "dart", "ctx2", "data", "long")
 
 SCALES = {
     # the quick start's recipe; 10 development episodes per scene and band, 8 batches of 64 windows
-    "cpu": dict(scenes=("eval",), preset="tiny", batch=16, lr=1e-3, log_every=20, eval_episodes=10, batches=8),
+    "cpu": dict(
+        scenes=("eval",), preset="tiny", batch=16, lr=1e-3, log_every=20, eval_episodes=10, batches=8, tf_batch=None
+    ),
     # CI: 2 episodes in one scene, 2 + 2 steps
-    "tiny": dict(scenes=("Convoy",), preset="tiny", batch=2, lr=1e-3, log_every=1, eval_episodes=1, batches=1),
+    "tiny": dict(
+        scenes=("Convoy",), preset="tiny", batch=2, lr=1e-3, log_every=1, eval_episodes=1, batches=1, tf_batch=8
+    ),
 }
 
 
@@ -100,7 +104,7 @@ def items(name: str, v: dict, s: dict, tiny: bool) -> tuple[MazeData, list, list
             first_seed=1000,
             decoy_goals=True,
         ),
-        PromptUse(f"{name}_prompt_use", name, (data.name,), batches=s["batches"]),
+        PromptUse(f"{name}_prompt_use", name, (data.name,), batches=s["batches"], batch_size=s["tf_batch"]),
     ]
     return data, trainings, evaluations
 

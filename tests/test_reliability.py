@@ -11,6 +11,7 @@ import shutil
 import subprocess
 import sys
 import textwrap
+import time
 
 import numpy as np
 import pytest
@@ -18,9 +19,10 @@ import pytest
 from dm_jax import checkpoint as ckpt_lib
 from dm_jax.data import DatasetError, DatasetWriter, Episode, EpisodeDataset, make_loader, write_synthetic_dataset
 from dm_jax.data import episodes as episodes_lib
+from dm_jax.lockfile import ExclusiveLock
 from dm_jax.tokenize import ActionClippedWarning, metaworld_action
 from dm_jax.weights import WeightError, load_state_dict
-from train.loop import TrainConfig, WriteFailed, run
+from train.loop import RUN_LOCK, TrainConfig, WriteFailed, run
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # the tiny preset with two-step windows, as the command line's `--context 2` asks for it (so
@@ -104,6 +106,37 @@ def _train_args(workdir, data, *extra):
         "--no-progress",
         *extra,
     ]
+
+
+# ------------------------------------------------------------------ two trainings in one workdir
+def test_a_second_training_in_a_busy_workdir_is_refused_naming_the_first(data, tmp_path):
+    """A run holds its workdir from start to end: a second one there, with other settings,
+    is refused in one line naming the first (its pid and command); once the first is killed
+    (its lock dies with it), the workdir is free again."""
+    wd = tmp_path / "w"
+    first = subprocess.Popen(
+        [sys.executable, "-m", "train.phase1", *_train_args(wd, data["frames"], "--steps", "100")],
+        cwd=REPO,
+        env=dict(os.environ, PYTHONPATH=REPO),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        holder = lambda: open(wd / RUN_LOCK).read() if (wd / RUN_LOCK).exists() else ""  # noqa: E731
+        while first.poll() is None and f'"pid": {first.pid}' not in holder():  # for as long as it lives
+            time.sleep(0.05)
+        assert first.poll() is None, f"the first run ended before taking its workdir: {first.stderr.read()[-2000:]}"
+        msg = _cli_error(_train_cli(), _train_args(wd, data["frames"], "--lr", "2e-3", "--seed", "1"))
+        assert msg.startswith(f"error: --workdir {wd} is in use by another training run (pid {first.pid}")
+        assert "train.phase1" in msg and "--steps 100" in msg
+    finally:
+        first.kill()
+        first.wait()
+    # the killed run's lock went with it: the workdir is free again
+    with ExclusiveLock(wd / RUN_LOCK) as lock:
+        assert f'"pid": {os.getpid()}' in open(wd / RUN_LOCK).read()
+    assert not lock.held and open(wd / RUN_LOCK).read() == ""
 
 
 # ------------------------------------------------------------------ D2, D3: what a resume may change
@@ -190,6 +223,22 @@ def test_episodes_with_non_finite_or_out_of_range_values_are_refused(tmp_path):
     assert np.array_equal(clipped[:, 1:], np.ones((2, 4)))
 
 
+def test_episodes_with_negative_timesteps_or_past_their_horizon_are_refused(tmp_path):
+    with pytest.raises(ValueError, match=r"timestep -5 \(step 1\) is negative"):
+        _episode(timestep=[0, -5, 2, 3])
+    with pytest.raises(ValueError, match=r"timestep 1000000 \(step 3\) is past the metaworld horizon of 500 steps"):
+        _episode(timestep=[0, 1, 2, 1e6])
+    with pytest.raises(ValueError, match=r"timestep 10000000000 \(step 0\) is past the maze horizon of 1000 steps"):
+        _episode(domain="maze", action=np.zeros((4, 5), np.float32), timestep=np.array([1e10, 1, 2, 3]))
+    _episode(timestep=[496, 497, 498, 499])  # the last steps of a full Meta-World episode
+    # the writer re-validates an episode changed after construction: nothing reaches the disk
+    ep = _episode()
+    ep.timestep[2] = -5
+    with DatasetWriter(tmp_path / "d", fsync=False) as w, pytest.raises(ValueError, match="timestep -5"):
+        w.append(ep)
+    assert not os.listdir(tmp_path / "d" / "episodes")
+
+
 def test_reader_refuses_non_finite_arrays_written_by_other_code(tmp_path):
     root = tmp_path / "d"
     with DatasetWriter(root, fsync=False) as w:
@@ -247,6 +296,52 @@ def test_evaluators_refuse_a_phase1_checkpoint_naming_the_fix(runs, capsys):
     assert metaworld.main(["--checkpoint", p1, "--tasks", "reach-v3", "--seeds", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert "is a Phase I checkpoint" in err and "--init-from" in err and len(err.splitlines()) == 1
+
+
+def _policy_checkpoint(path, **meta):
+    """An untrained Phase II policy saved with the given metadata (no training needed to test
+    what the evaluators accept)."""
+    import dataclasses
+
+    import jax
+
+    from dm_jax.agent import Agent
+    from dm_jax.config import get_config
+    from dm_jax.model import init_params
+    from dm_jax.objectives import get_objective
+    from dm_jax.prompts import build_prompt_encoder
+
+    c, obj = get_config("tiny", tokenization="state_only"), get_objective("dualmind", 2)
+    encoder = build_prompt_encoder("hashed-words", hashed_dim=c.text_prompt_dim)
+    base = {"model_config": c.to_dict(), "objective": dataclasses.asdict(obj), "prompt_encoder": encoder.identity}
+    Agent(c, init_params(c, jax.random.PRNGKey(0)), obj, {**base, **meta}).save(str(path))
+    return str(path)
+
+
+def test_evaluators_refuse_another_domains_checkpoint_naming_it(runs, data, tmp_path, capsys):
+    from dm_jax import agent as agent_lib
+    from eval import habitat, metaworld
+
+    # a training run records its data's domain
+    assert ckpt_lib.read_meta(runs["killed"])[0]["domains"] == ["metaworld"]
+    # a maze checkpoint given to eval.metaworld: one line naming its domain and its evaluator
+    maze = _policy_checkpoint(tmp_path / "maze", domains=["maze"], tasks=["Convoy"])
+    assert metaworld.main(["--checkpoint", maze, "--tasks", "reach-v3", "--seeds", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "was trained on maze data, not metaworld" in err, err
+    assert "python -m eval.habitat" in err
+    # the shipped Meta-World checkpoint predates the record: its task names tell its domain
+    shipped = metaworld.SHIPPED_CHECKPOINT
+    msg = _cli_error(habitat.main, ["--checkpoint", shipped, "--scenes", "Convoy", "--episodes", "1", "--seeds", "1"])
+    assert "was trained on metaworld data, not maze" in msg and "python -m eval.metaworld" in msg
+    # ... or, where the names are not the envs', the datasets it names (where they still are)
+    synthetic = _policy_checkpoint(tmp_path / "old", tasks=["dot-0"], train_config={"data": [data["states"]]})
+    assert agent_lib.Agent.load(synthetic).domains == ("metaworld",)
+    # a checkpoint that tells nothing: evaluated, with a warning saying so
+    unknown = agent_lib.Agent.load(_policy_checkpoint(tmp_path / "unknown"))
+    assert unknown.domains is None
+    with pytest.warns(UserWarning, match="records no domain"):
+        unknown.require_domain("maze")
 
 
 @pytest.mark.parametrize(
@@ -373,8 +468,9 @@ def _dataset_files(root) -> dict[str, bytes]:
 
 def test_an_interrupted_metaworld_collection_resumes_to_the_unbroken_files(tmp_path, monkeypatch):
     """Killed right after push-v3's first episode file is written (before its record, and
-    before any progress of push-v3 is saved), then run again: the same progress, summary and
-    episode files as an uninterrupted collection, full-horizon returns included."""
+    before any progress of push-v3 is saved), then run again: the same progress, summary,
+    episode log and episode files as an uninterrupted collection, full-horizon returns
+    included (the killed episode's record line is written from its file)."""
     from envs.metaworld import collect as C
 
     names = ["reach-v3", "push-v3"]
@@ -395,7 +491,7 @@ def test_an_interrupted_metaworld_collection_resumes_to_the_unbroken_files(tmp_p
     assert "push-v3" not in C.load_progress(out) and len(EpisodeDataset(out)) == 4
     monkeypatch.setattr(DatasetWriter, "append", real_append)
     C.collect(names, out, 3, **quiet)
-    for name in (C.PROGRESS_FILE, C.SUMMARY_FILE):
+    for name in (C.PROGRESS_FILE, C.SUMMARY_FILE, C.EPISODES_LOG):  # the episode log too: every line
         assert open(os.path.join(out, name)).read() == open(os.path.join(ref, name)).read(), name
     assert _dataset_files(out) == _dataset_files(ref)
     progress = C.load_progress(out)
@@ -405,6 +501,31 @@ def test_an_interrupted_metaworld_collection_resumes_to_the_unbroken_files(tmp_p
     os.remove(os.path.join(out, C.EPISODES_LOG))
     C.collect(names, out, 3, **quiet)
     assert open(os.path.join(out, C.PROGRESS_FILE)).read() == open(os.path.join(ref, C.PROGRESS_FILE)).read()
+
+
+@pytest.mark.parametrize("killed_after", [1, 3])
+def test_an_interrupted_maze_collection_resumes_to_the_unbroken_files(tmp_path, monkeypatch, killed_after):
+    """Killed right after its n-th episode file, then run again: the same episode files, in
+    the same order (file names), as an uninterrupted collection."""
+    from envs.maze import collect as M
+
+    scenes, ref, out = ("Convoy", "Beach"), str(tmp_path / "ref"), str(tmp_path / "out")
+    M.collect(ref, scenes, 3, seed=0, batch=4, progress=False)
+    real_append, written = DatasetWriter.append, []
+
+    def killed(self, episode):
+        written.append(real_append(self, episode))
+        if len(written) == killed_after:
+            raise Killed
+        return written[-1]
+
+    monkeypatch.setattr(DatasetWriter, "append", killed)
+    with pytest.raises(Killed):
+        M.collect(out, scenes, 3, seed=0, batch=4, progress=False)
+    monkeypatch.setattr(DatasetWriter, "append", real_append)
+    assert len(EpisodeDataset(out)) == killed_after
+    M.collect(out, scenes, 3, seed=0, batch=4, progress=False)
+    assert _dataset_files(out) == _dataset_files(ref)
 
 
 def _full_disk_after(monkeypatch, n_files: int):
@@ -541,6 +662,17 @@ def test_train_cli_refuses_bad_numbers(flag, value, tmp_path, capsys):
     if flag not in ("--steps", "--epochs"):
         argv += ["--steps", "1"]
     _argparse_refuses(lambda a: main(1, a), argv, flag, capsys)
+
+
+def test_a_batch_larger_than_the_data_is_refused_before_any_window_is_read(data, tmp_path):
+    ds = EpisodeDataset(data["frames"])
+    windows = int(ds.lengths.sum())
+    with pytest.raises(ValueError, match=rf"batch_size 1000000000 is larger than the {windows} windows"):
+        make_loader([(ds, 1.0)], context=2, image_size=0, batch_size=10**9, seed=0)
+    msg = _cli_error(_train_cli(), _train_args(tmp_path / "w", data["frames"], "--batch-size", "1000000000"))
+    assert f"batch_size 1000000000 is larger than the {windows} windows" in msg and data["frames"] in msg
+    assert not (tmp_path / "w" / "checkpoints").exists()
+    make_loader([(ds, 1.0)], context=2, image_size=0, batch_size=windows, seed=0)  # one epoch a batch: fine
 
 
 def test_train_config_refuses_bad_numbers_as_a_library_call():

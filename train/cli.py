@@ -7,7 +7,7 @@ import dataclasses
 import json
 import sys
 
-from cmdline import enable_for_cli
+from cmdline import enable_for_cli, examples
 from cmdline.argtypes import float_in, int_at_least, nonnegative_float, positive_float
 from cmdline.progress import add_progress_argument
 from dm_jax.config import PRESETS
@@ -38,7 +38,12 @@ def build_parser(phase: int) -> argparse.ArgumentParser:
         if phase == 1
         else "python -m train.phase2 --workdir runs/p2 --data data/mw-tiny --init-from runs/p1 --steps 500"
     )
-    ap = argparse.ArgumentParser(prog=f"python -m train.phase{phase}", description=what, epilog=f"example: {example}")
+    ap = argparse.ArgumentParser(
+        prog=f"python -m train.phase{phase}",
+        description=what,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples(example),
+    )
     ap.add_argument("--workdir", required=True, help="checkpoints, TensorBoard logs and history.jsonl go here")
     ap.add_argument("--data", nargs="+", required=True, help="episode dataset directories")
     ap.add_argument("--data-weights", type=positive_float, nargs="+", default=None, help="mixing weight per dataset")

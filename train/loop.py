@@ -29,6 +29,7 @@ from dm_jax import checkpoint as ckpt_lib
 from dm_jax import feature_cache as fcache
 from dm_jax.batches import prepare_batch
 from dm_jax.config import ModelConfig, get_config
+from dm_jax.lockfile import ExclusiveLock, LockHeld
 from dm_jax.model import XATTN_PREFIX, DualMind, init_params, param_count
 from dm_jax.objectives import (
     Objective,
@@ -462,11 +463,31 @@ def make_data_loader(tcfg: TrainConfig, cfg: ModelConfig, obj: Objective, encode
     return loader
 
 
+RUN_LOCK = ".run.lock"  # in the workdir: held by its one live run (dm_jax/lockfile.py), naming it
+
+
 def run(tcfg: TrainConfig, loader_factory=None) -> dict:
     """Trains per `tcfg`; returns a summary (losses by step, final checkpoint step).
 
-    `loader_factory(seed) -> loader` overrides the dataset loader (benchmarks/tests).
+    `loader_factory(seed) -> loader` overrides the dataset loader (benchmarks/tests). The run
+    holds its workdir from start to end: a second run there is refused (ValueError naming the
+    first), so two runs never write one workdir's checkpoints and history.
     """
+    os.makedirs(tcfg.workdir, exist_ok=True)
+    try:
+        lock = ExclusiveLock(os.path.join(tcfg.workdir, RUN_LOCK))
+    except LockHeld as e:
+        raise LockHeld(
+            e.path,
+            e.holder,
+            f"--workdir {tcfg.workdir} is in use by another training run ({e.holder}): wait for it to end, "
+            f"or train in another --workdir",
+        ) from None
+    with lock:
+        return _run(tcfg, loader_factory)
+
+
+def _run(tcfg: TrainConfig, loader_factory) -> dict:
     from dm_jax.data import (  # the data stack is a host-side edge
         EpisodeDataset,
         dataset_renderer,
@@ -506,6 +527,7 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
     # Data.
     caches = None
     state_sensors: tuple[str, ...] = ()
+    domains = None  # the data's domains (an evaluator refuses another domain's checkpoint)
     if loader_factory is None:
         if not tcfg.data:
             raise ValueError("no dataset given (--data PATH [PATH ...])")
@@ -513,6 +535,7 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         if len(weights) != len(tcfg.data):
             raise ValueError(f"{len(tcfg.data)} datasets but {len(weights)} mixing weights")
         datasets = {p: EpisodeDataset(p) for p in tcfg.data}
+        domains = sorted({ds.domain for ds in datasets.values()})
         check_frames(cfg, datasets, tcfg.preset)
         sensors = {p: dataset_state_sensors(ds) for p, ds in datasets.items()}
         if len(set(sensors.values())) > 1:
@@ -605,6 +628,7 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         },
         "prompt_texts": list(getattr(loader, "prompt_texts", [])),
         "tasks": list(getattr(loader, "tasks", [])),
+        "domains": domains,
         "prompt_encoder": encoder.identity if encoder is not None else None,
         "param_counts": counts,
         # the frozen encoder's outputs read from these caches instead of frames (not augmented)

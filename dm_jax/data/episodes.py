@@ -7,7 +7,7 @@ A dataset is a directory:
     root/episodes/000000123.npz one episode (a ZIP of .npy members, so `np.load` reads it)
     root/index.jsonl           one line per episode: file name, size and metadata; a cache
                                that is checked against the directory on every open
-    root/.writer.lock          held (flock) by the one live DatasetWriter
+    root/.writer.lock          held (flock) by the one live DatasetWriter, naming it (dm_jax/lockfile.py)
 
 Why this shape: collection appends episodes for days and may crash at any time, and a
 training job opens ~50k episodes and then reads six frames at a time from random
@@ -23,7 +23,6 @@ from __future__ import annotations
 import collections
 import copy
 import dataclasses
-import fcntl
 import hashlib
 import io
 import json
@@ -40,7 +39,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from dm_jax.tokenize import ACTION_DIMS, STATE_DIM, pad_state
+from dm_jax.lockfile import ExclusiveLock, LockHeld
+from dm_jax.tokenize import ACTION_DIMS, HORIZONS, STATE_DIM, pad_state
 
 FORMAT_NAME = "dualmind-episodes"
 FORMAT_VERSION = 1
@@ -83,8 +83,9 @@ class Episode:
 
     Arrays are coerced to the stored dtypes on construction. `state` may be narrower than
     44 (Meta-World's 39-d observation): it is zero-padded with `tokenize.pad_state`. State,
-    action, reward and return must be finite, and every action entry within [-1, 1]
-    (ACTION_LIMIT): anything else raises ValueError naming the episode and the array.
+    action, reward and return must be finite, every action entry within [-1, 1]
+    (ACTION_LIMIT), and every timestep a whole number in [0, the domain's horizon)
+    (tokenize.HORIZONS): anything else raises ValueError naming the episode and the array.
     """
 
     task: str
@@ -116,7 +117,7 @@ class Episode:
         self.success = _coerce(np.asarray(self.success) != 0, bool, (n,), "success")
         if self.timestep is None:
             self.timestep = np.arange(n, dtype=np.int32)
-        self.timestep = _coerce(self.timestep, np.int32, (n,), "timestep")
+        self.timestep = _timesteps(self.timestep, n, self.domain, f"episode {self.task!r} seed {self.seed}")
         if self.frames is not None:
             self.frames = _check_image(self.frames, "frames", leading=(n,))
         if self.prompt_image is not None:
@@ -150,6 +151,28 @@ def _check_finite(x: np.ndarray, name: str, task: str, seed: int) -> None:
         raise ValueError(
             f"episode {task!r} seed {seed}: {name} has {int(bad.sum())} non-finite values (first at step {step})"
         )
+
+
+def _timesteps(timestep, n: int, domain: str, where: str) -> np.ndarray:
+    """int32 [n] whole timesteps in [0, the domain's horizon) (tokenize.HORIZONS), checked
+    before the cast so that a value past int32's range is named too."""
+    raw = np.asarray(timestep)
+    if raw.shape != (n,):
+        raise ValueError(f"timestep must have shape {(n,)}, got {raw.shape}")
+    horizon = HORIZONS[domain]
+    values = raw.astype(np.float64)
+    whole = np.isfinite(values) & (values == np.round(values))
+    bad = np.flatnonzero(~whole | (values < 0) | (values >= horizon))
+    if len(bad):
+        step, value = int(bad[0]), values[bad[0]]
+        if not whole[step]:
+            why = f"timestep {value:g} (step {step}) is not a whole number"
+        elif value < 0:
+            why = f"timestep {int(value)} (step {step}) is negative"
+        else:
+            why = f"timestep {int(value)} (step {step}) is past the {domain} horizon of {horizon} steps"
+        raise ValueError(f"{where}: {why}; timesteps lie in 0..{horizon - 1}")
+    return np.ascontiguousarray(raw, np.int32)
 
 
 def _coerce(x, dtype, shape, name) -> np.ndarray:
@@ -222,7 +245,9 @@ def _episode_meta(ep: Episode, image_format: str, quality: int) -> dict:
     }
 
 
-def _write_episode_file(path: Path, ep: Episode, meta: dict, image_format: str, quality: int, fsync: bool) -> None:
+def _write_episode_file(
+    path: Path, ep: Episode, meta: dict, image_format: str, quality: int, fsync: bool, encoded=None
+) -> None:
     def add(zf, name, data):
         zf.writestr(zipfile.ZipInfo(name, _ZIP_EPOCH), data, compress_type=zipfile.ZIP_STORED)
 
@@ -234,7 +259,7 @@ def _write_episode_file(path: Path, ep: Episode, meta: dict, image_format: str, 
             if ep.prompt_image is not None:
                 add(zf, _PROMPT_IMAGE, _npy_bytes(ep.prompt_image))
             if ep.frames is not None:
-                blobs = [_encode_frame(fr, image_format, quality) for fr in ep.frames]
+                blobs = encoded or [_encode_frame(fr, image_format, quality) for fr in ep.frames]
                 sizes = np.array([len(b) for b in blobs], np.int64)
                 table = np.stack(
                     [np.cumsum(sizes) - sizes, sizes, np.array([zlib.crc32(b) for b in blobs], np.int64)], axis=1
@@ -479,19 +504,23 @@ class _EpisodeFile:
                 raise DatasetError(f"{self.path}: {_FRAME_INDEX} points outside {_FRAMES}")
         return table, start
 
-    def frames(self, steps: np.ndarray) -> np.ndarray:
+    def blob(self, s: int) -> bytes:
+        """Frame s as stored (JPEG bytes, or raw pixels), checked against its CRC-32."""
         if self._frames_loc is None:  # one assignment, so a racing thread sees all or nothing
             self._frames_loc = self._locate_frames()
         table, start = self._frames_loc
+        off, n, crc = (int(v) for v in table[s])
+        blob = os.pread(self._f.fileno(), n, start + off)
+        if len(blob) != n or zlib.crc32(blob) != crc:
+            raise DatasetError(f"{self.path}: frame {s} is damaged (size or CRC mismatch)")
+        return blob
+
+    def frames(self, steps: np.ndarray) -> np.ndarray:
         fr = self.meta["frames"]
         h, w = fr["height"], fr["width"]
         out = np.empty((len(steps), h, w, 3), np.uint8)
-        fd = self._f.fileno()
         for j, s in enumerate(steps):
-            off, n, crc = (int(v) for v in table[s])
-            blob = os.pread(fd, n, start + off)
-            if len(blob) != n or zlib.crc32(blob) != crc:
-                raise DatasetError(f"{self.path}: frame {s} is damaged (size or CRC mismatch)")
+            blob = self.blob(s)
             if fr["format"] == "raw":
                 out[j] = np.frombuffer(blob, np.uint8).reshape(h, w, 3)
                 continue
@@ -641,6 +670,15 @@ class EpisodeDataset:
             raise IndexError(f"steps {steps.tolist()} out of range for an episode of {n} steps")
         return f.frames(steps)
 
+    def frame_bytes(self, i: int) -> list[bytes]:
+        """Every frame of episode i as stored (JPEG bytes in a "jpeg" dataset, raw pixels in a
+        "raw" one), CRC-checked and not decoded: what an export passes on unchanged."""
+        f = self._file(i)
+        if f.meta["frames"] is None:
+            raise ValueError(f"{f.path}: the dataset has no frames (state-only)")
+        with _reading(f.path):
+            return [f.blob(s) for s in range(f.meta["length"])]
+
     def episode(self, i: int, *, frames: bool = True) -> Episode:
         i = self._check(i)
         m = self._metas[i]
@@ -682,6 +720,23 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _check_encoded(encoded, ep: Episode, image_format: str) -> list[bytes]:
+    """Encoded frames for `ep`, as bytes, each one decoding to its frames' size."""
+    if image_format != "jpeg" or ep.frames is None:
+        raise ValueError("encoded_frames needs a jpeg dataset and an episode with frames")
+    blobs = [bytes(b) for b in encoded]
+    if len(blobs) != len(ep):
+        raise ValueError(f"episode {ep.task!r} seed {ep.seed}: {len(blobs)} encoded frames for {len(ep)} steps")
+    for s, blob in enumerate(blobs):
+        img = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_COLOR)
+        if img is None or img.shape != ep.frames.shape[1:]:
+            raise ValueError(
+                f"episode {ep.task!r} seed {ep.seed}: encoded frame {s} does not decode to "
+                f"{'x'.join(map(str, ep.frames.shape[1:]))}"
+            )
+    return blobs
+
+
 class DatasetWriter:
     """Appends episodes to a dataset directory, creating it if needed, resuming it if not.
 
@@ -690,7 +745,7 @@ class DatasetWriter:
     file that readers ignore and the next writer deletes. Opening an existing dataset
     validates every episode (raising DatasetError on a damaged one), removes leftovers and
     rewrites the index so it matches the directory. One writer per dataset at a time (an
-    flock on .writer.lock enforces it; a crashed writer's lock dies with its process).
+    flock on .writer.lock enforces it, dm_jax.lockfile; a crashed writer's lock dies with its process).
     """
 
     def __init__(self, root, image_format: str = "jpeg", jpeg_quality: int = 95, *, fsync: bool = True):
@@ -705,12 +760,10 @@ class DatasetWriter:
         self._ep_dir = self.root / EPISODE_DIR
         self._ep_dir.mkdir(parents=True, exist_ok=True)
 
-        self._lock_file = open(self.root / LOCK_FILE, "a")
         try:
-            fcntl.flock(self._lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            self._lock_file.close()
-            raise DatasetError(f"{self.root / LOCK_FILE}: another DatasetWriter has this dataset open") from None
+            self._lock = ExclusiveLock(self.root / LOCK_FILE)
+        except LockHeld as e:
+            raise DatasetError(f"{e.path}: another DatasetWriter has this dataset open ({e.holder})") from None
         try:
             self._open_existing()
         except BaseException:
@@ -764,12 +817,17 @@ class DatasetWriter:
         ):
             raise ValueError(f"episode frames {frames}; {self.root} stores {want}")
 
-    def append(self, episode: Episode) -> int:
-        """Writes one episode; returns its id (the number in its file name)."""
-        if self._lock_file.closed:
+    def append(self, episode: Episode, *, encoded_frames: list[bytes] | None = None) -> int:
+        """Writes one episode; returns its id (the number in its file name). `encoded_frames`
+        (a "jpeg" dataset): the frames' JPEG bytes, stored unchanged instead of encoding
+        `episode.frames` again (an import passing another dataset's bytes through); each must
+        decode to a frame of `episode.frames`' size."""
+        if not self._lock.held:
             raise ValueError("append on a closed DatasetWriter")
         # A copy through __init__ re-validates fields reassigned after construction.
         episode = dataclasses.replace(episode)
+        if encoded_frames is not None:
+            encoded_frames = _check_encoded(encoded_frames, episode, self.image_format)
         meta = _episode_meta(episode, self.image_format, self.jpeg_quality)
         try:
             line_meta = json.loads(_dumps(meta))  # fails here, not half-way through a file
@@ -781,7 +839,7 @@ class DatasetWriter:
         final = self._ep_dir / name
         tmp = self._ep_dir / f".{name}{_TEMP_MARK}{os.getpid()}"
         try:
-            _write_episode_file(tmp, episode, meta, self.image_format, self.jpeg_quality, self._fsync)
+            _write_episode_file(tmp, episode, meta, self.image_format, self.jpeg_quality, self._fsync, encoded_frames)
             os.replace(tmp, final)
         except OSError as e:  # a full disk: the partial file goes (finally), the dataset is as it was
             raise OSError(e.errno, e.strerror, str(final)) from e
@@ -803,15 +861,21 @@ class DatasetWriter:
         return eid
 
     def close(self) -> None:
-        if not self._lock_file.closed:
-            fcntl.flock(self._lock_file, fcntl.LOCK_UN)
-            self._lock_file.close()
+        self._lock.release()
 
     def __enter__(self) -> DatasetWriter:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def dataset_domain(path) -> str | None:
+    """The domain recorded in a dataset directory's dataset.json; None if there is no readable one."""
+    try:
+        return _read_info(Path(path))["domain"]
+    except DatasetError:
+        return None
 
 
 # --- which renderer drew a dataset's frames -------------------------------------------------

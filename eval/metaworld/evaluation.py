@@ -181,6 +181,8 @@ def _model_policy(config: Config) -> Policy:
         prompt_cache=config.prompt_cache,
         dtype=jnp.bfloat16 if config.bf16 else jnp.float32,
     )
+    agent.require_policy()
+    agent.require_domain("metaworld")
     cfg = agent.cfg
     want_images = cfg.uses_images if config.obs is None else config.obs == "image"
     if want_images != cfg.uses_images:

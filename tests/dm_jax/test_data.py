@@ -6,6 +6,7 @@ import collections
 import hashlib
 import io
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -177,7 +178,7 @@ def test_writer_resumes_and_counts_tasks(tmp_path):
         assert w.num_episodes == 3 and w.count_by_task() == {"a": 2, "b": 1}
         assert w.append(_episode(2, task="c")) == 3
         assert w.count_by_task() == {"a": 2, "b": 1, "c": 1}
-        with pytest.raises(DatasetError, match="another DatasetWriter"):
+        with pytest.raises(DatasetError, match=rf"another DatasetWriter has this dataset open \(pid {os.getpid()} "):
             DatasetWriter(tmp_path)
     assert len(EpisodeDataset(tmp_path)) == 4
 
@@ -576,3 +577,21 @@ def test_writers_import_without_the_loader():
         "from dm_jax.data import WindowLoader"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_encoded_frames_are_stored_as_given(tmp_path):
+    """A writer stores frames it is given already encoded byte for byte (what an import passes
+    through), after checking each one decodes to the episode's frame size."""
+    src = tmp_path / "src"
+    _write(src, [_episode(3)])
+    blobs = EpisodeDataset(src).frame_bytes(0)
+    ep = EpisodeDataset(src).episode(0)
+    with DatasetWriter(tmp_path / "dst", fsync=False) as w:
+        w.append(ep, encoded_frames=blobs)
+        with pytest.raises(ValueError, match="2 encoded frames for 3 steps"):
+            w.append(ep, encoded_frames=blobs[:2])
+        with pytest.raises(ValueError, match="encoded frame 1 does not decode to 16x16x3"):
+            w.append(ep, encoded_frames=[blobs[0], b"not an image", blobs[2]])
+    back = EpisodeDataset(tmp_path / "dst")
+    assert len(back) == 1 and back.frame_bytes(0) == blobs
+    np.testing.assert_array_equal(back.episode(0).frames, ep.frames)
