@@ -41,11 +41,12 @@ class DomainUnknownWarning(UserWarning):
     """A checkpoint records no domain and none can be inferred: it is evaluated unchecked."""
 
 
-def checkpoint_domains(meta: dict) -> tuple[str, ...] | None:
+def checkpoint_domains(meta: dict, task_domains: dict | None = None) -> tuple[str, ...] | None:
     """The domains of a checkpoint's training data: its record (`domains`), else, for a
     checkpoint written before the record, the domains of the datasets its run names (where
-    each is still at that path), else those of its task names (Meta-World's task names, the
-    maze's scene names); None when none of these tells."""
+    each is still at that path), else those of its task names by `task_domains` (domain ->
+    its task names: envs.task_domains(), Meta-World's tasks and the maze's scenes); None when
+    none of these tells."""
     if meta.get("domains"):
         return tuple(meta["domains"])
     from dm_jax.data.episodes import dataset_domain
@@ -53,10 +54,7 @@ def checkpoint_domains(meta: dict) -> tuple[str, ...] | None:
     found = [dataset_domain(path) for path in (meta.get("train_config") or {}).get("data") or ()]
     if found and None not in found:
         return tuple(sorted(set(found)))
-    from envs.maze.splits import SPLITS
-    from envs.metaworld.registry import ALL_TASKS
-
-    names = {"metaworld": set(ALL_TASKS), "maze": {n for split in SPLITS.values() for n in split}}
+    names = task_domains or {}
     tasks = meta.get("tasks") or []
     of_task = [next((d for d, known in names.items() if t in known), None) for t in tasks]
     if not tasks or None in of_task:
@@ -155,11 +153,11 @@ class Agent:
         """The domains its training data came from (`checkpoint_domains`), None if unknown."""
         return checkpoint_domains(self.meta)
 
-    def require_domain(self, domain: str) -> None:
+    def require_domain(self, domain: str, task_domains: dict | None = None) -> None:
         """Raises CheckpointError, naming its domain and that domain's evaluator, unless the
-        agent was trained on `domain`'s data; an agent whose domain is unknown passes with a
-        DomainUnknownWarning."""
-        domains = self.domains
+        agent was trained on `domain`'s data (`task_domains`: see checkpoint_domains); an agent
+        whose domain is unknown passes with a DomainUnknownWarning."""
+        domains = checkpoint_domains(self.meta, task_domains)
         if domains is None:
             warnings.warn(
                 f"{self.where} records no domain and none can be inferred (no task names, datasets gone): "

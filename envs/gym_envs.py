@@ -27,6 +27,7 @@ variation (object and goal placement) or scene and start from the env's `np_rand
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import gymnasium as gym
@@ -436,3 +437,24 @@ def register_envs() -> None:
 
 
 register_envs()
+
+
+def dataset_env_spec(ds):
+    """The Gymnasium spec of the env a dataset's episodes come from (this module's ids),
+    which the export records so that Minari's `recover_environment()` builds it: the maze
+    over the dataset's scenes at its frame size; the task of a one-task Meta-World dataset,
+    with image observations at the frame size where it has frames. None where no one
+    registered env runs them all (several Meta-World tasks, tasks of neither env)."""
+    tasks = list(ds.tasks)
+    if ds.domain == "maze" and ds.has_frames and set(tasks) <= {n for names in splits.SPLITS.values() for n in names}:
+        h, w = ds.frame_size
+        if h != w:
+            return None
+        return dataclasses.replace(gym.spec(MAZE_ID), kwargs={"scenes": tasks, "image_size": h})
+    if ds.domain == "metaworld" and len(tasks) == 1 and tasks[0] in ALL_TASKS:
+        base = gym.spec(metaworld_id(tasks[0]))
+        options = {"obs": "state"}
+        if ds.has_frames and ds.frame_size[0] == ds.frame_size[1]:
+            options = {"obs": "image", "render_size": ds.frame_size[0]}
+        return dataclasses.replace(base, kwargs={**base.kwargs, **options})
+    return None

@@ -38,6 +38,7 @@ from cmdline.argtypes import int_at_least
 from dm_jax.agent import Agent
 from dm_jax.checkpoint import read_meta
 from dm_jax.prompts.args import PromptOptions, add_prompt_args
+from envs.domains import task_domains
 from envs.maze import DIFFICULTIES, NUM_ACTIONS, MazeConfig, MazeEnv, episode_metrics, expert_action
 from envs.maze.splits import EVAL_SCENES
 from eval import report
@@ -199,7 +200,7 @@ def prepare(config: Config) -> Plan:
                 prompt_cache=config.prompt_cache,
             )
             agent.require_policy()  # a Phase I checkpoint, named with the command that makes a policy of it
-            agent.require_domain("maze")  # another domain's checkpoint, named with its evaluator
+            agent.require_domain("maze", task_domains())  # another domain's checkpoint, named with its evaluator
         env = MazeEnv.from_names(list(config.scenes), env_config_for(agent))
         if agent is not None:
             policies.append(model_policy(agent, env, domain="maze", greedy=not config.sample))

@@ -1,8 +1,8 @@
-"""Write a local Minari dataset as an episode dataset (the reverse of dm_jax.data.export).
+"""Write a local Minari dataset as an episode dataset (the reverse of envs.minari_export).
 
     python -m dm_jax.data.import_minari dualmind/metaworld-tiny-v0 data/mw-back
 
-A dataset that dm_jax.data.export wrote comes back as it was, frames bit for bit (their
+A dataset that envs.minari_export wrote comes back as it was, frames bit for bit (their
 JPEG bytes pass through unchanged); another one needs a vector observation (or a Dict of "state" and "image") of at most
 44 dims and a Discrete(4) or at most 4-d Box action (dm_jax/data/minari_io.py).
 """
@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("jpeg", "raw"),
         default=None,
         help="how the episode dataset stores frames (default: as the Minari dataset does; its JPEG bytes "
-        "are kept unchanged, so a round trip of dm_jax.data.export is bit-exact)",
+        "are kept unchanged, so a round trip of envs.minari_export is bit-exact)",
     )
     add_progress_argument(ap)
     return ap

@@ -27,7 +27,6 @@ What an exported episode holds (one Minari episode per stored episode, in id ord
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import os
 from collections.abc import Iterator
@@ -79,33 +78,6 @@ def _spaces(ds: EpisodeDataset, has_goal: bool):
     else:
         action = spaces.Box(-1.0, 1.0, (METAWORLD_ACTION_DIM,), np.float32)
     return spaces.Dict(parts), action
-
-
-def env_spec(ds: EpisodeDataset):
-    """The Gymnasium spec of the env a dataset's episodes come from (envs/gym_envs.py's ids),
-    which the export records so that Minari's `recover_environment()` builds it: the maze
-    over the dataset's scenes at its frame size; the task of a one-task Meta-World dataset,
-    with image observations at the frame size where it has frames. None where no one
-    registered env runs them all (several Meta-World tasks, tasks of neither env)."""
-    import gymnasium as gym
-
-    from envs import gym_envs  # registers the ids
-    from envs.maze.splits import SPLITS
-    from envs.metaworld.registry import ALL_TASKS
-
-    tasks = list(ds.tasks)
-    if ds.domain == "maze" and ds.has_frames and set(tasks) <= {n for names in SPLITS.values() for n in names}:
-        h, w = ds.frame_size
-        if h != w:
-            return None
-        return dataclasses.replace(gym.spec(gym_envs.MAZE_ID), kwargs={"scenes": tasks, "image_size": h})
-    if ds.domain == "metaworld" and len(tasks) == 1 and tasks[0] in ALL_TASKS:
-        base = gym.spec(gym_envs.metaworld_id(tasks[0]))
-        options = {"obs": "state"}
-        if ds.has_frames and ds.frame_size[0] == ds.frame_size[1]:
-            options = {"obs": "image", "render_size": ds.frame_size[0]}
-        return dataclasses.replace(base, kwargs={**base.kwargs, **options})
-    return None
 
 
 def _goal_shapes(ds: EpisodeDataset) -> set:
@@ -231,13 +203,16 @@ def export_minari(
     algorithm_name: str | None = None,
     code_permalink: str | None = None,
     progress: bool = True,
+    env_spec=None,
 ):
     """Writes the episode dataset at `dataset_dir` as the Minari dataset `dataset_id`
     (namespace/name-vN) under Minari's datasets path ($MINARI_DATASETS_PATH, else
     ~/.minari/datasets) and returns it (a minari.MinariDataset). `jpeg_images` (a dataset
     of JPEG frames): Minari's JPEG encoding of image observations, holding the frames' stored
     bytes unchanged and the goal images as PNG, so nothing is encoded again; False stores the
-    decoded pixels. A dataset of raw frames is stored raw."""
+    decoded pixels. A dataset of raw frames is stored raw. `env_spec(dataset)`: the Gymnasium
+    spec of the env the episodes come from, recorded for Minari's `recover_environment()`
+    (envs.gym_envs.dataset_env_spec; None records none)."""
     minari = _minari()
     ds = EpisodeDataset(dataset_dir)
     if len(ds) == 0:
@@ -286,7 +261,7 @@ def export_minari(
         "source": str(Path(dataset_dir).resolve()),
         "final_observation": FINAL_OBSERVATION,
     }
-    spec = env_spec(ds)
+    spec = env_spec(ds) if env_spec is not None else None
     # recorded here rather than passed to Minari, which would build the env (a maze of many
     # scenes takes minutes) only to read spaces the export already has
     storage.update_metadata({METADATA_KEY: info, **({"env_spec": spec.to_json()} if spec is not None else {})})

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dm_jax.prompts.args import PromptOptions
+from envs.domains import task_domains
 from eval.errors import EvalError
 from eval.metaworld.policies import expert_policy, model_policy, random_policy
 from eval.metaworld.report import DEFAULT_WINDOW, expert_returns_from_data, rows_of
@@ -182,7 +183,7 @@ def _model_policy(config: Config) -> Policy:
         dtype=jnp.bfloat16 if config.bf16 else jnp.float32,
     )
     agent.require_policy()
-    agent.require_domain("metaworld")
+    agent.require_domain("metaworld", task_domains())
     cfg = agent.cfg
     want_images = cfg.uses_images if config.obs is None else config.obs == "image"
     if want_images != cfg.uses_images:

@@ -107,7 +107,7 @@ CLIS = [
     ("envs.maze.figures", "main", "python -m envs.maze.figures"),
     ("envs.metaworld.collect", "main", "python -m envs.metaworld.collect"),
     ("dm_jax.param_report", "main", "python -m dm_jax.param_report"),
-    ("dm_jax.data.export", "main", "python -m dm_jax.data.export"),
+    ("envs.minari_export", "main", "python -m envs.minari_export"),
     ("dm_jax.data.import_minari", "main", "python -m dm_jax.data.import_minari"),
     ("train.cli", "phase1", "python -m train.phase1"),
     ("train.cli", "phase2", "python -m train.phase2"),

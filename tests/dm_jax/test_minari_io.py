@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from dm_jax.data import DatasetError, DatasetWriter, Episode, EpisodeDataset, write_synthetic_dataset
-from dm_jax.data import export as export_cli
 from dm_jax.data import import_minari as import_cli
 from dm_jax.data.minari_io import METADATA_KEY, export_minari, import_minari
 from dm_jax.tokenize import habitat_action
+from envs import minari_export as export_cli
+from envs.gym_envs import dataset_env_spec
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*(is set to None|env_spec is None):UserWarning")
 
@@ -137,7 +138,7 @@ def test_the_export_records_its_env_so_minari_recovers_it(tmp_path, minari_root)
     a one-task Meta-World dataset that task's id: `recover_environment()` builds a working env
     whose actions are the dataset's."""
     _maze_dataset(tmp_path / "maze")
-    ds = export_minari(tmp_path / "maze", "dualmind/maze-env-v0", progress=False)
+    ds = export_minari(tmp_path / "maze", "dualmind/maze-env-v0", progress=False, env_spec=dataset_env_spec)
     assert ds.spec.env_spec.id == "DualMind/Maze-v0" and ds.spec.env_spec.kwargs["scenes"] == ["Convoy"]
     env = minari.load_dataset("dualmind/maze-env-v0").recover_environment()
     assert env.action_space == ds.action_space
@@ -149,7 +150,7 @@ def test_the_export_records_its_env_so_minari_recovers_it(tmp_path, minari_root)
 
     data = str(tmp_path / "reach")
     collect(["reach-v3"], data, 1, obs="state", batch=1, full_return_episodes=0, progress_bar=False, log=lambda *a: 0)
-    ds = export_minari(data, "dualmind/reach-env-v0", progress=False)
+    ds = export_minari(data, "dualmind/reach-env-v0", progress=False, env_spec=dataset_env_spec)
     assert ds.spec.env_spec.id == "DualMind/MetaWorld-reach-v3"
     env = ds.recover_environment(threads=1)
     assert env.action_space == ds.action_space

@@ -1,8 +1,9 @@
 """Write an episode dataset in another library's format.
 
-    python -m dm_jax.data.export --format minari data/mw-tiny dualmind/metaworld-tiny-v0
+    python -m envs.minari_export --format minari data/mw-tiny dualmind/metaworld-tiny-v0
 
 --format minari: a Minari dataset (dm_jax/data/minari_io.py says what it holds) named OUT
+recording the env its episodes come from (envs.gym_envs.dataset_env_spec)
 (namespace/name-vN), written under Minari's datasets path: --minari-root, else
 $MINARI_DATASETS_PATH, else ~/.minari/datasets; `minari.load_dataset(OUT)` then reads it.
 The reverse direction is `python -m dm_jax.data.import_minari`.
@@ -23,12 +24,12 @@ FORMATS = ("minari",)
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
-        prog="python -m dm_jax.data.export",
+        prog="python -m envs.minari_export",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=examples(
-            "python -m dm_jax.data.export --format minari data/mw-tiny dualmind/metaworld-tiny-v0",
-            "python -m dm_jax.data.export --format minari --minari-root /tmp/minari --raw-images "
+            "python -m envs.minari_export --format minari data/mw-tiny dualmind/metaworld-tiny-v0",
+            "python -m envs.minari_export --format minari --minari-root /tmp/minari --raw-images "
             "data/maze-tiny dualmind/maze-tiny-v0",
         ),
     )
@@ -56,6 +57,7 @@ def main(argv=None) -> int:
     if args.minari_root:
         os.environ["MINARI_DATASETS_PATH"] = os.path.abspath(args.minari_root)
     from dm_jax.data.minari_io import export_minari
+    from envs.gym_envs import dataset_env_spec
 
     try:
         ds = export_minari(
@@ -68,6 +70,7 @@ def main(argv=None) -> int:
             algorithm_name=args.algorithm,
             code_permalink=args.code_permalink,
             progress=not args.no_progress,
+            env_spec=dataset_env_spec,
         )
     except (DatasetError, ValueError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
