@@ -487,15 +487,59 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         return _run(tcfg, loader_factory)
 
 
-def _run(tcfg: TrainConfig, loader_factory) -> dict:
-    from dm_jax.data import (  # the data stack is a host-side edge
-        EpisodeDataset,
-        dataset_renderer,
-        dataset_state_sensors,
-    )
+@dataclasses.dataclass
+class _Model:
+    """What a run trains: its objective, model config and module, prompt encoder, device mesh,
+    parameters (fresh, with a pretrained encoder, or from another run) and trainable labels."""
 
+    obj: Objective
+    cfg: ModelConfig
+    model: DualMind
+    encoder: PromptEncoder | None
+    mesh: Mesh
+    rng: jax.Array
+    params: Any
+    labels: Any
+    init_meta: dict | None  # the record of the run it starts from (init_from)
+
+
+@dataclasses.dataclass
+class _Data:
+    """What a run reads: its loader and the facts of its data (feature caches, domains, state
+    sensors), and the run's length in steps with its curriculum over them."""
+
+    loader: Any
+    caches: list | None
+    domains: list[str] | None
+    state_sensors: tuple[str, ...]
+    steps_per_epoch: int
+    total_steps: int
+    curriculum_epochs: int
+    text_table: TextPromptTable | None
+    on_device: bool  # batches already the model's, on the device
+    own_data: bool  # the run's own datasets (not a loader_factory's)
+
+
+def _run(tcfg: TrainConfig, loader_factory) -> dict:
     if os.environ.get("JAX_COORDINATOR_ADDRESS"):
         jax.distributed.initialize()
+    m = build_model(tcfg)
+    d = open_data(tcfg, m, loader_factory)
+    mgr = ckpt_lib.manager(tcfg.workdir)
+    tx = make_optimizer(tcfg, m.labels, d.total_steps)
+    state, start_step = restore_or_start(tcfg, m, d, mgr, tx)
+    repl = NamedSharding(m.mesh, P())
+    state = jax.device_put(state, repl)
+    update = jax.jit(
+        make_update_fn(m.model, m.obj, tx, m.labels, tcfg.ema_tau), out_shardings=(repl, repl), donate_argnums=0
+    )
+    return train_steps(tcfg, m, d, mgr, update, state, start_step)
+
+
+def build_model(tcfg: TrainConfig) -> _Model:
+    """The run's objective, model and prompt encoder on a device mesh, and its parameters:
+    fresh, with a pretrained image encoder, or from another run (a resumed run restores its
+    own later)."""
     obj = get_objective(tcfg.variant, tcfg.phase, train_blocks=tcfg.train_blocks)
     cfg = get_config(tcfg.preset, **tcfg.model_overrides)
     encoder = None
@@ -507,8 +551,6 @@ def _run(tcfg: TrainConfig, loader_factory) -> dict:
     mesh = make_mesh()
     if tcfg.batch_size % mesh.size:
         raise ValueError(f"batch size {tcfg.batch_size} is not divisible by the {mesh.size} devices")
-
-    # Parameters: fresh or from Phase I (a resumed run restores its own below).
     rng = jax.random.PRNGKey(tcfg.seed)
     params = init_params(cfg, jax.random.fold_in(rng, 1))
     init_meta = None
@@ -523,47 +565,36 @@ def _run(tcfg: TrainConfig, loader_factory) -> dict:
         )
         params = init_from_run(params, start_params, init_meta, path=tcfg.init_from)
     labels = trainable_labels(params, cfg, obj)
+    return _Model(obj, cfg, model, encoder, mesh, rng, params, labels, init_meta)
 
-    # Data.
-    caches = None
-    state_sensors: tuple[str, ...] = ()
-    domains = None  # the data's domains (an evaluator refuses another domain's checkpoint)
+
+def open_data(tcfg: TrainConfig, m: _Model, loader_factory) -> _Data:
+    """The run's loader (its datasets', or `loader_factory`'s), their facts, and the run's
+    length and curriculum."""
+    caches, state_sensors, domains = None, (), None
     if loader_factory is None:
+        from dm_jax.data import EpisodeDataset  # the data stack is a host-side edge
+
         if not tcfg.data:
             raise ValueError("no dataset given (--data PATH [PATH ...])")
         weights = tcfg.data_weights or (1.0,) * len(tcfg.data)
         if len(weights) != len(tcfg.data):
             raise ValueError(f"{len(tcfg.data)} datasets but {len(weights)} mixing weights")
         datasets = {p: EpisodeDataset(p) for p in tcfg.data}
-        domains = sorted({ds.domain for ds in datasets.values()})
-        check_frames(cfg, datasets, tcfg.preset)
-        sensors = {p: dataset_state_sensors(ds) for p, ds in datasets.items()}
-        if len(set(sensors.values())) > 1:
-            raise ValueError(
-                "the datasets' state vectors differ: "
-                + "; ".join(f"{p}: {', '.join(v) or 'plain'}" for p, v in sensors.items())
-                + " (train on data collected alike, e.g. all or none with --pointgoal)"
-            )
-        state_sensors = next(iter(sensors.values()))
-        # a run fine-tuned from another acts on the state vectors that run learnt (older
-        # checkpoints record none: their data had the plain vector)
-        if init_meta is not None and list(init_meta.get("state_sensors") or ()) != list(state_sensors):
-            raise ValueError(
-                f"--init-from {tcfg.init_from} was trained on state vectors with "
-                f"{', '.join(init_meta.get('state_sensors') or ()) or 'no sensor'}, this run's data has "
-                f"{', '.join(state_sensors) or 'no sensor'}: collect the data alike"
-            )
-        if use_feature_cache(tcfg, cfg, obj, labels):
-            caches = build_feature_caches(tcfg, cfg, model, params, [datasets[p] for p in tcfg.data])
+        domains = sorted({ds.domain for ds in datasets.values()})  # an evaluator refuses another domain's checkpoint
+        check_frames(m.cfg, datasets, tcfg.preset)
+        state_sensors = check_state_sensors(tcfg, datasets, m.init_meta)
+        if use_feature_cache(tcfg, m.cfg, m.obj, m.labels):
+            caches = build_feature_caches(tcfg, m.cfg, m.model, m.params, [datasets[p] for p in tcfg.data])
         sources = [(datasets[p], w) for p, w in zip(tcfg.data, weights)]
-        loader = make_data_loader(tcfg, cfg, obj, encoder, sources, caches)
+        loader = make_data_loader(tcfg, m.cfg, m.obj, m.encoder, sources, caches)
     else:
         if tcfg.feature_cache:
             raise ValueError("feature_cache needs the run's own datasets (not a loader_factory)")
         if tcfg.loader != "host":
             raise ValueError("loader='device' needs the run's own datasets (not a loader_factory)")
         loader = loader_factory(tcfg.seed)
-    on_device = bool(getattr(loader, "on_device", False))  # batches already the model's, on the device
+    on_device = bool(getattr(loader, "on_device", False))
     steps_per_epoch = max(1, int(loader.steps_per_epoch))
     if tcfg.steps is None and tcfg.epochs is None:
         raise ValueError("give the run length as steps or epochs")
@@ -571,183 +602,249 @@ def _run(tcfg: TrainConfig, loader_factory) -> dict:
     curriculum_epochs = max(1, math.ceil(total_steps / steps_per_epoch))
     if tcfg.curriculum_stages is not None:  # a run shorter than its data: the masking grows over its steps
         curriculum_epochs = tcfg.curriculum_stages
-    text_table = TextPromptTable(getattr(loader, "prompt_texts", []), encoder) if obj.uses_prompt else None
+    text_table = TextPromptTable(getattr(loader, "prompt_texts", []), m.encoder) if m.obj.uses_prompt else None
     if on_device:
         loader.set_text_table(text_table)
+    return _Data(
+        loader,
+        caches,
+        domains,
+        state_sensors,
+        steps_per_epoch,
+        total_steps,
+        curriculum_epochs,
+        text_table,
+        on_device,
+        own_data=loader_factory is None,
+    )
 
-    # State: fresh, from Phase I, or resumed.
-    tx = make_optimizer(tcfg, labels, total_steps)
-    schedule = make_schedule(tcfg, total_steps)
-    target = init_target(params) if obj.needs_target else None
-    state = TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), target, jax.random.fold_in(rng, 2))
 
-    mgr = ckpt_lib.manager(tcfg.workdir)
-    start_step = 0
-    if tcfg.resume and mgr.latest_step() is not None:
-        step = mgr.latest_step()
-        where = f"{os.path.abspath(tcfg.workdir)}/checkpoints/{step}"
-        meta = mgr.restore(step, args=ckpt_lib.ocp.args.Composite(meta=ckpt_lib.ocp.args.JsonRestore()))["meta"]
-        if encoder is not None:
-            ckpt_lib.check_prompt_encoder(encoder.identity, meta, path=where)
-        ckpt_lib.check_config(cfg, meta, path=where)
-        if meta["objective"] != json.loads(json.dumps(dataclasses.asdict(obj))):
-            raise ckpt_lib.CheckpointError(
-                f"--resume: the checkpoint in {tcfg.workdir} was trained with "
-                f"{meta['objective']}, this run asks for {dataclasses.asdict(obj)}"
-            )
-        check_resume_config(tcfg, meta.get("train_config"), where)
-        try:
-            loader.set_state(meta["loader_state"])
-        except ValueError as e:  # the data on disk changed since the checkpoint (episodes added or removed)
-            raise ckpt_lib.CheckpointError(f"--resume from {where}: {e}") from None
-        abstract_train = jax.eval_shape(
-            lambda: {"opt_state": state.opt_state, "target_obs": state.target_obs, "rng": state.rng, "step": state.step}
+def check_state_sensors(tcfg: TrainConfig, datasets: dict, init_meta: dict | None) -> tuple[str, ...]:
+    """What the datasets' state vectors carry beyond their domain's own (the same for all of
+    them, and for the run this one starts from)."""
+    from dm_jax.data import dataset_state_sensors
+
+    sensors = {p: dataset_state_sensors(ds) for p, ds in datasets.items()}
+    if len(set(sensors.values())) > 1:
+        raise ValueError(
+            "the datasets' state vectors differ: "
+            + "; ".join(f"{p}: {', '.join(v) or 'plain'}" for p, v in sensors.items())
+            + " (train on data collected alike, e.g. all or none with --pointgoal)"
         )
-        params, tr = ckpt_lib.restore_train(
-            mgr, step, jax.eval_shape(lambda: state.params), abstract_train, meta, where
+    state_sensors = next(iter(sensors.values()))
+    # a run fine-tuned from another acts on the state vectors that run learnt (older
+    # checkpoints record none: their data had the plain vector)
+    if init_meta is not None and list(init_meta.get("state_sensors") or ()) != list(state_sensors):
+        raise ValueError(
+            f"--init-from {tcfg.init_from} was trained on state vectors with "
+            f"{', '.join(init_meta.get('state_sensors') or ()) or 'no sensor'}, this run's data has "
+            f"{', '.join(state_sensors) or 'no sensor'}: collect the data alike"
         )
-        state = TrainState(tr["step"], params, tr["opt_state"], tr["target_obs"], tr["rng"])
-        start_step = int(step)
-        if caches is not None and fcache.params_sha256(params) != caches[0].manifest["params_sha256"]:
-            raise ckpt_lib.CheckpointError(
-                f"--resume from {where}: its frozen image encoder differs from the one the feature cache "
-                f"{caches[0].root} was computed with (--init-from {tcfg.init_from})"
-            )
+    return state_sensors
 
-    repl = NamedSharding(mesh, P())
-    state = jax.device_put(state, repl)
-    update = jax.jit(make_update_fn(model, obj, tx, labels, tcfg.ema_tau), out_shardings=(repl, repl), donate_argnums=0)
 
-    counts = describe_params(params, labels)
-    run_meta = {
-        "model_config": cfg.to_dict(),
+def restore_or_start(tcfg: TrainConfig, m: _Model, d: _Data, mgr, tx) -> tuple[TrainState, int]:
+    """The run's state at its first step: fresh (from the model's parameters), or with
+    --resume the workdir's last checkpoint's, its settings checked against this run's."""
+    target = init_target(m.params) if m.obj.needs_target else None
+    state = TrainState(jnp.zeros((), jnp.int32), m.params, tx.init(m.params), target, jax.random.fold_in(m.rng, 2))
+    if not tcfg.resume or mgr.latest_step() is None:
+        return state, 0
+    step = mgr.latest_step()
+    where = f"{os.path.abspath(tcfg.workdir)}/checkpoints/{step}"
+    meta = mgr.restore(step, args=ckpt_lib.ocp.args.Composite(meta=ckpt_lib.ocp.args.JsonRestore()))["meta"]
+    if m.encoder is not None:
+        ckpt_lib.check_prompt_encoder(m.encoder.identity, meta, path=where)
+    ckpt_lib.check_config(m.cfg, meta, path=where)
+    if meta["objective"] != json.loads(json.dumps(dataclasses.asdict(m.obj))):
+        raise ckpt_lib.CheckpointError(
+            f"--resume: the checkpoint in {tcfg.workdir} was trained with "
+            f"{meta['objective']}, this run asks for {dataclasses.asdict(m.obj)}"
+        )
+    check_resume_config(tcfg, meta.get("train_config"), where)
+    try:
+        d.loader.set_state(meta["loader_state"])
+    except ValueError as e:  # the data on disk changed since the checkpoint (episodes added or removed)
+        raise ckpt_lib.CheckpointError(f"--resume from {where}: {e}") from None
+    abstract_train = jax.eval_shape(
+        lambda: {"opt_state": state.opt_state, "target_obs": state.target_obs, "rng": state.rng, "step": state.step}
+    )
+    params, tr = ckpt_lib.restore_train(mgr, step, jax.eval_shape(lambda: state.params), abstract_train, meta, where)
+    if d.caches is not None and fcache.params_sha256(params) != d.caches[0].manifest["params_sha256"]:
+        raise ckpt_lib.CheckpointError(
+            f"--resume from {where}: its frozen image encoder differs from the one the feature cache "
+            f"{d.caches[0].root} was computed with (--init-from {tcfg.init_from})"
+        )
+    return TrainState(tr["step"], params, tr["opt_state"], tr["target_obs"], tr["rng"]), int(step)
+
+
+def run_record(tcfg: TrainConfig, m: _Model, d: _Data, counts: dict) -> dict:
+    """What every checkpoint of the run records beside its step and loader state."""
+    from dm_jax.data import dataset_renderer
+
+    return {
+        "model_config": m.cfg.to_dict(),
         "preset": tcfg.preset,
-        "objective": dataclasses.asdict(obj),
+        "objective": dataclasses.asdict(m.obj),
         "train_config": {
             k: v for k, v in dataclasses.asdict(tcfg).items() if k not in ("progress", "stop_after", "deadline")
         },
-        "prompt_texts": list(getattr(loader, "prompt_texts", [])),
-        "tasks": list(getattr(loader, "tasks", [])),
-        "domains": domains,
-        "prompt_encoder": encoder.identity if encoder is not None else None,
+        "prompt_texts": list(getattr(d.loader, "prompt_texts", [])),
+        "tasks": list(getattr(d.loader, "tasks", [])),
+        "domains": d.domains,
+        "prompt_encoder": m.encoder.identity if m.encoder is not None else None,
         "param_counts": counts,
         # the frozen encoder's outputs read from these caches instead of frames (not augmented)
-        "feature_caches": None if caches is None else [str(c.root) for c in caches],
-        "frames_augmented": bool(tcfg.augment and caches is None and cfg.uses_images),
+        "feature_caches": None if d.caches is None else [str(c.root) for c in d.caches],
+        "frames_augmented": bool(tcfg.augment and d.caches is None and m.cfg.uses_images),
         # what the state vectors carry beyond the domain's own (eval.habitat builds its env to match)
-        "state_sensors": list(state_sensors),
+        "state_sensors": list(d.state_sensors),
         # which renderer drew each dataset's frames (eval.metaworld checks an image model against it)
-        "frame_renderers": sorted(
-            {r for r in (dataset_renderer(p) for p in (tcfg.data or ()) if loader_factory is None) if r}
-        ),
+        "frame_renderers": sorted({r for r in (dataset_renderer(p) for p in (tcfg.data or ()) if d.own_data) if r}),
     }
+
+
+class _Log:
+    """A run's logged steps: the metrics of the steps since the last log point (`pending`),
+    written at each log point to history.jsonl (appended as they come, so a killed run keeps
+    what it had; cut back first to the step the run starts from, so a resumed run's history is
+    an unbroken run's) and TensorBoard; and the steady rate between the first and the last log
+    point (both sync points: the metrics come to the host there)."""
+
+    def __init__(self, tcfg: TrainConfig, d: _Data, schedule, start_step: int, last_good):
+        self.tcfg, self.d, self.schedule = tcfg, d, schedule
+        self.path = os.path.join(tcfg.workdir, "history.jsonl")
+        _truncate_history(self.path, start_step)
+        self.file = open(self.path, "a")
+        self.writer = _summary_writer(tcfg.workdir)
+        self.history: list[dict] = []
+        self.pending: list[tuple[int, dict]] = []
+        self.logged, self.last_good = start_step, last_good  # history.jsonl is complete to `logged`
+        self.t0, self.steps_done = None, 0
+        self.warm: tuple[float, int] | None = None
+        self.last_sync: tuple[float, int] | None = None
+
+    def start(self) -> None:
+        """The clock of the rate starts (with the loader's first batch asked for)."""
+        self.t0 = time.perf_counter()
+
+    def flush(self, step: int, bar) -> None:
+        """The pending steps' metrics into the history (a non-finite loss stops the run, naming
+        the last good checkpoint), and the rate so far."""
+        for s, m in jax.device_get(self.pending):
+            m = {k: float(v) for k, v in m.items()}
+            if not m.pop("finite"):
+                raise NonFiniteLoss(
+                    f"loss became non-finite at step {s} (loss={m['loss']}); the run stopped and the "
+                    f"last good checkpoint is {'step ' + str(self.last_good) if self.last_good else 'none'} "
+                    f"in {os.path.abspath(self.tcfg.workdir)}/checkpoints"
+                )
+            m.update(step=s, epoch=(s - 1) // self.d.steps_per_epoch, lr=float(self.schedule(s - 1)))
+            self.history.append(m)
+            self.file.write(json.dumps(m) + "\n")
+            for k, v in m.items():
+                if k != "step":
+                    self.writer.add_scalar(f"train/{k}", v, s)
+        self.pending.clear()
+        self.file.flush()
+        self.logged = self.history[-1]["step"]
+        now = time.perf_counter()
+        if self.warm is None:
+            self.warm = (now, self.steps_done)
+        self.last_sync = (now, self.steps_done)
+        rate = self.steps_done / (now - self.t0)
+        self.writer.add_scalar("train/steps_per_s", rate, step + 1)
+        bar.set_postfix(loss=f"{self.history[-1]['loss']:.4f}", steps_s=f"{rate:.2f}")
+
+    def steady_samples_per_s(self) -> float | None:
+        if self.warm is None or self.last_sync is None or self.last_sync[1] <= self.warm[1]:
+            return None
+        return (self.last_sync[1] - self.warm[1]) * self.tcfg.batch_size / (self.last_sync[0] - self.warm[0])
+
+
+def train_steps(tcfg: TrainConfig, m: _Model, d: _Data, mgr, update, state: TrainState, start_step: int) -> dict:
+    """The run's steps from `start_step`: batches in, the update, metrics logged and
+    checkpoints written on their schedules, to the end, --stop-after or the deadline; the
+    run's summary. A failed write stops the run cleanly (WriteFailed naming what was kept)."""
+    counts = describe_params(m.params, m.labels)
+    record = run_record(tcfg, m, d, counts)
     os.makedirs(tcfg.workdir, exist_ok=True)
-    writer = _summary_writer(tcfg.workdir)
-    bar = _progress(tcfg, start_step, total_steps)
-
-    def save(step_now: int, st: TrainState):
-        train_part = {"opt_state": st.opt_state, "target_obs": st.target_obs, "rng": st.rng, "step": st.step}
-        ckpt_lib.save(
-            mgr, step_now, st.params, train_part, dict(run_meta, step=step_now, loader_state=loader.get_state())
-        )
-
-    history: list[dict] = []
-    pending: list[tuple[int, dict]] = []
-    # Appended as steps are logged, so a killed run keeps the history it had; cut back to the
-    # step this run starts from, so a resumed run's history is an unbroken run's.
-    history_path = os.path.join(tcfg.workdir, "history.jsonl")
-    _truncate_history(history_path, start_step)
-    history_file = open(history_path, "a")
-    last_good = mgr.latest_step()
-    logged = start_step  # history.jsonl is complete to this step
-    it = iter(loader)
-    t0, steps_done = time.perf_counter(), 0
-    # the steady rate: from the first logged step (the update compiled, the loader warmed up) to
-    # the last; both are sync points (the metrics come to the host there)
-    warm: tuple[float, int] | None = None
-    last_sync: tuple[float, int] | None = None
+    log = _Log(tcfg, d, make_schedule(tcfg, d.total_steps), start_step, mgr.latest_step())
+    bar = _progress(tcfg, start_step, d.total_steps)
+    it = iter(d.loader)
+    log.start()
     durations: list[float] = []  # seconds of this run's first TIMED_STEPS updates
-    end_step = total_steps if tcfg.stop_after is None else min(total_steps, start_step + tcfg.stop_after)
+    end_step = d.total_steps if tcfg.stop_after is None else min(d.total_steps, start_step + tcfg.stop_after)
     try:
         for step in range(start_step, end_step):
-            epoch = step // steps_per_epoch
-            stage = epoch if tcfg.curriculum_stages is None else step * curriculum_epochs // total_steps
-            k_act, k_obs = hindsight_curriculum(stage, curriculum_epochs, cfg.context)
-            if on_device:  # already the model's batch, on the device
+            epoch = step // d.steps_per_epoch
+            stage = epoch if tcfg.curriculum_stages is None else step * d.curriculum_epochs // d.total_steps
+            k_act, k_obs = hindsight_curriculum(stage, d.curriculum_epochs, m.cfg.context)
+            if d.on_device:  # already the model's batch, on the device
                 batch = next(it)
             else:
-                batch = shard_batch(mesh, prepare_batch(next(it), obj, cfg, text_table, encoder))
+                batch = shard_batch(m.mesh, prepare_batch(next(it), m.obj, m.cfg, d.text_table, m.encoder))
             t_update = time.perf_counter()
             state, metrics = update(state, batch, jnp.int32(k_act), jnp.int32(k_obs))
-            if steps_done < TIMED_STEPS:  # the first of them compiles (or reads the persistent cache)
+            if log.steps_done < TIMED_STEPS:  # the first of them compiles (or reads the persistent cache)
                 jax.block_until_ready(metrics)
                 durations.append(time.perf_counter() - t_update)
                 if len(durations) == min(TIMED_STEPS, end_step - start_step):
                     _report_timing(tcfg, start_step, durations, bar)
-            pending.append((step + 1, metrics))
-            steps_done += 1
-            at_ckpt = (step + 1) % tcfg.ckpt_every == 0 or step + 1 == total_steps
+            log.pending.append((step + 1, metrics))
+            log.steps_done += 1
+            at_ckpt = (step + 1) % tcfg.ckpt_every == 0 or step + 1 == d.total_steps
             if (step + 1) % tcfg.log_every == 0 or at_ckpt or step + 1 == end_step:
-                for s, m in jax.device_get(pending):
-                    m = {k: float(v) for k, v in m.items()}
-                    if not m.pop("finite"):
-                        raise NonFiniteLoss(
-                            f"loss became non-finite at step {s} (loss={m['loss']}); the run stopped and the "
-                            f"last good checkpoint is {'step ' + str(last_good) if last_good else 'none'} "
-                            f"in {os.path.abspath(tcfg.workdir)}/checkpoints"
-                        )
-                    m.update(step=s, epoch=(s - 1) // steps_per_epoch, lr=float(schedule(s - 1)))
-                    history.append(m)
-                    history_file.write(json.dumps(m) + "\n")
-                    for k, v in m.items():
-                        if k != "step":
-                            writer.add_scalar(f"train/{k}", v, s)
-                pending.clear()
-                history_file.flush()
-                logged = history[-1]["step"]
-                now = time.perf_counter()
-                if warm is None:
-                    warm = (now, steps_done)
-                last_sync = (now, steps_done)
-                rate = steps_done / (now - t0)
-                writer.add_scalar("train/steps_per_s", rate, step + 1)
-                bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", steps_s=f"{rate:.2f}")
+                log.flush(step, bar)
             bar.update(1)
-            past_deadline = tcfg.deadline is not None and logged == step + 1 and time.time() >= tcfg.deadline
+            past_deadline = tcfg.deadline is not None and log.logged == step + 1 and time.time() >= tcfg.deadline
             if at_ckpt or past_deadline:
-                save(step + 1, state)
-                last_good = step + 1
+                save_checkpoint(mgr, step + 1, state, record, d.loader)
+                log.last_good = step + 1
             if past_deadline:
                 break
     except (ckpt_lib.CheckpointWriteError, OSError) as e:  # a full disk: what is on disk stays as it was
-        kept = f"checkpoint step {last_good}" if last_good else "no checkpoint"
-        # an OSError in the loop is a history.jsonl write (the data reader raises DatasetError)
-        what = str(e) if isinstance(e, ckpt_lib.CheckpointWriteError) else f"{e.filename or history_path}: {e.strerror}"
-        raise WriteFailed(
-            f"{what}; the run stopped. Kept: {kept} in {os.path.abspath(tcfg.workdir)}/checkpoints and "
-            f"history.jsonl to step {logged}; free space and rerun with --resume"
-        ) from e
+        raise write_failed(tcfg, e, log) from e
     finally:
         bar.close()
-        for close in (writer.close, history_file.close, mgr.close, getattr(loader, "close", None)):
-            if close is None:
-                continue
-            try:  # a full disk can fail the flush in close too; the first error is the one reported
-                close()
-            except Exception:  # noqa: BLE001 -- cleanup: the run's own outcome is what gets reported
-                pass
-    steady = None
-    if warm is not None and last_sync is not None and last_sync[1] > warm[1]:
-        steady = (last_sync[1] - warm[1]) * tcfg.batch_size / (last_sync[0] - warm[0])
+        _close_all(log.writer.close, log.file.close, mgr.close, getattr(d.loader, "close", None))
     return {
-        "history": history,
-        "steady_samples_per_s": steady,
-        "stopped_at_deadline": bool(tcfg.deadline is not None and last_good != total_steps and logged < end_step),
-        "last_checkpoint": last_good,
+        "history": log.history,
+        "steady_samples_per_s": log.steady_samples_per_s(),
+        "stopped_at_deadline": bool(
+            tcfg.deadline is not None and log.last_good != d.total_steps and log.logged < end_step
+        ),
+        "last_checkpoint": log.last_good,
         "param_counts": counts,
-        "total_steps": total_steps,
-        "steps_per_epoch": steps_per_epoch,
+        "total_steps": d.total_steps,
+        "steps_per_epoch": d.steps_per_epoch,
     }
+
+
+def save_checkpoint(mgr, step: int, st: TrainState, record: dict, loader) -> None:
+    train_part = {"opt_state": st.opt_state, "target_obs": st.target_obs, "rng": st.rng, "step": st.step}
+    ckpt_lib.save(mgr, step, st.params, train_part, dict(record, step=step, loader_state=loader.get_state()))
+
+
+def write_failed(tcfg: TrainConfig, e: Exception, log: _Log) -> WriteFailed:
+    """The error of a run stopped by a failed write, naming what was kept."""
+    kept = f"checkpoint step {log.last_good}" if log.last_good else "no checkpoint"
+    # an OSError in the loop is a history.jsonl write (the data reader raises DatasetError)
+    what = str(e) if isinstance(e, ckpt_lib.CheckpointWriteError) else f"{e.filename or log.path}: {e.strerror}"
+    return WriteFailed(
+        f"{what}; the run stopped. Kept: {kept} in {os.path.abspath(tcfg.workdir)}/checkpoints and "
+        f"history.jsonl to step {log.logged}; free space and rerun with --resume"
+    )
+
+
+def _close_all(*closers) -> None:
+    for close in closers:
+        if close is None:
+            continue
+        try:  # a full disk can fail the flush in close too; the first error is the one reported
+            close()
+        except Exception:  # noqa: BLE001 -- cleanup: the run's own outcome is what gets reported
+            pass
 
 
 TIMED_STEPS = 5  # a run's first updates, timed one by one: compile time = first - steady (median of the rest)
