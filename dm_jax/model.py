@@ -148,13 +148,23 @@ class DualMind(nn.Module):
         return tokens.reshape(b, steps * k, d)
 
     def run_trunk(
-        self, tokens, mask_kind, step_mask, prompt=None, prompt_mask=None, prompt_mode="none", deterministic=True
+        self,
+        tokens,
+        mask_kind,
+        step_mask,
+        prompt=None,
+        prompt_mask=None,
+        prompt_mode="none",
+        deterministic=True,
+        rows=None,
     ):
         """Runs the Control Transformer over [B, T*K, D] tokens.
 
         `step_mask` [B, T] marks real (not left-padding) steps; padded keys are hidden, and every
         token keeps itself as a key so no softmax row is empty. `prompt` [B, P, D] (projected)
         with `prompt_mask` [B, P] enters through cross-attention ("xattn") or as a prefix.
+        `rows` (start, total): these are rows start.. of a batch of `total` run in slices, each
+        slice drawing its rows of the whole batch's dropout masks (dm_jax/dropout.py).
         """
         k = self.cfg.tokens_per_step
         b, length, _ = tokens.shape
@@ -169,9 +179,9 @@ class DualMind(nn.Module):
         mask = (jnp.asarray(static)[None] & key_valid[:, None, :]) | jnp.eye(n, dtype=bool)[None]
         mask = mask[:, None]  # heads axis
         if prompt_mode == "xattn":
-            out = self.trunk(tokens, mask, prompt, prompt_mask.astype(bool), deterministic=deterministic)
+            out = self.trunk(tokens, mask, prompt, prompt_mask.astype(bool), deterministic=deterministic, rows=rows)
         elif prompt_mode in ("none", "prefix"):
-            out = self.trunk(tokens, mask, deterministic=deterministic)
+            out = self.trunk(tokens, mask, deterministic=deterministic, rows=rows)
         else:
             raise ValueError(f"unknown prompt_mode {prompt_mode!r}; valid: none, xattn, prefix")
         return out[:, n - length :]

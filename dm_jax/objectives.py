@@ -148,10 +148,17 @@ def draw_hindsight_masks(rng, step_mask, k_act, k_obs):
 
 
 # ------------------------------------------------------------------ losses
+def first_argmax(x):
+    """`jnp.argmax(x, -1)` for arrays without NaN (the first index of the maximum), as a max and a
+    min reduction: XLA's CPU backend runs argmax's (value, index) reduction several times slower."""
+    idx = jax.lax.broadcasted_iota(jnp.int32, x.shape, x.ndim - 1)
+    return jnp.min(jnp.where(x == x.max(-1, keepdims=True), idx, x.shape[-1]), axis=-1)
+
+
 def action_ce(logits, target_tokens, weight):
     """Mean over the 5 dims, then a weighted mean over steps. logits [...,5,256]."""
     ce = optax.softmax_cross_entropy_with_integer_labels(logits, target_tokens).mean(-1)
-    acc = (jnp.argmax(logits, -1) == target_tokens).all(-1).astype(jnp.float32)
+    acc = (first_argmax(logits) == target_tokens).all(-1).astype(jnp.float32)
     w = weight.astype(jnp.float32)
     denom = jnp.maximum(w.sum(), 1.0)
     return (ce * w).sum() / denom, (acc * w).sum() / denom
@@ -203,6 +210,23 @@ def prompt_inputs(model: DualMind, params, batch):
     return tokens, mask
 
 
+# The trunk runs on this many slices of the batch, side by side (`batch_slices`).
+TRUNK_SLICES = 2
+
+
+def batch_slices(run, batch: int, slices: int | None = None):
+    """`run(slice, rows)` over `slices` equal slices of a batch of `batch` rows, concatenated
+    (one call with rows None where the batch does not split evenly). Each sample's trunk output
+    depends on its own row only, and each slice draws its rows of the whole batch's dropout
+    masks, so the result is the whole batch's. The slices are independent programs that XLA's
+    CPU runtime runs on different cores at once, where one op of the whole batch runs on one."""
+    slices = TRUNK_SLICES if slices is None else slices
+    if slices < 2 or batch % slices or batch < 2 * slices:
+        return run(slice(None), None)
+    n = batch // slices
+    return jnp.concatenate([run(slice(i * n, (i + 1) * n), (i * n, batch)) for i in range(slices)])
+
+
 def loss_fn(
     params, batch, rng, *, model: DualMind, obj: Objective, target_obs=None, k_act=1, k_obs=1, train: bool = True
 ):
@@ -228,17 +252,21 @@ def loss_fn(
     act = apply(DualMind.embed_actions, action)
     act_tokens = tokenize.encode_action(action)
     prompt, prompt_mask = prompt_inputs(model, params, batch) if obj.uses_prompt else (None, None)
-    trunk = lambda tokens, kind, drop_rng: model.apply(
+    trunk_slice = lambda sl, rows, tokens, kind, drop_rng: model.apply(
         {"params": params},
-        tokens,
+        tokens[sl],
         kind,
-        step_mask,
-        prompt,
-        prompt_mask,
+        step_mask[sl],
+        None if prompt is None else prompt[sl],
+        None if prompt_mask is None else prompt_mask[sl],
         obj.prompt_mode,
         det,
+        rows,
         method=DualMind.run_trunk,
         rngs={"dropout": drop_rng} if train else None,
+    )
+    trunk = lambda tokens, kind, drop_rng: batch_slices(
+        lambda sl, rows: trunk_slice(sl, rows, tokens, kind, drop_rng), tokens.shape[0]
     )
     drop_rngs = jax.random.split(rng_drop, 3)
 

@@ -13,6 +13,9 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from dm_jax.dropout import Dropout
 
 NEG_INF = -1e9
 
@@ -22,6 +25,7 @@ class MultiHeadAttention(nn.Module):
 
     `mask` is boolean and broadcastable to [B, heads, Lq, Lk]. Written out rather than
     `jax.nn.dot_product_attention` because the model puts dropout on the attention weights.
+    `rows` (start, total): `x` holds rows start.. of a batch of `total` (dm_jax/dropout.py).
     """
 
     d_model: int
@@ -30,7 +34,7 @@ class MultiHeadAttention(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x, kv, mask=None, *, deterministic: bool = True):
+    def __call__(self, x, kv, mask=None, *, deterministic: bool = True, rows=None):
         hd = self.d_model // self.heads
         dense = lambda name: nn.DenseGeneral((self.heads, hd), dtype=self.dtype, name=name)
         q, k, v = dense("query")(x), dense("key")(kv), dense("value")(kv)
@@ -40,9 +44,16 @@ class MultiHeadAttention(nn.Module):
         weights = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
         self.sow("intermediates", "weights", weights)
         if self.dropout > 0.0 and not deterministic:
-            weights = nn.Dropout(self.dropout)(weights, deterministic=False)
+            weights = Dropout(self.dropout)(weights, deterministic=False, rows=rows)
         out = jnp.einsum("bhqk,bkhd->bqhd", weights, v)
         return nn.DenseGeneral(self.d_model, axis=(-2, -1), dtype=self.dtype, name="out")(out)
+
+
+def gelu(x):
+    """The exact GELU, x * Phi(x), written with erf: the function of `nn.gelu(x, approximate=False)`
+    (which uses erfc), within float32 rounding, and about 3x cheaper on a CPU, where XLA expands
+    erfc into exponentials and branches but erf into one rational polynomial."""
+    return 0.5 * x * (1.0 + jax.lax.erf(x * np.sqrt(0.5).astype(x.dtype)))
 
 
 class FeedForward(nn.Module):
@@ -53,7 +64,7 @@ class FeedForward(nn.Module):
     @nn.compact
     def __call__(self, x):
         h = nn.Dense(self.mlp_ratio * self.d_model, dtype=self.dtype, name="fc1")(x)
-        return nn.Dense(self.d_model, dtype=self.dtype, name="fc2")(nn.gelu(h, approximate=False))
+        return nn.Dense(self.d_model, dtype=self.dtype, name="fc2")(gelu(h))
 
 
 class CausalBlock(nn.Module):
@@ -64,12 +75,12 @@ class CausalBlock(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x, mask, *, deterministic: bool = True):
-        drop = lambda h: nn.Dropout(self.dropout)(h, deterministic=deterministic) if self.dropout else h
+    def __call__(self, x, mask, *, deterministic: bool = True, rows=None):
+        drop = lambda h: Dropout(self.dropout)(h, deterministic=deterministic, rows=rows) if self.dropout else h
         h = nn.LayerNorm(dtype=self.dtype, name="ln1")(x)
         x = x + drop(
             MultiHeadAttention(self.d_model, self.heads, self.dropout, self.dtype, name="attn")(
-                h, h, mask, deterministic=deterministic
+                h, h, mask, deterministic=deterministic, rows=rows
             )
         )
         h = nn.LayerNorm(dtype=self.dtype, name="ln2")(x)
@@ -97,7 +108,9 @@ class CrossAttention(nn.Module):
 
 class ControlTransformer(nn.Module):
     """[B, L, D] tokens -> [B, L, D]. With `prompt` given, cross-attention layer i runs
-    before causal block i, in training and at inference alike (docs/design.md, Departures)."""
+    before causal block i, in training and at inference alike (docs/design.md, Departures).
+    `rows` (start, total): the tokens are rows start.. of a batch of `total`, run apart, whose
+    dropout masks are those rows of the whole batch's (dm_jax/dropout.py)."""
 
     d_model: int
     layers: int
@@ -107,13 +120,13 @@ class ControlTransformer(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x, mask, prompt=None, prompt_mask=None, *, deterministic: bool = True):
+    def __call__(self, x, mask, prompt=None, prompt_mask=None, *, deterministic: bool = True, rows=None):
         for i in range(self.layers):
             if prompt is not None:
                 x = CrossAttention(self.d_model, self.heads, self.mlp_ratio, self.dtype, name=f"xattn_{i}")(
                     x, prompt, prompt_mask
                 )
             x = CausalBlock(self.d_model, self.heads, self.mlp_ratio, self.dropout, self.dtype, name=f"block_{i}")(
-                x, mask, deterministic=deterministic
+                x, mask, deterministic=deterministic, rows=rows
             )
         return nn.LayerNorm(dtype=self.dtype, name="ln_f")(x)
