@@ -29,6 +29,7 @@ from jax.sharding import PartitionSpec as P
 
 from bench.flops import count_flops  # noqa: E402
 from bench.jsonout import write_json  # noqa: E402
+from bench.memory import TreeMemory  # noqa: E402
 from bench.profiling import kernel_table  # noqa: E402
 from dm_jax.config import get_config  # noqa: E402
 from dm_jax.model import DualMind, init_params  # noqa: E402
@@ -142,7 +143,75 @@ def setup(
         update_fn=update_fn,
         update=update,
         keys=(jnp.int32(2), jnp.int32(1)),
+        obj=obj,
+        batch_sharding=data,
     )
+
+
+def loader_rate(s: dict, state, data: str, steps: int, rounds: int = 4):
+    """The row's update fed by the real Grain loader (dm_jax/data/loader.py) over the episode
+    dataset `data`, as train.loop.run feeds it (next batch, prepare_batch, transfer, update; in
+    this process, with the loader's default reader threads), against the same update on one of
+    its batches kept on the device (the synthetic-batch figure): `rounds` alternating blocks of
+    `steps` updates each, after a warm-up; medians over the rounds. Text prompts come from a
+    hashed-words table of the model's width (the lookup is the trainer's; only the features
+    differ from MiniLM's)."""
+    from dm_jax.batches import prepare_batch
+    from dm_jax.data import EpisodeDataset, make_loader
+    from dm_jax.prompts import TextPromptTable, build_prompt_encoder
+
+    cfg, obj, update = s["cfg"], s["obj"], s["update"]
+    batch = next(iter(s["batch"].values())).shape[0]
+    loader = make_loader(
+        [(EpisodeDataset(data), 1.0)],
+        context=cfg.context,
+        image_size=cfg.encoder.image_size if cfg.uses_images else 0,
+        batch_size=batch,
+        seed=0,
+        augment=False,
+    )
+    table = None
+    if obj.uses_prompt:
+        encoder = build_prompt_encoder("hashed-words", hashed_dim=cfg.text_prompt_dim)
+        table = TextPromptTable(loader.prompt_texts, encoder)
+    it = iter(loader)
+    put = lambda b: {k: jax.device_put(np.asarray(v), s["batch_sharding"]) for k, v in b.items()}
+    fed = lambda: put(prepare_batch(next(it), obj, cfg, table))
+    kept = fed()
+    state, m = update(state, kept, *s["keys"])  # compiles for the loader's batch shapes
+    state, m = update(state, fed(), *s["keys"])
+    jax.block_until_ready(m["loss"])
+    times = {"synthetic": [], "loader": []}
+    wait = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            state, m = update(state, kept, *s["keys"])
+        jax.block_until_ready(m["loss"])
+        times["synthetic"].append((time.perf_counter() - t0) / steps)
+        t0, waited = time.perf_counter(), 0.0
+        for _ in range(steps):
+            t1 = time.perf_counter()
+            b = fed()
+            waited += time.perf_counter() - t1
+            state, m = update(state, b, *s["keys"])
+        jax.block_until_ready(m["loss"])
+        times["loader"].append((time.perf_counter() - t0) / steps)
+        wait.append(waited / steps)
+    loader.close()
+    syn, real = (float(np.median(times[k])) for k in ("synthetic", "loader"))
+    return state, {
+        "dataset": data,
+        "rounds": rounds,
+        "steps_per_round": steps,
+        "synthetic_step_ms": 1e3 * syn,
+        "loader_step_ms": 1e3 * real,
+        "synthetic_samples_per_s": batch / syn,
+        "loader_samples_per_s": batch / real,
+        "loader_vs_synthetic": syn / real,
+        "host_batch_ms": 1e3 * float(np.median(wait)),  # next batch + prepare_batch + transfer, on the main thread
+        "round_ms": {k: [1e3 * t for t in v] for k, v in times.items()},
+    }
 
 
 def loss_curve(
@@ -172,6 +241,7 @@ def bench_one(
     variant: str = "dualmind",
     goal_image: bool = False,
     overrides: dict | None = None,
+    data: str | None = None,
 ):
     s = setup(preset, phase, batch, bf16, devices, tokenization, gelu, steps + 10, variant, goal_image, overrides)
     cfg, model, labels, state, dev_batch, update = (
@@ -195,12 +265,17 @@ def bench_one(
     state, m = compiled(state, dev_batch, k_act, k_obs)  # warm-up
     jax.block_until_ready(m["loss"])
     losses = []
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        state, m = compiled(state, dev_batch, k_act, k_obs)
-        losses.append(m["loss"])
-    jax.block_until_ready(state.params)
-    dt = (time.perf_counter() - t0) / steps
+    load_before = os.getloadavg()[0]
+    with TreeMemory(interval=0.05) as mem:
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            state, m = compiled(state, dev_batch, k_act, k_obs)
+            losses.append(m["loss"])
+        jax.block_until_ready(state.params)
+        dt = (time.perf_counter() - t0) / steps
+    loader = None
+    if data:
+        state, loader = loader_rate(s, state, data, steps)
     profile = None
     if profile_dir:
         run_dir = os.path.join(
@@ -243,6 +318,10 @@ def bench_one(
         "mfu": (total_flops / dt / (peak * len(devices))) if peak else None,
         "final_loss": float(losses[-1]),
         "peak_host_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        # the process's RSS while this row's steps ran (the figure above is the whole process's peak so far)
+        "row_peak_rss_mb": mem.summary()["tree_rss_peak_mb"],
+        "load_avg_1min": [load_before, os.getloadavg()[0]],
+        "loader": loader,
         "device_peak_mb": stats.get("peak_bytes_in_use", 0) / 2**20 if stats else None,
         "device_in_use_mb": stats.get("bytes_in_use", 0) / 2**20 if stats else None,
         "trainable_params": counts["trainable"],
@@ -354,8 +433,17 @@ def main(argv=None):
     ap.add_argument(
         "--variant",
         choices=VARIANTS,
-        default="dualmind",
-        help="the phase-2 objective: DualMind's Phase II or a single-phase baseline (which trains the encoder)",
+        nargs="+",
+        default=["dualmind"],
+        help="the phase-2 objective(s), a row each: DualMind's Phase II or a single-phase baseline (which trains "
+        "the encoder), e.g. dualmind il_only",
+    )
+    ap.add_argument(
+        "--data",
+        default=None,
+        metavar="DIR",
+        help="also time each row's update fed by the real loader from this episode dataset, against the same "
+        "update on a batch kept on the device (interleaved rounds)",
     )
     ap.add_argument(
         "--goal-image",
@@ -414,14 +502,16 @@ def main(argv=None):
         print(f"{args.matmul}x{args.matmul} float32 matmul: {result['matmul']['gflops_per_s']:.1f} GFLOP/s", flush=True)
     if 2 in phases or args.set:
         prompt = "goal image" if args.goal_image else "text features"
-        print(f"phase 2: {args.variant}, {prompt} prompts; config overrides: {dict(args.set) or 'none'}", flush=True)
+        variants = ", ".join(args.variant)
+        print(f"phase 2: {variants}, {prompt} prompts; config overrides: {dict(args.set) or 'none'}", flush=True)
     print(
         f"{'preset':7} {'ph':>2} {'dev':>3} {'batch':>5} {'step ms':>9} {'samples/s':>10} {'TFLOP/s':>8} "
         f"{'MFU':>6} {'host MB':>8} {'dev MB':>8} {'loss':>7}",
         flush=True,
     )
+    runs = [(phase, v) for phase in phases for v in (["dualmind"] if phase == 1 else args.variant)]
     for n in counts:
-        for phase in phases:
+        for phase, variant in runs:
             for b in args.batch:
                 r = bench_one(
                     args.preset,
@@ -433,9 +523,10 @@ def main(argv=None):
                     args.tokenization,
                     args.profile,
                     args.gelu,
-                    args.variant,
+                    variant,
                     args.goal_image,
                     dict(args.set),
+                    args.data,
                 )
                 if "matmul" in result:  # the step's FLOP/s as a fraction of the device's own matmul rate
                     r["of_matmul_rate"] = r["tflops_per_s"] * 1e3 / result["matmul"]["gflops_per_s"]
@@ -445,9 +536,19 @@ def main(argv=None):
                 print(
                     f"{r['preset']:7} {phase:>2} {n:>3} {r['batch']:>5} {r['step_ms']:9.2f} "
                     f"{r['samples_per_s']:10.1f} {r['tflops_per_s']:8.2f} {mfu:>6} "
-                    f"{r['peak_host_rss_mb']:8.0f} {dev:>8} {r['final_loss']:7.3f}",
+                    f"{r['peak_host_rss_mb']:8.0f} {dev:>8} {r['final_loss']:7.3f}  {r['variant']}, "
+                    f"{r['tflops_per_s'] * 1e3:.1f} GFLOP/s, row RSS {r['row_peak_rss_mb']:.0f} MB, "
+                    f"load {r['load_avg_1min'][0]:.1f}",
                     flush=True,
                 )
+                if r["loader"]:
+                    ld = r["loader"]
+                    print(
+                        f"  loader: {ld['loader_samples_per_s']:.1f} samples/s vs {ld['synthetic_samples_per_s']:.1f} "
+                        f"on a kept batch ({100 * ld['loader_vs_synthetic']:.1f}%); "
+                        f"host batch {ld['host_batch_ms']:.1f} ms",
+                        flush=True,
+                    )
                 prof = r.get("profile") or {}
                 if prof.get("top"):
                     tot = prof["total_us"] / prof["steps"] / 1e3

@@ -210,8 +210,11 @@ def prompt_inputs(model: DualMind, params, batch):
     return tokens, mask
 
 
-# The trunk runs on this many slices of the batch, side by side (`batch_slices`).
-TRUNK_SLICES = 2
+# How many slices of the batch the trunk runs on, side by side (`batch_slices`), by JAX backend:
+# on a CPU, XLA runs one op on one core and independent ops on the cores at once, so two
+# slices keep two cores busy (docs/performance.md, `cpu` preset); a GPU runs each op on the
+# whole card, where slices would only halve the matmuls.
+TRUNK_SLICES = {"cpu": 2}
 
 
 def batch_slices(run, batch: int, slices: int | None = None):
@@ -220,7 +223,7 @@ def batch_slices(run, batch: int, slices: int | None = None):
     depends on its own row only, and each slice draws its rows of the whole batch's dropout
     masks, so the result is the whole batch's. The slices are independent programs that XLA's
     CPU runtime runs on different cores at once, where one op of the whole batch runs on one."""
-    slices = TRUNK_SLICES if slices is None else slices
+    slices = TRUNK_SLICES.get(jax.default_backend(), 1) if slices is None else slices
     if slices < 2 or batch % slices or batch < 2 * slices:
         return run(slice(None), None)
     n = batch // slices

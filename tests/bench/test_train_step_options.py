@@ -40,3 +40,17 @@ def test_a_single_phase_variant_trains_the_encoder_that_dualminds_phase_ii_freez
 
     assert encoder_trainable("il_only") > 0
     assert encoder_trainable("dualmind") == 0
+
+
+def test_a_data_row_times_the_update_fed_by_the_real_loader(tmp_path):
+    from bench.train_step import bench_one
+    from dm_jax.data.synthetic import write_synthetic_dataset
+
+    data = str(tmp_path / "ds")
+    write_synthetic_dataset(data, num_episodes=4, seed=0, frame_size=0)
+    r = bench_one("tiny", 2, 4, False, 2, jax.local_devices()[:1], "state_only", variant="il_only", data=data)
+    ld = r["loader"]
+    assert ld["dataset"] == data and len(ld["round_ms"]["loader"]) == ld["rounds"]
+    assert ld["loader_samples_per_s"] > 0 and ld["synthetic_samples_per_s"] > 0
+    assert ld["loader_vs_synthetic"] == pytest.approx(ld["synthetic_step_ms"] / ld["loader_step_ms"])
+    assert r["row_peak_rss_mb"] > 0 and len(r["load_avg_1min"]) == 2

@@ -176,9 +176,9 @@ def test_the_trunk_in_batch_slices_is_the_whole_batch_trunk(monkeypatch):
         target_obs=obj_lib.init_target(params),
         k_act=2,
     )
-    monkeypatch.setattr(obj_lib, "TRUNK_SLICES", 1)
+    monkeypatch.setattr(obj_lib, "TRUNK_SLICES", {"cpu": 1})
     whole = loss()
-    monkeypatch.setattr(obj_lib, "TRUNK_SLICES", 4)
+    monkeypatch.setattr(obj_lib, "TRUNK_SLICES", {"cpu": 4})
     sliced = loss()
     for k in whole[1]:
         assert float(sliced[1][k]) == pytest.approx(float(whole[1][k]), rel=1e-6, abs=1e-7), k
