@@ -151,3 +151,65 @@ def scope_table(trace_dir: str, hlo_text: str, steps: int, depth: int = 8, top: 
         "kernel_us_per_step": total / steps,
         "by_scope": [{"scope": s, "launches_per_step": n / steps, "us_per_step": d / steps} for s, (n, d) in ranked],
     }
+
+
+# What an XLA:CPU op of the training step computes, from its op_name (the JAX scopes):
+# the first pattern that matches names the category.
+CPU_OP_CATEGORIES = (
+    ("GELU", ("/mlp/erf", "/mlp/mul", "/mlp/add", "/mlp/integer_pow", "/mlp/tanh")),
+    ("dropout", ("Dropout", "random_bits", "threefry", "bernoulli")),
+    ("attention core", ("bqhd", "bhqk", "/attn/softmax", "/attn/exp", "/attn/reduce_", "/attn/sub", "/attn/div")),
+    ("layer norms", ("/ln1/", "/ln2/", "/ln_f/", "/ln/")),
+    ("dense matmuls", ("dot_general",)),
+    ("argmax", ("argmax",)),
+)
+
+
+def op_category(op_name: str, opcode: str, instruction: str = "") -> str:
+    if instruction.startswith("iota_reduce"):  # argmax's (value, index) reduction
+        return "argmax"
+    for name, patterns in CPU_OP_CATEGORIES:
+        if any(p in op_name for p in patterns):
+            return name
+    if opcode == "copy" or not op_name:
+        return "copies, unnamed"
+    if "transpose(" in op_name or "jvp(" in op_name:
+        return "other forward / backward"
+    return "optimiser, other"
+
+
+def cpu_op_table(trace_dir: str, hlo_text: str, steps: int) -> dict:
+    """XLA:CPU op time per step by what the ops compute (CPU_OP_CATEGORIES), for a trace of
+    `steps` calls of one compiled program whose optimised HLO is `hlo_text`. Op time is summed
+    over the runtime's threads, so it exceeds the wall time where ops ran side by side."""
+    try:
+        events, meta = gpu_events(trace_dir)
+    except FileNotFoundError as e:
+        return {"error": str(e)}
+    module = re.match(r"\s*HloModule\s+([\w.\-]+)", hlo_text)
+    if module:
+        events = [ev for ev in events if ev[3].get("hlo_module") in (None, module.group(1))]
+    info = {}
+    for line in hlo_text.splitlines():
+        m = re.match(r"^\s*(?:ROOT\s+)?%([\w.\-]+) = .*? ([\w\-]+)\(", line)
+        if m:
+            op = re.search(r'op_name="([^"]*)"', line)
+            info[m.group(1)] = (op.group(1) if op else "", m.group(2))
+    by: dict = {}
+    for _, name, dur, args in events:
+        instruction = str(args.get("hlo_op") or name)
+        op_name, opcode = info.get(instruction, ("", ""))
+        category = op_category(op_name, opcode, instruction)
+        n, d = by.get(category, (0, 0.0))
+        by[category] = (n + 1, d + dur)
+    total = sum(d for _, d in by.values())
+    return {
+        **meta,
+        "steps": steps,
+        "ops_per_step": sum(n for n, _ in by.values()) / steps,
+        "op_ms_per_step": total / steps / 1e3,
+        "by_category": [
+            {"category": k, "ops_per_step": n / steps, "ms_per_step": d / steps / 1e3, "share": d / total}
+            for k, (n, d) in sorted(by.items(), key=lambda kv: -kv[1][1])
+        ],
+    }

@@ -30,7 +30,7 @@ from jax.sharding import PartitionSpec as P
 from bench.flops import count_flops  # noqa: E402
 from bench.jsonout import write_json  # noqa: E402
 from bench.memory import TreeMemory  # noqa: E402
-from bench.profiling import kernel_table  # noqa: E402
+from bench.profiling import cpu_op_table, kernel_table  # noqa: E402
 from dm_jax.config import get_config  # noqa: E402
 from dm_jax.model import DualMind, init_params  # noqa: E402
 from dm_jax.objectives import VARIANTS, get_objective, init_target, trainable_labels  # noqa: E402
@@ -280,8 +280,8 @@ def bench_one(
     if profile_dir:
         run_dir = os.path.join(
             profile_dir,
-            f"{preset}_p{phase}_b{batch}_{os.environ.get('DM_JAX_ATTENTION', 'auto')}"
-            + ("" if gelu == "exact" else f"_{gelu}"),
+            f"{preset}_p{phase}{'' if variant == 'dualmind' else '_' + variant}_b{batch}_"
+            f"{os.environ.get('DM_JAX_ATTENTION', 'auto')}" + ("" if gelu == "exact" else f"_{gelu}"),
         )
         state, profile = profile_steps(compiled, state, dev_batch, k_act, k_obs, run_dir)
         # the optimised HLO, to map the profile's fusion names to what they compute
@@ -291,6 +291,8 @@ def bench_one(
         with gzip.open(hlo_path, "wt") as f:
             f.write(compiled.as_text())
         profile["hlo"] = hlo_path
+        if profile.get("device") == "cpu":  # XLA:CPU op time by what the ops compute
+            profile["cpu_ops"] = cpu_op_table(run_dir, compiled.as_text(), profile["steps"])
 
     stats = devices[0].memory_stats() or {}
     peak = peak_flops(devices[0])
@@ -550,6 +552,12 @@ def main(argv=None):
                         flush=True,
                     )
                 prof = r.get("profile") or {}
+                for c in prof.get("cpu_ops", {}).get("by_category", []):
+                    print(
+                        f"    {c['ms_per_step']:8.1f} ms {100 * c['share']:5.1f}% {c['ops_per_step']:6.0f} ops  "
+                        f"{c['category']}",
+                        flush=True,
+                    )
                 if prof.get("top"):
                     tot = prof["total_us"] / prof["steps"] / 1e3
                     kinds = ", ".join(
