@@ -41,6 +41,10 @@ class MazeConfig:
     # as ImageNav's is; on, it is a control that tells whether the training pipeline learns
     # to navigate once the goal is legible without the goal image.
     pointgoal: bool = False
+    # Legible scenes (docs/maze.md, Scenes and splits): every straight wall of a room or
+    # corridor its own finish and, where it is two cells or longer, a poster, where the default
+    # gives a room one finish and one or two posters. Off, the scenes the recorded results used.
+    legible: bool = False
 
     def __post_init__(self):
         if self.radius >= self.cell_size / 2:

@@ -104,6 +104,9 @@ def from_layout(name: str, lay: layout_lib.Layout, seed: int, config: MazeConfig
                 break
             face_tex[y, x, f] = textures.POSTER_BASE + p
 
+    if config.legible:
+        face_tex = _legible_faces(face_tex, faces_of_region, lay.kinds, seed)
+
     nodes, node_dist, boxes = anyangle.graph(walls, config.radius, config.cell_size)
     return Scene(
         name=name,
@@ -117,6 +120,52 @@ def from_layout(name: str, lay: layout_lib.Layout, seed: int, config: MazeConfig
         node_dist=node_dist,
         boxes=boxes,
     )
+
+
+def wall_runs(faces: list[tuple[int, int, int]]) -> list[list[tuple[int, int, int]]]:
+    """A region's wall faces (y, x, face) grouped into straight walls: runs of adjacent faces
+    with the same normal on the same grid line, in order along it."""
+    lines: dict[tuple[int, int], list[tuple[int, int, int]]] = {}
+    for y, x, f in faces:  # faces 0/1 look along x: they line up along y on column x; 2/3 the other way
+        lines.setdefault((f, x if f < 2 else y), []).append((y, x, f))
+    runs = []
+    for (f, _), line in sorted(lines.items()):
+        line.sort(key=lambda t: t[0] if f < 2 else t[1])
+        run = [line[0]]
+        for prev, face in zip(line, line[1:]):
+            along = (face[0] - prev[0]) if f < 2 else (face[1] - prev[1])
+            if along == 1:
+                run.append(face)
+            else:
+                runs.append(run)
+                run = [face]
+        runs.append(run)
+    return runs
+
+
+def _legible_faces(face_tex: np.ndarray, faces_of_region: dict, kinds: list[str], seed: int) -> np.ndarray:
+    """MazeConfig.legible: each straight wall of a room or corridor its own finish (none
+    repeated in the scene while the atlas has new ones) and a poster in the middle of each wall
+    of two cells or more (none repeated), so that a view names the wall it faces."""
+    rng = np.random.default_rng([seed, 2])
+    out = face_tex.copy()
+    finishes = iter(rng.permutation(textures.NUM_WALL))
+    posters = iter(rng.permutation(textures.NUM_POSTERS))
+    for r, faces in sorted(faces_of_region.items()):
+        if kinds[r] == "door":
+            continue
+        for run in wall_runs(faces):
+            finish = next(finishes, None)
+            if finish is None:  # more walls than finishes: start the permutation again
+                finishes = iter(rng.permutation(textures.NUM_WALL))
+                finish = next(finishes)
+            for y, x, f in run:
+                out[y, x, f] = finish
+            poster = next(posters, None) if len(run) >= 2 else None
+            if poster is not None:
+                y, x, f = run[len(run) // 2]
+                out[y, x, f] = textures.POSTER_BASE + poster
+    return out
 
 
 @functools.cache
