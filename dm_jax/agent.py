@@ -160,7 +160,9 @@ class Agent:
         """Goal images uint8 [N, H, W, 3] -> their prompt, pure (usable inside a jitted
         rollout). With recorded CLIP weights CLIP's image tower encodes each goal image at the
         model's frame size (what the training loader gave it); without, the model's own frozen
-        image encoder does (with a warning, once). None when the objective takes no prompt."""
+        image encoder does (with a warning, once). A goal-fused model (ModelConfig.goal_fusion
+        early / film) also conditions its image encoder on them. None when the objective takes
+        no prompt."""
         self.require_policy()
         encoder = self.prompt_encoder("image")
         if encoder is None:
@@ -168,7 +170,10 @@ class Agent:
         clip = encoder.image_graph_fn()
         if clip is not None:
             feats, _ = clip(resize_jnp(images, self.cfg.encoder.image_size))
-            return policy.make_prompt(self.model, self.params, {"prompt_image_features": feats})
+            batch = {"prompt_image_features": feats}
+            if self.cfg.fuses_goal:  # the goal images themselves condition the image encoder too
+                batch["goal_image"] = images
+            return policy.make_prompt(self.model, self.params, batch)
         encoder.note_goal_images()
         return policy.make_prompt(self.model, self.params, {"prompt_image": images})
 

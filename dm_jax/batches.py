@@ -25,6 +25,17 @@ MODEL_KEYS = (
 )
 
 
+def fused_goal_images(batch: dict, cfg: ModelConfig) -> np.ndarray:
+    """The goal images a goal-fused image encoder reads beside every frame (goal_fusion early /
+    film): the loader's prompt_image, which a feature cache's batches do not carry."""
+    if "image_tokens" in batch or "prompt_image" not in batch:
+        raise ValueError(
+            f"goal_fusion {cfg.goal_fusion} conditions every frame's features on the goal image: the batch needs "
+            f"the frames and prompt_image, not cached features (train without --feature-cache)"
+        )
+    return batch["prompt_image"]
+
+
 def prepare_batch(
     batch: dict,
     obj: Objective,
@@ -35,8 +46,11 @@ def prepare_batch(
     """Loader batch -> the arrays the loss reads: text prompts looked up on the host; goal
     images replaced by their cached CLIP features when `encoder` has CLIP weights (else left
     for the model's own frozen encoder, announced once by a warning, or, from a feature
-    cache, given as that encoder's cached goal features)."""
+    cache, given as that encoder's cached goal features). A goal-fused model (goal_fusion early /
+    film) also gets the goal images as `goal_image`, for its image encoder."""
     out = {k: batch[k] for k in MODEL_KEYS if k in batch}
+    if cfg.fuses_goal and obj.uses_prompt:
+        out["goal_image"] = fused_goal_images(batch, cfg)
     if not cfg.uses_images:
         out.pop("image", None)
         out.pop("image_tokens", None)

@@ -12,6 +12,8 @@ from typing import Any, Literal
 
 Tokenization = Literal["multi", "single", "state_only"]
 PromptMode = Literal["xattn", "prefix", "none"]
+GoalFusion = Literal["xattn", "early", "film"]
+GOAL_FUSIONS = ("xattn", "early", "film")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,6 +76,13 @@ class ModelConfig:
     # target that makes the trunk locate the goal from the goal image and the views.
     privileged_state: int = 0
     privileged_weight: float = 1.0
+    # Where a goal image enters (docs/design.md, Goal fusion). "xattn": only as the frozen
+    # encoder's features through the cross-attention (the paper). "early": also into the image
+    # encoder, its channels concatenated with the view's in the patch embedding; "film": also
+    # into the image encoder, each block's output modulated by a FiLM of the goal image's
+    # embedding. Both make every frame's features goal-conditioned: Phase II then trains the
+    # image encoder too, and the frozen-feature cache cannot be used.
+    goal_fusion: GoalFusion = "xattn"
 
     def __post_init__(self):
         if self.tokenization not in ("multi", "single", "state_only"):
@@ -92,12 +101,23 @@ class ModelConfig:
             raise ValueError("encoder.width must be divisible by tokenlearner_groups")
         if self.text_prompt_dim < 1 or self.image_prompt_dim < 1:
             raise ValueError("text_prompt_dim and image_prompt_dim must be positive")
+        if self.goal_fusion not in GOAL_FUSIONS:
+            raise ValueError(f"goal_fusion must be one of {', '.join(GOAL_FUSIONS)}; got {self.goal_fusion!r}")
+        if self.goal_fusion != "xattn" and not self.uses_images:
+            raise ValueError(
+                f"goal_fusion {self.goal_fusion} fuses the goal image into the image encoder: it needs image tokens"
+            )
         if not 0 <= self.privileged_state <= self.state_dim:
             raise ValueError(f"privileged_state must be in 0..state_dim={self.state_dim}; got {self.privileged_state}")
 
     @property
     def uses_images(self) -> bool:
         return self.tokenization != "state_only"
+
+    @property
+    def fuses_goal(self) -> bool:
+        """The image encoder reads the goal image beside each frame (goal_fusion early or film)."""
+        return self.goal_fusion != "xattn"
 
     @property
     def num_image_tokens(self) -> int:

@@ -26,13 +26,16 @@ from dm_jax import tokenize
 from dm_jax.config import ModelConfig
 from dm_jax.tokenlearner import SingleTokenPool, TokenLearner
 from dm_jax.transformer import ControlTransformer
-from dm_jax.vit import ViTEncoder
+from dm_jax.vit import PatchEmbed, ViTEncoder, normalize_frames
 
 # The observation encoders: trained in Phase I, EMA-tracked for the forward-dynamics target.
 OBS_ENCODER_KEYS = ("image_encoder", "image_tokenizer", "state_proj")
 # Phase II adds these; they are not used by the Phase I objectives.
 PROMPT_KEYS = ("prompt_proj", "goal_proj")
 XATTN_PREFIX = "xattn_"
+# The goal-fusion parameters (ModelConfig.goal_fusion early / film): unused before Phase II,
+# so a Phase II run starts them fresh whatever its Phase I was.
+FUSION_KEYS = ("goal_patch_embed", "goal_film")
 HEAD_KEYS = ("bc_head", "inverse_head", "hindsight_head", "forward_head")
 
 
@@ -51,6 +54,23 @@ class ActionEmbed(nn.Module):
             for i in range(self.dims)
         ]
         return nn.Dense(self.d_model, dtype=self.dtype, name="proj")(jnp.concatenate(embs, axis=-1))
+
+
+class GoalFiLM(nn.Module):
+    """A goal embedding [N, C] -> FiLM parameters [N, depth, 2, C] (gamma, beta for each
+    encoder block), zero at initialisation: the encoder starts as it was, unconditioned."""
+
+    depth: int
+    width: int
+    eps: float
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, emb):
+        h = nn.LayerNorm(self.eps, dtype=self.dtype, name="norm")(emb)
+        zeros = nn.initializers.zeros_init()
+        out = nn.Dense(2 * self.depth * self.width, kernel_init=zeros, dtype=self.dtype, name="proj")(h)
+        return out.reshape(emb.shape[0], self.depth, 2, self.width)
 
 
 def hide_privileged(state, n: int):
@@ -72,6 +92,11 @@ class DualMind(nn.Module):
                 self.image_tokenizer = TokenLearner(c.image_tokens, c.d_model, c.tokenlearner_groups, self.dtype)
             else:
                 self.image_tokenizer = SingleTokenPool(c.d_model, self.dtype)
+            if c.goal_fusion == "early":  # the goal's channels of a patch embedding over both images
+                zeros = nn.initializers.zeros_init()
+                self.goal_patch_embed = PatchEmbed(c.encoder.width, c.encoder.patch_size, self.dtype, kernel_init=zeros)
+            elif c.goal_fusion == "film":
+                self.goal_film = GoalFiLM(c.encoder.depth, c.encoder.width, c.encoder.layernorm_eps, self.dtype)
         self.state_proj = nn.Dense(c.d_model, use_bias=False, dtype=self.dtype)
         self.action_embed = ActionEmbed(c.d_model, c.action_dims, c.action_bins, self.dtype)
         self.timestep_embed = nn.Embed(
@@ -90,30 +115,61 @@ class DualMind(nn.Module):
             self.privileged_head = nn.Dense(c.privileged_state, dtype=self.dtype)
 
     # ---------------------------------------------------------------- encoders
-    def image_features(self, frames):
-        """uint8 [..., S, S, 3] -> the ViT's tokens [..., P+1, C] (patches, then global)."""
+    def goal_condition(self, goal_images):
+        """uint8 goal images [B, S, S, 3] -> what the image encoder reads of each beside every
+        frame of its sample (ModelConfig.goal_fusion): "early", the goal's share of the patch
+        embedding [B, P, C]; "film", each block's FiLM [B, depth, 2, C] from the goal's
+        embedding (the mean of its own ViT tokens, unconditioned)."""
+        c = self.cfg
+        if not c.fuses_goal:
+            raise ValueError("goal_condition: the model's goal_fusion is xattn (the goal enters by the prompt only)")
+        s = c.encoder.image_size
+        if goal_images.shape[-3:] != (s, s, 3):
+            raise ValueError(f"goal images must be [..., {s}, {s}, 3] (the encoder's input), got {goal_images.shape}")
+        if c.goal_fusion == "early":
+            return self.goal_patch_embed(normalize_frames(goal_images).astype(self.dtype))
+        return self.goal_film(self.image_encoder(goal_images).mean(axis=-2))
+
+    def _encode(self, frames, goal_cond=None):
+        """frames [..., S, S, 3] -> the ViT's tokens [N, P+1, C], N the frames' count; each
+        frame conditioned on its sample's goal where `goal_cond` [B, ...] (B the lead axis) is given."""
+        flat = frames.reshape((-1,) + frames.shape[-3:])
+        if goal_cond is None:
+            return self.image_encoder(flat)
+        lead, tail = frames.shape[:-3], goal_cond.shape[1:]
+        cond = goal_cond.reshape(goal_cond.shape[:1] + (1,) * (len(lead) - 1) + tail)
+        cond = jnp.broadcast_to(cond, lead + tail).reshape((-1,) + tail)
+        fused = {"patch_add": cond} if self.cfg.goal_fusion == "early" else {"film": cond}
+        return self.image_encoder(flat, **fused)
+
+    def image_features(self, frames, goal_cond=None):
+        """uint8 [..., S, S, 3] -> the ViT's tokens [..., P+1, C] (patches, then global);
+        `goal_cond` (goal_condition's) conditions them on each sample's goal image."""
         lead = frames.shape[:-3]
-        out = self.image_encoder(frames.reshape((-1,) + frames.shape[-3:]))
+        out = self._encode(frames, goal_cond)
         return out.reshape(lead + out.shape[-2:])
 
-    def image_tokens(self, frames):
+    def image_tokens(self, frames, goal_cond=None):
         """uint8 frames [..., S, S, 3] -> the image tokens [..., num_image_tokens, D] (ViT, then
         TokenLearner or the single-token pool): what the Phase II feature cache stores."""
         c = self.cfg
         lead = frames.shape[:-3]
-        feats = self.image_encoder(frames.reshape((-1,) + frames.shape[-3:]))
+        feats = self._encode(frames, goal_cond)
         return self.image_tokenizer(feats).reshape(lead + (c.num_image_tokens, c.d_model))
 
-    def encode_obs(self, frames, state, image_tokens=None):
+    def encode_obs(self, frames, state, image_tokens=None, goal_cond=None):
         """Observation tokens at input level (no time embedding): [B, T, obs_tokens, D].
         `image_tokens` [B, T, num_image_tokens, D], when given, replaces the image encoder's
-        output for `frames` (precomputed by the frozen encoder: dm_jax/feature_cache.py)."""
+        output for `frames` (precomputed by the frozen encoder: dm_jax/feature_cache.py).
+        `goal_cond` [B, ...] (goal_condition's) conditions every frame on its sample's goal."""
         c = self.cfg
         state = hide_privileged(state, c.privileged_state)
         state_tok = self.state_proj(state.astype(self.dtype))[..., None, :]
         if not c.uses_images:
             return state_tok
-        img = self.image_tokens(frames) if image_tokens is None else image_tokens.astype(self.dtype)
+        if image_tokens is not None and goal_cond is not None:
+            raise ValueError("cached image tokens cannot be goal-conditioned (goal_fusion early / film reads frames)")
+        img = self.image_tokens(frames, goal_cond) if image_tokens is None else image_tokens.astype(self.dtype)
         return jnp.concatenate([img, state_tok], axis=-2)
 
     def embed_actions(self, action):
@@ -215,7 +271,8 @@ class DualMind(nn.Module):
     # ---------------------------------------------------------------- init
     def __call__(self, frames, state, action, timestep, step_mask, prompt_features, prompt_mask):
         """Touches every parameter once (used by `init_params`); returns BC logits."""
-        obs = self.encode_obs(frames, state)
+        goal_cond = self.goal_condition(frames[:, 0]) if self.cfg.fuses_goal else None
+        obs = self.encode_obs(frames, state, goal_cond=goal_cond)
         if self.cfg.uses_images:
             self.image_features(frames[:, 0])
         tokens = self.sequence(obs, self.embed_actions(action), timestep)

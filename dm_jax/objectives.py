@@ -22,7 +22,7 @@ import optax
 
 from dm_jax import tokenize
 from dm_jax.config import ModelConfig
-from dm_jax.model import OBS_ENCODER_KEYS, XATTN_PREFIX, DualMind
+from dm_jax.model import FUSION_KEYS, OBS_ENCODER_KEYS, XATTN_PREFIX, DualMind
 
 SELF_SUPERVISED = ("forward", "inverse", "hindsight")
 
@@ -101,6 +101,8 @@ def _used_top_keys(cfg: ModelConfig, obj: Objective) -> set[str]:
         keys.add("mask_embed")
     if obj.uses_prompt:
         keys |= {"prompt_proj", "goal_proj"}
+        if cfg.fuses_goal:
+            keys |= set(FUSION_KEYS)
     return keys
 
 
@@ -119,6 +121,8 @@ def trainable_labels(params, cfg: ModelConfig, obj: Objective):
                 is_xattn
                 or top in ("prompt_proj", "goal_proj", "bc_head", "privileged_head")
                 or (obj.trainable == "phase2+blocks" and is_block)
+                # a goal-fused encoder is trained end to end with the policy (ModelConfig.goal_fusion)
+                or (cfg.fuses_goal and top in ("image_encoder", "image_tokenizer", *FUSION_KEYS))
             )
         else:
             if top == "trunk":
@@ -203,14 +207,24 @@ def prompt_inputs(model: DualMind, params, batch):
     return tokens, mask
 
 
+def goal_condition(model: DualMind, params, batch):
+    """What a goal-fused image encoder (ModelConfig.goal_fusion early / film) reads of each
+    sample's goal image, from the batch's uint8 `goal_image` [B, S, S, 3]; None for the
+    paper's cross-attention alone, or where the batch has no goal (Phase I, which takes no prompt)."""
+    if not model.cfg.fuses_goal or "goal_image" not in batch:
+        return None
+    return model.apply({"params": params}, batch["goal_image"], method=DualMind.goal_condition)
+
+
 def loss_fn(
     params, batch, rng, *, model: DualMind, obj: Objective, target_obs=None, k_act=1, k_obs=1, train: bool = True
 ):
     """Returns (loss, metrics). `batch`: frames/image [B,T,S,S,3] uint8 (absent for
     state-only) or, with a frozen image encoder, its cached output image_tokens
     [B,T,num_image_tokens,D] instead; state [B,T,44], action [B,T,5], timestep [B,T],
-    step_mask [B,T], and the prompt inputs of `prompt_inputs`. `target_obs`: the EMA
-    observation encoders."""
+    step_mask [B,T], and the prompt inputs of `prompt_inputs`; with ModelConfig.goal_fusion
+    early / film also goal_image uint8 [B,S,S,3], read by the image encoder beside every frame.
+    `target_obs`: the EMA observation encoders."""
     apply = lambda method, *a, rngs=None, **kw: model.apply({"params": params}, *a, method=method, rngs=rngs, **kw)
     frames = batch.get("image")
     state, action, timestep = batch["state"], batch["action"], batch["timestep"]
@@ -224,7 +238,13 @@ def loss_fn(
             "cached image tokens (image_tokens) cannot feed the forward-dynamics target: its EMA encoder "
             "trains, so it needs the frames (image)"
         )
-    obs = apply(DualMind.encode_obs, frames, state, cached)
+    goal_cond = goal_condition(model, params, batch)
+    if goal_cond is None and model.cfg.fuses_goal and obj.uses_prompt:
+        raise ValueError(
+            f"goal_fusion {model.cfg.goal_fusion} reads each sample's goal image beside its frames: the batch "
+            f"needs goal_image (dm_jax.batches.prepare_batch adds it from prompt_image)"
+        )
+    obs = apply(DualMind.encode_obs, frames, state, cached, goal_cond)
     act = apply(DualMind.embed_actions, action)
     act_tokens = tokenize.encode_action(action)
     prompt, prompt_mask = prompt_inputs(model, params, batch) if obj.uses_prompt else (None, None)
@@ -269,6 +289,8 @@ def loss_fn(
             {"params": {**params, **target_obs}},
             None if frames is None else frames[:, 1:],
             state[:, 1:],
+            None,
+            None if goal_cond is None else jax.lax.stop_gradient(goal_cond),
             method=DualMind.encode_obs,
         )
         tgt = jax.lax.stop_gradient(tgt.astype(jnp.float32))

@@ -38,6 +38,9 @@ class Context:
 class Prompt:
     tokens: jax.Array  # [N, P, D] (projected)
     mask: jax.Array  # [N, P] bool
+    # what a goal-fused image encoder reads of each env's goal image beside every frame
+    # (ModelConfig.goal_fusion early / film; DualMind.goal_condition), computed once per episode
+    goal: jax.Array | None = None
 
 
 def init_context(model: DualMind, n: int, dtype=jnp.float32) -> Context:
@@ -61,12 +64,24 @@ def reset_context(ctx: Context, done) -> Context:
 def make_prompt(model: DualMind, params, prompt_batch) -> Prompt:
     """Projects the prompt once per episode, as in training: text features (prompt_features +
     prompt_mask), goal-image features (prompt_image_features, e.g. CLIP) and/or raw goal
-    images (prompt_image, encoded by the model's own frozen image encoder)."""
+    images (prompt_image, encoded by the model's own frozen image encoder). A goal-fused model
+    (goal_fusion early / film) also conditions its image encoder on the goal images: `goal_image`,
+    or else `prompt_image`."""
     prompt_batch = dict(prompt_batch)
+    size = model.cfg.encoder.image_size
     if "prompt_image" in prompt_batch and model.cfg.uses_images:
-        prompt_batch["prompt_image"] = resize_jnp(prompt_batch["prompt_image"], model.cfg.encoder.image_size)
+        prompt_batch["prompt_image"] = resize_jnp(prompt_batch["prompt_image"], size)
+    goal = None
+    if model.cfg.fuses_goal:
+        images = prompt_batch.pop("goal_image", prompt_batch.get("prompt_image"))
+        if images is None:
+            raise ValueError(
+                f"the model's goal_fusion is {model.cfg.goal_fusion}: its image encoder reads a goal image, and this "
+                f"prompt has none (text prompts cannot condition it)"
+            )
+        goal = model.apply({"params": params}, resize_jnp(images, size), method=DualMind.goal_condition)
     tokens, mask = prompt_inputs(model, params, prompt_batch)
-    return Prompt(tokens, mask)
+    return Prompt(tokens, mask, goal)
 
 
 def _push(ctx: Context, obs_emb, timestep) -> Context:
@@ -116,7 +131,10 @@ def act(
     if cfg.uses_images:
         frames = resize_jnp(obs["image"], cfg.encoder.image_size)[:, None]
     state = tokenize.pad_state(jnp.asarray(obs["state"], jnp.float32))[:, None]
-    new_emb = apply(DualMind.encode_obs, frames, state)[:, 0]
+    goal_cond = None if prompt is None else prompt.goal
+    if cfg.fuses_goal and goal_cond is None:
+        raise ValueError(f"goal_fusion {cfg.goal_fusion}: act needs a goal-image prompt (Agent.prompt_for_goal_images)")
+    new_emb = apply(DualMind.encode_obs, frames, state, None, goal_cond)[:, 0]
     ctx = _push(ctx, new_emb, jnp.asarray(obs["timestep"], jnp.int32))
 
     act_emb = apply(DualMind.embed_actions, ctx.action)

@@ -234,13 +234,14 @@ class PatchEmbed(nn.Module):
     width: int
     patch: int
     dtype: Any = jnp.float32
+    kernel_init: Any = nn.initializers.lecun_normal()
 
     @nn.compact
     def __call__(self, x):
         p = self.patch
         n, s, _, c = x.shape
         g = s // p
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (p, p, c, self.width))
+        kernel = self.param("kernel", self.kernel_init, (p, p, c, self.width))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.width,))
         patches = x.reshape(n, g, p, g, p, c).transpose(0, 1, 3, 2, 4, 5).reshape(n, g * g, p * p * c)
         out = patches @ kernel.reshape(p * p * c, self.width).astype(self.dtype)
@@ -248,18 +249,25 @@ class PatchEmbed(nn.Module):
 
 
 class ViTEncoder(nn.Module):
-    """uint8 frames [N, S, S, 3] -> tokens [N, num_patches + 1, width] (global token last)."""
+    """uint8 frames [N, S, S, 3] -> tokens [N, num_patches + 1, width] (global token last).
+
+    Goal conditioning (ModelConfig.goal_fusion), computed by the caller: `patch_add` [N,
+    num_patches, width] is added to the patch embedding (the goal image's channels' share of a
+    patch embedding over the concatenated channels); `film` [N, depth, 2, width] scales and
+    shifts each block's output, x * (1 + gamma) + beta."""
 
     cfg: EncoderConfig
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, frames):
+    def __call__(self, frames, patch_add=None, film=None):
         cfg = self.cfg
         if frames.shape[-3:] != (cfg.image_size, cfg.image_size, 3):
             raise ValueError(f"encoder expects frames [..., {cfg.image_size}, {cfg.image_size}, 3], got {frames.shape}")
         x = normalize_frames(frames).astype(self.dtype)
         x = PatchEmbed(cfg.width, cfg.patch_size, self.dtype, name="patch_embed")(x)
+        if patch_add is not None:
+            x = x + patch_add.astype(self.dtype)
         n = x.shape[0]
         # A parameter only so that converted checkpoints can bring their own (MultiMAE's
         # buffer, timm's learned table); initialised to the fixed sin-cos code and always
@@ -288,4 +296,6 @@ class ViTEncoder(nn.Module):
                 attention=attention,
                 name=f"blocks_{i}",
             )(x)
+            if film is not None:
+                x = x * (1 + film[:, i, 0, None].astype(self.dtype)) + film[:, i, 1, None].astype(self.dtype)
         return x[:, :tokens]

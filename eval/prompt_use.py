@@ -30,16 +30,26 @@ import numpy as np
 from dm_jax.argtypes import int_at_least
 from dm_jax.cli import enable_for_cli, examples
 
-PROMPT_KEYS = ("prompt_image", "prompt_image_features", "prompt_image_mask", "prompt_features", "prompt_mask")
+# goal_image: what a goal-fused image encoder reads (ModelConfig.goal_fusion early / film)
+PROMPT_KEYS = (
+    "prompt_image",
+    "prompt_image_features",
+    "prompt_image_mask",
+    "prompt_features",
+    "prompt_mask",
+    "goal_image",
+)
 
 
 def prompt_variants(batch: dict) -> dict[str, dict]:
     """The batch with its own prompts, with each row's prompt taken from the next row
-    (`other`), and, where the prompts are goal images, with black ones (`blank`)."""
+    (`other`), and, where the prompts are goal images, with black ones (`blank`); a goal-fused
+    encoder's goal_image goes with the prompt."""
     out = {"own": batch, "other": {k: (jnp.roll(v, 1, axis=0) if k in PROMPT_KEYS else v) for k, v in batch.items()}}
     image_key = next((k for k in ("prompt_image", "prompt_image_features") if k in batch), None)
     if image_key is not None:
-        out["blank"] = dict(batch, **{image_key: jnp.zeros_like(batch[image_key])})
+        blank = {k: jnp.zeros_like(batch[k]) for k in (image_key, "goal_image") if k in batch}
+        out["blank"] = dict(batch, **blank)
     return out
 
 

@@ -28,7 +28,7 @@ from dm_jax import checkpoint as ckpt_lib
 from dm_jax import feature_cache as fcache
 from dm_jax.batches import prepare_batch
 from dm_jax.config import ModelConfig, get_config
-from dm_jax.model import XATTN_PREFIX, DualMind, init_params, param_count
+from dm_jax.model import FUSION_KEYS, XATTN_PREFIX, DualMind, init_params, param_count
 from dm_jax.objectives import (
     Objective,
     ema_update,
@@ -311,6 +311,9 @@ def use_feature_cache(tcfg: TrainConfig, cfg: ModelConfig, obj: Objective, label
         why = (
             f"tokenization {cfg.tokenization} reads no frames"
             if not cfg.uses_images
+            else f"goal_fusion {cfg.goal_fusion} conditions every frame's features on its goal image, and trains the "
+            f"encoder end to end, so no cache can hold them"
+            if cfg.fuses_goal and obj.uses_prompt
             else f"variant {obj.variant} in phase {obj.phase} trains the image encoder"
         )
         raise ValueError(f"--feature-cache needs a frozen image encoder (DualMind's Phase II), but {why}")
@@ -349,10 +352,10 @@ def build_feature_caches(tcfg: TrainConfig, cfg: ModelConfig, model: DualMind, p
 # ------------------------------------------------------------------ state init
 def merge_phase1(fresh, phase1):
     """Phase II init (docs/design.md, Phase II): encoders, causal blocks and Phase I heads from the Phase I
-    checkpoint; cross-attention, prompt projection and BC head fresh."""
+    checkpoint; cross-attention, prompt projection, goal fusion and BC head fresh."""
     out = dict(fresh)
     for key, value in phase1.items():
-        if key in ("prompt_proj", "goal_proj", "bc_head"):
+        if key in ("prompt_proj", "goal_proj", "bc_head", *FUSION_KEYS):
             continue
         if key == "trunk":
             blocks = {k: v for k, v in value.items() if not k.startswith(XATTN_PREFIX)}
@@ -436,9 +439,10 @@ def run(tcfg: TrainConfig, loader_factory=None) -> dict:
         params = load_encoder_into(params, tcfg.init_encoder, cfg.encoder)
     if tcfg.init_from:
         _, start_params, init_meta = ckpt_lib.load_params(tcfg.init_from)
-        ckpt_lib.check_config(
-            cfg, init_meta, ignore=("text_prompt_dim", "image_prompt_dim", "dropout"), path=tcfg.init_from
-        )
+        ignore = ("text_prompt_dim", "image_prompt_dim", "dropout")
+        if ckpt_lib.objective_from_meta(init_meta, path=tcfg.init_from).phase == 1:
+            ignore += ("goal_fusion",)  # Phase I reads no goal: any Phase II fusion starts from it
+        ckpt_lib.check_config(cfg, init_meta, ignore=ignore, path=tcfg.init_from)
         params = init_from_run(params, start_params, init_meta, path=tcfg.init_from)
     labels = trainable_labels(params, cfg, obj)
 
