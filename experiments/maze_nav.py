@@ -79,8 +79,13 @@ class MazeEvaluation:
     first_seed: int = 0
     sample: bool = True
     reference: bool = False  # also the expert and a random policy on the same episodes
+    # also the model prompted by another episode's goal image, scored at its own goal
+    # (eval.habitat --decoy-goals): whether the policy reads its goal
+    decoy: bool = False
 
 
+# added after the study's first evaluations had finished: out of their fingerprints while False
+runner_lib.LATER_FIELDS[MazeEvaluation] = ("decoy",)
 SCALES = {
     "cpu": dict(
         scenes=("eval", "train[:12]"),
@@ -97,6 +102,10 @@ SCALES = {
         # the ablations again on the pointgoal control, where the agent navigates and a
         # difference can show (from the goal image alone every method sits at chance)
         control_ablations=True,
+        # where the goal image enters the image encoder too (ModelConfig.goal_fusion): DualMind's
+        # Phase II from the same Phase I run, and IL-only, each under these training seeds
+        fusions=("early", "film"),
+        fusion_seeds=(0,),
         eval_scenes=("eval",),
         eval_episodes=100,
         eval_seeds=1,
@@ -122,6 +131,8 @@ SCALES = {
         train_seeds=(0, 1),
         contexts=(2,),
         control_ablations=False,
+        fusions=("early",),
+        fusion_seeds=(0,),
         eval_scenes=("Convoy",),
         eval_episodes=1,
         eval_seeds=1,
@@ -172,6 +183,15 @@ def experiment(scale: str = "cpu") -> Experiment:
         common = dict(shared, data=(data.name,))
         return Training(name + seed_suffix(seed), variant, 2, steps=p1 + p2, seed=seed, **common)
 
+    def fused(name: str, seed: int, fusion: str) -> Training:
+        """DualMind's Phase II with the goal fused into the image encoder, which it trains end to
+        end, from the same Phase I run as the paper's cross-attention alone."""
+        tag, mo = seed_suffix(seed), (("goal_fusion", fusion),)
+        return Training(
+            name + tag, "dualmind", 2, steps=p2, seed=seed, init_from=f"dualmind_p1{tag}", train_blocks=True,
+            model_overrides=mo, **shared,
+        )  # fmt: skip
+
     trainings: list[Training] = []
     for seed in s["train_seeds"]:
         trainings += dualmind("dualmind", seed)
@@ -192,6 +212,13 @@ def experiment(scale: str = "cpu") -> Experiment:
             for c in s["contexts"]:
                 trainings += dualmind(f"dualmind_pointgoal_ctx{c}", seed, data=pointgoal_data, context=c)
 
+    for seed in s["fusion_seeds"]:
+        for fusion in s["fusions"]:
+            trainings.append(fused(f"dualmind_{fusion}", seed, fusion))
+        il_early = single("il_only_early", "il_only", seed)
+        trainings.append(dataclasses.replace(il_early, model_overrides=(("goal_fusion", "early"),)))
+    fusion_runs = {t.name for t in trainings if dict(t.model_overrides).get("goal_fusion")}
+
     main_eval = dict(
         scenes=tuple(s["eval_scenes"]),
         episodes=s["eval_episodes"],
@@ -199,9 +226,18 @@ def experiment(scale: str = "cpu") -> Experiment:
         difficulties=tuple(s["difficulties"]),
     )
     evaluations = [
-        MazeEvaluation(f"{t.name}_eval", t.name, reference=t.name == "dualmind", **main_eval)
+        MazeEvaluation(
+            f"{t.name}_eval", t.name, reference=t.name == "dualmind", decoy=t.name in fusion_runs, **main_eval
+        )
         for t in trainings
         if t.phase == 2
+    ]
+    # the goal-fusion comparison: each run sampled and greedy, both with the decoy-goal test (the
+    # paper's cross-attention alone as the reference row)
+    evaluations.append(MazeEvaluation("dualmind_decoy_eval", "dualmind", decoy=True, **main_eval))
+    evaluations += [
+        MazeEvaluation(f"{run}_greedy_eval", run, sample=False, decoy=True, **main_eval)
+        for run in ["dualmind", *sorted(fusion_runs)]
     ]
     ood_data, ood_trainings = few_shot(s, shared)
     ood_eval = dict(main_eval, scenes=tuple(s["ood_scenes"]), episodes=s["ood_eval_episodes"])
@@ -255,6 +291,10 @@ def tables(exp: Experiment) -> dict[str, tuple[tuple[str, str], ...]]:
         ),
     }
     names = {t.name for t in exp.trainings}
+    if any(run in names for _, run, *_ in FUSION[1:]):
+        tables["Goal fusion: cross-attention alone against the goal in the image encoder"] = tuple(
+            (label, run) for label, run, *_ in FUSION if run in names
+        )
     if "gato_ct_pointgoal" in names:  # the ablations on the control
         pg = "dualmind_pointgoal"
         tables["On the pointgoal control: cross-attention against prefix"] = (
@@ -269,6 +309,16 @@ def tables(exp: Experiment) -> dict[str, tuple[tuple[str, str], ...]]:
             (f"DualMind + pointgoal, context {c}", pg if c == 6 else f"{pg}_ctx{c}") for c in contexts(pg)
         )
     return tables
+
+
+# The goal-fusion comparison: (label, run, its sampled evaluation, its greedy one), each with the
+# decoy-goal rows; the paper's cross-attention alone first, the reference.
+FUSION = (
+    ("DualMind, cross-attention (the paper)", "dualmind", "dualmind_decoy_eval", "dualmind_greedy_eval"),
+    ("DualMind, early fusion", "dualmind_early", "dualmind_early_eval", "dualmind_early_greedy_eval"),
+    ("DualMind, FiLM", "dualmind_film", "dualmind_film_eval", "dualmind_film_greedy_eval"),
+    ("IL-only, early fusion", "il_only_early", "il_only_early_eval", "il_only_early_greedy_eval"),
+)
 
 
 # The runs the few-shot study fine-tunes, by method; Scratch starts from random weights.
@@ -337,7 +387,7 @@ class MazeRunner(Runner):
                 "--json", self.eval_path(e.name) + ".tmp",
                 "--markdown", self.eval_path(e.name, "md"),
                 "--reference", *(("expert", "random") if e.reference else ()),
-            ] + (["--sample"] if e.sample else [])  # fmt: skip
+            ] + (["--sample"] if e.sample else []) + (["--decoy-goals"] if e.decoy else [])  # fmt: skip
             try:
                 habitat.main(argv)
             except SystemExit as exc:  # eval.habitat's one-line errors

@@ -16,7 +16,7 @@ import numpy as np
 
 from eval.plots import plot_few_shot, plot_sr_spl
 from eval.report import overall_row
-from experiments.maze_nav import MAIN, tables
+from experiments.maze_nav import FUSION, MAIN, tables
 from experiments.report import _write_atomic, copy_evaluations, learning_curves
 from experiments.runner import seed_zero_name
 
@@ -29,8 +29,10 @@ def overall(ev: dict, policy: str = "model") -> dict | None:
 def by_run(exp, evals: dict[str, dict]) -> dict[str, list[dict]]:
     """Run (its seed-0 name) -> the overall model row of each training seed's evaluation."""
     out: dict[str, list[dict]] = {}
-    for ev in evals.values():
+    for name, ev in evals.items():
         t = exp.training(ev["training"])
+        if name != f"{t.name}_eval":  # another evaluation of the run (greedy, decoy): not a training seed
+            continue
         run = seed_zero_name(t)
         row = overall(ev)
         if row is not None:
@@ -65,6 +67,30 @@ def _table(rows: tuple[tuple[str, str], ...], runs: dict[str, list[dict]], budge
             f"{np.mean([c['stopped'] for c in cells]):.2f} | {per_seed} | "
             f"{b['total_steps']} | {wall} | {b['chain'][0]['hardware'] or '?'} |"
         )
+    return lines
+
+
+def _fusion_table(evals: dict[str, dict]) -> list[str]:
+    """Each goal fusion's run, sampled and greedy: SR and SPL with its own goal image, SR with a
+    decoy goal image (another episode's, scored at the own goal) and their ratio."""
+    lines = [
+        "| method | run | actions | SR | SPL | SR, decoy goal | decoy / own | called STOP | steps |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for label, run, sampled, greedy in FUSION:
+        for decoding, name in (("sampled", sampled), ("greedy", greedy)):
+            ev = evals.get(name)
+            own = overall(ev) if ev else None
+            decoy = overall(ev, "model (decoy goals)") if ev else None
+            if own is None:
+                lines.append(f"| {label} | {run} | {decoding} | not run | | | | | |")
+                continue
+            d = f"{decoy['success']:.3f}" if decoy else ""
+            ratio = f"{decoy['success'] / own['success']:.2f}" if decoy and own["success"] else ""
+            lines.append(
+                f"| {label} | {run} | {decoding} | {own['success']:.3f} | {own['spl']:.3f} | {d} | {ratio} | "
+                f"{own['stopped']:.2f} | {own['steps']:.0f} |"
+            )
     return lines
 
 
@@ -138,6 +164,18 @@ def summary_markdown(exp, evals: dict[str, dict], budgets: dict[str, dict]) -> s
                     f"{r['stopped']:.2f} | | | | |"
                 )
         lines.append("")
+    if any(name in main for _, _, *names in FUSION for name in names):
+        lines += (
+            [
+                "## Goal fusion: where the goal image enters (ModelConfig.goal_fusion)",
+                "",
+                "Training seed 0. The decoy row prompts the same model with another episode's goal image (same scene "
+                "and band) and scores it at its own goal: a policy that reads its goal does worse so.",
+                "",
+            ]
+            + _fusion_table(main)
+            + [""]
+        )
     rows = main_rows(exp, main)
     if rows:
         lines += ["## SR per scene and band (training seed 0)", ""] + _per_scene_table(rows) + [""]

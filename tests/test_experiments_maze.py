@@ -29,6 +29,9 @@ ONLY = (
     "dualmind_privileged_p1",
     "dualmind_privileged",
     "dualmind_privileged_eval",
+    "dualmind_early",
+    "dualmind_early_eval",
+    "dualmind_early_greedy_eval",
 )
 
 
@@ -79,6 +82,17 @@ def test_every_stage_runs_and_the_report_has_the_main_few_shot_and_ablation_tabl
     assert bc_steps and all(np.isfinite(h["loss_privileged"]) for h in bc_steps)
     assert json.load(open(runner.eval_path("dualmind_privileged_eval")))["state_sensors"] == ["pointgoal"]
     assert "| dualmind_privileged | 1 |" in summary
+    # goal fusion: Phase II from the same Phase I run, the option recorded, sampled and greedy
+    # evaluations with decoy goals, and the report's table of both
+    meta, _, _ = read_meta(runner.train_dir("dualmind_early"))
+    assert meta["model_config"]["goal_fusion"] == "early" and meta["feature_caches"] is None
+    for name, greedy in (("dualmind_early_eval", False), ("dualmind_early_greedy_eval", True)):
+        fused = json.load(open(runner.eval_path(name)))
+        assert {r["policy"] for r in fused["rows"]} == {"model", "model (decoy goals)"} and fused["greedy"] == greedy
+    fusion = summary.split("## Goal fusion: where the goal image enters")[1]
+    assert "| DualMind, early fusion | dualmind_early | greedy |" in fusion
+    assert "| DualMind, FiLM | dualmind_film | sampled | not run |" in fusion
+    assert "| DualMind, early fusion | dualmind_early | 1 |" in summary  # the seeds table counts one seed
 
 
 @pytest.mark.slow
@@ -113,6 +127,11 @@ def test_the_experiment_shares_one_budget_and_defines_the_seeds_and_ablations():
     assert dict(runs["dualmind_ctx10"].model_overrides) == {"context": 10}
     assert dict(runs["dualmind_ctx10_p1"].model_overrides) == {"context": 10}  # both phases
     assert runs["gato_ct"].variant == "gato_ct"
+    # goal fusion: DualMind's Phase II from the paper's Phase I run, and IL-only, the option set
+    for name, fusion in (("dualmind_early", "early"), ("dualmind_film", "film"), ("il_only_early", "early")):
+        assert dict(runs[name].model_overrides) == {"goal_fusion": fusion}, name
+    assert runs["dualmind_early"].init_from == "dualmind_p1" and runs["dualmind_film"].steps == p2
+    assert runs["il_only_early"].steps == p1 + p2 and runs["il_only_early"].variant == "il_only"
     # few-shot: fine-tunes start from the training-scene runs; Scratch from nothing
     assert runs["ood100_dualmind"].init_from == "dualmind" and runs["ood100_dualmind"].train_blocks
     assert runs["ood100_il_only"].init_from == "il_only" and runs["ood100_scratch"].init_from is None
@@ -120,6 +139,9 @@ def test_the_experiment_shares_one_budget_and_defines_the_seeds_and_ablations():
     assert evals["dualmind_eval"].episodes == 100 and evals["dualmind_eval"].scenes == ("eval",)
     assert evals["ood10_scratch_eval"].scenes == ("heldout",)
     assert evals["ood10_scratch_eval"].episodes == 50  # 750 held-out episodes a run
+    for name in ("dualmind_decoy_eval", "dualmind_greedy_eval", "dualmind_early_eval", "dualmind_early_greedy_eval"):
+        assert evals[name].decoy and evals[name].sample == ("greedy" not in name), name
+    assert not evals["dualmind_eval"].decoy  # the recorded evaluation keeps its config
     tables = maze_nav.tables(exp)
     contexts = [run for _, run in tables["Context length (paper Fig. 12)"]]
     assert contexts == ["dualmind_ctx2", "dualmind_ctx4", "dualmind", "dualmind_ctx10"]
@@ -147,7 +169,8 @@ def test_the_report_averages_training_seeds_and_names_runs_not_yet_run():
         return {"training": training, "rows": [dict(row, distance_to_goal=1.0, stopped=1.0, steps=10.0)]}
 
     evals = {"dualmind_eval": ev("dualmind", 0.2), "dualmind_s1_eval": ev("dualmind_s1", 0.4)}
-    runs = maze_report.by_run(exp, evals)
+    # another evaluation of a run (greedy, with decoys) is not a training seed of it
+    runs = maze_report.by_run(exp, dict(evals, dualmind_greedy_eval=ev("dualmind", 0.9)))
     assert [r["success"] for r in runs["dualmind"]] == [0.2, 0.4]
     b = dict(total_steps=4, total_seconds=60.0, chain=[dict(hardware="cpu")])
     table = "\n".join(maze_report._table(maze_nav.MAIN, runs, {"dualmind": b}))
