@@ -12,6 +12,9 @@ parameters and data:
                   (Phase II without the cache, the loader's default)
   frames          the same without augmentation (what the cache's features are computed from)
   cache           the cached image tokens and goal features, no frames
+  early, film     frames+augment with the goal image fused into the image encoder
+                  (ModelConfig.goal_fusion), which then trains end to end: no cache can hold
+                  goal-conditioned features
 
 After each mode's first step (its compile) and `--warmup` untimed steps, the modes run
 back to back in rounds (A B C, A B C, ...) so that a machine shared with other
@@ -58,7 +61,8 @@ from train.loop import (  # noqa: E402
     shard_batch,
 )
 
-MODES = ("frames+augment", "frames", "cache")
+MODES = ("frames+augment", "frames", "cache", "early", "film")
+FUSED = ("early", "film")
 
 
 def _rss_mb() -> float:
@@ -185,7 +189,6 @@ def main(argv=None):
     if args.init_from:
         _, p1, _ = ckpt_lib.load_params(args.init_from)
         params = merge_phase1(params, p1)
-    labels = trainable_labels(params, cfg, obj)
     ds = EpisodeDataset(args.data)
     if not ds.has_frames:
         ap.error(f"--data {args.data} has no frames")
@@ -209,34 +212,45 @@ def main(argv=None):
 
     mesh = make_mesh()
     tcfg = TrainConfig(workdir="", data=(), phase=2, lr=1e-4, batch_size=args.batch)
-    tx = make_optimizer(tcfg, labels, 10_000)
     text_table = TextPromptTable(ds.prompt_texts, enc)
-    update_fn = make_update_fn(model, obj, tx, labels, 0.005)
     kw = dict(context=cfg.context, image_size=cfg.encoder.image_size, batch_size=args.batch, seed=0)
     runs = {}
-    update = jax.jit(update_fn, donate_argnums=0)  # one program per batch structure: frames or cache
+
+    def program(cfg_m, params_m):
+        """The update of a model config (the paper's, or one goal fusion) and its own start state."""
+        model_m = DualMind(cfg_m)
+        labels_m = trainable_labels(params_m, cfg_m, obj)
+        tx = make_optimizer(tcfg, labels_m, 10_000)
+        update_fn = make_update_fn(model_m, obj, tx, labels_m, 0.005)
+        own = jax.tree_util.tree_map(jnp.array, params_m)  # a copy per mode: each update donates its state
+        state = TrainState(jnp.zeros((), jnp.int32), own, tx.init(own), None, jax.random.PRNGKey(1))
+        return dict(cfg=cfg_m, update_fn=update_fn, state=jax.device_put(state))
+
+    paper = program(cfg, params)
+    paper_update = jax.jit(paper["update_fn"], donate_argnums=0)  # one program per batch structure
     for mode in args.modes:
         loader = make_loader(
             [(ds, 1.0)],
-            augment=mode == "frames+augment",
+            augment=mode in ("frames+augment", *FUSED),
             features=[cache] if mode == "cache" else None,
             prompt_images=False,
             **kw,
         )
-        own = jax.tree_util.tree_map(jnp.array, params)  # a copy per mode: each update donates its state
-        state = TrainState(
-            jnp.zeros((), jnp.int32),
-            own,
-            tx.init(own),
-            None,
-            jax.random.PRNGKey(1),
-        )
-        runs[mode] = dict(loader=iter(loader), state=jax.device_put(state), update=update)
+        if mode in FUSED:
+            cfg_m = cfg.replace(goal_fusion=mode)
+            params_m = init_params(cfg_m, jax.random.PRNGKey(0))
+            if args.init_from:
+                params_m = merge_phase1(params_m, p1)
+            r = program(cfg_m, params_m)
+            r["update"] = jax.jit(r["update_fn"], donate_argnums=0)
+        else:
+            r = dict(program(cfg, params), update=paper_update)
+        runs[mode] = dict(r, loader=iter(loader))
 
     keys = (jnp.int32(1), jnp.int32(1))
 
     def step(r):
-        batch = shard_batch(mesh, prepare_batch(next(r["loader"]), obj, cfg, text_table, enc))
+        batch = shard_batch(mesh, prepare_batch(next(r["loader"]), obj, r["cfg"], text_table, enc))
         r["state"], m = r["update"](r["state"], batch, *keys)
         return batch, m
 
@@ -247,7 +261,7 @@ def main(argv=None):
         jax.block_until_ready(m["loss"])
         r["batch"] = batch
         first_s = time.perf_counter() - t0
-        r["gflop"] = count_flops(update_fn, r["state"], batch, *keys) / 1e9
+        r["gflop"] = count_flops(r["update_fn"], r["state"], batch, *keys) / 1e9
         for _ in range(args.warmup):
             _, m = step(r)
         jax.block_until_ready(m["loss"])
