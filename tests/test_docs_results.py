@@ -286,6 +286,25 @@ def remedy(label: str) -> dict[int, tuple]:
     }
 
 
+LOCALISE_HEADER = (
+    "scenes | scene | pixels 64x64 | pixels 224x224 | encoder ViT tokens (the prompt) | "
+    "encoder image tokens (the observation) | chance"
+)
+LOCALISE_METHODS = ("pixels 64x64", "pixels 224x224", "encoder ViT tokens", "encoder image tokens")
+
+
+def localise(row: tuple[str, ...]) -> dict[int, tuple]:
+    """eval.maze_localise's hit rates: results/maze_localise/<scenes>.json, a scene's or all four's."""
+    found = load(f"results/maze_localise/{plain(row[0])}.json")
+    scene = plain(row[1])
+    if scene == "all four":
+        rates = [found["overall"][m] for m in LOCALISE_METHODS] + [found["overall_chance"]]
+    else:
+        one = found["scenes"][scene]
+        rates = [one["methods"][m]["hit_rate"] for m in LOCALISE_METHODS] + [one["chance"]]
+    return {2 + i: (r,) for i, r in enumerate(rates)}
+
+
 PROMPTS = {"own goal": "own", "another window's goal": "other", "blank goal": "blank"}
 ACTIONS = ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
 
@@ -385,6 +404,7 @@ CHECKED = {
         "TF accuracy own / other / blank goal",
     ): lambda row: remedy(plain(row[0])),
     ("docs/results.md", PROMPT_USE_HEADER): prompt_use,
+    ("docs/results.md", LOCALISE_HEADER): localise,
     ("docs/results.md", "method | SR | SPL | geodesic left (m) | called STOP | mean steps | train wall"): lambda row: (
         NAV_MAIN[plain(row[0])]()
     ),
