@@ -514,6 +514,10 @@ class _EpisodeFile:
             pass
 
 
+# The default memory for an EpisodeDataset's arrays already read (state, action, ...), per process.
+ARRAY_CACHE_MB = 1024
+
+
 class EpisodeDataset:
     """Read access to a dataset directory. Opening reads dataset.json, lists episodes/ and
     the index (headers only of files the index does not cover); no frame is decoded.
@@ -521,9 +525,14 @@ class EpisodeDataset:
     Episode i is the i-th episode file in id order; with no file deleted, i is the id that
     DatasetWriter.append returned. The object pickles without its open files, so a Grain
     worker process gets its own cache of open files.
+
+    `arrays(i)` keeps the arrays it read (read-only) while they fit in `array_cache_mb`,
+    dropping the least recently used: the loader reads an episode's arrays for every window,
+    and reading them from the file again (five zip members, five .npy headers) was most of a
+    state-only batch's cost. A state step is ~0.2 kB, so the default holds ~5M steps.
     """
 
-    def __init__(self, root, *, cache_size: int = 32):
+    def __init__(self, root, *, cache_size: int = 32, array_cache_mb: float = ARRAY_CACHE_MB):
         self.root = Path(root)
         self.info = _read_info(self.root)
         entries = _scan(self.root, self.info)
@@ -536,15 +545,18 @@ class EpisodeDataset:
         self.prompt_texts = sorted({m["prompt_text"] for m in self._metas} - {None})
         self.domains = sorted({m["domain"] for m in self._metas})
         self._cache_size = cache_size
+        self._array_cache_bytes = int(array_cache_mb * 2**20)
         self._init_cache()
 
     def _init_cache(self):
         self._open: collections.OrderedDict[int, _EpisodeFile] = collections.OrderedDict()
+        self._arrays: collections.OrderedDict[int, dict[str, np.ndarray]] = collections.OrderedDict()
+        self._arrays_nbytes = 0
         self._lock = threading.Lock()
 
     def __getstate__(self):
         state = self.__dict__.copy()
-        del state["_open"], state["_lock"]
+        del state["_open"], state["_lock"], state["_arrays"], state["_arrays_nbytes"]
         return state
 
     def __setstate__(self, state):
@@ -620,9 +632,25 @@ class EpisodeDataset:
         return f
 
     def arrays(self, i: int) -> dict[str, np.ndarray]:
-        """state, action, reward, success, timestep of episode i (no frames)."""
+        """state, action, reward, success, timestep of episode i (no frames), read-only."""
+        i = self._check(i)
+        with self._lock:
+            if (hit := self._arrays.get(i)) is not None:
+                self._arrays.move_to_end(i)
+                return hit
         f = self._file(i)
-        return {name: f.array(name + ".npy") for name in _ARRAYS}
+        out = {name: f.array(name + ".npy") for name in _ARRAYS}
+        for a in out.values():
+            a.setflags(write=False)
+        size = sum(a.nbytes for a in out.values())
+        with self._lock:
+            if i not in self._arrays and size <= self._array_cache_bytes:
+                self._arrays[i] = out
+                self._arrays_nbytes += size
+                while self._arrays_nbytes > self._array_cache_bytes:
+                    _, old = self._arrays.popitem(last=False)
+                    self._arrays_nbytes -= sum(a.nbytes for a in old.values())
+        return out
 
     def prompt_image(self, i: int) -> np.ndarray | None:
         f = self._file(i)
@@ -644,7 +672,7 @@ class EpisodeDataset:
     def episode(self, i: int, *, frames: bool = True) -> Episode:
         i = self._check(i)
         m = self._metas[i]
-        arrays = self.arrays(i)
+        arrays = {k: a.copy() for k, a in self.arrays(i).items()}  # the caller's to change
         with_frames = frames and m["frames"] is not None
         return Episode(
             task=m["task"],

@@ -576,3 +576,25 @@ def test_writers_import_without_the_loader():
         "from dm_jax.data import WindowLoader"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_episode_arrays_are_kept_read_only_within_the_cache_budget(tmp_path):
+    from dm_jax.data import EpisodeDataset
+
+    root = tmp_path / "s"
+    write_synthetic_dataset(root, 4, seed=2, frame_size=0)
+    ds = EpisodeDataset(root)
+    first = ds.arrays(1)
+    assert ds.arrays(1) is first and not first["state"].flags.writeable  # kept, and not to be changed
+    ep = ds.episode(1, frames=False)
+    ep.state[0, 0] += 1.0  # an Episode's arrays are the caller's copy
+    assert np.array_equal(ds.arrays(1)["state"], EpisodeDataset(root).arrays(1)["state"])
+    size = lambda i: sum(a.nbytes for a in ds.arrays(i).values())
+    small = EpisodeDataset(root, array_cache_mb=max(size(0), size(1)) / 2**20)  # room for one of the two
+    a0 = small.arrays(0)
+    small.arrays(1)
+    assert small.arrays(1) is small.arrays(1) and small.arrays(0) is not a0  # episode 0 was dropped for 1
+    for i in range(4):
+        np.testing.assert_array_equal(
+            small.arrays(i)["action"], EpisodeDataset(root, array_cache_mb=0).arrays(i)["action"]
+        )
