@@ -54,3 +54,16 @@ def test_a_data_row_times_the_update_fed_by_the_real_loader(tmp_path):
     assert ld["loader_samples_per_s"] > 0 and ld["synthetic_samples_per_s"] > 0
     assert ld["loader_vs_synthetic"] == pytest.approx(ld["synthetic_step_ms"] / ld["loader_step_ms"])
     assert r["row_peak_rss_mb"] > 0 and len(r["load_avg_1min"]) == 2
+
+
+def test_step_levers_compares_configs_in_one_process(capsys):
+    from bench import step_levers
+
+    step_levers.main(
+        ["--preset", "tiny", "--batch", "4", "--steps", "1", "--rounds", "1", "--configs", "default", "slices=1"]
+    )
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("phase 2 (dualmind), batch 4")
+    assert [line.split()[0] for line in lines[1:]] == ["default", "slices=1"]
+    with pytest.raises(SystemExit, match="not default"):
+        step_levers.main(["--preset", "tiny", "--batch", "4", "--configs", "fast"])
