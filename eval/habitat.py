@@ -198,6 +198,7 @@ def prepare(config: Config) -> Plan:
                 clip_weights=config.clip_weights,
                 prompt_cache=config.prompt_cache,
             )
+            agent.require_policy()  # a Phase I checkpoint, named with the command that makes a policy of it
             agent.require_domain("maze")  # another domain's checkpoint, named with its evaluator
         env = MazeEnv.from_names(list(config.scenes), env_config_for(agent))
         if agent is not None:
