@@ -183,7 +183,7 @@ def _model_policy(config: Config) -> Policy:
         dtype=jnp.bfloat16 if config.bf16 else jnp.float32,
     )
     agent.require_policy()
-    agent.require_domain("metaworld", task_domains())
+    agent.require_domain("metaworld", task_domains())  # another domain's checkpoint, named with its evaluator
     cfg = agent.cfg
     want_images = cfg.uses_images if config.obs is None else config.obs == "image"
     if want_images != cfg.uses_images:
