@@ -31,8 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dm_jax.argtypes import int_at_least
-from dm_jax.cli import enable_for_cli, examples
+from cmdline import enable_for_cli, examples
+from cmdline.argtypes import int_at_least
 from dm_jax.image_ops import resize_jnp
 from envs.maze import DIFFICULTIES, MazeConfig, MazeEnv, geodesic
 from envs.maze.splits import EVAL_SCENES

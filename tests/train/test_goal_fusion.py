@@ -116,7 +116,7 @@ def test_policy_checkpoint_round_trip_and_maze_evaluation(fusion, tmp_path):
     agent loads with its goal_fusion and acts the same, and eval.habitat's rollout (own and
     decoy goals) runs it; a text prompt cannot condition the encoder."""
     from envs.maze import MazeConfig, MazeEnv
-    from eval.habitat import evaluate
+    from eval.habitat import episode_records
     from eval.rollout import model_policy
 
     cfg = micro(fusion)
@@ -144,7 +144,7 @@ def test_policy_checkpoint_round_trip_and_maze_evaluation(fusion, tmp_path):
 
     env = MazeEnv.from_names(("Convoy",), MazeConfig(max_steps=4))
     policies = [model_policy(again, env), model_policy(again, env, decoy_goals=True)]
-    recs = evaluate(env, policies, episodes=1, seeds=1, difficulties=("easy",))
+    recs = episode_records(env, policies, episodes=1, seeds=1, difficulties=("easy",))
     assert sorted(r["policy"] for r in recs) == ["model", "model (decoy goals)"]
 
 
