@@ -110,6 +110,37 @@ def plot_few_shot(
     plt.close(fig)
 
 
+def plot_scaling(curves: dict[str, list[dict]], path: str, *, title: str, ylabel: str = "mean success rate") -> None:
+    """Success rate against the samples a run has seen (log axis), one colour per method
+    (method -> points {samples, eval_sr, eval_std, val_sr}): the evaluation SR as a solid line
+    with error bars where eval_std is given, the validation SR dashed where measured."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(640 / DPI, 400 / DPI), dpi=DPI)
+    for name, points in curves.items():
+        points = sorted(points, key=lambda p: p["samples"])
+        colour = BAR_SERIES_COLOURS.get(name)
+        xs = [p["samples"] for p in points if p.get("eval_sr") is not None]
+        ys = [p["eval_sr"] for p in points if p.get("eval_sr") is not None]
+        err = [p.get("eval_std") or 0.0 for p in points if p.get("eval_sr") is not None]
+        label = f"{name} (evaluation seeds)"
+        line = ax.errorbar(xs, ys, yerr=err, marker="o", lw=1.5, capsize=3, label=label, color=colour)
+        for x, y in zip(xs, ys):
+            ax.annotate(f"{y:.2f}", (x, y), textcoords="offset points", xytext=(0, 6), ha="center", fontsize=7)
+        val = [(p["samples"], p["val_sr"]) for p in points if p.get("val_sr") is not None]
+        if val:
+            ax.plot(*zip(*val), ls="--", marker="x", lw=1, color=line[0].get_color(), label=f"{name} (validation)")
+    ax.set_xscale("log")
+    ax.set_xlabel("training samples seen (all phases)")
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(0, 1.05)
+    ax.grid(alpha=0.3, lw=0.5, which="both")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
 def sr_series_of_rows(rows: list[dict]) -> dict[str, dict[str, float]]:
     """eval.metaworld's rows (task, policy, sr, ...) -> policy -> {task: SR}."""
     out: dict[str, dict[str, float]] = {}

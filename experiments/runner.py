@@ -174,8 +174,10 @@ def _resolved(config: tuple):
 
 @dataclasses.dataclass(frozen=True)
 class Evaluation:
-    """`eval.metaworld` of a training run's final checkpoint on `tasks` x `seeds`, scored
-    against the expert returns of dataset `expert_data`."""
+    """`eval.metaworld` of a training run's final checkpoint (or its checkpoint at `step`) on
+    `tasks` x `seeds` of variation set `variations` (upstream's evaluation table, or
+    validation), scored against the expert returns of dataset `expert_data` (or of an
+    expert_returns.json file, named by its path)."""
 
     name: str
     training: str
@@ -185,8 +187,15 @@ class Evaluation:
     bf16: bool = False  # the policy in bfloat16
     render_procs: int = 0
     lanes: int = 1
+    variations: str = "eval"
+    step: int | None = None  # a kept checkpoint's step (None: the final one)
 
-    LATER = ("bf16", "render_procs", "lanes")
+    LATER = ("bf16", "render_procs", "lanes", "variations", "step")
+
+    @property
+    def datasets(self) -> tuple[str, ...]:
+        """The experiment's datasets this evaluation reads."""
+        return () if self.expert_data.endswith(".json") else (self.expert_data,)
 
     @staticmethod
     def evaluator():
@@ -196,14 +205,17 @@ class Evaluation:
         return metaworld
 
     def config(self, checkpoint: str, data_dir: Callable[[str], str]):
+        if self.step is not None:
+            checkpoint = os.path.join(checkpoint, "checkpoints", str(self.step))
         return self.evaluator().Config(
             checkpoint=checkpoint,
             tasks=tuple(self.tasks),
             seeds=self.seeds,
-            expert_data=data_dir(self.expert_data),
+            expert_data=data_dir(self.expert_data) if self.datasets else self.expert_data,
             bf16=self.bf16,
             render_procs=self.render_procs,
             lanes=self.lanes,
+            variations=self.variations,
         )
 
 
@@ -229,7 +241,7 @@ class Experiment:
         for e in self.evaluations:
             if e.training not in runs:
                 raise ValueError(f"evaluation {e.name!r} names unknown training {e.training!r}")
-            for d in (getattr(e, "expert_data", None), *getattr(e, "data", ())):
+            for d in (*getattr(e, "datasets", ()), *getattr(e, "data", ())):
                 if d is not None and d not in names:
                     raise ValueError(f"evaluation {e.name!r} names unknown dataset {d!r}")
 

@@ -70,7 +70,7 @@ from . import BACKENDS, backends_with, capabilities, env_class, make, registry
 from . import tasks as task_lib
 from .native import on_cpu
 from .task import GOAL_SLICE
-from .variations import sample_variations
+from .variations import VALIDATION_FIRST_EPISODE, sample_variations
 
 PRESETS = {
     "tiny": dict(tasks=("reach-v3", "push-v3"), episodes=4),
@@ -466,6 +466,11 @@ def collect(
     ):
         if not isinstance(value, int) or value < low:
             raise ValueError(f"{what} must be an int >= {low}, got {value!r}")
+    if episodes > VALIDATION_FIRST_EPISODE:
+        raise ValueError(
+            f"episodes must be at most {VALIDATION_FIRST_EPISODE:,} a task (the validation variations "
+            f"start there), got {episodes:,}"
+        )
     if render_procs < 0:
         raise ValueError(f"render_procs must be >= 0, got {render_procs}")
     if not isinstance(tasks_at_once, int) or tasks_at_once < 1:

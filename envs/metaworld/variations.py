@@ -6,6 +6,9 @@
 - Collection: fresh uniform draws from the task's reset space (`sample_variations`),
   redrawn where the task's own reset would reject them (Task.valid_rand_vec), one key per
   episode so that episode k of a task is the same whatever the batching.
+- Validation: episodes VALIDATION_FIRST_EPISODE + k of the same stream (`validation_variations`),
+  drawn as the collected ones are and never collected (a collection stops below that index),
+  so that checkpoints and hyper-parameters are chosen without the evaluation seeds.
 """
 
 from __future__ import annotations
@@ -20,6 +23,10 @@ from . import reference
 from .task import Task
 
 MAX_DRAWS = 64  # rejection sampling: the constraints reject a small share of the box
+# The first episode index of the validation variations: a collection holds fewer episodes a task.
+VALIDATION_FIRST_EPISODE = 1_000_000
+# The variation sets an evaluation can run on: upstream's evaluation table, or validation.
+VARIATION_SETS = ("eval", "validation")
 
 
 def episode_key(seed: int, task: str, k: int) -> jax.Array:
@@ -70,3 +77,23 @@ def eval_variations(task_name: str, seeds) -> np.ndarray:
     if bad:
         raise ValueError(f"evaluation seeds must be in 0..{reference.N_VARIATIONS - 1}, got {bad}")
     return table[task_name][seeds]
+
+
+def validation_variations(task: Task, seeds, collection_seed: int = 0) -> np.ndarray:
+    """float64 [len(seeds), R]: validation seed k of a task is collection episode
+    VALIDATION_FIRST_EPISODE + k of stream `collection_seed`: the collected episodes' own
+    distribution, none of them collected."""
+    seeds = [int(s) for s in seeds]
+    bad = [s for s in seeds if s < 0]
+    if bad:
+        raise ValueError(f"validation seeds must be >= 0, got {bad}")
+    return sample_variations(task, collection_seed, [VALIDATION_FIRST_EPISODE + s for s in seeds])
+
+
+def variations(which: str, task: Task, seeds) -> np.ndarray:
+    """The variations of `seeds` in set `which` (VARIATION_SETS)."""
+    if which == "eval":
+        return eval_variations(task.name, seeds)
+    if which == "validation":
+        return validation_variations(task, seeds)
+    raise ValueError(f"unknown variation set {which!r}; valid: {', '.join(VARIATION_SETS)}")

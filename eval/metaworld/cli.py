@@ -7,7 +7,10 @@ and seed one episode over the full 500-step horizon, all seeds of a task batched
     python -m eval.metaworld --checkpoint runs/p2/ckpt --tasks ML45 --seeds 10 --render-procs 8 --lanes 2
 
 Seed k of a task is the k-th variation of metaworld.MT50(seed=0) (envs/metaworld/variations),
-so episodes start from exactly the placements upstream evaluates. Every episode runs all 500
+so episodes start from exactly the placements upstream evaluates. With --variations
+validation, seed k is instead episode 1,000,000 + k of the collection's own stream (seed 0):
+placements drawn as the training data's were, never collected, for choosing checkpoints and
+hyper-parameters without touching the evaluation seeds. Every episode runs all 500
 steps, also after a success, so that every return sums the rewards of the same horizon: an
 episode that stopped at its first success would collect fewer rewards than a failing one,
 and a failing agent could outscore the expert. Reported per task: SR (mean over seeds of
@@ -40,6 +43,7 @@ from cmdline import enable_for_cli
 from cmdline.argtypes import int_at_least
 from dm_jax.prompts.args import add_prompt_args
 from envs.metaworld import BACKENDS
+from envs.metaworld.variations import VARIATION_SETS
 from eval import plots
 from eval.metaworld.evaluation import CONFIG_FIELDS, Config, prepare, run
 from eval.metaworld.report import DEFAULT_WINDOW, write
@@ -64,7 +68,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--tasks", nargs="+", default=None, help="task or set names: ML45, ML45-test, ML10, MT10, MT50 (default ML45)"
     )
     ap.add_argument(
-        "--seeds", type=int_at_least(1), default=None, help="seeds 0..N-1 per task (at most 50; default 10)"
+        "--seeds",
+        type=int_at_least(1),
+        default=None,
+        help="seeds 0..N-1 per task (at most 50 of the evaluation variations; default 10)",
+    )
+    ap.add_argument(
+        "--variations",
+        choices=VARIATION_SETS,
+        default=None,
+        help="eval: upstream's evaluation variations (default); validation: the collection stream's "
+        "episodes past every collected one",
     )
     ap.add_argument(
         "--backend",

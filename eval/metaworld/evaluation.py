@@ -11,6 +11,7 @@ import numpy as np
 
 from dm_jax.prompts.args import PromptOptions
 from envs.domains import task_domains
+from envs.metaworld.variations import VARIATION_SETS
 from eval.errors import EvalError
 from eval.metaworld.policies import expert_policy, model_policy, random_policy
 from eval.metaworld.report import DEFAULT_WINDOW, expert_returns_from_data, rows_of
@@ -47,6 +48,7 @@ class Config(PromptOptions):
     any_renderer: bool = False
     render_procs: int = 0
     lanes: int = 1
+    variations: str = "eval"
 
 
 CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(Config))
@@ -74,8 +76,12 @@ def prepare(config: Config) -> Plan:
         if config.render_procs < 0:
             raise ValueError(f"--render-procs must be >= 0, got {config.render_procs}")
         check_lanes(config.lanes, config.backend)
-        if not 1 <= config.seeds <= 50:
+        if config.variations not in VARIATION_SETS:
+            raise ValueError(f"--variations must be one of {', '.join(VARIATION_SETS)}, got {config.variations!r}")
+        if config.variations == "eval" and not 1 <= config.seeds <= 50:
             raise ValueError(f"--seeds must be in 1..50 (upstream pre-draws 50 variations), got {config.seeds}")
+        if config.seeds < 1:
+            raise ValueError(f"--seeds must be >= 1, got {config.seeds}")
         expert_data = config.expert_data
         if config.checkpoint == SHIPPED_CHECKPOINT:
             if not os.path.isdir(SHIPPED_CHECKPOINT):
@@ -107,6 +113,7 @@ def run(config: Config, plan: Plan) -> list[dict]:
         tasks_per_batch=config.tasks_per_batch,
         render_procs=config.render_procs,
         lanes=config.lanes,
+        variations=config.variations,
     )
 
 
@@ -128,8 +135,10 @@ def evaluate_policies(
     log=print,
     render_procs: int = 0,
     lanes: int = 1,
+    variations: str = "eval",
 ) -> list[dict]:
-    """Rows (task, policy, sr, ret, expert_score, ...) for every task and policy. Tasks run
+    """Rows (task, policy, sr, ret, expert_score, ...) for every task and policy on `seeds` of
+    variation set `variations` (upstream's evaluation table or validation). Tasks run
     `tasks_per_batch` at a time (default: all at once). `expert_data`: per task the expert's
     full-horizon returns (expert_returns_from_data); a task without them gets a fresh expert
     run. `render_procs`, `lanes`: see run_tasks (lanes only for policies that need frames;
@@ -150,6 +159,7 @@ def evaluate_policies(
                     backend=backend,
                     render_procs=render_procs,
                     lanes=lanes if p.needs_frames else 1,
+                    variations=variations,
                 )
             )
         log(f"{p.name}: mean SR {np.mean([results[p.name][t]['success'].mean() for t in tasks]):.3f}")

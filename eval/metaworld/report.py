@@ -128,8 +128,9 @@ def write(config, rows: list[dict], seconds: float, *, json_path=None, markdown_
     from envs.metaworld import registry
 
     names = registry.resolve(config.tasks)
+    which = "" if config.variations == "eval" else f" {config.variations}"
     title = (
-        f"Meta-World: {len(names)} tasks x {config.seeds} seeds, full-horizon returns (500 steps), "
+        f"Meta-World: {len(names)} tasks x {config.seeds}{which} seeds, full-horizon returns (500 steps), "
         f"{config.backend} backend, expert window W={config.window}"
     )
     text = markdown(rows, title)
@@ -146,6 +147,7 @@ def write(config, rows: list[dict], seconds: float, *, json_path=None, markdown_
             checkpoint=config.checkpoint or "none",
             tasks=list(names),
             seeds=config.seeds,
+            variations=config.variations,
             policy_dtype="bfloat16" if config.bf16 else "float32",
         )
         with open(json_path, "w") as f:

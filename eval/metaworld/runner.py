@@ -89,6 +89,7 @@ def run_tasks(
     env_threads: int | None = None,
     lanes: int = 1,
     timings: dict | None = None,
+    variations: str = "eval",
 ) -> dict[str, dict]:
     """One full-horizon episode per (task, seed), every task's seeds in one env batch and all
     of them stepped together, so the policy runs once per step over every env. Returns per
@@ -101,6 +102,8 @@ def run_tasks(
     envs are built, reset and stepped that many at a time (TaskPool).
     `lanes` > 1: the same episodes with the drawing overlapped (the module doc; at most one a
     seed).
+    `variations`: the set the seeds index (envs.metaworld.variations.VARIATION_SETS: upstream's
+    evaluation table, or validation variations never collected).
     `timings`: a dict filled with where the wall time went (seconds): build (envs and
     renderers, Warp's compiles included), reset, policy_init, first_step (the first loop
     step whole: the policy's and the envs' first-call compiles), then over the other steps
@@ -130,6 +133,7 @@ def run_tasks(
                         max_steps=max_steps,
                         render_procs=render_procs,
                         render_threads=render_threads,
+                        variations=variations,
                     )
                 )
             clock.lap("build")
@@ -217,9 +221,10 @@ def build_batch(
     max_steps: int | None = None,
     render_procs: int = 0,
     render_threads: int | None = None,
+    variations: str = "eval",
 ) -> EnvBatch:
-    """Every task's envs for `seeds` (one env batch a task, full horizon), with a renderer
-    when `frames`."""
+    """Every task's envs for `seeds` of variation set `variations` (one env batch a task, full
+    horizon), with a renderer when `frames`."""
     if capabilities(backend).compile_ahead:  # each task's batch in one call; frames from the states themselves
         envs, renderers = _compiled_envs(names, len(seeds), backend, max_steps, frames)
     else:
@@ -238,7 +243,7 @@ def build_batch(
             from envs.metaworld.render import RenderFarm
 
             renderers = RenderFarm(envs, threads=render_threads or os.cpu_count() or 1)
-    return EnvBatch(list(names), list(seeds), envs, renderers)
+    return EnvBatch(list(names), list(seeds), envs, renderers, variations=variations)
 
 
 @dataclasses.dataclass(eq=False)
@@ -250,6 +255,7 @@ class EnvBatch:
     seeds: list
     envs: list
     renderers: Any = None
+    variations: str = "eval"  # the set the seeds index (envs.metaworld.variations.VARIATION_SETS)
     states: list = None
     host: list = None
     returns: np.ndarray = None
@@ -260,10 +266,11 @@ class EnvBatch:
         return [name for name in self.names for _ in self.seeds]
 
     def reset(self, pool: TaskPool) -> None:
-        from envs.metaworld.variations import eval_variations
+        from envs.metaworld.variations import variations
 
         self.states = pool.map(
-            lambda i: self.envs[i].reset(eval_variations(self.names[i], self.seeds)), range(len(self.names))
+            lambda i: self.envs[i].reset(variations(self.variations, self.envs[i].task, self.seeds)),
+            range(len(self.names)),
         )
         self.host = _on_host(self.states)
         self.returns = np.zeros((len(self.names), len(self.seeds)))
