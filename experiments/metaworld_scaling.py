@@ -26,17 +26,7 @@ from __future__ import annotations
 import os
 import sys
 
-from cmdline import enable_for_cli
-from dm_jax.checkpoint import CheckpointError
-from experiments.runner import (
-    Dataset,
-    Evaluation,
-    Experiment,
-    Runner,
-    StageError,
-    stage_parser,
-    training,
-)
+from experiments.runner import Dataset, Evaluation, Experiment, StageError, run_stages, stage_parser, training
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHIPPED_EXPERT_RETURNS = os.path.join(ROOT, "checkpoints", "metaworld_ml45_state", "expert_returns.json")
@@ -156,18 +146,7 @@ def main(argv=None) -> int:
         "cpu",
         "cpu: the study on 2 CPU cores; tiny: CI",
     )
-    args = ap.parse_args(argv)
-    enable_for_cli()  # the persistent compilation cache (cmdline)
-    try:
-        runner = Runner(
-            experiment(args.scale), args.workdir, results=args.results, only=tuple(args.only),
-            progress=not args.no_progress,
-        )  # fmt: skip
-        runner.run(args.stage)
-    except (StageError, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return run_stages(experiment, ap.parse_args(argv))
 
 
 if __name__ == "__main__":
