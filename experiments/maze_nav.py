@@ -71,6 +71,9 @@ SCALES = {
         fusion_seeds=(0,),
         eval_scenes=("eval",),
         eval_episodes=100,
+        # greedy episodes a scene and band: a greedy policy that never calls STOP runs every
+        # episode to the 1,000-step cap (120 episodes with decoys: ~11 min on 2 cores)
+        greedy_episodes=10,
         eval_seeds=1,
         difficulties=("easy", "medium", "hard"),
         ood_scenes=("heldout",),
@@ -98,6 +101,7 @@ SCALES = {
         fusion_seeds=(0,),
         eval_scenes=("Convoy",),
         eval_episodes=1,
+        greedy_episodes=1,
         eval_seeds=1,
         difficulties=("easy",),
         ood_scenes=("Goffs",),
@@ -200,7 +204,9 @@ def experiment(scale: str = "cpu") -> Experiment:
     # paper's cross-attention alone as the reference row)
     evaluations.append(MazeEvaluation("dualmind_decoy_eval", "dualmind", decoy_goals=True, **main_eval))
     evaluations += [
-        MazeEvaluation(f"{run}_greedy_eval", run, sample=False, decoy_goals=True, **main_eval)
+        MazeEvaluation(
+            f"{run}_greedy_eval", run, sample=False, decoy_goals=True, **dict(main_eval, episodes=s["greedy_episodes"])
+        )
         for run in ["dualmind", *sorted(fusion_runs)]
     ]
     ood_data, ood_trainings = few_shot(s, shared)

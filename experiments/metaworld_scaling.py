@@ -45,6 +45,9 @@ SCALES = {
         val_seeds=3,
         log_every=20,
         expert_returns=SHIPPED_EXPERT_RETURNS,
+        # hyper-parameters by one procedure for both methods: each (lr, batch) trained at one
+        # budget of samples (the 300-step budget's), the best validation SR per method chosen
+        sweep=dict(samples=300 * 256, settings=((3e-4, 256), (1e-3, 256), (3e-3, 256), (1e-3, 128))),
         # the largest budget: experiments/metaworld_state's runs of the same recipe, its
         # committed evaluations (3 training seeds each)
         reference=dict(
@@ -68,52 +71,83 @@ SCALES = {
         val_seeds=1,
         log_every=2,
         expert_returns=None,  # the dataset's own full-horizon returns
+        sweep=dict(samples=4 * 8, settings=((1e-3, 8), (3e-3, 8))),
         reference=None,
     ),
 }
 
 
-def runs_of(method: str, budget: int) -> tuple[str, ...]:
-    """The training runs of `method` at `budget`, the one that acts last."""
-    tag = f"b{budget}"
+def runs_of(method: str, tag: str) -> tuple[str, ...]:
+    """The training runs of `method` under `tag` (a budget's "b<steps>", a sweep point's), the
+    one that acts last."""
     return (f"il_only_{tag}",) if method == "il_only" else (f"dualmind_p1_{tag}", f"dualmind_{tag}")
+
+
+def sweep_tag(lr: float, batch: int) -> str:
+    return f"sweep_lr{lr:g}_bs{batch}"
+
+
+def sweep_points(s: dict) -> list[tuple[str, float, int, int]]:
+    """(tag, lr, batch, steps) of every hyper-parameter setting the sweep compares, at one
+    budget of samples; the setting the budgets use is that budget's own run."""
+    out = []
+    for lr, batch in s["sweep"]["settings"]:
+        steps = s["sweep"]["samples"] // batch
+        same = (lr, batch) == (s["lr"], s["batch"]) and steps in s["budgets"]
+        out.append((f"b{steps}" if same else sweep_tag(lr, batch), lr, batch, steps))
+    return out
+
+
+def method_runs(s: dict, tag: str, steps: int, lr: float, batch: int, *, evaluate: bool):
+    """Both methods' trainings at `steps` x `batch` and `lr` (IL-only all the steps, DualMind
+    half Phase I and half Phase II), each scored on validation, and with `evaluate` on the
+    evaluation seeds too."""
+    expert = s["expert_returns"]
+    shared = dict(
+        data=("ml45",),
+        batch_size=batch,
+        lr=lr,
+        preset=s["preset"],
+        warmup_steps=steps // s["warmup_share"],
+        schedule="cosine",
+        log_every=s["log_every"],
+        model_overrides=(("tokenization", "state_only"),) if s["preset"] != "cpu" else (),
+        train_blocks=False,  # as metaworld_state's runs record it; DualMind's Phase II trains them
+    )
+    (il,), (p1, dm) = runs_of("il_only", tag), runs_of("dualmind", tag)
+    half = steps // 2
+    trainings = [
+        training(il, "il_only", 2, steps=steps, ckpt_every=max(1, steps // 3), **shared),
+        training(p1, "dualmind", 1, steps=half, ckpt_every=max(1, half // 2), **shared),
+        training(
+            dm, "dualmind", 2, steps=steps - half, ckpt_every=max(1, half // 2), init_from=p1,
+            **dict(shared, train_blocks=True),
+        ),
+    ]  # fmt: skip
+    scored = dict(tasks=tuple(s["tasks"]), expert_data=expert or "ml45")
+    evaluations = []
+    for run in (il, dm):
+        evaluations.append(Evaluation(f"{run}_val", run, seeds=s["val_seeds"], variations="validation", **scored))
+        if evaluate:
+            evaluations.append(Evaluation(f"{run}_eval", run, seeds=s["eval_seeds"], **scored))
+    return trainings, evaluations
 
 
 def experiment(scale: str = "cpu") -> Experiment:
     if scale not in SCALES:
         raise StageError(f"unknown scale {scale!r}; valid: {', '.join(SCALES)}")
     s = SCALES[scale]
-    expert = s["expert_returns"]
-    data = Dataset("ml45", tuple(s["tasks"]), s["episodes"], full_return_episodes=0 if expert else 1)
+    data = Dataset("ml45", tuple(s["tasks"]), s["episodes"], full_return_episodes=0 if s["expert_returns"] else 1)
     trainings, evaluations = [], []
     for budget in s["budgets"]:
-        shared = dict(
-            data=("ml45",),
-            batch_size=s["batch"],
-            lr=s["lr"],
-            preset=s["preset"],
-            warmup_steps=budget // s["warmup_share"],
-            schedule="cosine",
-            log_every=s["log_every"],
-            model_overrides=(("tokenization", "state_only"),) if s["preset"] != "cpu" else (),
-            train_blocks=False,  # as metaworld_state's runs record it; DualMind's Phase II trains them
-        )
-        il, (p1, dm) = runs_of("il_only", budget)[0], runs_of("dualmind", budget)
-        half = budget // 2
-        trainings += [
-            training(il, "il_only", 2, steps=budget, ckpt_every=max(1, budget // 3), **shared),
-            training(p1, "dualmind", 1, steps=half, ckpt_every=max(1, half // 2), **shared),
-            training(
-                dm, "dualmind", 2, steps=budget - half, ckpt_every=max(1, half // 2), init_from=p1,
-                **dict(shared, train_blocks=True),
-            ),
-        ]  # fmt: skip
-        for run in (il, dm):
-            scored = dict(tasks=tuple(s["tasks"]), expert_data=expert or "ml45")
-            evaluations += [
-                Evaluation(f"{run}_val", run, seeds=s["val_seeds"], variations="validation", **scored),
-                Evaluation(f"{run}_eval", run, seeds=s["eval_seeds"], **scored),
-            ]
+        t, e = method_runs(s, f"b{budget}", budget, s["lr"], s["batch"], evaluate=True)
+        trainings += t
+        evaluations += e
+    for tag, lr, batch, steps in sweep_points(s):
+        if not tag.startswith("b"):
+            t, e = method_runs(s, tag, steps, lr, batch, evaluate=False)
+            trainings += t
+            evaluations += e
     return Experiment(
         name=f"metaworld_scaling ({scale})",  # settings_of reads the scale back
         datasets=(data,),
@@ -123,7 +157,9 @@ def experiment(scale: str = "cpu") -> Experiment:
             f"ML45 state observations, {s['episodes']} expert episodes per task; preset {s['preset']}; "
             f"batch {s['batch']}, AdamW lr {s['lr']} (warmup 1/{s['warmup_share']} of the steps, cosine); "
             f"budgets {', '.join(map(str, s['budgets']))} steps, IL-only all of them, DualMind half Phase I "
-            f"and half Phase II; {s['val_seeds']} validation and {s['eval_seeds']} evaluation seeds per task."
+            f"and half Phase II; {s['val_seeds']} validation and {s['eval_seeds']} evaluation seeds per task; "
+            f"the sweep: (lr, batch) in {list(s['sweep']['settings'])} at {s['sweep']['samples']:,} samples, "
+            "by validation SR."
         ),
         report="experiments.scaling_report",
     )

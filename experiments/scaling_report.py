@@ -3,7 +3,9 @@
 Writes every finished evaluation as `<out>/<evaluation>.json` and `.md` (experiments/report.py's
 records), then `scaling.json` (per method and budget: samples, steps, validation SR, evaluation
 SR and its tasks at SR >= 0.9, with the largest budget's mean and std over the training seeds of
-experiments/metaworld_state's runs), `scaling.md` (the same as a table) and `scaling.png`.
+experiments/metaworld_state's runs; the hyper-parameter sweep's validation SR per setting and
+method, and each method's choice, the highest), `scaling.md` (the same as tables) and
+`scaling.png`.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ def points(runner, evals: dict[str, dict]) -> dict[str, list[dict]]:
     out: dict[str, list[dict]] = {m: [] for m in METHODS}
     for method in METHODS:
         for b in s["budgets"]:
-            run = runs_of(method, b)[-1]
+            run = runs_of(method, f"b{b}")[-1]
             ev, val = evals.get(f"{run}_eval"), evals.get(f"{run}_val")
             if ev is None and val is None:
                 continue
@@ -68,6 +70,39 @@ def points(runner, evals: dict[str, dict]) -> dict[str, list[dict]]:
     return out
 
 
+def sweep(runner, evals: dict[str, dict]) -> dict[str, dict]:
+    """Method -> the sweep's settings with their validation SR (those evaluated) and the one
+    chosen: the highest validation SR, the same rule for every method."""
+    from experiments.metaworld_scaling import METHODS, runs_of, settings_of, sweep_points
+
+    out = {}
+    for method in METHODS:
+        rows = []
+        for tag, lr, batch, steps in sweep_points(settings_of(runner.exp)):
+            val = evals.get(f"{runs_of(method, tag)[-1]}_val")
+            if val is not None:
+                sr, _ = _model(val)
+                rows.append(dict(lr=lr, batch=batch, steps=steps, run=runs_of(method, tag)[-1], val_sr=sr))
+        if rows:
+            best = max(rows, key=lambda r: r["val_sr"])
+            out[method] = dict(settings=rows, chosen=dict(lr=best["lr"], batch=best["batch"]))
+    return out
+
+
+def sweep_markdown(found: dict[str, dict]) -> str:
+    lines = [
+        "## Hyper-parameters, chosen on validation SR",
+        "",
+        "| method | lr | batch | steps | validation SR | chosen |",
+        "|---|---|---|---|---|---|",
+    ]
+    for method, f in found.items():
+        for r in f["settings"]:
+            chosen = "yes" if (r["lr"], r["batch"]) == (f["chosen"]["lr"], f["chosen"]["batch"]) else ""
+            lines.append(f"| {method} | {r['lr']:g} | {r['batch']} | {r['steps']:,} | {r['val_sr']:.3f} | {chosen} |")
+    return "\n".join(lines) + "\n"
+
+
 def markdown(curves: dict[str, list[dict]], description: str) -> str:
     lines = [
         "# Meta-World ML45 (state): SR against the training budget",
@@ -98,10 +133,12 @@ def write_report(runner, out: str) -> list[str]:
     curves = points(runner, evals)
     if not any(curves.values()):
         return written + learning_curves(runner, out)
+    found = sweep(runner, evals)
     path = os.path.join(out, "scaling.json")
-    _write_atomic(path, json.dumps(dict(description=runner.exp.description, methods=curves), indent=1))
+    record = dict(description=runner.exp.description, methods=curves, sweep=found)
+    _write_atomic(path, json.dumps(record, indent=1))
     md = os.path.join(out, "scaling.md")
-    _write_atomic(md, markdown(curves, runner.exp.description))
+    _write_atomic(md, markdown(curves, runner.exp.description) + ("\n" + sweep_markdown(found) if found else ""))
     png = os.path.join(out, "scaling.png")
     plot_scaling(curves, png, title=f"Meta-World ML45 (state), {runner.exp.name}: SR against training samples")
     return written + [path, md, png] + learning_curves(runner, out)

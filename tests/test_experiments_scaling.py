@@ -17,7 +17,7 @@ def test_every_method_spends_each_budget_in_full():
     exp = S.experiment("cpu")
     runs = {t.name: t for t in exp.trainings}
     for b in S.SCALES["cpu"]["budgets"]:
-        (il,), (p1, dm) = S.runs_of("il_only", b), S.runs_of("dualmind", b)
+        (il,), (p1, dm) = S.runs_of("il_only", f"b{b}"), S.runs_of("dualmind", f"b{b}")
         assert runs[il].steps == b and runs[p1].steps + runs[dm].steps == b
         assert runs[dm].init_from == p1 and runs[dm].train_blocks
         assert {runs[n].batch_size for n in (il, p1, dm)} == {256}
@@ -44,6 +44,18 @@ def test_the_largest_budget_is_metaworld_states_recipe(monkeypatch):
         }, a
 
 
+def test_the_sweep_spends_one_budget_of_samples_on_each_setting():
+    s = S.SCALES["cpu"]
+    points = S.sweep_points(s)
+    assert {steps * batch for _, _, batch, steps in points} == {s["sweep"]["samples"]}
+    assert ("b300", 1e-3, 256, 300) in points  # the 300-step budget's run is the sweep's base setting
+    runs = {t.name: t for t in S.experiment("cpu").trainings}
+    t = runs["il_only_sweep_lr0.001_bs128"]
+    assert (t.steps, t.batch_size, dict(t.config)["warmup_steps"]) == (600, 128, 20)
+    names = {e.name for e in S.experiment("cpu").evaluations}
+    assert "dualmind_sweep_lr0.003_bs256_val" in names and "dualmind_sweep_lr0.003_bs256_eval" not in names
+
+
 def test_an_evaluation_of_a_kept_step_names_its_folder():
     e = S.experiment("cpu").evaluations[0]
     stepped = e.__class__(**{**e.__dict__, "step": 200})
@@ -67,4 +79,11 @@ def test_the_tiny_scale_reports_sr_against_samples(tmp_path):
     assert json.load(open(out / "il_only_b4_eval.json"))["variations"] == "eval"
     table = open(out / "scaling.md").read()
     assert "| dualmind | 8 | 64 |" in table
+    # the sweep: both settings at 32 samples (one is the 4-step budget's own run), one chosen by validation SR
+    found = json.load(open(out / "scaling.json"))["sweep"]
+    for method in ("il_only", "dualmind"):
+        assert [(r["lr"], r["batch"], r["steps"]) for r in found[method]["settings"]] == [(1e-3, 8, 4), (3e-3, 8, 4)]
+        best = max(found[method]["settings"], key=lambda r: r["val_sr"])
+        assert found[method]["chosen"] == dict(lr=best["lr"], batch=best["batch"])
+    assert "| il_only | 0.003 | 8 | 4 |" in table
     assert os.path.getsize(out / "scaling.png") > 0
