@@ -110,10 +110,18 @@ def plot_few_shot(
     plt.close(fig)
 
 
-def plot_scaling(curves: dict[str, list[dict]], path: str, *, title: str, ylabel: str = "mean success rate") -> None:
+def plot_scaling(
+    curves: dict[str, list[dict]],
+    path: str,
+    *,
+    title: str,
+    ylabel: str = "mean success rate",
+    references: dict[str, dict] | None = None,
+) -> None:
     """Success rate against the samples a run has seen (log axis), one colour per method
     (method -> points {samples, eval_sr, eval_std, val_sr}): the evaluation SR as a solid line
-    with error bars where eval_std is given, the validation SR dashed where measured."""
+    with error bars where eval_std is given, the validation SR dashed where measured, and a
+    method's reference point (`references`: method -> one point) as a square with its error bar."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(640 / DPI, 400 / DPI), dpi=DPI)
     for name, points in curves.items():
@@ -129,6 +137,12 @@ def plot_scaling(curves: dict[str, list[dict]], path: str, *, title: str, ylabel
         val = [(p["samples"], p["val_sr"]) for p in points if p.get("val_sr") is not None]
         if val:
             ax.plot(*zip(*val), ls="--", marker="x", lw=1, color=line[0].get_color(), label=f"{name} (validation)")
+        ref = (references or {}).get(name)
+        if ref:
+            ax.errorbar(
+                [ref["samples"]], [ref["eval_sr"]], yerr=[ref.get("eval_std") or 0.0], marker="s", ls="none",
+                capsize=3, color=line[0].get_color(), mfc="none", label=f"{name} (reference runs)",
+            )  # fmt: skip
     ax.set_xscale("log")
     ax.set_xlabel("training samples seen (all phases)")
     ax.set_ylabel(ylabel)

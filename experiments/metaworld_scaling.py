@@ -11,8 +11,9 @@ spent by every method in full: IL-only trains for all of them; DualMind (causal 
 in Phase II, train.phase2's default) spends half as Phase I and half as Phase II. Every run has
 its own learning-rate schedule (warmup over the first thirtieth, cosine to 0), so a budget's
 run is what a researcher with that budget would train, not a checkpoint part-way through a
-longer run. The data, model and optimiser are experiments/metaworld_state.py's: its 3,000-step
-runs (three training seeds) are this study's largest budget, evaluated there.
+longer run. The data, model and optimiser are experiments/metaworld_state.py's, whose
+3,000-step runs (three training seeds, evaluated there) the report shows beside this study's
+own 3,000-step runs as the reference.
 
 Each run's final checkpoint is scored twice: on the validation variations (`eval.metaworld
 --variations validation`: the collection stream's episodes past every collected one, the set
@@ -37,7 +38,7 @@ SCALES = {
         tasks=("ML45",),
         episodes=1000,
         preset="cpu",
-        budgets=(100, 300, 1000),  # gradient steps; 3,000 is experiments/metaworld_state's
+        budgets=(100, 300, 1000, 3000),  # gradient steps
         batch=256,
         lr=1e-3,
         warmup_share=30,  # warmup over the first 1/30 of the steps (metaworld_state's 100 of 3,000)
@@ -48,8 +49,8 @@ SCALES = {
         # hyper-parameters by one procedure for both methods: each (lr, batch) trained at one
         # budget of samples (the 300-step budget's), the best validation SR per method chosen
         sweep=dict(samples=300 * 256, settings=((3e-4, 256), (1e-3, 256), (3e-3, 256), (1e-3, 128))),
-        # the largest budget: experiments/metaworld_state's runs of the same recipe, its
-        # committed evaluations (3 training seeds each)
+        # experiments/metaworld_state's runs of the same recipe at 3,000 steps, its committed
+        # evaluations (3 training seeds each), shown beside this study's
         reference=dict(
             results=os.path.join(ROOT, "results", "metaworld_state"),
             steps=3000,

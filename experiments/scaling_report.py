@@ -5,7 +5,7 @@ records), then `scaling.json` (per method and budget: samples, steps, validation
 SR and its tasks at SR >= 0.9, with the largest budget's mean and std over the training seeds of
 experiments/metaworld_state's runs; the hyper-parameter sweep's validation SR per setting and
 method, and each method's choice, the highest), `scaling.md` (the same as tables) and
-`scaling.png`.
+`scaling.png`. The reference point (metaworld_state's runs) is kept apart from the study's own.
 """
 
 from __future__ import annotations
@@ -46,27 +46,34 @@ def points(runner, evals: dict[str, dict]) -> dict[str, list[dict]]:
             if val is not None:
                 point["val_sr"], point["val_solved"] = _model(val)
             out[method].append(point)
-        ref = s.get("reference")
-        if ref:
-            found = [
-                _read_json(p)
-                for p in (os.path.join(ref["results"], f"{r}_eval.json") for r in ref["runs"][method])
-                if os.path.exists(p)
-            ]
-            if found:
-                srs = [_model(ev) for ev in found]
-                out[method].append(
-                    dict(
-                        steps=ref["steps"],
-                        samples=ref["steps"] * s["batch"],
-                        runs=list(ref["runs"][method][: len(found)]),
-                        source=os.path.relpath(ref["results"], os.path.dirname(os.path.dirname(__file__))),
-                        eval_sr=float(np.mean([x for x, _ in srs])),
-                        eval_std=float(np.std([x for x, _ in srs])),
-                        eval_solved=float(np.mean([n for _, n in srs])),
-                        train_seconds=float(np.mean([ev["budget"]["total_seconds"] for ev in found])),
-                    )
-                )
+    return out
+
+
+def reference(runner) -> dict[str, dict]:
+    """Method -> the reference point: experiments/metaworld_state's runs of the same recipe,
+    their evaluation SR as mean and std over training seeds (none where the scale names none)."""
+    from experiments.metaworld_scaling import METHODS, settings_of
+
+    s = settings_of(runner.exp)
+    ref, out = s.get("reference"), {}
+    for method in METHODS if ref else ():
+        found = [
+            _read_json(p)
+            for p in (os.path.join(ref["results"], f"{r}_eval.json") for r in ref["runs"][method])
+            if os.path.exists(p)
+        ]
+        if found:
+            srs = [_model(ev) for ev in found]
+            out[method] = dict(
+                steps=ref["steps"],
+                samples=ref["steps"] * s["batch"],
+                runs=list(ref["runs"][method][: len(found)]),
+                source=os.path.relpath(ref["results"], os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
+                eval_sr=float(np.mean([x for x, _ in srs])),
+                eval_std=float(np.std([x for x, _ in srs])),
+                eval_solved=float(np.mean([n for _, n in srs])),
+                train_seconds=float(np.mean([ev["budget"]["total_seconds"] for ev in found])),
+            )
     return out
 
 
@@ -103,7 +110,7 @@ def sweep_markdown(found: dict[str, dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def markdown(curves: dict[str, list[dict]], description: str) -> str:
+def markdown(curves: dict[str, list[dict]], refs: dict[str, dict], description: str) -> str:
     lines = [
         "# Meta-World ML45 (state): SR against the training budget",
         "",
@@ -113,12 +120,15 @@ def markdown(curves: dict[str, list[dict]], description: str) -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     for method, pts in curves.items():
-        for p in sorted(pts, key=lambda p: p["samples"]):
+        for p in sorted(pts, key=lambda p: p["samples"]) + ([refs[method]] if method in refs else []):
             val = f"{p['val_sr']:.3f}" if "val_sr" in p else "–"
             sr = "–"
             if "eval_sr" in p:
                 sr = f"{p['eval_sr']:.3f}" + (f" ± {p['eval_std']:.3f}" if "eval_std" in p else "")
-            solved = f"{p['eval_solved']:g} / 45" if "eval_solved" in p else "–"
+            solved = "–"
+            if "eval_solved" in p:
+                n = p["eval_solved"]
+                solved = f"{n:.1f} / 45" if "eval_std" in p else f"{n} / 45"
             wall = f"{p['train_seconds'] / 60:.1f} min" if p.get("train_seconds") else "–"
             lines.append(
                 f"| {method} | {p['steps']:,} | {p['samples']:,} | {val} | {sr} | {solved} | {wall} | "
@@ -133,12 +143,16 @@ def write_report(runner, out: str) -> list[str]:
     curves = points(runner, evals)
     if not any(curves.values()):
         return written + learning_curves(runner, out)
-    found = sweep(runner, evals)
+    found, refs = sweep(runner, evals), reference(runner)
     path = os.path.join(out, "scaling.json")
-    record = dict(description=runner.exp.description, methods=curves, sweep=found)
+    record = dict(description=runner.exp.description, methods=curves, reference=refs, sweep=found)
     _write_atomic(path, json.dumps(record, indent=1))
     md = os.path.join(out, "scaling.md")
-    _write_atomic(md, markdown(curves, runner.exp.description) + ("\n" + sweep_markdown(found) if found else ""))
+    text = markdown(curves, refs, runner.exp.description) + ("\n" + sweep_markdown(found) if found else "")
+    _write_atomic(md, text)
     png = os.path.join(out, "scaling.png")
-    plot_scaling(curves, png, title=f"Meta-World ML45 (state), {runner.exp.name}: SR against training samples")
+    plot_scaling(
+        curves, png, references=refs,
+        title=f"Meta-World ML45 (state), {runner.exp.name}: SR against training samples",
+    )  # fmt: skip
     return written + [path, md, png] + learning_curves(runner, out)

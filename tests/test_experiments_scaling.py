@@ -30,10 +30,10 @@ def test_every_method_spends_each_budget_in_full():
     assert os.path.exists(S.SHIPPED_EXPERT_RETURNS)
 
 
-def test_the_largest_budget_is_metaworld_states_recipe(monkeypatch):
+def test_the_3000_step_budget_is_metaworld_states_recipe():
     """At 3,000 steps the study's runs are metaworld_state's il_only, dualmind_p1 and
-    dualmind_blocks but for how often they checkpoint and log: its evaluations are the point."""
-    monkeypatch.setitem(S.SCALES["cpu"], "budgets", (3000,))
+    dualmind_blocks but for how often they checkpoint and log: those runs' evaluations are the
+    report's reference point beside this study's."""
     mine = {t.name: dict(t.config) for t in S.experiment("cpu").trainings}
     theirs = {t.name: dict(t.config) for t in metaworld_state.experiment("cpu").trainings}
     pairs = {"il_only_b3000": "il_only", "dualmind_p1_b3000": "dualmind_p1", "dualmind_b3000": "dualmind_blocks"}
