@@ -42,6 +42,7 @@ def points(runner, evals: dict[str, dict]) -> dict[str, list[dict]]:
             point = dict(steps=b, samples=b * s["batch"], runs=[run], source="this study")
             if ev is not None:
                 point["eval_sr"], point["eval_solved"] = _model(ev)
+                point["tasks"] = len(ev["tasks"])
                 point["train_seconds"] = ev["budget"]["total_seconds"]
             if val is not None:
                 point["val_sr"], point["val_solved"] = _model(val)
@@ -72,6 +73,7 @@ def reference(runner) -> dict[str, dict]:
                 eval_sr=float(np.mean([x for x, _ in srs])),
                 eval_std=float(np.std([x for x, _ in srs])),
                 eval_solved=float(np.mean([n for _, n in srs])),
+                tasks=len(found[0]["tasks"]),
                 train_seconds=float(np.mean([ev["budget"]["total_seconds"] for ev in found])),
             )
     return out
@@ -128,7 +130,7 @@ def markdown(curves: dict[str, list[dict]], refs: dict[str, dict], description: 
             solved = "–"
             if "eval_solved" in p:
                 n = p["eval_solved"]
-                solved = f"{n:.1f} / 45" if "eval_std" in p else f"{n} / 45"
+                solved = f"{n:.1f} / {p['tasks']}" if "eval_std" in p else f"{n} / {p['tasks']}"
             wall = f"{p['train_seconds'] / 60:.1f} min" if p.get("train_seconds") else "–"
             lines.append(
                 f"| {method} | {p['steps']:,} | {p['samples']:,} | {val} | {sr} | {solved} | {wall} | "
