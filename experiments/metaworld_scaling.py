@@ -4,6 +4,7 @@
     python -m experiments.metaworld_scaling --stage all --workdir runs/mw_scale --only ml45 il_only_b300
     python -m experiments.metaworld_scaling --stage report --workdir runs/mw_scale --results results/metaworld_scaling
     python -m experiments.metaworld_scaling --stage all --workdir /tmp/mws --scale tiny   # the CI-sized run
+    python -m experiments.metaworld_scaling --workdir runs/mw_scale --ship il_only_b3000 --replace  # -> the default
 
 The paper's question: does DualMind's two-phase recipe beat plain imitation, and does the
 answer change with compute? Each budget is a number of gradient steps at one batch size,
@@ -27,7 +28,18 @@ from __future__ import annotations
 import os
 import sys
 
-from experiments.runner import Dataset, Evaluation, Experiment, StageError, run_stages, stage_parser, training
+from dm_jax.checkpoint import CheckpointError
+from experiments.metaworld_state import add_ship_arguments, ship
+from experiments.runner import (
+    Dataset,
+    Evaluation,
+    Experiment,
+    Runner,
+    StageError,
+    run_stages,
+    stage_parser,
+    training,
+)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHIPPED_EXPERT_RETURNS = os.path.join(ROOT, "checkpoints", "metaworld_ml45_state", "expert_returns.json")
@@ -183,7 +195,21 @@ def main(argv=None) -> int:
         "cpu",
         "cpu: the study on 2 CPU cores; tiny: CI",
     )
-    return run_stages(experiment, ap.parse_args(argv))
+    add_ship_arguments(ap)
+    args = ap.parse_args(argv)
+    if not args.ship:
+        return run_stages(experiment, args)
+    from eval.metaworld import SHIPPED_CHECKPOINT
+
+    try:
+        runner = Runner(experiment(args.scale), args.workdir, progress=False)
+        returns = SCALES[args.scale]["expert_returns"]
+        out = ship(runner, args.ship, args.ship_to or SHIPPED_CHECKPOINT, expert_returns=returns, replace=args.replace)
+    except (StageError, CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"shipped {out}")
+    return 0
 
 
 if __name__ == "__main__":

@@ -202,12 +202,15 @@ def ood_few_shot(s: dict, shared: dict, runs: dict[str, Training]) -> tuple[list
     return datasets, trainings
 
 
-def ship(runner: Runner, training: str, out: str) -> str:
+def ship(runner: Runner, training: str, out: str, *, expert_returns: str | None = None, replace: bool = False) -> str:
     """A finished training run as the shipped checkpoint `out` (what `python -m eval.metaworld`
     evaluates by default): its parameters and record (dm_jax.agent.Agent.save), and beside them
-    the full-horizon expert returns of its training data, the expert score's reference."""
+    the full-horizon expert returns of its training data (or the file `expert_returns`), the
+    expert score's reference. An existing `out` is refused unless `replace`: then the new
+    checkpoint is written beside it and swapped in whole."""
     import json
     import os
+    import shutil
 
     from dm_jax.agent import Agent
     from eval.metaworld import SHIPPED_EXPERT_RETURNS, expert_returns_from_data
@@ -215,15 +218,40 @@ def ship(runner: Runner, training: str, out: str) -> str:
     t = runner.exp.training(training)
     if not runner.done(f"phase{t.phase}", t):
         raise StageError(f"training {training!r} has not finished in {runner.workdir}")
-    if os.path.exists(out):
-        raise StageError(f"{out} exists: remove it first to ship another checkpoint there")
+    if os.path.exists(out) and not replace:
+        raise StageError(f"{out} exists: remove it first (or pass --replace) to ship another checkpoint there")
     agent = Agent.load(runner.train_dir(training))
     agent.require_policy()
-    agent.save(out)
-    returns = expert_returns_from_data(runner.data_dir(t.data[0]))
-    with open(os.path.join(out, SHIPPED_EXPERT_RETURNS), "w") as f:
+    if expert_returns:
+        with open(expert_returns) as f:
+            returns = json.load(f)
+    else:
+        returns = expert_returns_from_data(runner.data_dir(t.data[0]))
+    tmp, old = out + ".tmp", out + ".old"
+    for leftover in (tmp, old):
+        if os.path.exists(leftover):
+            shutil.rmtree(leftover)
+    agent.save(tmp)
+    with open(os.path.join(tmp, SHIPPED_EXPERT_RETURNS), "w") as f:
         json.dump(returns, f)
+    if os.path.exists(out):
+        os.replace(out, old)
+    os.replace(tmp, out)
+    if os.path.exists(old):
+        shutil.rmtree(old)
     return out
+
+
+def add_ship_arguments(ap) -> None:
+    """--ship RUN, --ship-to and --replace: a finished run as the shipped checkpoint."""
+    ap.add_argument(
+        "--ship",
+        default=None,
+        metavar="RUN",
+        help="instead of a stage: write finished training RUN as the shipped checkpoint (--ship-to)",
+    )
+    ap.add_argument("--ship-to", default=None, help="default: the checkpoint eval.metaworld evaluates by default")
+    ap.add_argument("--replace", action="store_true", help="with --ship: replace the checkpoint already there")
 
 
 def main(argv=None) -> int:
@@ -235,13 +263,7 @@ def main(argv=None) -> int:
         "cpu",
         "cpu: the reproduction; tiny: CI",
     )
-    ap.add_argument(
-        "--ship",
-        default=None,
-        metavar="RUN",
-        help="instead of a stage: write finished training RUN as the shipped checkpoint (--ship-to)",
-    )
-    ap.add_argument("--ship-to", default=None, help="default: the checkpoint eval.metaworld evaluates by default")
+    add_ship_arguments(ap)
     args = ap.parse_args(argv)
     enable_for_cli()  # the persistent compilation cache (cmdline)
     try:
@@ -255,7 +277,7 @@ def main(argv=None) -> int:
         if args.ship:
             from eval.metaworld import SHIPPED_CHECKPOINT
 
-            print(f"shipped {ship(runner, args.ship, args.ship_to or SHIPPED_CHECKPOINT)}")
+            print(f"shipped {ship(runner, args.ship, args.ship_to or SHIPPED_CHECKPOINT, replace=args.replace)}")
             return 0
         runner.run(args.stage)
     except (StageError, CheckpointError) as e:

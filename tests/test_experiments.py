@@ -157,6 +157,13 @@ def test_a_shipped_checkpoint_is_what_eval_metaworld_evaluates(tiny_run, tmp_pat
         metaworld_state.ship(runner, "dualmind", out)
     with pytest.raises(StageError, match="has not finished"):
         metaworld_state.ship(runner, "jointly", str(tmp_path / "x"))
+    # replaced whole by another run, the expert returns read from the old checkpoint's own file first
+    from dm_jax.agent import Agent
+
+    metaworld_state.ship(runner, "il_only", out, expert_returns=os.path.join(out, "expert_returns.json"), replace=True)
+    assert Agent.load(out).meta["train_config"]["variant"] == "il_only"
+    assert json.load(open(os.path.join(out, "expert_returns.json"))) == returns
+    assert sorted(os.listdir(tmp_path)) == sorted(p for p in os.listdir(tmp_path) if not p.endswith((".tmp", ".old")))
 
 
 @pytest.mark.slow
