@@ -196,6 +196,32 @@ def mw_few_shot(label: str) -> dict[int, tuple]:
     return cells
 
 
+SCALING = "results/metaworld_scaling"
+SCALING_METHODS = {"IL-only": "il_only", "DualMind": "dualmind"}
+
+
+def scaling_point(row: tuple[str, ...]) -> dict[int, tuple]:
+    """A budget's row of the scaling study: its point in scaling.json, found by method and steps."""
+    method = SCALING_METHODS[plain(row[0])]
+    steps = int(numbers(row[1])[0])
+    p = next(p for p in load(f"{SCALING}/scaling.json")["methods"][method] if p["steps"] == steps)
+    cells = {2: (p["samples"],), 4: (p["eval_sr"],) + ((p["eval_std"],) if "eval_std" in p else ())}
+    cells[5] = (p["eval_solved"], 45)
+    cells[6] = (p["train_seconds"] / 60,)
+    if "val_sr" in p:
+        cells[3] = (p["val_sr"],)
+    return cells
+
+
+def scaling_sweep(row: tuple[str, ...]) -> dict[int, tuple]:
+    """A setting's row of the sweep: its validation SR in scaling.json."""
+    method = SCALING_METHODS[plain(row[0])]
+    lr, batch = float(plain(row[1])), int(plain(row[2]))
+    found = load(f"{SCALING}/scaling.json")["sweep"][method]
+    r = next(r for r in found["settings"] if (r["lr"], r["batch"]) == (lr, batch))
+    return {3: (r["steps"],), 4: (r["val_sr"],)}
+
+
 # -- the maze: eval.habitat's rows, eval.prompt_use's accuracies ------------------------------
 
 
@@ -278,6 +304,7 @@ FUSION_EVALS = {
     ("il_only_early", "sampled"): "il_only_early_eval",
     ("dualmind_early", "greedy"): "dualmind_early_greedy_10ep",
     ("dualmind_film", "greedy"): "dualmind_film_greedy_10ep",
+    ("il_only_early", "greedy"): "il_only_early_greedy_eval",
 }
 
 
@@ -420,6 +447,11 @@ PROMPT_USE_HEADER = "run | prompt | STOP | MOVE_FORWARD | TURN_LEFT | TURN_RIGHT
 # (file, header as `key` gives it) -> a row's expected cells {column: values}, from the row
 CHECKED = {
     ("docs/results.md", MW_ML45_HEADER): lambda row: MW_ML45[plain(row[0])](),
+    (
+        "docs/results.md",
+        "method | steps | samples | validation SR | SR (ML45 x 10) | tasks with SR >= 0.9 | train wall (2 cores)",
+    ): scaling_point,
+    ("docs/results.md", "method | lr | batch | steps | validation SR | chosen"): scaling_sweep,
     ("docs/results.md", "method | zero-shot | 10 episodes / task | 100 | 1,000"): lambda row: mw_few_shot(
         plain(row[0])
     ),
