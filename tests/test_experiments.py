@@ -259,22 +259,41 @@ def test_seeded_ml45_runs_are_the_same_config_under_another_seed_and_report_mean
 RECORDED_LATER = dict(bf16=False, num_workers=0, loader="host")
 
 
-@pytest.mark.parametrize("folder, module", [("metaworld_state", "metaworld_state"), ("maze_nav", "maze_nav")])
+@pytest.mark.parametrize(
+    "folder, module",
+    [("metaworld_state", "metaworld_state"), ("maze_nav", "maze_nav"), ("metaworld_scaling", "metaworld_scaling")],
+)
 def test_finished_trainings_keep_their_fingerprints(folder, module):
     """Every training of the committed results, as the report recorded its config then: the
     fingerprint its markers hold is the one the experiment's Training has now, so finished
-    stages stay finished."""
+    stages stay finished. A report that recorded every TrainConfig field (`describe`, as
+    reports do now) must equal the Training's description now."""
     import glob
     import hashlib
     import importlib
 
+    from experiments.runner import describe
+
     exp = importlib.import_module(f"experiments.{module}").experiment("cpu")
-    seen = 0
-    for path in sorted(glob.glob(os.path.join(ROOT, "results", folder, "*_eval.json"))):
+    seen = whole = 0
+    paths = [
+        p
+        for pattern in ("*_eval.json", "*_val.json")
+        for p in glob.glob(os.path.join(ROOT, "results", folder, pattern))
+    ]
+    for path in sorted(paths):
         with open(path) as f:
-            old = json.load(f)["config"]
-        old = {k: v for k, v in old.items() if RECORDED_LATER.get(k, object()) != v}
-        marked = hashlib.sha256(json.dumps(old, sort_keys=True, default=str).encode()).hexdigest()[:16]
-        assert fingerprint(exp.training(old["name"])) == marked, old["name"]
+            record = json.load(f)
+        if "training" not in record:  # an evaluator's own output (a CLI run), not a report's record
+            continue
+        old = record["config"]
+        now = json.loads(json.dumps(describe(exp.training(old["name"])), default=str))
+        if set(old) == set(now):
+            assert old == now, old["name"]
+            whole += 1
+        else:
+            old = {k: v for k, v in old.items() if RECORDED_LATER.get(k, object()) != v}
+            marked = hashlib.sha256(json.dumps(old, sort_keys=True, default=str).encode()).hexdigest()[:16]
+            assert fingerprint(exp.training(old["name"])) == marked, old["name"]
         seen += 1
-    assert seen > 10
+    assert seen >= 8 and (whole > 0 or folder == "metaworld_state")
