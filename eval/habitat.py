@@ -238,6 +238,11 @@ def evaluate(config: Config) -> list[dict]:
     return run(config, prepare(config))
 
 
+def sensors_label(pointgoal: bool) -> str:
+    """What the policy is told of its goal, for a table's title."""
+    return "goal image + pointgoal sensor (distance, bearing)" if pointgoal else "goal image alone"
+
+
 def write(config: Config, rows: list[dict], seconds: float, *, json_path=None, markdown_path=None) -> str:
     """The evaluation's record (`json_path`: rows and the settings that made them, the
     checkpoint's step and state sensors) and table (`markdown_path`); returns the table."""
@@ -246,8 +251,12 @@ def write(config: Config, rows: list[dict], seconds: float, *, json_path=None, m
         if config.first_seed
         else f"{config.seeds} seeds"
     )
-    title = f"ImageNav (maze): {config.episodes} episodes x {seed_range} per scene and difficulty"
     meta = read_meta(config.checkpoint)[0] if config.checkpoint else {}
+    pointgoal = env_config_of(meta, config.checkpoint or "").pointgoal
+    title = (
+        f"ImageNav (maze), {sensors_label(pointgoal)}: {config.episodes} episodes x {seed_range} per scene and "
+        "difficulty"
+    )
     report.write(
         rows,
         json_path=json_path,
@@ -260,7 +269,7 @@ def write(config: Config, rows: list[dict], seconds: float, *, json_path=None, m
             "greedy": not config.sample,
             "step": meta.get("step") if config.checkpoint else None,
             # what the env ran with
-            "state_sensors": ["pointgoal"] if env_config_of(meta, config.checkpoint or "").pointgoal else [],
+            "state_sensors": ["pointgoal"] if pointgoal else [],
         },
         title=title,
     )

@@ -23,9 +23,9 @@ def test_the_demo_is_printed_beside_the_study_with_the_gap(tmp_path):
         )
     )
     demo = [_row("expert", "overall", 1.0, 1.0, 96), _row("model", "overall", 0.125, 0.0625, 96)]
-    table = beside_the_study(demo, str(study))
+    table = beside_the_study(demo, str(study), "this demo (300 + 2000 steps)")
     lines = table.splitlines()
-    assert lines[2] == "| this demo | 96 | 0.125 | 0.062 |"
+    assert lines[2] == "| this demo (300 + 2000 steps) | 96 | 0.125 | 0.062 |"
     assert "| 1200 | 0.250 | 0.125 |" in lines[3] and "tiny preset, 3000 steps at batch 16, maze data" in lines[3]
     assert lines[4] == "| demo minus study | | -0.125 | -0.062 |"
 
@@ -43,8 +43,26 @@ def test_the_shipped_study_result_is_the_one_compared_against():
 
 
 def test_the_demo_is_compared_with_the_study_run_trained_as_it_is():
-    """The default demo (goal image + the pointgoal sensor) against the study's pointgoal run,
-    --goal-image-only against its ImageNav run: the shipped files record the sensors."""
+    """The default demo (the goal image alone) against the study's ImageNav run, --pointgoal
+    against its pointgoal run: the shipped files record the sensors."""
     with_sensor, image_only = json.load(open(study_eval_for(True))), json.load(open(study_eval_for(False)))
     assert with_sensor["state_sensors"] == ["pointgoal"] and with_sensor["training"] == "dualmind_pointgoal"
     assert image_only.get("state_sensors", []) == [] and image_only["training"] == "dualmind"
+
+
+def test_the_default_demo_reads_the_goal_image_alone(monkeypatch, tmp_path):
+    """No flags: ImageNav proper (no pointgoal sensor); --pointgoal adds the sensor. The
+    collection is the first thing the demo does, so stopping there shows what it chose."""
+    from train import demo
+
+    seen = []
+
+    def stop(path, scenes, episodes, **kw):
+        seen.append((path, kw["pointgoal"]))
+        raise SystemExit(0)
+
+    monkeypatch.setattr(demo, "collect", stop)
+    for argv, pointgoal, sub in (([], False, "imagenav"), (["--pointgoal"], True, "pointgoal")):
+        with pytest.raises(SystemExit):
+            demo.main(["--workdir", str(tmp_path), "--no-progress", *argv])
+        assert seen[-1] == (str(tmp_path / sub / "data"), pointgoal)

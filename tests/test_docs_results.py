@@ -141,6 +141,24 @@ def mw_ml45_one(name: str, paper: str | None, wall: bool = True) -> dict[int, tu
     return cells
 
 
+IMAGE = "results/metaworld_image/2026-12-24_h200/results"
+
+
+def mw_image(name: str) -> dict[int, tuple]:
+    """A row of the GPU image run's table: its evaluation, steps and the paper's mean."""
+    rows = [r for r in ev(IMAGE, name)["rows"] if r["policy"] == "model"]
+    return {
+        1: (float(np.mean([r["sr"] for r in rows])),),
+        2: (sum(r["sr"] >= 0.9 for r in rows), len(rows)),
+        3: (float(np.nanmean([r["expert_score"] for r in rows])),),
+        4: tuple(chain(IMAGE, name, "steps")),
+        5: (paper_sr("dualmind"),),
+    }
+
+
+MW_IMAGE = {"DualMind, Phase I then Phase II (blocks trained), text prompts": "dualmind_eval"}
+
+
 def mw_ml45_seeds(names: list[str], paper: str) -> dict[int, tuple]:
     srs = [mw_sr(n) for n in names]
     solved = [float(mw_solved(n)) for n in names]
@@ -447,6 +465,9 @@ PROMPT_USE_HEADER = "run | prompt | STOP | MOVE_FORWARD | TURN_LEFT | TURN_RIGHT
 # (file, header as `key` gives it) -> a row's expected cells {column: values}, from the row
 CHECKED = {
     ("docs/results.md", MW_ML45_HEADER): lambda row: MW_ML45[plain(row[0])](),
+    ("docs/results.md", "run | mean SR | tasks with SR >= 0.9 | expert score | steps | paper (images)"): lambda row: (
+        mw_image(MW_IMAGE[plain(row[0])])
+    ),
     (
         "docs/results.md",
         "method | steps | samples | validation SR | SR (ML45 x 10) | tasks with SR >= 0.9 | train wall (2 cores)",

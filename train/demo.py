@@ -1,14 +1,14 @@
 """The quick-start job: maze expert data, Phase I, Phase II and eval.habitat, `tiny` preset.
 
     python -m train.demo [--workdir runs/demo] [--episodes 60] [--steps1 300] [--steps2 2000] [--greedy]
-        [--goal-image-only]
+        [--pointgoal]
 
 1. collects expert (shortest-path follower) episodes in the four evaluation scenes of the
-   ImageNav maze (envs/maze), 224x224 RGB with the goal image as the prompt and, in the state
-   vector, the goal's distance and bearing (Habitat PointNav's GPS+compass: the maze's
-   pointgoal control). With `--goal-image-only` the state vector stays zero and the goal
-   image is all the agent has, ImageNav proper, which this recipe does not learn: the
-   navigation study measures it (docs/maze.md);
+   ImageNav maze (envs/maze), 224x224 RGB with the goal image as the prompt: ImageNav proper,
+   the goal image all the agent has of its goal. This recipe does not learn to read it (SR
+   about 0.08 against the expert's 1.0; the navigation study measures why, docs/maze.md).
+   With `--pointgoal` the state vector also holds the goal's distance and bearing (Habitat
+   PointNav's GPS+compass: the maze's pointgoal control), from which the same recipe navigates;
 2. trains DualMind's Phase I (self-supervised) on them, then Phase II (goal-image prompted
    imitation through cross-attention) from that checkpoint;
 3. evaluates the model with eval.habitat next to the expert and a random policy (actions
@@ -31,23 +31,25 @@ from eval.report import overall_row
 from train.loop import TrainConfig, run
 
 # The full navigation study's DualMind evaluations (python -m experiments.maze_nav; its report
-# copies each evaluation here), which the demo's result is printed beside: the run trained as
-# the demo is, with or without the goal's distance and bearing.
+# copies each evaluation here), which the demo's result is printed beside: the run with the
+# demo's sensors (the goal image, with or without the goal's distance and bearing), trained on
+# more scenes for more steps, both budgets printed.
 STUDY_RESULTS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "maze_nav")
 STUDY_EVAL = os.path.join(STUDY_RESULTS, "dualmind_eval.json")
 STUDY_POINTGOAL_EVAL = os.path.join(STUDY_RESULTS, "dualmind_pointgoal_eval.json")
 
 
 def study_eval_for(pointgoal: bool) -> str:
-    """The study's evaluation of the run trained as the demo is: with the pointgoal sensor or
-    with the goal image alone."""
+    """The study's evaluation of the run with the demo's sensors: the pointgoal sensor, or the
+    goal image alone."""
     return STUDY_POINTGOAL_EVAL if pointgoal else STUDY_EVAL
 
 
-def beside_the_study(rows: list[dict], study_path: str = STUDY_EVAL) -> str:
-    """A Markdown table of the demo's overall SR and SPL beside the full navigation study's
-    DualMind (the same scenes, 1,200 protocol episodes), with the gap, or a line saying the
-    study's results are not here."""
+def beside_the_study(rows: list[dict], study_path: str = STUDY_EVAL, demo_label: str = "this demo") -> str:
+    """A Markdown table of the demo's overall SR and SPL (its row named `demo_label`, which
+    says how it was trained) beside the full navigation study's DualMind (its preset, steps,
+    batch and data named; 1,200 protocol episodes), with the gap, or a line saying the study's
+    results are not here."""
     demo = overall_row(rows)
     if demo is None:
         raise ValueError("the demo's evaluation has no overall model row")
@@ -67,7 +69,7 @@ def beside_the_study(rows: list[dict], study_path: str = STUDY_EVAL) -> str:
     lines = [
         "| run | episodes | SR | SPL |",
         "|---|---|---|---|",
-        f"| this demo | {demo['episodes']} | {demo['success']:.3f} | {demo['spl']:.3f} |",
+        f"| {demo_label} | {demo['episodes']} | {demo['success']:.3f} | {demo['spl']:.3f} |",
         f"| {label} | {full['episodes']} | {full['success']:.3f} | {full['spl']:.3f} |",
         f"| demo minus study | | {demo['success'] - full['success']:+.3f} | {demo['spl'] - full['spl']:+.3f} |",
     ]
@@ -91,16 +93,16 @@ def main(argv=None):
         "--greedy", action="store_true", help="greedy decoding (default: sample the 4-way softmax, as the release does)"
     )
     ap.add_argument(
-        "--goal-image-only",
+        "--pointgoal",
         action="store_true",
-        help="ImageNav proper: no goal distance and bearing in the state vector, the goal image alone "
-        "(runs under <workdir>/imagenav; the default runs under <workdir>/pointgoal)",
+        help="the control: the goal's distance and bearing in the state vector beside the goal image "
+        "(runs under <workdir>/pointgoal; the default, the goal image alone, under <workdir>/imagenav)",
     )
     add_progress_argument(ap)
     args = ap.parse_args(argv)
     enable_for_cli()  # the persistent compilation cache (cmdline)
     t0 = time.perf_counter()
-    pointgoal = not args.goal_image_only
+    pointgoal = args.pointgoal
     workdir = os.path.join(args.workdir, "pointgoal" if pointgoal else "imagenav")
     print(
         "[demo] the goal image and the goal's distance and bearing (PointNav's GPS+compass)"
@@ -154,8 +156,12 @@ def main(argv=None):
         os.path.join(workdir, "eval.md"),
     ]
     rows = eval_main(eval_args + ([] if args.greedy else ["--sample"]))
-    print("[demo] beside the full navigation study (results/maze_nav):")
-    print(beside_the_study(rows, study_eval_for(pointgoal)))
+    print("[demo] beside the navigation study's run with the same sensors (results/maze_nav):")
+    label = (
+        f"this demo (tiny preset, {args.steps1} + {args.steps2} steps at batch {args.batch_size}, "
+        f"{args.episodes} episodes in each of {len(preset_scenes('tiny'))} scenes)"
+    )
+    print(beside_the_study(rows, study_eval_for(pointgoal), label))
     print(f"[demo] total {time.perf_counter() - t0:.0f} s; results in {workdir}/eval.md")
 
 
