@@ -4,14 +4,16 @@
 #
 #   OUT=out LIMIT=560 bash experiments/metaworld_image_gpu.sh
 #   SCALE=tiny OUT=/tmp/out WORKDIR=/tmp/mwi bash experiments/metaworld_image_gpu.sh   # the same path on a CPU
+#   TRAININGS=il_only EVALS=il_only_eval OUT=out bash experiments/metaworld_image_gpu.sh  # one method's runs
 #
 # On a host without the project's packages installed, with the wheels, EGL packages and MiniLM
 # features copied beside the checkout (tools/README.md), INSTALL=1 installs them first.
 #
 # In order, each step skipped once it is done in WORKDIR: the collection (resumed where a run
 # ended); DualMind's Phase I and Phase II, then IL-only (each stopped at a logged step with a
-# checkpoint when the run's time runs out, continued by the next run); the evaluations, one at
-# a time, each started only when EVAL_S seconds are left; the report; last, when SYNTH_S
+# checkpoint when the run's time runs out, continued by the next run), each method evaluated
+# as soon as it is trained, an evaluation started only when EVAL_S seconds are left; the
+# report of the evaluations done; last, when SYNTH_S
 # seconds are left, bench/train_step.py's synthetic-batch rate of the same preset and batch,
 # for the real-against-synthetic comparison. Logs and the small results (stage markers,
 # histories, evaluations, the collection summary, the synthetic rates) go to $OUT.
@@ -25,8 +27,9 @@ SYNTH_S=${SYNTH_S:-150}
 COLLECT_S=${COLLECT_S:-330}
 PY=${PY:-python3}
 SCALE=${SCALE:-gpu}
-TRAININGS="dualmind_p1 dualmind il_only"
-EVALS="dualmind_eval il_only_eval"
+# the runs to train and evaluate, in order: by default both methods
+TRAININGS=${TRAININGS:-dualmind_p1 dualmind il_only}
+EVALS=${EVALS:-dualmind_eval il_only_eval}
 mkdir -p "$OUT" "$WORKDIR"
 export PYTHONUNBUFFERED=1
 exec > >(tee -a "$OUT/run.log") 2>&1
@@ -45,29 +48,37 @@ if [ ! -f "$WORKDIR/stages/collect.ml45_images.json" ]; then
     --workdir "$WORKDIR" --only ml45_images --no-progress --stage collect
   echo "collect exit $? at ${SECONDS}s"
 fi
-rc=0
+evaluate() {  # $1: an evaluation, run unless done, when EVAL_S seconds are left
+  [ -f "$WORKDIR/stages/eval.$1.json" ] && return 0
+  [ "$(left)" -gt "$EVAL_S" ] || return 1
+  exp --only ml45_images $TRAININGS "$1" --stage eval
+  echo "$1 exit $? at ${SECONDS}s"
+}
 if [ -f "$WORKDIR/stages/collect.ml45_images.json" ]; then
   for t in $TRAININGS; do
     phase=$([ "$t" = dualmind_p1 ] && echo 1 || echo 2)
-    [ -f "$WORKDIR/stages/phase$phase.$t.json" ] && continue
-    [ "$(left)" -gt 90 ] || { rc=3; break; }
-    exp --only ml45_images "$t" --stage "phase$phase" --deadline "$(( $(left) - 45 ))"
-    rc=$?
-    echo "$t exit $rc at ${SECONDS}s"
-    [ $rc -eq 0 ] || break
+    if [ ! -f "$WORKDIR/stages/phase$phase.$t.json" ]; then
+      [ "$(left)" -gt 90 ] || break
+      exp --only ml45_images "$t" --stage "phase$phase" --deadline "$(( $(left) - 45 ))"
+      rc=$?
+      echo "$t exit $rc at ${SECONDS}s"
+      [ $rc -eq 0 ] || break
+    fi
+    # a method's evaluation as soon as its last training is done, so a run cut short keeps
+    # each finished method whole
+    case " $EVALS " in *" ${t}_eval "*) evaluate "${t}_eval" ;; esac
+  done
+  for e in $EVALS; do
+    [ -f "$WORKDIR/stages/phase2.${e%_eval}.json" ] && { evaluate "$e" || break; }
   done
 fi
-if [ $rc -eq 0 ]; then
-  for e in $EVALS; do
-    [ -f "$WORKDIR/stages/eval.$e.json" ] && continue
-    [ "$(left)" -gt "$EVAL_S" ] || break
-    exp --only ml45_images $TRAININGS "$e" --stage eval
-    echo "$e exit $? at ${SECONDS}s"
-  done
-  exp --only ml45_images $TRAININGS $EVALS --stage report
+evaluated=$(for e in $EVALS; do [ -f "$WORKDIR/stages/eval.$e.json" ] && echo "$e"; done)
+if [ -n "$evaluated" ]; then
+  exp --only ml45_images $TRAININGS $evaluated --stage report
   echo "report exit $? at ${SECONDS}s"
 fi
-if [ -f "$WORKDIR/stages/eval.il_only_eval.json" ] && [ ! -f "$WORKDIR/train_step_synthetic.json" ] \
+last_eval=${EVALS##* }
+if [ -f "$WORKDIR/stages/eval.$last_eval.json" ] && [ ! -f "$WORKDIR/train_step_synthetic.json" ] \
   && [ "$(left)" -gt "$SYNTH_S" ]; then
   # the scale's preset, batch and precision
   read -r preset batch bf16 < <("$PY" -c "from experiments.metaworld_image import SCALES as S; s = S['$SCALE']; \

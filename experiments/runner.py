@@ -449,6 +449,9 @@ class Runner:
         return True
 
     def _finish(self, stage: str, item, seconds: float, **extra) -> None:
+        """The item's stage marker; `seconds` plus the extra's `seconds_before` (the earlier
+        parts of a training continued after a deadline)."""
+        seconds += extra.pop("seconds_before", 0.0)
         os.makedirs(os.path.dirname(self._marker(stage, item.name)), exist_ok=True)
         mark = dict(
             stage=stage,
@@ -513,18 +516,25 @@ class Runner:
             progress=self.progress,
             deadline=self.deadline,
         )
+        segments = os.path.join(tcfg.workdir, "segments.jsonl")  # the parts stopped at a deadline
         t0 = time.perf_counter()
         summary = run(tcfg)
         if summary["stopped_at_deadline"]:
+            with open(segments, "a") as f:
+                f.write(json.dumps(dict(to_step=summary["last_checkpoint"], seconds=time.perf_counter() - t0)) + "\n")
             raise StageStopped(
                 f"training {t.name!r} stopped at the deadline at step {summary['last_checkpoint']} of "
                 f"{summary['total_steps']} ({summary.get('steady_samples_per_s') or 0:.1f} samples/s), its "
                 f"checkpoint written: rerun the stage to continue"
             )
         last = summary["history"][-1] if summary["history"] else {}
+        before = [json.loads(line) for line in open(segments)] if os.path.exists(segments) else []
+        earlier = sum(b["seconds"] for b in before)
         return dict(
             final={k: v for k, v in last.items()},
-            train_seconds=round(time.perf_counter() - t0, 1),
+            seconds_before=earlier,  # _finish adds it: the stage's seconds are all its parts'
+            segments=len(before) + 1,
+            train_seconds=round(time.perf_counter() - t0 + earlier, 1),
             checkpoint_step=summary["last_checkpoint"],
             params=summary["param_counts"],
             steady_samples_per_s=summary.get("steady_samples_per_s"),

@@ -90,11 +90,51 @@ def test_a_training_stopped_at_the_deadline_continues(image_run, tmp_path, featu
         Runner(exp, work2, only=ONLY, log=lambda *_: None, progress=False, deadline=0.0).run("phase1")
     assert not os.path.exists(os.path.join(work2, "stages", "phase1.dualmind_p1.json"))
     assert sorted(os.listdir(os.path.join(work2, "train", "dualmind_p1", "checkpoints"))) == ["2"]
+    first = json.loads(open(os.path.join(work2, "train", "dualmind_p1", "segments.jsonl")).read())
+    assert first["to_step"] == 2 and first["seconds"] > 0
     assert metaworld_image.main(["--scale", "tiny", "--workdir", work2, "--stage", "phase1", "--no-progress"]) == 0
+    mark = json.load(open(os.path.join(work2, "stages", "phase1.dualmind_p1.json")))
+    assert mark["segments"] == 2 and mark["seconds"] >= mark["train_seconds"] > first["seconds"]
     resumed = [json.loads(line) for line in open(os.path.join(work2, "train", "dualmind_p1", "history.jsonl"))]
     straight = [json.loads(line) for line in open(os.path.join(work, "train", "dualmind_p1", "history.jsonl"))]
     assert [m["step"] for m in resumed] == [m["step"] for m in straight] == [1, 2, 3, 4]
     assert resumed[-1]["loss"] == pytest.approx(straight[-1]["loss"], rel=1e-5)
+
+
+@pytest.mark.slow
+def test_the_gpu_script_runs_one_methods_runs_on_a_cpu(image_run, tmp_path, features):
+    """experiments/metaworld_image_gpu.sh at the tiny scale with IL-only alone (TRAININGS,
+    EVALS), on the collection already made: trained, evaluated at once, reported, the
+    synthetic-batch rate benched last, the small results packed into OUT."""
+    import shutil
+    import subprocess
+    import sys
+    import tarfile
+
+    _, work, _ = image_run
+    work2, out = tmp_path / "w", tmp_path / "out"
+    shutil.copytree(os.path.join(work, "data"), work2 / "data")
+    (work2 / "stages").mkdir(parents=True)
+    shutil.copy(os.path.join(work, "stages", "collect.ml45_images.json"), work2 / "stages")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(
+        os.environ, SCALE="tiny", TRAININGS="il_only", EVALS="il_only_eval", OUT=str(out), WORKDIR=str(work2),
+        PY=sys.executable, DM_PROMPT_FEATURES=features, LIMIT="900", EVAL_S="10", SYNTH_S="10",
+    )  # fmt: skip
+    res = subprocess.run(
+        ["bash", os.path.join(root, "experiments", "metaworld_image_gpu.sh")], env=env, capture_output=True, text=True
+    )
+    log = (out / "run.log").read_text()
+    assert res.returncode == 0, log[-3000:]
+    assert sorted(os.listdir(work2 / "stages")) == [
+        "collect.ml45_images.json", "eval.il_only_eval.json", "phase2.il_only.json",
+    ]  # fmt: skip
+    assert "il_only_eval exit 0" in log and "report exit 0" in log and "synthetic bench exit 0" in log
+    assert not (work2 / "train" / "dualmind").exists()
+    with tarfile.open(out / "results.tgz") as tar:
+        names = tar.getnames()
+    assert "stages/eval.il_only_eval.json" in names and "train_step_synthetic.json" in names
+    assert any(n.startswith("results/") for n in names)
 
 
 @pytest.mark.slow
