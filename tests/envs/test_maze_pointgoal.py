@@ -97,7 +97,10 @@ def test_a_run_records_its_state_sensors_and_evaluation_builds_the_env_to_match(
 
     row = dict(policy="model", scene="overall", difficulty="overall", episodes=1)
     row.update({m: 0.0 for m in habitat.METRICS}, **{m + "_std": 0.0 for m in habitat.METRICS})
-    for ckpt, sensors in ((tmp_path / "il", "goal image + pointgoal sensor"), (tmp_path / "plain_il", "goal image alone")):
+    for ckpt, sensors in (
+        (tmp_path / "il", "goal image + pointgoal sensor"),
+        (tmp_path / "plain_il", "goal image alone"),
+    ):
         cfg = habitat.Config(checkpoint=str(ckpt), episodes=1, seeds=1)
         title = habitat.write(cfg, [row], 0.0, json_path=str(tmp_path / "e.json")).splitlines()[0]
         assert f"ImageNav (maze), {sensors}" in title, title
