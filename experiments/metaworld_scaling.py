@@ -50,7 +50,7 @@ SCALES = {
         tasks=("ML45",),
         episodes=1000,
         preset="cpu",
-        budgets=(100, 300, 1000, 3000),  # gradient steps
+        budgets=(100, 300, 1000, 3000, 10000),  # gradient steps
         batch=256,
         lr=1e-3,
         warmup_share=30,  # warmup over the first 1/30 of the steps (metaworld_state's 100 of 3,000)
@@ -58,9 +58,13 @@ SCALES = {
         val_seeds=3,
         log_every=20,
         expert_returns=SHIPPED_EXPERT_RETURNS,
-        # hyper-parameters by one procedure for both methods: each (lr, batch) trained at one
-        # budget of samples (the 300-step budget's), the best validation SR per method chosen
-        sweep=dict(samples=300 * 256, settings=((3e-4, 256), (1e-3, 256), (3e-3, 256), (1e-3, 128))),
+        # hyper-parameters by one procedure for both methods: each sweep trains every (lr, batch)
+        # at one budget of samples (a budget's own), the best validation SR per method chosen;
+        # the 300-step budget's first, then the 1,000-step budget's, where agents start to succeed
+        sweeps=(
+            dict(samples=300 * 256, settings=((3e-4, 256), (1e-3, 256), (3e-3, 256), (1e-3, 128))),
+            dict(samples=1000 * 256, settings=((3e-4, 256), (1e-3, 256), (3e-3, 256))),
+        ),
         # experiments/metaworld_state's runs of the same recipe at 3,000 steps, its committed
         # evaluations (3 training seeds each), shown beside this study's
         reference=dict(
@@ -84,7 +88,10 @@ SCALES = {
         val_seeds=1,
         log_every=2,
         expert_returns=None,  # the dataset's own full-horizon returns
-        sweep=dict(samples=4 * 8, settings=((1e-3, 8), (3e-3, 8))),
+        sweeps=(
+            dict(samples=4 * 8, settings=((1e-3, 8), (3e-3, 8))),
+            dict(samples=8 * 8, settings=((1e-3, 8), (3e-3, 8))),
+        ),
         reference=None,
     ),
 }
@@ -96,18 +103,22 @@ def runs_of(method: str, tag: str) -> tuple[str, ...]:
     return (f"il_only_{tag}",) if method == "il_only" else (f"dualmind_p1_{tag}", f"dualmind_{tag}")
 
 
-def sweep_tag(lr: float, batch: int) -> str:
-    return f"sweep_lr{lr:g}_bs{batch}"
+def sweep_tag(lr: float, batch: int, samples: int | None = None) -> str:
+    """A sweep point's tag; `samples` names the sweeps after the first."""
+    return f"sweep_lr{lr:g}_bs{batch}" + ("" if samples is None else f"_s{samples}")
 
 
 def sweep_points(s: dict) -> list[tuple[str, float, int, int]]:
-    """(tag, lr, batch, steps) of every hyper-parameter setting the sweep compares, at one
-    budget of samples; the setting the budgets use is that budget's own run."""
+    """(tag, lr, batch, steps) of every hyper-parameter setting each sweep compares, a sweep
+    at one budget of samples (steps x batch); the setting the budgets use is that budget's own
+    run."""
     out = []
-    for lr, batch in s["sweep"]["settings"]:
-        steps = s["sweep"]["samples"] // batch
-        same = (lr, batch) == (s["lr"], s["batch"]) and steps in s["budgets"]
-        out.append((f"b{steps}" if same else sweep_tag(lr, batch), lr, batch, steps))
+    for n, sweep in enumerate(s["sweeps"]):
+        for lr, batch in sweep["settings"]:
+            steps = sweep["samples"] // batch
+            same = (lr, batch) == (s["lr"], s["batch"]) and steps in s["budgets"]
+            tag = f"b{steps}" if same else sweep_tag(lr, batch, sweep["samples"] if n else None)
+            out.append((tag, lr, batch, steps))
     return out
 
 
@@ -171,8 +182,9 @@ def experiment(scale: str = "cpu") -> Experiment:
             f"batch {s['batch']}, AdamW lr {s['lr']} (warmup 1/{s['warmup_share']} of the steps, cosine); "
             f"budgets {', '.join(map(str, s['budgets']))} steps, IL-only all of them, DualMind half Phase I "
             f"and half Phase II; {s['val_seeds']} validation and {s['eval_seeds']} evaluation seeds per task; "
-            f"the sweep: (lr, batch) in {list(s['sweep']['settings'])} at {s['sweep']['samples']:,} samples, "
-            "by validation SR."
+            "the sweeps: "
+            + "; ".join(f"(lr, batch) in {list(w['settings'])} at {w['samples']:,} samples" for w in s["sweeps"])
+            + ", each by validation SR."
         ),
         report="experiments.scaling_report",
     )

@@ -80,8 +80,9 @@ def reference(runner) -> dict[str, dict]:
 
 
 def sweep(runner, evals: dict[str, dict]) -> dict[str, dict]:
-    """Method -> the sweep's settings with their validation SR (those evaluated) and the one
-    chosen: the highest validation SR, the same rule for every method."""
+    """Method -> the sweeps' settings with their validation SR (those evaluated) and the one
+    chosen at each budget of samples (`chosen`, keyed by the samples): the highest validation
+    SR, the same rule for every method."""
     from experiments.metaworld_scaling import METHODS, runs_of, settings_of, sweep_points
 
     out = {}
@@ -91,10 +92,14 @@ def sweep(runner, evals: dict[str, dict]) -> dict[str, dict]:
             val = evals.get(f"{runs_of(method, tag)[-1]}_val")
             if val is not None:
                 sr, _ = _model(val)
-                rows.append(dict(lr=lr, batch=batch, steps=steps, run=runs_of(method, tag)[-1], val_sr=sr))
+                run = runs_of(method, tag)[-1]
+                rows.append(dict(lr=lr, batch=batch, steps=steps, samples=steps * batch, run=run, val_sr=sr))
+        chosen = {}
+        for samples in dict.fromkeys(r["samples"] for r in rows):
+            best = max((r for r in rows if r["samples"] == samples), key=lambda r: r["val_sr"])
+            chosen[str(samples)] = dict(lr=best["lr"], batch=best["batch"])
         if rows:
-            best = max(rows, key=lambda r: r["val_sr"])
-            out[method] = dict(settings=rows, chosen=dict(lr=best["lr"], batch=best["batch"]))
+            out[method] = dict(settings=rows, chosen=chosen)
     return out
 
 
@@ -102,13 +107,17 @@ def sweep_markdown(found: dict[str, dict]) -> str:
     lines = [
         "## Hyper-parameters, chosen on validation SR",
         "",
-        "| method | lr | batch | steps | validation SR | chosen |",
-        "|---|---|---|---|---|---|",
+        "| method | lr | batch | steps | samples | validation SR | chosen |",
+        "|---|---|---|---|---|---|---|",
     ]
     for method, f in found.items():
         for r in f["settings"]:
-            chosen = "yes" if (r["lr"], r["batch"]) == (f["chosen"]["lr"], f["chosen"]["batch"]) else ""
-            lines.append(f"| {method} | {r['lr']:g} | {r['batch']} | {r['steps']:,} | {r['val_sr']:.3f} | {chosen} |")
+            best = f["chosen"][str(r["samples"])]
+            chosen = "yes" if (r["lr"], r["batch"]) == (best["lr"], best["batch"]) else ""
+            lines.append(
+                f"| {method} | {r['lr']:g} | {r['batch']} | {r['steps']:,} | {r['samples']:,} | {r['val_sr']:.3f} "
+                f"| {chosen} |"
+            )
     return "\n".join(lines) + "\n"
 
 

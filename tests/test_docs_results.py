@@ -234,10 +234,10 @@ def scaling_point(row: tuple[str, ...]) -> dict[int, tuple]:
 def scaling_sweep(row: tuple[str, ...]) -> dict[int, tuple]:
     """A setting's row of the sweep: its validation SR in scaling.json."""
     method = SCALING_METHODS[plain(row[0])]
-    lr, batch = float(plain(row[1])), int(plain(row[2]))
+    lr, batch, steps = float(plain(row[1])), int(plain(row[2])), int(plain(row[3]).replace(",", ""))
     found = load(f"{SCALING}/scaling.json")["sweep"][method]
-    r = next(r for r in found["settings"] if (r["lr"], r["batch"]) == (lr, batch))
-    return {3: (r["steps"],), 4: (r["val_sr"],)}
+    r = next(r for r in found["settings"] if (r["lr"], r["batch"], r["steps"]) == (lr, batch, steps))
+    return {4: (r["samples"],), 5: (r["val_sr"],)}
 
 
 # -- the maze: eval.habitat's rows, eval.prompt_use's accuracies ------------------------------
@@ -364,8 +364,8 @@ LOCALISE_METHODS = ("pixels 64x64", "pixels 224x224", "encoder ViT tokens", "enc
 
 
 def localise(row: tuple[str, ...]) -> dict[int, tuple]:
-    """eval.maze_localise's hit rates: results/maze_localise/<scenes>.json, a scene's or all four's."""
-    found = load(f"results/maze_localise/{plain(row[0])}.json")
+    """eval.maze_localise's hit rates: results/maze_nav/localise/<scenes>.json, a scene's or all four's."""
+    found = load(f"results/maze_nav/localise/{plain(row[0])}.json")
     scene = plain(row[1])
     if scene == "all four":
         rates = [found["overall"][m] for m in LOCALISE_METHODS] + [found["overall_chance"]]
@@ -472,7 +472,7 @@ CHECKED = {
         "docs/results.md",
         "method | steps | samples | validation SR | SR (ML45 x 10) | tasks with SR >= 0.9 | train wall (2 cores)",
     ): scaling_point,
-    ("docs/results.md", "method | lr | batch | steps | validation SR | chosen"): scaling_sweep,
+    ("docs/results.md", "method | lr | batch | steps | samples | validation SR | chosen"): scaling_sweep,
     ("docs/results.md", "method | zero-shot | 10 episodes / task | 100 | 1,000"): lambda row: mw_few_shot(
         plain(row[0])
     ),

@@ -47,8 +47,9 @@ def test_the_3000_step_budget_is_metaworld_states_recipe():
 def test_the_sweep_spends_one_budget_of_samples_on_each_setting():
     s = S.SCALES["cpu"]
     points = S.sweep_points(s)
-    assert {steps * batch for _, _, batch, steps in points} == {s["sweep"]["samples"]}
-    assert ("b300", 1e-3, 256, 300) in points  # the 300-step budget's run is the sweep's base setting
+    assert {steps * batch for _, _, batch, steps in points} == {w["samples"] for w in s["sweeps"]}
+    assert ("b300", 1e-3, 256, 300) in points  # the 300-step budget's run is the first sweep's base setting
+    assert ("b1000", 1e-3, 256, 1000) in points and ("sweep_lr0.003_bs256_s256000", 3e-3, 256, 1000) in points
     runs = {t.name: t for t in S.experiment("cpu").trainings}
     t = runs["il_only_sweep_lr0.001_bs128"]
     assert (t.steps, t.batch_size, dict(t.config)["warmup_steps"]) == (600, 128, 20)
@@ -79,11 +80,19 @@ def test_the_tiny_scale_reports_sr_against_samples(tmp_path):
     assert json.load(open(out / "il_only_b4_eval.json"))["variations"] == "eval"
     table = open(out / "scaling.md").read()
     assert "| dualmind | 8 | 64 |" in table
-    # the sweep: both settings at 32 samples (one is the 4-step budget's own run), one chosen by validation SR
+    # the sweeps: both settings at 32 samples (one is the 4-step budget's own run), then both at
+    # 64 (the 8-step budget's and one more), one chosen at each by validation SR
     found = json.load(open(out / "scaling.json"))["sweep"]
     for method in ("il_only", "dualmind"):
-        assert [(r["lr"], r["batch"], r["steps"]) for r in found[method]["settings"]] == [(1e-3, 8, 4), (3e-3, 8, 4)]
-        best = max(found[method]["settings"], key=lambda r: r["val_sr"])
-        assert found[method]["chosen"] == dict(lr=best["lr"], batch=best["batch"])
-    assert "| il_only | 0.003 | 8 | 4 |" in table
+        rows = found[method]["settings"]
+        assert [(r["lr"], r["batch"], r["steps"]) for r in rows] == [
+            (1e-3, 8, 4),
+            (3e-3, 8, 4),
+            (1e-3, 8, 8),
+            (3e-3, 8, 8),
+        ]
+        for samples in (32, 64):
+            best = max((r for r in rows if r["samples"] == samples), key=lambda r: r["val_sr"])
+            assert found[method]["chosen"][str(samples)] == dict(lr=best["lr"], batch=best["batch"])
+    assert "| il_only | 0.003 | 8 | 4 | 32 |" in table and "| dualmind | 0.003 | 8 | 8 | 64 |" in table
     assert os.path.getsize(out / "scaling.png") > 0

@@ -1,5 +1,7 @@
 """The trained ML45 state checkpoint shipped in the repository: it loads, acts on a Meta-World
-task, and is what `python -m eval.metaworld` evaluates when no --checkpoint is given."""
+task, is what `python -m eval.metaworld` evaluates when no --checkpoint is given, and is the
+run the docs name: its step, its config and its episodes on 2 tasks x 2 seeds are those of
+that run's committed evaluation."""
 
 import json
 import os
@@ -10,6 +12,12 @@ import pytest
 from dm_jax.agent import Agent
 from envs.metaworld import registry
 from eval import metaworld as E
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SHIPPED_RUN = "il_only_b10000"  # the README names it
+SHIPPED_EVAL = os.path.join(ROOT, "results", "metaworld_scaling", f"{SHIPPED_RUN}_eval.json")
+# paths and run-time switches, which differ between the training's workdir and its record
+NOT_COMPARED = ("name", "data", "workdir", "resume", "stop_after", "init_from")
 
 
 def test_the_shipped_checkpoint_loads_and_acts_for_a_few_steps():
@@ -34,3 +42,25 @@ def test_eval_metaworld_evaluates_the_shipped_checkpoint_by_default(tmp_path):
     # the expert reference is the shipped full-horizon returns, not a fresh expert run
     with open(os.path.join(E.SHIPPED_CHECKPOINT, E.SHIPPED_EXPERT_RETURNS)) as f:
         assert row["expert_return"] == pytest.approx(E.expert_return(json.load(f)["reach-v3"]))
+
+
+def test_the_shipped_checkpoint_is_the_run_the_docs_name(tmp_path):
+    with open(os.path.join(ROOT, "README.md")) as f:
+        assert f"run `{SHIPPED_RUN}`" in f.read()
+    with open(SHIPPED_EVAL) as f:
+        record = json.load(f)
+    agent = Agent.load(E.SHIPPED_CHECKPOINT)
+    assert agent.meta["step"] == record["budget"]["total_steps"] == record["config"]["steps"]
+    trained = agent.meta["train_config"]
+    for k, v in record["config"].items():
+        if k not in NOT_COMPARED and k in trained:
+            assert trained[k] == (v if k != "model_overrides" else dict(v)), k
+    # two tasks whose first two seeds differ, so another checkpoint would show
+    js = tmp_path / "e.json"
+    assert E.main(["--seeds", "2", "--tasks", "dial-turn", "reach", "--json", str(js)]) == 0
+    mine = {r["task"]: r["per_seed"] for r in json.loads(js.read_text())["rows"]}
+    theirs = {r["task"]: r["per_seed"] for r in record["rows"] if r["task"] in mine}
+    for task, seeds in mine.items():
+        assert seeds["success"] == theirs[task]["success"][:2], task
+        assert seeds["ret"] == pytest.approx(theirs[task]["ret"][:2], rel=1e-4), task
+    assert {t: s["success"] for t, s in mine.items()} == {"dial-turn-v3": [0.0, 1.0], "reach-v3": [1.0, 0.0]}
