@@ -203,6 +203,21 @@ def _first_line(e: BaseException, limit: int = 300) -> str:
     return text[:limit] + (" …" if len(text) > limit else "")
 
 
+# What TensorStore says when a file's bytes no longer decode (a damaged chunk), as opposed to
+# a checkpoint of another structure
+_UNREADABLE = ("error while reading", "DATA_LOSS", "corrupt")
+
+
+def restore_error(e: BaseException, where: str, what: str) -> CheckpointError:
+    """A failed restore as one line naming the checkpoint: damaged when its bytes did not decode."""
+    text = _first_line(e, 400)
+    if any(mark.lower() in text.lower() for mark in _UNREADABLE):
+        return CheckpointError(f"checkpoint {where} is damaged: its {what} arrays cannot be read: {text}")
+    return CheckpointError(
+        f"cannot restore {what} from {where} (written by an incompatible version or config?): {text}"
+    )
+
+
 def restore_train(mgr: ocp.CheckpointManager, step: int, abstract_params, abstract_train, meta: dict, where: str):
     """(params, train) of a training checkpoint, verified against the checksums in `meta`."""
     try:
@@ -213,7 +228,7 @@ def restore_train(mgr: ocp.CheckpointManager, step: int, abstract_params, abstra
             ),
         )
     except Exception as e:
-        raise CheckpointError(f"cannot restore checkpoint {where}: {_first_line(e, 400)}") from e
+        raise restore_error(e, where, "training") from e
     verify("params", restored["params"], meta, where)
     verify("train", restored["train"], meta, where)
     return restored["params"], restored["train"]
@@ -277,10 +292,7 @@ def load_params(path: str, expected: ModelConfig | None = None) -> tuple[ModelCo
     try:
         params = mgr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))["params"]
     except Exception as e:
-        raise CheckpointError(
-            f"cannot restore parameters from {ckpt_dir}/{step} (written by an incompatible "
-            f"version or config, or damaged?): {_first_line(e, 400)}"
-        ) from e
+        raise restore_error(e, f"{ckpt_dir}/{step}", "params") from e
     verify("params", params, meta, f"{ckpt_dir}/{step}")
     # the checksums describe the files just read; a save of these params records its own
     return cfg, params, {k: v for k, v in meta.items() if k != CHECKSUMS}

@@ -273,7 +273,9 @@ def test_a_checkpoint_with_flipped_bytes_is_named_not_loaded(runs, data, tmp_pat
     wd = _copy(runs["killed"], tmp_path)
     step = os.path.join(wd, "checkpoints", "2")
     _flip_largest_file(os.path.join(step, "params"))
-    with pytest.raises(ckpt_lib.CheckpointError, match=rf"checkpoint {step} is damaged: .* differ from their checksum"):
+    # the flipped bytes either still decode (then the checksums catch them) or do not
+    damaged = rf"checkpoint {step} is damaged: .*(differ from their checksum|params arrays cannot be read)"
+    with pytest.raises(ckpt_lib.CheckpointError, match=damaged):
         ckpt_lib.load_params(wd)
     with pytest.raises(ckpt_lib.CheckpointError, match=rf"{step} is damaged"):
         Agent.load(wd)
@@ -282,8 +284,22 @@ def test_a_checkpoint_with_flipped_bytes_is_named_not_loaded(runs, data, tmp_pat
     # the optimiser state too: a resume from damaged moments is refused
     wd2 = _copy(runs["killed"], tmp_path, "run2")
     _flip_largest_file(os.path.join(wd2, "checkpoints", "2", "train"))
-    with pytest.raises(ckpt_lib.CheckpointError, match=r"damaged: .* train array\(s\) differ"):
+    with pytest.raises(
+        ckpt_lib.CheckpointError, match=r"damaged: .*(train array\(s\) differ|training arrays cannot be read)"
+    ):
         run(cfg(wd2, data, resume=True))
+
+
+def test_a_restore_that_cannot_decode_is_damage_and_another_failure_says_so():
+    e = ckpt_lib.restore_error(
+        RuntimeError("Encountered error while reading array index: (slice(0, 8, 1),)"), "/w/2", "params"
+    )
+    assert str(e).startswith("checkpoint /w/2 is damaged: its params arrays cannot be read: Encountered")
+    e = ckpt_lib.restore_error(ValueError("Requested shape (4, 8)\n does not match (8, 8)"), "/w/2", "training")
+    assert str(e) == (
+        "cannot restore training from /w/2 (written by an incompatible version or config?): "
+        "Requested shape (4, 8) does not match (8, 8)"
+    )
 
 
 # ------------------------------------------------------------------ D8, D9: the evaluators
