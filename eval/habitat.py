@@ -363,7 +363,8 @@ def main(argv=None):
         plot_sr_spl(
             rows,
             plot_path,
-            title=f"ImageNav (maze): {config.episodes} episodes x {config.seeds} seeds a bar "
+            title=f"ImageNav (maze), {sensors_label(plan.env.config.pointgoal)}: {config.episodes} episodes x "
+            f"{config.seeds} seeds a bar "
             f"(the bar: mean over seeds, its error bar: std over seeds)",
         )
         print(f"plot -> {plot_path}")

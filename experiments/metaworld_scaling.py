@@ -4,7 +4,7 @@
     python -m experiments.metaworld_scaling --stage all --workdir runs/mw_scale --only ml45 il_only_b300
     python -m experiments.metaworld_scaling --stage report --workdir runs/mw_scale --results results/metaworld_scaling
     python -m experiments.metaworld_scaling --stage all --workdir /tmp/mws --scale tiny   # the CI-sized run
-    python -m experiments.metaworld_scaling --workdir runs/mw_scale --ship il_only_b3000 --replace  # -> the default
+    python -m experiments.metaworld_scaling --workdir runs/mw_scale --ship il_only_b10000 --replace  # -> the default
 
 The paper's question: does DualMind's two-phase recipe beat plain imitation, and does the
 answer change with compute? Each budget is a number of gradient steps at one batch size,

@@ -6,7 +6,7 @@
 1. collects expert (shortest-path follower) episodes in the four evaluation scenes of the
    ImageNav maze (envs/maze), 224x224 RGB with the goal image as the prompt: ImageNav proper,
    the goal image all the agent has of its goal. This recipe does not learn to read it (SR
-   about 0.08 against the expert's 1.0; the navigation study measures why, docs/maze.md).
+   below 0.1 against the expert's 1.0; the navigation study measures why, docs/maze.md).
    With `--pointgoal` the state vector also holds the goal's distance and bearing (Habitat
    PointNav's GPS+compass: the maze's pointgoal control), from which the same recipe navigates;
 2. trains DualMind's Phase I (self-supervised) on them, then Phase II (goal-image prompted
